@@ -1,0 +1,372 @@
+"""The corridor environment as pure, batched JAX functions (gymnax-style API).
+
+``CorridorEnv`` follows gymnax's conventions so PureJaxRL-style trainers plug in::
+
+    env = CorridorEnv()
+    params = env.default_params
+    obs, state = env.reset(key, params)
+    obs, state, reward, done, info = env.step(key, state, action, params)   # auto-resets
+
+and batches with ``jax.vmap`` (params broadcast with ``in_axes=None``). The rules
+(observation, kinematics, outcome, reward) are those of :mod:`jaxrov.task`, shared with
+the NumPy simulator and the deployment loop.
+
+Design choices, and why:
+
+* **Configuration vs data.** ``EnvParams.config`` is a hashable :class:`CorridorConfig`,
+  static under ``jit`` (it fixes shapes: obstacles, grid, rays). ``EnvParams.reset_pool``
+  is traced data. A jitted ``step`` compiles once per params structure
+  (``tests/test_env.py`` proves it with ``chex.assert_max_traces``).
+* **Cheap auto-reset from a pre-sampled pool.** gymnax samples a full reset inside every
+  ``step`` and selects it with ``where``, so every step pays for layout generation (here
+  a rejection sampler, ~20x the cost of a step) although few episodes end. Under ``vmap`` a
+  per-env ``cond`` becomes a ``select`` and cannot skip that work. Instead
+  ``default_params`` carries a pool of ``pool_size`` layouts *with their initial
+  observations* already computed: a reset is a gather. The pool is large (65 536
+  layouts by default) and drawn from a key stream disjoint from the evaluation layouts,
+  so evaluation stays held out; :meth:`CorridorEnv.with_reset_pool` draws a new pool (a
+  trainer can refresh it between chunks). With observation noise switched on the initial
+  observation is recomputed at reset, since it is then random.
+* **Termination vs truncation.** Success, collision and leaving the area terminate; the
+  step limit truncates. ``info`` carries ``terminated``, ``truncated``, ``outcome`` and
+  ``final_obs``, the observation of the state actually reached *before* the auto-reset,
+  which a trainer needs to bootstrap a truncated episode with ``V(final_obs)``.
+* **Identical layouts on demand.** :func:`layout_key` names layout ``i`` of seed ``s``;
+  :meth:`CorridorEnv.layouts` makes a batch of them and :meth:`CorridorEnv.reset_to_layout`
+  starts an episode on one, so every controller faces exactly the same layouts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxrov import grid, task
+from jaxrov.task import CorridorConfig
+
+# Key streams: layouts for the reset pool and for evaluation never share keys.
+POOL_STREAM = 0
+EVAL_STREAM = 1
+
+
+@struct.dataclass
+class Layout:
+    """One episode's world. Batched layouts carry a leading axis on every field.
+
+    start_pos_ned: (2,) float32, NED metres. start_heading_rad: () float32.
+    obstacles_ned: (N, 2) float32 centres, NED metres. obstacle_radii_m: (N,) float32
+    (true radii; the safety radius is added by the rules). current_ned_mps: (2,) float32
+    drift current (zero unless ``current_max_mps`` > 0).
+    """
+
+    start_pos_ned: chex.Array
+    start_heading_rad: chex.Array
+    obstacles_ned: chex.Array
+    obstacle_radii_m: chex.Array
+    current_ned_mps: chex.Array
+
+
+@struct.dataclass
+class ResetPool:
+    """Pre-sampled layouts ``(P, ...)`` and their initial observations ``(P, D)``."""
+
+    layouts: Layout
+    obs: chex.Array
+
+
+@struct.dataclass
+class EnvState:
+    """Traced state of one episode (batched by ``vmap``).
+
+    pos_ned: (2,) NED metres; heading_rad: () from north, clockwise; obstacles_ned (N, 2);
+    obstacle_radii_m (N,); current_ned_mps (2,); progress: () in [0, 1];
+    milestones_done: (M,) bool; step_count: () int32; episode_return: () float32.
+    """
+
+    pos_ned: chex.Array
+    heading_rad: chex.Array
+    obstacles_ned: chex.Array
+    obstacle_radii_m: chex.Array
+    current_ned_mps: chex.Array
+    progress: chex.Array
+    milestones_done: chex.Array
+    step_count: chex.Array
+    episode_return: chex.Array
+
+
+@struct.dataclass
+class EnvParams:
+    """Static configuration plus the (traced) auto-reset pool."""
+
+    config: CorridorConfig = struct.field(pytree_node=False, default_factory=CorridorConfig)
+    reset_pool: ResetPool | None = None
+
+
+def layout_key(seed: int, index, stream: int = EVAL_STREAM) -> chex.PRNGKey:
+    """The key of layout ``index`` in the seeded set ``seed``: layouts are reproducible one by
+    one, whatever batch they are generated in."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), stream), index)
+
+
+def _sample_in_quad(key, quad: np.ndarray, shape) -> jax.Array:
+    """Points uniform in a convex quadrilateral: pick one of its two triangles by area, then
+    a uniform point in it. Returns ``shape + (2,)``."""
+    a, b, c, d = (jnp.asarray(v) for v in quad)
+    area1 = abs(float(grid.signed_area(quad[[0, 1, 2]])))
+    area2 = abs(float(grid.signed_area(quad[[0, 2, 3]])))
+    k_tri, k_u, k_v = jax.random.split(key, 3)
+    first = jax.random.uniform(k_tri, shape) < area1 / (area1 + area2)
+    u = jax.random.uniform(k_u, shape)
+    v = jax.random.uniform(k_v, shape)
+    flip = u + v > 1.0
+    u, v = jnp.where(flip, 1.0 - u, u), jnp.where(flip, 1.0 - v, v)
+    p = jnp.where(first[..., None], b - a, c - a)
+    q = jnp.where(first[..., None], c - a, d - a)
+    return a + u[..., None] * p + v[..., None] * q
+
+
+def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
+    """Sample one layout: a start on the entry side facing the goal, and ``n_obstacles``
+    non-overlapping circles inside the workspace that keep the start and the gate clear.
+
+    Obstacles are placed one at a time (a ``lax.scan``); each takes the first of
+    ``candidates_per_obstacle`` candidates that satisfies every constraint. If none does
+    (vanishingly rare at densities the config accepts), the last candidate is used anyway,
+    so the shapes stay static.
+    """
+    n, m = config.n_obstacles, config.candidates_per_obstacle
+    k_start, k_obs, k_cur, k_cur_dir = jax.random.split(key, 4)
+    start = config.start_point(jax.random.uniform(k_start, ()))
+    to_goal = jnp.asarray(config.goal) - start
+    heading = jnp.arctan2(to_goal[1], to_goal[0])
+    gate = jnp.asarray(config.gate)
+    lo, hi = config.obstacle_radius_range_m
+    r_safe = config.safety_radius_m
+
+    def place(carry, k):
+        centres, radii, i = carry
+        k_c, k_r = jax.random.split(k)
+        cand = _sample_in_quad(k_c, config.workspace, (m,))  # (m, 2)
+        rad = jax.random.uniform(k_r, (m,), minval=lo, maxval=hi)
+        d_start = jnp.linalg.norm(cand - start, axis=-1)
+        ok = d_start > rad + r_safe + config.start_clearance_m
+        # Keep the gate (the whole segment) clear by the gate clearance.
+        seg = gate[1] - gate[0]
+        s = jnp.clip(((cand - gate[0]) @ seg) / (seg @ seg), 0.0, 1.0)
+        d_gate = jnp.linalg.norm(cand - (gate[0] + s[:, None] * seg), axis=-1)
+        ok &= d_gate > rad + r_safe + config.gate_clearance_m
+        # No overlap with obstacles already placed (slots >= i are not placed yet).
+        d_obs = jnp.linalg.norm(cand[:, None] - centres[None], axis=-1)  # (m, n)
+        placed = jnp.arange(n) < i
+        ok &= jnp.all((d_obs > rad[:, None] + radii[None]) | ~placed[None], axis=-1)
+        j = jnp.where(jnp.any(ok), jnp.argmax(ok), m - 1)
+        centres = centres.at[i].set(cand[j])
+        radii = radii.at[i].set(rad[j])
+        return (centres, radii, i + 1), None
+
+    init = (jnp.zeros((n, 2), jnp.float32), jnp.zeros((n,), jnp.float32), jnp.int32(0))
+    (centres, radii, _), _ = jax.lax.scan(place, init, jax.random.split(k_obs, n))
+    speed = config.current_max_mps * jax.random.uniform(k_cur, ())
+    cur_dir = jax.random.uniform(k_cur_dir, (), minval=-jnp.pi, maxval=jnp.pi)
+    current = speed * grid.unit_vectors(cur_dir)
+    return Layout(start.astype(jnp.float32), heading.astype(jnp.float32), centres, radii,
+                  current.astype(jnp.float32))
+
+
+def _initial_state(layout: Layout, config: CorridorConfig) -> EnvState:
+    return EnvState(
+        pos_ned=layout.start_pos_ned,
+        heading_rad=layout.start_heading_rad,
+        obstacles_ned=layout.obstacles_ned,
+        obstacle_radii_m=layout.obstacle_radii_m,
+        current_ned_mps=layout.current_ned_mps,
+        progress=task.progress(config, layout.start_pos_ned).astype(jnp.float32),
+        milestones_done=jnp.zeros((len(config.milestones),), bool),
+        step_count=jnp.int32(0),
+        episode_return=jnp.float32(0.0),
+    )
+
+
+def _observe_layout(layout: Layout, config: CorridorConfig) -> jax.Array:
+    return task.observe(config, layout.start_pos_ned, layout.start_heading_rad,
+                        layout.obstacles_ned, layout.obstacle_radii_m)
+
+
+def _is_tracer(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+class CorridorEnv:
+    """The paper's corridor crossing, gymnax-style. See the module docstring."""
+
+    def __init__(self, config: CorridorConfig | None = None, pool_size: int = 65536,
+                 pool_seed: int = 0):
+        if not isinstance(pool_size, int) or pool_size < 0:
+            raise ValueError(f"pool_size must be a non-negative int, got {pool_size!r}")
+        self.config = config if config is not None else CorridorConfig()
+        if not isinstance(self.config, CorridorConfig):
+            raise ValueError(f"config must be a CorridorConfig, got {type(self.config).__name__}")
+        self.pool_size = pool_size
+        self.pool_seed = pool_seed
+        self._default_params = None
+
+    # ---- gymnax API ------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return "BlueROV2Corridor-v0"
+
+    @property
+    def num_actions(self) -> int:
+        return self.config.num_actions
+
+    def observation_size(self, params: EnvParams | None = None) -> int:
+        return (params.config if params is not None else self.config).observation_size
+
+    @property
+    def default_params(self) -> EnvParams:
+        """Params with this env's config and a reset pool (built once, then cached)."""
+        if self._default_params is None:
+            params = EnvParams(config=self.config)
+            if self.pool_size > 0:
+                key = jax.random.fold_in(jax.random.PRNGKey(self.pool_seed), POOL_STREAM)
+                params = self.with_reset_pool(params, key, self.pool_size)
+            self._default_params = params
+        return self._default_params
+
+    def with_reset_pool(self, params: EnvParams, key: chex.PRNGKey, size: int) -> EnvParams:
+        """``params`` with a fresh pool of ``size`` layouts drawn from ``key``."""
+        layouts, obs = _make_pool(key, size, params.config)
+        return params.replace(reset_pool=ResetPool(layouts=layouts, obs=obs))
+
+    def layouts(self, seed: int, num: int, params: EnvParams | None = None, start: int = 0) -> Layout:
+        """Layouts ``start .. start + num - 1`` of the seeded evaluation set ``seed``."""
+        config = (params or EnvParams(config=self.config)).config
+        return _make_layouts(int(seed), jnp.arange(start, start + num), config)
+
+    def reset_to_layout(self, layout: Layout, params: EnvParams) -> tuple[jax.Array, EnvState]:
+        """Start an episode on a given layout (deterministic; no observation noise)."""
+        state = _initial_state(layout, params.config)
+        return _observe_layout(layout, params.config), state
+
+    def reset(self, key: chex.PRNGKey, params: EnvParams) -> tuple[jax.Array, EnvState]:
+        """Start an episode on a freshly sampled layout."""
+        k_layout, k_noise = jax.random.split(key)
+        layout = sample_layout(k_layout, params.config)
+        state = _initial_state(layout, params.config)
+        return self._noisy_observe(k_noise, state, params.config), state
+
+    def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """The noiseless observation of ``state``: ``(observation_size,)`` float32."""
+        c = params.config
+        return task.observe(c, state.pos_ned, state.heading_rad, state.obstacles_ned,
+                            state.obstacle_radii_m)
+
+    def _noisy_observe(self, key, state: EnvState, config: CorridorConfig) -> jax.Array:
+        pos = state.pos_ned
+        if config.position_noise_std_m > 0.0:  # static: noise off compiles it out
+            pos = pos + config.position_noise_std_m * jax.random.normal(key, (2,))
+        return task.observe(config, pos, state.heading_rad, state.obstacles_ned, state.obstacle_radii_m)
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        """One decision without auto-reset. Returns ``obs, state, reward, done, info``."""
+        c = params.config
+        self._check_action(action, c)
+        k_head, k_obs = jax.random.split(key)
+        angles = jnp.asarray(c.action_angles_rad, jnp.float32)
+        dtheta = angles[jnp.clip(action, 0, c.num_actions - 1)]
+        noise = (c.heading_noise_std_rad * jax.random.normal(k_head, ())
+                 if c.heading_noise_std_rad > 0.0 else None)
+        current = state.current_ned_mps if c.current_max_mps > 0.0 else None
+        pos, heading = task.move(c, state.pos_ned, state.heading_rad, dtheta, current, noise)
+        outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
+        p = task.progress(c, pos).astype(jnp.float32)
+        r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome)
+        steps = state.step_count + 1
+        terminated = outcome != task.RUNNING
+        truncated = (~terminated) & (steps >= c.max_steps)
+        outcome = jnp.where(truncated, task.TIMEOUT, outcome).astype(jnp.int32)
+        new_state = state.replace(pos_ned=pos.astype(jnp.float32), heading_rad=heading.astype(jnp.float32),
+                                  progress=p, milestones_done=milestones, step_count=steps,
+                                  episode_return=state.episode_return + r)
+        obs = self._noisy_observe(k_obs, new_state, c)
+        done = terminated | truncated
+        info = {
+            "terminated": terminated,
+            "truncated": truncated,
+            "outcome": outcome,
+            "final_obs": obs,
+            "episode_return": new_state.episode_return,
+            "episode_length": steps,
+            "progress": p,
+        }
+        return obs, new_state, r, done, info
+
+    def step(self, key, state: EnvState, action, params: EnvParams):
+        """One decision; a finished episode is replaced by a new one (from the pool when
+        ``params.reset_pool`` is set, else by a full fresh reset as gymnax does).
+
+        ``info`` describes the transition just taken, including ``final_obs`` of the
+        finished episode; the returned ``obs`` and ``state`` are those of the new episode
+        where ``done``."""
+        k_step, k_reset = jax.random.split(key)
+        obs_st, state_st, reward, done, info = self.step_env(k_step, state, action, params)
+        c = params.config
+        if params.reset_pool is not None:
+            pool = params.reset_pool
+            k_idx, k_noise = jax.random.split(k_reset)
+            idx = jax.random.randint(k_idx, (), 0, pool.obs.shape[0])
+            layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts)
+            state_re = _initial_state(layout, c)
+            obs_re = (self._noisy_observe(k_noise, state_re, c) if c.position_noise_std_m > 0.0
+                      else pool.obs[idx])
+        else:
+            obs_re, state_re = self.reset(k_reset, params)
+        state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
+        obs = jnp.where(done, obs_re, obs_st)
+        return obs, state, reward, done, info
+
+    @staticmethod
+    def _check_action(action, config: CorridorConfig):
+        if _is_tracer(action):
+            return  # traced: out-of-range indices are clipped, as jnp indexing would
+        a = np.asarray(action)
+        if not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"action must be an integer index, got dtype {a.dtype}")
+        if np.any((a < 0) | (a >= config.num_actions)):
+            raise ValueError(f"action {a.tolist()} out of range: expected 0..{config.num_actions - 1}")
+
+
+def _layouts_from_keys(keys, config: CorridorConfig) -> Layout:
+    return jax.vmap(lambda k: sample_layout(k, config))(keys)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _make_layouts(seed: int, indices, config: CorridorConfig) -> Layout:
+    keys = jax.vmap(lambda i: layout_key(seed, i))(indices)
+    return _layouts_from_keys(keys, config)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _make_pool(key, size: int, config: CorridorConfig):
+    layouts = _layouts_from_keys(jax.random.split(key, size), config)
+    obs = jax.vmap(lambda l: _observe_layout(l, config))(layouts)
+    return layouts, obs
+
+
+def make(config: CorridorConfig | None = None, **overrides: Any) -> tuple[CorridorEnv, EnvParams]:
+    """``make(n_obstacles=15)`` -> ``(env, params)``; keyword overrides go to
+    :class:`CorridorConfig` (unknown names are a ``ValueError``)."""
+    base = config or CorridorConfig()
+    fields = {f.name for f in dataclasses.fields(CorridorConfig)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown CorridorConfig field(s) {unknown}; known: {sorted(fields)}")
+    env = CorridorEnv(dataclasses.replace(base, **overrides))
+    return env, env.default_params

@@ -1,0 +1,199 @@
+"""The frozen policy as plain NumPy weights (``policy.npz``) and its NumPy runtime.
+
+Importing this module never imports JAX, so the deployment loop can run a trained policy
+on a companion computer with NumPy alone. The file holds everything needed to rebuild the
+observation the policy was trained on and to check it matches a mission:
+
+* ``format_version``: int, :data:`FORMAT_VERSION`; other versions are refused.
+* ``meta_json``: JSON with the task configuration (``config``: every
+  :class:`~jaxrov.task.CorridorConfig` field), the observation/action specification
+  (``spec``), the network description (``activation``, ``hidden_sizes``) and free-form
+  ``info`` (run, steps, ...).
+* ``obs_mean``, ``obs_var`` ``(D,)`` float32 and ``obs_clip``: running observation
+  statistics; the network sees ``clip((obs - mean) / sqrt(var + eps), -clip, clip)``.
+* ``actor_w{i}`` ``(in, out)``, ``actor_b{i}`` ``(out,)``: the actor MLP, tanh between
+  layers, logits over the discrete heading changes at the end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Sequence
+
+import numpy as np
+
+from jaxrov.task import CorridorConfig
+
+FORMAT_VERSION = 1
+OBS_NORM_EPS = 1e-8
+
+
+class PolicyFileError(ValueError):
+    """A policy file that cannot be used: missing, corrupt, wrong version or shape."""
+
+
+def config_to_dict(config: CorridorConfig) -> dict:
+    d = dataclasses.asdict(config)
+    return json.loads(json.dumps(d))  # tuples -> lists, floats stay exact
+
+
+def config_from_dict(d: dict) -> CorridorConfig:
+    known = {f.name for f in dataclasses.fields(CorridorConfig)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise PolicyFileError(f"unknown configuration field(s) in policy file: {unknown}")
+    return CorridorConfig(**d)
+
+
+def save_policy(path: str | os.PathLike, layers: Sequence[tuple[np.ndarray, np.ndarray]],
+                obs_mean: np.ndarray, obs_var: np.ndarray, config: CorridorConfig,
+                obs_clip: float = 10.0, info: dict | None = None) -> str:
+    """Write ``policy.npz``. ``layers`` are ``(kernel (in, out), bias (out,))`` pairs from
+    the observation to the logits. Returns the path written."""
+    layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
+    d = config.observation_size
+    if layers[0][0].shape[0] != d:
+        raise ValueError(f"first layer takes {layers[0][0].shape[0]} inputs, the config's "
+                         f"observation has {d}")
+    if layers[-1][0].shape[1] != config.num_actions:
+        raise ValueError(f"last layer has {layers[-1][0].shape[1]} outputs, expected "
+                         f"{config.num_actions} actions")
+    meta = {
+        "config": config_to_dict(config),
+        "spec": config.observation_spec(),
+        "activation": "tanh",
+        "hidden_sizes": [int(w.shape[1]) for w, _ in layers[:-1]],
+        "info": info or {},
+    }
+    arrays = {
+        "format_version": np.int64(FORMAT_VERSION),
+        "meta_json": np.array(json.dumps(meta)),
+        "obs_mean": np.asarray(obs_mean, np.float32).reshape(d),
+        "obs_var": np.asarray(obs_var, np.float32).reshape(d),
+        "obs_clip": np.float32(obs_clip),
+    }
+    for i, (w, b) in enumerate(layers):
+        arrays[f"actor_w{i}"] = w
+        arrays[f"actor_b{i}"] = b
+    path = os.fspath(path)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)  # never leave a half-written policy behind
+    return path
+
+
+class NumpyPolicy:
+    """A frozen policy that runs with NumPy only.
+
+    ``logits(obs)``, ``probs(obs)`` and ``act(obs)`` (greedy) take ``(D,)`` or ``(B, D)``
+    raw observations (as :func:`jaxrov.task.observe` builds them).
+    """
+
+    def __init__(self, layers, obs_mean, obs_var, obs_clip, meta):
+        self.layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
+        self.obs_mean = np.asarray(obs_mean, np.float32)
+        self.obs_std = np.sqrt(np.asarray(obs_var, np.float32) + OBS_NORM_EPS).astype(np.float32)
+        self.obs_clip = float(obs_clip)
+        self.meta = meta
+        self.config = config_from_dict(meta["config"])
+        self.spec = meta["spec"]
+
+    @property
+    def observation_size(self) -> int:
+        return int(self.obs_mean.shape[0])
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.layers[-1][0].shape[1])
+
+    @property
+    def action_angles_rad(self) -> np.ndarray:
+        return np.asarray(self.config.action_angles_rad, np.float64)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> NumpyPolicy:
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise PolicyFileError(f"policy file not found: {path}")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except Exception as e:  # noqa: BLE001 - any unreadable file is the same error
+            raise PolicyFileError(f"{path} is not a readable policy .npz file ({e})") from e
+        if "format_version" not in data:
+            raise PolicyFileError(f"{path} has no format_version: not a jaxrov policy file")
+        version = int(data["format_version"])
+        if version != FORMAT_VERSION:
+            raise PolicyFileError(f"{path} has policy format version {version}; this jaxrov "
+                                  f"reads version {FORMAT_VERSION}. Re-export the policy.")
+        try:
+            meta = json.loads(str(data["meta_json"]))
+            n = sum(1 for k in data if k.startswith("actor_w"))
+            layers = [(data[f"actor_w{i}"], data[f"actor_b{i}"]) for i in range(n)]
+            mean, var, clip = data["obs_mean"], data["obs_var"], data["obs_clip"]
+        except KeyError as e:
+            raise PolicyFileError(f"{path} is missing field {e}") from e
+        if n == 0:
+            raise PolicyFileError(f"{path} holds no actor layers")
+        d = int(meta["spec"]["observation_size"])
+        if mean.shape != (d,) or var.shape != (d,) or layers[0][0].shape[0] != d:
+            raise PolicyFileError(
+                f"{path}: observation size mismatch (spec {d}, statistics {mean.shape}, "
+                f"first layer {layers[0][0].shape})")
+        for i in range(1, n):
+            if layers[i][0].shape[0] != layers[i - 1][0].shape[1]:
+                raise PolicyFileError(f"{path}: layer {i} input size does not match layer {i - 1}")
+        if np.any(var < 0) or not all(np.all(np.isfinite(a)) for w, b in layers for a in (w, b)):
+            raise PolicyFileError(f"{path} holds non-finite weights or negative variances")
+        try:
+            policy = cls(layers, mean, var, clip, meta)
+        except (TypeError, ValueError) as e:
+            raise PolicyFileError(f"{path}: invalid configuration ({e})") from e
+        if policy.config.observation_size != d or policy.num_actions != policy.config.num_actions:
+            raise PolicyFileError(f"{path}: configuration does not match the network's shapes")
+        return policy
+
+    def normalise(self, obs) -> np.ndarray:
+        obs = np.asarray(obs, np.float32)
+        if obs.shape[-1] != self.observation_size:
+            raise ValueError(f"observation has size {obs.shape[-1]}, the policy expects "
+                             f"{self.observation_size}")
+        return np.clip((obs - self.obs_mean) / self.obs_std, -self.obs_clip, self.obs_clip)
+
+    def logits(self, obs) -> np.ndarray:
+        x = self.normalise(obs)
+        for i, (w, b) in enumerate(self.layers):
+            x = x @ w + b
+            if i < len(self.layers) - 1:
+                x = np.tanh(x)
+        return x
+
+    def probs(self, obs) -> np.ndarray:
+        z = self.logits(obs)
+        z = z - z.max(axis=-1, keepdims=True)
+        e = np.exp(z)
+        return e / e.sum(axis=-1, keepdims=True)
+
+    def act(self, obs) -> np.ndarray:
+        """Greedy action index (``argmax`` of the logits)."""
+        return np.argmax(self.logits(obs), axis=-1)
+
+    def jax_logits_fn(self):
+        """The same policy as a pure ``jax.numpy`` function ``obs (..., D) -> logits``,
+        for vectorised evaluation under ``jit``. Imports JAX only when called."""
+        import jax.numpy as jnp
+
+        layers = [(jnp.asarray(w), jnp.asarray(b)) for w, b in self.layers]
+        mean, std, clip = jnp.asarray(self.obs_mean), jnp.asarray(self.obs_std), self.obs_clip
+
+        def logits(obs):
+            x = jnp.clip((obs - mean) / std, -clip, clip)
+            for i, (w, b) in enumerate(layers):
+                x = x @ w + b
+                if i < len(layers) - 1:
+                    x = jnp.tanh(x)
+            return x
+
+        return logits

@@ -1,0 +1,241 @@
+"""Planar geometry kernels, written once for NumPy and JAX.
+
+Everything here is a pure array function: points, rays, circles and convex polygons in
+local NED metres (x north, y east). No rewards, no episodes. The same source runs on
+``numpy`` arrays (the deployment loop on the companion computer, which must not import
+JAX) and on ``jax.numpy`` arrays (the batched environment, the DWA planner), because each
+kernel picks its array namespace from its inputs (:func:`namespace`) and uses only
+operations that both namespaces share. Parity between the two is a test
+(``tests/test_grid.py``), not a hope.
+
+All kernels broadcast over leading dimensions, so one call handles one vehicle or a
+batch; under ``jax.vmap`` they see single-vehicle shapes.
+
+Heading convention (the one used everywhere in jaxrov, see :mod:`jaxrov.frames`):
+``heading_rad`` is measured from north, positive towards east (clockwise seen from
+above), so a unit step along heading psi moves ``(cos psi, sin psi)`` in (north, east).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Returned by the ray kernels when a ray hits nothing (before any clipping).
+NO_HIT = np.inf
+
+
+def namespace(*arrays):
+    """The array module (``numpy`` or ``jax.numpy``) that the inputs belong to.
+
+    JAX is imported only when a JAX array or tracer is among the inputs, so NumPy callers
+    never pay for (or depend on) JAX.
+    """
+    for a in arrays:
+        if type(a).__module__.split(".", 1)[0] in ("jax", "jaxlib"):
+            import jax.numpy as jnp
+
+            return jnp
+    return np
+
+
+def unit_vectors(angle_rad):
+    """Unit vectors ``(..., 2)`` (north, east) of headings ``angle_rad`` ``(...)``."""
+    xp = namespace(angle_rad)
+    return xp.stack([xp.cos(angle_rad), xp.sin(angle_rad)], axis=-1)
+
+
+def wrap_angle(angle_rad):
+    """Wrap angles to ``[-pi, pi)``."""
+    return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def ray_circle_hit(origin, direction, centres, radii):
+    """Distance along each ray to the first circle it meets.
+
+    Args:
+      origin: ``(..., 2)`` ray origins, NED metres.
+      direction: ``(..., R, 2)`` unit direction vectors (R rays per origin).
+      centres: ``(..., N, 2)`` circle centres, NED metres.
+      radii: ``(..., N)`` circle radii, metres (already inflated by any safety radius).
+
+    Returns:
+      ``(..., R)`` distance in metres to the first intersection with any circle; ``0`` when
+      the origin lies inside (or on) a circle; ``inf`` when the ray misses every circle.
+      A tangent ray counts as a hit.
+    """
+    xp = namespace(origin, direction, centres, radii)
+    w = origin[..., None, :] - centres  # (..., N, 2): from centre to origin
+    b = xp.einsum("...rk,...nk->...rn", direction, w)  # (..., R, N): w . u
+    c = xp.sum(w * w, axis=-1) - radii * radii  # (..., N): |w|^2 - r^2
+    c = c[..., None, :]
+    disc = b * b - c
+    # Nearest root of t^2 + 2 b t + c = 0; clamp keeps the untaken branch finite.
+    t_near = -b - xp.sqrt(xp.maximum(disc, 0.0))
+    hit = (disc >= 0.0) & (t_near >= 0.0)
+    t = xp.where(c <= 0.0, 0.0, xp.where(hit, t_near, NO_HIT))
+    return xp.min(t, axis=-1)
+
+
+def segment_circle_hit(start, end, centres, radii):
+    """Whether the straight segment ``start -> end`` touches any circle.
+
+    This is the swept-path test (no tunnelling through thin obstacles between two
+    positions). Shapes: ``start``, ``end`` ``(..., 2)``; ``centres`` ``(..., N, 2)``;
+    ``radii`` ``(..., N)``. Returns ``(...)`` bool.
+    """
+    xp = namespace(start, end, centres, radii)
+    delta = end - start
+    length = xp.sqrt(xp.sum(delta * delta, axis=-1))
+    safe = xp.maximum(length, 1e-12)
+    direction = (delta / safe[..., None])[..., None, :]
+    t = ray_circle_hit(start, direction, centres, radii)[..., 0]
+    return t <= length
+
+
+def circle_clearance(points, centres, radii):
+    """Signed clearance ``min_i(|p - c_i| - r_i)`` in metres; negative inside a circle.
+
+    ``points`` ``(..., 2)``; ``centres`` ``(..., N, 2)``; ``radii`` ``(..., N)``.
+    Returns ``(...)``.
+    """
+    xp = namespace(points, centres, radii)
+    d = points[..., None, :] - centres
+    return xp.min(xp.sqrt(xp.sum(d * d, axis=-1)) - radii, axis=-1)
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def ray_polygon_distance(origin, direction, vertices):
+    """Distance along each ray to the first crossing of a polygon's boundary.
+
+    Args:
+      origin: ``(..., 2)`` ray origins, NED metres.
+      direction: ``(..., R, 2)`` unit direction vectors.
+      vertices: ``(V, 2)`` polygon corners in order (either orientation).
+
+    Returns:
+      ``(..., R)`` distance in metres to the nearest edge crossing at ``t >= 0``; ``inf``
+      when no edge is crossed (only possible from outside). Rays parallel to an edge do
+      not cross it.
+    """
+    xp = namespace(origin, direction, vertices)
+    a = vertices
+    e = xp.roll(vertices, -1, axis=0) - vertices  # (V, 2) edge vectors
+    # Solve origin + t u = a + s e for each ray and edge.
+    u = direction[..., :, None, :]  # (..., R, 1, 2)
+    ao = a - origin[..., None, None, :]  # (..., 1, V, 2)
+    denom = _cross(u, e)  # (..., R, V)
+    parallel = xp.abs(denom) < 1e-12
+    safe = xp.where(parallel, 1.0, denom)
+    t = _cross(ao, e) / safe
+    s = _cross(ao, u) / safe
+    valid = (~parallel) & (t >= 0.0) & (s >= 0.0) & (s <= 1.0)
+    return xp.min(xp.where(valid, t, NO_HIT), axis=-1)
+
+
+def signed_area(vertices):
+    """Shoelace signed area of a polygon ``(V, 2)``: positive when the corners run
+    counter-clockwise in the (north, east) plane."""
+    xp = namespace(vertices)
+    return 0.5 * xp.sum(_cross(vertices, xp.roll(vertices, -1, axis=0)))
+
+
+def point_in_convex_polygon(points, vertices):
+    """Whether points ``(..., 2)`` lie inside (or on) a convex polygon ``(V, 2)``.
+
+    Works for either corner orientation. Returns ``(...)`` bool.
+    """
+    xp = namespace(points, vertices)
+    e = xp.roll(vertices, -1, axis=0) - vertices
+    rel = points[..., None, :] - vertices  # (..., V, 2)
+    side = _cross(e, rel) * xp.sign(signed_area(vertices))  # >= 0 inside
+    return xp.all(side >= -1e-9, axis=-1)
+
+
+def line_distance(points, a, b):
+    """Signed distance from points ``(..., 2)`` to the infinite line through ``a`` and
+    ``b`` (``(2,)`` each), positive on the left of ``a -> b`` in the (north, east) plane."""
+    xp = namespace(points, a, b)
+    e = b - a
+    return _cross(e, points - a) / xp.sqrt(xp.sum(e * e))
+
+
+def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
+    """Normalised progress ``p in [0, 1]`` from the entry side to the exit side.
+
+    ``p = d_entry / (d_entry + d_exit)`` with ``d`` the unsigned distances to the two side
+    lines; in a rectangle this is the plain projection on the corridor axis, and for any
+    convex quadrilateral it is 0 on the entry side and 1 on the exit side.
+    """
+    xp = namespace(points, entry_a, exit_a)
+    d_in = xp.abs(line_distance(points, entry_a, entry_b))
+    d_out = xp.abs(line_distance(points, exit_a, exit_b))
+    return xp.clip(d_in / xp.maximum(d_in + d_out, 1e-12), 0.0, 1.0)
+
+
+def segments_intersect(p0, p1, a, b):
+    """Whether segments ``p0 -> p1`` (``(..., 2)``) and ``a -> b`` (``(2,)``) intersect."""
+    xp = namespace(p0, p1, a, b)
+    d = p1 - p0
+    e = b - a
+    denom = _cross(d, e)
+    parallel = xp.abs(denom) < 1e-12
+    safe = xp.where(parallel, 1.0, denom)
+    ap = a - p0
+    t = _cross(ap, e) / safe
+    s = _cross(ap, d) / safe
+    return (~parallel) & (t >= 0.0) & (t <= 1.0) & (s >= 0.0) & (s <= 1.0)
+
+
+def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distances_m):
+    """The virtual occupancy grid ``O_jk`` (paper, "Obstacle Detection via Occupancy Grid").
+
+    Cell ``(j, k)`` is 1 when travelling straight from ``position`` along
+    ``heading_rad + directions_rad[k]`` for ``distances_m[j]`` would touch a circle: the
+    swept path, from the analytic first hit of the ray (not a point sample).
+
+    Args:
+      position: ``(..., 2)`` NED metres.
+      heading_rad: ``(...)`` heading from north, clockwise.
+      centres, radii: ``(..., N, 2)``, ``(..., N)`` obstacles already inflated by the
+        vehicle's safety radius.
+      directions_rad: ``(K,)`` directions relative to the heading.
+      distances_m: ``(J,)`` detection distances, or ``(S, J)`` for the optional velocity
+        dimension (one row of distances per speed); shared by every vehicle in a batch.
+
+    Returns:
+      ``(..., J, K)`` (or ``(..., S, J, K)``) in {0, 1}, the dtype of ``position``.
+    """
+    xp = namespace(position, heading_rad, centres, directions_rad, distances_m)
+    angles = heading_rad[..., None] + directions_rad  # (..., K)
+    t = ray_circle_hit(position, unit_vectors(angles), centres, radii)  # (..., K)
+    t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
+    return (t <= distances_m[..., None]).astype(position.dtype)
+
+
+def validate_convex_quadrilateral(vertices, *, min_area_m2: float = 1e-3) -> np.ndarray:
+    """Check a workspace quadrilateral and return it as a ``(4, 2)`` float array.
+
+    Raises ``ValueError`` (with the offending corners) for a wrong shape, non-finite
+    values, a degenerate (near-zero area or collinear) or non-convex or self-intersecting
+    quadrilateral. NumPy only: this runs at configuration time.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.shape != (4, 2):
+        raise ValueError(f"workspace must be 4 corners (north, east) in metres, got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"workspace corners must be finite, got {v.tolist()}")
+    area = float(signed_area(v))
+    if abs(area) < min_area_m2:
+        raise ValueError(f"workspace quadrilateral is degenerate (area {area:.3g} m^2): {v.tolist()}")
+    e = np.roll(v, -1, axis=0) - v
+    turns = _cross(e, np.roll(e, -1, axis=0))
+    scale = np.linalg.norm(e, axis=1) * np.linalg.norm(np.roll(e, -1, axis=0), axis=1)
+    if np.any(np.abs(turns) <= 1e-9 * scale) or not (np.all(turns > 0) or np.all(turns < 0)):
+        raise ValueError(
+            "workspace quadrilateral must be strictly convex with corners in order "
+            f"(no three collinear, no crossing sides), got {v.tolist()}"
+        )
+    return v

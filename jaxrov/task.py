@@ -1,0 +1,362 @@
+"""The corridor task's rules, written once for NumPy and JAX.
+
+This module holds what the paper calls the environment's ``step()``: the configuration
+(:class:`CorridorConfig`), the observation ``o = [o1, o2, o3]``, the kinematics, the
+outcome of a move and the shaped reward. It never imports JAX: the batched JAX
+environment (:mod:`jaxrov.env`), the NumPy reference simulator (:mod:`jaxrov.numpy_env`,
+used by the benchmark and the deployment loop's shadow simulation) and the deployment
+loop itself all call these functions, so training, baseline and vehicle see exactly the
+same world. Geometry comes from :mod:`jaxrov.grid`.
+
+Section references are to the reference paper (``shared/reference/paper.tex``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from jaxrov import grid
+from jaxrov.grid import namespace
+
+# Outcome codes reported in ``info["outcome"]`` (0 while an episode is running).
+RUNNING, SUCCESS, COLLISION, OUT_OF_AREA, TIMEOUT = 0, 1, 2, 3, 4
+OUTCOME_NAMES = ("running", "success", "collision", "out_of_area", "timeout")
+
+#: The paper's 7 discrete heading changes (section "Action Space"), radians; a_0 = sharp
+#: left (-45 deg), a_3 = hold heading, a_6 = sharp right (+45 deg).
+PAPER_ACTION_ANGLES_RAD = tuple(
+    math.radians(d) for d in (-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0)
+)
+
+
+def _tuple(x) -> tuple:
+    return tuple(float(v) for v in np.asarray(x, dtype=np.float64).ravel())
+
+
+@dataclasses.dataclass(frozen=True)
+class CorridorConfig:
+    """Static configuration of the corridor task. Hashable, so JAX treats it as static.
+
+    The defaults reproduce the paper's world, sized for a BlueROV2 Heavy:
+
+    * ``workspace_ned``: a 25 m (north) x 20 m (east) rectangle, a harbour test area of
+      "tens of metres" that an acoustic (USBL) fix covers. Corners in order; side 0
+      (corner 0 -> 1) is the entry side, side 2 (corner 2 -> 3) the exit side. Any strictly
+      convex quadrilateral is accepted (a surveyed site is rarely a rectangle).
+    * ``gate_width_m`` 8 m: the exit gate, centred on the exit side; its centre is the goal
+      ``g``. Crossing the exit side outside the gate is leaving the area.
+    * ``safety_radius_m`` 0.5 m: the BlueROV2 Heavy footprint is about 0.46 x 0.58 m, half
+      its diagonal 0.37 m, rounded up for heading error. Obstacles are inflated by it for
+      the occupancy grid and for collisions.
+    * ``obstacle_radius_range_m`` (0.75, 2.0) with ``n_obstacles`` 10: mooring blocks to
+      rock outcrops; inflated by the safety radius they cover about 23 % of the area (the
+      paper's clutter, "roughly a fifth to a third").
+    * ``speed_mps`` 0.5 and ``decision_period_s`` 2 s: BlueROV2 cruising speed and one
+      decision every 2 s (the rate a USBL fix supports), hence a 1 m step.
+    * ``max_steps`` 100: four times the straight-line crossing (about 24 steps), enough for
+      any detour; the limit truncates (it is not a failure of the task).
+    * Observation: 10 detection distances (1..10 m, one step to ten) x the 7 action
+      directions = 70 grid cells; 12 boundary rays every 30 deg, 10 m long; plus the 2 goal
+      cues: the paper's 84-dimensional vector.
+    * Reward: ``b_prog`` 0.45, milestones +1 each, ``B_succ`` +10, ``B_fail`` -10: a clean
+      crossing collects about 5.4 + 3 + 10 = +18.4 (the paper's best return, 18.5) and an
+      early failure about -9 to -10 (the paper's worst, -8.7).
+    * Robustness knobs (off by default): observation position noise (USBL-like), heading
+      noise on each executed turn, and a per-episode drift current.
+    """
+
+    workspace_ned: tuple = ((0.0, 0.0), (0.0, 20.0), (25.0, 20.0), (25.0, 0.0))
+    gate_width_m: float = 8.0
+    n_obstacles: int = 10
+    obstacle_radius_range_m: tuple = (0.75, 2.0)
+    safety_radius_m: float = 0.5
+    start_offset_m: float = 1.0
+    start_lateral_fraction: float = 0.5
+    start_clearance_m: float = 2.0
+    gate_clearance_m: float = 1.5
+    speed_mps: float = 0.5
+    decision_period_s: float = 2.0
+    max_steps: int = 100
+    action_angles_rad: tuple = PAPER_ACTION_ANGLES_RAD
+    grid_distances_m: tuple = tuple(float(d) for d in range(1, 11))
+    grid_directions_rad: tuple = PAPER_ACTION_ANGLES_RAD
+    grid_speed_scales: tuple = (1.0,)
+    ray_angles_rad: tuple = tuple(math.radians(30.0 * i) for i in range(12))
+    ray_max_m: float = 10.0
+    b_prog: float = 0.45
+    milestones: tuple = (0.25, 0.5, 0.75)
+    milestone_bonus: tuple = (1.0, 1.0, 1.0)
+    b_succ: float = 10.0
+    b_fail: float = -10.0
+    position_noise_std_m: float = 0.0
+    heading_noise_std_rad: float = 0.0
+    current_max_mps: float = 0.0
+    candidates_per_obstacle: int = 32
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+        ws = grid.validate_convex_quadrilateral(self.workspace_ned)
+        set_("workspace_ned", tuple(tuple(float(c) for c in p) for p in ws))
+        for name in ("action_angles_rad", "grid_distances_m", "grid_directions_rad",
+                     "grid_speed_scales", "ray_angles_rad", "milestones", "milestone_bonus",
+                     "obstacle_radius_range_m"):
+            set_(name, _tuple(getattr(self, name)))
+        errors = []
+
+        def need(ok, msg):
+            if not ok:
+                errors.append(msg)
+
+        lo, hi = (self.obstacle_radius_range_m + (0.0, 0.0))[:2]
+        need(len(self.obstacle_radius_range_m) == 2, "obstacle_radius_range_m must be (min, max)")
+        need(0.0 < lo <= hi, f"obstacle radii must satisfy 0 < min <= max, got ({lo}, {hi})")
+        need(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0,
+             f"n_obstacles must be a non-negative int, got {self.n_obstacles!r}")
+        for name in ("safety_radius_m", "start_clearance_m", "gate_clearance_m",
+                     "position_noise_std_m", "heading_noise_std_rad", "current_max_mps"):
+            v = getattr(self, name)
+            need(math.isfinite(v) and v >= 0.0, f"{name} must be finite and >= 0, got {v}")
+        for name in ("speed_mps", "decision_period_s", "ray_max_m", "gate_width_m"):
+            v = getattr(self, name)
+            need(math.isfinite(v) and v > 0.0, f"{name} must be finite and > 0, got {v}")
+        need(0.0 <= self.start_lateral_fraction <= 1.0,
+             f"start_lateral_fraction must be in [0, 1], got {self.start_lateral_fraction}")
+        need(isinstance(self.max_steps, int) and self.max_steps > 0,
+             f"max_steps must be a positive int, got {self.max_steps!r}")
+        need(len(self.action_angles_rad) >= 1, "action_angles_rad must not be empty")
+        need(all(abs(a) < math.pi for a in self.action_angles_rad),
+             "every action angle must lie in (-pi, pi)")
+        need(len(self.grid_distances_m) >= 1 and all(d > 0 for d in self.grid_distances_m),
+             "grid_distances_m must be non-empty and positive")
+        need(len(self.grid_directions_rad) >= 1, "grid_directions_rad must not be empty")
+        need(len(self.grid_speed_scales) >= 1 and all(s > 0 for s in self.grid_speed_scales),
+             "grid_speed_scales must be non-empty and positive")
+        need(len(self.milestones) == len(self.milestone_bonus),
+             "milestones and milestone_bonus must have the same length")
+        need(all(0.0 < m < 1.0 for m in self.milestones), "milestones must lie in (0, 1)")
+        need(self.b_fail <= 0.0, f"b_fail must be <= 0 (a penalty), got {self.b_fail}")
+        need(self.candidates_per_obstacle >= 1, "candidates_per_obstacle must be >= 1")
+        exit_len = float(np.linalg.norm(ws[3] - ws[2]))
+        need(self.gate_width_m <= exit_len + 1e-9,
+             f"gate_width_m {self.gate_width_m} exceeds the exit side length {exit_len:.3f} m")
+        entry_len = float(np.linalg.norm(ws[1] - ws[0]))
+        depth = abs(float(grid.line_distance(ws[2:4].mean(0), ws[0], ws[1])))
+        need(self.start_offset_m < depth,
+             f"start_offset_m {self.start_offset_m} must be less than the corridor length {depth:.3f}")
+        need(entry_len > 0, "entry side has zero length")
+        if errors:
+            raise ValueError("invalid CorridorConfig: " + "; ".join(errors))
+        self._check_density()
+
+    def _check_density(self):
+        """Refuse a clutter the sampler cannot place (more obstacles than fit)."""
+        if self.n_obstacles == 0:
+            return
+        lo, hi = self.obstacle_radius_range_m
+        mean_area = math.pi * (lo * lo + lo * hi + hi * hi) / 3.0  # E[pi r^2], r ~ U(lo, hi)
+        ws_area = abs(float(grid.signed_area(self.workspace)))
+        fill = self.n_obstacles * mean_area / ws_area
+        if fill > 0.5:
+            raise ValueError(
+                f"{self.n_obstacles} obstacles of radius {lo}-{hi} m would cover {fill:.0%} of "
+                f"the {ws_area:.0f} m^2 workspace: more obstacles than can be placed without "
+                "overlap (keep it under 50%)"
+            )
+        # Some free room must remain for centres away from the start and the gate.
+        rng = np.random.default_rng(0)
+        pts = rng.uniform(self.workspace.min(0), self.workspace.max(0), size=(4096, 2))
+        pts = pts[grid.point_in_convex_polygon(pts, self.workspace)]
+        start = self.start_point(0.5)
+        ok = (np.linalg.norm(pts - start, axis=-1) > hi + self.safety_radius_m + self.start_clearance_m) & (
+            np.linalg.norm(pts - self.goal, axis=-1) > hi + self.safety_radius_m + self.gate_clearance_m)
+        if ok.mean() < 0.05:
+            raise ValueError(
+                "the start and gate clearance zones leave no room for obstacles; reduce "
+                "start_clearance_m / gate_clearance_m or the obstacle radii"
+            )
+
+    # ---- derived geometry (NumPy, computed at trace time) ------------------------------
+    @property
+    def workspace(self) -> np.ndarray:
+        """``(4, 2)`` corners, NED metres."""
+        return np.asarray(self.workspace_ned, dtype=np.float32)
+
+    @property
+    def entry_side(self) -> np.ndarray:
+        return self.workspace[0:2]
+
+    @property
+    def exit_side(self) -> np.ndarray:
+        return self.workspace[2:4]
+
+    @property
+    def goal(self) -> np.ndarray:
+        """Goal ``g``: the centre of the exit gate, NED metres."""
+        return self.exit_side.mean(axis=0)
+
+    @property
+    def gate(self) -> np.ndarray:
+        """``(2, 2)`` gate end points on the exit side, NED metres."""
+        a, b = self.exit_side
+        u = (b - a) / np.linalg.norm(b - a)
+        return np.stack([self.goal - 0.5 * self.gate_width_m * u, self.goal + 0.5 * self.gate_width_m * u])
+
+    @property
+    def d_max(self) -> float:
+        """Normaliser of the goal distance: the largest distance between two corners."""
+        w = self.workspace
+        return float(np.max(np.linalg.norm(w[:, None] - w[None], axis=-1)))
+
+    @property
+    def step_length_m(self) -> float:
+        return self.speed_mps * self.decision_period_s
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.action_angles_rad)
+
+    @property
+    def grid_shape(self) -> tuple[int, int, int]:
+        """(speeds, distances, directions) of the occupancy grid."""
+        return (len(self.grid_speed_scales), len(self.grid_distances_m), len(self.grid_directions_rad))
+
+    @property
+    def observation_size(self) -> int:
+        return 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad)
+
+    def entry_inward_normal(self) -> np.ndarray:
+        a, b = self.entry_side
+        e = (b - a) / np.linalg.norm(b - a)
+        n = np.array([-e[1], e[0]], dtype=np.float32)
+        centre = self.workspace.mean(axis=0)
+        return n if np.dot(centre - a, n) > 0 else -n
+
+    def start_point(self, lateral):
+        """Start position for a lateral coordinate ``lateral`` in [0, 1] along the central
+        ``start_lateral_fraction`` of the entry side, ``start_offset_m`` inside it.
+        Works on NumPy or JAX scalars/arrays ``(...)``; returns ``(..., 2)``."""
+        xp = namespace(lateral)
+        a, b = self.entry_side
+        f = self.start_lateral_fraction
+        s = (0.5 - 0.5 * f + f * xp.asarray(lateral, dtype=np.float32))[..., None]
+        return a + s * (b - a) + self.start_offset_m * self.entry_inward_normal()
+
+    def observation_spec(self) -> dict:
+        """What a policy file records about the observation and action spaces."""
+        return {
+            "observation_size": self.observation_size,
+            "num_actions": self.num_actions,
+            "action_angles_rad": list(self.action_angles_rad),
+            "grid_distances_m": list(self.grid_distances_m),
+            "grid_directions_rad": list(self.grid_directions_rad),
+            "grid_speed_scales": list(self.grid_speed_scales),
+            "ray_angles_rad": list(self.ray_angles_rad),
+            "ray_max_m": self.ray_max_m,
+            "safety_radius_m": self.safety_radius_m,
+            "layout": "[d_goal/d_max, |heading_err|/pi, grid(speed, distance, direction), rays/ray_max]",
+        }
+
+
+# ---- observation (section "Observation Space") ------------------------------------------
+def goal_cues(config: CorridorConfig, pos_ned, heading_rad):
+    """o1 = (distance to goal / d_max, |heading error to goal| / pi); ``(..., 2)``."""
+    xp = namespace(pos_ned, heading_rad)
+    to_goal = config.goal - pos_ned
+    dist = xp.sqrt(xp.sum(to_goal * to_goal, axis=-1))
+    err = grid.wrap_angle(xp.arctan2(to_goal[..., 1], to_goal[..., 0]) - heading_rad)
+    return xp.stack([dist / config.d_max, xp.abs(err) / np.pi], axis=-1)
+
+
+def occupancy(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
+    """o2: the occupancy grid ``(..., S, J, K)`` over obstacles inflated by the safety
+    radius; ``S`` is the optional velocity dimension (``grid_speed_scales``)."""
+    xp = namespace(pos_ned, heading_rad, obstacles_ned)
+    dists = np.asarray(config.grid_speed_scales, np.float32)[:, None] * np.asarray(
+        config.grid_distances_m, np.float32)[None, :]  # (S, J)
+    dirs = xp.asarray(np.asarray(config.grid_directions_rad, np.float32))
+    return grid.occupancy_grid(pos_ned, heading_rad, obstacles_ned,
+                               radii_m + config.safety_radius_m, dirs, xp.asarray(dists))
+
+
+def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
+    """o3: q rays, distance to the workspace boundary / ray_max, clipped to [0, 1]."""
+    xp = namespace(pos_ned, heading_rad)
+    angles = heading_rad[..., None] + xp.asarray(np.asarray(config.ray_angles_rad, np.float32))
+    d = grid.ray_polygon_distance(pos_ned, grid.unit_vectors(angles), xp.asarray(config.workspace))
+    return xp.clip(d / config.ray_max_m, 0.0, 1.0)
+
+
+def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
+    """The full observation ``o = [o1, o2, o3]`` as float32 ``(..., observation_size)``.
+
+    ``pos_ned`` ``(..., 2)``, ``heading_rad`` ``(...)``, ``obstacles_ned`` ``(..., N, 2)``,
+    ``radii_m`` ``(..., N)`` (true radii: the safety radius is added here).
+    """
+    xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m)
+    pos_ned = xp.asarray(pos_ned, dtype=np.float32)
+    heading_rad = xp.asarray(heading_rad, dtype=np.float32)
+    o1 = goal_cues(config, pos_ned, heading_rad)
+    o2 = occupancy(config, pos_ned, heading_rad, xp.asarray(obstacles_ned, dtype=np.float32),
+                   xp.asarray(radii_m, dtype=np.float32))
+    o3 = boundary_rays(config, pos_ned, heading_rad)
+    lead = o1.shape[:-1]
+    return xp.concatenate([o1, xp.reshape(o2, lead + (-1,)), o3], axis=-1).astype(np.float32)
+
+
+# ---- dynamics, outcome, reward (sections "Action Space", "Reward Shaping") --------------
+def move(config: CorridorConfig, pos_ned, heading_rad, heading_change_rad, current_ned_mps=None,
+         heading_noise_rad=None):
+    """Apply a heading change, then advance one step: ``theta' = theta + dtheta (wrapped)``,
+    ``x' = x + step (cos theta', sin theta')`` plus the drift of the current over one
+    decision period. Returns ``(pos', heading')``."""
+    heading = heading_rad + heading_change_rad
+    if heading_noise_rad is not None:
+        heading = heading + heading_noise_rad
+    heading = grid.wrap_angle(heading)
+    pos = pos_ned + config.step_length_m * grid.unit_vectors(heading)
+    if current_ned_mps is not None:
+        pos = pos + config.decision_period_s * current_ned_mps
+    return pos, heading
+
+
+def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii_m):
+    """Outcome code of the move ``prev -> pos`` (``RUNNING`` if the episode goes on).
+
+    Collision (the swept segment touches an obstacle inflated by the safety radius) takes
+    precedence, then success (the segment crosses the exit gate), then leaving the
+    workspace (the vehicle's centre outside the quadrilateral)."""
+    xp = namespace(prev_pos_ned, pos_ned, obstacles_ned)
+    hit = grid.segment_circle_hit(prev_pos_ned, pos_ned, obstacles_ned, radii_m + config.safety_radius_m)
+    gate = config.gate
+    through_gate = grid.segments_intersect(prev_pos_ned, pos_ned, gate[0], gate[1])
+    inside = grid.point_in_convex_polygon(pos_ned, config.workspace)
+    return xp.where(hit, COLLISION, xp.where(through_gate, SUCCESS, xp.where(inside, RUNNING, OUT_OF_AREA)))
+
+
+def progress(config: CorridorConfig, pos_ned):
+    """Normalised corridor progress ``p in [0, 1]``."""
+    a, b = config.entry_side
+    c, d = config.exit_side
+    return grid.corridor_progress(pos_ned, a, b, c, d)
+
+
+def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
+    """The paper's shaped reward (section "Reward Shaping", "Final Instantaneous Reward").
+
+    ``b_prog * p_t`` plus any milestone bonus not yet paid when ``p`` increased, else 0;
+    ``B_fail`` on collision or leaving the area; ``B_succ`` at the gate. Terminal rewards
+    replace the progress term. ``milestones_done`` ``(..., M)`` bool.
+    Returns ``(reward (...), milestones_done')``.
+    """
+    xp = namespace(p_prev, p_new, milestones_done)
+    m = xp.asarray(np.asarray(config.milestones, np.float32))
+    bonus = xp.asarray(np.asarray(config.milestone_bonus, np.float32))
+    advanced = p_new > p_prev
+    newly = advanced[..., None] & (p_new[..., None] >= m) & ~milestones_done
+    r_prog = xp.where(advanced, config.b_prog * p_new + xp.sum(xp.where(newly, bonus, 0.0), axis=-1), 0.0)
+    r = xp.where(outcome == SUCCESS, config.b_succ,
+                 xp.where((outcome == COLLISION) | (outcome == OUT_OF_AREA), config.b_fail, r_prog))
+    return r.astype(np.float32), milestones_done | newly
