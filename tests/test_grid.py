@@ -1,0 +1,371 @@
+"""Geometry kernels of jaxrov.grid against brute force, on edge cases, and NumPy vs JAX."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from matplotlib.path import Path
+
+from jaxrov import grid
+
+H = 2e-3  # brute-force sampling step along rays, metres
+T_MAX = 20.0
+
+
+def _rays(rng, b, r):
+    ang = rng.uniform(-np.pi, np.pi, size=(b, r))
+    return np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+
+
+def _brute_first_circle_hit(origin, direction, centres, radii):
+    """First sampled t in [0, T_MAX] at which the point lies inside/on a circle (inf if none).
+    origin (2,), direction (R, 2), centres (N, 2), radii (N,) -> (R,)."""
+    t = np.arange(0.0, T_MAX + H / 2, H)
+    pts = origin + t[None, :, None] * direction[:, None, :]  # (R, T, 2)
+    d = np.linalg.norm(pts[:, :, None, :] - centres, axis=-1)  # (R, T, N)
+    inside = np.any(d <= radii, axis=-1)
+    first = np.argmax(inside, axis=-1)
+    return np.where(inside.any(axis=-1), t[first], np.inf)
+
+
+def _random_convex_quad(rng):
+    while True:
+        ang = np.sort(rng.uniform(0, 2 * np.pi, size=4))
+        rad = rng.uniform(5.0, 12.0, size=4)
+        quad = rng.uniform(-3, 3, size=2) + np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
+        if rng.uniform() < 0.5:
+            quad = quad[::-1].copy()  # both orientations
+        try:
+            return grid.validate_convex_quadrilateral(quad)
+        except ValueError:
+            continue
+
+
+# ---- ray / circle --------------------------------------------------------------------
+def test_ray_circle_hit_matches_dense_sampling():
+    rng = np.random.default_rng(0)
+    n_hits = 0
+    for _ in range(12):
+        origin = rng.uniform(-5, 5, size=2)
+        dirs = _rays(rng, 1, 16)[0]
+        centres = rng.uniform(-12, 12, size=(6, 2))
+        radii = rng.uniform(0.3, 2.5, size=6)
+        got = grid.ray_circle_hit(origin, dirs, centres, radii)
+        want = _brute_first_circle_hit(origin, dirs, centres, radii)
+        assert got.shape == (16,)
+        hit = np.isfinite(want)
+        # The first sample inside comes at most one step after the true entry.
+        assert np.all((want[hit] - got[hit] >= -1e-9) & (want[hit] - got[hit] <= H + 1e-9))
+        # Misses: no sample inside, so the analytic hit (if any) is beyond the sampled range
+        # or a graze thinner than the sampling can see.
+        assert np.all(
+            (got[~hit] > T_MAX - H)
+            | np.isinf(got[~hit])
+            | _grazes(origin, dirs[~hit], centres, radii)
+        )
+        n_hits += hit.sum()
+    assert 40 < n_hits < 12 * 16  # both hits and misses were exercised
+
+
+def _grazes(origin, dirs, centres, radii):
+    """Whether each ray passes within 1e-3 m of tangency of some circle."""
+    w = centres - origin
+    along = dirs @ w.T  # (R, N)
+    perp = np.sqrt(np.maximum(np.sum(w * w, -1) - along**2, 0.0))
+    return np.any((np.abs(perp - radii) < 1e-3) & (along > 0), axis=-1)
+
+
+def test_ray_circle_tangent_ray_counts_as_hit_and_near_miss_does_not():
+    centre, r = np.array([[5.0, 1.0]]), np.array([1.0])
+    north = np.array([[1.0, 0.0]])
+    assert grid.ray_circle_hit(np.zeros(2), north, centre, r)[0] == pytest.approx(5.0, abs=1e-6)
+    just_off = np.array([0.0, -1e-6])
+    assert np.isinf(grid.ray_circle_hit(just_off, north, centre, r)[0])
+
+
+def test_ray_circle_origin_inside_or_on_circle_is_zero_and_behind_is_miss():
+    centres, radii = np.array([[0.5, 0.0]]), np.array([1.0])
+    dirs = _rays(np.random.default_rng(1), 1, 8)[0]
+    assert np.all(grid.ray_circle_hit(np.zeros(2), dirs, centres, radii) == 0.0)
+    on = np.array([-0.5, 0.0])  # exactly on the boundary
+    assert np.all(grid.ray_circle_hit(on, dirs, centres, radii) == 0.0)
+    # A circle behind the origin is not hit by a ray pointing away from it.
+    south = np.array([[-1.0, 0.0]])
+    assert np.isinf(grid.ray_circle_hit(np.array([3.0, 0.0]), -south, centres, radii)[0])
+
+
+def test_ray_circle_returns_nearest_of_several():
+    centres = np.array([[10.0, 0.0], [4.0, 0.0], [7.0, 0.0]])
+    radii = np.array([1.0, 0.5, 2.0])
+    t = grid.ray_circle_hit(np.zeros(2), np.array([[1.0, 0.0]]), centres, radii)
+    assert t[0] == pytest.approx(3.5)
+
+
+def test_segment_circle_hit_matches_dense_sampling_and_catches_tunnelling():
+    rng = np.random.default_rng(2)
+    start = rng.uniform(-5, 5, size=(400, 2))
+    end = start + rng.uniform(-3, 3, size=(400, 2))
+    centres = rng.uniform(-6, 6, size=(400, 4, 2))
+    radii = rng.uniform(0.05, 1.5, size=(400, 4))
+    got = grid.segment_circle_hit(start, end, centres, radii)
+    s = np.linspace(0.0, 1.0, 4001)
+    pts = start[:, None] + s[None, :, None] * (end - start)[:, None]  # (B, S, 2)
+    d = np.linalg.norm(pts[:, :, None] - centres[:, None], axis=-1) - radii[:, None]
+    clear = d.min(axis=(1, 2))
+    # Compare where the answer is not within sampling resolution of the boundary.
+    certain = np.abs(clear) > 2e-3
+    np.testing.assert_array_equal(got[certain], clear[certain] <= 0)
+    assert got.any() and (~got).any()
+    # Thin obstacle between two clear end points: a point check misses it, the sweep not.
+    a, b = np.array([0.0, 0.0]), np.array([1.0, 0.0])
+    c, r = np.array([[0.5, 0.0]]), np.array([0.1])
+    assert grid.circle_clearance(a, c, r) > 0 and grid.circle_clearance(b, c, r) > 0
+    assert bool(grid.segment_circle_hit(a, b, c, r))
+    assert not bool(grid.segment_circle_hit(a, np.array([0.3, 0.0]), c, r))  # stops short
+
+
+def test_circle_clearance_is_signed_distance():
+    c = np.array([[0.0, 0.0], [10.0, 0.0]])
+    r = np.array([1.0, 2.0])
+    pts = np.array([[0.0, 3.0], [0.5, 0.0], [7.0, 0.0]])
+    np.testing.assert_allclose(grid.circle_clearance(pts, c, r), [2.0, -0.5, 1.0])
+
+
+# ---- polygons ------------------------------------------------------------------------
+def _brute_first_boundary_crossing(origin, dirs, quad):
+    """First sampled t at which the inside/outside status differs from that at the origin."""
+    t = np.arange(0.0, T_MAX + H / 2, H)
+    pts = origin + t[None, :, None] * dirs[:, None, :]
+    path = Path(quad)
+    inside = path.contains_points(pts.reshape(-1, 2)).reshape(pts.shape[:2])
+    changed = inside != inside[:, :1]
+    first = np.argmax(changed, axis=-1)
+    return np.where(changed.any(-1), t[first], np.inf)
+
+
+def test_ray_polygon_distance_matches_dense_sampling():
+    rng = np.random.default_rng(3)
+    n_inside = 0
+    for _ in range(10):
+        quad = _random_convex_quad(rng)
+        origin = rng.uniform(-8, 8, size=2)
+        n_inside += Path(quad).contains_point(origin)
+        dirs = _rays(rng, 1, 24)[0]
+        got = grid.ray_polygon_distance(origin, dirs, quad)
+        want = _brute_first_boundary_crossing(origin, dirs, quad)
+        hit = np.isfinite(want)
+        np.testing.assert_allclose(got[hit], want[hit], atol=1.5 * H)
+        assert np.all(np.isinf(got[~hit]) | (got[~hit] > T_MAX - H))
+    assert 0 < n_inside < 10  # both origins inside and outside were exercised
+
+
+def test_ray_polygon_edge_cases():
+    rect = np.array([[0.0, 0.0], [0.0, 20.0], [25.0, 20.0], [25.0, 0.0]])
+    north, east = np.array([1.0, 0.0]), np.array([0.0, 1.0])
+    # Ray parallel to two sides (north from inside): hits the far side only.
+    d = grid.ray_polygon_distance(
+        np.array([5.0, 3.0]), np.stack([north, east, -north, -east]), rect
+    )
+    np.testing.assert_allclose(d, [20.0, 17.0, 5.0, 3.0])
+    # Ray from a vertex: the vehicle is on the boundary, distance 0 in every direction,
+    # including along a side and into the interior.
+    for u in (north, east, np.array([np.sqrt(0.5), np.sqrt(0.5)]), -north):
+        assert grid.ray_polygon_distance(np.zeros(2), u[None], rect)[0] == pytest.approx(
+            0.0, abs=1e-9
+        )
+    # Ray along a side from its midpoint: the side itself is parallel (ignored), the far
+    # vertex ends it.
+    assert grid.ray_polygon_distance(np.array([10.0, 0.0]), north[None], rect)[0] == pytest.approx(
+        15.0
+    )
+    # From outside pointing away: no crossing.
+    assert np.isinf(grid.ray_polygon_distance(np.array([-1.0, 5.0]), -north[None], rect)[0])
+    # Diagonal to the opposite corner passes through it.
+    u = np.array([25.0, 20.0]) / np.hypot(25.0, 20.0)
+    assert grid.ray_polygon_distance(np.zeros(2) + 1e-9, u[None], rect)[0] == pytest.approx(
+        np.hypot(25, 20), abs=1e-6
+    )
+
+
+def test_point_in_convex_polygon_matches_brute_force():
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        quad = _random_convex_quad(rng)
+        pts = rng.uniform(-15, 15, size=(2000, 2))
+        got = grid.point_in_convex_polygon(pts, quad)
+        want = Path(quad).contains_points(pts)
+        # Away from the boundary (matplotlib's on-edge answer is unspecified).
+        e = np.roll(quad, -1, 0) - quad
+        rel = pts[:, None] - quad[None]
+        cross = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]
+        dist = np.abs(cross) / np.linalg.norm(e, axis=1)
+        far = dist.min(axis=1) > 1e-6
+        np.testing.assert_array_equal(got[far], want[far])
+        assert want.any() and (~want).any()
+    # On the boundary and at a vertex counts as inside.
+    rect = np.array([[0.0, 0.0], [0.0, 2.0], [3.0, 2.0], [3.0, 0.0]])
+    assert grid.point_in_convex_polygon(np.array([[0.0, 1.0], [3.0, 2.0], [1.5, 1.0]]), rect).all()
+    assert not grid.point_in_convex_polygon(np.array([3.0 + 1e-6, 1.0]), rect)
+
+
+def test_segments_intersect_and_progress():
+    a, b = np.array([0.0, 0.0]), np.array([0.0, 4.0])
+    p0 = np.array([[-1.0, 1.0], [-1.0, 5.0], [-1.0, 1.0], [1.0, 1.0], [-1.0, 0.0]])
+    p1 = np.array([[1.0, 1.0], [1.0, 5.0], [-0.5, 1.0], [2.0, 1.0], [1.0, 0.0]])
+    np.testing.assert_array_equal(grid.segments_intersect(p0, p1, a, b), [1, 0, 0, 0, 1])
+    # Parallel (collinear) segments are reported as not crossing.
+    assert not grid.segments_intersect(np.array([0.0, 1.0]), np.array([0.0, 2.0]), a, b)
+    # Progress in a rectangle is the projection on the corridor axis; 0 and 1 on the sides.
+    ws = np.array([[0.0, 0.0], [0.0, 20.0], [25.0, 20.0], [25.0, 0.0]])
+    pts = np.array([[0.0, 3.0], [25.0, 7.0], [10.0, 19.0], [-2.0, 1.0], [30.0, 1.0]])
+    p = grid.corridor_progress(pts, ws[0], ws[1], ws[2], ws[3])
+    np.testing.assert_allclose(p, [0.0, 1.0, 0.4, 0.0, 1.0], atol=1e-12)
+    # Same in a non-rectangular quadrilateral given in the other orientation.
+    quad = np.array([[0.0, 0.0], [2.0, 20.0], [24.0, 18.0], [26.0, -1.0]])[[1, 0, 3, 2]]
+    mid_in, mid_out = quad[:2].mean(0), quad[2:].mean(0)
+    p = grid.corridor_progress(
+        np.stack([mid_in, mid_out, mid_in - [1.0, 0.0], mid_out + [1.0, 0.0]]),
+        quad[0],
+        quad[1],
+        quad[2],
+        quad[3],
+    )
+    np.testing.assert_allclose(p, [0.0, 1.0, 0.0, 1.0], atol=1e-9)
+    line = mid_in + np.linspace(0, 1, 50)[:, None] * (mid_out - mid_in)
+    p = grid.corridor_progress(line, quad[0], quad[1], quad[2], quad[3])
+    assert np.all(np.diff(p) > 0)
+
+
+def test_wrap_angle_range_and_identity():
+    a = np.linspace(-20, 20, 2001)
+    w = grid.wrap_angle(a)
+    assert np.all((w >= -np.pi) & (w < np.pi))
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+    assert grid.wrap_angle(np.pi) == pytest.approx(-np.pi)
+
+
+# ---- occupancy grid --------------------------------------------------------------------
+def test_occupancy_grid_matches_swept_path_brute_force():
+    rng = np.random.default_rng(5)
+    dirs = np.radians([-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0])
+    dists = np.arange(1.0, 11.0)
+    s = np.arange(0.0, 10.0 + H / 2, H)
+    ones = 0
+    for _ in range(10):
+        pos = rng.uniform(0, 10, size=2)
+        heading = rng.uniform(-np.pi, np.pi)
+        centres = pos + rng.uniform(-10, 10, size=(8, 2))
+        radii = rng.uniform(0.8, 2.5, size=8)
+        occ = grid.occupancy_grid(pos, np.asarray(heading), centres, radii, dirs, dists)
+        assert occ.shape == (10, 7)
+        u = np.stack([np.cos(heading + dirs), np.sin(heading + dirs)], -1)  # (K, 2)
+        pts = pos + s[None, :, None] * u[:, None]  # (K, S, 2)
+        clear = (np.linalg.norm(pts[:, :, None] - centres, axis=-1) - radii).min(-1)  # (K, S)
+        for j, d in enumerate(dists):
+            sweep = clear[:, s <= d].min(axis=1)  # (K,)
+            certain = np.abs(sweep) > 5e-3
+            np.testing.assert_array_equal(occ[j][certain], (sweep <= 0)[certain])
+        ones += occ.sum()
+        # Along each direction the cells are monotone in distance (a swept path only grows).
+        assert np.all(np.diff(occ, axis=0) >= 0)
+    assert 0 < ones < 10 * 10 * 7
+
+
+def test_occupancy_grid_velocity_dimension_and_batching():
+    rng = np.random.default_rng(6)
+    dirs = np.radians([-30.0, 0.0, 30.0])
+    dists = np.outer([0.5, 1.0], np.arange(1.0, 6.0))  # (S=2, J=5)
+    pos = rng.uniform(0, 5, size=(4, 2))
+    heading = rng.uniform(-np.pi, np.pi, size=4)
+    centres = rng.uniform(0, 8, size=(4, 6, 2))
+    radii = rng.uniform(0.5, 1.5, size=(4, 6))
+    occ = grid.occupancy_grid(pos, heading, centres, radii, dirs, dists)
+    assert occ.shape == (4, 2, 5, 3)
+    assert np.all(occ[:, 0] <= occ[:, 1])  # the slower row looks less far
+    for i in range(4):  # batched equals one by one
+        np.testing.assert_array_equal(
+            occ[i], grid.occupancy_grid(pos[i], heading[i], centres[i], radii[i], dirs, dists)
+        )
+
+
+# ---- validation ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "quad, match",
+    [
+        ([[0, 0], [0, 1], [1, 1]], "4 corners"),
+        ([[0, 0, 0], [0, 1, 0], [1, 1, 0], [1, 0, 0]], "4 corners"),
+        ([[0, 0], [0, 1], [np.nan, 1], [1, 0]], "finite"),
+        ([[0, 0], [0, 1], [np.inf, 1], [1, 0]], "finite"),
+        ([[0, 0], [0, 1], [0, 2], [0, 3]], "degenerate"),
+        ([[0, 0], [0, 0], [0, 0], [0, 0]], "degenerate"),
+        ([[0, 0], [0, 10], [10, 10], [3, 7]], "convex"),  # dart (reflex corner)
+        ([[0, 0], [10, 10], [0, 10], [10, 0]], "degenerate|convex"),  # symmetric bow-tie
+        ([[0, 0], [10, 10], [0, 14], [12, 0]], "convex"),  # bow-tie: self-intersecting
+        ([[0, 0], [0, 5], [0, 10], [10, 10]], "convex"),  # three collinear corners
+    ],
+)
+def test_validate_convex_quadrilateral_rejects(quad, match):
+    with pytest.raises(ValueError, match=match):
+        grid.validate_convex_quadrilateral(np.asarray(quad, dtype=float))
+
+
+def test_validate_convex_quadrilateral_accepts_both_orientations():
+    q = np.array([[0.0, 0.0], [1.0, 8.0], [12.0, 9.0], [10.0, -1.0]])
+    for v in (q, q[::-1]):
+        out = grid.validate_convex_quadrilateral(v.tolist())
+        assert out.shape == (4, 2) and out.dtype == np.float64
+        np.testing.assert_array_equal(out, v)
+
+
+# ---- NumPy / JAX parity -----------------------------------------------------------------
+def test_numpy_jax_parity_of_every_kernel():
+    rng = np.random.default_rng(7)
+    f = lambda *s: rng.uniform(-10, 10, size=s).astype(np.float32)  # noqa: E731
+    origin, centres = f(32, 2), f(32, 6, 2)
+    radii = rng.uniform(0.5, 2.0, size=(32, 6)).astype(np.float32)
+    dirs = _rays(rng, 32, 5).astype(np.float32)
+    heading = f(32)
+    quad = _random_convex_quad(rng).astype(np.float32)
+    end = origin + f(32, 2) / 5
+    k_dirs = np.radians([-45.0, 0.0, 45.0]).astype(np.float32)
+    dists = np.arange(1.0, 8.0, dtype=np.float32)
+    cases = [
+        (grid.ray_circle_hit, (origin, dirs, centres, radii)),
+        (grid.segment_circle_hit, (origin, end, centres, radii)),
+        (grid.circle_clearance, (origin, centres, radii)),
+        (grid.ray_polygon_distance, (origin, dirs, quad)),
+        (grid.point_in_convex_polygon, (origin, quad)),
+        (grid.corridor_progress, (origin, quad[0], quad[1], quad[2], quad[3])),
+        (grid.segments_intersect, (origin, end, quad[0], quad[2])),
+        (grid.occupancy_grid, (origin, heading, centres, radii, k_dirs, dists)),
+        (grid.unit_vectors, (heading,)),
+        (grid.wrap_angle, (heading * 3,)),
+    ]
+    for fn, args in cases:
+        out_np = fn(*args)
+        out_jx = jax.jit(fn)(*(jnp.asarray(a) for a in args))  # jit: one compile, not per-op
+        assert isinstance(out_np, np.ndarray | np.generic), fn.__name__
+        assert isinstance(out_jx, jnp.ndarray), fn.__name__
+        np.testing.assert_allclose(
+            np.asarray(out_jx, np.float64),
+            np.asarray(out_np, np.float64),
+            rtol=1e-5,
+            atol=1e-5,
+            err_msg=fn.__name__,
+        )
+
+
+def test_numpy_callers_never_import_jax():
+    code = (
+        "import sys, numpy as np\n"
+        "from jaxrov import grid\n"
+        "grid.occupancy_grid(np.zeros(2), np.zeros(()), np.ones((3, 2)), np.ones(3),"
+        " np.zeros(4), np.ones(5))\n"
+        "grid.ray_polygon_distance(np.zeros(2), np.ones((3, 2)), np.eye(2).repeat(2, 0))\n"
+        "assert 'jax' not in sys.modules, 'jax was imported'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
