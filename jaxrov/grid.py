@@ -165,13 +165,17 @@ def line_distance(points, a, b):
 def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     """Normalised progress ``p in [0, 1]`` from the entry side to the exit side.
 
-    ``p = d_entry / (d_entry + d_exit)`` with ``d`` the unsigned distances to the two side
-    lines; in a rectangle this is the plain projection on the corridor axis, and for any
-    convex quadrilateral it is 0 on the entry side and 1 on the exit side.
+    ``p = d_entry / (d_entry + d_exit)`` with ``d`` the distances to the two side lines,
+    signed positive towards the corridor; in a rectangle this is the plain projection on
+    the corridor axis, and for any convex quadrilateral it is 0 on the entry side and 1 on
+    the exit side. Behind the entry line it is 0 and beyond the exit line 1 (the signs make
+    it clip there instead of folding back).
     """
     xp = namespace(points, entry_a, exit_a)
-    d_in = xp.abs(line_distance(points, entry_a, entry_b))
-    d_out = xp.abs(line_distance(points, exit_a, exit_b))
+    inward_in = xp.sign(line_distance(0.5 * (exit_a + exit_b), entry_a, entry_b))
+    inward_out = xp.sign(line_distance(0.5 * (entry_a + entry_b), exit_a, exit_b))
+    d_in = inward_in * line_distance(points, entry_a, entry_b)
+    d_out = inward_out * line_distance(points, exit_a, exit_b)
     return xp.clip(d_in / xp.maximum(d_in + d_out, 1e-12), 0.0, 1.0)
 
 
