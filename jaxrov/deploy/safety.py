@@ -1,0 +1,299 @@
+"""Failsafes as a pure state machine: fed timestamps and telemetry, it says what may be sent.
+
+No sockets, no clocks of its own: the loop calls :meth:`SafetyMonitor.heartbeat`,
+:meth:`SafetyMonitor.telemetry` and :meth:`SafetyMonitor.evaluate` with its own times
+(seconds, mission time), so every rule is tested by feeding it sequences
+(``tests/test_deploy_safety.py``) and again by fault injection over UDP
+(``tests/test_deploy_failsafe.py``).
+
+:meth:`SafetyMonitor.evaluate` returns a :class:`Verdict` whose ``command`` is one of
+
+* ``"motion"``: the policy may command motion;
+* ``"hold"``: send a zero-velocity setpoint and keep holding (resumable);
+* ``"stop"``: send a zero-velocity setpoint, then end the run with ``exit_code``;
+* ``"release"``: send nothing more (the pilot has control), end the run with ``exit_code``.
+
+Rules, in order of precedence:
+
+1. a stop already decided stays decided (terminal states never resume);
+2. SIGINT / SIGTERM -> ``stop`` (exit 130 / 143);
+3. no vehicle HEARTBEAT for ``heartbeat_lost_s`` -> ``stop`` (exit 6);
+4. the vehicle left GUIDED or was disarmed after we engaged -> ``release`` (exit 9); we never
+   switch it back;
+5. an accepted position outside the workspace by more than ``geofence_margin_m`` -> ``stop``
+   (exit 7); within ``obstacle_stop_m`` of a virtual obstacle's edge -> ``stop`` (exit 8);
+6. the mission has run longer than ``max_duration_s`` -> ``stop`` (exit 11);
+7. telemetry older than ``telemetry_stale_s``, or the latest sample implausible (non-finite,
+   or a jump faster than ``max_speed_mps`` allows plus ``jump_tolerance_m``) -> ``hold``;
+   holding longer than ``hold_max_s`` -> ``stop`` (exit 10);
+8. otherwise ``motion``.
+
+A position track that jumped is re-acquired only after ``confirm_samples`` consecutive
+samples agree with one another (a genuine re-localisation), never from one sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import signal
+
+import numpy as np
+
+from jaxrov import grid
+
+
+class ExitCode(enum.IntEnum):
+    """Exit status of ``python -m jaxrov.deploy.run`` (documented in the README)."""
+
+    GATE_REACHED = 0  # success: the vehicle crossed the gate and holds
+    ERROR = 1  # unexpected internal error (a bug: please report it)
+    USAGE = 2  # bad command-line arguments (argparse)
+    BAD_INPUT = 3  # mission, policy or signing-key file invalid or incompatible
+    NO_VEHICLE = 4  # no ArduSub HEARTBEAT (submarine, ArduPilot) at start
+    SETUP_REFUSED = 5  # no telemetry, GUIDED refused/unconfirmed, or not armed in time
+    HEARTBEAT_LOST = 6  # vehicle HEARTBEAT lost during the mission
+    GEOFENCE = 7  # outside the workspace plus the geofence margin
+    OBSTACLE = 8  # closer to a virtual obstacle than the stop distance
+    PILOT_OVERRIDE = 9  # the vehicle left GUIDED or was disarmed: the pilot has control
+    TELEMETRY_LOST = 10  # held for stale/implausible telemetry longer than hold_max_s
+    MISSION_TIMEOUT = 11  # max_duration_s elapsed before the gate
+    SIGINT = 128 + signal.SIGINT  # 130: Ctrl-C (a stop command was sent first)
+    SIGTERM = 128 + signal.SIGTERM  # 143: SIGTERM (a stop command was sent first)
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyLimits:
+    """Thresholds (seconds, metres, m/s) and the geometry the geofence checks.
+
+    workspace_ned: (4, 2) corners; obstacles_ned (N, 2); obstacle_radii_m (N,) true radii.
+    """
+
+    workspace_ned: tuple
+    obstacles_ned: tuple = ()
+    obstacle_radii_m: tuple = ()
+    geofence_margin_m: float = 2.0
+    obstacle_stop_m: float = 0.5
+    telemetry_stale_s: float = 1.0
+    heartbeat_lost_s: float = 3.0
+    hold_max_s: float = 30.0
+    max_duration_s: float = 400.0
+    max_speed_mps: float = 1.5
+    jump_tolerance_m: float = 1.0
+    confirm_samples: int = 3
+    guided_mode: int = 4
+
+    @classmethod
+    def from_mission(cls, mission) -> SafetyLimits:
+        t = mission.timeouts
+        return cls(workspace_ned=mission.workspace_ned, obstacles_ned=mission.obstacles_ned,
+                   obstacle_radii_m=mission.obstacle_radii_m,
+                   geofence_margin_m=mission.geofence_margin_m,
+                   obstacle_stop_m=mission.obstacle_stop_m,
+                   telemetry_stale_s=t.telemetry_stale_s, heartbeat_lost_s=t.heartbeat_lost_s,
+                   hold_max_s=t.hold_max_s, max_duration_s=t.max_duration_s,
+                   max_speed_mps=mission.max_vehicle_speed_mps,
+                   jump_tolerance_m=mission.jump_tolerance_m)
+
+
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """What the loop may do now. ``state``: active | hold | stopped | released."""
+
+    command: str
+    state: str
+    reason: str
+    exit_code: ExitCode | None = None
+
+    @property
+    def terminal(self) -> bool:
+        return self.exit_code is not None
+
+
+def distance_outside_polygon(point, vertices) -> float:
+    """Distance (m) from ``point`` (2,) to a convex polygon ``vertices`` (V, 2); 0 inside."""
+    p = np.asarray(point, np.float64)
+    v = np.asarray(vertices, np.float64)
+    if bool(grid.point_in_convex_polygon(p, v)):
+        return 0.0
+    a, b = v, np.roll(v, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=1) / np.sum(ab * ab, axis=1), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+
+class SafetyMonitor:
+    """The failsafe state machine (see the module docstring). Times are seconds."""
+
+    def __init__(self, limits: SafetyLimits, start_time_s: float):
+        self.limits = limits
+        self.start_time_s = float(start_time_s)
+        self._ws = np.asarray(limits.workspace_ned, np.float64)
+        self._obs = np.asarray(limits.obstacles_ned, np.float64).reshape(-1, 2)
+        self._radii = np.asarray(limits.obstacle_radii_m, np.float64).reshape(-1)
+        self.last_heartbeat_s: float | None = None
+        self.custom_mode: int | None = None
+        self.armed: bool | None = None
+        self.engaged = False  # we confirmed GUIDED: leaving it now is a pilot override
+        self.last_fresh_s: float | None = None  # local time of the last accepted sample
+        self.position_ned: np.ndarray | None = None  # last accepted (2,)
+        self.heading_rad: float | None = None
+        self._last_stamp_s: float | None = None  # vehicle time of the last accepted sample
+        self._implausible_reason: str | None = None
+        self._candidate: list = []  # consecutive implausible samples (stamp, pos)
+        self._hold_since_s: float | None = None
+        self._terminal: Verdict | None = None
+        self._pending: Verdict | None = None  # a stop found while ingesting telemetry
+        self.events: list = []  # (time, message) of every rule that fired
+
+    # ---- inputs --------------------------------------------------------------------
+    def heartbeat(self, t_s: float, custom_mode: int, armed: bool) -> None:
+        """A vehicle HEARTBEAT received at ``t_s``."""
+        self.last_heartbeat_s = float(t_s)
+        self.custom_mode = int(custom_mode)
+        self.armed = bool(armed)
+        if self.engaged and self._pending is None and self._terminal is None:
+            if self.custom_mode != self.limits.guided_mode:
+                self._pending = Verdict("release", "released",
+                                        f"vehicle left GUIDED (mode {self.custom_mode}): the "
+                                        "pilot has control", ExitCode.PILOT_OVERRIDE)
+            elif not self.armed:
+                self._pending = Verdict("release", "released",
+                                        "vehicle disarmed: the pilot has control",
+                                        ExitCode.PILOT_OVERRIDE)
+
+    def engage(self) -> None:
+        """GUIDED is confirmed: from now on leaving it is a pilot override."""
+        self.engaged = True
+
+    def telemetry(self, t_s: float, position_ned, heading_rad: float, stamp_s: float) -> bool:
+        """A position + heading sample: local receipt time ``t_s``, vehicle time ``stamp_s``
+        (``time_boot_ms / 1000``). Returns True when it was accepted as fresh and plausible.
+        A sample whose vehicle time does not advance is not fresh (frozen telemetry)."""
+        pos = np.asarray(position_ned, np.float64).reshape(-1)[:2]
+        heading = float(heading_rad)
+        if self._last_stamp_s is not None and stamp_s == self._last_stamp_s:
+            return False  # the same sample again: frozen telemetry is not fresh telemetry
+        reason = None
+        if pos.shape != (2,) or not np.all(np.isfinite(pos)) or not math.isfinite(heading):
+            reason = "non-finite telemetry"
+        elif np.any(np.abs(pos) > 1e5):
+            reason = f"position {pos.tolist()} out of range"
+        elif self.position_ned is not None:
+            dt = stamp_s - self._last_stamp_s
+            if dt <= 0:
+                reason = f"telemetry time went backwards ({dt:+.3f} s)"
+            else:
+                jump = float(np.linalg.norm(pos - self.position_ned))
+                allowed = self.limits.max_speed_mps * dt + self.limits.jump_tolerance_m
+                if jump > allowed:
+                    reason = f"position jumped {jump:.2f} m in {dt:.2f} s (allowed {allowed:.2f} m)"
+        if reason is not None:
+            if reason.startswith("position jumped") and self._confirm(stamp_s, pos):
+                self._event(t_s, f"new position track accepted after {reason}")
+                reason = None
+            else:
+                if self._implausible_reason is None:
+                    self._event(t_s, f"implausible telemetry: {reason}")
+                self._implausible_reason = reason
+                return False
+        self._candidate = []
+        self._implausible_reason = None
+        self.position_ned, self.heading_rad = pos, heading
+        self._last_stamp_s = float(stamp_s)
+        self.last_fresh_s = float(t_s)
+        self._check_geofence(t_s)
+        return True
+
+    def _confirm(self, stamp_s, pos) -> bool:
+        """Track consecutive jumped samples; True once ``confirm_samples`` agree."""
+        c = self._candidate
+        if c:
+            ps, pp = c[-1]
+            dt = stamp_s - ps
+            ok = dt > 0 and np.linalg.norm(pos - pp) <= (self.limits.max_speed_mps * dt
+                                                         + self.limits.jump_tolerance_m)
+            if not ok:
+                c.clear()
+        c.append((stamp_s, pos))
+        return len(c) >= self.limits.confirm_samples
+
+    def _check_geofence(self, t_s) -> None:
+        if self._pending is not None or self._terminal is not None:
+            return
+        p = self.position_ned
+        out = distance_outside_polygon(p, self._ws)
+        if out > self.limits.geofence_margin_m:
+            self._pending = Verdict("stop", "stopped",
+                                    f"geofence: {out:.2f} m outside the workspace (margin "
+                                    f"{self.limits.geofence_margin_m} m) at {p.round(2).tolist()}",
+                                    ExitCode.GEOFENCE)
+        elif len(self._radii):
+            gap = np.linalg.norm(self._obs - p, axis=1) - self._radii
+            i = int(np.argmin(gap))
+            if gap[i] < self.limits.obstacle_stop_m:
+                self._pending = Verdict("stop", "stopped",
+                                        f"geofence: {gap[i]:.2f} m from virtual obstacle {i} "
+                                        f"(stop distance {self.limits.obstacle_stop_m} m)",
+                                        ExitCode.OBSTACLE)
+
+    def request_stop(self, t_s: float, signum: int) -> None:
+        """SIGINT / SIGTERM received."""
+        code = ExitCode.SIGTERM if signum == signal.SIGTERM else ExitCode.SIGINT
+        if self._terminal is None:
+            self._pending = Verdict("stop", "stopped", f"{signal.Signals(signum).name} received",
+                                    code)
+
+    def finish(self, t_s: float, reason: str, exit_code: ExitCode, command: str = "stop") -> Verdict:
+        """End the run from outside the rules (gate reached, setup failure)."""
+        if self._terminal is None:
+            self._terminal = Verdict(command, "stopped", reason, exit_code)
+            self._event(t_s, reason)
+        return self._terminal
+
+    # ---- the decision ----------------------------------------------------------------
+    def _event(self, t_s, msg):
+        self.events.append((float(t_s), msg))
+
+    def _end(self, t_s, verdict: Verdict) -> Verdict:
+        self._terminal = verdict
+        self._event(t_s, verdict.reason)
+        return verdict
+
+    def evaluate(self, t_s: float) -> Verdict:
+        """What may be sent at time ``t_s``."""
+        lim = self.limits
+        if self._terminal is not None:
+            return self._terminal
+        if self._pending is not None and self._pending.exit_code in (ExitCode.SIGINT, ExitCode.SIGTERM):
+            return self._end(t_s, self._pending)
+        hb = self.last_heartbeat_s
+        if hb is None or t_s - hb > lim.heartbeat_lost_s:
+            since = "never received" if hb is None else f"none for {t_s - hb:.2f} s"
+            return self._end(t_s, Verdict("stop", "stopped", f"vehicle heartbeat lost ({since}; "
+                                          f"limit {lim.heartbeat_lost_s} s)", ExitCode.HEARTBEAT_LOST))
+        if self._pending is not None:
+            return self._end(t_s, self._pending)
+        if t_s - self.start_time_s > lim.max_duration_s:
+            return self._end(t_s, Verdict("stop", "stopped", f"mission time limit "
+                                          f"{lim.max_duration_s} s reached", ExitCode.MISSION_TIMEOUT))
+        hold = None
+        if self.last_fresh_s is None or t_s - self.last_fresh_s > lim.telemetry_stale_s:
+            age = "none yet" if self.last_fresh_s is None else f"{t_s - self.last_fresh_s:.2f} s old"
+            hold = f"stale telemetry ({age}; limit {lim.telemetry_stale_s} s)"
+        elif self._implausible_reason is not None:
+            hold = self._implausible_reason
+        if hold is not None:
+            if self._hold_since_s is None:
+                self._hold_since_s = float(t_s)
+                self._event(t_s, f"hold: {hold}")
+            if t_s - self._hold_since_s > lim.hold_max_s:
+                return self._end(t_s, Verdict("stop", "stopped", f"held {t_s - self._hold_since_s:.1f} s "
+                                              f"(limit {lim.hold_max_s} s): {hold}",
+                                              ExitCode.TELEMETRY_LOST))
+            return Verdict("hold", "hold", hold)
+        if self._hold_since_s is not None:
+            self._event(t_s, "resume: fresh plausible telemetry")
+            self._hold_since_s = None
+        return Verdict("motion", "active", "ok")

@@ -1,0 +1,429 @@
+"""A simulated ArduSub vehicle: a MAVLink peer with the behaviour the loop relies on.
+
+``python -m jaxrov.deploy.sim --connect udpout:127.0.0.1:14550`` (the default: it sends to a
+loop listening with ``--connect udpin:0.0.0.0:14550``, as a BlueOS vehicle does), or
+``--connect udpin:127.0.0.1:14551`` to wait for the loop to call it.
+
+What it does, as ArduSub does (see :mod:`jaxrov.deploy.link` for the sources checked):
+
+* HEARTBEAT at 1 Hz as ``MAV_TYPE_SUBMARINE`` / ``MAV_AUTOPILOT_ARDUPILOTMEGA``, the mode
+  in ``custom_mode``, ``MAV_MODE_FLAG_SAFETY_ARMED`` when armed; starts in MANUAL, disarmed.
+* ``MAV_CMD_DO_SET_MODE`` (COMMAND_LONG) and ``SET_MODE`` -> COMMAND_ACK for
+  MAV_CMD_DO_SET_MODE; GUIDED is refused (``MAV_RESULT_FAILED``) without a position estimate.
+* ``MAV_CMD_COMPONENT_ARM_DISARM`` -> COMMAND_ACK; ``MAV_CMD_SET_MESSAGE_INTERVAL`` ->
+  COMMAND_ACK, then LOCAL_POSITION_NED / ATTITUDE at the requested interval (-1 stops it).
+* ``SET_POSITION_TARGET_LOCAL_NED`` only in GUIDED and armed, in a local/body NED frame, with
+  ArduSub's type_mask groups (position ignored + velocity used + acceleration ignored ->
+  velocity control; no acceleration-ignore bit -> silently dropped); the yaw field is used
+  unless ignored; the guided velocity is zeroed 3 s after the last setpoint.
+* Kinematics: horizontal velocity follows the target with an acceleration limit, capped
+  speed; yaw turns towards its target at a yaw-rate limit; depth likewise. Optional drift
+  current (added to the ground velocity), USBL-like position noise (first-order
+  Gauss-Markov) and telemetry dropouts, and required MAVLink 2 signing (unsigned or
+  wrongly signed input is rejected and counted).
+
+Fault injection for tests (attributes/methods of :class:`SimulatedSub`): :meth:`kill`,
+``freeze`` (telemetry stops, heartbeat goes on), ``repeat`` (the same sample is re-sent
+with the same timestamp), ``nan`` (NaN positions), ``jump_ned`` (an offset on reported
+positions), :meth:`pilot_mode` (the pilot switches mode), :meth:`send_raw` (bytes).
+Every time in here is *mission* time: wall time multiplied by ``time_scale``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+
+from jaxrov.deploy import link as L
+from jaxrov.deploy.link import mavlink
+
+GUIDED_VEL_TIMEOUT_S = 3.0  # ArduSub GUIDED_VEL_TIMEOUT_MS
+
+
+@dataclasses.dataclass
+class SimParams:
+    """Vehicle and environment model. Speeds m/s, angles rad, times s (mission time)."""
+
+    start_ned: tuple = (1.0, 10.0, 0.0)
+    start_heading_rad: float = 0.0
+    max_speed_mps: float = 1.0
+    max_accel_mps2: float = 0.5
+    max_yaw_rate_rps: float = math.radians(60.0)
+    max_depth_rate_mps: float = 0.3
+    current_ned_mps: tuple = (0.0, 0.0)
+    position_noise_m: float = 0.0
+    noise_correlation_s: float = 2.0
+    dropout_rate_per_s: float = 0.0
+    dropout_duration_s: tuple = (0.5, 2.0)
+    has_position: bool = True
+    physics_dt_s: float = 0.02
+    seed: int = 0
+
+
+class SimulatedSub:
+    """The simulated vehicle. ``start()`` runs it in a thread; ``run()`` in the caller."""
+
+    def __init__(self, url: str = "udpin:127.0.0.1:0", params: SimParams | None = None,
+                 time_scale: float = 1.0, signing_key: bytes | None = None, system_id: int = 1):
+        if not time_scale > 0:
+            raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        self.p = params or SimParams()
+        self.time_scale = float(time_scale)
+        self.conn = L.mavutil.mavlink_connection(url, source_system=system_id, source_component=1,
+                                                 dialect="ardupilotmega")
+        self.require_signing = signing_key is not None
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None,
+                                    initial_timestamp=L.signing_timestamp())
+        self.rng = np.random.default_rng(self.p.seed)
+        self.lock = threading.Lock()
+        # vehicle state
+        self.pos = np.asarray(self.p.start_ned, np.float64).copy()
+        self.vel = np.zeros(3)
+        self.yaw = float(self.p.start_heading_rad)
+        self.custom_mode = L.ARDUSUB_MODES["MANUAL"]
+        self.armed = False
+        self.target_vel = np.zeros(3)
+        self.target_yaw: float | None = None
+        self.last_setpoint_s = -1e9
+        self.noise = np.zeros(2)
+        self.dropout_until_s = -1.0
+        self.intervals = {}  # message id -> interval s
+        self._next_send = {}
+        # faults
+        self.freeze = False
+        self.repeat = False
+        self.nan = False
+        self.jump_ned = np.zeros(2)
+        self._killed = False
+        self._stop = threading.Event()
+        self._thread = None
+        self._last_tel = None
+        # statistics for tests
+        self.stats = {"setpoints_accepted": 0, "setpoints_ignored_mode": 0,
+                      "setpoints_ignored_mask": 0, "setpoints_ignored_frame": 0,
+                      "rejected_signature": 0, "bad_data": 0, "mode_requests": 0,
+                      "arm_requests": 0, "interval_requests": 0, "peer_heartbeats": 0}
+        self.nonzero_setpoints = 0
+        self.peer_heartbeat_types = set()
+        self.track = []  # (t, n, e, d, yaw, mode, armed)
+        self._t0_wall = time.monotonic()
+
+    # ---- time ------------------------------------------------------------------------
+    def now(self) -> float:
+        return (time.monotonic() - self._t0_wall) * self.time_scale
+
+    @property
+    def local_port(self) -> int:
+        return self.conn.port.getsockname()[1]
+
+    def time_boot_ms(self, t=None) -> int:
+        return int((self.now() if t is None else t) * 1000) & 0xFFFFFFFF
+
+    # ---- control of the thread -------------------------------------------------------
+    def start(self) -> SimulatedSub:
+        self._thread = threading.Thread(target=self.run, name="SimulatedSub", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        try:
+            self.conn.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def kill(self) -> None:
+        """The vehicle dies: nothing is sent or received any more."""
+        self._killed = True
+
+    def pilot_mode(self, mode: int | str) -> None:
+        """The pilot switches the mode from the joystick (no ACK goes to the loop)."""
+        with self.lock:
+            self.custom_mode = L.ARDUSUB_MODES[mode] if isinstance(mode, str) else int(mode)
+
+    def send_raw(self, data: bytes) -> None:
+        try:
+            self.conn.write(data)
+        except Exception:  # noqa: BLE001
+            pass
+
+    # ---- main loop ---------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> None:
+        t_prev = self.now()
+        next_hb = t_prev
+        while not self._stop.is_set():
+            t = self.now()
+            if duration_s is not None and t > duration_s:
+                break
+            if self._killed:
+                time.sleep(0.01)
+                continue
+            self._receive(t)
+            with self.lock:
+                self._physics(t_prev, t)
+            t_prev = t
+            if t >= next_hb:
+                self._send_heartbeat()
+                next_hb = t + 1.0
+            self._send_telemetry(t)
+            try:
+                self.conn.select(self.p.physics_dt_s / self.time_scale)
+            except Exception:  # noqa: BLE001
+                time.sleep(0.002)
+
+    def _receive(self, t):
+        for _ in range(200):
+            try:
+                m = self.conn.recv_msg()
+            except Exception:  # noqa: BLE001 - a real autopilot never dies of bad bytes
+                self.stats["bad_data"] += 1
+                continue
+            if m is None:
+                return
+            try:
+                self._handle(t, m)
+            except Exception:  # noqa: BLE001
+                self.stats["bad_data"] += 1
+
+    def _ack(self, command, result):
+        try:
+            self.conn.mav.command_ack_send(command, result)
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _set_mode(self, mode: int) -> int:
+        self.stats["mode_requests"] += 1
+        if mode not in L.MODE_NAMES:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if mode == L.GUIDED and not self.p.has_position:
+            return mavlink.MAV_RESULT_FAILED  # ModeGuided::init needs position_ok()
+        with self.lock:
+            if mode == L.GUIDED and self.custom_mode != L.GUIDED:
+                self.target_vel[:] = 0.0  # GUIDED starts holding position
+                self.target_yaw = None
+            self.custom_mode = mode
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _handle(self, t, m):
+        kind = m.get_type()
+        if kind == "BAD_DATA":
+            self.stats["bad_data"] += 1
+            if "signature" in str(getattr(m, "reason", "")).lower():
+                self.stats["rejected_signature"] += 1
+            return
+        if kind == "HEARTBEAT":
+            self.stats["peer_heartbeats"] += 1
+            self.peer_heartbeat_types.add(int(m.type))
+            return
+        if kind == "SET_MODE":
+            if not m.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                self._ack(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_UNSUPPORTED)
+            else:
+                self._ack(mavlink.MAV_CMD_DO_SET_MODE, self._set_mode(int(m.custom_mode)))
+            return
+        if kind == "COMMAND_LONG":
+            cmd = m.command
+            if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+                if not int(m.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                    self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
+                else:
+                    self._ack(cmd, self._set_mode(int(m.param2)))
+            elif cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.stats["arm_requests"] += 1
+                with self.lock:
+                    self.armed = m.param1 > 0.5
+                    if not self.armed:
+                        self.target_vel[:] = 0.0
+                self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
+            elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.stats["interval_requests"] += 1
+                msg_id, us = int(m.param1), float(m.param2)
+                if msg_id not in (L.MSG_LOCAL_POSITION_NED, L.MSG_ATTITUDE):
+                    self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
+                    return
+                if us < 0:
+                    self.intervals.pop(msg_id, None)
+                else:
+                    self.intervals[msg_id] = 0.25 if us == 0 else us * 1e-6  # 0: default rate
+                    self._next_send[msg_id] = t
+                self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
+            else:
+                self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
+            return
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._handle_setpoint(t, m)
+
+    def _handle_setpoint(self, t, m):
+        with self.lock:
+            if self.custom_mode != L.GUIDED:
+                self.stats["setpoints_ignored_mode"] += 1
+                return
+            if m.coordinate_frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+                                          mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
+                                          mavlink.MAV_FRAME_BODY_FRD):
+                self.stats["setpoints_ignored_frame"] += 1
+                return
+            mask = int(m.type_mask)
+            pos_ignore, vel_ignore = bool(mask & L.POS_IGNORE), bool(mask & L.VEL_IGNORE)
+            acc_ignore, yaw_ignore = bool(mask & L.ACC_IGNORE), bool(mask & L.YAW_IGNORE)
+            if not (pos_ignore and not vel_ignore and acc_ignore):
+                # position targets are not modelled; anything else ArduSub drops silently
+                self.stats["setpoints_ignored_mask"] += 1
+                return
+            v = np.array([m.vx, m.vy, m.vz], np.float64)
+            if not np.all(np.isfinite(v)):
+                self.stats["setpoints_ignored_mask"] += 1
+                return
+            if m.coordinate_frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
+                                      mavlink.MAV_FRAME_BODY_FRD):
+                c, s = math.cos(self.yaw), math.sin(self.yaw)
+                v[:2] = [c * v[0] - s * v[1], s * v[0] + c * v[1]]
+            self.target_vel = v
+            if not yaw_ignore and math.isfinite(m.yaw):
+                rel = m.coordinate_frame == mavlink.MAV_FRAME_BODY_OFFSET_NED
+                self.target_yaw = (self.yaw + m.yaw) if rel else float(m.yaw)
+            self.last_setpoint_s = t
+            self.stats["setpoints_accepted"] += 1
+            if np.linalg.norm(v[:2]) > 1e-6:
+                self.nonzero_setpoints += 1
+
+    def _physics(self, t0, t1):
+        p = self.p
+        dt_total = max(0.0, t1 - t0)
+        n = max(1, int(math.ceil(dt_total / p.physics_dt_s)))
+        dt = dt_total / n
+        for _ in range(n):
+            guided = self.custom_mode == L.GUIDED and self.armed
+            if guided and t1 - self.last_setpoint_s > GUIDED_VEL_TIMEOUT_S:
+                self.target_vel = np.zeros(3)  # ArduSub: velocity times out after 3 s
+            target = self.target_vel if guided else np.zeros(3)
+            # horizontal velocity: acceleration-limited tracking, speed cap
+            dv = target[:2] - self.vel[:2]
+            nd = np.linalg.norm(dv)
+            lim = p.max_accel_mps2 * dt
+            if nd > lim:
+                dv *= lim / nd
+            vh = self.vel[:2] + dv
+            sp = np.linalg.norm(vh)
+            if sp > p.max_speed_mps:
+                vh *= p.max_speed_mps / sp
+            vz = float(np.clip(target[2], -p.max_depth_rate_mps, p.max_depth_rate_mps))
+            self.vel = np.array([vh[0], vh[1], vz])
+            if guided and self.target_yaw is not None:
+                err = (self.target_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
+                step = p.max_yaw_rate_rps * dt
+                self.yaw += float(np.clip(err, -step, step))
+                self.yaw = (self.yaw + math.pi) % (2 * math.pi) - math.pi
+            drift = np.array([p.current_ned_mps[0], p.current_ned_mps[1], 0.0])
+            self.pos = self.pos + (self.vel + drift) * dt
+        # USBL-like noise: first-order Gauss-Markov, stationary std position_noise_m
+        if p.position_noise_m > 0 and dt_total > 0:
+            a = math.exp(-dt_total / p.noise_correlation_s)
+            self.noise = a * self.noise + math.sqrt(1 - a * a) * p.position_noise_m * self.rng.normal(size=2)
+        if p.dropout_rate_per_s > 0 and t1 > self.dropout_until_s:
+            if self.rng.random() < p.dropout_rate_per_s * dt_total:
+                self.dropout_until_s = t1 + self.rng.uniform(*p.dropout_duration_s)
+        self.track.append((t1, *self.pos.tolist(), self.yaw, self.custom_mode, self.armed))
+
+    def _send_heartbeat(self):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if self.custom_mode == L.GUIDED:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        try:
+            self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                         base, self.custom_mode, state)
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _send_telemetry(self, t):
+        if self.freeze or t < self.dropout_until_s:
+            return
+        for msg_id, interval in list(self.intervals.items()):
+            if t < self._next_send.get(msg_id, 0.0):
+                continue
+            self._next_send[msg_id] = max(self._next_send.get(msg_id, t) + interval, t)
+            if self.repeat and self._last_tel is not None:
+                stamp, pos, vel, yaw = self._last_tel
+            else:
+                with self.lock:
+                    pos = self.pos.copy()
+                    pos[:2] += self.noise + self.jump_ned
+                    if self.nan:
+                        pos[:2] = np.nan
+                    vel, yaw = self.vel.copy(), self.yaw
+                stamp = self.time_boot_ms(t)
+                self._last_tel = (stamp, pos, vel, yaw)
+            try:
+                if msg_id == L.MSG_LOCAL_POSITION_NED:
+                    self.conn.mav.local_position_ned_send(stamp, *pos.tolist(), *vel.tolist())
+                else:
+                    self.conn.mav.attitude_send(stamp, 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m jaxrov.deploy.sim", description=__doc__.split("\n")[0])
+    ap.add_argument("--connect", default="udpout:127.0.0.1:14550",
+                    help="pymavlink URL (default udpout:127.0.0.1:14550)")
+    ap.add_argument("--mission", help="mission file: start position/heading from its 'sim' entry")
+    ap.add_argument("--start-ned", type=float, nargs=2, metavar=("N", "E"))
+    ap.add_argument("--start-heading-deg", type=float)
+    ap.add_argument("--current-ned", type=float, nargs=2, default=(0.0, 0.0), metavar=("N", "E"),
+                    help="drift current, m/s")
+    ap.add_argument("--noise-m", type=float, default=0.0, help="USBL-like position noise std, m")
+    ap.add_argument("--dropout-rate", type=float, default=0.0, help="telemetry dropouts per second")
+    ap.add_argument("--no-position", action="store_true", help="no position estimate (GUIDED refused)")
+    ap.add_argument("--require-signing", metavar="KEY_FILE", help="require MAVLink 2 signing with this key")
+    ap.add_argument("--time-scale", type=float, default=1.0)
+    ap.add_argument("--duration", type=float, help="stop after this many (mission) seconds")
+    a = ap.parse_args(argv)
+    params = SimParams(current_ned_mps=tuple(a.current_ned), position_noise_m=a.noise_m,
+                       dropout_rate_per_s=a.dropout_rate, has_position=not a.no_position)
+    start, heading = a.start_ned, a.start_heading_deg
+    if a.mission:
+        from jaxrov.deploy.mission import MissionError, load_mission, sim_start
+        try:
+            m = load_mission(a.mission)
+        except MissionError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 3
+        s, h = sim_start(m)
+        start = start or s
+        heading = math.radians(heading) if heading is not None else h
+    elif heading is not None:
+        heading = math.radians(heading)
+    if start is not None:
+        params.start_ned = (float(start[0]), float(start[1]), 0.0)
+    if heading is not None:
+        params.start_heading_rad = float(heading)
+    key = None
+    if a.require_signing:
+        try:
+            key = L.read_signing_key(a.require_signing)
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 3
+    sim = SimulatedSub(a.connect, params, time_scale=a.time_scale, signing_key=key)
+    print(f"simulated ArduSub on {a.connect} (time scale {a.time_scale}); Ctrl-C to stop", flush=True)
+    try:
+        sim.run(a.duration)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
