@@ -1,0 +1,169 @@
+"""``python -m jaxrov.deploy.report LOG``: the digital-twin picture of one mission.
+
+Draws the vehicle's track (accepted telemetry) over the shadow simulation's (the same
+policy on the same mission from the same start, in the training rules), with the workspace,
+the gate and the virtual obstacles (true and inflated by the safety radius), in a map view
+(east to the right, north up). Prints the simulation-reality deviation statistics:
+
+* ``step_deviation_m``: distance between the vehicle at decision k and the shadow after
+  k - 1 steps (mean / max / final over the decisions both have);
+* ``path_deviation_m``: distance from each vehicle fix to the shadow's polyline (mean / p95 /
+  max), which does not care about timing;
+* ``action_agreement``: fraction of decisions where the vehicle's action equals the shadow's
+  at the same step (meaningful while the two tracks are close);
+* both outcomes, decision counts and path lengths.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from jaxrov.deploy.loop import read_log
+
+
+def _point_to_polyline(points, line) -> np.ndarray:
+    """Distance ``(P,)`` from each point ``(P, 2)`` to the polyline ``(L, 2)``."""
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    line = np.asarray(line, np.float64).reshape(-1, 2)
+    if len(line) == 1:
+        return np.linalg.norm(points - line[0], axis=1)
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    denom = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    t = np.clip(np.einsum("pld,ld->pl", points[:, None] - a[None], ab) / denom, 0.0, 1.0)
+    proj = a[None] + t[..., None] * ab[None]
+    return np.min(np.linalg.norm(points[:, None] - proj, axis=-1), axis=1)
+
+
+def _path_length(p) -> float:
+    p = np.asarray(p, np.float64).reshape(-1, 2)
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) if len(p) > 1 else 0.0
+
+
+def summarise(records: list[dict]) -> dict:
+    """Deviation statistics of a mission log (see the module docstring)."""
+    by = {}
+    for r in records:
+        by.setdefault(r["kind"], []).append(r)
+    if "start" not in by:
+        raise ValueError("not a mission log: no 'start' record")
+    tel = np.array([r["pos_ned"][:2] for r in by.get("telemetry", [])
+                    if r.get("accepted") and r["pos_ned"][0] is not None], np.float64).reshape(-1, 2)
+    dec = by.get("decision", [])
+    dec_pos = np.array([d["pos_ned"][:2] for d in dec], np.float64).reshape(-1, 2)
+    shadow = by.get("shadow", [None])[0]
+    end = by.get("end", [{}])[0]
+    out = {"vehicle_outcome": end.get("exit_name", "unknown (no end record)"),
+           "vehicle_decisions": len(dec), "vehicle_path_m": _path_length(tel)}
+    if shadow is None:
+        out["shadow_outcome"] = "none (the run ended before the crossing started)"
+        return out
+    sh = np.asarray(shadow["trajectory_ned"], np.float64)
+    out.update(shadow_outcome=shadow["outcome"], shadow_steps=len(shadow["actions"]),
+               shadow_path_m=_path_length(sh), shadow_engine=shadow.get("engine"))
+    k = min(len(dec_pos), len(sh))
+    if k:
+        dev = np.linalg.norm(dec_pos[:k] - sh[:k], axis=1)
+        out["step_deviation_m"] = {"mean": float(dev.mean()), "max": float(dev.max()),
+                                   "final": float(dev[-1]), "n": int(k)}
+        acts = [d["action"] for d in dec][:len(shadow["actions"])]
+        same = np.asarray(acts) == np.asarray(shadow["actions"][:len(acts)])
+        out["action_agreement"] = float(same.mean()) if len(same) else None
+    if len(tel):
+        pd = _point_to_polyline(tel, sh)
+        out["path_deviation_m"] = {"mean": float(pd.mean()), "p95": float(np.percentile(pd, 95)),
+                                   "max": float(pd.max()), "n": int(len(pd))}
+    return out
+
+
+def plot(records: list[dict], out_png: str) -> str:
+    """Write the digital-twin figure (matplotlib Agg) to ``out_png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Polygon
+
+    from jaxrov.export import config_from_dict
+
+    start = next(r for r in records if r["kind"] == "start")
+    config = config_from_dict(start["config"])
+    mission = start["mission"]
+    ws = np.asarray(config.workspace, np.float64)
+    en = lambda p: (np.asarray(p)[..., 1], np.asarray(p)[..., 0])  # map view: x east, y north
+    fig, ax = plt.subplots(figsize=(6.5, 7.5))
+    ax.add_patch(Polygon(np.stack(en(ws), axis=-1), closed=True, fill=False, lw=1.5, color="k",
+                         label="workspace"))
+    g = np.asarray(config.gate)
+    ax.plot(*en(g), color="tab:green", lw=5, alpha=0.6, label="gate")
+    for c, r in zip(mission["obstacles_ned"], mission["obstacle_radii_m"]):
+        ax.add_patch(Circle((c[1], c[0]), r, color="tab:gray", alpha=0.6))
+        ax.add_patch(Circle((c[1], c[0]), r + config.safety_radius_m, fill=False, ls="--",
+                            color="tab:gray"))
+    shadow = next((r for r in records if r["kind"] == "shadow"), None)
+    if shadow is not None:
+        sh = np.asarray(shadow["trajectory_ned"])
+        ax.plot(*en(sh), "o-", color="tab:orange", ms=3, lw=1.5,
+                label=f"shadow simulation ({shadow['outcome']})")
+    tel = np.array([r["pos_ned"][:2] for r in records if r["kind"] == "telemetry"
+                    and r.get("accepted") and r["pos_ned"][0] is not None]).reshape(-1, 2)
+    end = next((r for r in records if r["kind"] == "end"), {})
+    if len(tel):
+        ax.plot(*en(tel), "-", color="tab:blue", lw=1.5,
+                label=f"vehicle ({end.get('exit_name', 'no end record')})")
+    dec = np.array([r["pos_ned"][:2] for r in records if r["kind"] == "decision"]).reshape(-1, 2)
+    if len(dec):
+        ax.plot(*en(dec), "x", color="tab:blue", ms=5, label="decisions")
+    ax.set_aspect("equal")
+    pad = 2.0
+    ax.set_xlim(ws[:, 1].min() - pad, ws[:, 1].max() + pad)
+    ax.set_ylim(ws[:, 0].min() - pad, ws[:, 0].max() + pad)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(f"{mission.get('name', '')}: vehicle vs shadow simulation")
+    ax.legend(loc="lower left", fontsize=8, bbox_to_anchor=(0.0, 1.06), ncol=2)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m jaxrov.deploy.report",
+                                 description="Vehicle vs shadow simulation of a mission log.")
+    ap.add_argument("log", help="mission log (JSONL) written by python -m jaxrov.deploy.run")
+    ap.add_argument("--out", help="PNG path (default: LOG with .png)")
+    ap.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    a = ap.parse_args(argv)
+    if not os.path.isfile(a.log):
+        print(f"error: log not found: {a.log}", file=sys.stderr)
+        return 3
+    records = read_log(a.log)
+    try:
+        stats = summarise(records)
+    except ValueError as e:
+        print(f"error: {a.log}: {e}", file=sys.stderr)
+        return 3
+    out = a.out or os.path.splitext(a.log)[0] + ".png"
+    plot(records, out)
+    if a.json:
+        print(json.dumps(stats, indent=2))
+    else:
+        for k, v in stats.items():
+            if isinstance(v, dict):
+                v = ", ".join(f"{kk} {vv:.3f}" if isinstance(vv, float) else f"{kk} {vv}"
+                              for kk, vv in v.items())
+            elif isinstance(v, float):
+                v = f"{v:.3f}"
+            print(f"{k:>18}: {v}")
+    print(f"figure: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
