@@ -277,4 +277,5 @@ def dwa_policy(params: DWAParams, config: CorridorConfig):
         del key, obs
         return action(params, state, config)
 
+    policy.uses_obs = False  # lets the rollout skip computing observations
     return policy

@@ -97,13 +97,19 @@ def random_policy(config: CorridorConfig) -> Policy:
         del obs, state
         return jax.random.randint(key, (), 0, config.num_actions, dtype=jnp.int32)
 
+    policy.uses_obs = False
     return policy
 
 
 # ---- rollout ------------------------------------------------------------------------------
 def rollout(policy: Policy, env: CorridorEnv, env_params: EnvParams, layouts: Layout, key,
-            record_paths: bool = False) -> dict:
+            record_paths: bool = False, uses_obs: bool | None = None) -> dict:
     """One episode per layout, all in one ``lax.scan`` (trace-time function; jit it).
+
+    ``uses_obs`` (default: the policy's ``uses_obs`` attribute, else True). ``False``
+    (DWA, random) hands the policy ``obs=None`` and carries no
+    observation, so XLA drops the observation (ray casts, occupancy grid) from the step:
+    the tuning sweep runs about twice as fast. Outcomes are unchanged.
 
     ``layouts`` batched ``(B, ...)``. Returns ``outcome`` (B,) int32 (task codes),
     ``steps`` (B,) int32, ``path_length_m`` (B,), ``min_clearance_m`` (B,) (safety disc to
@@ -113,6 +119,10 @@ def rollout(policy: Policy, env: CorridorEnv, env_params: EnvParams, layouts: La
     config = env_params.config
     b = layouts.start_pos_ned.shape[0]
     obs, state = jax.vmap(env.reset_to_layout, (0, None))(layouts, env_params)
+    if uses_obs is None:
+        uses_obs = getattr(policy, "uses_obs", True)
+    if not uses_obs:
+        obs = None
     inflated = state.obstacle_radii_m + config.safety_radius_m
 
     def clearance(pos):
@@ -138,7 +148,7 @@ def rollout(policy: Policy, env: CorridorEnv, env_params: EnvParams, layouts: La
         state = jax.tree_util.tree_map(
             lambda new, old: jnp.where(live.reshape((b,) + (1,) * (new.ndim - 1)), new, old),
             state2, state)
-        obs = jnp.where(live[:, None], obs2, obs)
+        obs = jnp.where(live[:, None], obs2, obs) if uses_obs else None
         carry = (obs, state, done | done2, outcome, steps, length, min_clear)
         return carry, (state.pos_ned if record_paths else None)
 
@@ -199,38 +209,50 @@ def tune_dwa(env: CorridorEnv, env_params: EnvParams, seed: int, num_layouts: in
              sweep: Sequence[dict] | None = None, chunk: int = 64) -> tuple[dwa.DWAParams, dict]:
     """Pick the best DWA setting on tuning layouts (indices ``TUNE_START ..`` of ``seed``).
 
-    Settings x layouts run vmapped, ``chunk`` settings per compiled call. Returns the best
-    setting and a report (its tuning success, the top settings, timing)."""
+    ``sweep``: keyword dicts of :func:`jaxrov.dwa.make_params` (default
+    :func:`jaxrov.dwa.default_sweep`). Settings x layouts run vmapped, ``chunk`` settings
+    per compiled call; settings are grouped by candidate count, so a 7-candidate setting
+    never pays for padding to 21. Returns the best setting (most successes, then fewest
+    collisions) and a report (the top five settings with their tuning scores, timing).
+    """
     config = env_params.config
     sweep = list(dwa.default_sweep(config) if sweep is None else sweep)
-    settings = dwa.build_settings(config, sweep)
+    if not sweep:
+        raise ValueError("the DWA sweep is empty")
     n = len(sweep)
-    chunk = max(1, min(chunk, n))
+    singles = [dwa.make_params(config, **s) for s in sweep]  # validates every setting
     layouts = env.layouts(seed, num_layouts, env_params, start=TUNE_START)
     key = jax.random.PRNGKey(seed)
 
     def outcomes(params_chunk, lay, k):
-        run = lambda p: rollout(dwa.dwa_policy(p, config), env, env_params, lay, k)["outcome"]  # noqa: E731
+        def run(p):
+            return rollout(dwa.dwa_policy(p, config), env, env_params, lay, k)["outcome"]
+
         return jax.vmap(run)(params_chunk)
 
     fn = jax.jit(outcomes)
     t0 = time.perf_counter()
-    results = []
-    for i in range(0, n, chunk):
-        idx = np.minimum(np.arange(i, i + chunk), n - 1)  # pad the last chunk: one shape
-        part = jax.tree_util.tree_map(lambda x: x[idx], settings)
-        results.append(np.asarray(fn(part, layouts, key))[: min(chunk, n - i)])
+    out = np.zeros((n, num_layouts), np.int32)
+    groups: dict[int, list[int]] = {}
+    for i, p in enumerate(singles):
+        groups.setdefault(p.num_candidates, []).append(i)
+    for members in groups.values():
+        size = min(chunk, len(members))
+        for i in range(0, len(members), size):
+            ids = members[i:i + size]
+            ids_padded = ids + [ids[-1]] * (size - len(ids))  # one shape per group
+            part = dwa.stack_params([singles[j] for j in ids_padded])
+            out[ids] = np.asarray(fn(part, layouts, key))[: len(ids)]
     seconds = time.perf_counter() - t0
-    out = np.concatenate(results)  # (S, L)
     succ = np.mean(out == task.SUCCESS, axis=1)
     coll = np.mean(out == task.COLLISION, axis=1)
     order = np.lexsort((coll, -succ))  # best success first, then fewest collisions
-    best = dwa.unstack_params(settings, int(order[0]))
     top = [{"rank": r + 1, "success": float(succ[j]), "collision": float(coll[j]),
-            **dwa.unstack_params(settings, int(j)).describe()} for r, j in enumerate(order[:5])]
-    report = {"tuning_layouts": num_layouts, "tuning_indices": [TUNE_START, TUNE_START + num_layouts],
+            **singles[j].describe()} for r, j in enumerate(order[:5])]
+    report = {"tuning_layouts": num_layouts,
+              "tuning_indices": [TUNE_START, TUNE_START + num_layouts],
               "settings": n, "seconds": seconds, "best": top[0], "top": top}
-    return best, report
+    return singles[int(order[0])], report
 
 
 def params_from_description(config: CorridorConfig, d: dict) -> dwa.DWAParams:
