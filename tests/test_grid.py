@@ -369,3 +369,18 @@ def test_numpy_callers_never_import_jax():
         "assert 'jax' not in sys.modules, 'jax was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_no_circles_means_no_hit_in_numpy_and_jax():
+    origin, dirs = np.zeros(2, np.float32), np.eye(2, dtype=np.float32)
+    centres, radii = np.zeros((0, 2), np.float32), np.zeros((0,), np.float32)
+    for xp_args in (
+        (origin, dirs, centres, radii),
+        tuple(jnp.asarray(a) for a in (origin, dirs, centres, radii)),
+    ):
+        assert np.isinf(np.asarray(grid.ray_circle_hit(*xp_args))).all()
+        assert np.isinf(np.asarray(grid.circle_clearance(xp_args[0], xp_args[2], xp_args[3])))
+    occ = grid.occupancy_grid(
+        origin, np.float32(0.0), centres, radii, np.zeros(3, np.float32), np.ones(4, np.float32)
+    )
+    assert occ.shape == (4, 3) and not occ.any()
