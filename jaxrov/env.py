@@ -172,7 +172,10 @@ def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
         return (centres, radii, i + 1), None
 
     init = (jnp.zeros((n, 2), jnp.float32), jnp.zeros((n,), jnp.float32), jnp.int32(0))
-    (centres, radii, _), _ = jax.lax.scan(place, init, jax.random.split(k_obs, n))
+    if n > 0:  # static; an empty scan would still trace ``place`` on size-0 arrays
+        (centres, radii, _), _ = jax.lax.scan(place, init, jax.random.split(k_obs, n))
+    else:
+        centres, radii = init[0], init[1]
     speed = config.current_max_mps * jax.random.uniform(k_cur, ())
     cur_dir = jax.random.uniform(k_cur_dir, (), minval=-jnp.pi, maxval=jnp.pi)
     current = speed * grid.unit_vectors(cur_dir)

@@ -73,7 +73,7 @@ def ray_circle_hit(origin, direction, centres, radii):
     t_near = -b - xp.sqrt(xp.maximum(disc, 0.0))
     hit = (disc >= 0.0) & (t_near >= 0.0)
     t = xp.where(c <= 0.0, 0.0, xp.where(hit, t_near, NO_HIT))
-    return xp.min(t, axis=-1)
+    return xp.min(t, axis=-1, initial=NO_HIT)  # initial: no circles (N = 0) -> no hit
 
 
 def segment_circle_hit(start, end, centres, radii):
@@ -100,7 +100,7 @@ def circle_clearance(points, centres, radii):
     """
     xp = namespace(points, centres, radii)
     d = points[..., None, :] - centres
-    return xp.min(xp.sqrt(xp.sum(d * d, axis=-1)) - radii, axis=-1)
+    return xp.min(xp.sqrt(xp.sum(d * d, axis=-1)) - radii, axis=-1, initial=NO_HIT)
 
 
 def _cross(a, b):
