@@ -220,3 +220,21 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def save_constant_policy(path, config: CorridorConfig | None = None, action: int | None = None,
+                         info: dict | None = None) -> str:
+    """A ``policy.npz`` that always picks ``action`` (default: hold heading, the zero turn):
+    zero weights, one bias. For bench tests of the link and the failsafes, where the vehicle
+    must go straight on whatever it sees."""
+    config = config or CorridorConfig()
+    angles = np.asarray(config.action_angles_rad)
+    a = int(np.argmin(np.abs(angles))) if action is None else int(action)
+    if not 0 <= a < config.num_actions:
+        raise ValueError(f"action {a} out of range 0..{config.num_actions - 1}")
+    d = config.observation_size
+    b = np.zeros(config.num_actions, np.float32)
+    b[a] = 5.0
+    return save_policy(path, [(np.zeros((d, config.num_actions), np.float32), b)],
+                       np.zeros(d), np.ones(d), config,
+                       info={"kind": "constant", "action": a, **(info or {})})

@@ -94,6 +94,51 @@ def signing_timestamp() -> int:
     return int((max(time.time(), 1420070400) - 1420070400) * 100_000)
 
 
+def _reset_parser(mav) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+
+def receive(conn, max_messages: int = 1000) -> list:
+    """Every message available now on a pymavlink connection (non-blocking), including
+    BAD_DATA ones. On UDP each datagram is parsed on its own and any partial frame left at
+    its end is dropped: a MAVLink frame never spans datagrams, so a corrupt length byte can
+    cost at most its own datagram instead of swallowing the next, valid, frames (pymavlink's
+    stream parser would). Exceptions from corrupt input are counted as BAD_DATA."""
+    out = []
+    if isinstance(conn, mavutil.mavudp):
+        for _ in range(max_messages):
+            try:
+                data = conn.recv()
+            except OSError:
+                break
+            if not data:
+                break
+            try:
+                msgs = conn.mav.parse_buffer(data) or []
+            except Exception as e:  # noqa: BLE001 - corrupt input is data, not a crash
+                msgs = [mavlink.MAVLink_bad_data(bytearray(data), f"parser error: {e}")]
+            _reset_parser(conn.mav)
+            for m in msgs:
+                if m.get_type() != "BAD_DATA":
+                    try:
+                        conn.post_message(m)
+                    except Exception:  # noqa: BLE001
+                        pass
+                out.append(m)
+        return out
+    for _ in range(max_messages):
+        try:
+            m = conn.recv_msg()
+        except Exception as e:  # noqa: BLE001
+            m = mavlink.MAVLink_bad_data(bytearray(), f"parser error: {e}")
+        if m is None:
+            break
+        out.append(m)
+    return out
+
+
 class VehicleLink:
     """A pymavlink connection with the few ArduSub operations the loop needs.
 
@@ -152,14 +197,7 @@ class VehicleLink:
     def poll(self, max_messages: int = 1000) -> list:
         """Every message available now (non-blocking). Bad bytes are counted, never raised."""
         out = []
-        for _ in range(max_messages):
-            try:
-                m = self.conn.recv_msg()
-            except Exception:  # noqa: BLE001 - a corrupt frame must never stop the loop
-                self.errors += 1
-                continue
-            if m is None:
-                break
+        for m in receive(self.conn, max_messages):
             kind = m.get_type()
             if kind == "BAD_DATA":
                 self.bad_messages += 1

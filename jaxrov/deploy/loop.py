@@ -215,6 +215,7 @@ class MissionRunner:
         self.other_heartbeats: list = []
         self._signal: int | None = None
         self.decisions = 0
+        self.finished = False  # set when run() has decided how it ends
         self._state = None
 
     # ---- inputs ----------------------------------------------------------------------
@@ -470,10 +471,12 @@ class MissionRunner:
             self.link.wait(min(0.02, self.clock.to_wall(nxt - t)))
 
     def _end(self, t, v: Verdict, send: bool, gate: bool = False) -> RunResult:
+        self.finished = True
         if send and not self.opt.dry_run and self.safety.engaged:
             stop = self._stop_cmd()
             for _ in range(3):  # UDP may drop one; a zero-velocity setpoint is idempotent
                 self._send(t, stop)
+            self.log.write("command", t, mode="stop", vn=0.0, ve=0.0, yaw_rad=stop[2], sent=True)
         if not self.opt.dry_run and v.command == "release":
             self.print("the pilot has control: no further setpoints are sent")
         self.log.write("end", t, exit_code=int(v.exit_code), exit_name=v.exit_code.name, reason=v.reason,

@@ -102,6 +102,8 @@ class SimulatedSub:
         self.nan = False
         self.jump_ned = np.zeros(2)
         self._killed = False
+        self.killed_at_s = None
+        self.freeze_at_s = None
         self._stop = threading.Event()
         self._thread = None
         self._last_tel = None
@@ -113,6 +115,9 @@ class SimulatedSub:
         self.nonzero_setpoints = 0
         self.peer_heartbeat_types = set()
         self.track = []  # (t, n, e, d, yaw, mode, armed)
+        self.setpoint_log = []  # (t, vn, ve, vd, yaw) of every accepted setpoint
+        self.heartbeat_times = []  # t of every HEARTBEAT sent
+        self.mode_log = []  # (t, mode, source) of every mode change
         self._t0_wall = time.monotonic()
 
     # ---- time ------------------------------------------------------------------------
@@ -143,12 +148,19 @@ class SimulatedSub:
 
     def kill(self) -> None:
         """The vehicle dies: nothing is sent or received any more."""
+        self.killed_at_s = self.now()
         self._killed = True
+
+    def set_freeze(self, on: bool = True) -> None:
+        """Telemetry stops (heartbeats go on); records the time for the latency benchmark."""
+        self.freeze_at_s = self.now() if on else None
+        self.freeze = on
 
     def pilot_mode(self, mode: int | str) -> None:
         """The pilot switches the mode from the joystick (no ACK goes to the loop)."""
         with self.lock:
             self.custom_mode = L.ARDUSUB_MODES[mode] if isinstance(mode, str) else int(mode)
+            self.mode_log.append((self.now(), self.custom_mode, "pilot"))
 
     def send_raw(self, data: bytes) -> None:
         try:
@@ -181,14 +193,7 @@ class SimulatedSub:
                 time.sleep(0.002)
 
     def _receive(self, t):
-        for _ in range(200):
-            try:
-                m = self.conn.recv_msg()
-            except Exception:  # noqa: BLE001 - a real autopilot never dies of bad bytes
-                self.stats["bad_data"] += 1
-                continue
-            if m is None:
-                return
+        for m in L.receive(self.conn, 200):
             try:
                 self._handle(t, m)
             except Exception:  # noqa: BLE001
@@ -211,6 +216,7 @@ class SimulatedSub:
                 self.target_vel[:] = 0.0  # GUIDED starts holding position
                 self.target_yaw = None
             self.custom_mode = mode
+            self.mode_log.append((self.now(), mode, "command"))
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _handle(self, t, m):
@@ -293,6 +299,7 @@ class SimulatedSub:
                 self.target_yaw = (self.yaw + m.yaw) if rel else float(m.yaw)
             self.last_setpoint_s = t
             self.stats["setpoints_accepted"] += 1
+            self.setpoint_log.append((t, float(v[0]), float(v[1]), float(v[2]), float(m.yaw)))
             if np.linalg.norm(v[:2]) > 1e-6:
                 self.nonzero_setpoints += 1
 
@@ -341,6 +348,7 @@ class SimulatedSub:
         if self.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        self.heartbeat_times.append(self.now())
         try:
             self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                          base, self.custom_mode, state)
@@ -427,3 +435,41 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def simulated_run(mission, policy, *, time_scale: float = 10.0, params: SimParams | None = None,
+                  vehicle_signing_key: bytes | None = None, signing_key: bytes | None = None,
+                  options=None, log_path=None, during=None, join_timeout_s: float = 120.0):
+    """Fly ``policy`` on ``mission`` against a :class:`SimulatedSub` over UDP loopback
+    (127.0.0.1, ephemeral port), the way ``run --sim`` does, for tests and notebooks.
+
+    ``during(sim, runner)`` runs in a second thread alongside the loop (fault injection).
+    Returns ``(result, sim, runner)``; the simulated vehicle is stopped."""
+    from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
+    from jaxrov.deploy.mission import check_policy_compatible, sim_start
+
+    config = check_policy_compatible(mission, policy)
+    if params is None:
+        start, heading = sim_start(mission)
+        depth = mission.depth_m or 0.0
+        params = SimParams(start_ned=(start[0], start[1], depth), start_heading_rad=heading)
+    sim = SimulatedSub("udpin:127.0.0.1:0", params, time_scale=time_scale,
+                       signing_key=vehicle_signing_key).start()
+    vl = L.VehicleLink(f"udpout:127.0.0.1:{sim.local_port}", signing_key=signing_key)
+    log = MissionLog(log_path)
+    runner = MissionRunner(vl, policy, mission, config,
+                           options or LoopOptions(arm=True, verbose=False),
+                           clock=Clock(time_scale), log=log)
+    worker = None
+    if during is not None:
+        worker = threading.Thread(target=during, args=(sim, runner), daemon=True)
+        worker.start()
+    try:
+        result = runner.run()
+    finally:
+        log.close()
+        vl.close()
+        if worker is not None:
+            worker.join(timeout=join_timeout_s)
+        sim.stop()
+    return result, sim, runner
