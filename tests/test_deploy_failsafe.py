@@ -52,6 +52,7 @@ def after_decisions(n, action, then=None):
         action(sim)
         if then is not None:
             then(sim, runner)
+
     return during
 
 
@@ -60,13 +61,15 @@ def safety_states(log):
 
 
 def test_vehicle_killed_heartbeat_lost(straight):
-    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE,
-                                   during=after_decisions(2, lambda s: s.kill()))
+    result, sim, _ = simulated_run(
+        mission(), straight, time_scale=SCALE, during=after_decisions(2, lambda s: s.kill())
+    )
     assert result.exit_code == ExitCode.HEARTBEAT_LOST and "heartbeat lost" in result.reason
 
 
-@pytest.mark.parametrize("fault,reason", [("freeze", "stale"), ("repeat", "stale"),
-                                          ("nan", "non-finite")])
+@pytest.mark.parametrize(
+    "fault,reason", [("freeze", "stale"), ("repeat", "stale"), ("nan", "non-finite")]
+)
 def test_bad_telemetry_holds_then_resumes(straight, tmp_path, fault, reason):
     """Telemetry stops / repeats the same sample / turns NaN for ~3 s (mission): the loop
     sends zero velocity and holds, then resumes on fresh telemetry and completes."""
@@ -81,7 +84,9 @@ def test_bad_telemetry_holds_then_resumes(straight, tmp_path, fault, reason):
         marks["off"] = sim.now()
 
     log = tmp_path / "m.jsonl"
-    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE, during=inject, log_path=log)
+    result, sim, _ = simulated_run(
+        mission(), straight, time_scale=SCALE, during=inject, log_path=log
+    )
     assert result.exit_code == ExitCode.GATE_REACHED
     states = safety_states(log)
     assert any(s == "hold" and reason in r for s, r in states), states
@@ -95,8 +100,9 @@ def test_bad_telemetry_holds_then_resumes(straight, tmp_path, fault, reason):
 
 def test_telemetry_lost_for_too_long_stops(straight):
     m = mission(timeouts={"heartbeat_wait_s": 3, "command_s": 2, "hold_max_s": 3})
-    result, sim, _ = simulated_run(m, straight, time_scale=SCALE,
-                                   during=after_decisions(2, lambda s: s.set_freeze(True)))
+    result, sim, _ = simulated_run(
+        m, straight, time_scale=SCALE, during=after_decisions(2, lambda s: s.set_freeze(True))
+    )
     assert result.exit_code == ExitCode.TELEMETRY_LOST
     assert np.allclose(sim.setpoint_log[-1][1:3], 0.0)
 
@@ -107,8 +113,9 @@ def test_position_jump_holds_until_the_new_track_is_confirmed(straight, tmp_path
     def jump(sim):
         sim.jump_ned = np.array([0.0, 3.0])  # 3 m east in one 0.1 s sample
 
-    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE, log_path=log,
-                                   during=after_decisions(2, jump))
+    result, sim, _ = simulated_run(
+        mission(), straight, time_scale=SCALE, log_path=log, during=after_decisions(2, jump)
+    )
     assert result.exit_code == ExitCode.GATE_REACHED
     states = safety_states(log)
     assert any(s == "hold" and "jumped" in r for s, r in states), states
@@ -120,8 +127,9 @@ def test_jump_outside_the_geofence_stops(straight):
     def jump(sim):
         sim.jump_ned = np.array([0.0, 20.0])  # re-localised 8 m beyond the east side
 
-    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE,
-                                   during=after_decisions(2, jump))
+    result, sim, _ = simulated_run(
+        mission(), straight, time_scale=SCALE, during=after_decisions(2, jump)
+    )
     assert result.exit_code == ExitCode.GEOFENCE
     assert np.allclose(sim.setpoint_log[-1][1:3], 0.0)
 
@@ -138,11 +146,14 @@ def test_pilot_takes_over_and_is_never_fought(straight):
         marks["ignored_at_exit"] = sim.stats["setpoints_ignored_mode"]
         time.sleep(0.3)  # 3 s mission: nothing more may arrive
 
-    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE,
-                                   during=after_decisions(2, take_over, watch))
+    result, sim, _ = simulated_run(
+        mission(), straight, time_scale=SCALE, during=after_decisions(2, take_over, watch)
+    )
     assert result.exit_code == ExitCode.PILOT_OVERRIDE
     assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"]
-    assert not [m for m in sim.mode_log if m[0] > marks["t"] and m[2] == "command"]  # never switched back
+    assert not [
+        m for m in sim.mode_log if m[0] > marks["t"] and m[2] == "command"
+    ]  # never switched back
     # setpoints sent before the next HEARTBEAT told the loop (1 Hz) are ignored by ArduSub;
     # after the loop knew, none
     assert sim.stats["setpoints_ignored_mode"] == marks["ignored_at_exit"] <= 25

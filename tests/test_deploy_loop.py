@@ -45,8 +45,9 @@ def mission(**kw):
 def demo_policy(tmp_path_factory):
     """A small imitation policy fitted here in NumPy (~3 s): see jaxrov.deploy.imitation."""
     config = CorridorConfig()
-    layers, mean, var, _ = fit_imitation_policy(config, seed=0, samples=12000, epochs=8,
-                                                dagger_rounds=2)
+    layers, mean, var, _ = fit_imitation_policy(
+        config, seed=0, samples=12000, epochs=8, dagger_rounds=2
+    )
     path = tmp_path_factory.mktemp("policy") / "policy.npz"
     save_policy(path, layers, mean, var, config, info={"kind": "imitation-demo"})
     return NumpyPolicy.load(path)
@@ -100,12 +101,21 @@ def test_gate_reached_with_no_collision_and_a_complete_log(demo_policy, tmp_path
 
 def test_dry_run_sends_no_motion_mode_or_arming_command(straight_policy, tmp_path):
     m = mission(timeouts={"heartbeat_wait_s": 5, "command_s": 3, "max_duration_s": 8})
-    result, sim, _ = simulated_run(m, straight_policy, time_scale=SCALE, log_path=tmp_path / "l.jsonl",
-                                   options=LoopOptions(arm=True, dry_run=True, verbose=False))
+    result, sim, _ = simulated_run(
+        m,
+        straight_policy,
+        time_scale=SCALE,
+        log_path=tmp_path / "l.jsonl",
+        options=LoopOptions(arm=True, dry_run=True, verbose=False),
+    )
     assert result.exit_code == ExitCode.MISSION_TIMEOUT
     assert result.decisions >= 3  # it decided and logged
-    received = (sim.stats["setpoints_accepted"] + sim.stats["setpoints_ignored_mode"]
-                + sim.stats["setpoints_ignored_mask"] + sim.stats["setpoints_ignored_frame"])
+    received = (
+        sim.stats["setpoints_accepted"]
+        + sim.stats["setpoints_ignored_mode"]
+        + sim.stats["setpoints_ignored_mask"]
+        + sim.stats["setpoints_ignored_frame"]
+    )
     assert received == 0
     assert sim.stats["mode_requests"] == 0 and sim.stats["arm_requests"] == 0
     assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"] and not sim.armed
@@ -118,30 +128,42 @@ def _garbage_sender(rng, period_s):
         frame = bytes(hb.pack(sim.conn.mav))
         t_end = time.monotonic() + 30
         while not runner.finished and time.monotonic() < t_end:
-            sim.send_raw(rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8).tobytes())
+            sim.send_raw(
+                rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
+            )
             sim.send_raw(frame[: int(rng.integers(1, len(frame)))])  # truncated frame
             bad = bytearray(frame)
             bad[-1] ^= 0xFF  # bad CRC
             sim.send_raw(bytes(bad))
             sim.send_raw(b"\xfd" + rng.integers(0, 256, size=40, dtype=np.uint8).tobytes())
             time.sleep(period_s)
+
     return garbage
 
 
 def test_random_and_truncated_bytes_never_crash_the_loop(demo_policy):
     """Garbage every ~30 ms (wall) between the vehicle's frames: the crossing completes."""
-    result, sim, runner = simulated_run(mission(), demo_policy, time_scale=SCALE,
-                                        during=_garbage_sender(np.random.default_rng(1), 0.03))
+    result, sim, runner = simulated_run(
+        mission(),
+        demo_policy,
+        time_scale=SCALE,
+        during=_garbage_sender(np.random.default_rng(1), 0.03),
+    )
     assert result.exit_code == ExitCode.GATE_REACHED
     assert runner.link.bad_messages > 20 and runner.link.errors == 0
 
 
 def test_a_garbage_flood_ends_in_a_documented_failsafe_not_a_crash(straight_policy):
     """A flood that destroys most frames: the loop may fail safe, but never raises."""
-    m = mission(timeouts={"heartbeat_wait_s": 3, "command_s": 2, "hold_max_s": 3,
-                          "max_duration_s": 10})
-    result, sim, runner = simulated_run(m, straight_policy, time_scale=SCALE,
-                                        during=_garbage_sender(np.random.default_rng(2), 0.001))
+    m = mission(
+        timeouts={"heartbeat_wait_s": 3, "command_s": 2, "hold_max_s": 3, "max_duration_s": 10}
+    )
+    result, sim, runner = simulated_run(
+        m,
+        straight_policy,
+        time_scale=SCALE,
+        during=_garbage_sender(np.random.default_rng(2), 0.001),
+    )
     assert result.exit_code in set(ExitCode) - {ExitCode.ERROR}
     assert runner.link.bad_messages > 100
 
@@ -157,13 +179,19 @@ def stop_after(n):
         while runner.decisions < n and time.monotonic() < t_end:
             time.sleep(0.01)
         runner.request_stop(signal.SIGINT)
+
     return during
 
 
 def test_signing_with_the_right_key_is_accepted(straight_policy, keys):
-    result, sim, _ = simulated_run(mission(), straight_policy, time_scale=SCALE,
-                                   vehicle_signing_key=keys[0], signing_key=keys[0],
-                                   during=stop_after(3))
+    result, sim, _ = simulated_run(
+        mission(),
+        straight_policy,
+        time_scale=SCALE,
+        vehicle_signing_key=keys[0],
+        signing_key=keys[0],
+        during=stop_after(3),
+    )
     assert result.exit_code == ExitCode.SIGINT and result.decisions >= 3
     assert sim.custom_mode == L.GUIDED and sim.stats["setpoints_accepted"] > 10
     assert sim.stats["rejected_signature"] == 0
@@ -171,7 +199,9 @@ def test_signing_with_the_right_key_is_accepted(straight_policy, keys):
 
 def test_unsigned_commands_are_rejected_by_a_vehicle_that_requires_signing(straight_policy, keys):
     m = mission(timeouts={"heartbeat_wait_s": 3, "command_s": 2})
-    result, sim, _ = simulated_run(m, straight_policy, time_scale=SCALE, vehicle_signing_key=keys[0])
+    result, sim, _ = simulated_run(
+        m, straight_policy, time_scale=SCALE, vehicle_signing_key=keys[0]
+    )
     assert result.exit_code == ExitCode.SETUP_REFUSED  # its stream requests were rejected
     assert sim.stats["rejected_signature"] > 0 and sim.stats["interval_requests"] == 0
     assert sim.stats["setpoints_accepted"] == 0 and sim.custom_mode != L.GUIDED
@@ -179,8 +209,9 @@ def test_unsigned_commands_are_rejected_by_a_vehicle_that_requires_signing(strai
 
 def test_wrongly_signed_commands_are_rejected(straight_policy, keys):
     m = mission(timeouts={"heartbeat_wait_s": 3, "command_s": 2})
-    result, sim, runner = simulated_run(m, straight_policy, time_scale=SCALE,
-                                        vehicle_signing_key=keys[0], signing_key=keys[1])
+    result, sim, runner = simulated_run(
+        m, straight_policy, time_scale=SCALE, vehicle_signing_key=keys[0], signing_key=keys[1]
+    )
     assert result.exit_code == ExitCode.NO_VEHICLE  # and we reject the vehicle's signatures
     assert "signature" in result.reason
     assert sim.stats["rejected_signature"] > 0 and sim.stats["mode_requests"] == 0
@@ -198,13 +229,20 @@ def test_signing_key_file_formats(tmp_path):
 
 
 def run_cli(*args, timeout=60, **kw):
-    return subprocess.run([sys.executable, "-m", "jaxrov.deploy.run", *args], cwd=kw.pop("cwd", ROOT),
-                          capture_output=True, text=True, timeout=timeout, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "jaxrov.deploy.run", *args],
+        cwd=kw.pop("cwd", ROOT),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        **kw,
+    )
 
 
 def test_cli_refuses_bad_inputs_before_contacting_the_vehicle(tmp_path, straight_policy):
     # a UDP socket standing in for the vehicle: nothing may arrive on it
     import socket
+
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     sock.settimeout(0.3)
@@ -221,7 +259,11 @@ def test_cli_refuses_bad_inputs_before_contacting_the_vehicle(tmp_path, straight
         (["--policy", str(pol), "--time-scale", "5"], "loopback"),
     ]
     for extra, msg in cases:
-        connect = ["--connect", url] if "--time-scale" not in extra else ["--connect", "udpout:10.0.0.1:14550"]
+        connect = (
+            ["--connect", url]
+            if "--time-scale" not in extra
+            else ["--connect", "udpout:10.0.0.1:14550"]
+        )
         r = run_cli(*connect, *extra)
         assert r.returncode == ExitCode.BAD_INPUT, r.stderr
         assert msg in r.stderr
@@ -244,15 +286,19 @@ def test_cli_sim_runs_without_jax_and_sigterm_stops_it(tmp_path):
         "def kill():\n"
         "    t = time.monotonic()\n"
         f"    while time.monotonic() - t < 30:\n"
-        f"        if os.path.exists({str(log)!r}) and open({str(log)!r}).read().count('\"decision\"') >= 3:\n"
+        f"        if os.path.exists({str(log)!r}) and \\\n"
+        f"                open({str(log)!r}).read().count('\"decision\"') >= 3:\n"
         "            os.kill(os.getpid(), signal.SIGTERM); return\n"
         "        time.sleep(0.02)\n"
         "threading.Thread(target=kill, daemon=True).start()\n"
-        f"rc = run.main(['--sim', '--policy', {str(pol)!r}, '--time-scale', '10', '--quiet', '--log', {str(log)!r}])\n"
+        f"rc = run.main(['--sim', '--policy', {str(pol)!r}, '--time-scale', '10', '--quiet',\n"
+        f"               '--log', {str(log)!r}])\n"
         "import jaxrov.deploy.report, jaxrov.deploy.imitation\n"
         "print('RC', rc, 'JAX', any(m == 'jax' or m.startswith('jax.') for m in sys.modules))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
     assert "RC 143 JAX False" in r.stdout, r.stdout + r.stderr
     recs = read_log(log)
     end = recs[-1]
@@ -271,8 +317,13 @@ def test_waiting_for_the_pilot_to_arm_without_arm_flag(straight_policy):
             sim.armed = True
         stop_after(2)(sim, runner)
 
-    result, sim, _ = simulated_run(m, straight_policy, time_scale=SCALE, during=pilot_arms,
-                                   options=LoopOptions(arm=False, verbose=False))
+    result, sim, _ = simulated_run(
+        m,
+        straight_policy,
+        time_scale=SCALE,
+        during=pilot_arms,
+        options=LoopOptions(arm=False, verbose=False),
+    )
     assert sim.stats["arm_requests"] == 0
     assert result.exit_code == ExitCode.SIGINT and result.decisions >= 2
 
@@ -281,8 +332,12 @@ def test_guided_refused_without_a_position_estimate(straight_policy):
     from jaxrov.deploy.sim import SimParams
 
     m = mission(timeouts={"heartbeat_wait_s": 3, "command_s": 2})
-    result, sim, _ = simulated_run(m, straight_policy, time_scale=SCALE,
-                                   params=SimParams(start_ned=(1.0, 6.0, 1.0), has_position=False))
+    result, sim, _ = simulated_run(
+        m,
+        straight_policy,
+        time_scale=SCALE,
+        params=SimParams(start_ned=(1.0, 6.0, 1.0), has_position=False),
+    )
     assert result.exit_code == ExitCode.SETUP_REFUSED and "refused GUIDED" in result.reason
     assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"] and sim.stats["setpoints_accepted"] == 0
 

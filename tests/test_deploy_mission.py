@@ -9,8 +9,13 @@ import pytest
 
 from jaxrov.deploy.imitation import save_constant_policy
 from jaxrov.deploy.loop import decide
-from jaxrov.deploy.mission import (MissionError, check_policy_compatible, load_mission,
-                                   mission_from_dict, sim_start)
+from jaxrov.deploy.mission import (
+    MissionError,
+    check_policy_compatible,
+    load_mission,
+    mission_from_dict,
+    sim_start,
+)
 from jaxrov.export import NumpyPolicy
 from jaxrov.task import CorridorConfig
 
@@ -40,24 +45,27 @@ def test_bundled_example_loads_and_fits_a_default_policy(policy):
     assert np.allclose(start, (1.0, 10.0)) and heading == 0.0
 
 
-@pytest.mark.parametrize("patch,match", [
-    ({"workspace_ned": [[0, 0], [0, 20], [25, 20]]}, "4 corners"),
-    ({"workspace_ned": [[0, 0], [0, 20], [5, 10], [25, 0]]}, "convex"),
-    ({"entry_side": 5}, "entry_side"),
-    ({"exit_side": 1}, "opposite"),
-    ({"obstacles": [{"ned": [1, 2, 3], "radius_m": 1}]}, r"obstacles\[0\]\.ned"),
-    ({"obstacles": [{"ned": [1, 2], "radius_m": -1}]}, "radius_m"),
-    ({"obstacles": [{"ned": [1, 2]}]}, "radius_m"),
-    ({"speed_mps": float("nan")}, "speed_mps"),
-    ({"setpoint_rate_hz": 2}, "3 s"),
-    ({"telemetry_rate_hz": 0.5}, "stale"),
-    ({"timeouts": {"telemetry_stale_s": 5.0}}, "shorter than heartbeat_lost_s"),
-    ({"timeouts": {"telemetry_stale": 1.0}}, "unknown timeouts"),
-    ({"gate_width_m": 30.0}, "exit side"),
-    ({"speed_mps": 2.0}, "max_vehicle_speed_mps"),
-    ({"depth": 2.0}, "unknown mission field"),
-    ({"sim": {"start_ned": [1]}}, "sim.start_ned"),
-])
+@pytest.mark.parametrize(
+    "patch,match",
+    [
+        ({"workspace_ned": [[0, 0], [0, 20], [25, 20]]}, "4 corners"),
+        ({"workspace_ned": [[0, 0], [0, 20], [5, 10], [25, 0]]}, "convex"),
+        ({"entry_side": 5}, "entry_side"),
+        ({"exit_side": 1}, "opposite"),
+        ({"obstacles": [{"ned": [1, 2, 3], "radius_m": 1}]}, r"obstacles\[0\]\.ned"),
+        ({"obstacles": [{"ned": [1, 2], "radius_m": -1}]}, "radius_m"),
+        ({"obstacles": [{"ned": [1, 2]}]}, "radius_m"),
+        ({"speed_mps": float("nan")}, "speed_mps"),
+        ({"setpoint_rate_hz": 2}, "3 s"),
+        ({"telemetry_rate_hz": 0.5}, "stale"),
+        ({"timeouts": {"telemetry_stale_s": 5.0}}, "shorter than heartbeat_lost_s"),
+        ({"timeouts": {"telemetry_stale": 1.0}}, "unknown timeouts"),
+        ({"gate_width_m": 30.0}, "exit side"),
+        ({"speed_mps": 2.0}, "max_vehicle_speed_mps"),
+        ({"depth": 2.0}, "unknown mission field"),
+        ({"sim": {"start_ned": [1]}}, "sim.start_ned"),
+    ],
+)
 def test_invalid_missions_are_refused_with_the_field_named(patch, match):
     with pytest.raises(MissionError, match=match):
         mission_from_dict(with_(**patch), "m.json")
@@ -114,23 +122,37 @@ def test_observation_parity_with_the_jax_environment(policy):
         pos = rng.uniform([1, 1], [23, 17]).astype(np.float32)
         heading = np.float32(rng.uniform(-np.pi, np.pi))
         d = decide(policy, config, m.obstacles, m.radii, pos, heading)
-        state = EnvState(pos_ned=jnp.asarray(pos), heading_rad=jnp.asarray(heading),
-                         obstacles_ned=jnp.asarray(m.obstacles), obstacle_radii_m=jnp.asarray(m.radii),
-                         current_ned_mps=jnp.zeros(2), progress=jnp.float32(0.0),
-                         milestones_done=jnp.zeros(len(config.milestones), bool),
-                         step_count=jnp.int32(0), episode_return=jnp.float32(0.0))
+        state = EnvState(
+            pos_ned=jnp.asarray(pos),
+            heading_rad=jnp.asarray(heading),
+            obstacles_ned=jnp.asarray(m.obstacles),
+            obstacle_radii_m=jnp.asarray(m.radii),
+            current_ned_mps=jnp.zeros(2),
+            progress=jnp.float32(0.0),
+            milestones_done=jnp.zeros(len(config.milestones), bool),
+            step_count=jnp.int32(0),
+            episode_return=jnp.float32(0.0),
+        )
         ref = np.asarray(env.observe(state, params))
         assert d.obs.shape == ref.shape == (config.observation_size,)
         np.testing.assert_allclose(d.obs, ref, atol=1e-5)
         assert d.target_heading_rad == pytest.approx(
-            float((heading + config.action_angles_rad[d.action] + np.pi) % (2 * np.pi) - np.pi), abs=1e-6)
+            float((heading + config.action_angles_rad[d.action] + np.pi) % (2 * np.pi) - np.pi),
+            abs=1e-6,
+        )
 
 
 def test_corridor_config_keeps_the_policy_rules(policy):
     m = mission_from_dict(with_(gate_width_m=6.0))
     config = m.corridor_config(policy.config)
     base = policy.config
-    for f in ("action_angles_rad", "grid_distances_m", "ray_angles_rad", "safety_radius_m", "ray_max_m"):
+    for f in (
+        "action_angles_rad",
+        "grid_distances_m",
+        "ray_angles_rad",
+        "safety_radius_m",
+        "ray_max_m",
+    ):
         assert getattr(config, f) == getattr(base, f)
     assert config.gate_width_m == 6.0
     assert dataclasses.replace(config).workspace_ned == m.workspace_ned

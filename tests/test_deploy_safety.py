@@ -6,15 +6,16 @@ import signal
 import numpy as np
 import pytest
 
-from jaxrov.deploy.safety import (ExitCode, SafetyLimits, SafetyMonitor,
-                                  distance_outside_polygon)
+from jaxrov.deploy.safety import ExitCode, SafetyLimits, SafetyMonitor, distance_outside_polygon
 
 WS = ((0.0, 0.0), (0.0, 20.0), (25.0, 20.0), (25.0, 0.0))
 GUIDED, MANUAL = 4, 19
 
 
 def monitor(**kw):
-    lim = SafetyLimits(workspace_ned=WS, obstacles_ned=((10.0, 10.0),), obstacle_radii_m=(1.0,), **kw)
+    lim = SafetyLimits(
+        workspace_ned=WS, obstacles_ned=((10.0, 10.0),), obstacle_radii_m=(1.0,), **kw
+    )
     m = SafetyMonitor(lim, start_time_s=0.0)
     m.heartbeat(0.0, GUIDED, True)
     m.engage()
@@ -136,11 +137,16 @@ def test_geofence_margin_and_obstacle_stop():
 def test_distance_outside_polygon_matches_brute_force():
     rng = np.random.default_rng(0)
     ws = np.array([[0.0, 0.0], [1.0, 20.0], [24.0, 21.0], [25.0, -1.0]])
-    dense = np.concatenate([a + np.linspace(0, 1, 4001)[:, None] * (b - a)
-                            for a, b in zip(ws, np.roll(ws, -1, axis=0))])
+    dense = np.concatenate(
+        [
+            a + np.linspace(0, 1, 4001)[:, None] * (b - a)
+            for a, b in zip(ws, np.roll(ws, -1, axis=0), strict=True)
+        ]
+    )
     for p in rng.uniform(-10, 35, size=(50, 2)):
         d = distance_outside_polygon(p, ws)
         from jaxrov.grid import point_in_convex_polygon
+
         if point_in_convex_polygon(p, ws):
             assert d == 0.0
         else:

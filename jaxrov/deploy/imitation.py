@@ -39,7 +39,8 @@ def random_layouts(config: CorridorConfig, rng, num: int, n_obstacles: int):
     obs = rng.uniform(ws.min(0), ws.max(0), size=(num, max(n_obstacles, 1), 2)).astype(np.float32)
     radii = rng.uniform(lo_r, hi_r, size=(num, max(n_obstacles, 1))).astype(np.float32)
     clear = (np.linalg.norm(obs - starts[:, None], axis=-1) > radii + 2.5) & (
-        np.linalg.norm(obs - config.goal, axis=-1) > radii + 2.5)
+        np.linalg.norm(obs - config.goal, axis=-1) > radii + 2.5
+    )
     obs = np.where(clear[..., None], obs, 1e3)  # parked far away: never seen
     if n_obstacles == 0:
         obs[:] = 1e3
@@ -69,9 +70,10 @@ def expert_action(config: CorridorConfig, pos, heading, obstacles, radii) -> np.
 class _MLP:
     def __init__(self, sizes, rng):
         self.params = []
-        for i, o in zip(sizes[:-1], sizes[1:]):
-            self.params.append([rng.normal(0, 1 / np.sqrt(i), (i, o)).astype(np.float32),
-                                np.zeros(o, np.float32)])
+        for i, o in zip(sizes[:-1], sizes[1:], strict=True):
+            self.params.append(
+                [rng.normal(0, 1 / np.sqrt(i), (i, o)).astype(np.float32), np.zeros(o, np.float32)]
+            )
         self.params[-1][0] *= 0.01
         self.m = [[np.zeros_like(w), np.zeros_like(b)] for w, b in self.params]
         self.v = [[np.zeros_like(w), np.zeros_like(b)] for w, b in self.params]
@@ -103,8 +105,8 @@ class _MLP:
             for j, gr in enumerate((gw, gb)):
                 self.m[i][j] = 0.9 * self.m[i][j] + 0.1 * gr
                 self.v[i][j] = 0.999 * self.v[i][j] + 0.001 * gr * gr
-                mh = self.m[i][j] / (1 - 0.9 ** self.t)
-                vh = self.v[i][j] / (1 - 0.999 ** self.t)
+                mh = self.m[i][j] / (1 - 0.9**self.t)
+                vh = self.v[i][j] / (1 - 0.999**self.t)
                 self.params[i][j] -= lr * mh / (np.sqrt(vh) + 1e-8)
 
 
@@ -127,9 +129,17 @@ def _rollout_states(config, policy_fn, rng, num, n_obstacles, steps):
     return states
 
 
-def fit_imitation_policy(config: CorridorConfig | None = None, *, seed: int = 0, hidden=(64,),
-                         n_obstacles: int = 6, samples: int = 20000, epochs: int = 6,
-                         dagger_rounds: int = 2, batch: int = 512):
+def fit_imitation_policy(
+    config: CorridorConfig | None = None,
+    *,
+    seed: int = 0,
+    hidden=(64,),
+    n_obstacles: int = 6,
+    samples: int = 20000,
+    epochs: int = 6,
+    dagger_rounds: int = 2,
+    batch: int = 512,
+):
     """Fit the demonstration policy. Returns ``(layers, obs_mean, obs_var, stats)``."""
     config = config or CorridorConfig()
     rng = np.random.default_rng(seed)
@@ -138,7 +148,9 @@ def fit_imitation_policy(config: CorridorConfig | None = None, *, seed: int = 0,
     pos = rng.uniform(ws.min(0) + 0.3, ws.max(0) - 0.3, size=(samples, 2)).astype(np.float32)
     head = rng.uniform(-np.pi, np.pi, size=samples).astype(np.float32)
     _, _, obst, radii = random_layouts(config, rng, samples, n_obstacles)
-    free = np.all(np.linalg.norm(obst - pos[:, None], axis=-1) > radii + config.safety_radius_m, axis=-1)
+    free = np.all(
+        np.linalg.norm(obst - pos[:, None], axis=-1) > radii + config.safety_radius_m, axis=-1
+    )
     X = [task.observe(config, pos[free], head[free], obst[free], radii[free])]
     Y = [expert_action(config, pos[free], head[free], obst[free], radii[free])]
     data_x, data_y = np.concatenate(X), np.concatenate(Y)
@@ -152,7 +164,7 @@ def fit_imitation_policy(config: CorridorConfig | None = None, *, seed: int = 0,
         for _ in range(n_epochs):
             idx = rng.permutation(len(xn))
             for s in range(0, len(idx) - batch + 1, batch):
-                j = idx[s:s + batch]
+                j = idx[s : s + batch]
                 net.step(xn[j], y[j])
 
     def act(o):
@@ -160,7 +172,9 @@ def fit_imitation_policy(config: CorridorConfig | None = None, *, seed: int = 0,
 
     train(data_x, data_y, epochs)
     for _ in range(dagger_rounds):  # DAgger: label the states the student visits
-        for p_, h_, o_, r_ in _rollout_states(config, act, rng, 256, n_obstacles, config.max_steps // 2):
+        for p_, h_, o_, r_ in _rollout_states(
+            config, act, rng, 256, n_obstacles, config.max_steps // 2
+        ):
             if len(p_):
                 X.append(task.observe(config, p_, h_, o_, r_))
                 Y.append(expert_action(config, p_, h_, o_, r_))
@@ -192,8 +206,10 @@ def evaluate(config, act, seed: int, num: int, n_obstacles: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxrov.deploy.imitation",
-                                 description="Fit the NumPy imitation demo policy (not PPO).")
+    ap = argparse.ArgumentParser(
+        prog="python -m jaxrov.deploy.imitation",
+        description="Fit the NumPy imitation demo policy (not PPO).",
+    )
     ap.add_argument("--out", default="runs/demo-imitation/policy.npz")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--samples", type=int, default=20000)
@@ -206,15 +222,30 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     layers, mean, var, stats = fit_imitation_policy(config, seed=a.seed, samples=a.samples)
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    save_policy(a.out, layers, mean, var, config,
-                info={"kind": "imitation-demo", "seed": a.seed, **stats,
-                      "note": "behaviour cloning + DAgger of a privileged expert; not PPO"})
+    save_policy(
+        a.out,
+        layers,
+        mean,
+        var,
+        config,
+        info={
+            "kind": "imitation-demo",
+            "seed": a.seed,
+            **stats,
+            "note": "behaviour cloning + DAgger of a privileged expert; not PPO",
+        },
+    )
     pol = NumpyPolicy.load(a.out)
     for n in (3, 10):
         r = evaluate(config, pol.act, seed=123, num=200, n_obstacles=n)
-        print(f"{n:2d} obstacles, 200 NumPy layouts: " + ", ".join(f"{k} {v:.2f}" for k, v in r.items()))
-    print(f"wrote {a.out} ({time.perf_counter() - t0:.1f} s; train agreement "
-          f"{stats['train_agreement']:.3f})")
+        print(
+            f"{n:2d} obstacles, 200 NumPy layouts: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in r.items())
+        )
+    print(
+        f"wrote {a.out} ({time.perf_counter() - t0:.1f} s; train agreement "
+        f"{stats['train_agreement']:.3f})"
+    )
     return 0
 
 
@@ -222,8 +253,9 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-def save_constant_policy(path, config: CorridorConfig | None = None, action: int | None = None,
-                         info: dict | None = None) -> str:
+def save_constant_policy(
+    path, config: CorridorConfig | None = None, action: int | None = None, info: dict | None = None
+) -> str:
     """A ``policy.npz`` that always picks ``action`` (default: hold heading, the zero turn):
     zero weights, one bias. For bench tests of the link and the failsafes, where the vehicle
     must go straight on whatever it sees."""
@@ -235,6 +267,11 @@ def save_constant_policy(path, config: CorridorConfig | None = None, action: int
     d = config.observation_size
     b = np.zeros(config.num_actions, np.float32)
     b[a] = 5.0
-    return save_policy(path, [(np.zeros((d, config.num_actions), np.float32), b)],
-                       np.zeros(d), np.ones(d), config,
-                       info={"kind": "constant", "action": a, **(info or {})})
+    return save_policy(
+        path,
+        [(np.zeros((d, config.num_actions), np.float32), b)],
+        np.zeros(d),
+        np.ones(d),
+        config,
+        info={"kind": "constant", "action": a, **(info or {})},
+    )

@@ -44,9 +44,19 @@ mavutil.set_dialect("ardupilotmega")  # MAVLink 2 (v20) ardupilotmega, whatever 
 mavlink = mavutil.mavlink
 
 #: ArduSub flight modes (``custom_mode`` in HEARTBEAT), ``ArduSub/mode.h``.
-ARDUSUB_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4,
-                 "CIRCLE": 7, "SURFACE": 9, "POSHOLD": 16, "MANUAL": 19, "MOTOR_DETECT": 20,
-                 "SURFTRAK": 21}
+ARDUSUB_MODES = {
+    "STABILIZE": 0,
+    "ACRO": 1,
+    "ALT_HOLD": 2,
+    "AUTO": 3,
+    "GUIDED": 4,
+    "CIRCLE": 7,
+    "SURFACE": 9,
+    "POSHOLD": 16,
+    "MANUAL": 19,
+    "MOTOR_DETECT": 20,
+    "SURFTRAK": 21,
+}
 GUIDED = ARDUSUB_MODES["GUIDED"]
 MODE_NAMES = {v: k for k, v in ARDUSUB_MODES.items()}
 
@@ -85,8 +95,9 @@ def read_signing_key(path: str | os.PathLike) -> bytes:
             return bytes.fromhex(text.decode("ascii"))
         except (UnicodeDecodeError, ValueError):
             pass
-    raise ValueError(f"{path}: a signing key must be 32 raw bytes or 64 hex digits, found "
-                     f"{len(data)} bytes")
+    raise ValueError(
+        f"{path}: a signing key must be 32 raw bytes or 64 hex digits, found {len(data)} bytes"
+    )
 
 
 def signing_timestamp() -> int:
@@ -148,12 +159,22 @@ class VehicleLink:
     (:attr:`bad_messages`) and drop.
     """
 
-    def __init__(self, url: str, source_system: int = 1, source_component: int = ONBOARD_COMPONENT,
-                 signing_key: bytes | None = None, baud: int = 115200):
+    def __init__(
+        self,
+        url: str,
+        source_system: int = 1,
+        source_component: int = ONBOARD_COMPONENT,
+        signing_key: bytes | None = None,
+        baud: int = 115200,
+    ):
         try:
-            self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=source_system,
-                                                   source_component=source_component,
-                                                   dialect="ardupilotmega")
+            self.conn = mavutil.mavlink_connection(
+                url,
+                baud=baud,
+                source_system=source_system,
+                source_component=source_component,
+                dialect="ardupilotmega",
+            )
         except Exception as e:  # noqa: BLE001 - any failure to open is the same for the user
             raise LinkError(f"cannot open MAVLink connection {url!r}: {e}") from e
         self.url = url
@@ -168,8 +189,12 @@ class VehicleLink:
             if len(signing_key) != 32:
                 raise ValueError("signing key must be 32 bytes")
             # allow_unsigned_callback None: unsigned or wrongly signed input is rejected.
-            self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None,
-                                    initial_timestamp=signing_timestamp())
+            self.conn.setup_signing(
+                signing_key,
+                sign_outgoing=True,
+                allow_unsigned_callback=None,
+                initial_timestamp=signing_timestamp(),
+            )
 
     @property
     def local_port(self) -> int | None:
@@ -208,8 +233,11 @@ class VehicleLink:
         return out
 
     def is_vehicle_heartbeat(self, m) -> bool:
-        return (m.get_type() == "HEARTBEAT" and m.type == mavlink.MAV_TYPE_SUBMARINE
-                and m.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        return (
+            m.get_type() == "HEARTBEAT"
+            and m.type == mavlink.MAV_TYPE_SUBMARINE
+            and m.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        )
 
     def lock_target(self, heartbeat) -> None:
         self.target_system = heartbeat.get_srcSystem()
@@ -231,33 +259,66 @@ class VehicleLink:
             return False
 
     def send_heartbeat(self) -> bool:
-        return self._send(self.conn.mav.heartbeat_send, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                          mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
+        return self._send(
+            self.conn.mav.heartbeat_send,
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+            mavlink.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            mavlink.MAV_STATE_ACTIVE,
+        )
 
     def command_long(self, command: int, *params: float) -> bool:
         p = list(params) + [0.0] * (7 - len(params))
-        return self._send(self.conn.mav.command_long_send, self.target_system,
-                          self.target_component, command, 0, *p)
+        return self._send(
+            self.conn.mav.command_long_send,
+            self.target_system,
+            self.target_component,
+            command,
+            0,
+            *p,
+        )
 
     def request_message_interval(self, message_id: int, interval_s: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL: ``message_id`` every ``interval_s`` seconds."""
-        return self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(message_id),
-                                 float(int(interval_s * 1e6)))
+        return self.command_long(
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(message_id), float(int(interval_s * 1e6))
+        )
 
     def request_mode(self, custom_mode: int) -> bool:
         """MAV_CMD_DO_SET_MODE with the custom-mode flag (ArduSub answers COMMAND_ACK)."""
-        return self.command_long(mavlink.MAV_CMD_DO_SET_MODE,
-                                 float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(custom_mode))
+        return self.command_long(
+            mavlink.MAV_CMD_DO_SET_MODE,
+            float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+            float(custom_mode),
+        )
 
     def request_arm(self, arm: bool = True) -> bool:
         return self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
 
-    def send_velocity_yaw(self, vn_mps: float, ve_mps: float, vd_mps: float, yaw_rad: float) -> bool:
+    def send_velocity_yaw(
+        self, vn_mps: float, ve_mps: float, vd_mps: float, yaw_rad: float
+    ) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED, velocity + yaw (type_mask 0x09C7), local NED."""
-        return self._send(self.conn.mav.set_position_target_local_ned_send, self.time_boot_ms(),
-                          self.target_system, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
-                          VELOCITY_YAW_TYPE_MASK, 0.0, 0.0, 0.0, float(vn_mps), float(ve_mps),
-                          float(vd_mps), 0.0, 0.0, 0.0, float(yaw_rad), 0.0)
+        return self._send(
+            self.conn.mav.set_position_target_local_ned_send,
+            self.time_boot_ms(),
+            self.target_system,
+            self.target_component,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            VELOCITY_YAW_TYPE_MASK,
+            0.0,
+            0.0,
+            0.0,
+            float(vn_mps),
+            float(ve_mps),
+            float(vd_mps),
+            0.0,
+            0.0,
+            0.0,
+            float(yaw_rad),
+            0.0,
+        )
 
     def send_raw(self, data: bytes) -> bool:
         return self._send(self.conn.write, data)

@@ -66,14 +66,17 @@ class Decision:
     compute_us: float
 
 
-def decide(policy, config: task.CorridorConfig, obstacles_ned, radii_m, pos_ned, heading_rad) -> Decision:
+def decide(
+    policy, config: task.CorridorConfig, obstacles_ned, radii_m, pos_ned, heading_rad
+) -> Decision:
     """Observation (same rules as training) + greedy policy action -> target heading.
 
     ``policy`` is anything with ``probs(obs)`` (a :class:`~jaxrov.export.NumpyPolicy`);
     ``pos_ned`` (2,), ``heading_rad`` scalar, ``obstacles_ned`` (N, 2), ``radii_m`` (N,)."""
     t0 = time.perf_counter()
-    obs = task.observe(config, np.asarray(pos_ned, np.float32), np.float32(heading_rad),
-                       obstacles_ned, radii_m)
+    obs = task.observe(
+        config, np.asarray(pos_ned, np.float32), np.float32(heading_rad), obstacles_ned, radii_m
+    )
     probs = np.asarray(policy.probs(obs), np.float64)
     action = int(np.argmax(probs))
     dt_us = (time.perf_counter() - t0) * 1e6
@@ -82,8 +85,9 @@ def decide(policy, config: task.CorridorConfig, obstacles_ned, radii_m, pos_ned,
     return Decision(obs, action, probs, dtheta, target, dt_us)
 
 
-def shadow_run(policy, config: task.CorridorConfig, obstacles_ned, radii_m, start_ned,
-               start_heading_rad) -> dict:
+def shadow_run(
+    policy, config: task.CorridorConfig, obstacles_ned, radii_m, start_ned, start_heading_rad
+) -> dict:
     """The digital twin: the same policy on the same mission from the same start, in the
     training rules (:func:`jaxrov.task.move` / :func:`~jaxrov.task.classify`, no current,
     no noise). Uses :class:`jaxrov.numpy_env.NumpyCorridorEnv` when it is available.
@@ -98,7 +102,9 @@ def shadow_run(policy, config: task.CorridorConfig, obstacles_ned, radii_m, star
     for _ in range(config.max_steps):
         obs = task.observe(config, pos, heading, obstacles, radii)
         a = int(np.argmax(policy.probs(obs)))
-        new_pos, new_heading = task.move(config, pos, heading, np.float32(config.action_angles_rad[a]))
+        new_pos, new_heading = task.move(
+            config, pos, heading, np.float32(config.action_angles_rad[a])
+        )
         new_pos = np.asarray(new_pos, np.float32)
         code = int(task.classify(config, pos, new_pos, obstacles, radii))
         pos, heading = new_pos, np.float32(new_heading)
@@ -108,8 +114,13 @@ def shadow_run(policy, config: task.CorridorConfig, obstacles_ned, radii_m, star
         if code != task.RUNNING:
             outcome = code
             break
-    return {"engine": "jaxrov.task", "trajectory_ned": traj, "headings_rad": heads,
-            "actions": actions, "outcome": task.OUTCOME_NAMES[outcome]}
+    return {
+        "engine": "jaxrov.task",
+        "trajectory_ned": traj,
+        "headings_rad": heads,
+        "actions": actions,
+        "outcome": task.OUTCOME_NAMES[outcome],
+    }
 
 
 def _clean(x):
@@ -195,12 +206,21 @@ class SetupError(Exception):
 class MissionRunner:
     """Runs one mission over an open :class:`~jaxrov.deploy.link.VehicleLink`.
 
-    ``config`` is the task configuration from :func:`~jaxrov.deploy.mission.check_policy_compatible`.
+    ``config`` is the task configuration from
+    :func:`~jaxrov.deploy.mission.check_policy_compatible`.
     Call :meth:`run` once; :meth:`request_stop` may be called from a signal handler."""
 
-    def __init__(self, link: L.VehicleLink, policy, mission, config: task.CorridorConfig,
-                 options: LoopOptions | None = None, clock: Clock | None = None,
-                 log: MissionLog | None = None, printer=print):
+    def __init__(
+        self,
+        link: L.VehicleLink,
+        policy,
+        mission,
+        config: task.CorridorConfig,
+        options: LoopOptions | None = None,
+        clock: Clock | None = None,
+        log: MissionLog | None = None,
+        printer=print,
+    ):
         self.link, self.policy, self.mission, self.config = link, policy, mission, config
         self.opt = options or LoopOptions()
         self.clock = clock or Clock()
@@ -249,14 +269,17 @@ class MissionRunner:
         pos3 = np.array([m.x, m.y, m.z], np.float64)
         if self.att is None or abs(self.att[0] - stamp) > self.mission.timeouts.telemetry_stale_s:
             return  # no attitude for this fix: not a complete sample
-        heading = float(mavlink_yaw_to_heading(self.att[1])) if math.isfinite(self.att[1]) else math.nan
+        heading = (
+            float(mavlink_yaw_to_heading(self.att[1])) if math.isfinite(self.att[1]) else math.nan
+        )
         ok = self.safety.telemetry(t, pos3[:2], heading, stamp)
         if ok:
             self.pos3 = pos3
             self.new_fix = True
         if self.opt.log_telemetry:
-            self.log.write("telemetry", t, pos_ned=pos3, heading_rad=heading, stamp_s=stamp,
-                           accepted=ok)
+            self.log.write(
+                "telemetry", t, pos_ned=pos3, heading_rad=heading, stamp_s=stamp, accepted=ok
+            )
 
     # ---- setup -----------------------------------------------------------------------
     def _pump(self, t_end: float, until, period_s: float = 0.02, action=None) -> bool:
@@ -267,8 +290,10 @@ class MissionRunner:
             t = self.clock.now()
             self._ingest(t)
             if self._signal is not None:
-                raise SetupError(ExitCode.SIGTERM if self._signal == signal.SIGTERM else ExitCode.SIGINT,
-                                 "stopped by signal during setup (nothing was commanded)")
+                raise SetupError(
+                    ExitCode.SIGTERM if self._signal == signal.SIGTERM else ExitCode.SIGINT,
+                    "stopped by signal during setup (nothing was commanded)",
+                )
             if until():
                 return True
             if t >= t_end:
@@ -285,19 +310,30 @@ class MissionRunner:
         tmo = self.mission.timeouts
         t0 = self.clock.now()
         self.print(f"waiting for an ArduSub HEARTBEAT on {self.link.url} ...")
-        if not self._pump(t0 + tmo.heartbeat_wait_s, lambda: self.safety.last_heartbeat_s is not None):
+        if not self._pump(
+            t0 + tmo.heartbeat_wait_s, lambda: self.safety.last_heartbeat_s is not None
+        ):
             extra = ""
             if self.other_heartbeats:
                 mt, ap = self.other_heartbeats[-1]
-                extra = f"; heard a HEARTBEAT of MAV_TYPE {mt}, autopilot {ap}, which is not ArduSub"
+                extra = (
+                    f"; heard a HEARTBEAT of MAV_TYPE {mt}, autopilot {ap}, which is not ArduSub"
+                )
             if self.link.signature_rejects:
-                extra += (f"; {self.link.signature_rejects} message(s) rejected for a missing or wrong "
-                          "signature: the vehicle must sign with the same key")
-            raise SetupError(ExitCode.NO_VEHICLE, f"no ArduSub vehicle HEARTBEAT (MAV_TYPE_SUBMARINE, "
-                             f"ArduPilot) within {tmo.heartbeat_wait_s} s on {self.link.url}{extra}")
-        self.print(f"vehicle sysid {self.link.target_system}, mode "
-                   f"{L.MODE_NAMES.get(self.safety.custom_mode, self.safety.custom_mode)}, "
-                   f"{'armed' if self.safety.armed else 'disarmed'}")
+                extra += (
+                    f"; {self.link.signature_rejects} message(s) rejected for a missing or wrong "
+                    "signature: the vehicle must sign with the same key"
+                )
+            raise SetupError(
+                ExitCode.NO_VEHICLE,
+                f"no ArduSub vehicle HEARTBEAT (MAV_TYPE_SUBMARINE, "
+                f"ArduPilot) within {tmo.heartbeat_wait_s} s on {self.link.url}{extra}",
+            )
+        self.print(
+            f"vehicle sysid {self.link.target_system}, mode "
+            f"{L.MODE_NAMES.get(self.safety.custom_mode, self.safety.custom_mode)}, "
+            f"{'armed' if self.safety.armed else 'disarmed'}"
+        )
         interval = 1.0 / self.mission.telemetry_rate_hz
 
         def request_streams(_t):
@@ -305,49 +341,77 @@ class MissionRunner:
                 self.link.request_message_interval(msg_id, interval)
 
         t1 = self.clock.now()
-        if not self._pump(t1 + tmo.command_s, lambda: self.safety.last_fresh_s is not None,
-                          action=request_streams):
-            raise SetupError(ExitCode.SETUP_REFUSED,
-                             f"no plausible LOCAL_POSITION_NED + ATTITUDE telemetry within "
-                             f"{tmo.command_s} s after MAV_CMD_SET_MESSAGE_INTERVAL (ArduSub needs "
-                             "a position source, e.g. USBL or DVL, and an EKF origin)")
-        self.log.write("setup", self.clock.now(), event="telemetry", pos_ned=self.safety.position_ned,
-                       heading_rad=self.safety.heading_rad)
+        if not self._pump(
+            t1 + tmo.command_s, lambda: self.safety.last_fresh_s is not None, action=request_streams
+        ):
+            raise SetupError(
+                ExitCode.SETUP_REFUSED,
+                f"no plausible LOCAL_POSITION_NED + ATTITUDE telemetry within "
+                f"{tmo.command_s} s after MAV_CMD_SET_MESSAGE_INTERVAL (ArduSub needs "
+                "a position source, e.g. USBL or DVL, and an EKF origin)",
+            )
+        self.log.write(
+            "setup",
+            self.clock.now(),
+            event="telemetry",
+            pos_ned=self.safety.position_ned,
+            heading_rad=self.safety.heading_rad,
+        )
         if self.opt.dry_run:
             self.print("dry run: no mode change, no arming, no motion command will be sent")
             return
         if not self.safety.armed:
             if self.opt.arm:
                 self.print("arming (--arm)")
-                ok = self._pump(self.clock.now() + tmo.command_s, lambda: bool(self.safety.armed),
-                                action=lambda _t: self.link.request_arm(True))
+                ok = self._pump(
+                    self.clock.now() + tmo.command_s,
+                    lambda: bool(self.safety.armed),
+                    action=lambda _t: self.link.request_arm(True),
+                )
                 if not ok:
-                    raise SetupError(ExitCode.SETUP_REFUSED, f"vehicle not armed {tmo.command_s} s "
-                                     f"after MAV_CMD_COMPONENT_ARM_DISARM ({self._ack_text(400)})")
+                    raise SetupError(
+                        ExitCode.SETUP_REFUSED,
+                        f"vehicle not armed {tmo.command_s} s "
+                        f"after MAV_CMD_COMPONENT_ARM_DISARM ({self._ack_text(400)})",
+                    )
             else:
                 self.print(f"waiting up to {tmo.arm_wait_s} s for the pilot to arm (or pass --arm)")
-                if not self._pump(self.clock.now() + tmo.arm_wait_s, lambda: bool(self.safety.armed)):
-                    raise SetupError(ExitCode.SETUP_REFUSED, f"vehicle not armed within "
-                                     f"{tmo.arm_wait_s} s; arm it or pass --arm")
+                if not self._pump(
+                    self.clock.now() + tmo.arm_wait_s, lambda: bool(self.safety.armed)
+                ):
+                    raise SetupError(
+                        ExitCode.SETUP_REFUSED,
+                        f"vehicle not armed within {tmo.arm_wait_s} s; arm it or pass --arm",
+                    )
         if self.safety.custom_mode != L.GUIDED:
             self.acks.pop(L.mavlink.MAV_CMD_DO_SET_MODE, None)
             self.print("requesting GUIDED (custom mode 4)")
 
             def refused():
                 a = self.acks.get(L.mavlink.MAV_CMD_DO_SET_MODE)
-                return a is not None and a[0] not in (L.mavlink.MAV_RESULT_ACCEPTED,
-                                                      L.mavlink.MAV_RESULT_IN_PROGRESS)
+                return a is not None and a[0] not in (
+                    L.mavlink.MAV_RESULT_ACCEPTED,
+                    L.mavlink.MAV_RESULT_IN_PROGRESS,
+                )
 
-            self._pump(self.clock.now() + tmo.command_s,
-                       lambda: refused() or self.safety.custom_mode == L.GUIDED,
-                       action=lambda _t: self.link.request_mode(L.GUIDED))
+            self._pump(
+                self.clock.now() + tmo.command_s,
+                lambda: refused() or self.safety.custom_mode == L.GUIDED,
+                action=lambda _t: self.link.request_mode(L.GUIDED),
+            )
             if refused():
-                raise SetupError(ExitCode.SETUP_REFUSED, f"vehicle refused GUIDED "
-                                 f"({self._ack_text(L.mavlink.MAV_CMD_DO_SET_MODE)}); ArduSub "
-                                 "needs a position estimate for GUIDED")
+                raise SetupError(
+                    ExitCode.SETUP_REFUSED,
+                    f"vehicle refused GUIDED "
+                    f"({self._ack_text(L.mavlink.MAV_CMD_DO_SET_MODE)}); ArduSub "
+                    "needs a position estimate for GUIDED",
+                )
             if self.safety.custom_mode != L.GUIDED:
-                raise SetupError(ExitCode.SETUP_REFUSED, f"GUIDED not confirmed by HEARTBEAT within "
-                                 f"{tmo.command_s} s ({self._ack_text(L.mavlink.MAV_CMD_DO_SET_MODE)})")
+                raise SetupError(
+                    ExitCode.SETUP_REFUSED,
+                    f"GUIDED not confirmed by HEARTBEAT within "
+                    f"{tmo.command_s} s ({self._ack_text(L.mavlink.MAV_CMD_DO_SET_MODE)})",
+                )
         if not self.safety.armed:
             raise SetupError(ExitCode.SETUP_REFUSED, "vehicle disarmed during setup")
         self.safety.engage()
@@ -365,8 +429,13 @@ class MissionRunner:
         m = self.mission
         if m.depth_m is None or self.pos3 is None:
             return 0.0
-        return float(np.clip(m.depth_gain_per_s * (m.depth_m - self.pos3[2]),
-                             -m.max_depth_rate_mps, m.max_depth_rate_mps))
+        return float(
+            np.clip(
+                m.depth_gain_per_s * (m.depth_m - self.pos3[2]),
+                -m.max_depth_rate_mps,
+                m.max_depth_rate_mps,
+            )
+        )
 
     def _send(self, t, cmd) -> None:
         """Send setpoint ``cmd = (vn, ve, yaw_rad)`` (never in a dry run)."""
@@ -381,14 +450,23 @@ class MissionRunner:
     # ---- main loop -------------------------------------------------------------------
     def run(self) -> RunResult:
         t = self.clock.now()
-        self.log.write("start", t, mission=self.mission.to_dict(), config=dataclasses.asdict(self.config),
-                       policy_info=getattr(self.policy, "meta", {}).get("info", {}),
-                       options=dataclasses.asdict(self.opt), time_scale=self.clock.time_scale,
-                       url=self.link.url, signed=self.link.signed)
+        self.log.write(
+            "start",
+            t,
+            mission=self.mission.to_dict(),
+            config=dataclasses.asdict(self.config),
+            policy_info=getattr(self.policy, "meta", {}).get("info", {}),
+            options=dataclasses.asdict(self.opt),
+            time_scale=self.clock.time_scale,
+            url=self.link.url,
+            signed=self.link.signed,
+        )
         try:
             self._setup()
         except SetupError as e:
-            return self._end(self.clock.now(), Verdict("none", "stopped", e.reason, e.code), send=False)
+            return self._end(
+                self.clock.now(), Verdict("none", "stopped", e.reason, e.code), send=False
+            )
         return self._fly()
 
     def _fly(self) -> RunResult:
@@ -396,8 +474,11 @@ class MissionRunner:
         t = self.clock.now()
         self.safety.start_time_s = t
         start_pos, start_heading = self.safety.position_ned.copy(), float(self.safety.heading_rad)
-        self.log.write("shadow", t, **shadow_run(self.policy, cfg, self.obstacles, self.radii,
-                                                 start_pos, start_heading))
+        self.log.write(
+            "shadow",
+            t,
+            **shadow_run(self.policy, cfg, self.obstacles, self.radii, start_pos, start_heading),
+        )
         period, sp_period = m.decision_period_s, 1.0 / m.setpoint_rate_hz
         next_decision = next_setpoint = next_hb = t
         prev_fix = start_pos
@@ -416,8 +497,15 @@ class MissionRunner:
                 self.new_fix = False
                 fix = self.safety.position_ned
                 if gate_t is None:
-                    code = int(task.classify(cfg, prev_fix.astype(np.float32), fix.astype(np.float32),
-                                             self.obstacles, self.radii))
+                    code = int(
+                        task.classify(
+                            cfg,
+                            prev_fix.astype(np.float32),
+                            fix.astype(np.float32),
+                            self.obstacles,
+                            self.radii,
+                        )
+                    )
                     if code == task.SUCCESS:
                         gate_t = t
                         self.print(f"gate reached at {fix.round(2).tolist()}: stopping and holding")
@@ -425,8 +513,13 @@ class MissionRunner:
                 prev_fix = fix
             v = self.safety.evaluate(t)
             if self._state != v.state:
-                self.log.write("safety", t, state=v.state, reason=v.reason,
-                               exit_code=None if v.exit_code is None else int(v.exit_code))
+                self.log.write(
+                    "safety",
+                    t,
+                    state=v.state,
+                    reason=v.reason,
+                    exit_code=None if v.exit_code is None else int(v.exit_code),
+                )
                 if self._state is not None:
                     self.print(f"[{t:7.2f} s] safety: {v.state} ({v.reason})")
                 self._state = v.state
@@ -443,25 +536,54 @@ class MissionRunner:
                 next_decision = t  # decide again as soon as telemetry is usable
             else:
                 if t >= next_decision:
-                    d = decide(self.policy, cfg, self.obstacles, self.radii, self.safety.position_ned,
-                               self.safety.heading_rad)
+                    d = decide(
+                        self.policy,
+                        cfg,
+                        self.obstacles,
+                        self.radii,
+                        self.safety.position_ned,
+                        self.safety.heading_rad,
+                    )
                     self.decisions += 1
-                    vn, ve = m.speed_mps * math.cos(d.target_heading_rad), m.speed_mps * math.sin(d.target_heading_rad)
+                    vn, ve = (
+                        m.speed_mps * math.cos(d.target_heading_rad),
+                        m.speed_mps * math.sin(d.target_heading_rad),
+                    )
                     cmd = (vn, ve, d.target_heading_rad)
-                    self.log.write("decision", t, index=self.decisions, pos_ned=self.pos3,
-                                   heading_rad=self.safety.heading_rad, obs=d.obs, action=d.action,
-                                   probs=d.probs, delta_theta_rad=d.delta_theta_rad,
-                                   target_heading_rad=d.target_heading_rad,
-                                   command={"vn": vn, "ve": ve, "vd": self._depth_rate(),
-                                            "yaw_rad": heading_to_mavlink_yaw(d.target_heading_rad)},
-                                   compute_us=d.compute_us, dry_run=self.opt.dry_run)
+                    self.log.write(
+                        "decision",
+                        t,
+                        index=self.decisions,
+                        pos_ned=self.pos3,
+                        heading_rad=self.safety.heading_rad,
+                        obs=d.obs,
+                        action=d.action,
+                        probs=d.probs,
+                        delta_theta_rad=d.delta_theta_rad,
+                        target_heading_rad=d.target_heading_rad,
+                        command={
+                            "vn": vn,
+                            "ve": ve,
+                            "vd": self._depth_rate(),
+                            "yaw_rad": heading_to_mavlink_yaw(d.target_heading_rad),
+                        },
+                        compute_us=d.compute_us,
+                        dry_run=self.opt.dry_run,
+                    )
                     next_decision = max(next_decision + period, t + 0.5 * period)
                     next_setpoint = t  # send the new setpoint now
                     cmd_kind = None
                 new, kind = cmd, "motion"
             if kind != cmd_kind:
-                self.log.write("command", t, mode=kind, vn=new[0], ve=new[1], yaw_rad=new[2],
-                               sent=not self.opt.dry_run)
+                self.log.write(
+                    "command",
+                    t,
+                    mode=kind,
+                    vn=new[0],
+                    ve=new[1],
+                    yaw_rad=new[2],
+                    sent=not self.opt.dry_run,
+                )
                 cmd_kind = kind
                 next_setpoint = t
             if t >= next_setpoint:
@@ -479,10 +601,19 @@ class MissionRunner:
             self.log.write("command", t, mode="stop", vn=0.0, ve=0.0, yaw_rad=stop[2], sent=True)
         if not self.opt.dry_run and v.command == "release":
             self.print("the pilot has control: no further setpoints are sent")
-        self.log.write("end", t, exit_code=int(v.exit_code), exit_name=v.exit_code.name, reason=v.reason,
-                       decisions=self.decisions, gate_reached=gate,
-                       bad_messages=self.link.bad_messages, signature_rejects=self.link.signature_rejects,
-                       link_errors=self.link.errors, safety_events=self.safety.events)
+        self.log.write(
+            "end",
+            t,
+            exit_code=int(v.exit_code),
+            exit_name=v.exit_code.name,
+            reason=v.reason,
+            decisions=self.decisions,
+            gate_reached=gate,
+            bad_messages=self.link.bad_messages,
+            signature_rejects=self.link.signature_rejects,
+            link_errors=self.link.errors,
+            safety_events=self.safety.events,
+        )
         level = "done" if v.exit_code == ExitCode.GATE_REACHED else "stopped"
         self.print(f"{level}: {v.reason} (exit {int(v.exit_code)} {v.exit_code.name})")
         return RunResult(v.exit_code, v.reason, self.decisions, self.log.path, gate)

@@ -127,7 +127,9 @@ class Mission:
                 current_max_mps=0.0,
             )
         except ValueError as e:
-            raise MissionError(f"{self.source}: the mission's site is not a valid task ({e})") from e
+            raise MissionError(
+                f"{self.source}: the mission's site is not a valid task ({e})"
+            ) from e
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -148,10 +150,28 @@ def _num(d, key, default, *, lo=None, hi=None, lo_open=False, allow_none=False, 
     return v
 
 
-_TOP_KEYS = {"name", "workspace_ned", "entry_side", "exit_side", "gate_width_m", "obstacles",
-             "depth_m", "speed_mps", "decision_period_s", "safety_radius_m", "geofence",
-             "timeouts", "setpoint_rate_hz", "telemetry_rate_hz", "max_vehicle_speed_mps",
-             "jump_tolerance_m", "depth_gain_per_s", "max_depth_rate_mps", "sim", "comment"}
+_TOP_KEYS = {
+    "name",
+    "workspace_ned",
+    "entry_side",
+    "exit_side",
+    "gate_width_m",
+    "obstacles",
+    "depth_m",
+    "speed_mps",
+    "decision_period_s",
+    "safety_radius_m",
+    "geofence",
+    "timeouts",
+    "setpoint_rate_hz",
+    "telemetry_rate_hz",
+    "max_vehicle_speed_mps",
+    "jump_tolerance_m",
+    "depth_gain_per_s",
+    "max_depth_rate_mps",
+    "sim",
+    "comment",
+}
 
 
 def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
@@ -170,12 +190,15 @@ def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
         raise MissionError(f"{w}workspace_ned: {e}") from e
     entry = d.get("entry_side", 0)
     if isinstance(entry, bool) or not isinstance(entry, int) or not 0 <= entry <= 3:
-        raise MissionError(f"{w}entry_side must be a side index 0..3 (side k = corner k -> "
-                           f"k+1), got {entry!r}")
+        raise MissionError(
+            f"{w}entry_side must be a side index 0..3 (side k = corner k -> k+1), got {entry!r}"
+        )
     exit_side = d.get("exit_side", (entry + 2) % 4)
     if exit_side != (entry + 2) % 4:
-        raise MissionError(f"{w}exit_side must be the side opposite the entry side "
-                           f"({(entry + 2) % 4} for entry_side {entry}), got {exit_side!r}")
+        raise MissionError(
+            f"{w}exit_side must be the side opposite the entry side "
+            f"({(entry + 2) % 4} for entry_side {entry}), got {exit_side!r}"
+        )
     ws = np.roll(ws, -entry, axis=0)  # the task's convention: side 0 entry, side 2 exit
 
     obstacles = d.get("obstacles", [])
@@ -184,41 +207,55 @@ def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
     centres, radii = [], []
     for i, ob in enumerate(obstacles):
         if not isinstance(ob, dict) or set(ob) - {"ned", "radius_m", "comment"} or "ned" not in ob:
-            raise MissionError(f"{w}obstacles[{i}] must be {{'ned': [north, east], 'radius_m': r}}, "
-                               f"got {ob!r}")
+            raise MissionError(
+                f"{w}obstacles[{i}] must be {{'ned': [north, east], 'radius_m': r}}, got {ob!r}"
+            )
         c = np.asarray(ob["ned"], dtype=np.float64) if isinstance(ob["ned"], list) else None
         if c is None or c.shape != (2,) or not np.all(np.isfinite(c)):
-            raise MissionError(f"{w}obstacles[{i}].ned must be [north, east] metres, got {ob['ned']!r}")
+            raise MissionError(
+                f"{w}obstacles[{i}].ned must be [north, east] metres, got {ob['ned']!r}"
+            )
         r = _num(ob, "radius_m", None, lo=0.0, lo_open=True, where=f"{w}obstacles[{i}].")
         centres.append(tuple(float(x) for x in c))
         radii.append(r)
 
     geo = d.get("geofence", {})
     tmo = d.get("timeouts", {})
-    for name, sub, cls_keys in (("geofence", geo, {"margin_m", "obstacle_stop_m"}),
-                                ("timeouts", tmo, {f.name for f in dataclasses.fields(Timeouts)})):
+    for name, sub, cls_keys in (
+        ("geofence", geo, {"margin_m", "obstacle_stop_m"}),
+        ("timeouts", tmo, {f.name for f in dataclasses.fields(Timeouts)}),
+    ):
         if not isinstance(sub, dict):
             raise MissionError(f"{w}{name} must be an object")
         bad = sorted(set(sub) - cls_keys - {"comment"})
         if bad:
             raise MissionError(f"{w}unknown {name} field(s) {bad}; known: {sorted(cls_keys)}")
     safety_radius = _num(d, "safety_radius_m", 0.5, lo=0.0, where=w)
-    timeouts = Timeouts(**{
-        f.name: _num(tmo, f.name, f.default, lo=0.0, lo_open=True, where=f"{w}timeouts.")
-        for f in dataclasses.fields(Timeouts)})
+    timeouts = Timeouts(
+        **{
+            f.name: _num(tmo, f.name, f.default, lo=0.0, lo_open=True, where=f"{w}timeouts.")
+            for f in dataclasses.fields(Timeouts)
+        }
+    )
     if timeouts.telemetry_stale_s >= timeouts.heartbeat_lost_s:
-        raise MissionError(f"{w}timeouts.telemetry_stale_s ({timeouts.telemetry_stale_s}) must be "
-                           f"shorter than heartbeat_lost_s ({timeouts.heartbeat_lost_s})")
+        raise MissionError(
+            f"{w}timeouts.telemetry_stale_s ({timeouts.telemetry_stale_s}) must be "
+            f"shorter than heartbeat_lost_s ({timeouts.heartbeat_lost_s})"
+        )
     setpoint_rate = _num(d, "setpoint_rate_hz", 10.0, lo=0.0, lo_open=True, where=w)
     if setpoint_rate < 5.0:
-        raise MissionError(f"{w}setpoint_rate_hz must be >= 5 (ArduSub drops a guided velocity "
-                           f"after 3 s without a setpoint; we re-send well inside that), got "
-                           f"{setpoint_rate}")
+        raise MissionError(
+            f"{w}setpoint_rate_hz must be >= 5 (ArduSub drops a guided velocity "
+            f"after 3 s without a setpoint; we re-send well inside that), got "
+            f"{setpoint_rate}"
+        )
     telemetry_rate = _num(d, "telemetry_rate_hz", 10.0, lo=0.0, lo_open=True, hi=100.0, where=w)
     if 1.0 / telemetry_rate >= timeouts.telemetry_stale_s:
-        raise MissionError(f"{w}telemetry_rate_hz {telemetry_rate} is too slow for "
-                           f"timeouts.telemetry_stale_s {timeouts.telemetry_stale_s}: every "
-                           "sample would already be stale")
+        raise MissionError(
+            f"{w}telemetry_rate_hz {telemetry_rate} is too slow for "
+            f"timeouts.telemetry_stale_s {timeouts.telemetry_stale_s}: every "
+            "sample would already be stale"
+        )
     sim = d.get("sim", {})
     if not isinstance(sim, dict) or set(sim) - {"start_ned", "start_heading_deg", "comment"}:
         raise MissionError(f"{w}sim must be {{'start_ned': [n, e], 'start_heading_deg': deg}}")
@@ -256,12 +293,14 @@ def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
         source=source,
     )
     if m.speed_mps > m.max_vehicle_speed_mps:
-        raise MissionError(f"{w}speed_mps {m.speed_mps} exceeds max_vehicle_speed_mps "
-                           f"{m.max_vehicle_speed_mps}")
+        raise MissionError(
+            f"{w}speed_mps {m.speed_mps} exceeds max_vehicle_speed_mps {m.max_vehicle_speed_mps}"
+        )
     exit_len = float(np.linalg.norm(ws[3] - ws[2]))
     if m.gate_width_m > exit_len + 1e-9:
-        raise MissionError(f"{w}gate_width_m {m.gate_width_m} exceeds the exit side length "
-                           f"{exit_len:.2f} m")
+        raise MissionError(
+            f"{w}gate_width_m {m.gate_width_m} exceeds the exit side length {exit_len:.2f} m"
+        )
     return m
 
 
@@ -284,9 +323,18 @@ def load_mission(path: str | os.PathLike | None = None) -> Mission:
 
 
 #: Observation/action keys of :meth:`CorridorConfig.observation_spec` that must agree.
-_SPEC_KEYS = ("observation_size", "num_actions", "action_angles_rad", "grid_distances_m",
-              "grid_directions_rad", "grid_speed_scales", "ray_angles_rad", "ray_max_m",
-              "safety_radius_m", "layout")
+_SPEC_KEYS = (
+    "observation_size",
+    "num_actions",
+    "action_angles_rad",
+    "grid_distances_m",
+    "grid_directions_rad",
+    "grid_speed_scales",
+    "ray_angles_rad",
+    "ray_max_m",
+    "safety_radius_m",
+    "layout",
+)
 
 
 def check_policy_compatible(mission: Mission, policy) -> CorridorConfig:
@@ -304,31 +352,42 @@ def check_policy_compatible(mission: Mission, policy) -> CorridorConfig:
     for k in _SPEC_KEYS:
         a, b = spec.get(k), pspec.get(k)
         if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
-            same = (b is not None and np.shape(a) == np.shape(b)
-                    and np.allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6))
+            same = (
+                b is not None
+                and np.shape(a) == np.shape(b)
+                and np.allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6)
+            )
         elif isinstance(a, float) or isinstance(b, float):
             same = b is not None and abs(float(a) - float(b)) < 1e-6
         else:
             same = a == b
         if not same:
-            raise MissionError(f"policy and mission disagree on the observation: {k} is {b!r} "
-                               f"in the policy file but {a!r} for this mission")
+            raise MissionError(
+                f"policy and mission disagree on the observation: {k} is {b!r} "
+                f"in the policy file but {a!r} for this mission"
+            )
     if abs(mission.safety_radius_m - base.safety_radius_m) > 1e-6:
         raise MissionError(
             f"{mission.source}: safety_radius_m {mission.safety_radius_m} differs from the "
             f"policy's {base.safety_radius_m} m (it inflates obstacles in the observation); "
-            "use geofence.obstacle_stop_m to stop further from obstacles instead")
+            "use geofence.obstacle_stop_m to stop further from obstacles instead"
+        )
     if getattr(policy, "observation_size", config.observation_size) != config.observation_size:
-        raise MissionError(f"policy takes {policy.observation_size} inputs, the mission's "
-                           f"observation has {config.observation_size}")
+        raise MissionError(
+            f"policy takes {policy.observation_size} inputs, the mission's "
+            f"observation has {config.observation_size}"
+        )
     if getattr(policy, "num_actions", config.num_actions) != config.num_actions:
-        raise MissionError(f"policy has {policy.num_actions} actions, expected {config.num_actions}")
+        raise MissionError(
+            f"policy has {policy.num_actions} actions, expected {config.num_actions}"
+        )
     step, step0 = config.step_length_m, base.step_length_m
     if abs(step - step0) > 0.05 * step0:
         raise MissionError(
             f"{mission.source}: step length {mission.speed_mps} m/s x "
             f"{mission.decision_period_s} s = {step:.3f} m, but the policy was trained with "
-            f"{base.speed_mps} m/s x {base.decision_period_s} s = {step0:.3f} m steps")
+            f"{base.speed_mps} m/s x {base.decision_period_s} s = {step0:.3f} m steps"
+        )
     return config
 
 

@@ -52,32 +52,53 @@ def summarise(records: list[dict]) -> dict:
         by.setdefault(r["kind"], []).append(r)
     if "start" not in by:
         raise ValueError("not a mission log: no 'start' record")
-    tel = np.array([r["pos_ned"][:2] for r in by.get("telemetry", [])
-                    if r.get("accepted") and r["pos_ned"][0] is not None], np.float64).reshape(-1, 2)
+    tel = np.array(
+        [
+            r["pos_ned"][:2]
+            for r in by.get("telemetry", [])
+            if r.get("accepted") and r["pos_ned"][0] is not None
+        ],
+        np.float64,
+    ).reshape(-1, 2)
     dec = by.get("decision", [])
     dec_pos = np.array([d["pos_ned"][:2] for d in dec], np.float64).reshape(-1, 2)
     shadow = by.get("shadow", [None])[0]
     end = by.get("end", [{}])[0]
-    out = {"vehicle_outcome": end.get("exit_name", "unknown (no end record)"),
-           "vehicle_decisions": len(dec), "vehicle_path_m": _path_length(tel)}
+    out = {
+        "vehicle_outcome": end.get("exit_name", "unknown (no end record)"),
+        "vehicle_decisions": len(dec),
+        "vehicle_path_m": _path_length(tel),
+    }
     if shadow is None:
         out["shadow_outcome"] = "none (the run ended before the crossing started)"
         return out
     sh = np.asarray(shadow["trajectory_ned"], np.float64)
-    out.update(shadow_outcome=shadow["outcome"], shadow_steps=len(shadow["actions"]),
-               shadow_path_m=_path_length(sh), shadow_engine=shadow.get("engine"))
+    out.update(
+        shadow_outcome=shadow["outcome"],
+        shadow_steps=len(shadow["actions"]),
+        shadow_path_m=_path_length(sh),
+        shadow_engine=shadow.get("engine"),
+    )
     k = min(len(dec_pos), len(sh))
     if k:
         dev = np.linalg.norm(dec_pos[:k] - sh[:k], axis=1)
-        out["step_deviation_m"] = {"mean": float(dev.mean()), "max": float(dev.max()),
-                                   "final": float(dev[-1]), "n": int(k)}
-        acts = [d["action"] for d in dec][:len(shadow["actions"])]
-        same = np.asarray(acts) == np.asarray(shadow["actions"][:len(acts)])
+        out["step_deviation_m"] = {
+            "mean": float(dev.mean()),
+            "max": float(dev.max()),
+            "final": float(dev[-1]),
+            "n": int(k),
+        }
+        acts = [d["action"] for d in dec][: len(shadow["actions"])]
+        same = np.asarray(acts) == np.asarray(shadow["actions"][: len(acts)])
         out["action_agreement"] = float(same.mean()) if len(same) else None
     if len(tel):
         pd = _point_to_polyline(tel, sh)
-        out["path_deviation_m"] = {"mean": float(pd.mean()), "p95": float(np.percentile(pd, 95)),
-                                   "max": float(pd.max()), "n": int(len(pd))}
+        out["path_deviation_m"] = {
+            "mean": float(pd.mean()),
+            "p95": float(np.percentile(pd, 95)),
+            "max": float(pd.max()),
+            "n": int(len(pd)),
+        }
     return out
 
 
@@ -97,25 +118,45 @@ def plot(records: list[dict], out_png: str) -> str:
     ws = np.asarray(config.workspace, np.float64)
     en = lambda p: (np.asarray(p)[..., 1], np.asarray(p)[..., 0])  # map view: x east, y north
     fig, ax = plt.subplots(figsize=(6.5, 7.5))
-    ax.add_patch(Polygon(np.stack(en(ws), axis=-1), closed=True, fill=False, lw=1.5, color="k",
-                         label="workspace"))
+    ax.add_patch(
+        Polygon(
+            np.stack(en(ws), axis=-1), closed=True, fill=False, lw=1.5, color="k", label="workspace"
+        )
+    )
     g = np.asarray(config.gate)
     ax.plot(*en(g), color="tab:green", lw=5, alpha=0.6, label="gate")
-    for c, r in zip(mission["obstacles_ned"], mission["obstacle_radii_m"]):
+    for c, r in zip(mission["obstacles_ned"], mission["obstacle_radii_m"], strict=True):
         ax.add_patch(Circle((c[1], c[0]), r, color="tab:gray", alpha=0.6))
-        ax.add_patch(Circle((c[1], c[0]), r + config.safety_radius_m, fill=False, ls="--",
-                            color="tab:gray"))
+        ax.add_patch(
+            Circle((c[1], c[0]), r + config.safety_radius_m, fill=False, ls="--", color="tab:gray")
+        )
     shadow = next((r for r in records if r["kind"] == "shadow"), None)
     if shadow is not None:
         sh = np.asarray(shadow["trajectory_ned"])
-        ax.plot(*en(sh), "o-", color="tab:orange", ms=3, lw=1.5,
-                label=f"shadow simulation ({shadow['outcome']})")
-    tel = np.array([r["pos_ned"][:2] for r in records if r["kind"] == "telemetry"
-                    and r.get("accepted") and r["pos_ned"][0] is not None]).reshape(-1, 2)
+        ax.plot(
+            *en(sh),
+            "o-",
+            color="tab:orange",
+            ms=3,
+            lw=1.5,
+            label=f"shadow simulation ({shadow['outcome']})",
+        )
+    tel = np.array(
+        [
+            r["pos_ned"][:2]
+            for r in records
+            if r["kind"] == "telemetry" and r.get("accepted") and r["pos_ned"][0] is not None
+        ]
+    ).reshape(-1, 2)
     end = next((r for r in records if r["kind"] == "end"), {})
     if len(tel):
-        ax.plot(*en(tel), "-", color="tab:blue", lw=1.5,
-                label=f"vehicle ({end.get('exit_name', 'no end record')})")
+        ax.plot(
+            *en(tel),
+            "-",
+            color="tab:blue",
+            lw=1.5,
+            label=f"vehicle ({end.get('exit_name', 'no end record')})",
+        )
     dec = np.array([r["pos_ned"][:2] for r in records if r["kind"] == "decision"]).reshape(-1, 2)
     if len(dec):
         ax.plot(*en(dec), "x", color="tab:blue", ms=5, label="decisions")
@@ -134,8 +175,10 @@ def plot(records: list[dict], out_png: str) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxrov.deploy.report",
-                                 description="Vehicle vs shadow simulation of a mission log.")
+    ap = argparse.ArgumentParser(
+        prog="python -m jaxrov.deploy.report",
+        description="Vehicle vs shadow simulation of a mission log.",
+    )
     ap.add_argument("log", help="mission log (JSONL) written by python -m jaxrov.deploy.run")
     ap.add_argument("--out", help="PNG path (default: LOG with .png)")
     ap.add_argument("--json", action="store_true", help="print the statistics as JSON")
@@ -156,8 +199,10 @@ def main(argv=None) -> int:
     else:
         for k, v in stats.items():
             if isinstance(v, dict):
-                v = ", ".join(f"{kk} {vv:.3f}" if isinstance(vv, float) else f"{kk} {vv}"
-                              for kk, vv in v.items())
+                v = ", ".join(
+                    f"{kk} {vv:.3f}" if isinstance(vv, float) else f"{kk} {vv}"
+                    for kk, vv in v.items()
+                )
             elif isinstance(v, float):
                 v = f"{v:.3f}"
             print(f"{k:>18}: {v}")

@@ -42,40 +42,70 @@ def latest_policy(runs_dir: str = "runs") -> str:
             f"no --policy given and no {runs_dir}/*/policy.npz found (searched "
             f"{os.path.abspath(runs_dir)}). Train one, pass --policy FILE, or fit the NumPy "
             "imitation demo policy: python -m jaxrov.deploy.imitation --out "
-            "runs/demo-imitation/policy.npz")
+            "runs/demo-imitation/policy.npz"
+        )
     return max(found, key=os.path.getmtime)
 
 
 def _is_loopback(url: str) -> bool:
     parts = url.split(":")
     host = parts[1] if len(parts) >= 3 else ""
-    return host in ("127.0.0.1", "localhost") or urlparse(url).hostname in ("127.0.0.1", "localhost")
+    return host in ("127.0.0.1", "localhost") or urlparse(url).hostname in (
+        "127.0.0.1",
+        "localhost",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
-        prog="python -m jaxrov.deploy.run", formatter_class=argparse.RawDescriptionHelpFormatter,
+        prog="python -m jaxrov.deploy.run",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Fly a jaxrov policy across a corridor mission on an ArduSub BlueROV2.",
-        epilog="exit status:\n" + EXIT_CODE_HELP)
-    ap.add_argument("--connect", default="udpin:0.0.0.0:14550",
-                    help="pymavlink URL of the vehicle (default udpin:0.0.0.0:14550)")
+        epilog="exit status:\n" + EXIT_CODE_HELP,
+    )
+    ap.add_argument(
+        "--connect",
+        default="udpin:0.0.0.0:14550",
+        help="pymavlink URL of the vehicle (default udpin:0.0.0.0:14550)",
+    )
     ap.add_argument("--policy", help="policy.npz (default: newest runs/*/policy.npz)")
     ap.add_argument("--mission", help="mission JSON (default: the bundled example)")
     ap.add_argument("--arm", action="store_true", help="arm the vehicle (else wait for the pilot)")
-    ap.add_argument("--dry-run", action="store_true",
-                    help="decide and log, but send no mode change, arming or motion command")
-    ap.add_argument("--signing-key", metavar="FILE",
-                    help="MAVLink 2 signing key: 32 raw bytes or 64 hex digits")
+    ap.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="decide and log, but send no mode change, arming or motion command",
+    )
+    ap.add_argument(
+        "--signing-key", metavar="FILE", help="MAVLink 2 signing key: 32 raw bytes or 64 hex digits"
+    )
     ap.add_argument("--log", help="mission log path (default runs/deploy/<time>/mission.jsonl)")
-    ap.add_argument("--sim", action="store_true", help="start a simulated ArduSub vehicle in-process")
-    ap.add_argument("--sim-current", type=float, nargs=2, default=(0.0, 0.0), metavar=("N", "E"),
-                    help="simulated drift current, m/s")
+    ap.add_argument(
+        "--sim", action="store_true", help="start a simulated ArduSub vehicle in-process"
+    )
+    ap.add_argument(
+        "--sim-current",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("N", "E"),
+        help="simulated drift current, m/s",
+    )
     ap.add_argument("--sim-noise", type=float, default=0.0, help="simulated USBL noise std, m")
-    ap.add_argument("--sim-require-signing", action="store_true",
-                    help="the simulated vehicle requires signing with --signing-key")
-    ap.add_argument("--time-scale", type=float, default=1.0,
-                    help="run all timers this many times faster (only with --sim or a loopback URL)")
-    ap.add_argument("--source-system", type=int, default=1, help="our MAVLink system id (default 1)")
+    ap.add_argument(
+        "--sim-require-signing",
+        action="store_true",
+        help="the simulated vehicle requires signing with --signing-key",
+    )
+    ap.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="run all timers this many times faster (only with --sim or a loopback URL)",
+    )
+    ap.add_argument(
+        "--source-system", type=int, default=1, help="our MAVLink system id (default 1)"
+    )
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -85,8 +115,10 @@ def prepare(args) -> tuple:
     if not (math.isfinite(args.time_scale) and args.time_scale > 0):
         raise InputError(f"--time-scale must be > 0, got {args.time_scale}")
     if args.time_scale != 1.0 and not (args.sim or _is_loopback(args.connect)):
-        raise InputError("--time-scale other than 1 would scale every safety timeout: it is only "
-                         "allowed with --sim or a loopback (127.0.0.1) simulated vehicle")
+        raise InputError(
+            "--time-scale other than 1 would scale every safety timeout: it is only "
+            "allowed with --sim or a loopback (127.0.0.1) simulated vehicle"
+        )
     if args.sim_require_signing and not args.signing_key:
         raise InputError("--sim-require-signing needs --signing-key")
     try:
@@ -120,8 +152,10 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return int(ExitCode.BAD_INPUT)
     info = policy.meta.get("info", {})
-    say(f"policy {path} ({info.get('kind', 'trained')}), mission {mission.name!r} "
-        f"({len(mission.obstacles_ned)} virtual obstacles)")
+    say(
+        f"policy {path} ({info.get('kind', 'trained')}), mission {mission.name!r} "
+        f"({len(mission.obstacles_ned)} virtual obstacles)"
+    )
     sim = None
     url = args.connect
     if args.sim:
@@ -129,15 +163,22 @@ def main(argv=None) -> int:
 
         start, heading = sim_start(mission)
         depth = mission.depth_m if mission.depth_m is not None else 0.0
-        sim = SimulatedSub("udpin:127.0.0.1:0",
-                           SimParams(start_ned=(start[0], start[1], depth), start_heading_rad=heading,
-                                     current_ned_mps=tuple(args.sim_current),
-                                     position_noise_m=args.sim_noise),
-                           time_scale=args.time_scale,
-                           signing_key=key if args.sim_require_signing else None).start()
+        sim = SimulatedSub(
+            "udpin:127.0.0.1:0",
+            SimParams(
+                start_ned=(start[0], start[1], depth),
+                start_heading_rad=heading,
+                current_ned_mps=tuple(args.sim_current),
+                position_noise_m=args.sim_noise,
+            ),
+            time_scale=args.time_scale,
+            signing_key=key if args.sim_require_signing else None,
+        ).start()
         url = f"udpout:127.0.0.1:{sim.local_port}"
         say(f"simulated ArduSub vehicle on {url} (time scale {args.time_scale})")
-    log_path = args.log or os.path.join("runs", "deploy", time.strftime("%Y%m%d-%H%M%S"), "mission.jsonl")
+    log_path = args.log or os.path.join(
+        "runs", "deploy", time.strftime("%Y%m%d-%H%M%S"), "mission.jsonl"
+    )
     try:
         link = L.VehicleLink(url, source_system=args.source_system, signing_key=key)
     except (L.LinkError, ValueError) as e:
@@ -146,20 +187,34 @@ def main(argv=None) -> int:
             sim.stop()
         return int(ExitCode.NO_VEHICLE)
     log = MissionLog(log_path)
-    runner = MissionRunner(link, policy, mission, config,
-                           LoopOptions(arm=args.arm or args.sim, dry_run=args.dry_run,
-                                       verbose=not args.quiet),
-                           clock=Clock(args.time_scale), log=log, printer=say)
-    previous = {s: signal.signal(s, lambda signum, _f: runner.request_stop(signum))
-                for s in (signal.SIGINT, signal.SIGTERM)}
+    runner = MissionRunner(
+        link,
+        policy,
+        mission,
+        config,
+        LoopOptions(arm=args.arm or args.sim, dry_run=args.dry_run, verbose=not args.quiet),
+        clock=Clock(args.time_scale),
+        log=log,
+        printer=say,
+    )
+    previous = {
+        s: signal.signal(s, lambda signum, _f: runner.request_stop(signum))
+        for s in (signal.SIGINT, signal.SIGTERM)
+    }
     try:
         result = runner.run()
     except Exception as e:  # noqa: BLE001 - last resort: try to stop, then report
         try:
             if not args.dry_run and runner.safety.engaged:
                 for _ in range(3):
-                    link.send_velocity_yaw(0.0, 0.0, 0.0, 0.0 if runner.safety.heading_rad is None
-                                           else float(runner.safety.heading_rad))
+                    link.send_velocity_yaw(
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0
+                        if runner.safety.heading_rad is None
+                        else float(runner.safety.heading_rad),
+                    )
         finally:
             print(f"error: internal error {type(e).__name__}: {e}", file=sys.stderr)
         return int(ExitCode.ERROR)

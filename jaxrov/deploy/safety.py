@@ -87,14 +87,19 @@ class SafetyLimits:
     @classmethod
     def from_mission(cls, mission) -> SafetyLimits:
         t = mission.timeouts
-        return cls(workspace_ned=mission.workspace_ned, obstacles_ned=mission.obstacles_ned,
-                   obstacle_radii_m=mission.obstacle_radii_m,
-                   geofence_margin_m=mission.geofence_margin_m,
-                   obstacle_stop_m=mission.obstacle_stop_m,
-                   telemetry_stale_s=t.telemetry_stale_s, heartbeat_lost_s=t.heartbeat_lost_s,
-                   hold_max_s=t.hold_max_s, max_duration_s=t.max_duration_s,
-                   max_speed_mps=mission.max_vehicle_speed_mps,
-                   jump_tolerance_m=mission.jump_tolerance_m)
+        return cls(
+            workspace_ned=mission.workspace_ned,
+            obstacles_ned=mission.obstacles_ned,
+            obstacle_radii_m=mission.obstacle_radii_m,
+            geofence_margin_m=mission.geofence_margin_m,
+            obstacle_stop_m=mission.obstacle_stop_m,
+            telemetry_stale_s=t.telemetry_stale_s,
+            heartbeat_lost_s=t.heartbeat_lost_s,
+            hold_max_s=t.hold_max_s,
+            max_duration_s=t.max_duration_s,
+            max_speed_mps=mission.max_vehicle_speed_mps,
+            jump_tolerance_m=mission.jump_tolerance_m,
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,13 +160,19 @@ class SafetyMonitor:
         self.armed = bool(armed)
         if self.engaged and self._pending is None and self._terminal is None:
             if self.custom_mode != self.limits.guided_mode:
-                self._pending = Verdict("release", "released",
-                                        f"vehicle left GUIDED (mode {self.custom_mode}): the "
-                                        "pilot has control", ExitCode.PILOT_OVERRIDE)
+                self._pending = Verdict(
+                    "release",
+                    "released",
+                    f"vehicle left GUIDED (mode {self.custom_mode}): the pilot has control",
+                    ExitCode.PILOT_OVERRIDE,
+                )
             elif not self.armed:
-                self._pending = Verdict("release", "released",
-                                        "vehicle disarmed: the pilot has control",
-                                        ExitCode.PILOT_OVERRIDE)
+                self._pending = Verdict(
+                    "release",
+                    "released",
+                    "vehicle disarmed: the pilot has control",
+                    ExitCode.PILOT_OVERRIDE,
+                )
 
     def engage(self) -> None:
         """GUIDED is confirmed: from now on leaving it is a pilot override."""
@@ -212,8 +223,9 @@ class SafetyMonitor:
         if c:
             ps, pp = c[-1]
             dt = stamp_s - ps
-            ok = dt > 0 and np.linalg.norm(pos - pp) <= (self.limits.max_speed_mps * dt
-                                                         + self.limits.jump_tolerance_m)
+            ok = dt > 0 and np.linalg.norm(pos - pp) <= (
+                self.limits.max_speed_mps * dt + self.limits.jump_tolerance_m
+            )
             if not ok:
                 c.clear()
         c.append((stamp_s, pos))
@@ -225,27 +237,36 @@ class SafetyMonitor:
         p = self.position_ned
         out = distance_outside_polygon(p, self._ws)
         if out > self.limits.geofence_margin_m:
-            self._pending = Verdict("stop", "stopped",
-                                    f"geofence: {out:.2f} m outside the workspace (margin "
-                                    f"{self.limits.geofence_margin_m} m) at {p.round(2).tolist()}",
-                                    ExitCode.GEOFENCE)
+            self._pending = Verdict(
+                "stop",
+                "stopped",
+                f"geofence: {out:.2f} m outside the workspace (margin "
+                f"{self.limits.geofence_margin_m} m) at {p.round(2).tolist()}",
+                ExitCode.GEOFENCE,
+            )
         elif len(self._radii):
             gap = np.linalg.norm(self._obs - p, axis=1) - self._radii
             i = int(np.argmin(gap))
             if gap[i] < self.limits.obstacle_stop_m:
-                self._pending = Verdict("stop", "stopped",
-                                        f"geofence: {gap[i]:.2f} m from virtual obstacle {i} "
-                                        f"(stop distance {self.limits.obstacle_stop_m} m)",
-                                        ExitCode.OBSTACLE)
+                self._pending = Verdict(
+                    "stop",
+                    "stopped",
+                    f"geofence: {gap[i]:.2f} m from virtual obstacle {i} "
+                    f"(stop distance {self.limits.obstacle_stop_m} m)",
+                    ExitCode.OBSTACLE,
+                )
 
     def request_stop(self, t_s: float, signum: int) -> None:
         """SIGINT / SIGTERM received."""
         code = ExitCode.SIGTERM if signum == signal.SIGTERM else ExitCode.SIGINT
         if self._terminal is None:
-            self._pending = Verdict("stop", "stopped", f"{signal.Signals(signum).name} received",
-                                    code)
+            self._pending = Verdict(
+                "stop", "stopped", f"{signal.Signals(signum).name} received", code
+            )
 
-    def finish(self, t_s: float, reason: str, exit_code: ExitCode, command: str = "stop") -> Verdict:
+    def finish(
+        self, t_s: float, reason: str, exit_code: ExitCode, command: str = "stop"
+    ) -> Verdict:
         """End the run from outside the rules (gate reached, setup failure)."""
         if self._terminal is None:
             self._terminal = Verdict(command, "stopped", reason, exit_code)
@@ -266,21 +287,40 @@ class SafetyMonitor:
         lim = self.limits
         if self._terminal is not None:
             return self._terminal
-        if self._pending is not None and self._pending.exit_code in (ExitCode.SIGINT, ExitCode.SIGTERM):
+        if self._pending is not None and self._pending.exit_code in (
+            ExitCode.SIGINT,
+            ExitCode.SIGTERM,
+        ):
             return self._end(t_s, self._pending)
         hb = self.last_heartbeat_s
         if hb is None or t_s - hb > lim.heartbeat_lost_s:
             since = "never received" if hb is None else f"none for {t_s - hb:.2f} s"
-            return self._end(t_s, Verdict("stop", "stopped", f"vehicle heartbeat lost ({since}; "
-                                          f"limit {lim.heartbeat_lost_s} s)", ExitCode.HEARTBEAT_LOST))
+            return self._end(
+                t_s,
+                Verdict(
+                    "stop",
+                    "stopped",
+                    f"vehicle heartbeat lost ({since}; limit {lim.heartbeat_lost_s} s)",
+                    ExitCode.HEARTBEAT_LOST,
+                ),
+            )
         if self._pending is not None:
             return self._end(t_s, self._pending)
         if t_s - self.start_time_s > lim.max_duration_s:
-            return self._end(t_s, Verdict("stop", "stopped", f"mission time limit "
-                                          f"{lim.max_duration_s} s reached", ExitCode.MISSION_TIMEOUT))
+            return self._end(
+                t_s,
+                Verdict(
+                    "stop",
+                    "stopped",
+                    f"mission time limit {lim.max_duration_s} s reached",
+                    ExitCode.MISSION_TIMEOUT,
+                ),
+            )
         hold = None
         if self.last_fresh_s is None or t_s - self.last_fresh_s > lim.telemetry_stale_s:
-            age = "none yet" if self.last_fresh_s is None else f"{t_s - self.last_fresh_s:.2f} s old"
+            age = (
+                "none yet" if self.last_fresh_s is None else f"{t_s - self.last_fresh_s:.2f} s old"
+            )
             hold = f"stale telemetry ({age}; limit {lim.telemetry_stale_s} s)"
         elif self._implausible_reason is not None:
             hold = self._implausible_reason
@@ -289,9 +329,15 @@ class SafetyMonitor:
                 self._hold_since_s = float(t_s)
                 self._event(t_s, f"hold: {hold}")
             if t_s - self._hold_since_s > lim.hold_max_s:
-                return self._end(t_s, Verdict("stop", "stopped", f"held {t_s - self._hold_since_s:.1f} s "
-                                              f"(limit {lim.hold_max_s} s): {hold}",
-                                              ExitCode.TELEMETRY_LOST))
+                return self._end(
+                    t_s,
+                    Verdict(
+                        "stop",
+                        "stopped",
+                        f"held {t_s - self._hold_since_s:.1f} s (limit {lim.hold_max_s} s): {hold}",
+                        ExitCode.TELEMETRY_LOST,
+                    ),
+                )
             return Verdict("hold", "hold", hold)
         if self._hold_since_s is not None:
             self._event(t_s, "resume: fresh plausible telemetry")

@@ -69,18 +69,29 @@ class SimParams:
 class SimulatedSub:
     """The simulated vehicle. ``start()`` runs it in a thread; ``run()`` in the caller."""
 
-    def __init__(self, url: str = "udpin:127.0.0.1:0", params: SimParams | None = None,
-                 time_scale: float = 1.0, signing_key: bytes | None = None, system_id: int = 1):
+    def __init__(
+        self,
+        url: str = "udpin:127.0.0.1:0",
+        params: SimParams | None = None,
+        time_scale: float = 1.0,
+        signing_key: bytes | None = None,
+        system_id: int = 1,
+    ):
         if not time_scale > 0:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
         self.p = params or SimParams()
         self.time_scale = float(time_scale)
-        self.conn = L.mavutil.mavlink_connection(url, source_system=system_id, source_component=1,
-                                                 dialect="ardupilotmega")
+        self.conn = L.mavutil.mavlink_connection(
+            url, source_system=system_id, source_component=1, dialect="ardupilotmega"
+        )
         self.require_signing = signing_key is not None
         if signing_key is not None:
-            self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None,
-                                    initial_timestamp=L.signing_timestamp())
+            self.conn.setup_signing(
+                signing_key,
+                sign_outgoing=True,
+                allow_unsigned_callback=None,
+                initial_timestamp=L.signing_timestamp(),
+            )
         self.rng = np.random.default_rng(self.p.seed)
         self.lock = threading.Lock()
         # vehicle state
@@ -108,10 +119,18 @@ class SimulatedSub:
         self._thread = None
         self._last_tel = None
         # statistics for tests
-        self.stats = {"setpoints_accepted": 0, "setpoints_ignored_mode": 0,
-                      "setpoints_ignored_mask": 0, "setpoints_ignored_frame": 0,
-                      "rejected_signature": 0, "bad_data": 0, "mode_requests": 0,
-                      "arm_requests": 0, "interval_requests": 0, "peer_heartbeats": 0}
+        self.stats = {
+            "setpoints_accepted": 0,
+            "setpoints_ignored_mode": 0,
+            "setpoints_ignored_mask": 0,
+            "setpoints_ignored_frame": 0,
+            "rejected_signature": 0,
+            "bad_data": 0,
+            "mode_requests": 0,
+            "arm_requests": 0,
+            "interval_requests": 0,
+            "peer_heartbeats": 0,
+        }
         self.nonzero_setpoints = 0
         self.peer_heartbeat_types = set()
         self.track = []  # (t, n, e, d, yaw, mode, armed)
@@ -273,9 +292,13 @@ class SimulatedSub:
             if self.custom_mode != L.GUIDED:
                 self.stats["setpoints_ignored_mode"] += 1
                 return
-            if m.coordinate_frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
-                                          mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
-                                          mavlink.MAV_FRAME_BODY_FRD):
+            if m.coordinate_frame not in (
+                mavlink.MAV_FRAME_LOCAL_NED,
+                mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+                mavlink.MAV_FRAME_BODY_NED,
+                mavlink.MAV_FRAME_BODY_OFFSET_NED,
+                mavlink.MAV_FRAME_BODY_FRD,
+            ):
                 self.stats["setpoints_ignored_frame"] += 1
                 return
             mask = int(m.type_mask)
@@ -289,8 +312,11 @@ class SimulatedSub:
             if not np.all(np.isfinite(v)):
                 self.stats["setpoints_ignored_mask"] += 1
                 return
-            if m.coordinate_frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
-                                      mavlink.MAV_FRAME_BODY_FRD):
+            if m.coordinate_frame in (
+                mavlink.MAV_FRAME_BODY_NED,
+                mavlink.MAV_FRAME_BODY_OFFSET_NED,
+                mavlink.MAV_FRAME_BODY_FRD,
+            ):
                 c, s = math.cos(self.yaw), math.sin(self.yaw)
                 v[:2] = [c * v[0] - s * v[1], s * v[0] + c * v[1]]
             self.target_vel = v
@@ -335,14 +361,18 @@ class SimulatedSub:
         # USBL-like noise: first-order Gauss-Markov, stationary std position_noise_m
         if p.position_noise_m > 0 and dt_total > 0:
             a = math.exp(-dt_total / p.noise_correlation_s)
-            self.noise = a * self.noise + math.sqrt(1 - a * a) * p.position_noise_m * self.rng.normal(size=2)
+            self.noise = a * self.noise + math.sqrt(
+                1 - a * a
+            ) * p.position_noise_m * self.rng.normal(size=2)
         if p.dropout_rate_per_s > 0 and t1 > self.dropout_until_s:
             if self.rng.random() < p.dropout_rate_per_s * dt_total:
                 self.dropout_until_s = t1 + self.rng.uniform(*p.dropout_duration_s)
         self.track.append((t1, *self.pos.tolist(), self.yaw, self.custom_mode, self.armed))
 
     def _send_heartbeat(self):
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        base = (
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        )
         if self.custom_mode == L.GUIDED:
             base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.armed:
@@ -350,8 +380,13 @@ class SimulatedSub:
         state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
         self.heartbeat_times.append(self.now())
         try:
-            self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                         base, self.custom_mode, state)
+            self.conn.mav.heartbeat_send(
+                mavlink.MAV_TYPE_SUBMARINE,
+                mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                base,
+                self.custom_mode,
+                state,
+            )
         except Exception:  # noqa: BLE001
             pass
 
@@ -383,26 +418,46 @@ class SimulatedSub:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxrov.deploy.sim", description=__doc__.split("\n")[0])
-    ap.add_argument("--connect", default="udpout:127.0.0.1:14550",
-                    help="pymavlink URL (default udpout:127.0.0.1:14550)")
+    ap = argparse.ArgumentParser(
+        prog="python -m jaxrov.deploy.sim", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument(
+        "--connect",
+        default="udpout:127.0.0.1:14550",
+        help="pymavlink URL (default udpout:127.0.0.1:14550)",
+    )
     ap.add_argument("--mission", help="mission file: start position/heading from its 'sim' entry")
     ap.add_argument("--start-ned", type=float, nargs=2, metavar=("N", "E"))
     ap.add_argument("--start-heading-deg", type=float)
-    ap.add_argument("--current-ned", type=float, nargs=2, default=(0.0, 0.0), metavar=("N", "E"),
-                    help="drift current, m/s")
+    ap.add_argument(
+        "--current-ned",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("N", "E"),
+        help="drift current, m/s",
+    )
     ap.add_argument("--noise-m", type=float, default=0.0, help="USBL-like position noise std, m")
     ap.add_argument("--dropout-rate", type=float, default=0.0, help="telemetry dropouts per second")
-    ap.add_argument("--no-position", action="store_true", help="no position estimate (GUIDED refused)")
-    ap.add_argument("--require-signing", metavar="KEY_FILE", help="require MAVLink 2 signing with this key")
+    ap.add_argument(
+        "--no-position", action="store_true", help="no position estimate (GUIDED refused)"
+    )
+    ap.add_argument(
+        "--require-signing", metavar="KEY_FILE", help="require MAVLink 2 signing with this key"
+    )
     ap.add_argument("--time-scale", type=float, default=1.0)
     ap.add_argument("--duration", type=float, help="stop after this many (mission) seconds")
     a = ap.parse_args(argv)
-    params = SimParams(current_ned_mps=tuple(a.current_ned), position_noise_m=a.noise_m,
-                       dropout_rate_per_s=a.dropout_rate, has_position=not a.no_position)
+    params = SimParams(
+        current_ned_mps=tuple(a.current_ned),
+        position_noise_m=a.noise_m,
+        dropout_rate_per_s=a.dropout_rate,
+        has_position=not a.no_position,
+    )
     start, heading = a.start_ned, a.start_heading_deg
     if a.mission:
         from jaxrov.deploy.mission import MissionError, load_mission, sim_start
+
         try:
             m = load_mission(a.mission)
         except MissionError as e:
@@ -425,7 +480,9 @@ def main(argv=None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 3
     sim = SimulatedSub(a.connect, params, time_scale=a.time_scale, signing_key=key)
-    print(f"simulated ArduSub on {a.connect} (time scale {a.time_scale}); Ctrl-C to stop", flush=True)
+    print(
+        f"simulated ArduSub on {a.connect} (time scale {a.time_scale}); Ctrl-C to stop", flush=True
+    )
     try:
         sim.run(a.duration)
     except KeyboardInterrupt:
@@ -437,9 +494,19 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-def simulated_run(mission, policy, *, time_scale: float = 10.0, params: SimParams | None = None,
-                  vehicle_signing_key: bytes | None = None, signing_key: bytes | None = None,
-                  options=None, log_path=None, during=None, join_timeout_s: float = 120.0):
+def simulated_run(
+    mission,
+    policy,
+    *,
+    time_scale: float = 10.0,
+    params: SimParams | None = None,
+    vehicle_signing_key: bytes | None = None,
+    signing_key: bytes | None = None,
+    options=None,
+    log_path=None,
+    during=None,
+    join_timeout_s: float = 120.0,
+):
     """Fly ``policy`` on ``mission`` against a :class:`SimulatedSub` over UDP loopback
     (127.0.0.1, ephemeral port), the way ``run --sim`` does, for tests and notebooks.
 
@@ -453,13 +520,20 @@ def simulated_run(mission, policy, *, time_scale: float = 10.0, params: SimParam
         start, heading = sim_start(mission)
         depth = mission.depth_m or 0.0
         params = SimParams(start_ned=(start[0], start[1], depth), start_heading_rad=heading)
-    sim = SimulatedSub("udpin:127.0.0.1:0", params, time_scale=time_scale,
-                       signing_key=vehicle_signing_key).start()
+    sim = SimulatedSub(
+        "udpin:127.0.0.1:0", params, time_scale=time_scale, signing_key=vehicle_signing_key
+    ).start()
     vl = L.VehicleLink(f"udpout:127.0.0.1:{sim.local_port}", signing_key=signing_key)
     log = MissionLog(log_path)
-    runner = MissionRunner(vl, policy, mission, config,
-                           options or LoopOptions(arm=True, verbose=False),
-                           clock=Clock(time_scale), log=log)
+    runner = MissionRunner(
+        vl,
+        policy,
+        mission,
+        config,
+        options or LoopOptions(arm=True, verbose=False),
+        clock=Clock(time_scale),
+        log=log,
+    )
     worker = None
     if during is not None:
         worker = threading.Thread(target=during, args=(sim, runner), daemon=True)
