@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import glob
 import json
 import math
@@ -76,7 +77,8 @@ def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     denom = 1.0 + z2 / n
     centre = (p + z2 / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # Exact ends at k = 0 and k = n (the formula gives them up to rounding).
+    return (0.0 if k == 0 else max(0.0, centre - half), 1.0 if k == n else min(1.0, centre + half))
 
 
 # ---- policies -----------------------------------------------------------------------------
@@ -178,6 +180,64 @@ def run_policy(policy: Policy, env: CorridorEnv, env_params: EnvParams, layouts:
     return {k: np.asarray(v) for k, v in out.items()}, t1 - t0, t2 - t1
 
 
+# Compiled rollouts whose policy parameters are traced arguments (DWA settings), so the
+# paper DWA, the tuned DWA and repeated evaluations in one process share one compilation.
+_COMPILED: dict = {}
+
+
+def _compiled(fn, *args, **static):
+    """``fn(*args, **static)`` compiled ahead of time, once per function, static values,
+    argument structure (the env config is part of it) and shapes. Returns
+    ``(compiled, compile seconds)`` (0 on a cache hit)."""
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    sig = (fn, tuple(sorted(static.items())), treedef,
+           tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
+    if sig in _COMPILED:
+        return _COMPILED[sig], 0.0
+    t0 = time.perf_counter()
+    compiled = jax.jit(functools.partial(fn, **static)).lower(*args).compile()
+    _COMPILED[sig] = compiled
+    return compiled, time.perf_counter() - t0
+
+
+def _dwa_rollout(dwa_params, env_params, layouts, key, record_paths):
+    c = env_params.config
+    return rollout(dwa.dwa_policy(dwa_params, c), CorridorEnv(c, pool_size=0), env_params,
+                   layouts, key, record_paths)
+
+
+def _random_rollout(env_params, layouts, key, record_paths):
+    c = env_params.config
+    return rollout(random_policy(c), CorridorEnv(c, pool_size=0), env_params, layouts, key,
+                   record_paths)
+
+
+def _sweep_outcomes(settings, env_params, layouts, key):
+    """Outcomes ``(S, L)`` of ``S`` stacked DWA settings on ``L`` layouts."""
+    run = lambda p: _dwa_rollout(p, env_params, layouts, key, False)["outcome"]  # noqa: E731
+    return jax.vmap(run)(settings)
+
+
+def run_dwa(dwa_params: dwa.DWAParams, env_params: EnvParams, layouts: Layout, key,
+            record_paths: bool = False) -> tuple[dict, float, float]:
+    """:func:`run_policy` for a DWA setting (compiled once per candidate count)."""
+    fn, t_compile = _compiled(_dwa_rollout, dwa_params, env_params, layouts, key,
+                              record_paths=record_paths)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(dwa_params, env_params, layouts, key))
+    return {k: np.asarray(v) for k, v in out.items()}, t_compile, time.perf_counter() - t0
+
+
+def run_random(env_params: EnvParams, layouts: Layout, key,
+               record_paths: bool = False) -> tuple[dict, float, float]:
+    """:func:`run_policy` for the uniform random policy."""
+    fn, t_compile = _compiled(_random_rollout, env_params, layouts, key,
+                              record_paths=record_paths)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(env_params, layouts, key))
+    return {k: np.asarray(v) for k, v in out.items()}, t_compile, time.perf_counter() - t0
+
+
 def summarise(result: dict, solvable: np.ndarray | None = None) -> dict:
     """Outcome shares with Wilson intervals, and statistics of the successful episodes."""
     outcome = np.asarray(result["outcome"])
@@ -224,13 +284,6 @@ def tune_dwa(env: CorridorEnv, env_params: EnvParams, seed: int, num_layouts: in
     layouts = env.layouts(seed, num_layouts, env_params, start=TUNE_START)
     key = jax.random.PRNGKey(seed)
 
-    def outcomes(params_chunk, lay, k):
-        def run(p):
-            return rollout(dwa.dwa_policy(p, config), env, env_params, lay, k)["outcome"]
-
-        return jax.vmap(run)(params_chunk)
-
-    fn = jax.jit(outcomes)
     t0 = time.perf_counter()
     out = np.zeros((n, num_layouts), np.int32)
     groups: dict[int, list[int]] = {}
@@ -242,7 +295,8 @@ def tune_dwa(env: CorridorEnv, env_params: EnvParams, seed: int, num_layouts: in
             ids = members[i:i + size]
             ids_padded = ids + [ids[-1]] * (size - len(ids))  # one shape per group
             part = dwa.stack_params([singles[j] for j in ids_padded])
-            out[ids] = np.asarray(fn(part, layouts, key))[: len(ids)]
+            fn, _ = _compiled(_sweep_outcomes, part, env_params, layouts, key)
+            out[ids] = np.asarray(fn(part, env_params, layouts, key))[: len(ids)]
     seconds = time.perf_counter() - t0
     succ = np.mean(out == task.SUCCESS, axis=1)
     coll = np.mean(out == task.COLLISION, axis=1)
@@ -348,14 +402,15 @@ def evaluate(methods: Sequence[str], episodes: int = 1000, seed: int = 0,
             continue
         extra = {}
         if m == "ppo":
-            pol = ppo_policy(policy.jax_logits_fn())
             extra["policy_info"] = policy.meta.get("info", {})
-        elif m == "dwa":
-            p = dwa.paper_params(config)
-            pol = dwa.dwa_policy(p, config)
-            extra["params"] = p.describe()
-        elif m == "dwa-tuned":
-            if tuned is None:
+            res, t_compile, t_run = run_policy(ppo_policy(policy.jax_logits_fn()), env,
+                                               env_params, layouts, key, record_paths)
+        elif m == "random":
+            res, t_compile, t_run = run_random(env_params, layouts, key, record_paths)
+        else:
+            if m == "dwa":
+                p = dwa.paper_params(config)
+            elif tuned is None:
                 log(f"dwa-tuned: sweeping {len(dwa.default_sweep(config))} settings on "
                     f"{tune_layouts} tuning layouts ...")
                 p, tune_report = tune_dwa(env, env_params, seed, tune_layouts)
@@ -364,11 +419,8 @@ def evaluate(methods: Sequence[str], episodes: int = 1000, seed: int = 0,
             else:
                 p = params_from_description(config, tuned)
                 extra["tuning"] = {"cached": True}
-            pol = dwa.dwa_policy(p, config)
             extra["params"] = p.describe()
-        else:
-            pol = random_policy(config)
-        res, t_compile, t_run = run_policy(pol, env, env_params, layouts, key, record_paths)
+            res, t_compile, t_run = run_dwa(p, env_params, layouts, key, record_paths)
         results[m] = res
         summary = summarise(res, solvable)
         summary.update(extra)

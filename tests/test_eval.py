@@ -1,0 +1,279 @@
+"""The evaluation protocol (jaxrov.eval) and the oracle (jaxrov.oracle): Wilson intervals,
+identical layouts across methods, one outcome per episode, the done mask, the oracle on
+blocked and open corridors, the DWA tuning sweep, and the CLI (JSON schema, plots, errors
+raised before any compilation)."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from jaxrov import dwa, grid, oracle, task
+from jaxrov import eval as ev
+from jaxrov.env import CorridorEnv
+from jaxrov.export import save_policy
+from jaxrov.task import CorridorConfig
+
+CFG = CorridorConfig()
+ENV = CorridorEnv(CFG, pool_size=0)
+PARAMS = ENV.default_params
+N = 24  # layouts per method: small, but enough for every outcome to show up
+
+
+def random_weights_policy(path, config=CFG, seed=0):
+    rng = np.random.default_rng(seed)
+    sizes = [config.observation_size, 128, 128, 128, config.num_actions]
+    layers = [(rng.normal(0, 1 / np.sqrt(a), (a, b)), rng.normal(0, 0.1, b))
+              for a, b in zip(sizes[:-1], sizes[1:], strict=True)]
+    return save_policy(path, layers, np.zeros(sizes[0]), np.ones(sizes[0]), config,
+                       info={"note": "random weights, test only"})
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory):
+    return random_weights_policy(tmp_path_factory.mktemp("run") / "policy.npz")
+
+
+@pytest.fixture(scope="module")
+def evaluation(policy_file):
+    from jaxrov.export import NumpyPolicy
+
+    return ev.evaluate(["ppo", "dwa", "random", "oracle"], episodes=N, seed=7,
+                       policy=NumpyPolicy.load(policy_file), record_paths=True, log=lambda *a: None)
+
+
+# ---- statistics ----------------------------------------------------------------------
+@pytest.mark.parametrize("k, n, lo, hi", [
+    (8, 100, 0.04109, 0.14998),   # the paper's DWA success
+    (55, 100, 0.45245, 0.64385),  # the paper's PPO success
+    (0, 10, 0.0, 0.27753),
+    (10, 10, 0.72247, 1.0),
+    (500, 1000, 0.46907, 0.53093),
+])
+def test_wilson_interval_known_values(k, n, lo, hi):
+    # Reference values: scipy.stats.binomtest(k, n).proportion_ci(method="wilson").
+    assert ev.wilson_interval(k, n) == pytest.approx((lo, hi), abs=1e-5)
+
+
+def test_wilson_interval_matches_scipy():
+    from scipy.stats import binomtest
+
+    for k, n in [(1, 3), (17, 100), (76, 100), (999, 1000), (3, 1000)]:
+        ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+        assert ev.wilson_interval(k, n) == pytest.approx((ci.low, ci.high), abs=1e-9)
+
+
+def test_wilson_interval_rejects_impossible_counts():
+    with pytest.raises(ValueError):
+        ev.wilson_interval(11, 10)
+
+
+# ---- the protocol --------------------------------------------------------------------
+def test_layouts_identical_across_methods_and_batches(evaluation):
+    res = evaluation.results
+    for m in ("dwa", "random"):
+        np.testing.assert_array_equal(res[m]["start_pos_ned"], res["ppo"]["start_pos_ned"])
+        np.testing.assert_array_equal(res[m]["paths_ned"][:, 0], res["ppo"]["paths_ned"][:, 0])
+    # A second evaluation (other methods, other call) sees the same layouts, and layout i
+    # does not depend on the batch it is drawn in.
+    again = ENV.layouts(7, N, PARAMS)
+    for a, b in zip(jax.tree_util.tree_leaves(evaluation.layouts),
+                    jax.tree_util.tree_leaves(again), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    part = ENV.layouts(7, 5, PARAMS, start=10)
+    np.testing.assert_array_equal(np.asarray(part.obstacles_ned),
+                                  np.asarray(again.obstacles_ned)[10:15])
+    # The tuning layouts are other layouts.
+    tune = ENV.layouts(7, N, PARAMS, start=ev.TUNE_START)
+    assert not np.allclose(np.asarray(tune.obstacles_ned), np.asarray(again.obstacles_ned))
+
+
+def test_every_episode_has_one_outcome_and_shares_sum_to_one(evaluation):
+    for m in ("ppo", "dwa", "random"):
+        res, s = evaluation.results[m], evaluation.report["methods"][m]
+        assert set(np.unique(res["outcome"])) <= {task.SUCCESS, task.COLLISION,
+                                                  task.OUT_OF_AREA, task.TIMEOUT}
+        assert sum(s[o] for o in ev.OUTCOMES) == pytest.approx(1.0)
+        assert sum(s["counts"].values()) == N
+        for o in ev.OUTCOMES:
+            lo, hi = s["ci95"][o]
+            assert 0.0 <= lo <= s[o] <= hi <= 1.0
+
+
+def test_done_mask_freezes_finished_episodes(evaluation):
+    for m in ("ppo", "dwa", "random"):
+        res = evaluation.results[m]
+        steps, paths = res["steps"], res["paths_ned"]
+        assert np.all((steps >= 1) & (steps <= CFG.max_steps))
+        seg = np.linalg.norm(np.diff(paths, axis=1), axis=-1)  # (B, T)
+        for i in range(N):
+            # One step length per decision while running, nothing once done.
+            np.testing.assert_allclose(seg[i, :steps[i]], CFG.step_length_m, rtol=1e-4)
+            assert np.all(seg[i, steps[i]:] == 0.0)
+        np.testing.assert_allclose(res["path_length_m"], steps * CFG.step_length_m, rtol=1e-4)
+        # Timeouts are exactly the episodes that used every step.
+        assert np.all((res["outcome"] == task.TIMEOUT) == (steps == CFG.max_steps))
+
+
+def test_success_statistics_and_oracle_consistency(evaluation):
+    s = evaluation.report["methods"]["dwa"]
+    res = evaluation.results["dwa"]
+    ok = res["outcome"] == task.SUCCESS
+    assert ok.any(), "the paper-form DWA should cross some of 24 layouts"
+    assert s["success_steps"] == pytest.approx(res["steps"][ok].mean())
+    # Minimum clearance of a successful episode: positive (it never touched an obstacle).
+    assert s["success_min_clearance_m"] > 0.0
+    for m in ("ppo", "dwa", "random"):
+        assert evaluation.report["methods"][m]["success_on_unsolvable"] == 0
+    assert evaluation.report["methods"]["oracle"]["solvable"] == evaluation.report["solvable"]
+
+
+def test_ppo_rollout_is_greedy_on_the_exported_weights(evaluation, policy_file):
+    from jaxrov.export import NumpyPolicy
+
+    pol = NumpyPolicy.load(policy_file)
+    res = evaluation.results["ppo"]
+    # Replay layout 0 with the NumPy runtime: same actions, same path.
+    obs, state = ENV.reset_to_layout(jax.tree_util.tree_map(lambda x: x[0], evaluation.layouts),
+                                     PARAMS)
+    key = jax.random.PRNGKey(0)
+    step = jax.jit(ENV.step_env)
+    for t in range(min(15, int(res["steps"][0]))):
+        a = int(pol.act(np.asarray(obs)))
+        obs, state, _, _, _ = step(key, state, np.int32(a), PARAMS)
+        np.testing.assert_allclose(np.asarray(state.pos_ned), res["paths_ned"][0, t + 1],
+                                   atol=1e-4)
+
+
+# ---- the oracle ----------------------------------------------------------------------
+def _wall_of_obstacles(gap_centre_removed: bool, radius: float):
+    """Ten circles across the corridor at 12 m north, centres 1, 3, ..., 19 m east."""
+    east = np.arange(1.0, 20.0, 2.0)
+    obs = np.stack([np.full(10, 12.0), east], axis=-1)
+    radii = np.full(10, radius)
+    if gap_centre_removed:  # move the circle at 9 m east out of the way
+        obs[4] = (2.0, 1.0)
+        radii[4] = 0.2
+    return obs[None], radii[None]
+
+
+@pytest.mark.parametrize("removed, radius, expected", [
+    (False, 1.2, False),  # inflated radius 1.7 > half the spacing: a closed wall
+    (True, 1.2, True),    # one circle removed: a 0.6 m gap between inflated circles
+    (True, 1.52, False),  # the gap is gone (inflated 2.02 > 2 m half-distance)
+    (True, 1.45, True),   # a 0.1 m gap: narrow, still open on a 0.05 m grid
+])
+def test_oracle_blocked_and_open_corridors(removed, radius, expected):
+    obs, radii = _wall_of_obstacles(removed, radius)
+    start = np.array([[1.0, 10.0]])
+    res = 0.05 if radius == 1.45 else oracle.DEFAULT_RESOLUTION_M
+    assert bool(oracle.solvable(CFG, start, obs, radii, res)[0]) is expected
+
+
+def test_oracle_free_space_matches_the_geometry_kernel(evaluation):
+    lay = jax.tree_util.tree_map(lambda x: np.asarray(x)[:3], evaluation.layouts)
+    free = oracle.free_space(CFG, lay.obstacles_ned, lay.obstacle_radii_m)
+    centres, _, shape = oracle._cell_centres(CFG, oracle.DEFAULT_RESOLUTION_M)
+    assert free.shape == (3,) + shape == (3, 250, 200)
+    clear = grid.circle_clearance(centres.reshape(-1, 2)[None],
+                                  np.asarray(lay.obstacles_ned)[:, None],
+                                  np.asarray(lay.obstacle_radii_m)[:, None] + CFG.safety_radius_m)
+    np.testing.assert_array_equal(free.reshape(3, -1), clear > 0)
+
+
+# ---- tuned DWA -----------------------------------------------------------------------
+def test_tuning_picks_the_better_setting():
+    # alpha = 0 has no goal attraction: it wanders until it times out or leaves.
+    sweep = [dict(alpha=0.0, beta=1.0), dict(), dict(alpha=0.0, beta=2.0)]
+    best, report = ev.tune_dwa(ENV, PARAMS, seed=7, num_layouts=N, sweep=sweep)
+    assert report["settings"] == 3 and report["tuning_indices"][0] == ev.TUNE_START
+    assert report["best"]["alpha"] == 1.0
+    assert best.describe() == dwa.paper_params(CFG).describe()
+    assert report["top"][0]["success"] >= report["top"][-1]["success"]
+
+
+def test_tuned_setting_round_trips_through_its_description():
+    p = dwa.make_params(CFG, beta=4.0, margin_m=0.5, clear_max_m=1.0, boundary=True,
+                        distances_m=[2.0])
+    q = ev.params_from_description(CFG, json.loads(json.dumps(p.describe())))
+    for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(q), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    with pytest.raises(ValueError, match="not a DWA setting"):
+        ev.params_from_description(CFG, {"alpha": 1.0})
+
+
+# ---- command line --------------------------------------------------------------------
+def test_cli_json_schema_and_plots(tmp_path, policy_file, capsys):
+    out = tmp_path / "report.json"
+    plots = tmp_path / "plots"
+    tuned = tmp_path / "tuned.json"
+    tuned.write_text(json.dumps(dwa.make_params(CFG, beta=4.0, distances_m=[2.0]).describe()))
+    ev.main(["--methods", "ppo,dwa,dwa-tuned,random,oracle", "--policy", str(policy_file),
+             "--episodes", str(N), "--seed", "7", "--json", str(out), "--plots", str(plots),
+             "--tuned", str(tuned)])
+    text = capsys.readouterr().out
+    assert "| Method | Success % | Collisions % | Out-of-area % | Timeout %" in text
+    assert "| DWA (paper form) |" in text and "8 / 76 / 16" in text and "55 / 17 / 28" in text
+    rep = json.loads(out.read_text())
+    assert set(rep) == {"episodes", "seed", "obstacles", "methods", "solvable"}
+    assert (rep["episodes"], rep["seed"], rep["obstacles"]) == (N, 7, 10)
+    assert 0.0 <= rep["solvable"] <= 1.0
+    assert set(rep["methods"]) == {"ppo", "dwa", "dwa-tuned", "random", "oracle"}
+    for m in ("ppo", "dwa", "dwa-tuned", "random"):
+        s = rep["methods"][m]
+        assert sum(s[o] for o in ev.OUTCOMES) == pytest.approx(1.0)
+        for o in ev.OUTCOMES:
+            assert 0.0 <= s[o] <= 1.0
+            lo, hi = s["ci95"][o]
+            assert 0.0 <= lo <= s[o] <= hi <= 1.0
+        assert s["seconds"] > 0
+    assert rep["methods"]["dwa-tuned"]["params"]["distances_m"] == [2.0]
+    for f in ("outcomes.png", "trajectories.png"):
+        assert (plots / f).stat().st_size > 10_000
+
+
+def test_cli_finds_the_latest_run(tmp_path, policy_file):
+    runs = tmp_path / "runs"
+    for i, name in enumerate(("old", "new")):
+        (runs / name).mkdir(parents=True)
+        p = random_weights_policy(runs / name / "policy.npz", seed=i)
+        os.utime(p, (1_000_000 + i, 1_000_000 + i))
+    assert ev.find_policy(None, str(runs)) == str(runs / "new" / "policy.npz")
+    assert ev.find_policy(str(runs / "old"), str(runs)) == str(runs / "old" / "policy.npz")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--methods", "ppo,dwa,astar"], "unknown"),
+    (["--compare", "dwa", "--methods", "dwa"], "not both"),
+    (["--episodes", "0", "--methods", "dwa"], "--episodes"),
+    (["--seed", "-1", "--methods", "dwa"], "--seed"),
+    (["--json", "/no/such/folder/r.json", "--methods", "dwa"], "does not exist"),
+])
+def test_cli_rejects_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        ev.main(argv)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_cli_errors_come_before_any_compilation(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("compiled before checking the arguments")
+
+    monkeypatch.setattr(ev, "evaluate", boom)
+    with pytest.raises(SystemExit, match="none found under"):
+        ev.main(["--compare", "dwa", "--runs-dir", str(tmp_path / "empty")])
+    with pytest.raises(SystemExit, match="policy file not found"):
+        ev.main(["--policy", str(tmp_path / "missing.npz")])
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(SystemExit, match="not a readable policy"):
+        ev.main(["--policy", str(bad)])
+    with pytest.raises(SystemExit, match="--obstacles 200"):
+        ev.main(["--methods", "dwa", "--obstacles", "200"])
+    cache = tmp_path / "tuned.json"
+    cache.write_text("{}")
+    with pytest.raises(SystemExit, match="--tuned"):
+        ev.main(["--methods", "dwa-tuned", "--tuned", str(cache)])
