@@ -79,7 +79,7 @@ def bench_reaction(trials: int, time_scale: float):
     for k in range(trials):
         marks = {}
 
-        def freeze(sim, runner):
+        def freeze(sim, runner, k=k, marks=marks):
             t_end = time.monotonic() + 60
             while runner.decisions < 2 and not runner.finished and time.monotonic() < t_end:
                 time.sleep(0.002)

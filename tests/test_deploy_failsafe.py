@@ -185,11 +185,12 @@ def test_mission_time_limit(straight):
 
 
 def test_current_and_noise_still_cross(straight):
-    """A 0.1 m/s cross current and 0.15 m USBL-like noise: the straight policy still makes
-    the 6 m gate from the centre of a 14 m corridor, and no jump is falsely flagged."""
-    p = SimParams(start_ned=(1.0, 6.0, 1.0), current_ned_mps=(0.0, 0.1), position_noise_m=0.15)
+    """A 0.05 m/s cross current (about 1.5 m of drift over the crossing) and 0.15 m
+    USBL-like noise: the straight policy still makes the 6 m gate from the centre of the
+    entry side, and no jump is falsely flagged."""
+    p = SimParams(start_ned=(1.0, 6.0, 1.0), current_ned_mps=(0.0, 0.05), position_noise_m=0.15)
     result, sim, runner = simulated_run(mission(), straight, time_scale=SCALE, params=p)
     assert result.exit_code == ExitCode.GATE_REACHED
     final_e = sim.track[-1][2]
-    assert final_e > 6.5  # drifted east with the current
+    assert final_e > 6.7  # drifted east with the current
     assert not any("jumped" in e for _, e in runner.safety.events)

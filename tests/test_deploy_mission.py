@@ -109,6 +109,7 @@ def test_incompatible_policy_is_refused(policy, tmp_path):
 
 def test_observation_parity_with_the_jax_environment(policy):
     """The deploy observation (NumPy, from telemetry) equals the env's for the same state."""
+    import jax
     import jax.numpy as jnp
 
     from jaxrov.env import CorridorEnv, EnvParams, EnvState
@@ -118,28 +119,31 @@ def test_observation_parity_with_the_jax_environment(policy):
     env = CorridorEnv(config, pool_size=0)
     params = EnvParams(config=config)
     rng = np.random.default_rng(0)
-    for _ in range(20):
-        pos = rng.uniform([1, 1], [23, 17]).astype(np.float32)
-        heading = np.float32(rng.uniform(-np.pi, np.pi))
-        d = decide(policy, config, m.obstacles, m.radii, pos, heading)
-        state = EnvState(
-            pos_ned=jnp.asarray(pos),
-            heading_rad=jnp.asarray(heading),
-            obstacles_ned=jnp.asarray(m.obstacles),
-            obstacle_radii_m=jnp.asarray(m.radii),
-            current_ned_mps=jnp.zeros(2),
-            progress=jnp.float32(0.0),
-            milestones_done=jnp.zeros(len(config.milestones), bool),
-            step_count=jnp.int32(0),
-            episode_return=jnp.float32(0.0),
-        )
-        ref = np.asarray(env.observe(state, params))
-        assert d.obs.shape == ref.shape == (config.observation_size,)
-        np.testing.assert_allclose(d.obs, ref, atol=1e-5)
-        assert d.target_heading_rad == pytest.approx(
-            float((heading + config.action_angles_rad[d.action] + np.pi) % (2 * np.pi) - np.pi),
-            abs=1e-6,
-        )
+    n = 32
+    pos = rng.uniform([1, 1], [23, 17], size=(n, 2)).astype(np.float32)
+    heading = rng.uniform(-np.pi, np.pi, size=n).astype(np.float32)
+    pos[0], heading[0] = (5.0, 10.0), 0.0  # heading straight at obstacle 0
+    state = EnvState(
+        pos_ned=jnp.asarray(pos),
+        heading_rad=jnp.asarray(heading),
+        obstacles_ned=jnp.broadcast_to(jnp.asarray(m.obstacles), (n, 2, 2)),
+        obstacle_radii_m=jnp.broadcast_to(jnp.asarray(m.radii), (n, 2)),
+        current_ned_mps=jnp.zeros((n, 2)),
+        progress=jnp.zeros(n),
+        milestones_done=jnp.zeros((n, len(config.milestones)), bool),
+        step_count=jnp.zeros(n, jnp.int32),
+        episode_return=jnp.zeros(n),
+    )
+    ref = np.asarray(jax.jit(jax.vmap(env.observe, (0, None)), static_argnums=1)(state, params))
+    occupied = 0
+    for i in range(n):
+        d = decide(policy, config, m.obstacles, m.radii, pos[i], heading[i])
+        assert d.obs.shape == ref[i].shape == (config.observation_size,)
+        np.testing.assert_allclose(d.obs, ref[i], atol=1e-5)
+        occupied += int(d.obs[2:72].sum() > 0)
+        want = (heading[i] + config.action_angles_rad[d.action] + np.pi) % (2 * np.pi) - np.pi
+        assert d.target_heading_rad == pytest.approx(float(want), abs=1e-6)
+    assert occupied >= 3  # the comparison covers occupied grid cells, not only empty ones
 
 
 def test_corridor_config_keeps_the_policy_rules(policy):

@@ -89,15 +89,50 @@ def shadow_run(
     policy, config: task.CorridorConfig, obstacles_ned, radii_m, start_ned, start_heading_rad
 ) -> dict:
     """The digital twin: the same policy on the same mission from the same start, in the
-    training rules (:func:`jaxrov.task.move` / :func:`~jaxrov.task.classify`, no current,
-    no noise). Uses :class:`jaxrov.numpy_env.NumpyCorridorEnv` when it is available.
+    training rules (no current, no noise), with
+    :class:`jaxrov.numpy_env.NumpyCorridorEnv` (NumPy, the rules of :mod:`jaxrov.task`).
+    Falls back to calling :func:`jaxrov.task.move` / :func:`~jaxrov.task.classify` directly
+    if that simulator is unavailable or refuses the mission's configuration.
     Returns ``{"engine", "trajectory_ned": [[n, e], ...], "headings_rad", "actions",
-    "outcome"}``."""
+    "outcome", "episode_return"}``."""
     obstacles = np.asarray(obstacles_ned, np.float32).reshape(-1, 2)
     radii = np.asarray(radii_m, np.float32).reshape(-1)
     pos = np.asarray(start_ned, np.float32)[:2]
     heading = np.float32(start_heading_rad)
     traj, heads, actions = [pos.tolist()], [float(heading)], []
+    try:
+        from jaxrov.numpy_env import NumpyCorridorEnv
+
+        env = NumpyCorridorEnv(dataclasses.replace(config, n_obstacles=len(radii)), seed=0)
+        obs = env.reset(
+            layout=dict(
+                start_pos_ned=pos,
+                start_heading_rad=heading,
+                obstacles_ned=obstacles,
+                obstacle_radii_m=radii,
+                current_ned_mps=np.zeros(2, np.float32),
+            )
+        )
+    except (ImportError, ValueError) as e:
+        env, fallback = None, f"jaxrov.task ({type(e).__name__}: {e})"
+    if env is not None:
+        info = {"outcome": task.TIMEOUT, "episode_return": 0.0}
+        for _ in range(config.max_steps):
+            a = int(np.argmax(policy.probs(obs)))
+            obs, _, terminated, truncated, info = env.step(a)
+            traj.append(np.asarray(env.pos_ned).tolist())
+            heads.append(float(env.heading_rad))
+            actions.append(a)
+            if terminated or truncated:
+                break
+        return {
+            "engine": "jaxrov.numpy_env",
+            "trajectory_ned": traj,
+            "headings_rad": heads,
+            "actions": actions,
+            "outcome": task.OUTCOME_NAMES[int(info["outcome"])],
+            "episode_return": float(info["episode_return"]),
+        }
     outcome = task.TIMEOUT
     for _ in range(config.max_steps):
         obs = task.observe(config, pos, heading, obstacles, radii)
@@ -115,11 +150,12 @@ def shadow_run(
             outcome = code
             break
     return {
-        "engine": "jaxrov.task",
+        "engine": fallback,
         "trajectory_ned": traj,
         "headings_rad": heads,
         "actions": actions,
         "outcome": task.OUTCOME_NAMES[outcome],
+        "episode_return": None,
     }
 
 
