@@ -42,14 +42,28 @@ def mission(**kw):
 
 
 @pytest.fixture(scope="module")
-def demo_policy(tmp_path_factory):
-    """A small imitation policy fitted here in NumPy (~3 s): see jaxrov.deploy.imitation."""
-    config = CorridorConfig()
-    layers, mean, var, _ = fit_imitation_policy(
-        config, seed=0, samples=12000, epochs=8, dagger_rounds=2
-    )
-    path = tmp_path_factory.mktemp("policy") / "policy.npz"
-    save_policy(path, layers, mean, var, config, info={"kind": "imitation-demo"})
+def demo_policy(request, tmp_path_factory):
+    """A small imitation policy fitted in NumPy (~3 s, see jaxrov.deploy.imitation), cached
+    in pytest's cache under a hash of the code that produces it."""
+    import hashlib
+
+    import jaxrov.deploy.imitation as imitation
+    import jaxrov.task
+
+    kw = dict(seed=0, samples=12000, epochs=8, dagger_rounds=2)
+    h = hashlib.sha256(repr(kw).encode())
+    for mod in (imitation, jaxrov.task):
+        with open(mod.__file__, "rb") as f:
+            h.update(f.read())
+    try:
+        cache = request.config.cache.mkdir("jaxrov-deploy")
+    except Exception:  # noqa: BLE001 - no cache (e.g. -p no:cacheprovider)
+        cache = tmp_path_factory.mktemp("policy")
+    path = cache / f"imitation-{h.hexdigest()[:16]}.npz"
+    if not path.exists():
+        config = CorridorConfig()
+        layers, mean, var, _ = fit_imitation_policy(config, **kw)
+        save_policy(path, layers, mean, var, config, info={"kind": "imitation-demo"})
     return NumpyPolicy.load(path)
 
 
