@@ -241,6 +241,9 @@ def test_signing_key_file_formats(tmp_path):
     assert L.read_signing_key(tmp_path / "raw") == key == L.read_signing_key(tmp_path / "hex")
     with pytest.raises(ValueError, match="32 raw bytes"):
         L.read_signing_key(tmp_path / "short")
+    import hashlib
+
+    assert L.key_from_passphrase("harbour") == hashlib.sha256(b"harbour").digest()  # MAVProxy
 
 
 def run_cli(*args, timeout=60, **kw):

@@ -27,6 +27,12 @@ MAVLink 2 signing (``--signing-key``): we sign everything we send with a 32-byte
 and, with a key, accept only correctly signed messages from the vehicle. Signing
 *authenticates* (SHA-256 based, truncated 48-bit signature with a timestamp against replay);
 it does not *encrypt*: anyone on the link can still read the telemetry and commands.
+Provisioning: install the key on the autopilot once over a trusted link (MAVProxy
+``signing setup PASSPHRASE`` or Mission Planner's "MAVLink Signing" dialog, which send
+SETUP_SIGNING), and store the same 32 bytes on the companion computer
+(:func:`key_from_passphrase` reproduces MAVProxy's key). ArduPilot enforces signing only on
+its non-USB MAVLink channels: it always accepts unsigned messages on channel 0 (USB on
+most boards) and RADIO_STATUS, so check which channel the companion computer uses.
 """
 
 from __future__ import annotations
@@ -98,6 +104,14 @@ def read_signing_key(path: str | os.PathLike) -> bytes:
     raise ValueError(
         f"{path}: a signing key must be 32 raw bytes or 64 hex digits, found {len(data)} bytes"
     )
+
+
+def key_from_passphrase(passphrase: str) -> bytes:
+    """The 32-byte key MAVProxy's ``signing setup PASSPHRASE`` installs: SHA-256 of the
+    ASCII passphrase. Write it to a file (mode 600) for ``--signing-key``."""
+    import hashlib
+
+    return hashlib.sha256(passphrase.encode("ascii")).digest()
 
 
 def signing_timestamp() -> int:
