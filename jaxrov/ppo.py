@@ -326,7 +326,8 @@ class Trainer(NamedTuple):
     """What :func:`make_train` returns. ``init(key) -> TrainState`` (seeds batched),
     ``update(state) -> (state, metrics)`` one pure iteration on one seed and one device,
     ``run_chunk(state, n) -> (state, metrics (n, K) each)`` jitted and sharded,
-    ``actor_logits(params, obs_stats, raw_obs) -> logits``."""
+    ``actor_logits(params, obs_stats, raw_obs) -> logits``, ``place(state)`` puts a state
+    (e.g. restored from a checkpoint) where ``run_chunk`` expects it."""
 
     config: PPOConfig
     env: Any
@@ -338,6 +339,7 @@ class Trainer(NamedTuple):
     update: Callable
     run_chunk: Callable
     actor_logits: Callable
+    place: Callable
 
 
 DEVICE_AXIS = "devices"
@@ -536,17 +538,27 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
                               out_specs=(specs(ts), P()), check_vma=False)
             return f(ts)
 
+        init_seeds = jax.jit(jax.vmap(init_one))
+
         def init(key):
-            keys = jax.random.split(key, config.num_seeds)
-            return shard(jax.jit(jax.vmap(init_one))(keys))
+            return shard(init_seeds(jax.random.split(key, config.num_seeds)))
+
+        place = shard
     else:
         run_chunk = jax.jit(chunk, static_argnums=1)
 
+        init_seeds = jax.jit(jax.vmap(init_one))
+
         def init(key):
-            return jax.jit(jax.vmap(init_one))(jax.random.split(key, config.num_seeds))
+            return init_seeds(jax.random.split(key, config.num_seeds))
+
+        def place(ts):
+            # Uncommitted arrays, as init returns: a restored (device-committed) state would
+            # otherwise miss run_chunk's compilation cache and compile it again.
+            return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), ts)
 
     return Trainer(config, env, env_params, actor, critic, n_dev, init, update, run_chunk,
-                   actor_logits)
+                   actor_logits, place)
 
 
 def actor_layers(actor_params) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -762,6 +774,24 @@ def _fmt_time(s: float) -> str:
     return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
+# Fields that do not change the compiled program: runs differing only in these share one
+# trainer (and its compilations) within a process, e.g. a run and its resumption.
+_RUN_ONLY_FIELDS = ("seed", "checkpoint_every", "keep_checkpoints", "eval_layouts", "eval_seed")
+_TRAINERS: dict = {}
+
+
+def _cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: tuple):
+    key = (dataclasses.replace(config, **{f: getattr(PPOConfig, f) for f in _RUN_ONLY_FIELDS}),
+           env_cfg, devices)
+    if key not in _TRAINERS:
+        if len(_TRAINERS) >= 4:  # bound the memory held by compiled programs
+            _TRAINERS.pop(next(iter(_TRAINERS)))
+        env = env_mod.CorridorEnv(env_cfg, pool_size=config.pool_size)
+        env_params = env.default_params
+        _TRAINERS[key] = (env, env_params, make_train(config, env, env_params, list(devices)))
+    return _TRAINERS[key]
+
+
 def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None = None,
           resume: str | None = None, log: Callable[[str], None] = print,
           devices: Sequence | None = None, stop_after_chunks: int | None = None) -> dict:
@@ -790,14 +820,13 @@ def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None 
         json.dump(resolved, f, indent=2)
 
     t_start = time.time()
-    env = env_mod.CorridorEnv(env_cfg, pool_size=config.pool_size)
-    env_params = env.default_params
-    trainer = make_train(config, env, env_params, devices)
+    env, env_params, trainer = _cached_trainer(config, env_cfg, tuple(devices))
     ts = trainer.init(jax.random.PRNGKey(config.seed))
     ckpt = Checkpointer(run_dir, config.keep_checkpoints)
     rows = read_metrics(run_dir) if resume else []
     if resume is not None:
         ts, meta = ckpt.restore(ts)
+        ts = trainer.place(ts)
         log(f"resumed {run_dir} at update {int(meta['update'])} "
             f"({int(meta['env_steps']):,} env steps)")
         # Drop metric rows written after the checkpoint (the run was stopped mid-way).
@@ -886,8 +915,10 @@ def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None 
     for s in range(k_seeds):
         params = seed_slice(ts.params, s)
         stats = seed_slice(ts.obs_stats, s)
-        res = evaluate_greedy(actor_fn, (params["actor"], stats), env, env_params,
-                              config.eval_layouts, config.eval_seed)
+        # An interrupted run is exported but not evaluated (it is meant to be resumed).
+        res = None if interrupted else evaluate_greedy(
+            actor_fn, (params["actor"], stats), env, env_params, config.eval_layouts,
+            config.eval_seed)
         evals.append(res)
         name = "policy.npz" if k_seeds == 1 else f"policy_seed{config.seed + s}.npz"
         info = {"run": os.path.abspath(run_dir), "seed": config.seed + s,
@@ -927,12 +958,16 @@ def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None 
                 log(f"  seed {s} {key:<21} mean {c['mean']:7.3f}  median {c['median']:7.3f}  "
                     f"min {c['min']:7.3f}  max {c['max']:7.3f}")
     for s, res in enumerate(evals):
+        if res is None:
+            continue
         log(f"Greedy evaluation, seed {config.seed + s}, {res['episodes']} held-out layouts "
             f"(layout seed {res['seed']}): success {res['success']:.3f}  collision "
             f"{res['collision']:.3f}  out-of-area {res['out_of_area']:.3f}  timeout "
             f"{res['timeout']:.3f}  return {res['return_mean']:.2f}")
     log(f"Run folder: {run_dir} (policy.npz, metrics.jsonl/csv, training_curves.png, "
         "checkpoints/, config.json, summary.json)")
+    result["state"] = ts  # not in summary.json: the final TrainState, for notebooks and tests
+    result["interrupted"] = interrupted
     return result
 
 

@@ -1,0 +1,87 @@
+"""Training throughput of jaxrov.ppo: env-steps/s of whole PPO updates (rollout + GAE +
+epochs x minibatches), for the default and the paper preset; compilation timed apart.
+
+    python benchmarks/train_throughput.py                # both presets
+    python benchmarks/train_throughput.py --preset paper --updates 40 --num-envs 65
+
+The figure is env steps (transitions collected and learned from) per second of wall clock,
+after compilation, with everything the update does; environment construction (the reset
+pool) and compilation are reported separately. For reference: Stable-Baselines3 PPO with the
+paper's settings runs about 800 env-steps/s on a 2-core CPU of this class (the paper's 7020
+iterations x 1950 steps would take about five hours there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import numpy as np
+
+from jaxrov import env as env_mod
+from jaxrov import ppo
+
+
+def measure(preset: str, updates: int, repeats: int, **overrides) -> dict:
+    cfg = ppo.make_config(preset, updates_per_chunk=updates, **overrides)
+    t0 = time.perf_counter()
+    env = env_mod.CorridorEnv(pool_size=cfg.pool_size)
+    params = env.default_params
+    jax.block_until_ready(params.reset_pool.obs)
+    t_env = time.perf_counter() - t0
+    trainer = ppo.make_train(cfg, env, params)
+    t0 = time.perf_counter()
+    ts = trainer.init(jax.random.PRNGKey(0))
+    jax.block_until_ready(ts.obs)
+    t_init = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    compiled = trainer.run_chunk.lower(ts, updates).compile()
+    t_compile = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ts, m = compiled(ts)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    steps = updates * cfg.batch_size * cfg.num_seeds
+    best = min(times)
+    return {"preset": preset, "num_envs": cfg.num_envs, "num_steps": cfg.num_steps,
+            "epochs": cfg.update_epochs, "minibatches": cfg.num_minibatches,
+            "seeds": cfg.num_seeds, "env_pool_s": t_env, "init_s": t_init,
+            "compile_s": t_compile, "steps_per_s_best": steps / best,
+            "steps_per_s_median": steps / float(np.median(times)),
+            "s_per_update": best / updates}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", choices=["default", "paper", "both"], default="both")
+    p.add_argument("--updates", type=int, default=None,
+                   help="updates per timed call (default: 10 default / 20 paper)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--num-envs", type=int, default=None)
+    p.add_argument("--num-seeds", type=int, default=None)
+    args = p.parse_args(argv)
+    presets = ["default", "paper"] if args.preset == "both" else [args.preset]
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    print(f"devices: {jax.devices()}  cpus: {os.cpu_count()}  load average: {load}")
+    for preset in presets:
+        over = {k: v for k, v in (("num_envs", args.num_envs), ("num_seeds", args.num_seeds))
+                if v is not None}
+        n = args.updates or (10 if preset == "default" else 20)
+        r = measure(preset, n, args.repeats, **over)
+        print(f"{preset:>8}: {r['num_envs']} envs x {r['num_steps']} steps, {r['epochs']} epochs x "
+              f"{r['minibatches']} minibatches, {r['seeds']} seed(s): "
+              f"{r['steps_per_s_best']:,.0f} env-steps/s best, {r['steps_per_s_median']:,.0f} "
+              f"median ({r['s_per_update'] * 1e3:.1f} ms/update); compile {r['compile_s']:.1f} s, "
+              f"init {r['init_s']:.1f} s, reset pool {r['env_pool_s']:.1f} s")
+        if preset == "paper":
+            hours = 7020 * 1950 / r["steps_per_s_best"] / 3600
+            print(f"          the paper's 7020 x 1950 steps would take {hours:.2f} h "
+                  f"({r['steps_per_s_best'] / 800:.0f}x the ~800 steps/s of SB3 PPO)")
+
+
+if __name__ == "__main__":
+    main()

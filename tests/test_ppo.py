@@ -1,0 +1,318 @@
+"""Tests of jaxrov.ppo: configuration, GAE and truncation bootstrap, observation statistics,
+a CI-sized run that learns, the run folder, checkpoints / resume / determinism, the CLI, and
+sharding across two (forced host) devices."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from jaxrov import env as env_mod
+from jaxrov import export, ppo
+
+# Learns the corridor with 4 obstacles within ~200k steps (a few seconds once compiled); the
+# KL penalty is on so that the adaptive coefficient is exercised. Every run-level test below
+# uses this configuration so that they share one compilation (see ppo._cached_trainer).
+LEARN = dict(num_envs=256, num_steps=16, total_steps=200_000, hidden_sizes=(64, 64),
+             pool_size=1024, updates_per_chunk=10, eval_layouts=200, checkpoint_every=2,
+             lr=2e-3, kl_target=0.01)
+EASY_ENV = {"n_obstacles": 4}
+
+
+def quiet(_):
+    pass
+
+
+# ---- configuration ----------------------------------------------------------------------
+def test_presets_and_validation_errors():
+    paper = ppo.make_config("paper")
+    assert (paper.lr, paper.gamma, paper.gae_lambda, paper.clip_eps, paper.kl_target) == (
+        2.5e-4, 0.95, 1.0, 0.3, 0.01)
+    assert (paper.update_epochs, paper.num_steps, paper.batch_size) == (30, 30, 1950)
+    assert abs(paper.minibatch_size - 128) <= 2 and paper.batch_size % paper.num_minibatches == 0
+    assert ppo.make_config().num_envs == 2048
+    with pytest.raises(ValueError, match="unknown preset"):
+        ppo.make_config("nope")
+    with pytest.raises(ValueError, match="unknown PPO option"):
+        ppo.make_config(learning_rate=1e-3)
+    with pytest.raises(ValueError, match="not divisible by num_minibatches"):
+        ppo.make_config(num_envs=10, num_steps=3, num_minibatches=4).validate()
+    with pytest.raises(ValueError, match="num_envs must be a positive integer"):
+        ppo.make_config(num_envs=-1).validate()
+    with pytest.raises(ValueError, match="gamma must lie in"):
+        ppo.make_config(gamma=1.5).validate()
+    with pytest.raises(ValueError, match="divisible by the 2 devices"):
+        ppo.make_config(num_envs=33).validate(num_devices=2)
+    # Whole chunks: the update count is rounded up to a multiple of the chunk.
+    c = ppo.make_config(num_envs=4, num_steps=5, total_steps=101, updates_per_chunk=4)
+    assert (c.updates_per_call, c.num_updates) == (4, 8)
+
+
+def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
+    cases = [
+        (["--num-envs", "32", "--num-steps", "8", "--num-minibatches", "3"], "not divisible"),
+        (["--num-envs", "-5"], "positive integer"),
+        (["--preset", "nope"], "unknown preset"),
+        (["--env", "bogus=1"], "unknown environment option"),
+        (["--resume", str(tmp_path)], "no config.json"),
+        (["--lr", "fast"], "invalid float"),
+    ]
+    for argv, msg in cases:
+        with pytest.raises(SystemExit) as e:
+            ppo.main(argv)
+        assert e.value.code == 2
+        assert msg in capsys.readouterr().err, argv
+    assert not os.listdir(tmp_path)
+
+
+# ---- pieces of the update -------------------------------------------------------------
+def test_gae_matches_brute_force():
+    rng = np.random.default_rng(0)
+    t, b, gamma, lam = 7, 3, 0.9, 0.8
+    r = rng.normal(size=(t, b)).astype(np.float32)
+    v = rng.normal(size=(t, b)).astype(np.float32)
+    d = rng.random((t, b)) < 0.3
+    last = rng.normal(size=b).astype(np.float32)
+    adv, tgt = ppo.compute_gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last),
+                               gamma, lam)
+    # Brute force: A_t = sum_k (gamma lam)^k delta_{t+k}, stopping after an episode end.
+    v_next = np.concatenate([v[1:], last[None]], 0)
+    delta = r + gamma * v_next * (1 - d) - v
+    want = np.zeros((t, b))
+    for i in range(t):
+        for j in range(b):
+            acc, w = 0.0, 1.0
+            for k in range(i, t):
+                acc += w * delta[k, j]
+                if d[k, j]:
+                    break
+                w *= gamma * lam
+            want[i, j] = acc
+    np.testing.assert_allclose(adv, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(tgt, want + v, rtol=1e-5, atol=1e-5)
+
+
+def test_obs_stats_merge_equals_pooled_moments():
+    rng = np.random.default_rng(1)
+    batches = [rng.normal(3.0, 2.0, size=(n, 5)).astype(np.float32) for n in (50, 200, 7)]
+    s = ppo.ObsStats(jnp.zeros(5), jnp.ones(5), jnp.float32(0.0))
+    for x in batches:
+        s = s.merge(x.mean(0), x.var(0), jnp.float32(len(x)))
+    allx = np.concatenate(batches)
+    np.testing.assert_allclose(s.mean, allx.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(s.var, allx.var(0), rtol=1e-4)
+    assert float(s.count) == len(allx)
+
+
+@struct.dataclass
+class _ClockState:
+    t: jax.Array
+
+
+class _ForeverEnv:
+    """Reward 1 every step, the same observation, truncated (never terminated) every 5
+    steps: the true value is 1 / (1 - gamma); without the truncation bootstrap a critic
+    that cannot see the clock learns the mean of the 5..1-step partial sums instead."""
+
+    num_actions = 2
+
+    def observation_size(self, params=None):
+        return 3
+
+    def reset(self, key, params):
+        return jnp.ones(3), _ClockState(jnp.int32(0))
+
+    def step(self, key, state, action, params):
+        t = state.t + 1
+        trunc = t >= 5
+        obs = jnp.ones(3)
+        info = {"terminated": jnp.bool_(False), "truncated": trunc, "outcome": jnp.int32(0),
+                "final_obs": obs, "episode_return": t.astype(jnp.float32),
+                "episode_length": t}
+        return obs, _ClockState(jnp.where(trunc, 0, t)), jnp.float32(1.0), trunc, info
+
+
+def test_truncation_is_bootstrapped_not_terminal():
+    gamma = 0.8  # true value 5; the truncated-as-terminal value would be about 2.3
+    cfg = ppo.make_config(num_envs=16, num_steps=10, total_steps=16 * 10 * 60, hidden_sizes=(8,),
+                          gamma=gamma, gae_lambda=0.95, lr=1e-2, anneal_lr=False,
+                          updates_per_chunk=60, vf_coef=1.0)
+    env = _ForeverEnv()
+    trainer = ppo.make_train(cfg, env, None)
+    ts, _ = trainer.run_chunk(trainer.init(jax.random.PRNGKey(0)), 60)
+    s0 = ppo.seed_slice(ts, 0)
+    v = trainer.critic.apply(s0.params["critic"], s0.obs_stats.normalise(jnp.ones(3), 10.0))
+    assert abs(float(v[0]) - 1.0 / (1.0 - gamma)) < 0.5, float(v[0])
+    np.testing.assert_allclose(ppo.bootstrap_truncated(jnp.array([1.0, 1.0]),
+                                                       jnp.array([True, False]),
+                                                       jnp.array([4.0, 4.0]), 0.5), [3.0, 1.0])
+
+
+# ---- a run that learns, and its folder ------------------------------------------------
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("learn") / "run")
+    cfg = ppo.make_config(**LEARN)
+    res = ppo.train(cfg, EASY_ENV, out=out, log=quiet)
+    return cfg, out, res
+
+
+def test_ci_run_learns(learned):
+    cfg, out, res = learned
+    rows = ppo.read_metrics(out)
+    succ = [r["arrival_success_mean"] for r in rows]
+    assert succ[0] < 0.3  # the untrained policy seldom arrives
+    assert np.mean(succ[-5:]) > 0.7, succ[-5:]
+    ev = res["greedy_eval"][0]
+    assert ev["episodes"] == 200 and ev["success"] > 0.6, ev
+    assert abs(ev["success"] + ev["collision"] + ev["out_of_area"] + ev["timeout"] - 1) < 1e-6
+    # The same held-out layouts with the untrained network: far worse.
+    env, env_params, trainer = ppo._cached_trainer(cfg, ppo._make_env_config(EASY_ENV),
+                                                   tuple(jax.devices()))
+    ts0 = ppo.seed_slice(trainer.init(jax.random.PRNGKey(123)), 0)
+    ev0 = ppo.evaluate_greedy(ppo._ActorFn(trainer.actor, cfg.obs_clip),
+                              (ts0.params["actor"], ts0.obs_stats), env, env_params, 200,
+                              cfg.eval_seed)
+    assert ev0["success"] < 0.2 and ev["success"] > ev0["success"] + 0.4
+
+
+def test_run_folder_contents(learned):
+    cfg, out, res = learned
+    conf = json.load(open(os.path.join(out, "config.json")))
+    assert conf["ppo"]["num_envs"] == 256 and conf["env"]["n_obstacles"] == 4
+    rows = ppo.read_metrics(out)
+    assert len(rows) == cfg.num_updates
+    assert [r["env_steps"] for r in rows] == [(i + 1) * cfg.batch_size for i in range(len(rows))]
+    for key in ("arrival_success_mean", "episode_return_mean", "steps_per_s", "policy_loss",
+                "value_loss", "kl", "entropy"):
+        assert all(np.isfinite(r[key]) for r in rows), key
+    with open(os.path.join(out, "metrics.csv")) as f:
+        assert f.readline().strip().split(",")[:4] == ["update", "seed", "env_steps", "steps_per_s"]
+    with open(os.path.join(out, "training_curves.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    latest = sorted(int(d) for d in os.listdir(os.path.join(out, "checkpoints", "latest")))
+    assert latest[-1] == cfg.num_updates and len(latest) <= cfg.keep_checkpoints
+    assert len(os.listdir(os.path.join(out, "checkpoints", "best"))) == 1
+    summ = json.load(open(os.path.join(out, "summary.json")))
+    c = summ["curves"]["0"]["arrival_success_mean"]
+    assert c["min"] <= c["median"] <= c["max"] and c["min"] <= c["mean"] <= c["max"]
+    pol = export.NumpyPolicy.load(os.path.join(out, "policy.npz"))
+    assert pol.config.n_obstacles == 4 and pol.meta["info"]["greedy_eval"]["success"] > 0.6
+
+
+def test_exported_policy_matches_trained_actor_on_real_observations(learned):
+    cfg, out, res = learned
+    pol = export.NumpyPolicy.load(os.path.join(out, "policy.npz"))
+    ts = ppo.seed_slice(res["state"], 0)
+    env, env_params, trainer = ppo._cached_trainer(cfg, ppo._make_env_config(EASY_ENV),
+                                                   tuple(jax.devices()))
+    obs = np.asarray(env_params.reset_pool.obs[:500])
+    obs = np.concatenate([obs, np.asarray(ts.obs)])  # starts and mid-episode states
+    want = np.asarray(trainer.actor_logits(ts.params, ts.obs_stats, jnp.asarray(obs)))
+    np.testing.assert_allclose(pol.logits(obs), want, atol=1e-5, rtol=1e-5)
+    np.testing.assert_array_equal(pol.act(obs), want.argmax(-1))
+
+
+def test_checkpoint_restore_round_trip(learned):
+    cfg, out, res = learned
+    env, env_params, trainer = ppo._cached_trainer(cfg, ppo._make_env_config(EASY_ENV),
+                                                   tuple(jax.devices()))
+    template = trainer.init(jax.random.PRNGKey(99))
+    ck = ppo.Checkpointer(out, cfg.keep_checkpoints)
+    restored, meta = ck.restore(template)
+    ck.close()
+    assert meta["update"] == cfg.num_updates
+    for a, b in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(res["state"]),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# ---- resume, determinism, CLI ----------------------------------------------------------
+def _rows(out):
+    return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in ppo.read_metrics(out)]
+
+
+def test_resume_and_determinism(learned, tmp_path):
+    cfg, a, res_a = learned
+    b, c = str(tmp_path / "b"), str(tmp_path / "c")
+    res_b = ppo.train(cfg, EASY_ENV, out=b, log=quiet, stop_after_chunks=2)
+    assert res_b["interrupted"] and res_b["greedy_eval"] == [None]
+    # Same seed, same metrics (to the last bit).
+    assert _rows(b) == _rows(a)[:20]
+    with pytest.raises(FileExistsError, match="--resume"):
+        ppo.train(cfg, EASY_ENV, out=b, log=quiet)
+    res_b2 = ppo.train(cfg, EASY_ENV, resume=b, log=quiet)
+    # Stopped + resumed == straight through: identical metrics, final state and evaluation.
+    assert _rows(a) == _rows(b) and len(_rows(b)) == cfg.num_updates
+    for x, y in zip(jax.tree_util.tree_leaves(res_a["state"]),
+                    jax.tree_util.tree_leaves(res_b2["state"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert res_a["greedy_eval"] == res_b2["greedy_eval"]
+    # Another seed gives another run.
+    ppo.train(dataclasses.replace(cfg, seed=1), EASY_ENV, out=c, log=quiet, stop_after_chunks=1)
+    assert _rows(c)[0]["policy_loss"] != _rows(a)[0]["policy_loss"]
+    # RLlib's adaptive KL rule, applied between consecutive updates.
+    rows = _rows(a)
+    assert len({r["kl_coeff"] for r in rows}) > 1
+    for r0, r1 in zip(rows, rows[1:], strict=False):
+        k = r0["kl_coeff"] * (1.5 if r0["kl"] > 0.02 else 0.5 if r0["kl"] < 0.005 else 1.0)
+        assert r1["kl_coeff"] == pytest.approx(k, rel=1e-6)
+
+
+def test_cli_smoke_and_resume_guard(tmp_path, capsys):
+    out = str(tmp_path / "cli")
+    argv = ["--out", out, "--env", "n_obstacles=4"]
+    for k, v in LEARN.items():
+        argv += [f"--{k.replace('_', '-')}",
+                 ",".join(map(str, v)) if isinstance(v, tuple) else str(v)]
+    res = ppo.main(argv)
+    text = capsys.readouterr().out
+    assert "steps/s" in text and "ETA" in text
+    assert "arrival_success_mean  mean" in text and "Greedy evaluation" in text
+    assert "out-of-area" in text and res["env_steps"] == 50 * 4096
+    for name in ("policy.npz", "metrics.jsonl", "metrics.csv", "training_curves.png",
+                 "config.json", "summary.json"):
+        assert os.path.isfile(os.path.join(out, name)), name
+    with pytest.raises(SystemExit):
+        ppo.main(["--resume", out, "--lr", "0.1"])
+    assert "only --total-steps may change" in capsys.readouterr().err
+
+
+# ---- several devices -------------------------------------------------------------------
+def test_sharded_training_on_two_host_devices():
+    code = textwrap.dedent("""
+        import jax, numpy as np
+        from jaxrov import env as env_mod, ppo
+        assert len(jax.devices()) == 2
+        cfg = ppo.make_config(num_envs=32, num_steps=8, total_steps=512, hidden_sizes=(16,),
+                              num_minibatches=2, update_epochs=2, updates_per_chunk=2)
+        env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=256)
+        tr = ppo.make_train(cfg, env, env.default_params)
+        assert tr.num_devices == 2
+        ts = tr.init(jax.random.PRNGKey(0))
+        ts, m = tr.run_chunk(ts, 2)
+        assert len(ts.obs.sharding.device_set) == 2            # environments split
+        assert ts.obs.addressable_shards[0].data.shape == (1, 16, 84)
+        leaf = jax.tree_util.tree_leaves(ts.params)[0]
+        a, b = (np.asarray(s.data) for s in leaf.addressable_shards)
+        assert leaf.sharding.is_fully_replicated and np.array_equal(a, b)
+        assert all(np.all(np.isfinite(v)) for k, v in m.items() if k not in
+                   ("arrival_success_mean", "episode_return_mean", "episode_length_mean",
+                    "collision_rate", "out_of_area_rate", "timeout_rate"))
+        assert int(ts.update_step[0]) == 2
+        print("OK")
+    """)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
+
