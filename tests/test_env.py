@@ -201,6 +201,11 @@ def test_auto_reset_obs_comes_from_the_pool_and_final_obs_is_the_state_reached(p
     action = jnp.full((n,), 3, jnp.int32)
     obs, new_state, _, done, info = _VSTEP(keys, state, action, params)
     assert np.asarray(done).all()
+    # The step limit truncates (uniform random rollouts rarely reach it, so check it here).
+    trunc = np.asarray(info["truncated"])
+    assert trunc.sum() > n // 2
+    np.testing.assert_array_equal(np.asarray(info["outcome"])[trunc], TIMEOUT)
+    np.testing.assert_array_equal(np.asarray(info["episode_length"]), CFG.max_steps)
     # final_obs is observe(state before the reset), the same state step_env reaches.
     k_step = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
     obs_st, state_st, *_ = _VSTEP_ENV(k_step, state, action, params)
