@@ -208,7 +208,8 @@ def wall_clearance(config: CorridorConfig, points_ned):
     s = (points_ned - c) @ u  # position along the exit side, metres from corner c
     s0, s1 = sorted(float((g - c) @ u) for g in gate)
     level_with_gate = (s >= s0) & (s <= s1)
-    d_posts = grid.circle_clearance(points_ned, xp.asarray(gate), xp.zeros(2, dtype=points_ned.dtype))
+    posts = xp.asarray(gate)
+    d_posts = grid.circle_clearance(points_ned, posts, xp.zeros(2, dtype=points_ned.dtype))
     d_exit = xp.where(level_with_gate, np.inf, xp.minimum(d_exit, d_posts))
     return xp.minimum(xp.minimum(xp.minimum(sides[0], sides[1]), sides[2]), d_exit)
 
@@ -243,7 +244,8 @@ def cost_terms(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad,
 def nearest_action(config: CorridorConfig, dtheta_rad):
     """Index of the environment action whose heading change is nearest ``dtheta_rad``."""
     angles = jnp.asarray(config.action_angles_rad, jnp.float32)
-    return jnp.argmin(jnp.abs(grid.wrap_angle(dtheta_rad[..., None] - angles)), axis=-1).astype(jnp.int32)
+    err = jnp.abs(grid.wrap_angle(dtheta_rad[..., None] - angles))
+    return jnp.argmin(err, axis=-1).astype(jnp.int32)
 
 
 def decide(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obstacles_ned,

@@ -251,7 +251,10 @@ def summarise(result: dict, solvable: np.ndarray | None = None) -> dict:
     s["ci95"] = {name: list(wilson_interval(counts[name], n)) for name in OUTCOMES}
     s["counts"] = counts
     ok = outcome == task.SUCCESS
-    mean = lambda x: float(np.mean(x[ok])) if ok.any() else None  # noqa: E731
+    def mean(x):  # None when undefined (no success; no obstacles to clear): valid JSON
+        v = float(np.mean(x[ok])) if ok.any() else None
+        return v if v is not None and math.isfinite(v) else None
+
     s["success_path_length_m"] = mean(result["path_length_m"])
     s["success_steps"] = mean(result["steps"])
     s["success_min_clearance_m"] = mean(result["min_clearance_m"])
@@ -441,8 +444,8 @@ def _pct(s: dict, name: str) -> str:
 def markdown_table(report: dict) -> str:
     """The paper's table layout, our figures with 95 % intervals, the paper's beside them."""
     n = report["episodes"]
-    lines = [f"Over {n} identical layouts (seed {report['seed']}, {report['obstacles']} obstacles); "
-             "percent with 95 % Wilson intervals.", "",
+    lines = [f"Over {n} identical layouts (seed {report['seed']}, "
+             f"{report['obstacles']} obstacles); percent with 95 % Wilson intervals.", "",
              "| Method | Success % | Collisions % | Out-of-area % | Timeout % "
              "| Success % on solvable | Paper (100 ep., 10 obst.) S / C / O |",
              "|---|---|---|---|---|---|---|"]
@@ -478,7 +481,6 @@ def write_plots(ev: Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Polygon
 
     os.makedirs(out_dir, exist_ok=True)
     written = []
@@ -492,7 +494,8 @@ def write_plots(ev: Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]
         ax.bar([LABELS[m] for m in methods], v, bottom=bottom, color=colours[o], label=o)
         bottom += v
     ax.set_ylabel("% of episodes")
-    ax.set_title(f"Outcomes over {ev.report['episodes']} layouts ({ev.report['obstacles']} obstacles)")
+    ax.set_title(f"Outcomes over {ev.report['episodes']} layouts "
+                 f"({ev.report['obstacles']} obstacles)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     p = os.path.join(out_dir, "outcomes.png")
@@ -503,47 +506,33 @@ def write_plots(ev: Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]
     with_paths = [m for m in methods if "paths_ned" in ev.results.get(m, {})]
     if not with_paths:
         return written
+    from jaxrov import render  # the paper's 2D tool: workspace, gate, inflated obstacles
+
     path_colour = {"ppo": "tab:blue", "dwa": "tab:red", "dwa-tuned": "tab:purple",
                    "random": "tab:gray"}
-    c = ev.config
     k = min(num_layouts, ev.report["episodes"])
     cols = min(k, 2)
     rows = math.ceil(k / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 6 * rows), squeeze=False)
-    # East to the right, north up: the paper's image frame (x_img = east, y_img = -north)
-    # drawn with y growing upwards.
-    en = lambda p: np.asarray(p)[..., ::-1]  # noqa: E731  (north, east) -> (east, north)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 6.2 * rows), squeeze=False)
+    layouts = jax.tree_util.tree_map(np.asarray, ev.layouts)
     for i in range(rows * cols):
         ax = axes[i // cols][i % cols]
         if i >= k:
             ax.axis("off")
             continue
-        ax.add_patch(Polygon(en(c.workspace), closed=True, fill=False, color="k"))
-        g = en(c.gate)
-        ax.plot(g[:, 0], g[:, 1], color="tab:green", lw=4, label="gate")
-        obs = np.asarray(ev.layouts.obstacles_ned[i])
-        rad = np.asarray(ev.layouts.obstacle_radii_m[i])
-        for o, r in zip(obs, rad, strict=True):
-            ax.add_patch(Circle(en(o), r, color="0.35"))
-            ax.add_patch(Circle(en(o), r + c.safety_radius_m, fill=False, ls="--", color="0.35"))
-        s = en(ev.layouts.start_pos_ned[i])
-        ax.plot(*s, "ko", ms=5)
+        paths, outcomes = {}, {}
         for m in with_paths:
             res = ev.results[m]
-            n = int(res["steps"][i]) + 1
-            path = en(res["paths_ned"][i, :n])
-            name = task.OUTCOME_NAMES[int(res["outcome"][i])]
-            ax.plot(path[:, 0], path[:, 1], "-", color=path_colour[m], lw=1.6,
-                    label=f"{LABELS[m]}: {name}")
+            paths[LABELS[m]] = res["paths_ned"][i, : int(res["steps"][i]) + 1]
+            outcomes[LABELS[m]] = int(res["outcome"][i])
         solv = "solvable" if ev.solvable is None or ev.solvable[i] else "UNSOLVABLE"
-        ax.set_title(f"layout {i} (seed {ev.report['seed']}, {solv})", fontsize=10)
-        ax.set_aspect("equal")
-        lo, hi = c.workspace.min(0), c.workspace.max(0)
-        ax.set_xlim(lo[1] - 1, hi[1] + 1)
-        ax.set_ylim(lo[0] - 1, hi[0] + 1)
-        ax.set_xlabel("east (m)")
-        ax.set_ylabel("north (m)")
-        ax.legend(fontsize=7, loc="best", framealpha=0.85)
+        render.plot_trajectories(ev.config, layouts, paths, ax, outcomes=outcomes, index=i,
+                                 colors=[path_colour[m] for m in with_paths],
+                                 title=f"layout {i} (seed {ev.report['seed']}, {solv})")
+        # Only the paths in the legend, under the panel (panels sit side by side).
+        lines = [h for h in ax.get_lines() if h.get_gid() == "trajectory"]
+        ax.legend(handles=lines, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.09),
+                  frameon=False)
     fig.tight_layout()
     p = os.path.join(out_dir, "trajectories.png")
     fig.savefig(p, dpi=110)
@@ -586,7 +575,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         bad = [m for m in methods if m not in METHODS]
         if bad or not methods:
-            errors.append(f"--methods: unknown {bad or 'empty list'}; choose from {', '.join(METHODS)}")
+            errors.append(f"--methods: unknown {bad or 'empty list'}; "
+                          f"choose from {', '.join(METHODS)}")
         methods = list(dict.fromkeys(methods))
     else:
         methods = ["ppo", args.compare or "dwa"]

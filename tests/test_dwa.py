@@ -147,7 +147,6 @@ def test_wall_clearance_and_boundary_extension():
     # extension rejects candidates that would leave the area.
     o, r = with_obstacles()
     pos, heading = [12.0, 19.4], math.radians(90.0)
-    _, a_paper, _ = decide(pos, heading, o, r)
     walls = dwa.make_params(CFG, boundary=True, margin_m=0.0)
     t = _terms(CFG, walls, jnp.asarray(pos, jnp.float32), jnp.float32(heading),
                jnp.asarray(o), jnp.asarray(r))
