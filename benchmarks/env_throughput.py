@@ -184,23 +184,27 @@ def main(argv=None) -> int:
         f"layouts built in {jx['pool_s']:.2f} s (excluded); {jx['episodes']} episodes "
         f"finished in {jx['env_steps']} env-steps"
     )
-    ratios = []
+    ratios, cpu_ratios = [], []
     for pooled, label in (
         (False, "reset() samples a fresh layout"),
         (True, "reset(layout) from pre-sampled layouts"),
     ):
         npy = bench_numpy(args.numpy_steps, args.seed, pooled)
         ratio = jx["steps_per_s"] / npy["steps_per_s"]
+        cpu_ratio = jx["steps_per_cpu_s"] / npy["steps_per_cpu_s"]
         ratios.append(ratio)
+        cpu_ratios.append(cpu_ratio)
         print(
             f"NumPy single env, {label}: {args.numpy_steps} steps in {npy['seconds']:.2f} s "
             f"({npy['episodes']} episodes) -> {npy['steps_per_s']:.0f} env-steps/s wall-clock "
             f"({npy['steps_per_cpu_s']:.0f} per CPU-second); "
-            f"JAX/NumPy = {ratio:.0f}x"
+            f"JAX/NumPy = {ratio:.0f}x wall-clock, {cpu_ratio:.0f}x per CPU-second"
         )
     print(
         f"summary: JAX {jx['steps_per_s'] / 1e6:.2f}M env-steps/s, "
-        f"{min(ratios):.0f}x-{max(ratios):.0f}x the single-env NumPy loop"
+        f"{min(ratios):.0f}x-{max(ratios):.0f}x the single-env NumPy loop wall-clock; "
+        f"per CPU-second {jx['steps_per_cpu_s'] / 1e6:.2f}M, "
+        f"{min(cpu_ratios):.0f}x-{max(cpu_ratios):.0f}x"
     )
     print(
         "note: wall-clock figures are the headline; on a machine shared with other work they "
