@@ -649,6 +649,27 @@ def outcome_legend_handles():
 
 
 # ---- animation ----------------------------------------------------------------------------
+def headings_from_path(positions_ned, start_heading_rad) -> np.ndarray:
+    """Headings ``(T,)`` radians along a recorded path ``(T, 2)`` (NED metres).
+
+    A decision turns first, then advances along the new heading (:func:`jaxrov.task.move`),
+    so without a drift current the heading after step ``t`` is the direction of the move
+    ``p[t-1] -> p[t]``; ``headings[0]`` is the start heading. With a current the recorded
+    moves include the drift and these are course-over-ground angles instead. A zero-length
+    move (a frozen, finished episode) keeps the previous heading."""
+    p = _check_path(positions_ned)
+    h0 = np.asarray(start_heading_rad, dtype=np.float64)
+    if h0.shape != ():
+        raise ValueError(f"start_heading_rad must be a scalar, got shape {h0.shape}")
+    d = np.diff(p, axis=0)
+    moved = np.linalg.norm(d, axis=-1) > 1e-9
+    out = np.empty(len(p))
+    out[0] = h0
+    for t in range(1, len(p)):
+        out[t] = np.arctan2(d[t - 1, 1], d[t - 1, 0]) if moved[t - 1] else out[t - 1]
+    return out
+
+
 def animate_episode(
     config: CorridorConfig,
     layout,

@@ -271,3 +271,14 @@ def test_cli_writes_readme_figure(tmp_path):
         assert im.format == "PNG" and im.size[0] > 300
     with pytest.raises(SystemExit):
         render.main(["--index", "-1"])
+
+
+def test_headings_from_path_recovers_the_task_headings():
+    pos, head, _ = straight_run(CONFIG, LAYOUT, 5, 6)  # +30 deg per step
+    got = render.headings_from_path(pos, LAYOUT.start_heading_rad)
+    np.testing.assert_allclose(np.cos(got), np.cos(head), atol=1e-5)
+    np.testing.assert_allclose(np.sin(got), np.sin(head), atol=1e-5)
+    frozen = np.concatenate([pos, pos[-1:], pos[-1:]])  # a finished episode, frozen
+    assert np.allclose(render.headings_from_path(frozen, 0.0)[-3:], got[-1])
+    with pytest.raises(ValueError, match="scalar"):
+        render.headings_from_path(pos, np.zeros(2))
