@@ -324,6 +324,38 @@ def params_from_description(config: CorridorConfig, d: dict) -> dwa.DWAParams:
         raise ValueError(f"not a DWA setting description ({e!r}): {d}") from e
 
 
+def save_tuned(path: str, config: CorridorConfig, summary: dict) -> None:
+    """Cache a tuning result: the setting, the task it was tuned for, and how."""
+    from jaxrov.export import config_to_dict
+
+    with open(path, "w") as f:
+        json.dump({"params": summary["params"], "config": config_to_dict(config),
+                   "tuning": summary.get("tuning", {})}, f, indent=2)
+
+
+def load_tuned(path: str, config: CorridorConfig) -> dict:
+    """The cached setting in ``path`` (see :func:`save_tuned`); ``ValueError`` if it is not
+    one, or was tuned for another task (a different density, say)."""
+    from jaxrov.export import config_to_dict
+
+    with open(path) as f:
+        try:
+            cache = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"not JSON ({e})") from None
+    if not isinstance(cache, dict) or not {"params", "config"} <= set(cache):
+        raise ValueError("not a tuned-DWA cache (expected keys params, config)")
+    want = config_to_dict(config)
+    diff = sorted(k for k in set(want) | set(cache["config"])
+                  if want.get(k) != cache["config"].get(k))
+    if diff:
+        detail = ", ".join(f"{k} {cache['config'].get(k)} vs {want.get(k)}" for k in diff[:4])
+        raise ValueError(f"it was tuned for another task ({detail}); delete it or pass "
+                         "another --tuned path to tune again")
+    params_from_description(config, cache["params"])  # validates
+    return cache["params"]
+
+
 # ---- the protocol -----------------------------------------------------------------------
 def find_policy(path: str | None, runs_dir: str = "runs") -> str:
     """Resolve ``--policy``: a ``policy.npz``, a run folder holding one, or (None) the most
@@ -366,9 +398,13 @@ def evaluate(methods: Sequence[str], episodes: int = 1000, seed: int = 0,
 
     ``policy``: a loaded :class:`jaxrov.export.NumpyPolicy` (needed for ``ppo``; its task
     configuration is then the evaluation world, with ``obstacles`` overriding the
-    density). ``tuned``: a cached tuning result (``describe()`` dict) to skip the sweep.
+    density). ``tuned``: a cached setting (a ``DWAParams.describe()`` dict, as
+    :func:`load_tuned` returns) to skip the sweep.
     The oracle always runs (it is cheap) so success over solvable layouts is reported.
     """
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise ValueError(f"episodes must be in 1..{MAX_EPISODES} (indices from {TUNE_START} "
+                         f"are the tuning layouts), got {episodes}")
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
@@ -624,9 +660,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     tuned = None
     if "dwa-tuned" in args.method_list and args.tuned and os.path.isfile(args.tuned):
         try:
-            with open(args.tuned) as f:
-                tuned = json.load(f)
-            params_from_description(config, tuned)
+            tuned = load_tuned(args.tuned, config)
         except (OSError, ValueError) as e:
             raise SystemExit(f"error: --tuned {args.tuned}: {e}") from None
         print(f"dwa-tuned: cached setting from {args.tuned}")
@@ -637,8 +671,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     print()
     print(markdown_table(ev.report))
     if args.tuned and tuned is None and "dwa-tuned" in ev.report["methods"]:
-        with open(args.tuned, "w") as f:
-            json.dump(ev.report["methods"]["dwa-tuned"]["params"], f, indent=2)
+        save_tuned(args.tuned, config, ev.report["methods"]["dwa-tuned"])
         print(f"\ntuned DWA setting written to {args.tuned}")
     if args.json:
         with open(args.json, "w") as f:

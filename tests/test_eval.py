@@ -209,7 +209,8 @@ def test_cli_json_schema_and_plots(tmp_path, policy_file, capsys):
     out = tmp_path / "report.json"
     plots = tmp_path / "plots"
     tuned = tmp_path / "tuned.json"
-    tuned.write_text(json.dumps(dwa.make_params(CFG, beta=4.0, distances_m=[2.0]).describe()))
+    ev.save_tuned(str(tuned), CFG,
+                  {"params": dwa.make_params(CFG, beta=4.0, distances_m=[2.0]).describe()})
     ev.main(["--methods", "ppo,dwa,dwa-tuned,random,oracle", "--policy", str(policy_file),
              "--episodes", str(N), "--seed", "7", "--json", str(out), "--plots", str(plots),
              "--tuned", str(tuned)])
@@ -275,5 +276,8 @@ def test_cli_errors_come_before_any_compilation(tmp_path, monkeypatch):
         ev.main(["--methods", "dwa", "--obstacles", "200"])
     cache = tmp_path / "tuned.json"
     cache.write_text("{}")
-    with pytest.raises(SystemExit, match="--tuned"):
+    with pytest.raises(SystemExit, match="not a tuned-DWA cache"):
         ev.main(["--methods", "dwa-tuned", "--tuned", str(cache)])
+    ev.save_tuned(str(cache), CFG, {"params": dwa.paper_params(CFG).describe()})
+    with pytest.raises(SystemExit, match="tuned for another task .n_obstacles 10 vs 15"):
+        ev.main(["--methods", "dwa-tuned", "--tuned", str(cache), "--obstacles", "15"])
