@@ -773,22 +773,40 @@ def animate_episode(
 
 # ---- README figures -----------------------------------------------------------------------
 def readme_figures(
-    outdir, *, seed: int = 0, index: int = 0, config: CorridorConfig | None = None, dpi: int = 110
+    outdir,
+    *,
+    seed: int = 0,
+    index: int = 0,
+    config: CorridorConfig | None = None,
+    policy=None,
+    dpi: int = 110,
+    gif_dpi: int = 55,
 ) -> list[str]:
-    """Make the README's figures of the task (no training needed) and return their paths:
+    """Make the README's figures and return their paths.
 
-    * ``layout_observation.png``: layout ``index`` of evaluation seed ``seed`` (the layouts
-      ``python -m jaxrov.eval`` uses), the observation at the start drawn on the layout, and
-      the same observation as the policy's input vector.
+    * ``layout_observation.png`` (no training needed): layout ``index`` of evaluation seed
+      ``seed`` (the layouts ``python -m jaxrov.eval --seed`` uses), the observation at the
+      start drawn on the layout, and the same observation as the policy's input vector.
+    * with ``policy`` (a ``policy.npz`` path or a loaded :class:`jaxrov.export.NumpyPolicy`;
+      its task configuration is then the world): ``trajectories.png``, greedy PPO and the
+      paper-form DWA on layout ``index`` (run by :func:`jaxrov.eval.evaluate`, so they are
+      the evaluation's own episodes), and ``episode.gif``, the PPO episode animated with
+      the grid and rays at each decision.
 
     Samples layouts with :mod:`jaxrov.env` (imports JAX)."""
     from jaxrov.env import CorridorEnv  # the only JAX-dependent path of this module
 
-    config = config or CorridorConfig()
+    if policy is not None and not hasattr(policy, "jax_logits_fn"):
+        from jaxrov.export import NumpyPolicy
+
+        policy = NumpyPolicy.load(policy)
+    if config is None:
+        config = policy.config if policy is not None else CorridorConfig()
     outdir = os.fspath(outdir)
     os.makedirs(outdir, exist_ok=True)
     env = CorridorEnv(config, pool_size=0)
-    lay = layout_arrays(env.layouts(seed, index + 1), index)
+    layouts = env.layouts(seed, index + 1)
+    lay = layout_arrays(layouts, index)
     obs = task.observe(
         config,
         lay["start_pos_ned"].astype(np.float32),
@@ -805,32 +823,109 @@ def readme_figures(
     plot_observation(config, lay["start_pos_ned"], lay["start_heading_rad"], ax=ax_o, obs=obs)
     ax_o.set_title("observation at the start: grid cells and rays")
     ax_o.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    n_speed = config.grid_shape[0]
     plot_observation_vector(
-        config, obs, bottom.subplots(1, 2 + config.grid_shape[0], width_ratios=[0.4, 1.2, 1.6])
+        config,
+        obs,
+        bottom.subplots(1, 2 + n_speed, width_ratios=[0.4] + [1.2] * n_speed + [1.6]),
     )
-    out = os.path.join(outdir, "layout_observation.png")
-    fig.savefig(out, dpi=dpi)
+    out = [os.path.join(outdir, "layout_observation.png")]
+    fig.savefig(out[0], dpi=dpi)
     plt.close(fig)
-    return [out]
+    if policy is None:
+        return out
+
+    from jaxrov import eval as jeval  # imports JAX
+
+    ev = jeval.evaluate(
+        ["ppo", "dwa"],
+        episodes=index + 1,
+        seed=seed,
+        policy=policy,
+        config=config,
+        record_paths=True,
+        log=lambda *_: None,
+    )
+    paths, outcomes = {}, {}
+    for m, name in (("ppo", "PPO"), ("dwa", "DWA")):
+        res = ev.results[m]
+        paths[name] = res["paths_ned"][index, : int(res["steps"][index]) + 1]
+        outcomes[name] = int(res["outcome"][index])
+    ax = plot_trajectories(
+        config,
+        ev.layouts,
+        paths,
+        outcomes=outcomes,
+        index=index,
+        title=f"layout {index} of evaluation seed {seed}",
+    )
+    out.append(os.path.join(outdir, "trajectories.png"))
+    ax.figure.savefig(out[-1], dpi=dpi)
+    plt.close(ax.figure)
+    ppo_path = paths["PPO"]
+    out.append(
+        animate_episode(
+            config,
+            lay,
+            ppo_path,
+            headings_from_path(ppo_path, lay["start_heading_rad"]),
+            os.path.join(outdir, "episode.gif"),
+            outcome=outcomes["PPO"],
+            dpi=gif_dpi,
+            title=f"PPO, layout {index}",
+        )
+    )
+    return out
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m jaxrov.render",
-        description="Write the README's figures of the corridor task (layout and observation).",
+        description="Write the README's figures: the layout and what the vehicle sees "
+        "(layout_observation.png) and, with --policy, PPO and DWA on that layout "
+        "(trajectories.png) and the PPO episode animated (episode.gif).",
     )
     parser.add_argument(
         "--out", default="docs/figures", help="output directory (default docs/figures)"
     )
     parser.add_argument("--seed", type=int, default=0, help="evaluation layout seed (default 0)")
     parser.add_argument("--index", type=int, default=0, help="layout index in the seed (default 0)")
+    parser.add_argument("--policy", default=None, help="policy.npz (or a run folder holding one)")
     parser.add_argument("--dpi", type=int, default=110, help="resolution of the PNGs (default 110)")
+    parser.add_argument(
+        "--gif-dpi", type=int, default=55, help="resolution of the GIF (default 55)"
+    )
     args = parser.parse_args(argv)
     if args.index < 0:
         parser.error(f"--index must be >= 0, got {args.index}")
-    if not 30 <= args.dpi <= 600:
-        parser.error(f"--dpi must be in 30..600, got {args.dpi}")
-    for path in readme_figures(args.out, seed=args.seed, index=args.index, dpi=args.dpi):
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    for name in ("dpi", "gif_dpi"):
+        if not 30 <= getattr(args, name) <= 600:
+            parser.error(
+                f"--{name.replace('_', '-')} must be in 30..600, got {getattr(args, name)}"
+            )
+    policy = None
+    if args.policy is not None:
+        from jaxrov.export import NumpyPolicy, PolicyFileError
+
+        path = args.policy
+        if os.path.isdir(path):
+            path = os.path.join(path, "policy.npz")
+        if not os.path.isfile(path):
+            parser.error(f"--policy: no policy file at {path}")
+        try:
+            policy = NumpyPolicy.load(path)
+        except PolicyFileError as e:
+            parser.error(f"--policy {path}: {e}")
+    for path in readme_figures(
+        args.out,
+        seed=args.seed,
+        index=args.index,
+        policy=policy,
+        dpi=args.dpi,
+        gif_dpi=args.gif_dpi,
+    ):
         print(f"wrote {path} ({os.path.getsize(path) / 1024:.0f} KB)")
     return 0
 

@@ -282,3 +282,28 @@ def test_headings_from_path_recovers_the_task_headings():
     assert np.allclose(render.headings_from_path(frozen, 0.0)[-3:], got[-1])
     with pytest.raises(ValueError, match="scalar"):
         render.headings_from_path(pos, np.zeros(2))
+
+
+def test_cli_with_policy_writes_trajectories_and_gif(tmp_path):
+    from jaxrov import export
+
+    rng = np.random.default_rng(0)
+    sizes = (CONFIG.observation_size, 16, CONFIG.num_actions)
+    layers = [
+        (rng.normal(0, 0.3, (a, b)), np.zeros(b))
+        for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+    ]
+    pol = export.save_policy(
+        tmp_path / "policy.npz", layers, np.zeros(sizes[0]), np.ones(sizes[0]), CONFIG
+    )
+    out = tmp_path / "figs"
+    assert (
+        render.main(["--out", str(out), "--policy", str(pol), "--dpi", "40", "--gif-dpi", "40"])
+        == 0
+    )
+    for name in ("layout_observation.png", "trajectories.png", "episode.gif"):
+        assert 1000 < (out / name).stat().st_size < 300_000, name
+    with Image.open(out / "episode.gif") as im:
+        assert im.n_frames >= 2
+    with pytest.raises(SystemExit):
+        render.main(["--out", str(out), "--policy", str(tmp_path / "missing.npz")])
