@@ -162,7 +162,8 @@ def default_sweep(config: CorridorConfig) -> list[dict]:
     ``alpha`` stays 1: scaling ``J`` by a positive constant leaves the argmax unchanged,
     so only ``beta / alpha`` and ``gamma / alpha`` matter. ``gamma`` matters only when the
     candidates have several distances. 5 candidate sets x 4 beta x 4 margins x 2 D_max x
-    2 wall settings = 320 settings.
+    2 wall settings = 320 settings, plus the paper setting itself (so the tuned DWA is at
+    least as good as it on the tuning layouts): 321.
     """
     step = config.step_length_m
     cand_sets = [((step,), (1.0,)), ((2 * step,), (1.0,)), ((3 * step,), (1.0,)),
@@ -173,6 +174,7 @@ def default_sweep(config: CorridorConfig) -> list[dict]:
         for gamma in gammas:
             out.append(dict(alpha=1.0, beta=beta, gamma=gamma, margin_m=margin,
                             clear_max_m=dmax, boundary=wall, distances_m=dists))
+    out.append({})  # paper_params
     return out
 
 

@@ -17,7 +17,9 @@ The protocol, step by step:
    out of area, timeout: they sum to 1).
 3. **Policies** share one signature, ``policy(key, obs, state) -> action index ()``, for
    one vehicle (the rollout vmaps it): PPO reads ``obs``, DWA reads the state (positions
-   and obstacles), the random policy reads ``key``.
+   and obstacles), the random policy reads ``key``. Every method gets the same key
+   stream, so with the robustness knobs on (heading noise, observation noise) the noise
+   draws are common to all methods too.
 4. **Tuned DWA.** :func:`tune_dwa` runs the sweep of :func:`jaxrov.dwa.default_sweep`
    (settings x layouts, vmapped) on *tuning* layouts, indices ``TUNE_START ..`` of the same
    seed, disjoint from the evaluation layouts ``0 .. episodes - 1``, and keeps the best

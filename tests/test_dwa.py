@@ -217,3 +217,11 @@ def test_policy_runs_an_open_corridor_to_the_gate():
     first = int(np.argmax(np.asarray(done)))
     assert np.asarray(done).any() and int(outcome[first]) == task.SUCCESS
     assert 24 <= first + 1 <= 27  # about the straight-line crossing, 24 m at 1 m a step
+
+
+def test_default_sweep_is_valid_and_contains_the_paper_setting():
+    sweep = dwa.default_sweep(CFG)
+    assert len(sweep) == 321 and {} in sweep
+    settings = [dwa.make_params(CFG, **s).describe() for s in sweep]
+    assert PAPER.describe() in settings
+    assert len({repr(s) for s in settings}) == len(settings)  # no duplicates
