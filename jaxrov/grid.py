@@ -44,6 +44,24 @@ def unit_vectors(angle_rad):
     return xp.stack([xp.cos(angle_rad), xp.sin(angle_rad)], axis=-1)
 
 
+def rotated_unit_vectors(heading_rad, offsets_rad):
+    """Unit vectors ``(..., K, 2)`` of ``heading_rad[..., None] + offsets_rad``.
+
+    ``offsets_rad`` ``(K,)`` are usually constants (grid directions, ray angles): their
+    cosines and sines are then computed once in NumPy and rotated by the heading, so a batch pays one
+    ``cos``/``sin`` per vehicle instead of one per ray.
+    """
+    xp = namespace(heading_rad, offsets_rad)
+    if namespace(offsets_rad) is np:
+        off = np.asarray(offsets_rad, dtype=np.float64)
+        ca, sa = np.cos(off).astype(np.float32), np.sin(off).astype(np.float32)
+    else:  # traced offsets: same maths, computed in the graph
+        ca, sa = xp.cos(offsets_rad), xp.sin(offsets_rad)
+    ch = xp.cos(heading_rad)[..., None]
+    sh = xp.sin(heading_rad)[..., None]
+    return xp.stack([ch * ca - sh * sa, sh * ca + ch * sa], axis=-1)
+
+
 def wrap_angle(angle_rad):
     """Wrap angles to ``[-pi, pi)``."""
     return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
@@ -64,10 +82,13 @@ def ray_circle_hit(origin, direction, centres, radii):
       A tangent ray counts as a hit.
     """
     xp = namespace(origin, direction, centres, radii)
-    w = origin[..., None, :] - centres  # (..., N, 2): from centre to origin
-    b = xp.einsum("...rk,...nk->...rn", direction, w)  # (..., R, N): w . u
-    c = xp.sum(w * w, axis=-1) - radii * radii  # (..., N): |w|^2 - r^2
-    c = c[..., None, :]
+    # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
+    wx = origin[..., 0, None] - centres[..., 0]  # (..., N): from centre to origin
+    wy = origin[..., 1, None] - centres[..., 1]
+    ux = direction[..., 0][..., :, None]  # (..., R, 1)
+    uy = direction[..., 1][..., :, None]
+    b = ux * wx[..., None, :] + uy * wy[..., None, :]  # (..., R, N): w . u
+    c = (wx * wx + wy * wy - radii * radii)[..., None, :]  # (..., 1, N): |w|^2 - r^2
     disc = b * b - c
     # Nearest root of t^2 + 2 b t + c = 0; clamp keeps the untaken branch finite.
     t_near = -b - xp.sqrt(xp.maximum(disc, 0.0))
@@ -133,6 +154,33 @@ def ray_polygon_distance(origin, direction, vertices):
     s = _cross(ao, u) / safe
     valid = (~parallel) & (t >= 0.0) & (s >= 0.0) & (s <= 1.0)
     return xp.min(xp.where(valid, t, NO_HIT), axis=-1)
+
+
+def ray_convex_exit_distance(origin, direction, vertices):
+    """Distance along each ray from a point inside a convex polygon to its boundary.
+
+    The polygon is the intersection of its sides' half-planes, so the ray leaves it at
+    ``min_i d_i / (n_i . u)`` over the sides it moves towards (``n_i`` outward unit normal,
+    ``d_i`` the point's distance to side ``i``). Equal to :func:`ray_polygon_distance` from
+    inside, and much cheaper (no edge parameter, no crossing test). From outside the
+    polygon it returns 0: the point has already left it.
+
+    ``origin`` ``(..., 2)``; ``direction`` ``(..., R, 2)`` unit vectors; ``vertices``
+    ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
+    """
+    xp = namespace(origin, direction)
+    v = np.asarray(vertices, dtype=np.float64)
+    e = np.roll(v, -1, axis=0) - v
+    sign = np.sign(float(signed_area(v)))
+    n = sign * np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
+    off = np.sum(n * v, axis=-1)  # n_i . a_i
+    n = n.astype(np.float32)
+    # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
+    d = off.astype(np.float32) - (origin[..., 0, None] * n[:, 0] + origin[..., 1, None] * n[:, 1])
+    toward = direction[..., 0][..., :, None] * n[:, 0] + direction[..., 1][..., :, None] * n[:, 1]
+    t = xp.where(toward > 1e-12, d[..., None, :] / xp.where(toward > 1e-12, toward, 1.0), NO_HIT)
+    inside = xp.all(d >= 0.0, axis=-1)
+    return xp.where(inside[..., None], xp.min(t, axis=-1), 0.0)
 
 
 def signed_area(vertices):
@@ -205,7 +253,7 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
       heading_rad: ``(...)`` heading from north, clockwise.
       centres, radii: ``(..., N, 2)``, ``(..., N)`` obstacles already inflated by the
         vehicle's safety radius.
-      directions_rad: ``(K,)`` directions relative to the heading.
+      directions_rad: ``(K,)`` directions relative to the heading (constants).
       distances_m: ``(J,)`` detection distances, or ``(S, J)`` for the optional velocity
         dimension (one row of distances per speed); shared by every vehicle in a batch.
 
@@ -213,8 +261,7 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
       ``(..., J, K)`` (or ``(..., S, J, K)``) in {0, 1}, the dtype of ``position``.
     """
     xp = namespace(position, heading_rad, centres, directions_rad, distances_m)
-    angles = heading_rad[..., None] + directions_rad  # (..., K)
-    t = ray_circle_hit(position, unit_vectors(angles), centres, radii)  # (..., K)
+    t = ray_circle_hit(position, rotated_unit_vectors(heading_rad, directions_rad), centres, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
     return (t <= distances_m[..., None]).astype(position.dtype)
 

@@ -276,16 +276,17 @@ def occupancy(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii
     xp = namespace(pos_ned, heading_rad, obstacles_ned)
     dists = np.asarray(config.grid_speed_scales, np.float32)[:, None] * np.asarray(
         config.grid_distances_m, np.float32)[None, :]  # (S, J)
-    dirs = xp.asarray(np.asarray(config.grid_directions_rad, np.float32))
     return grid.occupancy_grid(pos_ned, heading_rad, obstacles_ned,
-                               radii_m + config.safety_radius_m, dirs, xp.asarray(dists))
+                               radii_m + config.safety_radius_m, config.grid_directions_rad,
+                               xp.asarray(dists))
 
 
 def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
-    """o3: q rays, distance to the workspace boundary / ray_max, clipped to [0, 1]."""
+    """o3: q rays, distance to the workspace boundary / ray_max, clipped to [0, 1]
+    (0 once the vehicle is outside the workspace)."""
     xp = namespace(pos_ned, heading_rad)
-    angles = heading_rad[..., None] + xp.asarray(np.asarray(config.ray_angles_rad, np.float32))
-    d = grid.ray_polygon_distance(pos_ned, grid.unit_vectors(angles), xp.asarray(config.workspace))
+    u = grid.rotated_unit_vectors(heading_rad, config.ray_angles_rad)
+    d = grid.ray_convex_exit_distance(pos_ned, u, config.workspace)
     return xp.clip(d / config.ray_max_m, 0.0, 1.0)
 
 
