@@ -45,6 +45,7 @@ import functools
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -151,7 +152,8 @@ class PPOConfig:
                 errors.append(f"{name} must lie in [0, 1], got {v!r}")
         if self.vf_clip_mode not in ("value", "loss"):
             errors.append(f"vf_clip_mode must be 'value' or 'loss', got {self.vf_clip_mode!r}")
-        if not self.hidden_sizes or not all(isinstance(h, int) and h > 0 for h in self.hidden_sizes):
+        hs = self.hidden_sizes
+        if not hs or not all(isinstance(h, int) and h > 0 for h in hs):
             errors.append(f"hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
         if not errors:
             if self.num_envs % num_devices:
@@ -250,7 +252,8 @@ class ObsStats:
         delta = batch_mean - self.mean
         total = self.count + batch_count
         mean = self.mean + delta * batch_count / total
-        m2 = self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
+        m2 = (self.var * self.count + batch_var * batch_count
+              + delta**2 * self.count * batch_count / total)
         return ObsStats(mean, m2 / total, total)
 
 
@@ -415,7 +418,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
 
         (env_state, last_obs), (traj, raw_obs) = jax.lax.scan(
             env_step, (ts.env_state, ts.obs), jax.random.split(k_roll, config.num_steps))
-        last_val = critic.apply(params["critic"], stats.normalise(last_obs, config.obs_clip))[..., 0]
+        last_nobs = stats.normalise(last_obs, config.obs_clip)
+        last_val = critic.apply(params["critic"], last_nobs)[..., 0]
 
         # -- GAE (the trace is cut at every episode end, truncations included) ----------
         adv, targets = compute_gae(traj.reward, traj.value, traj.done, last_val, config.gamma,
@@ -433,7 +437,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
                 m = pmean(a.mean())
                 s = jnp.sqrt(pmean(((a - m) ** 2).mean()))
                 a = (a - m) / (s + 1e-8)
-            pg = -jnp.minimum(ratio * a, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * a)
+            clipped = jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps)
+            pg = -jnp.minimum(ratio * a, clipped * a)
             v = critic.apply(p["critic"], tr.obs)[..., 0]
             if config.vf_clip_mode == "value":
                 v_clipped = tr.value + jnp.clip(v - tr.value, -config.vf_clip, config.vf_clip)
@@ -498,8 +503,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         metrics = {
             "arrival_success_mean": jnp.where(has_ep, rate(task.SUCCESS), jnp.nan),
             "episode_return_mean": jnp.where(has_ep, ep_mean(traj.episode_return), jnp.nan),
-            "episode_length_mean": jnp.where(has_ep, ep_mean(traj.episode_length.astype(jnp.float32)),
-                                             jnp.nan),
+            "episode_length_mean": jnp.where(
+                has_ep, ep_mean(traj.episode_length.astype(jnp.float32)), jnp.nan),
             "num_episodes": jnp.where(has_ep, n_ep, 0.0),
             "collision_rate": jnp.where(has_ep, rate(task.COLLISION), jnp.nan),
             "out_of_area_rate": jnp.where(has_ep, rate(task.OUT_OF_AREA), jnp.nan),
@@ -600,7 +605,8 @@ def _greedy_rollout(logits_fn, policy_params, env, env_params, max_steps, layout
         length = jnp.where(done, length, length + 1)
         return (obs, state, done | d, outcome, ret, length), None
 
-    init = (obs, state, jnp.zeros(n, bool), jnp.zeros(n, jnp.int32), jnp.zeros(n), jnp.zeros(n, jnp.int32))
+    init = (obs, state, jnp.zeros(n, bool), jnp.zeros(n, jnp.int32), jnp.zeros(n),
+            jnp.zeros(n, jnp.int32))
     (_, _, done, outcome, ret, length), _ = jax.lax.scan(body, init, jnp.arange(max_steps))
     outcome = jnp.where(done, outcome, task.TIMEOUT)
     return outcome, ret, length
@@ -637,7 +643,8 @@ class _ActorFn:
         return hash((self.actor, self.obs_clip))
 
     def __eq__(self, other):
-        return isinstance(other, _ActorFn) and (self.actor, self.obs_clip) == (other.actor, other.obs_clip)
+        return (isinstance(other, _ActorFn)
+                and (self.actor, self.obs_clip) == (other.actor, other.obs_clip))
 
     def __call__(self, policy_params, obs):
         params, stats = policy_params
@@ -661,7 +668,8 @@ class Checkpointer:
         opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
         self.latest = ocp.CheckpointManager(os.path.join(root, "latest"), options=opts)
         best_opts = ocp.CheckpointManagerOptions(
-            max_to_keep=1, create=True, best_fn=lambda m: m["arrival_success_mean"], best_mode="max")
+            max_to_keep=1, create=True, best_fn=lambda m: m["arrival_success_mean"],
+            best_mode="max")
         self.best = ocp.CheckpointManager(os.path.join(root, "best"), options=best_opts)
 
     def save(self, step: int, ts: TrainState, meta: dict, success: float | None):
@@ -676,7 +684,8 @@ class Checkpointer:
         step = self.best.best_step()
         if step is None:
             return None
-        meta = self.best.restore(step, args=self.ocp.args.Composite(meta=self.ocp.args.JsonRestore()))
+        args = self.ocp.args.Composite(meta=self.ocp.args.JsonRestore())
+        meta = self.best.restore(step, args=args)
         return meta["meta"].get("arrival_success_mean")
 
     def wait(self):
@@ -931,10 +940,9 @@ def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None 
         # policy.npz: the seed with the best final training success (not chosen on the
         # held-out evaluation, which stays an unbiased estimate).
         last_succ = [np.nanmean([r["arrival_success_mean"] or np.nan for r in rows
-                                 if r["seed"] == config.seed + s][-chunk_n:]) for s in range(k_seeds)]
+                                 if r["seed"] == config.seed + s][-chunk_n:])
+                     for s in range(k_seeds)]
         best = int(np.nanargmax(last_succ)) if np.any(np.isfinite(last_succ)) else 0
-        import shutil
-
         shutil.copyfile(paths[best], os.path.join(run_dir, "policy.npz"))
     summary = {}
     for s in range(k_seeds):

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 from flax import struct
 
-from jaxrov import env as env_mod
 from jaxrov import export, ppo
 
 # Learns the corridor with 4 obstacles within ~200k steps (a few seconds once compiled); the
@@ -293,17 +292,20 @@ def test_sharded_training_on_two_host_devices():
         from jaxrov import env as env_mod, ppo
         assert len(jax.devices()) == 2
         cfg = ppo.make_config(num_envs=32, num_steps=8, total_steps=512, hidden_sizes=(16,),
-                              num_minibatches=2, update_epochs=2, updates_per_chunk=2)
+                              num_minibatches=2, update_epochs=2, updates_per_chunk=2,
+                              num_seeds=2)  # seeds vmapped inside the sharded program
         env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=256)
         tr = ppo.make_train(cfg, env, env.default_params)
         assert tr.num_devices == 2
         ts = tr.init(jax.random.PRNGKey(0))
         ts, m = tr.run_chunk(ts, 2)
         assert len(ts.obs.sharding.device_set) == 2            # environments split
-        assert ts.obs.addressable_shards[0].data.shape == (1, 16, 84)
+        assert ts.obs.addressable_shards[0].data.shape == (2, 16, 84)  # (seeds, envs/2, D)
         leaf = jax.tree_util.tree_leaves(ts.params)[0]
         a, b = (np.asarray(s.data) for s in leaf.addressable_shards)
         assert leaf.sharding.is_fully_replicated and np.array_equal(a, b)
+        assert not np.array_equal(a[0], a[1])  # two seeds, two networks
+        assert m["policy_loss"].shape == (2, 2)  # (updates, seeds)
         assert all(np.all(np.isfinite(v)) for k, v in m.items() if k not in
                    ("arrival_success_mean", "episode_return_mean", "episode_length_mean",
                     "collision_rate", "out_of_area_rate", "timeout_rate"))
