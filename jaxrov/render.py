@@ -582,6 +582,7 @@ def plot_trajectories(
     colors: Sequence[str] | None = None,
     layout_kwargs: dict | None = None,
     title: str | None = None,
+    legend: str | None = "below",
 ):
     """Several controllers' paths on one layout, each ended by its outcome marker.
 
@@ -589,9 +590,13 @@ def plot_trajectories(
     ``"trajectory"``), positions from the start to the last position reached.
     ``outcomes``: ``{name: code or name}`` (:data:`jaxrov.task.OUTCOME_NAMES`); missing
     ones get no outcome marker. Lines have gid ``"trajectory"`` (label ``name: outcome``),
-    outcome markers gid ``"outcome"``. Returns the ``Axes``.
+    outcome markers gid ``"outcome"``. ``legend``: ``"below"`` (default) or ``"right"`` of
+    the axes, listing the trajectories only (:func:`plot_layout` explains the rest), or
+    None. Returns the ``Axes``.
     """
     config = _check_config(config)
+    if legend not in ("below", "right", None):
+        raise ValueError(f"legend must be 'below', 'right' or None, got {legend!r}")
     if not isinstance(trajectories, Mapping):
         trajectories = {"trajectory": trajectories}
     if len(trajectories) == 0:
@@ -605,6 +610,7 @@ def plot_trajectories(
     paths = {name: _check_path(p, f"trajectories[{name!r}]") for name, p in trajectories.items()}
     codes = {name: _outcome_code(o) for name, o in outcomes.items()}
     colors = list(colors) if colors is not None else list(_COLOURS)
+    ax = _new_ax(ax, figsize=(5.6, 7.0))
     ax = plot_layout(
         config, layout, ax, index=index, frame=frame, legend=False, **(layout_kwargs or {})
     )
@@ -633,7 +639,14 @@ def plot_trajectories(
             )
             m.set_gid("outcome")
     _label_axes(ax, frame, title)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    if legend is not None:
+        lines = [a for a in ax.lines if a.get_gid() == "trajectory"]
+        where = (
+            dict(loc="upper center", bbox_to_anchor=(0.5, -0.11))
+            if legend == "below"
+            else dict(loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        )
+        ax.legend(handles=lines, fontsize=8, frameon=False, **where)
     return ax
 
 
@@ -649,6 +662,41 @@ def outcome_legend_handles():
 
 
 # ---- animation ----------------------------------------------------------------------------
+class _PalettePillowWriter(animation.PillowWriter):
+    """matplotlib's PillowWriter, with every frame reduced to one shared palette of at
+    most ``colors`` colours, without dithering. Line art has few colours; dithered
+    anti-aliasing is what makes a default GIF large (3-4x here), and a shared palette
+    keeps colours steady from frame to frame."""
+
+    def __init__(self, *args, colors: int = 96, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.colors = colors
+
+    def finish(self):
+        from PIL import Image
+
+        frames = [f.convert("RGB") for f in self._frames]
+        # One palette from a strip of up to 8 frames spread over the episode, so colours
+        # that appear only in some frames (rays, cells, the outcome marker) keep theirs.
+        picks = [
+            frames[i] for i in np.linspace(0, len(frames) - 1, min(8, len(frames))).astype(int)
+        ]
+        w, h = picks[0].size
+        strip = Image.new("RGB", (w * len(picks), h))
+        for i, f in enumerate(picks):
+            strip.paste(f, (i * w, 0))
+        palette = strip.quantize(self.colors, method=Image.Quantize.MEDIANCUT)
+        self._frames = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+        self._frames[0].save(
+            self.outfile,
+            save_all=True,
+            append_images=self._frames[1:],
+            duration=int(1000 / self.fps),
+            loop=0,
+            optimize=True,
+        )
+
+
 def headings_from_path(positions_ned, start_heading_rad) -> np.ndarray:
     """Headings ``(T,)`` radians along a recorded path ``(T, 2)`` (NED metres).
 
@@ -765,7 +813,7 @@ def animate_episode(
     frame_ids = list(range(len(pos))) + [len(pos) - 1] * int(round(fps))
     anim = animation.FuncAnimation(fig, draw, frames=frame_ids, blit=False, repeat=False)
     try:
-        anim.save(path, writer=animation.PillowWriter(fps=fps), dpi=dpi)
+        anim.save(path, writer=_PalettePillowWriter(fps=fps), dpi=dpi)
     finally:
         plt.close(fig)
     return path
@@ -780,7 +828,7 @@ def readme_figures(
     config: CorridorConfig | None = None,
     policy=None,
     dpi: int = 110,
-    gif_dpi: int = 55,
+    gif_dpi: int = 80,
 ) -> list[str]:
     """Make the README's figures and return their paths.
 
@@ -893,7 +941,7 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", default=None, help="policy.npz (or a run folder holding one)")
     parser.add_argument("--dpi", type=int, default=110, help="resolution of the PNGs (default 110)")
     parser.add_argument(
-        "--gif-dpi", type=int, default=55, help="resolution of the GIF (default 55)"
+        "--gif-dpi", type=int, default=80, help="resolution of the GIF (default 80)"
     )
     args = parser.parse_args(argv)
     if args.index < 0:

@@ -169,6 +169,10 @@ def test_trajectories_lines_and_outcomes():
     assert [line.get_label().split(":")[0] for line in lines] == ["ahead", "right"]
     assert "collision" in lines[0].get_label()
     np.testing.assert_allclose(lines[0].get_xydata(), render.to_plot(ahead))
+    # The legend names the controllers only (the layout's elements are not repeated).
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == [
+        line.get_label() for line in lines
+    ]
     markers = by_gid(ax, "outcome", "lines")
     assert len(markers) == 2
     assert markers[0].get_marker() == render.OUTCOME_STYLE[task.COLLISION]["marker"]
@@ -230,6 +234,8 @@ def test_bad_inputs_raise(tmp_path):
         render.plot_trajectories(CONFIG, LAYOUT, {"a": np.zeros((5, 3))})
     with pytest.raises(ValueError, match="unknown outcome"):
         render.plot_trajectories(CONFIG, LAYOUT, {"a": np.zeros((5, 2))}, outcomes={"a": "crash"})
+    with pytest.raises(ValueError, match="legend"):
+        render.plot_trajectories(CONFIG, LAYOUT, {"a": np.zeros((5, 2))}, legend="left")
     with pytest.raises(ValueError, match="unknown trajectories"):
         render.plot_trajectories(CONFIG, LAYOUT, {"a": np.zeros((5, 2))}, outcomes={"b": 1})
     with pytest.raises(ValueError, match="observation must have shape"):
