@@ -72,12 +72,35 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=65536,
         help="JAX env reset-pool size (default 65536, the env's default)",
     )
+    p.add_argument(
+        "--devices",
+        type=_positive_int,
+        default=None,
+        help="host (CPU) devices to split the JAX batch across, one thread each "
+        "(default: the CPU count; 1 = a single XLA:CPU device, which runs one thread)",
+    )
     p.add_argument("--seed", type=int, default=0)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.devices is None:
+        args.devices = os.cpu_count() or 1
+    if args.num_envs % args.devices:
+        p.error(f"--num-envs {args.num_envs} must be divisible by --devices {args.devices}")
+    return args
 
 
-def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int) -> dict:
+def _set_host_devices(n: int) -> None:
+    """XLA:CPU runs one program on one thread; n host devices run n shards in parallel.
+    Must happen before JAX initialises its backend."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int,
+              devices: int = 1) -> dict:
+    _set_host_devices(devices)
     import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from jaxrov.env import CorridorEnv
 
@@ -89,26 +112,40 @@ def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int
     n_act = env.num_actions
     vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
+    devs = jax.devices()[:devices]
+    if len(devs) < devices:
+        raise RuntimeError(f"asked for {devices} devices, JAX sees {len(jax.devices())}")
+    local_envs = num_envs // devices
+
     def rollout(key, state, params):
+        # Each device steps its own share of the environments with its own keys.
+        key = jax.random.fold_in(key, jax.lax.axis_index("d"))
+
         def body(carry, k):
             state, checksum, episodes = carry
             k_a, k_s = jax.random.split(k)
-            action = jax.random.randint(k_a, (num_envs,), 0, n_act)
+            action = jax.random.randint(k_a, (local_envs,), 0, n_act)
             obs, state, reward, done, _ = vstep(
-                jax.random.split(k_s, num_envs), state, action, params
+                jax.random.split(k_s, local_envs), state, action, params
             )
             # Consume the observation so its computation is not dead code.
             return (state, checksum + obs.sum() + reward.sum(), episodes + done.sum()), None
 
         init = (state, jax.numpy.float32(0.0), jax.numpy.int32(0))
         (state, checksum, episodes), _ = jax.lax.scan(body, init, jax.random.split(key, steps))
-        return state, checksum, episodes
+        return state, jax.lax.psum(checksum, "d"), jax.lax.psum(episodes, "d")
 
+    mesh = Mesh(np.asarray(devs), ("d",))
+    batch, rep = PartitionSpec("d"), PartitionSpec()
+    sharded = jax.shard_map(rollout, mesh=mesh, in_specs=(rep, batch, rep),
+                            out_specs=(batch, rep, rep), check_vma=False)
     key = jax.random.PRNGKey(seed)
     k_reset, k_run = jax.random.split(key)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
         jax.random.split(k_reset, num_envs), params
     )
+    state = jax.device_put(state, NamedSharding(mesh, batch))
+    rollout = sharded
     t0 = time.perf_counter()
     compiled = jax.jit(rollout).lower(k_run, state, params).compile()
     compile_s = time.perf_counter() - t0
@@ -134,7 +171,7 @@ def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int
         "episodes": episodes,
         "env_steps": num_envs * steps * repeats,
         "backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
+        "devices": [str(d) for d in devs],
         "jax_version": jax.__version__,
     }
 
@@ -171,7 +208,8 @@ def main(argv=None) -> int:
         f"{platform.system()} {platform.release()}, Python {sys.version.split()[0]}, "
         f"NumPy {np.__version__}"
     )
-    jx = bench_jax(args.num_envs, args.steps, args.repeats, args.pool_size, args.seed)
+    jx = bench_jax(args.num_envs, args.steps, args.repeats, args.pool_size, args.seed,
+                   args.devices)
     print(f"jax: {jx['jax_version']}, backend {jx['backend']}, devices {jx['devices']}")
     print(
         f"JAX batched env: {args.num_envs} envs x {args.steps} steps (lax.scan), "

@@ -322,6 +322,36 @@ def test_validate_convex_quadrilateral_accepts_both_orientations():
 
 
 # ---- NumPy / JAX parity -----------------------------------------------------------------
+def test_ray_convex_exit_distance_equals_polygon_distance_inside_and_zero_outside():
+    rng = np.random.default_rng(11)
+    n_inside = 0
+    for _ in range(20):
+        quad = _random_convex_quad(rng)
+        origin = rng.uniform(-8, 8, size=(16, 2))
+        dirs = _rays(rng, 16, 12)
+        got = grid.ray_convex_exit_distance(origin, dirs, quad)
+        inside = grid.point_in_convex_polygon(origin, quad)
+        n_inside += inside.sum()
+        want = grid.ray_polygon_distance(origin, dirs, quad)
+        np.testing.assert_allclose(got[inside], want[inside], rtol=1e-5, atol=1e-5)  # float32
+        assert np.all(got[~inside] == 0.0)
+    assert 0 < n_inside < 320
+    # Parallel to two sides from inside a rectangle (both orientations of the corners).
+    rect = np.array([[0.0, 0.0], [0.0, 20.0], [25.0, 20.0], [25.0, 0.0]])
+    u = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    for q in (rect, rect[::-1]):
+        np.testing.assert_allclose(grid.ray_convex_exit_distance(np.array([5.0, 3.0]), u, q),
+                                   [20.0, 17.0, 5.0, 3.0], rtol=1e-6)
+
+
+def test_rotated_unit_vectors_equal_unit_vectors_of_the_sum():
+    rng = np.random.default_rng(12)
+    heading = rng.uniform(-4, 4, size=(8,))
+    off = np.radians([-45.0, -10.0, 0.0, 30.0, 170.0])
+    np.testing.assert_allclose(grid.rotated_unit_vectors(heading, off),
+                               grid.unit_vectors(heading[:, None] + off), atol=1e-6)
+
+
 def test_numpy_jax_parity_of_every_kernel():
     rng = np.random.default_rng(7)
     f = lambda *s: rng.uniform(-10, 10, size=s).astype(np.float32)  # noqa: E731
@@ -338,6 +368,8 @@ def test_numpy_jax_parity_of_every_kernel():
         (grid.segment_circle_hit, (origin, end, centres, radii)),
         (grid.circle_clearance, (origin, centres, radii)),
         (grid.ray_polygon_distance, (origin, dirs, quad)),
+        (lambda o, d: grid.ray_convex_exit_distance(o, d, quad), (origin, dirs)),
+        (lambda h: grid.rotated_unit_vectors(h, k_dirs), (heading,)),
         (grid.point_in_convex_polygon, (origin, quad)),
         (grid.corridor_progress, (origin, quad[0], quad[1], quad[2], quad[3])),
         (grid.segments_intersect, (origin, end, quad[0], quad[2])),
