@@ -281,7 +281,10 @@ class CorridorEnv:
         """One decision without auto-reset. Returns ``obs, state, reward, done, info``."""
         c = params.config
         self._check_action(action, c)
-        k_head, k_obs = jax.random.split(key)
+        # Keys are split only for the noise that is switched on (static): threefry is a
+        # noticeable share of a step on CPU.
+        k_head, k_obs = (jax.random.split(key) if c.heading_noise_std_rad > 0.0
+                         and c.position_noise_std_m > 0.0 else (key, key))
         angles = jnp.asarray(c.action_angles_rad, jnp.float32)
         dtheta = angles[jnp.clip(action, 0, c.num_actions - 1)]
         noise = (c.heading_noise_std_rad * jax.random.normal(k_head, ())
@@ -323,7 +326,8 @@ class CorridorEnv:
         c = params.config
         if params.reset_pool is not None:
             pool = params.reset_pool
-            k_idx, k_noise = jax.random.split(k_reset)
+            k_idx, k_noise = (jax.random.split(k_reset) if c.position_noise_std_m > 0.0
+                              else (k_reset, k_reset))
             idx = jax.random.randint(k_idx, (), 0, pool.obs.shape[0])
             layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts)
             state_re = _initial_state(layout, c)
