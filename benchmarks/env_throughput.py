@@ -69,8 +69,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--pool-size",
         type=_positive_int,
-        default=65536,
-        help="JAX env reset-pool size (default 65536, the env's default)",
+        default=16384,
+        help="JAX env reset-pool size (default 16384, the env's default)",
     )
     p.add_argument(
         "--devices",

@@ -22,9 +22,10 @@ Design choices, and why:
   a rejection sampler, ~20x the cost of a step) although few episodes end. Under ``vmap`` a
   per-env ``cond`` becomes a ``select`` and cannot skip that work. Instead
   ``default_params`` carries a pool of ``pool_size`` layouts *with their initial
-  observations* already computed: a reset is a gather. The pool is large (65 536
-  layouts by default) and drawn from a key stream disjoint from the evaluation layouts,
-  so evaluation stays held out; :meth:`CorridorEnv.with_reset_pool` draws a new pool (a
+  observations* already computed: a reset is a gather. The default pool holds 16 384
+  layouts (5.5 MB of initial observations, small enough to stay in cache: 65 536 costs
+  ~15 % of the throughput in ``benchmarks/env_throughput.py``), drawn from a key stream
+  disjoint from the evaluation layouts, so evaluation stays held out; :meth:`CorridorEnv.with_reset_pool` draws a new pool (a
   trainer can refresh it between chunks). With observation noise switched on the initial
   observation is recomputed at reset, since it is then random.
 * **Termination vs truncation.** Success, collision and leaving the area terminate; the
@@ -209,7 +210,7 @@ def _is_tracer(x) -> bool:
 class CorridorEnv:
     """The paper's corridor crossing, gymnax-style. See the module docstring."""
 
-    def __init__(self, config: CorridorConfig | None = None, pool_size: int = 65536,
+    def __init__(self, config: CorridorConfig | None = None, pool_size: int = 16384,
                  pool_seed: int = 0):
         if not isinstance(pool_size, int) or pool_size < 0:
             raise ValueError(f"pool_size must be a non-negative int, got {pool_size!r}")

@@ -80,7 +80,7 @@ class PPOConfig:
     anneal_lr: bool = True
     update_epochs: int = 4
     num_minibatches: int = 4
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = 0.5  # 0: no gradient clipping
     adam_eps: float = 1e-5
     # PPO objective
     gamma: float = 0.95  # see PRESETS: 0.99 learns to farm the progress reward
@@ -138,11 +138,11 @@ class PPOConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 errors.append(f"{name} must be a non-negative integer, got {v!r}")
-        for name in ("lr", "adam_eps", "max_grad_norm", "clip_eps", "vf_clip", "obs_clip"):
+        for name in ("lr", "adam_eps", "clip_eps", "vf_clip", "obs_clip"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 errors.append(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("vf_coef", "ent_coef", "kl_target", "kl_coeff"):
+        for name in ("vf_coef", "ent_coef", "kl_target", "kl_coeff", "max_grad_norm"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 errors.append(f"{name} must be a finite number >= 0, got {v!r}")
@@ -178,12 +178,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # environment until `train_batch_size` 1950 steps: 1950 / 30 = 65 environments x 30
     # steps. Its SGD minibatch of 128 does not divide 1950 (RLlib runs 15 of 128 plus one
     # of 30); we run 15 minibatches of 130. RLlib's vf_clip_param clips the squared value
-    # error itself (vf_clip_mode "loss"); lr is constant; advantages are standardised.
+    # error itself (vf_clip_mode "loss"); lr is constant; no gradient clipping (RLlib's
+    # grad_clip=None); advantages are standardised (per minibatch here).
     "paper": dict(
         num_envs=65, num_steps=30, num_minibatches=15, update_epochs=30, lr=2.5e-4,
         anneal_lr=False, gamma=0.95, gae_lambda=1.0, clip_eps=0.3, kl_target=0.01,
         kl_coeff=0.2, ent_coef=0.0, vf_coef=1.0, vf_clip=10.0, vf_clip_mode="loss",
-        max_grad_norm=40.0, total_steps=7020 * 1950, updates_per_chunk=20,
+        max_grad_norm=0.0, total_steps=7020 * 1950, updates_per_chunk=20,
     ),
 }
 
@@ -366,8 +367,10 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         lr_schedule = optax.linear_schedule(config.lr, 0.0, n_opt_steps)
     else:
         lr_schedule = optax.constant_schedule(config.lr)
-    tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
-                     optax.adam(lr_schedule, eps=config.adam_eps))
+    adam = optax.adam(lr_schedule, eps=config.adam_eps)
+    # max_grad_norm 0 switches clipping off (RLlib's default grad_clip=None).
+    tx = (optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+          if config.max_grad_norm > 0 else optax.chain(optax.identity(), adam))
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
