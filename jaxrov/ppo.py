@@ -383,10 +383,14 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
     def actor_logits(params, obs_stats, raw_obs):
         return actor.apply(params["actor"], obs_stats.normalise(raw_obs, config.obs_clip))
 
-    def init_one(key) -> TrainState:
-        k_a, k_c, k_env, k_run = jax.random.split(key, 4)
+    @jax.jit
+    def init_params(key):
+        k_a, k_c, _, _ = jax.random.split(key, 4)
         dummy = jnp.zeros((obs_size,), jnp.float32)
-        params = {"actor": actor.init(k_a, dummy), "critic": critic.init(k_c, dummy)}
+        return {"actor": actor.init(k_a, dummy), "critic": critic.init(k_c, dummy)}
+
+    def init_one(key, params) -> TrainState:
+        _, _, k_env, k_run = jax.random.split(key, 4)
         obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), env_params)
         return TrainState(params=params, opt_state=tx.init(params),
                           obs_stats=ObsStats.create(obs_size), env_state=env_state, obs=obs,
@@ -521,6 +525,16 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
                             update_step=ts.update_step + 1)
         return new_ts, metrics
 
+    vmapped_init = jax.jit(jax.vmap(init_one))
+
+    def init_seeds(key):
+        keys = jax.random.split(key, config.num_seeds)
+        # Networks are initialised seed by seed, outside vmap: a vmapped orthogonal init
+        # runs a batched QR (LAPACK) that was seen to hang intermittently on XLA:CPU.
+        ps = [init_params(k) for k in keys]
+        params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
+        return vmapped_init(keys, params)
+
     def chunk(ts: TrainState, num_updates: int):
         # vmap over seeds inside the scan: one row of (K,) scalars per update.
         return jax.lax.scan(lambda s, _: jax.vmap(update)(s), ts, None, length=num_updates)
@@ -546,19 +560,15 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
                               out_specs=(specs(ts), P()), check_vma=False)
             return f(ts)
 
-        init_seeds = jax.jit(jax.vmap(init_one))
-
         def init(key):
-            return shard(init_seeds(jax.random.split(key, config.num_seeds)))
+            return shard(init_seeds(key))
 
         place = shard
     else:
         run_chunk = jax.jit(chunk, static_argnums=1)
 
-        init_seeds = jax.jit(jax.vmap(init_one))
-
         def init(key):
-            return init_seeds(jax.random.split(key, config.num_seeds))
+            return init_seeds(key)
 
         def place(ts):
             # Uncommitted arrays, as init returns: a restored (device-committed) state would
