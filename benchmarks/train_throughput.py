@@ -78,9 +78,10 @@ def main(argv=None):
               f"median ({r['s_per_update'] * 1e3:.1f} ms/update); compile {r['compile_s']:.1f} s, "
               f"init {r['init_s']:.1f} s, reset pool {r['env_pool_s']:.1f} s")
         if preset == "paper":
-            hours = 7020 * 1950 / r["steps_per_s_best"] / 3600
-            print(f"          the paper's 7020 x 1950 steps would take {hours:.2f} h "
-                  f"({r['steps_per_s_best'] / 800:.0f}x the ~800 steps/s of SB3 PPO)")
+            hours = 7020 * r["s_per_update"] / 3600
+            runs = f" for {r['seeds']} runs at once" if r["seeds"] > 1 else ""
+            print(f"          the paper's 7020 x 1950 steps would take {hours:.2f} h{runs} "
+                  f"({r['steps_per_s_best'] / 800:.1f}x the ~800 env-steps/s of SB3 PPO)")
 
 
 if __name__ == "__main__":
