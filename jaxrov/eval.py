@@ -515,17 +515,17 @@ def markdown_table(report: dict) -> str:
 
 def write_plots(ev: Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]:
     """Bar chart of the outcomes and trajectory overlays on the first layouts."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A bare Figure (Agg canvas) instead of pyplot: no global backend switch, so calling
+    # this from a notebook leaves its inline plots alone.
+    from matplotlib.figure import Figure
 
     os.makedirs(out_dir, exist_ok=True)
     written = []
     methods = [m for m in ev.report["methods"] if m != "oracle"]
     colours = {"success": "tab:green", "collision": "tab:red", "out_of_area": "tab:orange",
                "timeout": "tab:gray"}
-    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(methods), 4))
+    fig = Figure(figsize=(1.8 + 1.6 * len(methods), 4))
+    ax = fig.subplots()
     bottom = np.zeros(len(methods))
     for o in OUTCOMES:
         v = np.array([100 * ev.report["methods"][m][o] for m in methods])
@@ -538,7 +538,6 @@ def write_plots(ev: Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]
     fig.tight_layout()
     p = os.path.join(out_dir, "outcomes.png")
     fig.savefig(p, dpi=120)
-    plt.close(fig)
     written.append(p)
 
     with_paths = [m for m in methods if "paths_ned" in ev.results.get(m, {})]
@@ -551,7 +550,8 @@ def write_plots(ev: Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]
     k = min(num_layouts, ev.report["episodes"])
     cols = min(k, 2)
     rows = math.ceil(k / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 6.2 * rows), squeeze=False)
+    fig = Figure(figsize=(5.5 * cols, 6.2 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
     layouts = jax.tree_util.tree_map(np.asarray, ev.layouts)
     for i in range(rows * cols):
         ax = axes[i // cols][i % cols]
@@ -574,7 +574,6 @@ def write_plots(ev: Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]
     fig.tight_layout()
     p = os.path.join(out_dir, "trajectories.png")
     fig.savefig(p, dpi=110)
-    plt.close(fig)
     written.append(p)
     return written
 

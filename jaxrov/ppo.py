@@ -754,13 +754,13 @@ def plot_curves(run_dir: str, rows: list[dict]) -> str | None:
     """The paper's two training figures (success rate and return vs env steps) in one PNG."""
     if not rows:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A bare Figure (Agg canvas) instead of pyplot: no global backend switch, so calling
+    # this from a notebook leaves its inline plots alone.
+    from matplotlib.figure import Figure
 
     seeds = sorted({r["seed"] for r in rows})
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for ax, key, title in ((axes[0], "arrival_success_mean", "arrival_success_mean"),
                            (axes[1], "episode_return_mean", "episode_return_mean")):
         for s in seeds:
@@ -778,7 +778,6 @@ def plot_curves(run_dir: str, rows: list[dict]) -> str | None:
     fig.tight_layout()
     path = os.path.join(run_dir, "training_curves.png")
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

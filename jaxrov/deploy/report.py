@@ -104,10 +104,9 @@ def summarise(records: list[dict]) -> dict:
 
 def plot(records: list[dict], out_png: str) -> str:
     """Write the digital-twin figure (matplotlib Agg) to ``out_png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A bare Figure (Agg canvas) instead of pyplot: no global backend switch, so calling
+    # this from a notebook leaves its inline plots alone.
+    from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Polygon
 
     from jaxrov.export import config_from_dict
@@ -117,7 +116,8 @@ def plot(records: list[dict], out_png: str) -> str:
     mission = start["mission"]
     ws = np.asarray(config.workspace, np.float64)
     en = lambda p: (np.asarray(p)[..., 1], np.asarray(p)[..., 0])  # map view: x east, y north
-    fig, ax = plt.subplots(figsize=(6.5, 7.5))
+    fig = Figure(figsize=(6.5, 7.5))
+    ax = fig.subplots()
     ax.add_patch(
         Polygon(
             np.stack(en(ws), axis=-1), closed=True, fill=False, lw=1.5, color="k", label="workspace"
@@ -170,7 +170,6 @@ def plot(records: list[dict], out_png: str) -> str:
     ax.legend(loc="lower left", fontsize=8, bbox_to_anchor=(0.0, 1.06), ncol=2)
     fig.tight_layout()
     fig.savefig(out_png, dpi=120)
-    plt.close(fig)
     return out_png
 
 
