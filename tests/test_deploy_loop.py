@@ -364,9 +364,10 @@ def test_threads_do_not_leak():
     assert not [t for t in threading.enumerate() if t.name == "SimulatedSub" and t.is_alive()]
 
 
-def test_shadow_run_engines_agree(demo_policy, monkeypatch):
-    """The shadow simulation in jaxrov.numpy_env equals the direct task-rule fallback."""
-    import jaxrov.numpy_env
+def test_shadow_run_is_the_numpy_env_rollout(demo_policy):
+    """The shadow simulation is the greedy policy stepped in jaxrov.numpy_env from the
+    mission's start, over the mission's obstacles."""
+    from jaxrov import task
     from jaxrov.deploy.loop import shadow_run
     from jaxrov.deploy.mission import check_policy_compatible, load_mission, sim_start
 
@@ -374,12 +375,16 @@ def test_shadow_run_engines_agree(demo_policy, monkeypatch):
     config = check_policy_compatible(m, demo_policy)
     start, heading = sim_start(m)
     a = shadow_run(demo_policy, config, m.obstacles, m.radii, start, heading)
-
-    def refuse(*args, **kw):
-        raise ValueError("refused")
-
-    monkeypatch.setattr(jaxrov.numpy_env, "NumpyCorridorEnv", refuse)
-    b = shadow_run(demo_policy, config, m.obstacles, m.radii, start, heading)
-    assert a["engine"] == "jaxrov.numpy_env" and b["engine"].startswith("jaxrov.task")
-    assert a["actions"] == b["actions"] and a["outcome"] == b["outcome"]
-    np.testing.assert_allclose(a["trajectory_ned"], b["trajectory_ned"], atol=1e-5)
+    assert a["engine"] == "jaxrov.numpy_env"
+    # Replay the recorded actions with the task rules directly: same path, same outcome.
+    pos, head = np.asarray(start, np.float32)[:2], np.float32(heading)
+    obst, radii = np.asarray(m.obstacles, np.float32), np.asarray(m.radii, np.float32)
+    code = task.RUNNING
+    for k, act in enumerate(a["actions"]):
+        obs = task.observe(config, pos, head, obst, radii)
+        assert int(np.argmax(demo_policy.probs(obs))) == act
+        new_pos, head = task.move(config, pos, head, np.float32(config.action_angles_rad[act]))
+        code = int(task.classify(config, pos, new_pos, obst, radii))
+        pos = np.asarray(new_pos, np.float32)
+        np.testing.assert_allclose(pos, a["trajectory_ned"][k + 1], atol=1e-5)
+    assert task.OUTCOME_NAMES[code if code != task.RUNNING else task.TIMEOUT] == a["outcome"]

@@ -91,71 +91,41 @@ def shadow_run(
     """The digital twin: the same policy on the same mission from the same start, in the
     training rules (no current, no noise), with
     :class:`jaxrov.numpy_env.NumpyCorridorEnv` (NumPy, the rules of :mod:`jaxrov.task`).
-    Falls back to calling :func:`jaxrov.task.move` / :func:`~jaxrov.task.classify` directly
-    if that simulator is unavailable or refuses the mission's configuration.
     Returns ``{"engine", "trajectory_ned": [[n, e], ...], "headings_rad", "actions",
     "outcome", "episode_return"}``."""
+    from jaxrov.numpy_env import NumpyCorridorEnv
+
     obstacles = np.asarray(obstacles_ned, np.float32).reshape(-1, 2)
     radii = np.asarray(radii_m, np.float32).reshape(-1)
     pos = np.asarray(start_ned, np.float32)[:2]
     heading = np.float32(start_heading_rad)
     traj, heads, actions = [pos.tolist()], [float(heading)], []
-    try:
-        from jaxrov.numpy_env import NumpyCorridorEnv
-
-        env = NumpyCorridorEnv(dataclasses.replace(config, n_obstacles=len(radii)), seed=0)
-        obs = env.reset(
-            layout=dict(
-                start_pos_ned=pos,
-                start_heading_rad=heading,
-                obstacles_ned=obstacles,
-                obstacle_radii_m=radii,
-                current_ned_mps=np.zeros(2, np.float32),
-            )
+    env = NumpyCorridorEnv(dataclasses.replace(config, n_obstacles=len(radii)), seed=0)
+    obs = env.reset(
+        layout=dict(
+            start_pos_ned=pos,
+            start_heading_rad=heading,
+            obstacles_ned=obstacles,
+            obstacle_radii_m=radii,
+            current_ned_mps=np.zeros(2, np.float32),
         )
-    except (ImportError, ValueError) as e:
-        env, fallback = None, f"jaxrov.task ({type(e).__name__}: {e})"
-    if env is not None:
-        info = {"outcome": task.TIMEOUT, "episode_return": 0.0}
-        for _ in range(config.max_steps):
-            a = int(np.argmax(policy.probs(obs)))
-            obs, _, terminated, truncated, info = env.step(a)
-            traj.append(np.asarray(env.pos_ned).tolist())
-            heads.append(float(env.heading_rad))
-            actions.append(a)
-            if terminated or truncated:
-                break
-        return {
-            "engine": "jaxrov.numpy_env",
-            "trajectory_ned": traj,
-            "headings_rad": heads,
-            "actions": actions,
-            "outcome": task.OUTCOME_NAMES[int(info["outcome"])],
-            "episode_return": float(info["episode_return"]),
-        }
-    outcome = task.TIMEOUT
+    )
+    info = {"outcome": task.TIMEOUT, "episode_return": 0.0}
     for _ in range(config.max_steps):
-        obs = task.observe(config, pos, heading, obstacles, radii)
         a = int(np.argmax(policy.probs(obs)))
-        new_pos, new_heading = task.move(
-            config, pos, heading, np.float32(config.action_angles_rad[a])
-        )
-        new_pos = np.asarray(new_pos, np.float32)
-        code = int(task.classify(config, pos, new_pos, obstacles, radii))
-        pos, heading = new_pos, np.float32(new_heading)
-        traj.append(pos.tolist())
-        heads.append(float(heading))
+        obs, _, terminated, truncated, info = env.step(a)
+        traj.append(np.asarray(env.pos_ned).tolist())
+        heads.append(float(env.heading_rad))
         actions.append(a)
-        if code != task.RUNNING:
-            outcome = code
+        if terminated or truncated:
             break
     return {
-        "engine": fallback,
+        "engine": "jaxrov.numpy_env",
         "trajectory_ned": traj,
         "headings_rad": heads,
         "actions": actions,
-        "outcome": task.OUTCOME_NAMES[outcome],
-        "episode_return": None,
+        "outcome": task.OUTCOME_NAMES[int(info["outcome"])],
+        "episode_return": float(info["episode_return"]),
     }
 
 
