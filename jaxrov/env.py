@@ -25,8 +25,9 @@ Design choices, and why:
   observations* already computed: a reset is a gather. The default pool holds 16 384
   layouts (5.5 MB of initial observations, small enough to stay in cache: 65 536 costs
   ~15 % of the throughput in ``benchmarks/env_throughput.py``), drawn from a key stream
-  disjoint from the evaluation layouts, so evaluation stays held out; :meth:`CorridorEnv.with_reset_pool` draws a new pool (a
-  trainer can refresh it between chunks). With observation noise switched on the initial
+  disjoint from the evaluation layouts, so evaluation stays held out;
+  :meth:`CorridorEnv.with_reset_pool` draws a new pool (a trainer can refresh it between
+  chunks). With observation noise switched on the initial
   observation is recomputed at reset, since it is then random.
 * **Termination vs truncation.** Success, collision and leaving the area terminate; the
   step limit truncates. ``info`` carries ``terminated``, ``truncated``, ``outcome`` and
@@ -180,8 +181,13 @@ def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
     speed = config.current_max_mps * jax.random.uniform(k_cur, ())
     cur_dir = jax.random.uniform(k_cur_dir, (), minval=-jnp.pi, maxval=jnp.pi)
     current = speed * grid.unit_vectors(cur_dir)
-    return Layout(start.astype(jnp.float32), heading.astype(jnp.float32), centres, radii,
-                  current.astype(jnp.float32))
+    return Layout(
+        start.astype(jnp.float32),
+        heading.astype(jnp.float32),
+        centres,
+        radii,
+        current.astype(jnp.float32),
+    )
 
 
 def _initial_state(layout: Layout, config: CorridorConfig) -> EnvState:
@@ -199,8 +205,13 @@ def _initial_state(layout: Layout, config: CorridorConfig) -> EnvState:
 
 
 def _observe_layout(layout: Layout, config: CorridorConfig) -> jax.Array:
-    return task.observe(config, layout.start_pos_ned, layout.start_heading_rad,
-                        layout.obstacles_ned, layout.obstacle_radii_m)
+    return task.observe(
+        config,
+        layout.start_pos_ned,
+        layout.start_heading_rad,
+        layout.obstacles_ned,
+        layout.obstacle_radii_m,
+    )
 
 
 def _is_tracer(x) -> bool:
@@ -210,8 +221,9 @@ def _is_tracer(x) -> bool:
 class CorridorEnv:
     """The paper's corridor crossing, gymnax-style. See the module docstring."""
 
-    def __init__(self, config: CorridorConfig | None = None, pool_size: int = 16384,
-                 pool_seed: int = 0):
+    def __init__(
+        self, config: CorridorConfig | None = None, pool_size: int = 16384, pool_seed: int = 0
+    ):
         if not isinstance(pool_size, int) or pool_size < 0:
             raise ValueError(f"pool_size must be a non-negative int, got {pool_size!r}")
         self.config = config if config is not None else CorridorConfig()
@@ -249,7 +261,9 @@ class CorridorEnv:
         layouts, obs = _make_pool(key, size, params.config)
         return params.replace(reset_pool=ResetPool(layouts=layouts, obs=obs))
 
-    def layouts(self, seed: int, num: int, params: EnvParams | None = None, start: int = 0) -> Layout:
+    def layouts(
+        self, seed: int, num: int, params: EnvParams | None = None, start: int = 0
+    ) -> Layout:
         """Layouts ``start .. start + num - 1`` of the seeded evaluation set ``seed``."""
         config = (params or EnvParams(config=self.config)).config
         return _make_layouts(int(seed), jnp.arange(start, start + num), config)
@@ -269,14 +283,17 @@ class CorridorEnv:
     def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
         """The noiseless observation of ``state``: ``(observation_size,)`` float32."""
         c = params.config
-        return task.observe(c, state.pos_ned, state.heading_rad, state.obstacles_ned,
-                            state.obstacle_radii_m)
+        return task.observe(
+            c, state.pos_ned, state.heading_rad, state.obstacles_ned, state.obstacle_radii_m
+        )
 
     def _noisy_observe(self, key, state: EnvState, config: CorridorConfig) -> jax.Array:
         pos = state.pos_ned
         if config.position_noise_std_m > 0.0:  # static: noise off compiles it out
             pos = pos + config.position_noise_std_m * jax.random.normal(key, (2,))
-        return task.observe(config, pos, state.heading_rad, state.obstacles_ned, state.obstacle_radii_m)
+        return task.observe(
+            config, pos, state.heading_rad, state.obstacles_ned, state.obstacle_radii_m
+        )
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
         """One decision without auto-reset. Returns ``obs, state, reward, done, info``."""
@@ -284,12 +301,18 @@ class CorridorEnv:
         self._check_action(action, c)
         # Keys are split only for the noise that is switched on (static): threefry is a
         # noticeable share of a step on CPU.
-        k_head, k_obs = (jax.random.split(key) if c.heading_noise_std_rad > 0.0
-                         and c.position_noise_std_m > 0.0 else (key, key))
+        k_head, k_obs = (
+            jax.random.split(key)
+            if c.heading_noise_std_rad > 0.0 and c.position_noise_std_m > 0.0
+            else (key, key)
+        )
         angles = jnp.asarray(c.action_angles_rad, jnp.float32)
         dtheta = angles[jnp.clip(action, 0, c.num_actions - 1)]
-        noise = (c.heading_noise_std_rad * jax.random.normal(k_head, ())
-                 if c.heading_noise_std_rad > 0.0 else None)
+        noise = (
+            c.heading_noise_std_rad * jax.random.normal(k_head, ())
+            if c.heading_noise_std_rad > 0.0
+            else None
+        )
         current = state.current_ned_mps if c.current_max_mps > 0.0 else None
         pos, heading = task.move(c, state.pos_ned, state.heading_rad, dtheta, current, noise)
         outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
@@ -299,9 +322,14 @@ class CorridorEnv:
         terminated = outcome != task.RUNNING
         truncated = (~terminated) & (steps >= c.max_steps)
         outcome = jnp.where(truncated, task.TIMEOUT, outcome).astype(jnp.int32)
-        new_state = state.replace(pos_ned=pos.astype(jnp.float32), heading_rad=heading.astype(jnp.float32),
-                                  progress=p, milestones_done=milestones, step_count=steps,
-                                  episode_return=state.episode_return + r)
+        new_state = state.replace(
+            pos_ned=pos.astype(jnp.float32),
+            heading_rad=heading.astype(jnp.float32),
+            progress=p,
+            milestones_done=milestones,
+            step_count=steps,
+            episode_return=state.episode_return + r,
+        )
         obs = self._noisy_observe(k_obs, new_state, c)
         done = terminated | truncated
         info = {
@@ -327,13 +355,17 @@ class CorridorEnv:
         c = params.config
         if params.reset_pool is not None:
             pool = params.reset_pool
-            k_idx, k_noise = (jax.random.split(k_reset) if c.position_noise_std_m > 0.0
-                              else (k_reset, k_reset))
+            k_idx, k_noise = (
+                jax.random.split(k_reset) if c.position_noise_std_m > 0.0 else (k_reset, k_reset)
+            )
             idx = jax.random.randint(k_idx, (), 0, pool.obs.shape[0])
             layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts)
             state_re = _initial_state(layout, c)
-            obs_re = (self._noisy_observe(k_noise, state_re, c) if c.position_noise_std_m > 0.0
-                      else pool.obs[idx])
+            obs_re = (
+                self._noisy_observe(k_noise, state_re, c)
+                if c.position_noise_std_m > 0.0
+                else pool.obs[idx]
+            )
         else:
             obs_re, state_re = self.reset(k_reset, params)
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
@@ -348,7 +380,9 @@ class CorridorEnv:
         if not np.issubdtype(a.dtype, np.integer):
             raise ValueError(f"action must be an integer index, got dtype {a.dtype}")
         if np.any((a < 0) | (a >= config.num_actions)):
-            raise ValueError(f"action {a.tolist()} out of range: expected 0..{config.num_actions - 1}")
+            raise ValueError(
+                f"action {a.tolist()} out of range: expected 0..{config.num_actions - 1}"
+            )
 
 
 def _layouts_from_keys(keys, config: CorridorConfig) -> Layout:
@@ -364,7 +398,7 @@ def _make_layouts(seed: int, indices, config: CorridorConfig) -> Layout:
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _make_pool(key, size: int, config: CorridorConfig):
     layouts = _layouts_from_keys(jax.random.split(key, size), config)
-    obs = jax.vmap(lambda l: _observe_layout(l, config))(layouts)
+    obs = jax.vmap(lambda lay: _observe_layout(lay, config))(layouts)
     return layouts, obs
 
 

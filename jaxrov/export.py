@@ -47,19 +47,28 @@ def config_from_dict(d: dict) -> CorridorConfig:
     return CorridorConfig(**d)
 
 
-def save_policy(path: str | os.PathLike, layers: Sequence[tuple[np.ndarray, np.ndarray]],
-                obs_mean: np.ndarray, obs_var: np.ndarray, config: CorridorConfig,
-                obs_clip: float = 10.0, info: dict | None = None) -> str:
+def save_policy(
+    path: str | os.PathLike,
+    layers: Sequence[tuple[np.ndarray, np.ndarray]],
+    obs_mean: np.ndarray,
+    obs_var: np.ndarray,
+    config: CorridorConfig,
+    obs_clip: float = 10.0,
+    info: dict | None = None,
+) -> str:
     """Write ``policy.npz``. ``layers`` are ``(kernel (in, out), bias (out,))`` pairs from
     the observation to the logits. Returns the path written."""
     layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
     d = config.observation_size
     if layers[0][0].shape[0] != d:
-        raise ValueError(f"first layer takes {layers[0][0].shape[0]} inputs, the config's "
-                         f"observation has {d}")
+        raise ValueError(
+            f"first layer takes {layers[0][0].shape[0]} inputs, the config's observation has {d}"
+        )
     if layers[-1][0].shape[1] != config.num_actions:
-        raise ValueError(f"last layer has {layers[-1][0].shape[1]} outputs, expected "
-                         f"{config.num_actions} actions")
+        raise ValueError(
+            f"last layer has {layers[-1][0].shape[1]} outputs, expected "
+            f"{config.num_actions} actions"
+        )
     meta = {
         "config": config_to_dict(config),
         "spec": config.observation_spec(),
@@ -126,8 +135,10 @@ class NumpyPolicy:
             raise PolicyFileError(f"{path} has no format_version: not a jaxrov policy file")
         version = int(data["format_version"])
         if version != FORMAT_VERSION:
-            raise PolicyFileError(f"{path} has policy format version {version}; this jaxrov "
-                                  f"reads version {FORMAT_VERSION}. Re-export the policy.")
+            raise PolicyFileError(
+                f"{path} has policy format version {version}; this jaxrov "
+                f"reads version {FORMAT_VERSION}. Re-export the policy."
+            )
         try:
             meta = json.loads(str(data["meta_json"]))
             n = sum(1 for k in data if k.startswith("actor_w"))
@@ -141,7 +152,8 @@ class NumpyPolicy:
         if mean.shape != (d,) or var.shape != (d,) or layers[0][0].shape[0] != d:
             raise PolicyFileError(
                 f"{path}: observation size mismatch (spec {d}, statistics {mean.shape}, "
-                f"first layer {layers[0][0].shape})")
+                f"first layer {layers[0][0].shape})"
+            )
         for i in range(1, n):
             if layers[i][0].shape[0] != layers[i - 1][0].shape[1]:
                 raise PolicyFileError(f"{path}: layer {i} input size does not match layer {i - 1}")
@@ -158,8 +170,9 @@ class NumpyPolicy:
     def normalise(self, obs) -> np.ndarray:
         obs = np.asarray(obs, np.float32)
         if obs.shape[-1] != self.observation_size:
-            raise ValueError(f"observation has size {obs.shape[-1]}, the policy expects "
-                             f"{self.observation_size}")
+            raise ValueError(
+                f"observation has size {obs.shape[-1]}, the policy expects {self.observation_size}"
+            )
         return np.clip((obs - self.obs_mean) / self.obs_std, -self.obs_clip, self.obs_clip)
 
     def logits(self, obs) -> np.ndarray:

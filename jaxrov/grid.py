@@ -48,8 +48,8 @@ def rotated_unit_vectors(heading_rad, offsets_rad):
     """Unit vectors ``(..., K, 2)`` of ``heading_rad[..., None] + offsets_rad``.
 
     ``offsets_rad`` ``(K,)`` are usually constants (grid directions, ray angles): their
-    cosines and sines are then computed once in NumPy and rotated by the heading, so a batch pays one
-    ``cos``/``sin`` per vehicle instead of one per ray.
+    cosines and sines are then computed once in NumPy and rotated by the heading, so a
+    batch pays one ``cos``/``sin`` per vehicle instead of one per ray.
     """
     xp = namespace(heading_rad, offsets_rad)
     if namespace(offsets_rad) is np:
@@ -275,12 +275,16 @@ def validate_convex_quadrilateral(vertices, *, min_area_m2: float = 1e-3) -> np.
     """
     v = np.asarray(vertices, dtype=np.float64)
     if v.shape != (4, 2):
-        raise ValueError(f"workspace must be 4 corners (north, east) in metres, got shape {v.shape}")
+        raise ValueError(
+            f"workspace must be 4 corners (north, east) in metres, got shape {v.shape}"
+        )
     if not np.all(np.isfinite(v)):
         raise ValueError(f"workspace corners must be finite, got {v.tolist()}")
     area = float(signed_area(v))
     if abs(area) < min_area_m2:
-        raise ValueError(f"workspace quadrilateral is degenerate (area {area:.3g} m^2): {v.tolist()}")
+        raise ValueError(
+            f"workspace quadrilateral is degenerate (area {area:.3g} m^2): {v.tolist()}"
+        )
     e = np.roll(v, -1, axis=0) - v
     turns = _cross(e, np.roll(e, -1, axis=0))
     scale = np.linalg.norm(e, axis=1) * np.linalg.norm(np.roll(e, -1, axis=0), axis=1)

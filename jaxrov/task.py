@@ -100,9 +100,16 @@ class CorridorConfig:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         ws = grid.validate_convex_quadrilateral(self.workspace_ned)
         set_("workspace_ned", tuple(tuple(float(c) for c in p) for p in ws))
-        for name in ("action_angles_rad", "grid_distances_m", "grid_directions_rad",
-                     "grid_speed_scales", "ray_angles_rad", "milestones", "milestone_bonus",
-                     "obstacle_radius_range_m"):
+        for name in (
+            "action_angles_rad",
+            "grid_distances_m",
+            "grid_directions_rad",
+            "grid_speed_scales",
+            "ray_angles_rad",
+            "milestones",
+            "milestone_bonus",
+            "obstacle_radius_range_m",
+        ):
             set_(name, _tuple(getattr(self, name)))
         errors = []
 
@@ -113,39 +120,64 @@ class CorridorConfig:
         lo, hi = (self.obstacle_radius_range_m + (0.0, 0.0))[:2]
         need(len(self.obstacle_radius_range_m) == 2, "obstacle_radius_range_m must be (min, max)")
         need(0.0 < lo <= hi, f"obstacle radii must satisfy 0 < min <= max, got ({lo}, {hi})")
-        need(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0,
-             f"n_obstacles must be a non-negative int, got {self.n_obstacles!r}")
-        for name in ("safety_radius_m", "start_clearance_m", "gate_clearance_m",
-                     "position_noise_std_m", "heading_noise_std_rad", "current_max_mps"):
+        need(
+            isinstance(self.n_obstacles, int) and self.n_obstacles >= 0,
+            f"n_obstacles must be a non-negative int, got {self.n_obstacles!r}",
+        )
+        for name in (
+            "safety_radius_m",
+            "start_clearance_m",
+            "gate_clearance_m",
+            "position_noise_std_m",
+            "heading_noise_std_rad",
+            "current_max_mps",
+        ):
             v = getattr(self, name)
             need(math.isfinite(v) and v >= 0.0, f"{name} must be finite and >= 0, got {v}")
         for name in ("speed_mps", "decision_period_s", "ray_max_m", "gate_width_m"):
             v = getattr(self, name)
             need(math.isfinite(v) and v > 0.0, f"{name} must be finite and > 0, got {v}")
-        need(0.0 <= self.start_lateral_fraction <= 1.0,
-             f"start_lateral_fraction must be in [0, 1], got {self.start_lateral_fraction}")
-        need(isinstance(self.max_steps, int) and self.max_steps > 0,
-             f"max_steps must be a positive int, got {self.max_steps!r}")
+        need(
+            0.0 <= self.start_lateral_fraction <= 1.0,
+            f"start_lateral_fraction must be in [0, 1], got {self.start_lateral_fraction}",
+        )
+        need(
+            isinstance(self.max_steps, int) and self.max_steps > 0,
+            f"max_steps must be a positive int, got {self.max_steps!r}",
+        )
         need(len(self.action_angles_rad) >= 1, "action_angles_rad must not be empty")
-        need(all(abs(a) < math.pi for a in self.action_angles_rad),
-             "every action angle must lie in (-pi, pi)")
-        need(len(self.grid_distances_m) >= 1 and all(d > 0 for d in self.grid_distances_m),
-             "grid_distances_m must be non-empty and positive")
+        need(
+            all(abs(a) < math.pi for a in self.action_angles_rad),
+            "every action angle must lie in (-pi, pi)",
+        )
+        need(
+            len(self.grid_distances_m) >= 1 and all(d > 0 for d in self.grid_distances_m),
+            "grid_distances_m must be non-empty and positive",
+        )
         need(len(self.grid_directions_rad) >= 1, "grid_directions_rad must not be empty")
-        need(len(self.grid_speed_scales) >= 1 and all(s > 0 for s in self.grid_speed_scales),
-             "grid_speed_scales must be non-empty and positive")
-        need(len(self.milestones) == len(self.milestone_bonus),
-             "milestones and milestone_bonus must have the same length")
+        need(
+            len(self.grid_speed_scales) >= 1 and all(s > 0 for s in self.grid_speed_scales),
+            "grid_speed_scales must be non-empty and positive",
+        )
+        need(
+            len(self.milestones) == len(self.milestone_bonus),
+            "milestones and milestone_bonus must have the same length",
+        )
         need(all(0.0 < m < 1.0 for m in self.milestones), "milestones must lie in (0, 1)")
         need(self.b_fail <= 0.0, f"b_fail must be <= 0 (a penalty), got {self.b_fail}")
         need(self.candidates_per_obstacle >= 1, "candidates_per_obstacle must be >= 1")
         exit_len = float(np.linalg.norm(ws[3] - ws[2]))
-        need(self.gate_width_m <= exit_len + 1e-9,
-             f"gate_width_m {self.gate_width_m} exceeds the exit side length {exit_len:.3f} m")
+        need(
+            self.gate_width_m <= exit_len + 1e-9,
+            f"gate_width_m {self.gate_width_m} exceeds the exit side length {exit_len:.3f} m",
+        )
         entry_len = float(np.linalg.norm(ws[1] - ws[0]))
         depth = abs(float(grid.line_distance(ws[2:4].mean(0), ws[0], ws[1])))
-        need(self.start_offset_m < depth,
-             f"start_offset_m {self.start_offset_m} must be less than the corridor length {depth:.3f}")
+        need(
+            self.start_offset_m < depth,
+            f"start_offset_m {self.start_offset_m} must be less than the corridor "
+            f"length {depth:.3f}",
+        )
         need(entry_len > 0, "entry side has zero length")
         if errors:
             raise ValueError("invalid CorridorConfig: " + "; ".join(errors))
@@ -170,8 +202,13 @@ class CorridorConfig:
         pts = rng.uniform(self.workspace.min(0), self.workspace.max(0), size=(4096, 2))
         pts = pts[grid.point_in_convex_polygon(pts, self.workspace)]
         start = self.start_point(0.5)
-        ok = (np.linalg.norm(pts - start, axis=-1) > hi + self.safety_radius_m + self.start_clearance_m) & (
-            np.linalg.norm(pts - self.goal, axis=-1) > hi + self.safety_radius_m + self.gate_clearance_m)
+        ok = (
+            np.linalg.norm(pts - start, axis=-1)
+            > hi + self.safety_radius_m + self.start_clearance_m
+        ) & (
+            np.linalg.norm(pts - self.goal, axis=-1)
+            > hi + self.safety_radius_m + self.gate_clearance_m
+        )
         if ok.mean() < 0.05:
             raise ValueError(
                 "the start and gate clearance zones leave no room for obstacles; reduce "
@@ -202,7 +239,9 @@ class CorridorConfig:
         """``(2, 2)`` gate end points on the exit side, NED metres."""
         a, b = self.exit_side
         u = (b - a) / np.linalg.norm(b - a)
-        return np.stack([self.goal - 0.5 * self.gate_width_m * u, self.goal + 0.5 * self.gate_width_m * u])
+        return np.stack(
+            [self.goal - 0.5 * self.gate_width_m * u, self.goal + 0.5 * self.gate_width_m * u]
+        )
 
     @property
     def d_max(self) -> float:
@@ -221,7 +260,11 @@ class CorridorConfig:
     @property
     def grid_shape(self) -> tuple[int, int, int]:
         """(speeds, distances, directions) of the occupancy grid."""
-        return (len(self.grid_speed_scales), len(self.grid_distances_m), len(self.grid_directions_rad))
+        return (
+            len(self.grid_speed_scales),
+            len(self.grid_distances_m),
+            len(self.grid_directions_rad),
+        )
 
     @property
     def observation_size(self) -> int:
@@ -256,7 +299,9 @@ class CorridorConfig:
             "ray_angles_rad": list(self.ray_angles_rad),
             "ray_max_m": self.ray_max_m,
             "safety_radius_m": self.safety_radius_m,
-            "layout": "[d_goal/d_max, |heading_err|/pi, grid(speed, distance, direction), rays/ray_max]",
+            "layout": (
+                "[d_goal/d_max, |heading_err|/pi, grid(speed, distance, direction), rays/ray_max]"
+            ),
         }
 
 
@@ -274,11 +319,18 @@ def occupancy(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii
     """o2: the occupancy grid ``(..., S, J, K)`` over obstacles inflated by the safety
     radius; ``S`` is the optional velocity dimension (``grid_speed_scales``)."""
     xp = namespace(pos_ned, heading_rad, obstacles_ned)
-    dists = np.asarray(config.grid_speed_scales, np.float32)[:, None] * np.asarray(
-        config.grid_distances_m, np.float32)[None, :]  # (S, J)
-    return grid.occupancy_grid(pos_ned, heading_rad, obstacles_ned,
-                               radii_m + config.safety_radius_m, config.grid_directions_rad,
-                               xp.asarray(dists))
+    dists = (
+        np.asarray(config.grid_speed_scales, np.float32)[:, None]
+        * np.asarray(config.grid_distances_m, np.float32)[None, :]
+    )  # (S, J)
+    return grid.occupancy_grid(
+        pos_ned,
+        heading_rad,
+        obstacles_ned,
+        radii_m + config.safety_radius_m,
+        config.grid_directions_rad,
+        xp.asarray(dists),
+    )
 
 
 def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
@@ -300,16 +352,27 @@ def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m
     pos_ned = xp.asarray(pos_ned, dtype=np.float32)
     heading_rad = xp.asarray(heading_rad, dtype=np.float32)
     o1 = goal_cues(config, pos_ned, heading_rad)
-    o2 = occupancy(config, pos_ned, heading_rad, xp.asarray(obstacles_ned, dtype=np.float32),
-                   xp.asarray(radii_m, dtype=np.float32))
+    o2 = occupancy(
+        config,
+        pos_ned,
+        heading_rad,
+        xp.asarray(obstacles_ned, dtype=np.float32),
+        xp.asarray(radii_m, dtype=np.float32),
+    )
     o3 = boundary_rays(config, pos_ned, heading_rad)
     lead = o1.shape[:-1]
     return xp.concatenate([o1, xp.reshape(o2, lead + (-1,)), o3], axis=-1).astype(np.float32)
 
 
 # ---- dynamics, outcome, reward (sections "Action Space", "Reward Shaping") --------------
-def move(config: CorridorConfig, pos_ned, heading_rad, heading_change_rad, current_ned_mps=None,
-         heading_noise_rad=None):
+def move(
+    config: CorridorConfig,
+    pos_ned,
+    heading_rad,
+    heading_change_rad,
+    current_ned_mps=None,
+    heading_noise_rad=None,
+):
     """Apply a heading change, then advance one step: ``theta' = theta + dtheta (wrapped)``,
     ``x' = x + step (cos theta', sin theta')`` plus the drift of the current over one
     decision period. Returns ``(pos', heading')``."""
@@ -330,11 +393,15 @@ def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii
     precedence, then success (the segment crosses the exit gate), then leaving the
     workspace (the vehicle's centre outside the quadrilateral)."""
     xp = namespace(prev_pos_ned, pos_ned, obstacles_ned)
-    hit = grid.segment_circle_hit(prev_pos_ned, pos_ned, obstacles_ned, radii_m + config.safety_radius_m)
+    hit = grid.segment_circle_hit(
+        prev_pos_ned, pos_ned, obstacles_ned, radii_m + config.safety_radius_m
+    )
     gate = config.gate
     through_gate = grid.segments_intersect(prev_pos_ned, pos_ned, gate[0], gate[1])
     inside = grid.point_in_convex_polygon(pos_ned, config.workspace)
-    return xp.where(hit, COLLISION, xp.where(through_gate, SUCCESS, xp.where(inside, RUNNING, OUT_OF_AREA)))
+    return xp.where(
+        hit, COLLISION, xp.where(through_gate, SUCCESS, xp.where(inside, RUNNING, OUT_OF_AREA))
+    )
 
 
 def progress(config: CorridorConfig, pos_ned):
@@ -357,7 +424,12 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     bonus = xp.asarray(np.asarray(config.milestone_bonus, np.float32))
     advanced = p_new > p_prev
     newly = advanced[..., None] & (p_new[..., None] >= m) & ~milestones_done
-    r_prog = xp.where(advanced, config.b_prog * p_new + xp.sum(xp.where(newly, bonus, 0.0), axis=-1), 0.0)
-    r = xp.where(outcome == SUCCESS, config.b_succ,
-                 xp.where((outcome == COLLISION) | (outcome == OUT_OF_AREA), config.b_fail, r_prog))
+    r_prog = xp.where(
+        advanced, config.b_prog * p_new + xp.sum(xp.where(newly, bonus, 0.0), axis=-1), 0.0
+    )
+    r = xp.where(
+        outcome == SUCCESS,
+        config.b_succ,
+        xp.where((outcome == COLLISION) | (outcome == OUT_OF_AREA), config.b_fail, r_prog),
+    )
     return r.astype(np.float32), milestones_done | newly
