@@ -134,6 +134,41 @@ def _sample_in_quad(key, quad: np.ndarray, shape) -> jax.Array:
     return a + u[..., None] * p + v[..., None] * q
 
 
+def _clear_of_start_and_gate(centres, radii, start, config: CorridorConfig):
+    """Whether circles ``(..., 2)``, ``(...)`` keep the start zone and the whole gate
+    segment clear by their clearances (plus the safety radius). Returns ``(...)`` bool."""
+    r = radii + config.safety_radius_m
+    ok = jnp.linalg.norm(centres - start, axis=-1) > r + config.start_clearance_m
+    gate = jnp.asarray(config.gate)
+    seg = gate[1] - gate[0]
+    s = jnp.clip(((centres - gate[0]) @ seg) / (seg @ seg), 0.0, 1.0)
+    d_gate = jnp.linalg.norm(centres - (gate[0] + s[..., None] * seg), axis=-1)
+    return ok & (d_gate > r + config.gate_clearance_m)
+
+
+def layout_is_valid(layout: Layout, config: CorridorConfig) -> jax.Array:
+    """Whether one layout meets the constraints the sampler rejects candidates for: the
+    start and gate zones clear, no two obstacles overlapping. () bool. (Centres lie inside
+    the workspace by construction.)"""
+    c, r = layout.obstacles_ned, layout.obstacle_radii_m
+    d = jnp.linalg.norm(c[:, None] - c[None], axis=-1)
+    apart = (d > r[:, None] + r[None]) | jnp.eye(config.n_obstacles, dtype=bool)
+    zones = _clear_of_start_and_gate(c, r, layout.start_pos_ned, config)
+    return jnp.all(apart) & jnp.all(zones)
+
+
+def _raise_if_invalid(n_bad, num: int, config: CorridorConfig) -> None:
+    n_bad = int(n_bad)
+    if n_bad:
+        raise ValueError(
+            f"the layout sampler could not place {config.n_obstacles} obstacles of radius "
+            f"{config.obstacle_radius_range_m} m in {n_bad} of {num} layouts while keeping them "
+            f"apart and clear of the start ({config.start_clearance_m} m) and the gate "
+            f"({config.gate_clearance_m} m): use fewer or smaller obstacles, smaller "
+            "clearances, or more candidates_per_obstacle"
+        )
+
+
 def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
     """Sample one layout: a start on the entry side facing the goal, and ``n_obstacles``
     non-overlapping circles inside the workspace that keep the start and the gate clear.
@@ -141,29 +176,23 @@ def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
     Obstacles are placed one at a time (a ``lax.scan``); each takes the first of
     ``candidates_per_obstacle`` candidates that satisfies every constraint. If none does
     (vanishingly rare at densities the config accepts), the last candidate is used anyway,
-    so the shapes stay static.
+    so the shapes stay static; :meth:`CorridorEnv.layouts` and the reset pool check every
+    layout with :func:`layout_is_valid` and raise a ``ValueError`` rather than hand out a
+    broken one.
     """
     n, m = config.n_obstacles, config.candidates_per_obstacle
     k_start, k_obs, k_cur, k_cur_dir = jax.random.split(key, 4)
     start = config.start_point(jax.random.uniform(k_start, ()))
     to_goal = jnp.asarray(config.goal) - start
     heading = jnp.arctan2(to_goal[1], to_goal[0])
-    gate = jnp.asarray(config.gate)
     lo, hi = config.obstacle_radius_range_m
-    r_safe = config.safety_radius_m
 
     def place(carry, k):
         centres, radii, i = carry
         k_c, k_r = jax.random.split(k)
         cand = _sample_in_quad(k_c, config.workspace, (m,))  # (m, 2)
         rad = jax.random.uniform(k_r, (m,), minval=lo, maxval=hi)
-        d_start = jnp.linalg.norm(cand - start, axis=-1)
-        ok = d_start > rad + r_safe + config.start_clearance_m
-        # Keep the gate (the whole segment) clear by the gate clearance.
-        seg = gate[1] - gate[0]
-        s = jnp.clip(((cand - gate[0]) @ seg) / (seg @ seg), 0.0, 1.0)
-        d_gate = jnp.linalg.norm(cand - (gate[0] + s[:, None] * seg), axis=-1)
-        ok &= d_gate > rad + r_safe + config.gate_clearance_m
+        ok = _clear_of_start_and_gate(cand, rad, start, config)
         # No overlap with obstacles already placed (slots >= i are not placed yet).
         d_obs = jnp.linalg.norm(cand[:, None] - centres[None], axis=-1)  # (m, n)
         placed = jnp.arange(n) < i
@@ -258,7 +287,8 @@ class CorridorEnv:
 
     def with_reset_pool(self, params: EnvParams, key: chex.PRNGKey, size: int) -> EnvParams:
         """``params`` with a fresh pool of ``size`` layouts drawn from ``key``."""
-        layouts, obs = _make_pool(key, size, params.config)
+        layouts, obs, n_bad = _make_pool(key, size, params.config)
+        _raise_if_invalid(n_bad, size, params.config)
         return params.replace(reset_pool=ResetPool(layouts=layouts, obs=obs))
 
     def layouts(
@@ -266,7 +296,9 @@ class CorridorEnv:
     ) -> Layout:
         """Layouts ``start .. start + num - 1`` of the seeded evaluation set ``seed``."""
         config = (params or EnvParams(config=self.config)).config
-        return _make_layouts(int(seed), jnp.arange(start, start + num), config)
+        layouts, n_bad = _make_layouts(int(seed), jnp.arange(start, start + num), config)
+        _raise_if_invalid(n_bad, num, config)
+        return layouts
 
     def reset_to_layout(self, layout: Layout, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """Start an episode on a given layout (deterministic; no observation noise)."""
@@ -390,16 +422,21 @@ def _layouts_from_keys(keys, config: CorridorConfig) -> Layout:
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
-def _make_layouts(seed: int, indices, config: CorridorConfig) -> Layout:
+def _make_layouts(seed: int, indices, config: CorridorConfig):
     keys = jax.vmap(lambda i: layout_key(seed, i))(indices)
-    return _layouts_from_keys(keys, config)
+    layouts = _layouts_from_keys(keys, config)
+    return layouts, _count_invalid(layouts, config)
+
+
+def _count_invalid(layouts: Layout, config: CorridorConfig) -> jax.Array:
+    return jnp.sum(~jax.vmap(lambda lay: layout_is_valid(lay, config))(layouts))
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _make_pool(key, size: int, config: CorridorConfig):
     layouts = _layouts_from_keys(jax.random.split(key, size), config)
     obs = jax.vmap(lambda lay: _observe_layout(lay, config))(layouts)
-    return layouts, obs
+    return layouts, obs, _count_invalid(layouts, config)
 
 
 def make(config: CorridorConfig | None = None, **overrides: Any) -> tuple[CorridorEnv, EnvParams]:

@@ -644,3 +644,27 @@ def test_obstacle_free_world_samples_and_steps():
     obs, s = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
     assert s.obstacles_ned.shape == (0, 2) and obs.shape == (84,)
     assert not np.asarray(obs[2:72]).any() and np.isfinite(np.asarray(obs)).all()
+
+
+def test_unplaceable_clutter_is_refused_not_silently_overlapped():
+    # Passes the config's density estimate, but the clearance zones leave too little room.
+    cfg = CorridorConfig(n_obstacles=14, obstacle_radius_range_m=(2.0, 2.5),
+                         start_clearance_m=8.0, gate_clearance_m=8.0)
+    env = CorridorEnv(cfg, pool_size=64)
+    with pytest.raises(ValueError, match="could not place 14 obstacles"):
+        env.layouts(0, 16)
+    with pytest.raises(ValueError, match="could not place"):
+        env.default_params
+
+
+def test_layout_is_valid_flags_overlap_and_blocked_start():
+    from jaxrov.env import layout_is_valid
+
+    cfg = CorridorConfig(n_obstacles=2)
+    env = CorridorEnv(cfg, pool_size=0)
+    lay = jax.tree_util.tree_map(lambda x: x[0], env.layouts(0, 1))
+    assert bool(layout_is_valid(lay, cfg))
+    overlapping = lay.replace(obstacles_ned=jnp.stack([lay.obstacles_ned[0]] * 2))
+    assert not bool(layout_is_valid(overlapping, cfg))
+    at_start = lay.replace(obstacles_ned=lay.obstacles_ned.at[1].set(lay.start_pos_ned + 1.0))
+    assert not bool(layout_is_valid(at_start, cfg))
