@@ -654,7 +654,7 @@ def test_unplaceable_clutter_is_refused_not_silently_overlapped():
     with pytest.raises(ValueError, match="could not place 14 obstacles"):
         env.layouts(0, 16)
     with pytest.raises(ValueError, match="could not place"):
-        env.default_params
+        _ = env.default_params
 
 
 def test_layout_is_valid_flags_overlap_and_blocked_start():
