@@ -37,7 +37,10 @@ reward normalisation). The paper's RLlib table mapped to SB3 ``PPO("MlpPolicy")`
 * max_grad_norm: SB3 always clips the gradient norm (default 0.5); RLlib's table has
   grad_clip=None, so we pass an infinite bound (the norm is still computed: same cost);
 * policy_kwargs net_arch pi=[128, 128, 128], vf=[128, 128, 128] (separate actor and critic),
-  activation tanh; device cpu, ``torch.set_num_threads(os.cpu_count())``.
+  activation tanh; device cpu, ``torch.set_num_threads(os.cpu_count())`` (``--threads``
+  overrides it: on a machine shared with other busy processes two intra-op threads on two
+  cores wait on each other whenever one is descheduled, and the update can slow down
+  tenfold; one thread is then the steadier figure).
 
 One iteration = one rollout of 1950 env steps + the 30-epoch update. The first iteration is
 excluded (warm-up: allocation, first-call overheads); the rest give env-steps/s, seconds per
@@ -116,7 +119,7 @@ def make_gym_env_class(gymnasium):
     return GymCorridorEnv
 
 
-def make_model(variant: str, seed: int = 0, verbose: int = 0):
+def make_model(variant: str, seed: int = 0, verbose: int = 0, threads: int | None = None):
     """SB3 PPO with the paper's settings (see the module docstring) on 65 vectorised,
     observation-normalised corridor envs; ``variant`` is ``"target_kl"`` or
     ``"no_target_kl"``. Returns ``(model, torch)``."""
@@ -125,7 +128,7 @@ def make_model(variant: str, seed: int = 0, verbose: int = 0):
     torch, gymnasium, sb3 = _import_extras()
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(threads or os.cpu_count() or 1)
     env_cls = make_gym_env_class(gymnasium)
     config = CorridorConfig()
     venv = DummyVecEnv([lambda i=i: env_cls(config, seed=seed * 1000 + i) for i in range(NUM_ENVS)])
@@ -161,7 +164,7 @@ def make_model(variant: str, seed: int = 0, verbose: int = 0):
     return model, torch
 
 
-def measure(variant: str, iterations: int, seed: int = 0) -> dict:
+def measure(variant: str, iterations: int, seed: int = 0, threads: int | None = None) -> dict:
     """Train ``iterations`` PPO iterations (1950 env steps each) and time each one.
 
     Returns wall-clock figures over iterations 2..N (the first is warm-up): ``steps_per_s``
@@ -172,7 +175,7 @@ def measure(variant: str, iterations: int, seed: int = 0) -> dict:
     """
     from stable_baselines3.common.callbacks import BaseCallback
 
-    model, _ = make_model(variant, seed)
+    model, _ = make_model(variant, seed, threads=threads)
     starts, rollout_ends, epochs = [], [], []
 
     class Clock(BaseCallback):
@@ -211,6 +214,7 @@ def measure(variant: str, iterations: int, seed: int = 0) -> dict:
         "steps_per_s": batch / s_per_iter,
         "s_per_iter": s_per_iter,
         "s_per_iter_median": float(np.median(iter_s)),
+        "s_per_iter_best": float(iter_s.min()),
         "rollout_s": float(rollout_s.mean()),
         "update_s": float(update_s.mean()),
         "epochs_mean": float(np.mean(epochs[1:])),
@@ -241,26 +245,37 @@ def main(argv=None):
         help="PPO iterations of 1950 env steps each; the first is not timed (default 20)",
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads (default: os.cpu_count())",
+    )
     args = p.parse_args(argv)
     if args.iterations < 2:
         p.error(f"--iterations must be >= 2 (the first is warm-up), got {args.iterations}")
+    if args.threads is not None and args.threads < 1:
+        p.error(f"--threads must be >= 1, got {args.threads}")
+    threads = args.threads or os.cpu_count() or 1
     torch, _, sb3 = _import_extras()
     variants = list(VARIANTS) if args.variant == "both" else [args.variant]
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(
         f"machine: {_cpu_name()}, cpus {os.cpu_count()}, "
-        f"torch {torch.__version__} ({os.cpu_count()} threads), stable-baselines3 "
+        f"torch {torch.__version__} ({threads} threads), stable-baselines3 "
         f"{sb3.__version__}, load average {load}"
     )
     for variant in variants:
-        r = measure(variant, args.iterations, args.seed)
+        r = measure(variant, args.iterations, args.seed, threads)
         load = os.getloadavg() if hasattr(os, "getloadavg") else None
         print(
             f"{variant:>12}: {NUM_ENVS} envs x {NUM_STEPS} steps, 30 epochs x 128 minibatch, "
-            f"{r['iterations_timed']} iterations timed: {r['steps_per_s']:,.0f} env-steps/s, "
-            f"{r['s_per_iter']:.2f} s/iteration (median {r['s_per_iter_median']:.2f}; rollout "
-            f"{r['rollout_s']:.2f} + update {r['update_s']:.2f}), epochs started per update "
-            f"{r['epochs_mean']:.1f} (min {r['epochs_min']})"
+            f"{r['iterations_timed']} iterations timed: {r['steps_per_s']:,.0f} env-steps/s "
+            f"(median {NUM_ENVS * NUM_STEPS / r['s_per_iter_median']:,.0f}, best "
+            f"{NUM_ENVS * NUM_STEPS / r['s_per_iter_best']:,.0f}); {r['s_per_iter']:.2f} "
+            f"s/iteration (median {r['s_per_iter_median']:.2f}, best {r['s_per_iter_best']:.2f}; "
+            f"rollout {r['rollout_s']:.2f} + update {r['update_s']:.2f}); epochs started per "
+            f"update {r['epochs_mean']:.1f} (min {r['epochs_min']})"
         )
         print(
             f"              the paper's {PAPER_ITERATIONS} iterations would take "
