@@ -6,9 +6,9 @@ epochs x minibatches), for the default and the paper preset; compilation timed a
 
 The figure is env steps (transitions collected and learned from) per second of wall clock,
 after compilation, with everything the update does; environment construction (the reset
-pool) and compilation are reported separately. For reference: Stable-Baselines3 PPO with the
-paper's settings runs about 800 env-steps/s on a 2-core CPU of this class (the paper's 7020
-iterations x 1950 steps would take about five hours there).
+pool) and compilation are reported separately. Stable-Baselines3 PPO with the paper's
+settings on the same task is measured by ``benchmarks/sb3_baseline.py`` (it needs torch and
+stable-baselines3, which are not project dependencies); run both in one session to compare.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def main(argv=None):
             hours = 7020 * r["s_per_update"] / 3600
             runs = f" for {r['seeds']} runs at once" if r["seeds"] > 1 else ""
             print(f"          the paper's 7020 x 1950 steps would take {hours:.2f} h{runs} "
-                  f"({r['steps_per_s_best'] / 800:.1f}x the ~800 env-steps/s of SB3 PPO)")
+                  "(compare: python benchmarks/sb3_baseline.py --threads 1)")
 
 
 if __name__ == "__main__":
