@@ -382,15 +382,20 @@ class CorridorEnv:
         ``info`` describes the transition just taken, including ``final_obs`` of the
         finished episode; the returned ``obs`` and ``state`` are those of the new episode
         where ``done``."""
-        k_step, k_reset = jax.random.split(key)
-        obs_st, state_st, reward, done, info = self.step_env(k_step, state, action, params)
         c = params.config
+        noisy = c.position_noise_std_m > 0.0 or c.heading_noise_std_rad > 0.0  # static
+        # Without noise the step draws no random numbers, so the key goes to the reset draw
+        # alone: threefry is a large share of a CPU step (one split saved per env-step).
+        k_step, k_reset = jax.random.split(key) if noisy else (key, key)
+        obs_st, state_st, reward, done, info = self.step_env(k_step, state, action, params)
         if params.reset_pool is not None:
             pool = params.reset_pool
             k_idx, k_noise = (
                 jax.random.split(k_reset) if c.position_noise_std_m > 0.0 else (k_reset, k_reset)
             )
-            idx = jax.random.randint(k_idx, (), 0, pool.obs.shape[0])
+            # One draw of raw bits (randint draws twice to remove a modulo bias that is at
+            # most pool_size / 2**32 here, and none for a power-of-two pool).
+            idx = jax.random.bits(k_idx, (), jnp.uint32) % jnp.uint32(pool.obs.shape[0])
             layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts)
             state_re = _initial_state(layout, c)
             obs_re = (
