@@ -70,6 +70,16 @@ _COLOURS = ("tab:blue", "tab:purple", "tab:brown", "tab:olive", "tab:cyan", "tab
 
 
 # ---- inputs -------------------------------------------------------------------------------
+
+
+def _markers(ax, x, y, gid: str, **style):
+    """Markers only (no connecting line) at ``x``, ``y``, tagged with ``gid`` so tests and
+    callers can find the artist; returns the ``Line2D``."""
+    (line,) = ax.plot(x, y, ls="none", **style)
+    line.set_gid(gid)
+    return line
+
+
 def _check_config(config) -> CorridorConfig:
     if not isinstance(config, CorridorConfig):
         raise ValueError(
@@ -291,18 +301,18 @@ def plot_layout(
     )
     line.set_gid("gate")
     g = to_plot(config.goal, frame)
-    (line,) = ax.plot(
+    _markers(
+        ax,
         [g[0]],
         [g[1]],
+        "goal",
         marker="*",
         ms=14,
         color="tab:green",
         mec="k",
-        ls="none",
         zorder=5,
         label="goal g",
     )
-    line.set_gid("goal")
 
     r_safe = config.safety_radius_m
     for i, (c, r) in enumerate(zip(lay["obstacles_ned"], lay["obstacle_radii_m"], strict=True)):
@@ -333,10 +343,7 @@ def plot_layout(
 
     if show_start:
         s = to_plot(lay["start_pos_ned"], frame)
-        (line,) = ax.plot(
-            [s[0]], [s[1]], marker="o", ms=7, color="k", ls="none", zorder=6, label="start"
-        )
-        line.set_gid("start")
+        _markers(ax, [s[0]], [s[1]], "start", marker="o", ms=7, color="k", zorder=6, label="start")
         _heading_arrow(ax, lay["start_pos_ned"], lay["start_heading_rad"], frame)
 
     lo, hi = ws.min(0), ws.max(0)
@@ -443,10 +450,11 @@ def plot_observation(
                 label="grid directions alpha_k" if k == 0 else None,
             )
             line.set_gid("grid_direction")
-    (free,) = ax.plot(
+    _markers(
+        ax,
         cells_xy[~occupied, 0],
         cells_xy[~occupied, 1],
-        ls="none",
+        "grid_cell_free",
         marker="o",
         ms=3.5,
         mfc="none",
@@ -455,11 +463,11 @@ def plot_observation(
         zorder=4,
         label="free cell",
     )
-    free.set_gid("grid_cell_free")
-    (hit,) = ax.plot(
+    _markers(
+        ax,
         cells_xy[occupied, 0],
         cells_xy[occupied, 1],
-        ls="none",
+        "grid_cell_occupied",
         marker="s",
         ms=5,
         color="tab:red",
@@ -468,7 +476,6 @@ def plot_observation(
         zorder=4,
         label="occupied cell O_jk = 1",
     )
-    hit.set_gid("grid_cell_occupied")
 
     # Boundary rays, cut at the boundary (rho < 1) or at their maximum length.
     angles = heading + np.asarray(config.ray_angles_rad)
@@ -486,10 +493,11 @@ def plot_observation(
         )
         line.set_gid("ray")
     cut = lengths < config.ray_max_m - 1e-6
-    (dots,) = ax.plot(
+    _markers(
+        ax,
         ends_xy[cut, 0],
         ends_xy[cut, 1],
-        ls="none",
+        "ray_hit",
         marker="o",
         ms=4,
         color="tab:cyan",
@@ -498,7 +506,6 @@ def plot_observation(
         zorder=4,
         label="ray meets boundary",
     )
-    dots.set_gid("ray_hit")
 
     if show_goal_line:
         g = to_plot(config.goal, frame)
@@ -512,8 +519,7 @@ def plot_observation(
             label="to goal (o1)",
         )
         line.set_gid("goal_line")
-    (line,) = ax.plot([p0[0]], [p0[1]], marker="o", ms=7, color="k", ls="none", zorder=6)
-    line.set_gid("vehicle")
+    _markers(ax, [p0[0]], [p0[1]], "vehicle", marker="o", ms=7, color="k", zorder=6)
     _heading_arrow(ax, pos, heading, frame, gid="vehicle_heading")
     _label_axes(ax, frame)
     return ax
@@ -626,10 +632,11 @@ def plot_trajectories(
         line.set_gid("trajectory")
         if name in codes:
             style = OUTCOME_STYLE[codes[name]]
-            (m,) = ax.plot(
+            _markers(
+                ax,
                 [xy[-1, 0]],
                 [xy[-1, 1]],
-                ls="none",
+                "outcome",
                 marker=style["marker"],
                 ms=13,
                 color=style["color"],
@@ -637,7 +644,6 @@ def plot_trajectories(
                 mew=1.5,
                 zorder=8,
             )
-            m.set_gid("outcome")
     _label_axes(ax, frame, title)
     if legend is not None:
         lines = [a for a in ax.lines if a.get_gid() == "trajectory"]
@@ -794,17 +800,17 @@ def animate_episode(
         label = f"{name}: step {t}/{len(pos) - 1}"
         if t == len(pos) - 1 and code is not None:
             style = OUTCOME_STYLE[code]
-            (m,) = ax.plot(
+            _markers(
+                ax,
                 [trail_xy[-1, 0]],
                 [trail_xy[-1, 1]],
-                ls="none",
+                "outcome",
                 ms=14,
                 marker=style["marker"],
                 color=style["color"],
                 mec="k",
                 zorder=8,
             )
-            m.set_gid("outcome")
             label += f" - {style['label']}"
         ax.set_title(label, fontsize=9)
         return []

@@ -119,12 +119,17 @@ def test_observation_on_a_hand_built_state():
     assert obs_e[1] == pytest.approx(0.5, abs=1e-6)
 
 
+def _random_states(rng, n):
+    """``n`` random vehicle states and 10-obstacle fields in the default workspace."""
+    pos = rng.uniform([0, 0], [25, 20], size=(n, 2)).astype(F32)
+    heading = rng.uniform(-np.pi, np.pi, size=n).astype(F32)
+    obstacles = rng.uniform([0, 0], [25, 20], size=(n, 10, 2)).astype(F32)
+    radii = rng.uniform(0.75, 2.0, size=(n, 10)).astype(F32)
+    return pos, heading, obstacles, radii
+
+
 def test_observation_values_are_normalised_on_random_states():
-    rng = np.random.default_rng(0)
-    pos = rng.uniform([0, 0], [25, 20], size=(256, 2)).astype(F32)
-    heading = rng.uniform(-np.pi, np.pi, size=256).astype(F32)
-    obstacles = rng.uniform([0, 0], [25, 20], size=(256, 10, 2)).astype(F32)
-    radii = rng.uniform(0.75, 2.0, size=(256, 10)).astype(F32)
+    pos, heading, obstacles, radii = _random_states(np.random.default_rng(0), 256)
     obs = task.observe(CFG, pos, heading, obstacles, radii)
     assert obs.shape == (256, 84) and np.all(np.isfinite(obs))
     assert np.all((obs >= 0.0) & (obs <= 1.0))
@@ -141,11 +146,7 @@ def test_observation_values_are_normalised_on_random_states():
 def test_optional_velocity_dimension():
     c = CorridorConfig(grid_speed_scales=(0.5, 1.0))
     assert c.grid_shape == (2, 10, 7) and c.observation_size == 2 + 140 + 12
-    rng = np.random.default_rng(1)
-    pos = rng.uniform([0, 0], [25, 20], size=(128, 2)).astype(F32)
-    heading = rng.uniform(-np.pi, np.pi, size=128).astype(F32)
-    obstacles = rng.uniform([0, 0], [25, 20], size=(128, 10, 2)).astype(F32)
-    radii = rng.uniform(0.75, 2.0, size=(128, 10)).astype(F32)
+    pos, heading, obstacles, radii = _random_states(np.random.default_rng(1), 128)
     obs = task.observe(c, pos, heading, obstacles, radii)
     assert obs.shape == (128, 154)
     cells = obs[:, 2:142].reshape(128, 2, 10, 7)
