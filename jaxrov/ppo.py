@@ -28,9 +28,14 @@ What it does beyond PureJaxRL:
 * **Adaptive KL coefficient** (RLlib): ``kl_coeff`` x1.5 when the update's mean KL exceeds
   ``2 kl_target``, x0.5 when it falls under ``kl_target / 2``.
 * **Metrics reduced inside the scan**: one row of scalars per update, never per step.
-* **Several devices**: with ``D > 1`` devices environments are split across them with
-  ``jax.shard_map``; each device rolls out and differentiates its share and gradients are
-  averaged (``pmean``), so the update equals the single-device one on the whole batch.
+* **Several devices** (``jax.shard_map``). ``parallel="envs"`` (default): environments are
+  split across the ``D`` devices; each rolls out and differentiates its share and gradients
+  are averaged (``pmean``), so the update equals the single-device one on the whole batch.
+  ``parallel="networks"`` (the paper preset): the actor's and the critic's gradient steps
+  run at once on two halves of the devices (they share no parameters), which is what makes
+  two CPU cores useful for the paper's 450 small sequential steps per update; the
+  environments are split within each half. On one device both are the same program.
+  ``--cpu-devices`` gives XLA:CPU one device per core.
 * **Several seeds** (``num_seeds``): independent runs ``vmap``-ed in one program.
 """
 
@@ -96,6 +101,10 @@ class PPOConfig:
     # networks
     hidden_sizes: tuple = (128, 128, 128)
     obs_clip: float = 10.0
+    # devices: "envs" splits the environments across all devices (data parallel);
+    # "networks" runs the actor's and the critic's gradient steps on two halves of the
+    # devices at once (model parallel; the environments are split within each half)
+    parallel: str = "envs"
     # run
     seed: int = 0
     num_seeds: int = 1
@@ -113,6 +122,12 @@ class PPOConfig:
     @property
     def minibatch_size(self) -> int:
         return self.batch_size // self.num_minibatches
+
+    def device_split(self, num_devices: int) -> tuple[int, int]:
+        """``(network groups, environment shards)`` for ``num_devices`` devices."""
+        if self.parallel == "networks" and num_devices > 1:
+            return 2, num_devices // 2
+        return 1, num_devices
 
     @property
     def updates_per_call(self) -> int:
@@ -155,15 +170,23 @@ class PPOConfig:
         hs = self.hidden_sizes
         if not hs or not all(isinstance(h, int) and h > 0 for h in hs):
             errors.append(f"hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
+        if self.parallel not in ("envs", "networks"):
+            errors.append(f"parallel must be 'envs' or 'networks', got {self.parallel!r}")
+        elif self.parallel == "networks" and num_devices > 1 and num_devices % 2:
+            errors.append(f"parallel 'networks' needs an even number of devices (the actor on "
+                          f"one half, the critic on the other), got {num_devices}")
         if not errors:
-            if self.num_envs % num_devices:
-                errors.append(f"num_envs {self.num_envs} is not divisible by the {num_devices} "
-                              "devices it is split across")
-            elif (self.batch_size // num_devices) % self.num_minibatches:
+            _, shards = self.device_split(num_devices)
+            if self.num_envs % shards:
+                errors.append(f"num_envs {self.num_envs} is not divisible by the {shards} "
+                              "devices it is split across" + (
+                                  " (parallel 'networks' splits them within each half of the "
+                                  "devices)" if shards != num_devices else ""))
+            elif (self.batch_size // shards) % self.num_minibatches:
                 errors.append(
                     f"the batch num_envs * num_steps = {self.num_envs} * {self.num_steps} = "
-                    f"{self.batch_size}" + (f" ({self.batch_size // num_devices} per device)"
-                                            if num_devices > 1 else "")
+                    f"{self.batch_size}" + (f" ({self.batch_size // shards} per device)"
+                                            if shards > 1 else "")
                     + f" is not divisible by num_minibatches = {self.num_minibatches}")
         if errors:
             raise ValueError("invalid PPO configuration: " + "; ".join(errors))
@@ -185,6 +208,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         anneal_lr=False, gamma=0.95, gae_lambda=1.0, clip_eps=0.3, kl_target=0.01,
         kl_coeff=0.2, ent_coef=0.0, vf_coef=1.0, vf_clip=10.0, vf_clip_mode="loss",
         max_grad_norm=0.0, total_steps=7020 * 1950, updates_per_chunk=20,
+        # 450 sequential gradient steps on 130 samples per update: split the two networks
+        # over two devices (two CPU cores) rather than the 65 environments, which don't split.
+        parallel="networks",
     ),
 }
 
@@ -232,6 +258,48 @@ def make_networks(config: PPOConfig, num_actions: int) -> tuple[MLP, MLP]:
     return actor, critic
 
 
+def _transposed(tree):
+    return {k: {"kernel": v["kernel"].swapaxes(-1, -2), "bias": v["bias"]}
+            for k, v in tree.items()}
+
+
+def stacked_forward(layers: dict, x):
+    """The MLP on one network of :func:`stack_networks` (kernels ``(out, in)``)."""
+    n = len(layers)
+    for i in range(n):
+        w, b = layers[f"Dense_{i}"]["kernel"], layers[f"Dense_{i}"]["bias"]
+        x = jax.lax.dot_general(x, w, (((x.ndim - 1,), (1,)), ((), ()))) + b
+        if i < n - 1:
+            x = jnp.tanh(x)
+    return x
+
+
+def stack_networks(params: dict) -> dict:
+    """``{"actor", "critic"}`` (flax params) -> ``{"Dense_i": {"kernel", "bias"}}`` with a
+    leading axis of 2 (0 actor, 1 critic), the form the gradient steps work on. Both
+    networks have the same hidden sizes, so one program steps them together (see
+    :func:`make_train`); the critic's 1-wide head is zero-padded to the actor's width (the
+    padding gets zero gradients and stays zero). Kernels are stored ``(out, in)``: XLA:CPU
+    computes a weight gradient in that order, and Adam reading it transposed (strided) at
+    every step cost ~10 % of the paper preset's update."""
+    actor, critic = params["actor"]["params"], dict(params["critic"]["params"])
+    head = f"Dense_{len(critic) - 1}"
+    width = actor[head]["bias"].shape[-1] - 1
+    critic[head] = {"kernel": jnp.pad(critic[head]["kernel"], ((0, 0), (0, width))),
+                    "bias": jnp.pad(critic[head]["bias"], (0, width))}
+    return jax.tree_util.tree_map(lambda a, c: jnp.stack([a, c]), _transposed(actor),
+                                  _transposed(critic))
+
+
+def unstack_networks(stacked: dict) -> dict:
+    """The inverse of :func:`stack_networks` (exact)."""
+    actor = _transposed(jax.tree_util.tree_map(lambda x: x[0], stacked))
+    critic = _transposed(jax.tree_util.tree_map(lambda x: x[1], stacked))
+    head = f"Dense_{len(critic) - 1}"
+    critic[head] = {"kernel": critic[head]["kernel"][:, :1], "bias": critic[head]["bias"][:1]}
+    return {"actor": {"params": actor}, "critic": {"params": critic}}
+
+
 @struct.dataclass
 class ObsStats:
     """Running mean/variance of raw observations ``(D,)``; ``count`` transitions seen."""
@@ -264,7 +332,7 @@ class TrainState:
     ``(K,)`` axis; ``env_state``/``obs`` then have ``(K, num_envs, ...)``."""
 
     params: dict  # {"actor": ..., "critic": ...}
-    opt_state: Any
+    opt_state: Any  # optax Adam's state over stack_networks(params)
     obs_stats: ObsStats
     env_state: Any
     obs: jax.Array  # (num_envs, D) raw observations of the current states
@@ -321,6 +389,26 @@ def compute_gae(rewards, values, dones, last_value, gamma: float, gae_lambda: fl
     return adv, adv + values
 
 
+def permutation(key, n: int, rounds: int = 2):
+    """A uniformly shuffled ``arange(n)`` (int32), as ``jax.random.permutation`` but ~4x
+    cheaper on XLA:CPU, whose sort is fast only for one plain integer array: each round
+    sorts ``uint32`` words holding random high bits over the index in the low
+    ``ceil(log2 n)`` bits. Equal random parts keep their index order, so each round is a
+    sort on ``32 - ceil(log2 n)`` random bits; ``rounds`` of them compose to a permutation
+    that is uniform up to ties in every round (``jax.random.permutation`` likewise sorts
+    2 rounds of 32-bit keys). For ``n > 2**16`` (under 16 random bits) it falls back to
+    ``jax.random.permutation``."""
+    if n > 2**16:
+        return jax.random.permutation(key, n)
+    bits = max(1, (n - 1).bit_length())
+    mask = jnp.uint32((1 << bits) - 1)
+    perm = jnp.arange(n, dtype=jnp.int32)
+    for k in jax.random.split(key, rounds):
+        words = (jax.random.bits(k, (n,), jnp.uint32) & ~mask) | jnp.arange(n, dtype=jnp.uint32)
+        perm = perm[(jax.lax.sort(words) & mask).astype(jnp.int32)]
+    return perm
+
+
 # ---------------------------------------------------------------------------------------
 # 3. The update
 # ---------------------------------------------------------------------------------------
@@ -346,7 +434,8 @@ class Trainer(NamedTuple):
     place: Callable
 
 
-DEVICE_AXIS = "devices"
+DEVICE_AXIS = "devices"  # environment shards
+NET_AXIS = "networks"  # with parallel "networks": 0 actor, 1 critic
 
 
 def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = None) -> Trainer:
@@ -356,10 +445,11 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
     devices = list(devices if devices is not None else jax.devices())
     n_dev = len(devices)
     config.validate(n_dev)
+    n_net, n_shard = config.device_split(n_dev)
     num_actions = env.num_actions
     obs_size = env.observation_size(env_params)
     actor, critic = make_networks(config, num_actions)
-    envs_local = config.num_envs // n_dev
+    envs_local = config.num_envs // n_shard
     batch_local = envs_local * config.num_steps
     mb_local = batch_local // config.num_minibatches
     n_opt_steps = config.num_updates * config.update_epochs * config.num_minibatches
@@ -367,18 +457,34 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         lr_schedule = optax.linear_schedule(config.lr, 0.0, n_opt_steps)
     else:
         lr_schedule = optax.constant_schedule(config.lr)
-    adam = optax.adam(lr_schedule, eps=config.adam_eps)
-    # max_grad_norm 0 switches clipping off (RLlib's default grad_clip=None).
-    tx = (optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
-          if config.max_grad_norm > 0 else optax.chain(optax.identity(), adam))
+    # Adam over the stacked networks (stack_networks); the global-norm clip, which spans
+    # both networks, is applied by hand so that it also works with them on two devices.
+    tx = optax.adam(lr_schedule, eps=config.adam_eps)
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     def pmean(x):
-        return jax.lax.pmean(x, DEVICE_AXIS) if n_dev > 1 else x
+        """Mean over the environment shards."""
+        return jax.lax.pmean(x, DEVICE_AXIS) if n_shard > 1 else x
 
     def device_key(key):
-        return jax.random.fold_in(key, jax.lax.axis_index(DEVICE_AXIS)) if n_dev > 1 else key
+        # Per environment shard; the two network groups roll out the same shard alike.
+        return jax.random.fold_in(key, jax.lax.axis_index(DEVICE_AXIS)) if n_shard > 1 else key
+
+    def stacked_part(tree):
+        """This network group's slice of a stacked tree (scalars, e.g. Adam's count, are
+        shared); identity without a network split."""
+        if n_net == 1:
+            return tree
+        g = jax.lax.axis_index(NET_AXIS)
+        return jax.tree_util.tree_map(lambda x: x[g] if x.ndim else x, tree)
+
+    def gather_parts(tree):
+        """The inverse of :func:`stacked_part`: both groups' slices, stacked, on each."""
+        if n_net == 1:
+            return tree
+        return jax.tree_util.tree_map(
+            lambda x: jax.lax.all_gather(x, NET_AXIS) if x.ndim else x, tree)
 
     def actor_logits(params, obs_stats, raw_obs):
         return actor.apply(params["actor"], obs_stats.normalise(raw_obs, config.obs_clip))
@@ -392,7 +498,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
     def init_one(key, params) -> TrainState:
         _, _, k_env, k_run = jax.random.split(key, 4)
         obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), env_params)
-        return TrainState(params=params, opt_state=tx.init(params),
+        return TrainState(params=params,
+                          opt_state=tx.init(stack_networks(params)),
                           obs_stats=ObsStats.create(obs_size), env_state=env_state, obs=obs,
                           rng=k_run, kl_coeff=jnp.float32(config.kl_coeff),
                           update_step=jnp.int32(0))
@@ -433,55 +540,87 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
                                    config.gae_lambda)
 
         # -- epochs x minibatches ------------------------------------------------------
-        def loss_fn(p, kl_coeff, mb):
-            tr, a, tgt = mb
-            logits = actor.apply(p["actor"], tr.obs)
-            logp_all = jax.nn.log_softmax(logits)
-            logp = jnp.take_along_axis(logp_all, tr.action[:, None], -1)[:, 0]
-            ratio = jnp.exp(logp - tr.logp)
+        # The actor and the critic share no parameters and have the same hidden sizes, so
+        # they are stepped as one stacked network (stack_networks): on one device a vmap
+        # over the pair, which batches their matmuls; with parallel "networks" each device
+        # group holds and steps one of them and the groups exchange results at the end.
+        def net_loss(p, is_actor, kl_coeff, mb):
+            """One network's loss: the actor's (PPO surrogate, entropy, KL) or the critic's
+            (value error) on the same head output. Metrics of the other network are 0."""
+            out = stacked_forward(p, mb["obs"])
+            logp_all = jax.nn.log_softmax(out)
+            logp = jnp.take_along_axis(logp_all, mb["action"][:, None], -1)[:, 0]
+            ratio = jnp.exp(logp - mb["logp"])
+            a = mb["adv"]
             if config.norm_adv:
                 # Statistics over the global minibatch when sharded.
                 m = pmean(a.mean())
                 s = jnp.sqrt(pmean(((a - m) ** 2).mean()))
                 a = (a - m) / (s + 1e-8)
             clipped = jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps)
-            pg = -jnp.minimum(ratio * a, clipped * a)
-            v = critic.apply(p["critic"], tr.obs)[..., 0]
-            if config.vf_clip_mode == "value":
-                v_clipped = tr.value + jnp.clip(v - tr.value, -config.vf_clip, config.vf_clip)
-                vf = 0.5 * jnp.maximum((v - tgt) ** 2, (v_clipped - tgt) ** 2)
-            else:
-                vf = jnp.clip((v - tgt) ** 2, 0.0, config.vf_clip)
-            old_logp_all = jax.nn.log_softmax(tr.logits)
-            kl = jnp.sum(jnp.exp(old_logp_all) * (old_logp_all - logp_all), -1)  # KL(old||new)
-            ent = -jnp.sum(jnp.exp(logp_all) * logp_all, -1)
-            pg, vf, kl, ent = pg.mean(), vf.mean(), kl.mean(), ent.mean()
-            total = pg + config.vf_coef * vf - config.ent_coef * ent
+            pg = -jnp.minimum(ratio * a, clipped * a).mean()
+            old_logp_all = jax.nn.log_softmax(mb["logits"])
+            kl = jnp.sum(jnp.exp(old_logp_all) * (old_logp_all - logp_all), -1).mean()  # old||new
+            ent = -jnp.sum(jnp.exp(logp_all) * logp_all, -1).mean()
+            actor_total = pg - config.ent_coef * ent
             if config.kl_target > 0:
-                total = total + kl_coeff * kl
+                actor_total = actor_total + kl_coeff * kl
             clip_frac = jnp.mean(jnp.abs(ratio - 1.0) > config.clip_eps)
-            return total, (pg, vf, ent, kl, clip_frac)
+
+            v, tgt = out[:, 0], mb["target"]
+            if config.vf_clip_mode == "value":
+                v_clipped = mb["value"] + jnp.clip(v - mb["value"], -config.vf_clip,
+                                                   config.vf_clip)
+                vf = 0.5 * jnp.maximum((v - tgt) ** 2, (v_clipped - tgt) ** 2).mean()
+            else:
+                vf = jnp.clip((v - tgt) ** 2, 0.0, config.vf_clip).mean()
+            total = jnp.where(is_actor, actor_total, config.vf_coef * vf)
+            aux = {"pg": pg, "ent": ent, "kl": kl, "clip_frac": clip_frac}
+            aux = {k: jnp.where(is_actor, x, 0.0) for k, x in aux.items()}
+            return total, {**aux, "vf": jnp.where(is_actor, 0.0, vf)}
+
+        if n_net == 1:
+            def loss_fn(p, kl_coeff, mb):
+                totals, aux = jax.vmap(net_loss, in_axes=(0, 0, None, None))(
+                    p, jnp.array([True, False]), kl_coeff, mb)
+                return totals.sum(), jax.tree_util.tree_map(jnp.sum, aux)
+        else:
+            def loss_fn(p, kl_coeff, mb):
+                return net_loss(p, jax.lax.axis_index(NET_AXIS) == 0, kl_coeff, mb)
 
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_local,) + x.shape[2:]),
-                                      (traj, adv, targets))
+
+        def minibatch(carry, mb):
+            p, opt_state = carry
+            (_, aux), grads = grad_fn(p, ts.kl_coeff, mb)
+            grads = pmean(grads)
+            if config.max_grad_norm > 0:
+                # optax.clip_by_global_norm over both networks.
+                sq = sum(jnp.sum(g * g) for g in jax.tree_util.tree_leaves(grads))
+                norm = jnp.sqrt(jax.lax.psum(sq, NET_AXIS) if n_net > 1 else sq)
+                scale = jnp.where(norm < config.max_grad_norm, 1.0, config.max_grad_norm / norm)
+                grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
+            upd, opt_state = tx.update(grads, opt_state, p)
+            return (optax.apply_updates(p, upd), opt_state), aux
+
+        flat = {"obs": traj.obs, "action": traj.action, "logp": traj.logp,
+                "logits": traj.logits, "value": traj.value, "adv": adv, "target": targets}
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_local,) + x.shape[2:]), flat)
 
         def epoch(carry, key):
-            def minibatch(carry, mb):
-                p, opt_state = carry
-                (_, aux), grads = grad_fn(p, ts.kl_coeff, mb)
-                grads = pmean(grads)
-                upd, opt_state = tx.update(grads, opt_state, p)
-                return (optax.apply_updates(p, upd), opt_state), aux
-
-            perm = jax.random.permutation(key, batch_local)
+            perm = permutation(key, batch_local)
             mbs = jax.tree_util.tree_map(
                 lambda x: x[perm].reshape((config.num_minibatches, mb_local) + x.shape[1:]), flat)
             return jax.lax.scan(minibatch, carry, mbs)
 
-        (params, opt_state), aux = jax.lax.scan(
-            epoch, (params, ts.opt_state), jax.random.split(k_perm, config.update_epochs))
-        pg, vf, ent, kl, clip_frac = (pmean(x.mean()) for x in aux)
+        carry = stacked_part((stack_networks(params), ts.opt_state))
+        carry, aux = jax.lax.scan(epoch, carry, jax.random.split(k_perm, config.update_epochs))
+        stacked, opt_state = gather_parts(carry)
+        params = unstack_networks(stacked)
+        aux = jax.tree_util.tree_map(lambda x: pmean(x.mean()), aux)
+        if n_net > 1:
+            aux = jax.lax.psum(aux, NET_AXIS)
+        pg, vf, ent, kl, clip_frac = (aux[k] for k in ("pg", "vf", "ent", "kl", "clip_frac"))
 
         # -- adaptive KL coefficient (RLlib), statistics merge --------------------------
         kl_coeff = ts.kl_coeff
@@ -495,10 +634,10 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
 
         # -- metrics, reduced here (episodes that ended during this rollout) -----------
         ended = traj.done.astype(jnp.float32)
-        n_ep = jnp.maximum(pmean(ended.sum()), 1e-9) * n_dev  # global count
+        n_ep = jnp.maximum(pmean(ended.sum()), 1e-9) * n_shard  # global count
 
         def ep_mean(x):
-            return pmean((x * ended).sum()) * n_dev / n_ep
+            return pmean((x * ended).sum()) * n_shard / n_ep
 
         def rate(code):
             return ep_mean((traj.outcome == code).astype(jnp.float32))
@@ -540,7 +679,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         return jax.lax.scan(lambda s, _: jax.vmap(update)(s), ts, None, length=num_updates)
 
     if n_dev > 1:
-        mesh = jax.sharding.Mesh(np.asarray(devices), (DEVICE_AXIS,))
+        mesh = jax.sharding.Mesh(np.asarray(devices).reshape(n_net, n_shard),
+                                 (NET_AXIS, DEVICE_AXIS))
         P = jax.sharding.PartitionSpec
 
         def specs(ts):
@@ -813,6 +953,18 @@ def _cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: tu
     return _TRAINERS[key]
 
 
+class ResumeError(ValueError):
+    """A run folder that cannot be resumed (the CLI reports it as a usage error)."""
+
+
+def _device_note(config: PPOConfig, n: int) -> str:
+    nets, shards = config.device_split(n)
+    if nets == 1:
+        return f"{n} device(s)" + (" (environments split)" if n > 1 else "")
+    return (f"{n} devices (actor | critic" + (f", environments split {shards} ways" if shards > 1
+                                              else "") + ")")
+
+
 def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None = None,
           resume: str | None = None, log: Callable[[str], None] = print,
           devices: Sequence | None = None, stop_after_chunks: int | None = None) -> dict:
@@ -837,17 +989,28 @@ def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None 
                 "env": export.config_to_dict(env_cfg), "devices": [str(d) for d in devices],
                 "batch_size": config.batch_size, "minibatch_size": config.minibatch_size,
                 "num_updates": config.num_updates}
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(resolved, f, indent=2)
 
+    def write_config():
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump(resolved, f, indent=2)
+
+    if resume is None:
+        write_config()
     t_start = time.time()
     env, env_params, trainer = _cached_trainer(config, env_cfg, tuple(devices))
     ts = trainer.init(jax.random.PRNGKey(config.seed))
     ckpt = Checkpointer(run_dir, config.keep_checkpoints)
     rows = read_metrics(run_dir) if resume else []
     if resume is not None:
-        ts, meta = ckpt.restore(ts)
+        try:
+            ts, meta = ckpt.restore(ts)
+        except ValueError as e:  # orbax: the saved tree differs from this version's state
+            raise ResumeError(
+                f"--resume {run_dir}: its checkpoint does not match this version's training "
+                "state (written by an older jaxrov, whose optimiser state had another layout?); "
+                f"start a new run. Orbax said: {str(e).strip().splitlines()[0]}") from e
         ts = trainer.place(ts)
+        write_config()  # only once the run is known to continue (a new total_steps)
         log(f"resumed {run_dir} at update {int(meta['update'])} "
             f"({int(meta['env_steps']):,} env steps)")
         # Drop metric rows written after the checkpoint (the run was stopped mid-way).
@@ -866,7 +1029,7 @@ def train(config: PPOConfig, env_overrides: dict | None = None, out: str | None 
     k_seeds = config.num_seeds
     log(f"PPO on {env.name}: {config.num_envs} envs x {config.num_steps} steps = "
         f"{config.batch_size} per update, {total} updates ({total * config.batch_size:,} env "
-        f"steps), {k_seeds} seed(s), {len(devices)} device(s) -> {run_dir}")
+        f"steps), {k_seeds} seed(s), {_device_note(config, len(devices))} -> {run_dir}")
     chunk_n = config.updates_per_call
     compile_s = None
     n_chunks = 0
@@ -1044,6 +1207,44 @@ def _env_override(s: str):
     return k.strip(), val
 
 
+def auto_cpu_devices(config: PPOConfig, cores: int | None = None) -> int:
+    """How many XLA:CPU devices (one thread each) a run on a ``cores``-core CPU should use:
+    2 for parallel "networks" (one per network), else the most devices up to one per core
+    that the environments divide into. XLA:CPU gains little from its own threads on
+    these small programs (see the README's training section), so a device per core is
+    how a CPU run uses its cores."""
+    cores = cores or os.cpu_count() or 1
+    if config.parallel == "networks":
+        return 2 if cores >= 2 else 1
+    for d in range(cores, 0, -1):
+        try:
+            config.validate(d)
+            return d
+        except ValueError:
+            continue
+    return 1
+
+
+def use_cpu_devices(n: int) -> int:
+    """Ask JAX for ``n`` CPU devices. Only possible before JAX starts its backends (the
+    first computation); afterwards the devices it has are kept. Returns the CPU device
+    count JAX has (``n`` when it could be set)."""
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # backends already initialised (e.g. called from a notebook)
+        pass
+    return len(jax.devices("cpu"))
+
+
+def _parse_cpu_devices(s: str):
+    if s == "auto":
+        return s
+    n = _parse_int(s)
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a positive integer, got {s!r}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Flags generated from :class:`PPOConfig` (``--num-envs``, ``--lr``, ...) plus run options.
     Config flags default to "not given" so that preset values are kept unless overridden."""
@@ -1056,6 +1257,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     p.add_argument("--env", action="append", type=_env_override, default=[], metavar="KEY=VALUE",
                    help="environment (CorridorConfig) override, e.g. --env n_obstacles=5")
+    p.add_argument("--cpu-devices", type=_parse_cpu_devices, default="auto", metavar="N|auto",
+                   help="XLA:CPU devices to split the work across, one thread each (auto: see "
+                        "auto_cpu_devices; 2 on a 2-core CPU). No effect on an accelerator, or "
+                        "when XLA_FLAGS sets --xla_force_host_platform_device_count")
     g = p.add_argument_group("PPO hyperparameters (defaults: the 'default' preset)")
     defaults = PPOConfig()
     for f in dataclasses.fields(PPOConfig):
@@ -1104,11 +1309,22 @@ def main(argv: Sequence[str] | None = None) -> dict:
         else:
             config = make_config(args.preset, **given)
         _make_env_config(env_overrides)
+        config.validate()
+        if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+            want = (auto_cpu_devices(config) if args.cpu_devices == "auto"
+                    else args.cpu_devices)
+            got = use_cpu_devices(want)
+            if args.cpu_devices != "auto" and got != want:
+                raise ValueError(f"--cpu-devices {want}: JAX already runs with {got} CPU "
+                                 "device(s); it can only be set before JAX's first computation")
         config.validate(len(jax.devices()))
     except (ValueError, TypeError) as e:
         parser.error(str(e))
-    return train(config, env_overrides, out=args.out, resume=args.resume,
-                 log=functools.partial(print, flush=True))
+    try:
+        return train(config, env_overrides, out=args.out, resume=args.resume,
+                     log=functools.partial(print, flush=True))
+    except ResumeError as e:
+        parser.error(str(e))
 
 
 if __name__ == "__main__":

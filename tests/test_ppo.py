@@ -50,6 +50,15 @@ def test_presets_and_validation_errors():
         ppo.make_config(gamma=1.5).validate()
     with pytest.raises(ValueError, match="divisible by the 2 devices"):
         ppo.make_config(num_envs=33).validate(num_devices=2)
+    with pytest.raises(ValueError, match="parallel must be"):
+        ppo.make_config(parallel="model").validate()
+    with pytest.raises(ValueError, match="even number of devices"):
+        ppo.make_config("paper").validate(num_devices=3)
+    # The paper's 65 environments cannot be split, but the networks can: one device each.
+    assert paper.parallel == "networks" and paper.validate(num_devices=2)
+    assert paper.device_split(2) == (2, 1) and paper.device_split(1) == (1, 1)
+    with pytest.raises(ValueError, match="within each half"):
+        paper.validate(num_devices=4)
     # Whole chunks: the update count is rounded up to a multiple of the chunk.
     c = ppo.make_config(num_envs=4, num_steps=5, total_steps=101, updates_per_chunk=4)
     assert (c.updates_per_call, c.num_updates) == (4, 8)
@@ -73,6 +82,42 @@ def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
 
 
 # ---- pieces of the update -------------------------------------------------------------
+def test_stacked_networks_round_trip_and_forward():
+    cfg = ppo.make_config(hidden_sizes=(32, 16))
+    actor, critic = ppo.make_networks(cfg, 7)
+    k1, k2 = jax.random.split(jax.random.PRNGKey(3))
+    params = {"actor": actor.init(k1, jnp.zeros(84)), "critic": critic.init(k2, jnp.zeros(84))}
+    stacked = ppo.stack_networks(params)
+    assert stacked["Dense_0"]["kernel"].shape == (2, 32, 84)  # (network, out, in)
+    back = ppo.unstack_networks(stacked)
+    assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(params)
+    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(params)):
+        assert a.shape == b.shape and np.array_equal(a, b)
+    x = jax.random.normal(jax.random.PRNGKey(4), (50, 84))
+    out = jax.vmap(ppo.stacked_forward, in_axes=(0, None))(stacked, x)
+    np.testing.assert_allclose(out[0], actor.apply(params["actor"], x), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out[1, :, :1], critic.apply(params["critic"], x), rtol=1e-5,
+                               atol=1e-6)
+    assert np.all(out[1, :, 1:] == 0)  # the critic's padded head outputs nothing
+
+
+def test_permutation_is_a_uniform_shuffle():
+    perm = jax.jit(ppo.permutation, static_argnums=1)
+    for n in (1, 2, 130, 1950, 5000):
+        p = np.asarray(perm(jax.random.PRNGKey(n), n))
+        assert p.dtype == np.int32 and np.array_equal(np.sort(p), np.arange(n))
+    # All 24 orders of 4 items, equally often (chi-square, 23 dof: 99.9 % quantile 49.7).
+    keys = jax.random.split(jax.random.PRNGKey(0), 24_000)
+    ps = np.asarray(jax.jit(jax.vmap(lambda k: ppo.permutation(k, 4)))(keys))
+    _, counts = np.unique(ps @ (4 ** np.arange(4)), return_counts=True)
+    assert len(counts) == 24
+    assert np.sum((counts - 1000.0) ** 2 / 1000.0) < 49.7
+    # Every item equally likely in every position of a long shuffle.
+    ps = np.asarray(jax.jit(jax.vmap(lambda k: ppo.permutation(k, 64)))(keys[:6400]))
+    first = np.bincount(ps[:, 0], minlength=64)
+    assert np.sum((first - 100.0) ** 2 / 100.0) < 110  # 63 dof: 99.9 % quantile 103.4
+
+
 def test_gae_matches_brute_force():
     rng = np.random.default_rng(0)
     t, b, gamma, lam = 7, 3, 0.9, 0.8
@@ -283,9 +328,60 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
     with pytest.raises(SystemExit):
         ppo.main(["--resume", out, "--lr", "0.1"])
     assert "only --total-steps may change" in capsys.readouterr().err
+    # A checkpoint that does not fit the training state (here: the saved configuration was
+    # edited) is a usage error, and the run folder is left as it was.
+    path = os.path.join(out, "config.json")
+    with open(path) as f:
+        saved = json.load(f)
+    saved["ppo"]["hidden_sizes"] = [64]
+    with open(path, "w") as f:
+        json.dump(saved, f)
+    before = open(path).read()
+    with pytest.raises(SystemExit) as e:
+        ppo.main(["--resume", out, "--total-steps", "300000"])
+    assert e.value.code == 2 and "does not match" in capsys.readouterr().err
+    assert open(path).read() == before
 
 
 # ---- several devices -------------------------------------------------------------------
+def test_network_split_equals_the_unsplit_update():
+    """parallel "networks" steps the actor and the critic on different devices; the update
+    must be the same as on one device (clipped and unclipped gradients), and with 4 devices
+    (2 network groups x 2 environment shards) the same as the 2-shard data-parallel one."""
+    code = textwrap.dedent("""
+        import jax, numpy as np
+        from jaxrov import env as env_mod, ppo
+        devs = jax.devices()
+        assert len(devs) == 4
+        env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=256)
+
+        def one_update(devices, **kw):
+            cfg = ppo.make_config(num_envs=8, num_steps=8, total_steps=128,
+                                  hidden_sizes=(32, 32), num_minibatches=2, update_epochs=3,
+                                  updates_per_chunk=2, **kw)
+            tr = ppo.make_train(cfg, env, env.default_params, devices)
+            ts, m = tr.run_chunk(tr.init(jax.random.PRNGKey(0)), 2)
+            return jax.device_get((ts.params, ts.opt_state, m))
+
+        def close(a, b):
+            for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+                np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-6)
+
+        for clip in (0.0, 0.5):
+            kw = dict(max_grad_norm=clip, kl_target=0.01)
+            ref = one_update(devs[:1], **kw)
+            close(one_update(devs[:2], parallel="networks", **kw), ref)
+            close(one_update(devs[:4], parallel="networks", **kw),
+                  one_update(devs[:2], parallel="envs", **kw))
+        print("OK")
+    """)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
+
+
 def test_sharded_training_on_two_host_devices():
     code = textwrap.dedent("""
         import jax, numpy as np
