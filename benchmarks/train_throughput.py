@@ -2,11 +2,13 @@
 epochs x minibatches), for the default and the paper preset; compilation timed apart.
 
     python benchmarks/train_throughput.py                # both presets
-    python benchmarks/train_throughput.py --preset paper --updates 40 --num-envs 65
+    python benchmarks/train_throughput.py --preset paper --updates 40 --cpu-devices 2
 
 The figure is env steps (transitions collected and learned from) per second of wall clock,
 after compilation, with everything the update does; environment construction (the reset
-pool) and compilation are reported separately. Stable-Baselines3 PPO with the paper's
+pool) and compilation are reported separately. Each preset runs on the XLA:CPU devices
+``python -m jaxrov.ppo`` would give it (``--cpu-devices auto``: ``ppo.auto_cpu_devices``)
+and, for comparison in the same process, on one device. Stable-Baselines3 PPO with the paper's
 settings on the same task is measured by ``benchmarks/sb3_baseline.py`` (it needs torch and
 stable-baselines3, which are not project dependencies); run both in one session to compare.
 """
@@ -24,14 +26,14 @@ from jaxrov import env as env_mod
 from jaxrov import ppo
 
 
-def measure(preset: str, updates: int, repeats: int, **overrides) -> dict:
+def measure(preset: str, updates: int, repeats: int, devices, **overrides) -> dict:
     cfg = ppo.make_config(preset, updates_per_chunk=updates, **overrides)
     t0 = time.perf_counter()
     env = env_mod.CorridorEnv(pool_size=cfg.pool_size)
     params = env.default_params
     jax.block_until_ready(params.reset_pool.obs)
     t_env = time.perf_counter() - t0
-    trainer = ppo.make_train(cfg, env, params)
+    trainer = ppo.make_train(cfg, env, params, devices)
     t0 = time.perf_counter()
     ts = trainer.init(jax.random.PRNGKey(0))
     jax.block_until_ready(ts.obs)
@@ -49,7 +51,8 @@ def measure(preset: str, updates: int, repeats: int, **overrides) -> dict:
     best = min(times)
     return {"preset": preset, "num_envs": cfg.num_envs, "num_steps": cfg.num_steps,
             "epochs": cfg.update_epochs, "minibatches": cfg.num_minibatches,
-            "seeds": cfg.num_seeds, "env_pool_s": t_env, "init_s": t_init,
+            "seeds": cfg.num_seeds, "devices": len(devices),
+            "split": ppo._device_note(cfg, len(devices)), "env_pool_s": t_env, "init_s": t_init,
             "compile_s": t_compile, "steps_per_s_best": steps / best,
             "steps_per_s_median": steps / float(np.median(times)),
             "s_per_update": best / updates}
@@ -63,25 +66,37 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--num-seeds", type=int, default=None)
+    p.add_argument("--cpu-devices", type=ppo._parse_cpu_devices, default="auto",
+                   metavar="N|auto", help="XLA:CPU devices (auto: as python -m jaxrov.ppo)")
+    p.add_argument("--no-single-device", action="store_true",
+                   help="skip the one-device comparison run")
     args = p.parse_args(argv)
     presets = ["default", "paper"] if args.preset == "both" else [args.preset]
+    over = {k: v for k, v in (("num_envs", args.num_envs), ("num_seeds", args.num_seeds))
+            if v is not None}
+    want = {pr: (ppo.auto_cpu_devices(ppo.make_config(pr, **over))
+                 if args.cpu_devices == "auto" else args.cpu_devices) for pr in presets}
+    have = ppo.use_cpu_devices(max(want.values()))
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"devices: {jax.devices()}  cpus: {os.cpu_count()}  load average: {load}")
     for preset in presets:
-        over = {k: v for k, v in (("num_envs", args.num_envs), ("num_seeds", args.num_seeds))
-                if v is not None}
         n = args.updates or (10 if preset == "default" else 20)
-        r = measure(preset, n, args.repeats, **over)
-        print(f"{preset:>8}: {r['num_envs']} envs x {r['num_steps']} steps, {r['epochs']} epochs x "
-              f"{r['minibatches']} minibatches, {r['seeds']} seed(s): "
-              f"{r['steps_per_s_best']:,.0f} env-steps/s best, {r['steps_per_s_median']:,.0f} "
-              f"median ({r['s_per_update'] * 1e3:.1f} ms/update); compile {r['compile_s']:.1f} s, "
-              f"init {r['init_s']:.1f} s, reset pool {r['env_pool_s']:.1f} s")
-        if preset == "paper":
-            hours = 7020 * r["s_per_update"] / 3600
-            runs = f" for {r['seeds']} runs at once" if r["seeds"] > 1 else ""
-            print(f"          the paper's 7020 x 1950 steps would take {hours:.2f} h{runs} "
-                  "(compare: python benchmarks/sb3_baseline.py --threads 1)")
+        counts = [min(want[preset], have, len(jax.devices()))]
+        if counts[0] > 1 and not args.no_single_device:
+            counts.append(1)
+        for k in counts:
+            r = measure(preset, n, args.repeats, jax.devices()[:k], **over)
+            print(f"{preset:>8}: {r['num_envs']} envs x {r['num_steps']} steps, {r['epochs']} "
+                  f"epochs x {r['minibatches']} minibatches, {r['seeds']} seed(s), "
+                  f"{r['split']}: {r['steps_per_s_best']:,.0f} env-steps/s best, "
+                  f"{r['steps_per_s_median']:,.0f} median ({r['s_per_update'] * 1e3:.1f} "
+                  f"ms/update); compile {r['compile_s']:.1f} s, init {r['init_s']:.1f} s, "
+                  f"reset pool {r['env_pool_s']:.1f} s")
+            if preset == "paper":
+                hours = 7020 * r["s_per_update"] / 3600
+                runs = f" for {r['seeds']} runs at once" if r["seeds"] > 1 else ""
+                print(f"          the paper's 7020 x 1950 steps would take {hours:.2f} h{runs} "
+                      "(compare: python benchmarks/sb3_baseline.py --threads 1)")
 
 
 if __name__ == "__main__":
