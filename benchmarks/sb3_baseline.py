@@ -4,6 +4,7 @@ compared with.
 
     python benchmarks/sb3_baseline.py                    # both variants, 20 iterations each
     python benchmarks/sb3_baseline.py --variant no_target_kl --iterations 10
+    python benchmarks/sb3_baseline.py --vs-jaxrov 5      # the ratio, measured interleaved
 
 Stable-Baselines3, PyTorch and Gymnasium are benchmark-only extras, not dependencies of
 jaxrov. Install them into the project's venv, the CPU build of torch first (a plain
@@ -41,6 +42,11 @@ reward normalisation). The paper's RLlib table mapped to SB3 ``PPO("MlpPolicy")`
   overrides it: on a machine shared with other busy processes two intra-op threads on two
   cores wait on each other whenever one is descheduled, and the update can slow down
   tenfold; one thread is then the steadier figure).
+
+``--vs-jaxrov R`` measures the ratio in one process: R rounds, each timing a few SB3 iterations
+(``no_target_kl``) and then one call of 20 updates of jaxrov's ``paper`` preset (compiled once,
+on the devices ``python -m jaxrov.ppo`` gives it); on a shared machine the load drifts, and
+interleaving puts both under the same load. It prints each round's ratio and their median.
 
 One iteration = one rollout of 1950 env steps + the 30-epoch update. The first iteration is
 excluded (warm-up: allocation, first-call overheads); the rest give env-steps/s, seconds per
@@ -223,6 +229,47 @@ def measure(variant: str, iterations: int, seed: int = 0, threads: int | None = 
     }
 
 
+def jaxrov_paper_timer(updates: int = 20):
+    """jaxrov's ``paper`` preset, compiled, on the CPU devices its CLI would use. Returns
+    ``(time_call, note)``; ``time_call()`` runs ``updates`` updates and returns env-steps/s."""
+    import jax
+
+    from jaxrov import env as env_mod
+    from jaxrov import ppo
+
+    cfg = ppo.make_config("paper", updates_per_chunk=updates)
+    n = min(ppo.use_cpu_devices(ppo.auto_cpu_devices(cfg)), len(jax.devices()))
+    env = env_mod.CorridorEnv(pool_size=cfg.pool_size)
+    trainer = ppo.make_train(cfg, env, env.default_params, jax.devices()[:n])
+    state = {"ts": trainer.init(jax.random.PRNGKey(0))}
+    compiled = trainer.run_chunk.lower(state["ts"], updates).compile()
+
+    def time_call() -> float:
+        t0 = time.perf_counter()
+        state["ts"], m = compiled(state["ts"])
+        jax.block_until_ready(m)
+        return updates * cfg.batch_size / (time.perf_counter() - t0)
+
+    time_call()  # warm-up
+    return time_call, ppo._device_note(cfg, n)
+
+
+def compare_with_jaxrov(rounds: int, iterations: int, seed: int, threads: int) -> None:
+    time_jaxrov, note = jaxrov_paper_timer()
+    ratios = []
+    for r in range(rounds):
+        sb3 = measure("no_target_kl", iterations, seed + r, threads)
+        sb3_sps = NUM_ENVS * NUM_STEPS / sb3["s_per_iter_median"]
+        ours = time_jaxrov()
+        ratios.append(ours / sb3_sps)
+        load = os.getloadavg() if hasattr(os, "getloadavg") else None
+        print(f"round {r + 1}/{rounds}: SB3 {sb3_sps:,.0f} env-steps/s (median of "
+              f"{sb3['iterations_timed']} iterations), jaxrov paper preset {ours:,.0f} "
+              f"({note}): {ratios[-1]:.1f}x; load average {load}")
+    print(f"jaxrov / SB3, paper settings: median {np.median(ratios):.1f}x over {rounds} rounds "
+          f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)")
+
+
 def _cpu_name() -> str:
     """The CPU model from /proc/cpuinfo (Linux), else what ``platform`` knows."""
     try:
@@ -251,7 +298,17 @@ def main(argv=None):
         default=None,
         help="torch intra-op threads (default: os.cpu_count())",
     )
+    p.add_argument(
+        "--vs-jaxrov",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="measure jaxrov's paper preset against SB3 (no_target_kl) in ROUNDS interleaved "
+        "rounds of --iterations SB3 iterations each, and print the ratio",
+    )
     args = p.parse_args(argv)
+    if args.vs_jaxrov < 0:
+        p.error(f"--vs-jaxrov must be >= 0, got {args.vs_jaxrov}")
     if args.iterations < 2:
         p.error(f"--iterations must be >= 2 (the first is warm-up), got {args.iterations}")
     if args.threads is not None and args.threads < 1:
@@ -265,6 +322,9 @@ def main(argv=None):
         f"torch {torch.__version__} ({threads} threads), stable-baselines3 "
         f"{sb3.__version__}, load average {load}"
     )
+    if args.vs_jaxrov:
+        compare_with_jaxrov(args.vs_jaxrov, args.iterations, args.seed, threads)
+        return
     for variant in variants:
         r = measure(variant, args.iterations, args.seed, threads)
         load = os.getloadavg() if hasattr(os, "getloadavg") else None
