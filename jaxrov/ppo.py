@@ -1245,6 +1245,13 @@ def _parse_cpu_devices(s: str):
     return n
 
 
+_CHOICES = {"vf_clip_mode": ("value", "loss"), "parallel": ("envs", "networks")}
+_HELP = {"parallel": "envs: the environments are split across the devices; networks: the actor "
+                     "and the critic step at once on two halves of them (the paper preset)",
+         "vf_clip_mode": "value: clip V around the old V (PPO2); loss: clip the squared error "
+                         "(RLlib, the paper preset)"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Flags generated from :class:`PPOConfig` (``--num-envs``, ``--lr``, ...) plus run options.
     Config flags default to "not given" so that preset values are kept unless overridden."""
@@ -1274,9 +1281,12 @@ def build_parser() -> argparse.ArgumentParser:
             kw = dict(type=float)
         elif isinstance(d, tuple):
             kw = dict(type=_parse_int_tuple, metavar="N,N,...")
+        elif f.name in _CHOICES:
+            kw = dict(type=str, choices=_CHOICES[f.name])
         else:
             kw = dict(type=str)
-        g.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, help=f"(default {d!r})", **kw)
+        help_ = (_HELP[f.name] + " " if f.name in _HELP else "") + f"(default {d!r})"
+        g.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, help=help_, **kw)
     return p
 
 
