@@ -91,7 +91,8 @@ def test_stacked_networks_round_trip_and_forward():
     assert stacked["Dense_0"]["kernel"].shape == (2, 32, 84)  # (network, out, in)
     back = ppo.unstack_networks(stacked)
     assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(params)
-    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(params)):
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(back), leaves(params), strict=True):
         assert a.shape == b.shape and np.array_equal(a, b)
     x = jax.random.normal(jax.random.PRNGKey(4), (50, 84))
     out = jax.vmap(ppo.stacked_forward, in_axes=(0, None))(stacked, x)
@@ -344,6 +345,17 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
 
 
 # ---- several devices -------------------------------------------------------------------
+def _run_on_host_devices(code: str, n: int):
+    """Run ``code`` in a fresh interpreter whose JAX sees ``n`` forced CPU host devices (the
+    count is fixed when JAX starts, so it cannot be changed in this process); it must print
+    OK."""
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}",
+           "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
+
+
 def test_network_split_equals_the_unsplit_update():
     """parallel "networks" steps the actor and the critic on different devices; the update
     must be the same as on one device (clipped and unclipped gradients), and with 4 devices
@@ -375,11 +387,7 @@ def test_network_split_equals_the_unsplit_update():
                   one_update(devs[:2], parallel="envs", **kw))
         print("OK")
     """)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
-           "JAX_PLATFORMS": "cpu"}
-    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
+    _run_on_host_devices(code, 4)
 
 
 def test_sharded_training_on_two_host_devices():
@@ -408,9 +416,5 @@ def test_sharded_training_on_two_host_devices():
         assert int(ts.update_step[0]) == 2
         print("OK")
     """)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-           "JAX_PLATFORMS": "cpu"}
-    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
+    _run_on_host_devices(code, 2)
 
