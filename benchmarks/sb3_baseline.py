@@ -235,10 +235,10 @@ def jaxrov_paper_timer(updates: int = 20):
     import jax
 
     from jaxrov import env as env_mod
-    from jaxrov import ppo
+    from jaxrov import devices, ppo
 
     cfg = ppo.make_config("paper", updates_per_chunk=updates)
-    n = min(ppo.use_cpu_devices(ppo.auto_cpu_devices(cfg)), len(jax.devices()))
+    n = min(devices.use_cpu_devices(devices.auto_cpu_devices(cfg)), len(jax.devices()))
     env = env_mod.CorridorEnv(pool_size=cfg.pool_size)
     trainer = ppo.make_train(cfg, env, env.default_params, jax.devices()[:n])
     state = {"ts": trainer.init(jax.random.PRNGKey(0))}
@@ -251,7 +251,7 @@ def jaxrov_paper_timer(updates: int = 20):
         return updates * cfg.batch_size / (time.perf_counter() - t0)
 
     time_call()  # warm-up
-    return time_call, ppo._device_note(cfg, n)
+    return time_call, devices.device_note(cfg, n)
 
 
 def compare_with_jaxrov(rounds: int, iterations: int, seed: int, threads: int) -> None:

@@ -7,7 +7,7 @@ epochs x minibatches), for the default and the paper preset; compilation timed a
 The figure is env steps (transitions collected and learned from) per second of wall clock,
 after compilation, with everything the update does; environment construction (the reset
 pool) and compilation are reported separately. Each preset runs on the XLA:CPU devices
-``python -m jaxrov.ppo`` would give it (``--cpu-devices auto``: ``ppo.auto_cpu_devices``)
+``python -m jaxrov.ppo`` would give it (``--cpu-devices auto``: ``jaxrov.devices.auto_cpu_devices``)
 and, for comparison in the same process, on one device. Stable-Baselines3 PPO with the paper's
 settings on the same task is measured by ``benchmarks/sb3_baseline.py`` (it needs torch and
 stable-baselines3, which are not project dependencies); run both in one session to compare.
@@ -23,7 +23,8 @@ import jax
 import numpy as np
 
 from jaxrov import env as env_mod
-from jaxrov import ppo
+from jaxrov import devices as jdevices
+from jaxrov import ppo, train
 
 
 def measure(preset: str, updates: int, repeats: int, devices, **overrides) -> dict:
@@ -52,7 +53,7 @@ def measure(preset: str, updates: int, repeats: int, devices, **overrides) -> di
     return {"preset": preset, "num_envs": cfg.num_envs, "num_steps": cfg.num_steps,
             "epochs": cfg.update_epochs, "minibatches": cfg.num_minibatches,
             "seeds": cfg.num_seeds, "devices": len(devices),
-            "split": ppo._device_note(cfg, len(devices)), "env_pool_s": t_env, "init_s": t_init,
+            "split": jdevices.device_note(cfg, len(devices)), "env_pool_s": t_env, "init_s": t_init,
             "compile_s": t_compile, "steps_per_s_best": steps / best,
             "steps_per_s_median": steps / float(np.median(times)),
             "s_per_update": best / updates}
@@ -66,7 +67,7 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--num-seeds", type=int, default=None)
-    p.add_argument("--cpu-devices", type=ppo._parse_cpu_devices, default="auto",
+    p.add_argument("--cpu-devices", type=train.parse_cpu_devices, default="auto",
                    metavar="N|auto", help="XLA:CPU devices (auto: as python -m jaxrov.ppo)")
     p.add_argument("--no-single-device", action="store_true",
                    help="skip the one-device comparison run")
@@ -74,9 +75,9 @@ def main(argv=None):
     presets = ["default", "paper"] if args.preset == "both" else [args.preset]
     over = {k: v for k, v in (("num_envs", args.num_envs), ("num_seeds", args.num_seeds))
             if v is not None}
-    want = {pr: (ppo.auto_cpu_devices(ppo.make_config(pr, **over))
+    want = {pr: (jdevices.auto_cpu_devices(ppo.make_config(pr, **over))
                  if args.cpu_devices == "auto" else args.cpu_devices) for pr in presets}
-    have = ppo.use_cpu_devices(max(want.values()))
+    have = jdevices.use_cpu_devices(max(want.values()))
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"devices: {jax.devices()}  cpus: {os.cpu_count()}  load average: {load}")
     for preset in presets:

@@ -250,6 +250,16 @@ def _is_tracer(x) -> bool:
 class CorridorEnv:
     """The paper's corridor crossing, gymnax-style. See the module docstring."""
 
+    #: ``info["outcome"]`` codes by name (index = code; 0 while the episode runs).
+    outcome_names = task.OUTCOME_NAMES
+    #: The outcome rates a trainer logs per update (metric name -> outcome code).
+    outcome_metrics = {
+        "arrival_success_mean": task.SUCCESS,
+        "collision_rate": task.COLLISION,
+        "out_of_area_rate": task.OUT_OF_AREA,
+        "timeout_rate": task.TIMEOUT,
+    }
+
     def __init__(
         self, config: CorridorConfig | None = None, pool_size: int = 16384, pool_seed: int = 0
     ):

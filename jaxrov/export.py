@@ -210,3 +210,30 @@ class NumpyPolicy:
             return x
 
         return logits
+
+
+def find_policy(path: str | os.PathLike | None = None, runs_dir: str = "runs") -> str:
+    """Resolve a policy argument: a ``policy.npz``, a run folder holding one, or (None) the
+    most recently written ``runs_dir/*/policy.npz``. Raises ``FileNotFoundError`` saying
+    what was looked for and how to get a policy."""
+    if path is None:
+        found = [
+            os.path.join(runs_dir, d, "policy.npz")
+            for d in (os.listdir(runs_dir) if os.path.isdir(runs_dir) else [])
+            if os.path.isfile(os.path.join(runs_dir, d, "policy.npz"))
+        ]
+        if not found:
+            raise FileNotFoundError(
+                f"no policy given and none found under {runs_dir}/*/policy.npz: train one "
+                "(python -m jaxrov.ppo) or pass --policy PATH"
+            )
+        return max(found, key=os.path.getmtime)
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        f = os.path.join(path, "policy.npz")
+        if not os.path.isfile(f):
+            raise FileNotFoundError(f"run folder {path} holds no policy.npz")
+        return f
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"policy file not found: {path}")
+    return path

@@ -10,10 +10,10 @@ import jax
 import numpy as np
 import pytest
 
-from jaxrov import dwa, grid, oracle, task
+from jaxrov import dwa, figures, grid, oracle, task
 from jaxrov import eval as ev
 from jaxrov.env import CorridorEnv
-from jaxrov.export import save_policy
+from jaxrov.export import find_policy, save_policy
 from jaxrov.task import CorridorConfig
 
 CFG = CorridorConfig()
@@ -211,7 +211,7 @@ def test_cli_json_schema_and_plots(tmp_path, policy_file, capsys):
     tuned = tmp_path / "tuned.json"
     ev.save_tuned(str(tuned), CFG,
                   {"params": dwa.make_params(CFG, beta=4.0, distances_m=[2.0]).describe()})
-    ev.main(["--methods", "ppo,dwa,dwa-tuned,random,oracle", "--policy", str(policy_file),
+    figures.eval_main(["--methods", "ppo,dwa,dwa-tuned,random,oracle", "--policy", str(policy_file),
              "--episodes", str(N), "--seed", "7", "--json", str(out), "--plots", str(plots),
              "--tuned", str(tuned)])
     text = capsys.readouterr().out
@@ -241,8 +241,8 @@ def test_cli_finds_the_latest_run(tmp_path, policy_file):
         (runs / name).mkdir(parents=True)
         p = random_weights_policy(runs / name / "policy.npz", seed=i)
         os.utime(p, (1_000_000 + i, 1_000_000 + i))
-    assert ev.find_policy(None, str(runs)) == str(runs / "new" / "policy.npz")
-    assert ev.find_policy(str(runs / "old"), str(runs)) == str(runs / "old" / "policy.npz")
+    assert find_policy(None, str(runs)) == str(runs / "new" / "policy.npz")
+    assert find_policy(str(runs / "old"), str(runs)) == str(runs / "old" / "policy.npz")
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -254,7 +254,7 @@ def test_cli_finds_the_latest_run(tmp_path, policy_file):
 ])
 def test_cli_rejects_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
-        ev.main(argv)
+        figures.eval_main(argv)
     assert e.value.code == 2
     assert message in capsys.readouterr().err
 
@@ -265,19 +265,19 @@ def test_cli_errors_come_before_any_compilation(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ev, "evaluate", boom)
     with pytest.raises(SystemExit, match="none found under"):
-        ev.main(["--compare", "dwa", "--runs-dir", str(tmp_path / "empty")])
+        figures.eval_main(["--compare", "dwa", "--runs-dir", str(tmp_path / "empty")])
     with pytest.raises(SystemExit, match="policy file not found"):
-        ev.main(["--policy", str(tmp_path / "missing.npz")])
+        figures.eval_main(["--policy", str(tmp_path / "missing.npz")])
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     with pytest.raises(SystemExit, match="not a readable policy"):
-        ev.main(["--policy", str(bad)])
+        figures.eval_main(["--policy", str(bad)])
     with pytest.raises(SystemExit, match="--obstacles 200"):
-        ev.main(["--methods", "dwa", "--obstacles", "200"])
+        figures.eval_main(["--methods", "dwa", "--obstacles", "200"])
     cache = tmp_path / "tuned.json"
     cache.write_text("{}")
     with pytest.raises(SystemExit, match="not a tuned-DWA cache"):
-        ev.main(["--methods", "dwa-tuned", "--tuned", str(cache)])
+        figures.eval_main(["--methods", "dwa-tuned", "--tuned", str(cache)])
     ev.save_tuned(str(cache), CFG, {"params": dwa.paper_params(CFG).describe()})
     with pytest.raises(SystemExit, match="tuned for another task .n_obstacles 10 vs 15"):
-        ev.main(["--methods", "dwa-tuned", "--tuned", str(cache), "--obstacles", "15"])
+        figures.eval_main(["--methods", "dwa-tuned", "--tuned", str(cache), "--obstacles", "15"])

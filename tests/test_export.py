@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrov import export, ppo
+from jaxrov import export, networks, ppo
 from jaxrov.task import CorridorConfig
 
 
@@ -20,7 +20,7 @@ def exported(tmp_path_factory):
     statistics far from their initial values, written with save_policy."""
     config = CorridorConfig()
     cfg = ppo.make_config()
-    actor, _ = ppo.make_networks(cfg, config.num_actions)
+    actor, _ = networks.make_networks(cfg, config.num_actions)
     d = config.observation_size
     params = actor.init(jax.random.PRNGKey(0), jnp.zeros(d))
     # Scrambled weights: logits of order 1 (the init's last layer is scaled by 0.01).
@@ -33,7 +33,7 @@ def exported(tmp_path_factory):
     stats = ppo.ObsStats(jnp.asarray(rng.uniform(0, 1, d), jnp.float32),
                          jnp.asarray(rng.uniform(0.01, 0.3, d), jnp.float32), jnp.float32(1e6))
     path = str(tmp_path_factory.mktemp("policy") / "policy.npz")
-    export.save_policy(path, ppo.actor_layers(params), np.asarray(stats.mean),
+    export.save_policy(path, networks.actor_layers(params), np.asarray(stats.mean),
                        np.asarray(stats.var), config, obs_clip=cfg.obs_clip, info={"test": 1})
     return path, actor, params, stats, cfg
 

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from flax import struct
 
-from jaxrov import export, ppo
+from jaxrov import export, networks, ppo, rollout, train
 
 # Learns the corridor with 4 obstacles within ~200k steps (a few seconds once compiled); the
 # KL penalty is on so that the adaptive coefficient is exercised. Every run-level test below
-# uses this configuration so that they share one compilation (see ppo._cached_trainer).
+# uses this configuration so that they share one compilation (see train.cached_trainer).
 LEARN = dict(num_envs=256, num_steps=16, total_steps=200_000, hidden_sizes=(64, 64),
              pool_size=1024, updates_per_chunk=10, eval_layouts=200, checkpoint_every=2,
              lr=2e-3, kl_target=0.01)
@@ -61,7 +61,7 @@ def test_presets_and_validation_errors():
         paper.validate(num_devices=4)
     # Whole chunks: the update count is rounded up to a multiple of the chunk.
     c = ppo.make_config(num_envs=4, num_steps=5, total_steps=101, updates_per_chunk=4)
-    assert (c.updates_per_call, c.num_updates) == (4, 8)
+    assert (c.updates_per_chunk, c.num_updates) == (4, 8)
 
 
 def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
@@ -75,7 +75,7 @@ def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
     ]
     for argv, msg in cases:
         with pytest.raises(SystemExit) as e:
-            ppo.main(argv)
+            train.main(argv)
         assert e.value.code == 2
         assert msg in capsys.readouterr().err, argv
     assert not os.listdir(tmp_path)
@@ -84,18 +84,18 @@ def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
 # ---- pieces of the update -------------------------------------------------------------
 def test_stacked_networks_round_trip_and_forward():
     cfg = ppo.make_config(hidden_sizes=(32, 16))
-    actor, critic = ppo.make_networks(cfg, 7)
+    actor, critic = networks.make_networks(cfg, 7)
     k1, k2 = jax.random.split(jax.random.PRNGKey(3))
     params = {"actor": actor.init(k1, jnp.zeros(84)), "critic": critic.init(k2, jnp.zeros(84))}
-    stacked = ppo.stack_networks(params)
+    stacked = networks.stack_networks(params)
     assert stacked["Dense_0"]["kernel"].shape == (2, 32, 84)  # (network, out, in)
-    back = ppo.unstack_networks(stacked)
+    back = networks.unstack_networks(stacked)
     assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(params)
     leaves = jax.tree_util.tree_leaves
     for a, b in zip(leaves(back), leaves(params), strict=True):
         assert a.shape == b.shape and np.array_equal(a, b)
     x = jax.random.normal(jax.random.PRNGKey(4), (50, 84))
-    out = jax.vmap(ppo.stacked_forward, in_axes=(0, None))(stacked, x)
+    out = jax.vmap(networks.stacked_forward, in_axes=(0, None))(stacked, x)
     np.testing.assert_allclose(out[0], actor.apply(params["actor"], x), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(out[1, :, :1], critic.apply(params["critic"], x), rtol=1e-5,
                                atol=1e-6)
@@ -206,13 +206,13 @@ def test_truncation_is_bootstrapped_not_terminal():
 def learned(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("learn") / "run")
     cfg = ppo.make_config(**LEARN)
-    res = ppo.train(cfg, EASY_ENV, out=out, log=quiet)
+    res = train.train(cfg, EASY_ENV, out=out, log=quiet)
     return cfg, out, res
 
 
 def test_ci_run_learns(learned):
     cfg, out, res = learned
-    rows = ppo.read_metrics(out)
+    rows = train.read_metrics(out)
     succ = [r["arrival_success_mean"] for r in rows]
     assert succ[0] < 0.3  # the untrained policy seldom arrives
     assert np.mean(succ[-5:]) > 0.7, succ[-5:]
@@ -220,10 +220,10 @@ def test_ci_run_learns(learned):
     assert ev["episodes"] == 200 and ev["success"] > 0.6, ev
     assert abs(ev["success"] + ev["collision"] + ev["out_of_area"] + ev["timeout"] - 1) < 1e-6
     # The same held-out layouts with the untrained network: far worse.
-    env, env_params, trainer = ppo._cached_trainer(cfg, ppo._make_env_config(EASY_ENV),
+    env, env_params, trainer = train.cached_trainer(cfg, train.make_env_config(EASY_ENV),
                                                    tuple(jax.devices()))
     ts0 = ppo.seed_slice(trainer.init(jax.random.PRNGKey(123)), 0)
-    ev0 = ppo.evaluate_greedy(ppo._ActorFn(trainer.actor, cfg.obs_clip),
+    ev0 = rollout.evaluate_greedy(networks.ActorLogits(trainer.actor, cfg.obs_clip),
                               (ts0.params["actor"], ts0.obs_stats), env, env_params, 200,
                               cfg.eval_seed)
     assert ev0["success"] < 0.2 and ev["success"] > ev0["success"] + 0.4
@@ -233,7 +233,7 @@ def test_run_folder_contents(learned):
     cfg, out, res = learned
     conf = json.load(open(os.path.join(out, "config.json")))
     assert conf["ppo"]["num_envs"] == 256 and conf["env"]["n_obstacles"] == 4
-    rows = ppo.read_metrics(out)
+    rows = train.read_metrics(out)
     assert len(rows) == cfg.num_updates
     assert [r["env_steps"] for r in rows] == [(i + 1) * cfg.batch_size for i in range(len(rows))]
     for key in ("arrival_success_mean", "episode_return_mean", "steps_per_s", "policy_loss",
@@ -257,7 +257,7 @@ def test_exported_policy_matches_trained_actor_on_real_observations(learned):
     cfg, out, res = learned
     pol = export.NumpyPolicy.load(os.path.join(out, "policy.npz"))
     ts = ppo.seed_slice(res["state"], 0)
-    env, env_params, trainer = ppo._cached_trainer(cfg, ppo._make_env_config(EASY_ENV),
+    env, env_params, trainer = train.cached_trainer(cfg, train.make_env_config(EASY_ENV),
                                                    tuple(jax.devices()))
     obs = np.asarray(env_params.reset_pool.obs[:500])
     obs = np.concatenate([obs, np.asarray(ts.obs)])  # starts and mid-episode states
@@ -268,10 +268,10 @@ def test_exported_policy_matches_trained_actor_on_real_observations(learned):
 
 def test_checkpoint_restore_round_trip(learned):
     cfg, out, res = learned
-    env, env_params, trainer = ppo._cached_trainer(cfg, ppo._make_env_config(EASY_ENV),
+    env, env_params, trainer = train.cached_trainer(cfg, train.make_env_config(EASY_ENV),
                                                    tuple(jax.devices()))
     template = trainer.init(jax.random.PRNGKey(99))
-    ck = ppo.Checkpointer(out, cfg.keep_checkpoints)
+    ck = train.Checkpointer(out, cfg.keep_checkpoints)
     restored, meta = ck.restore(template)
     ck.close()
     assert meta["update"] == cfg.num_updates
@@ -282,19 +282,19 @@ def test_checkpoint_restore_round_trip(learned):
 
 # ---- resume, determinism, CLI ----------------------------------------------------------
 def _rows(out):
-    return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in ppo.read_metrics(out)]
+    return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in train.read_metrics(out)]
 
 
 def test_resume_and_determinism(learned, tmp_path):
     cfg, a, res_a = learned
     b, c = str(tmp_path / "b"), str(tmp_path / "c")
-    res_b = ppo.train(cfg, EASY_ENV, out=b, log=quiet, stop_after_chunks=2)
+    res_b = train.train(cfg, EASY_ENV, out=b, log=quiet, stop_after_chunks=2)
     assert res_b["interrupted"] and res_b["greedy_eval"] == [None]
     # Same seed, same metrics (to the last bit).
     assert _rows(b) == _rows(a)[:20]
     with pytest.raises(FileExistsError, match="--resume"):
-        ppo.train(cfg, EASY_ENV, out=b, log=quiet)
-    res_b2 = ppo.train(cfg, EASY_ENV, resume=b, log=quiet)
+        train.train(cfg, EASY_ENV, out=b, log=quiet)
+    res_b2 = train.train(cfg, EASY_ENV, resume=b, log=quiet)
     # Stopped + resumed == straight through: identical metrics, final state and evaluation.
     assert _rows(a) == _rows(b) and len(_rows(b)) == cfg.num_updates
     for x, y in zip(jax.tree_util.tree_leaves(res_a["state"]),
@@ -302,7 +302,7 @@ def test_resume_and_determinism(learned, tmp_path):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert res_a["greedy_eval"] == res_b2["greedy_eval"]
     # Another seed gives another run.
-    ppo.train(dataclasses.replace(cfg, seed=1), EASY_ENV, out=c, log=quiet, stop_after_chunks=1)
+    train.train(dataclasses.replace(cfg, seed=1), EASY_ENV, out=c, log=quiet, stop_after_chunks=1)
     assert _rows(c)[0]["policy_loss"] != _rows(a)[0]["policy_loss"]
     # RLlib's adaptive KL rule, applied between consecutive updates.
     rows = _rows(a)
@@ -318,7 +318,7 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
     for k, v in LEARN.items():
         argv += [f"--{k.replace('_', '-')}",
                  ",".join(map(str, v)) if isinstance(v, tuple) else str(v)]
-    res = ppo.main(argv)
+    res = train.main(argv)
     text = capsys.readouterr().out
     assert "steps/s" in text and "ETA" in text
     assert "arrival_success_mean  mean" in text and "Greedy evaluation" in text
@@ -327,7 +327,7 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
                  "config.json", "summary.json"):
         assert os.path.isfile(os.path.join(out, name)), name
     with pytest.raises(SystemExit):
-        ppo.main(["--resume", out, "--lr", "0.1"])
+        train.main(["--resume", out, "--lr", "0.1"])
     assert "only --total-steps may change" in capsys.readouterr().err
     # A checkpoint that does not fit the training state (here: the saved configuration was
     # edited) is a usage error, and the run folder is left as it was.
@@ -339,7 +339,7 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
         json.dump(saved, f)
     before = open(path).read()
     with pytest.raises(SystemExit) as e:
-        ppo.main(["--resume", out, "--total-steps", "300000"])
+        train.main(["--resume", out, "--total-steps", "300000"])
     assert e.value.code == 2 and "does not match" in capsys.readouterr().err
     assert open(path).read() == before
 

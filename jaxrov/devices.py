@@ -1,0 +1,159 @@
+"""Devices for the PPO update: how many XLA:CPU devices to use, and the mesh plumbing.
+
+A run on ``D`` devices is laid out on a 2-D mesh ``(NET_AXIS, ENV_SHARD_AXIS)``:
+``parallel="envs"`` has one network group and ``D`` environment shards; ``parallel=
+"networks"`` has two network groups (0 actor, 1 critic) of ``D / 2`` environment shards
+each (see :meth:`jaxrov.ppo.PPOConfig.device_split`). :class:`DeviceLayout` gives the
+collectives the update uses (``pmean`` over the environment shards, a per-shard key, a
+network group's slice of a stacked tree); on one device they are the identity, so the
+update is one program whatever the layout. :func:`shard_run` jits a chunk function under
+``jax.shard_map`` with the environments split and everything else replicated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ENV_SHARD_AXIS = "env_shards"  # environments split across devices
+NET_AXIS = "networks"  # with parallel "networks": 0 actor, 1 critic
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceLayout:
+    """``n_net`` network groups x ``n_shard`` environment shards. The methods are the
+    collectives of the update; they are valid inside :func:`shard_run`'s program."""
+
+    n_net: int = 1
+    n_shard: int = 1
+
+    def pmean(self, x):
+        """Mean over the environment shards."""
+        return jax.lax.pmean(x, ENV_SHARD_AXIS) if self.n_shard > 1 else x
+
+    def psum_networks(self, x):
+        """Sum over the network groups (identity with one group)."""
+        return jax.lax.psum(x, NET_AXIS) if self.n_net > 1 else x
+
+    def shard_key(self, key):
+        """A key per environment shard; the network groups roll out the same shard alike."""
+        if self.n_shard == 1:
+            return key
+        return jax.random.fold_in(key, jax.lax.axis_index(ENV_SHARD_AXIS))
+
+    def is_actor_group(self):
+        """Whether this device steps the actor (network group 0)."""
+        return jax.lax.axis_index(NET_AXIS) == 0
+
+    def stacked_part(self, tree):
+        """This network group's slice of a stacked tree (scalars, e.g. Adam's count, are
+        shared); identity without a network split."""
+        if self.n_net == 1:
+            return tree
+        g = jax.lax.axis_index(NET_AXIS)
+        return jax.tree_util.tree_map(lambda x: x[g] if x.ndim else x, tree)
+
+    def gather_parts(self, tree):
+        """The inverse of :meth:`stacked_part`: both groups' slices, stacked, on each."""
+        if self.n_net == 1:
+            return tree
+        return jax.tree_util.tree_map(
+            lambda x: jax.lax.all_gather(x, NET_AXIS) if x.ndim else x, tree
+        )
+
+
+def shard_run(
+    chunk: Callable, devices: Sequence, layout: DeviceLayout
+) -> tuple[Callable, Callable]:
+    """``chunk(state, num_updates) -> (state, metrics)`` jitted for ``devices``.
+
+    Returns ``(run_chunk, place)``: ``run_chunk(state, num_updates)`` (``num_updates``
+    static) and ``place(state)``, which puts a state (e.g. restored from a checkpoint)
+    where ``run_chunk`` expects it. With several devices the state's ``env_state`` and
+    ``obs`` (axis 1, after the seed axis) are split across the environment shards and the
+    rest is replicated; metrics come back replicated."""
+    devices = list(devices)
+    if len(devices) == 1:
+        run_chunk = jax.jit(chunk, static_argnums=1)
+
+        def place(ts):
+            # Uncommitted arrays, as init returns: a restored (device-committed) state would
+            # otherwise miss run_chunk's compilation cache and compile it again.
+            return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), ts)
+
+        return run_chunk, place
+
+    mesh = jax.sharding.Mesh(
+        np.asarray(devices).reshape(layout.n_net, layout.n_shard), (NET_AXIS, ENV_SHARD_AXIS)
+    )
+    P = jax.sharding.PartitionSpec
+
+    def specs(ts):
+        rep = jax.tree_util.tree_map(lambda _: P(), ts)
+        return rep.replace(
+            env_state=jax.tree_util.tree_map(lambda _: P(None, ENV_SHARD_AXIS), ts.env_state),
+            obs=P(None, ENV_SHARD_AXIS),
+        )
+
+    def place(ts):
+        return jax.tree_util.tree_map(
+            lambda x, s: jax.device_put(x, jax.sharding.NamedSharding(mesh, s)), ts, specs(ts)
+        )
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def run_chunk(ts, num_updates):
+        f = jax.shard_map(
+            lambda s: chunk(s, num_updates),
+            mesh=mesh,
+            in_specs=(specs(ts),),
+            out_specs=(specs(ts), P()),
+            check_vma=False,
+        )
+        return f(ts)
+
+    return run_chunk, place
+
+
+def auto_cpu_devices(config, cores: int | None = None) -> int:
+    """How many XLA:CPU devices (one thread each) a run of ``config`` (a
+    :class:`jaxrov.ppo.PPOConfig`) on a ``cores``-core CPU should use: 2 for parallel
+    "networks" (one per network), else the most devices up to one per core that the
+    environments divide into. XLA:CPU gains little from its own threads on these small
+    programs (see the README's training section), so a device per core is how a CPU run
+    uses its cores."""
+    cores = cores or os.cpu_count() or 1
+    if config.parallel == "networks":
+        return 2 if cores >= 2 else 1
+    for d in range(cores, 0, -1):
+        try:
+            config.validate(d)
+            return d
+        except ValueError:
+            continue
+    return 1
+
+
+def use_cpu_devices(n: int) -> int:
+    """Ask JAX for ``n`` CPU devices. Only possible before JAX starts its backends (the
+    first computation); afterwards the devices it has are kept. Returns the CPU device
+    count JAX has (``n`` when it could be set)."""
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # backends already initialised (e.g. called from a notebook)
+        pass
+    return len(jax.devices("cpu"))
+
+
+def device_note(config, n: int) -> str:
+    """How a run of ``config`` uses ``n`` devices, in words (for logs and benchmarks)."""
+    nets, shards = config.device_split(n)
+    if nets == 1:
+        return f"{n} device(s)" + (" (environments split)" if n > 1 else "")
+    split = f", environments split {shards} ways" if shards > 1 else ""
+    return f"{n} devices (actor | critic{split})"

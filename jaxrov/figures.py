@@ -1,0 +1,419 @@
+"""Figures of evaluations and the README's figures, and their command lines.
+
+Above both :mod:`jaxrov.eval` (the protocol, which draws nothing) and :mod:`jaxrov.render`
+(drawing, which knows nothing of evaluation), so neither imports the other:
+
+* :func:`write_plots`: an :class:`jaxrov.eval.Evaluation` as ``outcomes.png`` (stacked
+  outcome shares per method) and ``trajectories.png`` (every method's path on the first
+  layouts, drawn by :func:`jaxrov.render.plot_trajectories`).
+* :func:`readme_figures`: the README's ``layout_observation.png``, ``trajectories.png`` and
+  ``episode.gif`` (greedy PPO and the paper-form DWA on one evaluation layout).
+* :func:`eval_main` is ``python -m jaxrov.eval`` (the comparison table, ``--json``,
+  ``--plots``); :func:`main` is ``python -m jaxrov.figures`` (the README figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+
+import jax
+import matplotlib.pyplot as plt
+import numpy as np
+
+from jaxrov import eval as jeval
+from jaxrov import oracle, render, task
+from jaxrov.env import CorridorEnv
+from jaxrov.export import NumpyPolicy, PolicyFileError, find_policy
+from jaxrov.task import CorridorConfig
+
+
+# ---- an evaluation's figures ----------------------------------------------------------
+def write_plots(ev: jeval.Evaluation, out_dir: str, num_layouts: int = 4) -> list[str]:
+    """Bar chart of the outcomes and trajectory overlays on the first layouts."""
+    # A bare Figure (Agg canvas) instead of pyplot: no global backend switch, so calling
+    # this from a notebook leaves its inline plots alone.
+    from matplotlib.figure import Figure
+
+    os.makedirs(out_dir, exist_ok=True)
+    written = []
+    methods = [m for m in ev.report["methods"] if m != "oracle"]
+    colours = {
+        "success": "tab:green",
+        "collision": "tab:red",
+        "out_of_area": "tab:orange",
+        "timeout": "tab:gray",
+    }
+    fig = Figure(figsize=(1.8 + 1.6 * len(methods), 4))
+    ax = fig.subplots()
+    bottom = np.zeros(len(methods))
+    for o in jeval.OUTCOMES:
+        v = np.array([100 * ev.report["methods"][m][o] for m in methods])
+        ax.bar([jeval.LABELS[m] for m in methods], v, bottom=bottom, color=colours[o], label=o)
+        bottom += v
+    ax.set_ylabel("% of episodes")
+    ax.set_title(
+        f"Outcomes over {ev.report['episodes']} layouts ({ev.report['obstacles']} obstacles)"
+    )
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    p = os.path.join(out_dir, "outcomes.png")
+    fig.savefig(p, dpi=120)
+    written.append(p)
+
+    with_paths = [m for m in methods if "paths_ned" in ev.results.get(m, {})]
+    if not with_paths:
+        return written
+    path_colour = {
+        "ppo": "tab:blue",
+        "dwa": "tab:red",
+        "dwa-tuned": "tab:purple",
+        "random": "tab:gray",
+    }
+    k = min(num_layouts, ev.report["episodes"])
+    cols = min(k, 2)
+    rows = math.ceil(k / cols)
+    fig = Figure(figsize=(5.5 * cols, 6.2 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
+    layouts = jax.tree_util.tree_map(np.asarray, ev.layouts)
+    for i in range(rows * cols):
+        ax = axes[i // cols][i % cols]
+        if i >= k:
+            ax.axis("off")
+            continue
+        paths, outcomes = {}, {}
+        for m in with_paths:
+            res = ev.results[m]
+            paths[jeval.LABELS[m]] = res["paths_ned"][i, : int(res["steps"][i]) + 1]
+            outcomes[jeval.LABELS[m]] = int(res["outcome"][i])
+        solv = "solvable" if ev.solvable is None or ev.solvable[i] else "UNSOLVABLE"
+        render.plot_trajectories(
+            ev.config,
+            layouts,
+            paths,
+            ax,
+            outcomes=outcomes,
+            index=i,
+            colors=[path_colour[m] for m in with_paths],
+            title=f"layout {i} (seed {ev.report['seed']}, {solv})",
+        )
+        # Only the paths in the legend, under the panel (panels sit side by side).
+        lines = [h for h in ax.get_lines() if h.get_gid() == "trajectory"]
+        ax.legend(
+            handles=lines,
+            fontsize=8,
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.09),
+            frameon=False,
+        )
+    fig.tight_layout()
+    p = os.path.join(out_dir, "trajectories.png")
+    fig.savefig(p, dpi=110)
+    written.append(p)
+    return written
+
+
+# ---- README figures ------------------------------------------------------------------------
+def readme_figures(
+    outdir,
+    *,
+    seed: int = 0,
+    index: int = 0,
+    config: CorridorConfig | None = None,
+    policy=None,
+    dpi: int = 110,
+    gif_dpi: int = 80,
+) -> list[str]:
+    """Make the README's figures and return their paths.
+
+    * ``layout_observation.png`` (no training needed): layout ``index`` of evaluation seed
+      ``seed`` (the layouts ``python -m jaxrov.eval --seed`` uses), the observation at the
+      start drawn on the layout, and the same observation as the policy's input vector.
+    * with ``policy`` (a ``policy.npz`` path or a loaded :class:`jaxrov.export.NumpyPolicy`;
+      its task configuration is then the world): ``trajectories.png``, greedy PPO and the
+      paper-form DWA on layout ``index`` (run by :func:`jaxrov.eval.evaluate`, so they are
+      the evaluation's own episodes), and ``episode.gif``, the PPO episode animated with
+      the grid and rays at each decision.
+
+    Samples layouts with :mod:`jaxrov.env` (imports JAX)."""
+    if policy is not None and not hasattr(policy, "jax_logits_fn"):
+        policy = NumpyPolicy.load(policy)
+    if config is None:
+        config = policy.config if policy is not None else CorridorConfig()
+    outdir = os.fspath(outdir)
+    os.makedirs(outdir, exist_ok=True)
+    env = CorridorEnv(config, pool_size=0)
+    layouts = env.layouts(seed, index + 1)
+    lay = render.layout_arrays(layouts, index)
+    obs = task.observe(
+        config,
+        lay["start_pos_ned"].astype(np.float32),
+        np.float32(lay["start_heading_rad"]),
+        lay["obstacles_ned"].astype(np.float32),
+        lay["obstacle_radii_m"].astype(np.float32),
+    )
+
+    fig = plt.figure(figsize=(11.5, 6.2), layout="constrained")
+    top, bottom = fig.subfigures(2, 1, height_ratios=[3.0, 1.0])
+    ax_l, ax_o = top.subplots(1, 2)
+    render.plot_layout(
+        config, lay, ax_l, legend=True, title=f"layout {index} of evaluation seed {seed}"
+    )
+    render.plot_layout(config, lay, ax_o, legend=False, show_start=False)
+    render.plot_observation(
+        config, lay["start_pos_ned"], lay["start_heading_rad"], ax=ax_o, obs=obs
+    )
+    ax_o.set_title("observation at the start: grid cells and rays")
+    ax_o.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    n_speed = config.grid_shape[0]
+    render.plot_observation_vector(
+        config,
+        obs,
+        bottom.subplots(1, 2 + n_speed, width_ratios=[0.4] + [1.2] * n_speed + [1.6]),
+    )
+    out = [os.path.join(outdir, "layout_observation.png")]
+    fig.savefig(out[0], dpi=dpi)
+    plt.close(fig)
+    if policy is None:
+        return out
+
+    ev = jeval.evaluate(
+        ["ppo", "dwa"],
+        episodes=index + 1,
+        seed=seed,
+        policy=policy,
+        config=config,
+        record_paths=True,
+        log=lambda *_: None,
+    )
+    paths, outcomes = {}, {}
+    for m, name in (("ppo", "PPO"), ("dwa", "DWA")):
+        res = ev.results[m]
+        paths[name] = res["paths_ned"][index, : int(res["steps"][index]) + 1]
+        outcomes[name] = int(res["outcome"][index])
+    ax = render.plot_trajectories(
+        config,
+        ev.layouts,
+        paths,
+        outcomes=outcomes,
+        index=index,
+        title=f"layout {index} of evaluation seed {seed}",
+    )
+    out.append(os.path.join(outdir, "trajectories.png"))
+    ax.figure.savefig(out[-1], dpi=dpi)
+    plt.close(ax.figure)
+    ppo_path = paths["PPO"]
+    out.append(
+        render.animate_episode(
+            config,
+            lay,
+            ppo_path,
+            render.headings_from_path(ppo_path, lay["start_heading_rad"]),
+            os.path.join(outdir, "episode.gif"),
+            outcome=outcomes["PPO"],
+            dpi=gif_dpi,
+            title=f"PPO, layout {index}",
+        )
+    )
+    return out
+
+
+def main(argv=None) -> int:
+    """``python -m jaxrov.figures``: the README's figures."""
+    parser = argparse.ArgumentParser(
+        prog="python -m jaxrov.figures",
+        description="Write the README's figures: the layout and what the vehicle sees "
+        "(layout_observation.png) and, with --policy, PPO and DWA on that layout "
+        "(trajectories.png) and the PPO episode animated (episode.gif).",
+    )
+    parser.add_argument(
+        "--out", default="docs/figures", help="output directory (default docs/figures)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="evaluation layout seed (default 0)")
+    parser.add_argument("--index", type=int, default=0, help="layout index in the seed (default 0)")
+    parser.add_argument("--policy", default=None, help="policy.npz (or a run folder holding one)")
+    parser.add_argument("--dpi", type=int, default=110, help="resolution of the PNGs (default 110)")
+    parser.add_argument(
+        "--gif-dpi", type=int, default=80, help="resolution of the GIF (default 80)"
+    )
+    args = parser.parse_args(argv)
+    if args.index < 0:
+        parser.error(f"--index must be >= 0, got {args.index}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    for name in ("dpi", "gif_dpi"):
+        if not 30 <= getattr(args, name) <= 600:
+            parser.error(
+                f"--{name.replace('_', '-')} must be in 30..600, got {getattr(args, name)}"
+            )
+    policy = None
+    if args.policy is not None:
+        try:
+            path = find_policy(args.policy)
+        except FileNotFoundError as e:
+            parser.error(f"--policy: {e}")
+        try:
+            policy = NumpyPolicy.load(path)
+        except PolicyFileError as e:
+            parser.error(f"--policy {path}: {e}")
+    for path in readme_figures(
+        args.out,
+        seed=args.seed,
+        index=args.index,
+        policy=policy,
+        dpi=args.dpi,
+        gif_dpi=args.gif_dpi,
+    ):
+        print(f"wrote {path} ({os.path.getsize(path) / 1024:.0f} KB)")
+    return 0
+
+
+# ---- command line --------------------------------------------------------------------
+def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="python -m jaxrov.eval",
+        description="Evaluate PPO, DWA, a tuned DWA, a random policy and an oracle on the "
+        "same seeded layouts (the paper's PPO-vs-DWA table).",
+    )
+    ap.add_argument(
+        "--compare",
+        metavar="METHOD",
+        choices=[m for m in jeval.METHODS if m != "ppo"],
+        help="compare ppo with METHOD (e.g. dwa): the same as --methods ppo,METHOD",
+    )
+    ap.add_argument(
+        "--methods", help=f"comma-separated list of {', '.join(jeval.METHODS)} (default: ppo,dwa)"
+    )
+    ap.add_argument(
+        "--policy",
+        help="policy.npz, or a run folder holding one (default: the latest runs/*/policy.npz)",
+    )
+    ap.add_argument("--runs-dir", default="runs", help="where to look for runs (default: runs)")
+    ap.add_argument(
+        "--episodes",
+        type=int,
+        default=1000,
+        help="layouts per method (default 1000; 100 is the paper's count)",
+    )
+    ap.add_argument("--seed", type=int, default=0, help="layout seed (default 0)")
+    ap.add_argument(
+        "--obstacles",
+        type=int,
+        default=None,
+        help="obstacles per layout (default: the policy's/paper's 10)",
+    )
+    ap.add_argument("--json", help="write the report as JSON to this path")
+    ap.add_argument("--plots", help="write outcomes.png and trajectories.png to this folder")
+    ap.add_argument(
+        "--tune-layouts", type=int, default=256, help="tuning layouts for dwa-tuned (default 256)"
+    )
+    ap.add_argument(
+        "--tuned", help="JSON cache of the tuned DWA: read if it exists, else written after tuning"
+    )
+    ap.add_argument(
+        "--oracle-resolution",
+        type=float,
+        default=oracle.DEFAULT_RESOLUTION_M,
+        help="oracle grid cell, metres (default 0.1)",
+    )
+    args = ap.parse_args(argv)
+    errors = []
+    if args.compare and args.methods:
+        errors.append("give either --compare METHOD or --methods LIST, not both")
+    if args.methods:
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        bad = [m for m in methods if m not in jeval.METHODS]
+        if bad or not methods:
+            errors.append(
+                f"--methods: unknown {bad or 'empty list'}; choose from {', '.join(jeval.METHODS)}"
+            )
+        methods = list(dict.fromkeys(methods))
+    else:
+        methods = ["ppo", args.compare or "dwa"]
+    args.method_list = methods
+    if not 1 <= args.episodes <= jeval.MAX_EPISODES:
+        errors.append(f"--episodes must be in 1..{jeval.MAX_EPISODES}, got {args.episodes}")
+    if args.seed < 0:
+        errors.append(f"--seed must be >= 0, got {args.seed}")
+    if args.obstacles is not None and args.obstacles < 0:
+        errors.append(f"--obstacles must be >= 0, got {args.obstacles}")
+    if args.tune_layouts < 1:
+        errors.append(f"--tune-layouts must be >= 1, got {args.tune_layouts}")
+    if not (math.isfinite(args.oracle_resolution) and 0.01 <= args.oracle_resolution <= 1.0):
+        errors.append(f"--oracle-resolution must be in [0.01, 1] m, got {args.oracle_resolution}")
+    for name in ("json", "plots"):
+        v = getattr(args, name)
+        if v is not None:
+            parent = os.path.dirname(os.path.abspath(v))
+            if not os.path.isdir(parent):
+                errors.append(f"--{name}: folder {parent} does not exist")
+    if errors:
+        ap.error("; ".join(errors))
+    return args
+
+
+def eval_main(argv: Sequence[str] | None = None) -> dict:
+    """``python -m jaxrov.eval``: the paper's table for the chosen methods (see
+    :mod:`jaxrov.eval`), with ``--json`` and ``--plots``."""
+    args = parse_eval_args(argv)
+
+    # Everything a user can get wrong is checked here, before any compilation.
+    policy = None
+    if "ppo" in args.method_list:
+        try:
+            path = find_policy(args.policy, args.runs_dir)
+            policy = NumpyPolicy.load(path)
+        except FileNotFoundError as e:
+            raise SystemExit(
+                f"error: {e}, or leave ppo out with --methods dwa,dwa-tuned,random,oracle"
+            ) from None
+        except PolicyFileError as e:
+            raise SystemExit(f"error: {e}") from None
+        print(f"ppo: {path}")
+    config = policy.config if policy is not None else CorridorConfig()
+    if args.obstacles is not None:
+        try:
+            config = dataclasses.replace(config, n_obstacles=args.obstacles)
+        except ValueError as e:
+            raise SystemExit(f"error: --obstacles {args.obstacles}: {e}") from None
+    tuned = None
+    if "dwa-tuned" in args.method_list and args.tuned and os.path.isfile(args.tuned):
+        try:
+            tuned = jeval.load_tuned(args.tuned, config)
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"error: --tuned {args.tuned}: {e}") from None
+        print(f"dwa-tuned: cached setting from {args.tuned}")
+
+    ev = jeval.evaluate(
+        args.method_list,
+        episodes=args.episodes,
+        seed=args.seed,
+        policy=policy,
+        config=config,
+        tune_layouts=args.tune_layouts,
+        tuned=tuned,
+        record_paths=args.plots is not None,
+        oracle_resolution_m=args.oracle_resolution,
+    )
+    print()
+    print(jeval.markdown_table(ev.report))
+    if args.tuned and tuned is None and "dwa-tuned" in ev.report["methods"]:
+        jeval.save_tuned(args.tuned, config, ev.report["methods"]["dwa-tuned"])
+        print(f"\ntuned DWA setting written to {args.tuned}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(ev.report, f, indent=2)
+        print(f"report written to {args.json}")
+    if args.plots:
+        for p in write_plots(ev, args.plots):
+            print(f"plot written to {p}")
+    return ev.report
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
