@@ -118,20 +118,12 @@ def layout_key(seed: int, index, stream: int = EVAL_STREAM) -> chex.PRNGKey:
 
 
 def _sample_in_quad(key, quad: np.ndarray, shape) -> jax.Array:
-    """Points uniform in a convex quadrilateral: pick one of its two triangles by area, then
-    a uniform point in it. Returns ``shape + (2,)``."""
-    a, b, c, d = (jnp.asarray(v) for v in quad)
-    area1 = abs(float(grid.signed_area(quad[[0, 1, 2]])))
-    area2 = abs(float(grid.signed_area(quad[[0, 2, 3]])))
+    """Points ``shape + (2,)`` uniform in a convex quadrilateral (:func:`grid.quad_point`)."""
     k_tri, k_u, k_v = jax.random.split(key, 3)
-    first = jax.random.uniform(k_tri, shape) < area1 / (area1 + area2)
+    w = jax.random.uniform(k_tri, shape)
     u = jax.random.uniform(k_u, shape)
     v = jax.random.uniform(k_v, shape)
-    flip = u + v > 1.0
-    u, v = jnp.where(flip, 1.0 - u, u), jnp.where(flip, 1.0 - v, v)
-    p = jnp.where(first[..., None], b - a, c - a)
-    q = jnp.where(first[..., None], c - a, d - a)
-    return a + u[..., None] * p + v[..., None] * q
+    return grid.quad_point(quad, w, u, v)
 
 
 def _clear_of_start_and_gate(centres, radii, start, config: CorridorConfig):
@@ -139,10 +131,7 @@ def _clear_of_start_and_gate(centres, radii, start, config: CorridorConfig):
     segment clear by their clearances (plus the safety radius). Returns ``(...)`` bool."""
     r = radii + config.safety_radius_m
     ok = jnp.linalg.norm(centres - start, axis=-1) > r + config.start_clearance_m
-    gate = jnp.asarray(config.gate)
-    seg = gate[1] - gate[0]
-    s = jnp.clip(((centres - gate[0]) @ seg) / (seg @ seg), 0.0, 1.0)
-    d_gate = jnp.linalg.norm(centres - (gate[0] + s[..., None] * seg), axis=-1)
+    d_gate = grid.point_segment_distance(centres, jnp.asarray(config.gate))
     return ok & (d_gate > r + config.gate_clearance_m)
 
 

@@ -163,7 +163,8 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``min_i d_i / (n_i . u)`` over the sides it moves towards (``n_i`` outward unit normal,
     ``d_i`` the point's distance to side ``i``). Equal to :func:`ray_polygon_distance` from
     inside, and much cheaper (no edge parameter, no crossing test). From outside the
-    polygon it returns 0: the point has already left it.
+    polygon (as :func:`point_in_convex_polygon` decides, the outcome check's test) it
+    returns 0: the point has already left it.
 
     ``origin`` ``(..., 2)``; ``direction`` ``(..., R, 2)`` unit vectors; ``vertices``
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
@@ -178,8 +179,12 @@ def ray_convex_exit_distance(origin, direction, vertices):
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
     d = off.astype(np.float32) - (origin[..., 0, None] * n[:, 0] + origin[..., 1, None] * n[:, 1])
     toward = direction[..., 0][..., :, None] * n[:, 0] + direction[..., 1][..., :, None] * n[:, 1]
+    # Inside as the outcome check decides it (point_in_convex_polygon, with its tolerance):
+    # a point on a side within rounding must not read as outside here while the episode
+    # goes on. There d_i may be a hair below 0: the ray towards that side reads 0.
+    d = xp.maximum(d, 0.0)
     t = xp.where(toward > 1e-12, d[..., None, :] / xp.where(toward > 1e-12, toward, 1.0), NO_HIT)
-    inside = xp.all(d >= 0.0, axis=-1)
+    inside = point_in_convex_polygon(origin, vertices)
     return xp.where(inside[..., None], xp.min(t, axis=-1), 0.0)
 
 
@@ -294,3 +299,41 @@ def validate_convex_quadrilateral(vertices, *, min_area_m2: float = 1e-3) -> np.
             f"(no three collinear, no crossing sides), got {v.tolist()}"
         )
     return v
+
+
+def point_segment_distance(points, polyline):
+    """Distance from points ``(..., 2)`` to a segment ``(2, 2)`` or a polyline ``(K, 2)``
+    (``K >= 2`` corners, the distance to the nearest of its ``K - 1`` segments). Returns
+    ``(...)``. NumPy or jax.numpy, picked from the inputs."""
+    xp = namespace(points, polyline)
+    line = xp.asarray(polyline)
+    if line.ndim != 2 or line.shape[-1] != 2 or line.shape[0] < 2:
+        raise ValueError(f"polyline must be (K >= 2, 2) corners, got shape {line.shape}")
+    best = None
+    for k in range(line.shape[0] - 1):  # static: a gate is one segment, a track a few
+        a, seg = line[k], line[k + 1] - line[k]
+        rel = points - a
+        s = xp.clip(xp.sum(rel * seg, axis=-1) / xp.maximum(xp.sum(seg * seg), 1e-30), 0.0, 1.0)
+        off = rel - s[..., None] * seg
+        d = xp.sqrt(xp.sum(off * off, axis=-1))
+        best = d if best is None else xp.minimum(best, d)
+    return best
+
+
+def quad_point(quad, w, u, v):
+    """Map uniform draws to points uniform in a convex quadrilateral ``quad`` ``(4, 2)``
+    (a NumPy constant): ``w`` picks one of its triangles (0, 1, 2) / (0, 2, 3) by area,
+    ``u, v`` a uniform point in it (reflected into the triangle when ``u + v > 1``).
+    ``w, u, v`` ``(...)`` in [0, 1) from the caller's own random stream. Returns
+    ``(..., 2)``, in the draws' namespace (with jax.numpy, the corners as float32)."""
+    xp = namespace(w, u, v)
+    q = np.asarray(quad, dtype=np.float64)
+    area1 = abs(float(signed_area(q[[0, 1, 2]])))
+    area2 = abs(float(signed_area(q[[0, 2, 3]])))
+    first = w < area1 / (area1 + area2)
+    flip = u + v > 1.0
+    u, v = xp.where(flip, 1.0 - u, u), xp.where(flip, 1.0 - v, v)
+    a, b, c, d = (xp.asarray(x) for x in q)
+    p = xp.where(first[..., None], b - a, c - a)
+    r = xp.where(first[..., None], c - a, d - a)
+    return a + u[..., None] * p + v[..., None] * r

@@ -46,25 +46,10 @@ _LAYOUT_FIELDS = (
 
 
 def _sample_in_quad(rng: np.random.Generator, quad: np.ndarray, n: int) -> np.ndarray:
-    """``n`` points ``(n, 2)`` uniform in a convex quadrilateral ``(4, 2)``: choose one of
-    its two triangles (0,1,2) / (0,2,3) by area, then a uniform point in that triangle."""
-    a, b, c, d = quad.astype(np.float64)
-    area1 = abs(float(grid.signed_area(quad[[0, 1, 2]])))
-    area2 = abs(float(grid.signed_area(quad[[0, 2, 3]])))
-    first = rng.uniform(size=n) < area1 / (area1 + area2)
+    """``n`` points ``(n, 2)`` uniform in a convex quadrilateral (:func:`grid.quad_point`)."""
+    w = rng.uniform(size=n)
     u, v = rng.uniform(size=n), rng.uniform(size=n)
-    flip = u + v > 1.0
-    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
-    p = np.where(first[:, None], b - a, c - a)
-    q = np.where(first[:, None], c - a, d - a)
-    return a + u[:, None] * p + v[:, None] * q
-
-
-def _gate_distance(points: np.ndarray, gate: np.ndarray) -> np.ndarray:
-    """Distance ``(n,)`` from points ``(n, 2)`` to the gate segment ``(2, 2)``."""
-    seg = gate[1] - gate[0]
-    s = np.clip(((points - gate[0]) @ seg) / (seg @ seg), 0.0, 1.0)
-    return np.linalg.norm(points - (gate[0] + s[:, None] * seg), axis=-1)
+    return grid.quad_point(quad, w, u, v)
 
 
 def sample_layout(
@@ -105,7 +90,7 @@ def sample_layout(
             rad = rng.uniform(lo, hi, size=chunk)
             tries += chunk
             ok = np.linalg.norm(cand - start, axis=-1) > rad + r_safe + config.start_clearance_m
-            ok &= _gate_distance(cand, gate) > rad + r_safe + config.gate_clearance_m
+            ok &= grid.point_segment_distance(cand, gate) > rad + r_safe + config.gate_clearance_m
             if placed:
                 d = np.linalg.norm(cand[:, None] - centres[None, :placed], axis=-1)
                 ok &= np.all(d > rad[:, None] + radii[None, :placed], axis=-1)

@@ -414,7 +414,8 @@ def progress(config: CorridorConfig, pos_ned):
 def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     """The paper's shaped reward (section "Reward Shaping", "Final Instantaneous Reward").
 
-    ``b_prog * p_t`` plus any milestone bonus not yet paid when ``p`` increased, else 0;
+    ``b_prog * p_t`` plus the bonus of each milestone crossed by this step
+    (``p_prev < m <= p_t``, each paid at most once) when ``p`` increased, else 0;
     ``B_fail`` on collision or leaving the area; ``B_succ`` at the gate. Terminal rewards
     replace the progress term. ``milestones_done`` ``(..., M)`` bool.
     Returns ``(reward (...), milestones_done')``.
@@ -423,7 +424,10 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     m = xp.asarray(np.asarray(config.milestones, np.float32))
     bonus = xp.asarray(np.asarray(config.milestone_bonus, np.float32))
     advanced = p_new > p_prev
-    newly = advanced[..., None] & (p_new[..., None] >= m) & ~milestones_done
+    # Paid when crossed (p_prev < m <= p_new), once: a start beyond a milestone does not
+    # pay it on the first forward step.
+    crossed = (xp.asarray(p_prev)[..., None] < m) & (p_new[..., None] >= m)
+    newly = advanced[..., None] & crossed & ~milestones_done
     r_prog = xp.where(
         advanced, config.b_prog * p_new + xp.sum(xp.where(newly, bonus, 0.0), axis=-1), 0.0
     )

@@ -340,16 +340,22 @@ def test_ray_convex_exit_distance_equals_polygon_distance_inside_and_zero_outsid
     rect = np.array([[0.0, 0.0], [0.0, 20.0], [25.0, 20.0], [25.0, 0.0]])
     u = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     for q in (rect, rect[::-1]):
-        np.testing.assert_allclose(grid.ray_convex_exit_distance(np.array([5.0, 3.0]), u, q),
-                                   [20.0, 17.0, 5.0, 3.0], rtol=1e-6)
+        np.testing.assert_allclose(
+            grid.ray_convex_exit_distance(np.array([5.0, 3.0]), u, q),
+            [20.0, 17.0, 5.0, 3.0],
+            rtol=1e-6,
+        )
 
 
 def test_rotated_unit_vectors_equal_unit_vectors_of_the_sum():
     rng = np.random.default_rng(12)
     heading = rng.uniform(-4, 4, size=(8,))
     off = np.radians([-45.0, -10.0, 0.0, 30.0, 170.0])
-    np.testing.assert_allclose(grid.rotated_unit_vectors(heading, off),
-                               grid.unit_vectors(heading[:, None] + off), atol=1e-6)
+    np.testing.assert_allclose(
+        grid.rotated_unit_vectors(heading, off),
+        grid.unit_vectors(heading[:, None] + off),
+        atol=1e-6,
+    )
 
 
 def test_numpy_jax_parity_of_every_kernel():
@@ -416,3 +422,68 @@ def test_no_circles_means_no_hit_in_numpy_and_jax():
         origin, np.float32(0.0), centres, radii, np.zeros(3, np.float32), np.ones(4, np.float32)
     )
     assert occ.shape == (4, 3) and not occ.any()
+
+
+# ---- point to segment / polyline, quad sampling, the ray inside test ---------------------
+def _brute_polyline_distance(points, line, n=20001):
+    s = np.linspace(0.0, 1.0, n)
+    samples = np.concatenate(
+        [a + s[:, None] * (b - a) for a, b in zip(line[:-1], line[1:], strict=True)]
+    )
+    return np.min(np.linalg.norm(points[:, None] - samples[None], axis=-1), axis=-1)
+
+
+@pytest.mark.parametrize(
+    "line",
+    [
+        np.array([[0.0, 0.0], [3.0, 4.0]]),
+        np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 3.0], [5.0, 1.0]]),
+    ],
+)
+def test_point_segment_distance_matches_dense_sampling_in_numpy_and_jax(line):
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-3.0, 7.0, (200, 2))
+    want = _brute_polyline_distance(pts, line)
+    got = grid.point_segment_distance(pts, line)
+    assert isinstance(got, np.ndarray) and got.shape == (200,)
+    np.testing.assert_allclose(got, want, atol=1e-3)  # the sampling step bounds the error
+    got_j = grid.point_segment_distance(jnp.asarray(pts, jnp.float32), jnp.asarray(line))
+    assert isinstance(got_j, jax.Array)
+    np.testing.assert_allclose(np.asarray(got_j), got, atol=1e-5)
+    # batched points (..., 2) and a point on the line
+    assert grid.point_segment_distance(pts.reshape(10, 20, 2), line).shape == (10, 20)
+    assert grid.point_segment_distance(line[0], line) == 0.0
+    with pytest.raises(ValueError, match="polyline"):
+        grid.point_segment_distance(pts, line[:1])
+
+
+def test_quad_point_is_uniform_in_the_quad_and_the_same_in_numpy_and_jax():
+    quad = np.array([[0.0, 0.0], [-2.0, 20.0], [26.0, 24.0], [23.0, -3.0]])
+    rng = np.random.default_rng(1)
+    w, u, v = rng.uniform(size=(3, 40_000))
+    pts = grid.quad_point(quad, w, u, v)
+    assert pts.shape == (40_000, 2) and grid.point_in_convex_polygon(pts, quad).all()
+    # uniform: the share in each triangle is its share of the area
+    area1 = abs(float(grid.signed_area(quad[[0, 1, 2]])))
+    frac1 = area1 / abs(float(grid.signed_area(quad)))
+    in1 = grid.point_in_convex_polygon(pts, quad[[0, 1, 2]])
+    assert abs(in1.mean() - frac1) < 0.01
+    pj = grid.quad_point(quad, *(jnp.asarray(x, jnp.float32) for x in (w[:100], u[:100], v[:100])))
+    np.testing.assert_allclose(np.asarray(pj), pts[:100], atol=1e-4)
+
+
+def test_boundary_rays_agree_with_the_outcome_check_on_a_slanted_side():
+    """Issue 10: a point within float32 rounding of a slanted side was inside for the
+    outcome check but outside for the rays (all 12 read 0 while the episode ran)."""
+    from jaxrov import task
+
+    c = task.CorridorConfig(workspace_ned=((0, 0), (-2, 20), (26, 24), (23, -3)))
+    for xp in (np, jnp):
+        p = xp.asarray(np.array([13.282356, -1.7324812], np.float32))
+        assert bool(grid.point_in_convex_polygon(p, c.workspace))
+        rays = np.asarray(task.boundary_rays(c, p, xp.float32(0.3)))
+        assert (rays > 0).sum() >= 6, rays  # only rays towards the side it is on read 0
+        # and a point clearly outside still reads all zeros
+        out = xp.asarray(np.array([13.0, -3.0], np.float32))
+        assert not bool(grid.point_in_convex_polygon(out, c.workspace))
+        assert np.all(np.asarray(task.boundary_rays(c, out, xp.float32(0.3))) == 0)

@@ -282,3 +282,26 @@ def test_rules_run_without_importing_jax():
         "assert 'jax' not in sys.modules, 'jax was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_milestone_is_paid_only_when_crossed():
+    """Issue 10: with start_offset_m 8 the start (p0 = 0.32) is past the 0.25 milestone; the
+    first forward step pays b_prog * p only (the paper's 0.162), not the bonus too."""
+    c = CorridorConfig(start_offset_m=8.0)
+    start = c.start_point(np.float32(0.5)).astype(np.float32)
+    p0 = np.float32(task.progress(c, start))
+    assert abs(p0 - 0.32) < 1e-6
+    heading = np.float32(math.atan2(*(np.asarray(c.goal) - start)[::-1]))
+    pos, _ = task.move(c, start, heading, np.float32(0.0))
+    p1 = np.float32(task.progress(c, pos))
+    for xp in (np, jnp):
+        done = xp.zeros(3, bool)
+        r, paid = task.reward(c, xp.float32(p0), xp.float32(p1), done, xp.int32(RUNNING))
+        assert abs(float(r) - c.b_prog * float(p1)) < 1e-6 and not np.asarray(paid).any()
+        assert abs(float(r) - 0.162) < 1e-3, float(r)
+        # crossing 0.5 later pays it, once
+        r2, paid2 = task.reward(c, xp.float32(0.49), xp.float32(0.51), paid, xp.int32(RUNNING))
+        assert abs(float(r2) - (c.b_prog * 0.51 + 1.0)) < 1e-5
+        assert np.asarray(paid2).tolist() == [False, True, False]
+        r3, _ = task.reward(c, xp.float32(0.49), xp.float32(0.52), paid2, xp.int32(RUNNING))
+        assert abs(float(r3) - c.b_prog * 0.52) < 1e-5
