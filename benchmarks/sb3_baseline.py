@@ -234,8 +234,8 @@ def jaxrov_paper_timer(updates: int = 20):
     ``(time_call, note)``; ``time_call()`` runs ``updates`` updates and returns env-steps/s."""
     import jax
 
-    from jaxrov import env as env_mod
     from jaxrov import devices, ppo
+    from jaxrov import env as env_mod
 
     cfg = ppo.make_config("paper", updates_per_chunk=updates)
     n = min(devices.use_cpu_devices(devices.auto_cpu_devices(cfg)), len(jax.devices()))
@@ -263,11 +263,15 @@ def compare_with_jaxrov(rounds: int, iterations: int, seed: int, threads: int) -
         ours = time_jaxrov()
         ratios.append(ours / sb3_sps)
         load = os.getloadavg() if hasattr(os, "getloadavg") else None
-        print(f"round {r + 1}/{rounds}: SB3 {sb3_sps:,.0f} env-steps/s (median of "
-              f"{sb3['iterations_timed']} iterations), jaxrov paper preset {ours:,.0f} "
-              f"({note}): {ratios[-1]:.1f}x; load average {load}")
-    print(f"jaxrov / SB3, paper settings: median {np.median(ratios):.1f}x over {rounds} rounds "
-          f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)")
+        print(
+            f"round {r + 1}/{rounds}: SB3 {sb3_sps:,.0f} env-steps/s (median of "
+            f"{sb3['iterations_timed']} iterations), jaxrov paper preset {ours:,.0f} "
+            f"({note}): {ratios[-1]:.1f}x; load average {load}"
+        )
+    print(
+        f"jaxrov / SB3, paper settings: median {np.median(ratios):.1f}x over {rounds} rounds "
+        f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)"
+    )
 
 
 def _cpu_name() -> str:

@@ -22,8 +22,8 @@ import time
 import jax
 import numpy as np
 
-from jaxrov import env as env_mod
 from jaxrov import devices as jdevices
+from jaxrov import env as env_mod
 from jaxrov import ppo, train
 
 
@@ -50,33 +50,61 @@ def measure(preset: str, updates: int, repeats: int, devices, **overrides) -> di
         times.append(time.perf_counter() - t0)
     steps = updates * cfg.batch_size * cfg.num_seeds
     best = min(times)
-    return {"preset": preset, "num_envs": cfg.num_envs, "num_steps": cfg.num_steps,
-            "epochs": cfg.update_epochs, "minibatches": cfg.num_minibatches,
-            "seeds": cfg.num_seeds, "devices": len(devices),
-            "split": jdevices.device_note(cfg, len(devices)), "env_pool_s": t_env, "init_s": t_init,
-            "compile_s": t_compile, "steps_per_s_best": steps / best,
-            "steps_per_s_median": steps / float(np.median(times)),
-            "s_per_update": best / updates}
+    return {
+        "preset": preset,
+        "num_envs": cfg.num_envs,
+        "num_steps": cfg.num_steps,
+        "epochs": cfg.update_epochs,
+        "minibatches": cfg.num_minibatches,
+        "seeds": cfg.num_seeds,
+        "devices": len(devices),
+        "split": jdevices.device_note(cfg, len(devices)),
+        "env_pool_s": t_env,
+        "init_s": t_init,
+        "compile_s": t_compile,
+        "steps_per_s_best": steps / best,
+        "steps_per_s_median": steps / float(np.median(times)),
+        "s_per_update": best / updates,
+    }
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", choices=["default", "paper", "both"], default="both")
-    p.add_argument("--updates", type=int, default=None,
-                   help="updates per timed call (default: 10 default / 20 paper)")
+    p.add_argument(
+        "--updates",
+        type=int,
+        default=None,
+        help="updates per timed call (default: 10 default / 20 paper)",
+    )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--num-seeds", type=int, default=None)
-    p.add_argument("--cpu-devices", type=train.parse_cpu_devices, default="auto",
-                   metavar="N|auto", help="XLA:CPU devices (auto: as python -m jaxrov.ppo)")
-    p.add_argument("--no-single-device", action="store_true",
-                   help="skip the one-device comparison run")
+    p.add_argument(
+        "--cpu-devices",
+        type=train.parse_cpu_devices,
+        default="auto",
+        metavar="N|auto",
+        help="XLA:CPU devices (auto: as python -m jaxrov.ppo)",
+    )
+    p.add_argument(
+        "--no-single-device", action="store_true", help="skip the one-device comparison run"
+    )
     args = p.parse_args(argv)
     presets = ["default", "paper"] if args.preset == "both" else [args.preset]
-    over = {k: v for k, v in (("num_envs", args.num_envs), ("num_seeds", args.num_seeds))
-            if v is not None}
-    want = {pr: (jdevices.auto_cpu_devices(ppo.make_config(pr, **over))
-                 if args.cpu_devices == "auto" else args.cpu_devices) for pr in presets}
+    over = {
+        k: v
+        for k, v in (("num_envs", args.num_envs), ("num_seeds", args.num_seeds))
+        if v is not None
+    }
+    want = {
+        pr: (
+            jdevices.auto_cpu_devices(ppo.make_config(pr, **over))
+            if args.cpu_devices == "auto"
+            else args.cpu_devices
+        )
+        for pr in presets
+    }
     have = jdevices.use_cpu_devices(max(want.values()))
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"devices: {jax.devices()}  cpus: {os.cpu_count()}  load average: {load}")
@@ -87,17 +115,21 @@ def main(argv=None):
             counts.append(1)
         for k in counts:
             r = measure(preset, n, args.repeats, jax.devices()[:k], **over)
-            print(f"{preset:>8}: {r['num_envs']} envs x {r['num_steps']} steps, {r['epochs']} "
-                  f"epochs x {r['minibatches']} minibatches, {r['seeds']} seed(s), "
-                  f"{r['split']}: {r['steps_per_s_best']:,.0f} env-steps/s best, "
-                  f"{r['steps_per_s_median']:,.0f} median ({r['s_per_update'] * 1e3:.1f} "
-                  f"ms/update); compile {r['compile_s']:.1f} s, init {r['init_s']:.1f} s, "
-                  f"reset pool {r['env_pool_s']:.1f} s")
+            print(
+                f"{preset:>8}: {r['num_envs']} envs x {r['num_steps']} steps, {r['epochs']} "
+                f"epochs x {r['minibatches']} minibatches, {r['seeds']} seed(s), "
+                f"{r['split']}: {r['steps_per_s_best']:,.0f} env-steps/s best, "
+                f"{r['steps_per_s_median']:,.0f} median ({r['s_per_update'] * 1e3:.1f} "
+                f"ms/update); compile {r['compile_s']:.1f} s, init {r['init_s']:.1f} s, "
+                f"reset pool {r['env_pool_s']:.1f} s"
+            )
             if preset == "paper":
                 hours = 7020 * r["s_per_update"] / 3600
                 runs = f" for {r['seeds']} runs at once" if r["seeds"] > 1 else ""
-                print(f"          the paper's 7020 x 1950 steps would take {hours:.2f} h{runs} "
-                      "(compare: python benchmarks/sb3_baseline.py --threads 1)")
+                print(
+                    f"          the paper's 7020 x 1950 steps would take {hours:.2f} h{runs} "
+                    "(compare: python benchmarks/sb3_baseline.py --threads 1)"
+                )
 
 
 if __name__ == "__main__":

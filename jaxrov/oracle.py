@@ -59,8 +59,9 @@ def _static_masks(config: CorridorConfig, centres: np.ndarray, resolution_m: flo
     return inside, gate
 
 
-def free_space(config: CorridorConfig, obstacles_ned, radii_m,
-               resolution_m: float = DEFAULT_RESOLUTION_M) -> np.ndarray:
+def free_space(
+    config: CorridorConfig, obstacles_ned, radii_m, resolution_m: float = DEFAULT_RESOLUTION_M
+) -> np.ndarray:
     """Free cells ``(B, H, W)`` bool for obstacles ``(B, N, 2)`` and true radii ``(B, N)``.
 
     The cell centres form a tensor grid, so the squared distance to a circle splits into a
@@ -81,8 +82,14 @@ def free_space(config: CorridorConfig, obstacles_ned, radii_m,
     return free
 
 
-def solvable(config: CorridorConfig, start_pos_ned, obstacles_ned, radii_m,
-             resolution_m: float = DEFAULT_RESOLUTION_M, chunk: int = 32) -> np.ndarray:
+def solvable(
+    config: CorridorConfig,
+    start_pos_ned,
+    obstacles_ned,
+    radii_m,
+    resolution_m: float = DEFAULT_RESOLUTION_M,
+    chunk: int = 32,
+) -> np.ndarray:
     """Whether each layout has a collision-free path from its start to the gate.
 
     ``start_pos_ned`` (B, 2), ``obstacles_ned`` (B, N, 2), ``radii_m`` (B, N) (true radii).
@@ -101,17 +108,22 @@ def solvable(config: CorridorConfig, start_pos_ned, obstacles_ned, radii_m,
     structure[1] = ndimage.generate_binary_structure(2, 1)
     out = np.zeros(start.shape[0], bool)
     for i in range(0, start.shape[0], chunk):
-        free = free_space(config, obstacles[i:i + chunk], radii[i:i + chunk], resolution_m)
+        free = free_space(config, obstacles[i : i + chunk], radii[i : i + chunk], resolution_m)
         labels, _ = ndimage.label(free, structure=structure)
         rows = np.arange(free.shape[0])
-        start_label = labels[rows, idx[i:i + chunk, 0], idx[i:i + chunk, 1]]  # 0 if blocked
+        start_label = labels[rows, idx[i : i + chunk, 0], idx[i : i + chunk, 1]]  # 0 if blocked
         gate_labels = np.where(gate[None], labels, -1)  # (b, H, W)
         reach = np.any(gate_labels == start_label[:, None, None], axis=(1, 2))
-        out[i:i + chunk] = reach & (start_label > 0)
+        out[i : i + chunk] = reach & (start_label > 0)
     return out
 
 
 def solvable_layouts(config: CorridorConfig, layouts, resolution_m: float = DEFAULT_RESOLUTION_M):
     """:func:`solvable` for a batched :class:`jaxrov.env.Layout`."""
-    return solvable(config, np.asarray(layouts.start_pos_ned), np.asarray(layouts.obstacles_ned),
-                    np.asarray(layouts.obstacle_radii_m), resolution_m)
+    return solvable(
+        config,
+        np.asarray(layouts.start_pos_ned),
+        np.asarray(layouts.obstacles_ned),
+        np.asarray(layouts.obstacle_radii_m),
+        resolution_m,
+    )

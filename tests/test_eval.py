@@ -25,10 +25,18 @@ N = 24  # layouts per method: small, but enough for every outcome to show up
 def random_weights_policy(path, config=CFG, seed=0):
     rng = np.random.default_rng(seed)
     sizes = [config.observation_size, 128, 128, 128, config.num_actions]
-    layers = [(rng.normal(0, 1 / np.sqrt(a), (a, b)), rng.normal(0, 0.1, b))
-              for a, b in zip(sizes[:-1], sizes[1:], strict=True)]
-    return save_policy(path, layers, np.zeros(sizes[0]), np.ones(sizes[0]), config,
-                       info={"note": "random weights, test only"})
+    layers = [
+        (rng.normal(0, 1 / np.sqrt(a), (a, b)), rng.normal(0, 0.1, b))
+        for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+    ]
+    return save_policy(
+        path,
+        layers,
+        np.zeros(sizes[0]),
+        np.ones(sizes[0]),
+        config,
+        info={"note": "random weights, test only"},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -40,18 +48,27 @@ def policy_file(tmp_path_factory):
 def evaluation(policy_file):
     from jaxrov.export import NumpyPolicy
 
-    return ev.evaluate(["ppo", "dwa", "random", "oracle"], episodes=N, seed=7,
-                       policy=NumpyPolicy.load(policy_file), record_paths=True, log=lambda *a: None)
+    return ev.evaluate(
+        ["ppo", "dwa", "random", "oracle"],
+        episodes=N,
+        seed=7,
+        policy=NumpyPolicy.load(policy_file),
+        record_paths=True,
+        log=lambda *a: None,
+    )
 
 
 # ---- statistics ----------------------------------------------------------------------
-@pytest.mark.parametrize("k, n, lo, hi", [
-    (8, 100, 0.04109, 0.14998),   # the paper's DWA success
-    (55, 100, 0.45245, 0.64385),  # the paper's PPO success
-    (0, 10, 0.0, 0.27753),
-    (10, 10, 0.72247, 1.0),
-    (500, 1000, 0.46907, 0.53093),
-])
+@pytest.mark.parametrize(
+    "k, n, lo, hi",
+    [
+        (8, 100, 0.04109, 0.14998),  # the paper's DWA success
+        (55, 100, 0.45245, 0.64385),  # the paper's PPO success
+        (0, 10, 0.0, 0.27753),
+        (10, 10, 0.72247, 1.0),
+        (500, 1000, 0.46907, 0.53093),
+    ],
+)
 def test_wilson_interval_known_values(k, n, lo, hi):
     # Reference values: scipy.stats.binomtest(k, n).proportion_ci(method="wilson").
     assert ev.wilson_interval(k, n) == pytest.approx((lo, hi), abs=1e-5)
@@ -79,12 +96,14 @@ def test_layouts_identical_across_methods_and_batches(evaluation):
     # A second evaluation (other methods, other call) sees the same layouts, and layout i
     # does not depend on the batch it is drawn in.
     again = ENV.layouts(7, N, PARAMS)
-    for a, b in zip(jax.tree_util.tree_leaves(evaluation.layouts),
-                    jax.tree_util.tree_leaves(again), strict=True):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(evaluation.layouts), jax.tree_util.tree_leaves(again), strict=True
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     part = ENV.layouts(7, 5, PARAMS, start=10)
-    np.testing.assert_array_equal(np.asarray(part.obstacles_ned),
-                                  np.asarray(again.obstacles_ned)[10:15])
+    np.testing.assert_array_equal(
+        np.asarray(part.obstacles_ned), np.asarray(again.obstacles_ned)[10:15]
+    )
     # The tuning layouts are other layouts.
     tune = ENV.layouts(7, N, PARAMS, start=ev.TUNE_START)
     assert not np.allclose(np.asarray(tune.obstacles_ned), np.asarray(again.obstacles_ned))
@@ -93,8 +112,12 @@ def test_layouts_identical_across_methods_and_batches(evaluation):
 def test_every_episode_has_one_outcome_and_shares_sum_to_one(evaluation):
     for m in ("ppo", "dwa", "random"):
         res, s = evaluation.results[m], evaluation.report["methods"][m]
-        assert set(np.unique(res["outcome"])) <= {task.SUCCESS, task.COLLISION,
-                                                  task.OUT_OF_AREA, task.TIMEOUT}
+        assert set(np.unique(res["outcome"])) <= {
+            task.SUCCESS,
+            task.COLLISION,
+            task.OUT_OF_AREA,
+            task.TIMEOUT,
+        }
         assert sum(s[o] for o in ev.OUTCOMES) == pytest.approx(1.0)
         assert sum(s["counts"].values()) == N
         for o in ev.OUTCOMES:
@@ -110,8 +133,8 @@ def test_done_mask_freezes_finished_episodes(evaluation):
         seg = np.linalg.norm(np.diff(paths, axis=1), axis=-1)  # (B, T)
         for i in range(N):
             # One step length per decision while running, nothing once done.
-            np.testing.assert_allclose(seg[i, :steps[i]], CFG.step_length_m, rtol=1e-4)
-            assert np.all(seg[i, steps[i]:] == 0.0)
+            np.testing.assert_allclose(seg[i, : steps[i]], CFG.step_length_m, rtol=1e-4)
+            assert np.all(seg[i, steps[i] :] == 0.0)
         np.testing.assert_allclose(res["path_length_m"], steps * CFG.step_length_m, rtol=1e-4)
         # Timeouts are exactly the episodes that used every step.
         assert np.all((res["outcome"] == task.TIMEOUT) == (steps == CFG.max_steps))
@@ -136,15 +159,15 @@ def test_ppo_rollout_is_greedy_on_the_exported_weights(evaluation, policy_file):
     pol = NumpyPolicy.load(policy_file)
     res = evaluation.results["ppo"]
     # Replay layout 0 with the NumPy runtime: same actions, same path.
-    obs, state = ENV.reset_to_layout(jax.tree_util.tree_map(lambda x: x[0], evaluation.layouts),
-                                     PARAMS)
+    obs, state = ENV.reset_to_layout(
+        jax.tree_util.tree_map(lambda x: x[0], evaluation.layouts), PARAMS
+    )
     key = jax.random.PRNGKey(0)
     step = jax.jit(ENV.step_env)
     for t in range(min(15, int(res["steps"][0]))):
         a = int(pol.act(np.asarray(obs)))
         obs, state, _, _, _ = step(key, state, np.int32(a), PARAMS)
-        np.testing.assert_allclose(np.asarray(state.pos_ned), res["paths_ned"][0, t + 1],
-                                   atol=1e-4)
+        np.testing.assert_allclose(np.asarray(state.pos_ned), res["paths_ned"][0, t + 1], atol=1e-4)
 
 
 # ---- the oracle ----------------------------------------------------------------------
@@ -159,12 +182,15 @@ def _wall_of_obstacles(gap_centre_removed: bool, radius: float):
     return obs[None], radii[None]
 
 
-@pytest.mark.parametrize("removed, radius, expected", [
-    (False, 1.2, False),  # inflated radius 1.7 > half the spacing: a closed wall
-    (True, 1.2, True),    # one circle removed: a 0.6 m gap between inflated circles
-    (True, 1.52, False),  # the gap is gone (inflated 2.02 > 2 m half-distance)
-    (True, 1.45, True),   # a 0.1 m gap: narrow, still open on a 0.05 m grid
-])
+@pytest.mark.parametrize(
+    "removed, radius, expected",
+    [
+        (False, 1.2, False),  # inflated radius 1.7 > half the spacing: a closed wall
+        (True, 1.2, True),  # one circle removed: a 0.6 m gap between inflated circles
+        (True, 1.52, False),  # the gap is gone (inflated 2.02 > 2 m half-distance)
+        (True, 1.45, True),  # a 0.1 m gap: narrow, still open on a 0.05 m grid
+    ],
+)
 def test_oracle_blocked_and_open_corridors(removed, radius, expected):
     obs, radii = _wall_of_obstacles(removed, radius)
     start = np.array([[1.0, 10.0]])
@@ -177,9 +203,11 @@ def test_oracle_free_space_matches_the_geometry_kernel(evaluation):
     free = oracle.free_space(CFG, lay.obstacles_ned, lay.obstacle_radii_m)
     centres, _, shape = oracle._cell_centres(CFG, oracle.DEFAULT_RESOLUTION_M)
     assert free.shape == (3,) + shape == (3, 250, 200)
-    clear = grid.circle_clearance(centres.reshape(-1, 2)[None],
-                                  np.asarray(lay.obstacles_ned)[:, None],
-                                  np.asarray(lay.obstacle_radii_m)[:, None] + CFG.safety_radius_m)
+    clear = grid.circle_clearance(
+        centres.reshape(-1, 2)[None],
+        np.asarray(lay.obstacles_ned)[:, None],
+        np.asarray(lay.obstacle_radii_m)[:, None] + CFG.safety_radius_m,
+    )
     np.testing.assert_array_equal(free.reshape(3, -1), clear > 0)
 
 
@@ -195,8 +223,9 @@ def test_tuning_picks_the_better_setting():
 
 
 def test_tuned_setting_round_trips_through_its_description():
-    p = dwa.make_params(CFG, beta=4.0, margin_m=0.5, clear_max_m=1.0, boundary=True,
-                        distances_m=[2.0])
+    p = dwa.make_params(
+        CFG, beta=4.0, margin_m=0.5, clear_max_m=1.0, boundary=True, distances_m=[2.0]
+    )
     q = ev.params_from_description(CFG, json.loads(json.dumps(p.describe())))
     for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(q), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
@@ -209,11 +238,27 @@ def test_cli_json_schema_and_plots(tmp_path, policy_file, capsys):
     out = tmp_path / "report.json"
     plots = tmp_path / "plots"
     tuned = tmp_path / "tuned.json"
-    ev.save_tuned(str(tuned), CFG,
-                  {"params": dwa.make_params(CFG, beta=4.0, distances_m=[2.0]).describe()})
-    figures.eval_main(["--methods", "ppo,dwa,dwa-tuned,random,oracle", "--policy", str(policy_file),
-             "--episodes", str(N), "--seed", "7", "--json", str(out), "--plots", str(plots),
-             "--tuned", str(tuned)])
+    ev.save_tuned(
+        str(tuned), CFG, {"params": dwa.make_params(CFG, beta=4.0, distances_m=[2.0]).describe()}
+    )
+    figures.eval_main(
+        [
+            "--methods",
+            "ppo,dwa,dwa-tuned,random,oracle",
+            "--policy",
+            str(policy_file),
+            "--episodes",
+            str(N),
+            "--seed",
+            "7",
+            "--json",
+            str(out),
+            "--plots",
+            str(plots),
+            "--tuned",
+            str(tuned),
+        ]
+    )
     text = capsys.readouterr().out
     assert "| Method | Success % | Collisions % | Out-of-area % | Timeout %" in text
     assert "| DWA (paper form) |" in text and "8 / 76 / 16" in text and "55 / 17 / 28" in text
@@ -245,13 +290,16 @@ def test_cli_finds_the_latest_run(tmp_path, policy_file):
     assert find_policy(str(runs / "old"), str(runs)) == str(runs / "old" / "policy.npz")
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--methods", "ppo,dwa,astar"], "unknown"),
-    (["--compare", "dwa", "--methods", "dwa"], "not both"),
-    (["--episodes", "0", "--methods", "dwa"], "--episodes"),
-    (["--seed", "-1", "--methods", "dwa"], "--seed"),
-    (["--json", "/no/such/folder/r.json", "--methods", "dwa"], "does not exist"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--methods", "ppo,dwa,astar"], "unknown"),
+        (["--compare", "dwa", "--methods", "dwa"], "not both"),
+        (["--episodes", "0", "--methods", "dwa"], "--episodes"),
+        (["--seed", "-1", "--methods", "dwa"], "--seed"),
+        (["--json", "/no/such/folder/r.json", "--methods", "dwa"], "does not exist"),
+    ],
+)
 def test_cli_rejects_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         figures.eval_main(argv)

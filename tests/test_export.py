@@ -27,14 +27,28 @@ def exported(tmp_path_factory):
     leaves, tree = jax.tree_util.tree_flatten(params)
     keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
     params = jax.tree_util.tree_unflatten(
-        tree, [jax.random.normal(k, x.shape) / np.sqrt(x.shape[0] if x.ndim == 2 else 4.0)
-               for k, x in zip(keys, leaves, strict=True)])
+        tree,
+        [
+            jax.random.normal(k, x.shape) / np.sqrt(x.shape[0] if x.ndim == 2 else 4.0)
+            for k, x in zip(keys, leaves, strict=True)
+        ],
+    )
     rng = np.random.default_rng(2)
-    stats = ppo.ObsStats(jnp.asarray(rng.uniform(0, 1, d), jnp.float32),
-                         jnp.asarray(rng.uniform(0.01, 0.3, d), jnp.float32), jnp.float32(1e6))
+    stats = ppo.ObsStats(
+        jnp.asarray(rng.uniform(0, 1, d), jnp.float32),
+        jnp.asarray(rng.uniform(0.01, 0.3, d), jnp.float32),
+        jnp.float32(1e6),
+    )
     path = str(tmp_path_factory.mktemp("policy") / "policy.npz")
-    export.save_policy(path, networks.actor_layers(params), np.asarray(stats.mean),
-                       np.asarray(stats.var), config, obs_clip=cfg.obs_clip, info={"test": 1})
+    export.save_policy(
+        path,
+        networks.actor_layers(params),
+        np.asarray(stats.mean),
+        np.asarray(stats.var),
+        config,
+        obs_clip=cfg.obs_clip,
+        info={"test": 1},
+    )
     return path, actor, params, stats, cfg
 
 
@@ -68,8 +82,9 @@ def _rewrite(src, dst, **changes):
 
 
 def test_refuses_wrong_format_version(exported, tmp_path):
-    bad = _rewrite(exported[0], str(tmp_path / "v2.npz"),
-                   format_version=np.int64(export.FORMAT_VERSION + 1))
+    bad = _rewrite(
+        exported[0], str(tmp_path / "v2.npz"), format_version=np.int64(export.FORMAT_VERSION + 1)
+    )
     with pytest.raises(export.PolicyFileError, match="format version 2.*reads version 1"):
         export.NumpyPolicy.load(bad)
 
@@ -86,9 +101,16 @@ def test_refuses_wrong_observation_size(exported, tmp_path):
 
 
 def test_importing_export_does_not_import_jax():
-    code = ("import sys, jaxrov.export, jaxrov.task; "
-            "bad = [m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'flax'))]; "
-            "assert not bad, bad; print('OK')")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    code = (
+        "import sys, jaxrov.export, jaxrov.task; "
+        "bad = [m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'flax'))]; "
+        "assert not bad, bad; print('OK')"
+    )
+    p = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
     assert p.returncode == 0 and "OK" in p.stdout, p.stderr

@@ -45,8 +45,9 @@ def _execute(name: str, workdir: pathlib.Path, monkeypatch, cache: pathlib.Path)
     monkeypatch.setenv("JAXROV_NB_SCALE", "ci")
     monkeypatch.setenv("JAXROV_NB_OUT", str(workdir))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    client = nbclient.NotebookClient(nb, km=_kernel_manager(), timeout=240,
-                                     resources={"metadata": {"path": str(workdir)}})
+    client = nbclient.NotebookClient(
+        nb, km=_kernel_manager(), timeout=240, resources={"metadata": {"path": str(workdir)}}
+    )
     client.execute()
     return nb
 
@@ -98,8 +99,9 @@ def test_seeds_and_sweeps(tmp_path, monkeypatch, jax_cache):
     assert "scale 'ci'" in text
     # Three seeds trained in one program, then each evaluated: a table row per seed.
     assert re.search(r"3 seeds x 32 envs", text)
-    rows = re.findall(r"^\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+(-?[\d.]+)$",
-                      text, flags=re.M)
+    rows = re.findall(
+        r"^\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+(-?[\d.]+)$", text, flags=re.M
+    )
     assert [int(r[0]) for r in rows] == [0, 1, 2]
     for r in rows:
         assert abs(sum(float(v) for v in r[1:5]) - 1.0) < 1e-2
