@@ -96,8 +96,9 @@ def _set_host_devices(n: int) -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
-def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int,
-              devices: int = 1) -> dict:
+def bench_jax(
+    num_envs: int, steps: int, repeats: int, pool_size: int, seed: int, devices: int = 1
+) -> dict:
     _set_host_devices(devices)
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -109,7 +110,7 @@ def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int
     params = env.default_params
     jax.block_until_ready(params.reset_pool.obs)
     pool_s = time.perf_counter() - t0
-    n_act = env.num_actions
+    n_act = env.action_space(params).n
     vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     devs = jax.devices()[:devices]
@@ -125,9 +126,10 @@ def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int
             state, checksum, episodes = carry
             k_a, k_s = jax.random.split(k)
             action = jax.random.randint(k_a, (local_envs,), 0, n_act)
-            obs, state, reward, done, _ = vstep(
+            obs, state, reward, terminated, truncated, _ = vstep(
                 jax.random.split(k_s, local_envs), state, action, params
             )
+            done = terminated | truncated
             # Consume the observation so its computation is not dead code.
             return (state, checksum + obs.sum() + reward.sum(), episodes + done.sum()), None
 
@@ -137,8 +139,9 @@ def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int
 
     mesh = Mesh(np.asarray(devs), ("d",))
     batch, rep = PartitionSpec("d"), PartitionSpec()
-    sharded = jax.shard_map(rollout, mesh=mesh, in_specs=(rep, batch, rep),
-                            out_specs=(batch, rep, rep), check_vma=False)
+    sharded = jax.shard_map(
+        rollout, mesh=mesh, in_specs=(rep, batch, rep), out_specs=(batch, rep, rep), check_vma=False
+    )
     key = jax.random.PRNGKey(seed)
     k_reset, k_run = jax.random.split(key)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
@@ -208,8 +211,7 @@ def main(argv=None) -> int:
         f"{platform.system()} {platform.release()}, Python {sys.version.split()[0]}, "
         f"NumPy {np.__version__}"
     )
-    jx = bench_jax(args.num_envs, args.steps, args.repeats, args.pool_size, args.seed,
-                   args.devices)
+    jx = bench_jax(args.num_envs, args.steps, args.repeats, args.pool_size, args.seed, args.devices)
     print(f"jax: {jx['jax_version']}, backend {jx['backend']}, devices {jx['devices']}")
     print(
         f"JAX batched env: {args.num_envs} envs x {args.steps} steps (lax.scan), "

@@ -87,20 +87,32 @@ class DWAParams:
         """A JSON-able description of one (unstacked) setting."""
         valid = np.asarray(self.cand_valid, bool)
         return {
-            "alpha": float(self.alpha), "beta": float(self.beta), "gamma": float(self.gamma),
-            "margin_m": float(self.margin_m), "clear_max_m": float(self.clear_max_m),
+            "alpha": float(self.alpha),
+            "beta": float(self.beta),
+            "gamma": float(self.gamma),
+            "margin_m": float(self.margin_m),
+            "clear_max_m": float(self.clear_max_m),
             "boundary": bool(float(self.boundary) > 0.0),
-            "headings_deg": sorted({round(float(np.degrees(a)), 6)
-                                    for a in np.asarray(self.cand_dtheta_rad)[valid]}),
+            "headings_deg": sorted(
+                {round(float(np.degrees(a)), 6) for a in np.asarray(self.cand_dtheta_rad)[valid]}
+            ),
             "distances_m": sorted({round(float(d), 6) for d in np.asarray(self.cand_d_m)[valid]}),
         }
 
 
-def make_params(config: CorridorConfig, *, alpha: float = 1.0, beta: float = 1.0,
-                gamma: float = 1.0, margin_m: float = 0.0, clear_max_m: float = 2.0,
-                boundary: bool = False, headings_rad: Sequence[float] | None = None,
-                distances_m: Sequence[float] | None = None,
-                num_candidates: int | None = None) -> DWAParams:
+def make_params(
+    config: CorridorConfig,
+    *,
+    alpha: float = 1.0,
+    beta: float = 1.0,
+    gamma: float = 1.0,
+    margin_m: float = 0.0,
+    clear_max_m: float = 2.0,
+    boundary: bool = False,
+    headings_rad: Sequence[float] | None = None,
+    distances_m: Sequence[float] | None = None,
+    num_candidates: int | None = None,
+) -> DWAParams:
     """A DWA setting whose candidates are every ``(heading, distance)`` pair.
 
     ``headings_rad`` defaults to the environment's action angles, ``distances_m`` to one
@@ -131,10 +143,17 @@ def make_params(config: CorridorConfig, *, alpha: float = 1.0, beta: float = 1.0
     for i, (h, d) in enumerate(pairs):
         dth[i], dd[i], valid[i] = h, d, True
     f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
-    return DWAParams(alpha=f(alpha), beta=f(beta), gamma=f(gamma), margin_m=f(margin_m),
-                     clear_max_m=f(clear_max_m), boundary=f(1.0 if boundary else 0.0),
-                     cand_dtheta_rad=jnp.asarray(dth), cand_d_m=jnp.asarray(dd),
-                     cand_valid=jnp.asarray(valid))
+    return DWAParams(
+        alpha=f(alpha),
+        beta=f(beta),
+        gamma=f(gamma),
+        margin_m=f(margin_m),
+        clear_max_m=f(clear_max_m),
+        boundary=f(1.0 if boundary else 0.0),
+        cand_dtheta_rad=jnp.asarray(dth),
+        cand_d_m=jnp.asarray(dd),
+        cand_valid=jnp.asarray(valid),
+    )
 
 
 def paper_params(config: CorridorConfig) -> DWAParams:
@@ -146,14 +165,11 @@ def stack_params(settings: Sequence[DWAParams]) -> DWAParams:
     """Stack settings with the same number of candidates into one batched DWAParams."""
     sizes = {s.num_candidates for s in settings}
     if len(sizes) != 1:
-        raise ValueError(f"settings must have the same number of candidates (pad with "
-                         f"num_candidates=...), got sizes {sorted(sizes)}")
+        raise ValueError(
+            f"settings must have the same number of candidates (pad with "
+            f"num_candidates=...), got sizes {sorted(sizes)}"
+        )
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *settings)
-
-
-def unstack_params(params: DWAParams, i: int) -> DWAParams:
-    """Setting ``i`` of a stacked DWAParams."""
-    return jax.tree_util.tree_map(lambda x: x[i], params)
 
 
 def default_sweep(config: CorridorConfig) -> list[dict]:
@@ -166,14 +182,28 @@ def default_sweep(config: CorridorConfig) -> list[dict]:
     least as good as it on the tuning layouts): 321.
     """
     step = config.step_length_m
-    cand_sets = [((step,), (1.0,)), ((2 * step,), (1.0,)), ((3 * step,), (1.0,)),
-                 ((step, 2 * step, 3 * step), (0.0, 1.0))]
+    cand_sets = [
+        ((step,), (1.0,)),
+        ((2 * step,), (1.0,)),
+        ((3 * step,), (1.0,)),
+        ((step, 2 * step, 3 * step), (0.0, 1.0)),
+    ]
     out = []
     for (dists, gammas), beta, margin, dmax, wall in itertools.product(
-            cand_sets, (0.25, 1.0, 4.0, 16.0), (0.0, 0.25, 0.5, 1.0), (1.0, 3.0), (False, True)):
+        cand_sets, (0.25, 1.0, 4.0, 16.0), (0.0, 0.25, 0.5, 1.0), (1.0, 3.0), (False, True)
+    ):
         for gamma in gammas:
-            out.append(dict(alpha=1.0, beta=beta, gamma=gamma, margin_m=margin,
-                            clear_max_m=dmax, boundary=wall, distances_m=dists))
+            out.append(
+                dict(
+                    alpha=1.0,
+                    beta=beta,
+                    gamma=gamma,
+                    margin_m=margin,
+                    clear_max_m=dmax,
+                    boundary=wall,
+                    distances_m=dists,
+                )
+            )
     out.append({})  # paper_params
     return out
 
@@ -183,8 +213,11 @@ def build_settings(config: CorridorConfig, sweep: Iterable[dict]) -> DWAParams:
     sweep = list(sweep)
     if not sweep:
         raise ValueError("the DWA sweep is empty")
-    sizes = [len(s.get("headings_rad") or config.action_angles_rad)
-             * len(s.get("distances_m") or (config.step_length_m,)) for s in sweep]
+    sizes = [
+        len(s.get("headings_rad") or config.action_angles_rad)
+        * len(s.get("distances_m") or (config.step_length_m,))
+        for s in sweep
+    ]
     c = max(sizes)
     return stack_params([make_params(config, num_candidates=c, **s) for s in sweep])
 
@@ -216,8 +249,9 @@ def wall_clearance(config: CorridorConfig, points_ned):
     return xp.minimum(xp.minimum(xp.minimum(sides[0], sides[1]), sides[2]), d_exit)
 
 
-def cost_terms(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad,
-               obstacles_ned, radii_m) -> dict:
+def cost_terms(
+    params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m
+) -> dict:
     """Every term of the paper's cost for each candidate of one vehicle.
 
     ``pos_ned`` (2,), ``heading_rad`` (), ``obstacles_ned`` (N, 2), ``radii_m`` (N,) (true
@@ -229,8 +263,11 @@ def cost_terms(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad,
     x_pred = pos_ned + params.cand_d_m[:, None] * grid.unit_vectors(headings)  # (C, 2)
     goal = jnp.asarray(config.goal)
     c_goal = jnp.linalg.norm(x_pred - goal, axis=-1)
-    delta_obs = (grid.circle_clearance(x_pred, obstacles_ned, radii_m)
-                 - config.safety_radius_m - params.margin_m)
+    delta_obs = (
+        grid.circle_clearance(x_pred, obstacles_ned, radii_m)
+        - config.safety_radius_m
+        - params.margin_m
+    )
     if config.n_obstacles == 0:  # static: min over no obstacles is +inf
         delta_obs = jnp.full_like(c_goal, jnp.inf)
     delta_wall = wall_clearance(config, x_pred) - params.margin_m
@@ -239,8 +276,15 @@ def cost_terms(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad,
     s_prog = params.cand_d_m
     j = -params.alpha * c_goal + params.beta * s_clear + params.gamma * s_prog
     admissible = params.cand_valid & (delta > 0.0)
-    return {"x_pred": x_pred, "c_goal": c_goal, "delta": delta, "s_clear": s_clear,
-            "s_prog": s_prog, "j": j, "admissible": admissible}
+    return {
+        "x_pred": x_pred,
+        "c_goal": c_goal,
+        "delta": delta,
+        "s_clear": s_clear,
+        "s_prog": s_prog,
+        "j": j,
+        "admissible": admissible,
+    }
 
 
 def nearest_action(config: CorridorConfig, dtheta_rad):
@@ -250,8 +294,7 @@ def nearest_action(config: CorridorConfig, dtheta_rad):
     return jnp.argmin(err, axis=-1).astype(jnp.int32)
 
 
-def decide(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obstacles_ned,
-           radii_m):
+def decide(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
     """One DWA decision. Returns ``(candidate index (), action index (), all_rejected ())``.
 
     The admissible ``argmax J``; if no candidate is admissible, the valid candidate with
@@ -267,8 +310,14 @@ def decide(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obst
 
 def action(params: DWAParams, state, config: CorridorConfig):
     """The DWA action index for one :class:`jaxrov.env.EnvState`."""
-    _, a, _ = decide(params, config, state.pos_ned, state.heading_rad, state.obstacles_ned,
-                     state.obstacle_radii_m)
+    _, a, _ = decide(
+        params,
+        config,
+        state.pos_ned,
+        state.heading_rad,
+        state.obstacles_ned,
+        state.obstacle_radii_m,
+    )
     return a
 
 

@@ -1,15 +1,21 @@
-"""The corridor environment as pure, batched JAX functions (gymnax-style API).
+"""The corridor environment as pure, batched JAX functions: a gymnax 1.x environment.
 
-``CorridorEnv`` follows gymnax's conventions so PureJaxRL-style trainers plug in::
+``CorridorEnv`` subclasses gymnax's ``Environment`` (spaces from
+``gymnax.environments.spaces``, the 1.x step API), so gymnax wrappers and PureJaxRL-style
+trainers plug in::
 
-    env = CorridorEnv()
+    env = CorridorEnv()                      # or gymnax.make("jaxrov/Corridor-v0")
     params = env.default_params
     obs, state = env.reset(key, params)
-    obs, state, reward, done, info = env.step(key, state, action, params)   # auto-resets
+    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+    env.action_space(params).n, env.observation_space(params).shape   # 7, (84,)
 
-and batches with ``jax.vmap`` (params broadcast with ``in_axes=None``). The rules
+``step`` auto-resets; ``info["final_observation"]`` is the observation reached before
+the reset. It batches with ``jax.vmap`` (params broadcast with ``in_axes=None``). The rules
 (observation, kinematics, outcome, reward) are those of :mod:`jaxrov.task`, shared with
-the NumPy simulator and the deployment loop.
+the NumPy simulator and the deployment loop. ``import jaxrov`` registers the ids
+``jaxrov/Corridor-v0`` (10 obstacles, the paper's) and ``jaxrov/Corridor-{5,15,20}-v0``
+with ``gymnax.make`` (see :mod:`jaxrov._gymnax_registration`).
 
 Design choices, and why:
 
@@ -30,9 +36,10 @@ Design choices, and why:
   chunks). With observation noise switched on the initial
   observation is recomputed at reset, since it is then random.
 * **Termination vs truncation.** Success, collision and leaving the area terminate; the
-  step limit truncates. ``info`` carries ``terminated``, ``truncated``, ``outcome`` and
-  ``final_obs``, the observation of the state actually reached *before* the auto-reset,
-  which a trainer needs to bootstrap a truncated episode with ``V(final_obs)``.
+  step limit truncates (``step`` returns both flags, as gymnax 1.x does). ``info`` carries
+  ``terminated``, ``truncated``, ``outcome`` and ``final_observation``, the observation of
+  the state actually reached *before* the auto-reset, which a trainer needs to bootstrap a
+  truncated episode with ``V(final_observation)``.
 * **Identical layouts on demand.** :func:`layout_key` names layout ``i`` of seed ``s``;
   :meth:`CorridorEnv.layouts` makes a batch of them and :meth:`CorridorEnv.reset_to_layout`
   starts an episode on one, so every controller faces exactly the same layouts.
@@ -49,6 +56,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from gymnax.environments import environment as gymnax_env
+from gymnax.environments import spaces
 
 from jaxrov import grid, task
 from jaxrov.task import CorridorConfig
@@ -109,6 +118,11 @@ class EnvParams:
 
     config: CorridorConfig = struct.field(pytree_node=False, default_factory=CorridorConfig)
     reset_pool: ResetPool | None = None
+
+    @property
+    def max_steps_in_episode(self) -> int:
+        """gymnax's name for the step limit (``config.max_steps``)."""
+        return self.config.max_steps
 
 
 def layout_key(seed: int, index, stream: int = EVAL_STREAM) -> chex.PRNGKey:
@@ -236,8 +250,8 @@ def _is_tracer(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
-class CorridorEnv:
-    """The paper's corridor crossing, gymnax-style. See the module docstring."""
+class CorridorEnv(gymnax_env.Environment):
+    """The paper's corridor crossing as a gymnax 1.x environment. See the module docstring."""
 
     #: ``info["outcome"]`` codes by name (index = code; 0 while the episode runs).
     outcome_names = task.OUTCOME_NAMES
@@ -273,6 +287,19 @@ class CorridorEnv:
     def observation_size(self, params: EnvParams | None = None) -> int:
         return (params.config if params is not None else self.config).observation_size
 
+    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
+        """``config.num_actions`` heading changes (``config.action_angles_rad``)."""
+        return spaces.Discrete((params.config if params is not None else self.config).num_actions)
+
+    def observation_space(self, params: EnvParams | None = None) -> spaces.Box:
+        """``[d_goal / d_max, |heading error| / pi, grid cells, rays / ray_max]``, float32.
+        Everything lies in [0, 1] except the goal distance, which is >= 0 and may exceed 1
+        far from the goal (it is not clipped)."""
+        c = params.config if params is not None else self.config
+        high = np.ones(c.observation_size, np.float32)
+        high[0] = np.inf
+        return spaces.Box(0.0, jnp.asarray(high), (c.observation_size,), jnp.float32)
+
     @property
     def default_params(self) -> EnvParams:
         """Params with this env's config and a reset pool (built once, then cached)."""
@@ -304,15 +331,27 @@ class CorridorEnv:
         state = _initial_state(layout, params.config)
         return _observe_layout(layout, params.config), state
 
-    def reset(self, key: chex.PRNGKey, params: EnvParams) -> tuple[jax.Array, EnvState]:
+    def reset(
+        self, key: chex.PRNGKey, params: EnvParams | None = None
+    ) -> tuple[jax.Array, EnvState]:
         """Start an episode on a freshly sampled layout."""
+        return self.reset_env(key, self.default_params if params is None else params)
+
+    def reset_env(self, key: chex.PRNGKey, params: EnvParams) -> tuple[jax.Array, EnvState]:
+        """gymnax's reset hook: a layout from :func:`sample_layout`."""
         k_layout, k_noise = jax.random.split(key)
         layout = sample_layout(k_layout, params.config)
         state = _initial_state(layout, params.config)
         return self._noisy_observe(k_noise, state, params.config), state
 
-    def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """The noiseless observation of ``state``: ``(observation_size,)`` float32."""
+    def is_truncated(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """The step limit ``config.max_steps`` is reached."""
+        return state.step_count >= params.config.max_steps
+
+    def observe(self, state: EnvState, params: EnvParams, *_) -> jax.Array:
+        """The noiseless observation of ``state``: ``(observation_size,)`` float32. (Not
+        gymnax's ``observe(key, state, action, params)`` hook, which this class does not
+        use: its ``step`` and ``reset`` are its own.)"""
         c = params.config
         return task.observe(
             c, state.pos_ned, state.heading_rad, state.obstacles_ned, state.obstacle_radii_m
@@ -327,7 +366,9 @@ class CorridorEnv:
         )
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
-        """One decision without auto-reset. Returns ``obs, state, reward, done, info``."""
+        """One decision without auto-reset (gymnax's hook). Returns ``obs, state, reward,
+        terminated, info``; ``info["truncated"]`` says the step limit was reached (then
+        ``info["outcome"]`` is ``TIMEOUT``), ``terminated`` never includes it."""
         c = params.config
         self._check_action(action, c)
         # Keys are split only for the noise that is switched on (static): threefry is a
@@ -362,31 +403,34 @@ class CorridorEnv:
             episode_return=state.episode_return + r,
         )
         obs = self._noisy_observe(k_obs, new_state, c)
-        done = terminated | truncated
         info = {
             "terminated": terminated,
             "truncated": truncated,
             "outcome": outcome,
-            "final_obs": obs,
             "episode_return": new_state.episode_return,
             "episode_length": steps,
             "progress": p,
         }
-        return obs, new_state, r, done, info
+        return obs, new_state, r, terminated, info
 
-    def step(self, key, state: EnvState, action, params: EnvParams):
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
         """One decision; a finished episode is replaced by a new one (from the pool when
         ``params.reset_pool`` is set, else by a full fresh reset as gymnax does).
 
-        ``info`` describes the transition just taken, including ``final_obs`` of the
-        finished episode; the returned ``obs`` and ``state`` are those of the new episode
-        where ``done``."""
+        Returns gymnax 1.x's ``(obs, state, reward, terminated, truncated, info)``.
+        ``info`` describes the transition just taken (``terminated``, ``truncated``,
+        ``outcome``, ``episode_return``, ``episode_length``, ``progress``) and holds
+        ``final_observation``, the observation of the state reached before the reset;
+        the returned ``obs`` and ``state`` are those of the new episode where it ended."""
+        params = self.default_params if params is None else params
         c = params.config
         noisy = c.position_noise_std_m > 0.0 or c.heading_noise_std_rad > 0.0  # static
         # Without noise the step draws no random numbers, so the key goes to the reset draw
         # alone: threefry is a large share of a CPU step (one split saved per env-step).
         k_step, k_reset = jax.random.split(key) if noisy else (key, key)
-        obs_st, state_st, reward, done, info = self.step_env(k_step, state, action, params)
+        obs_st, state_st, reward, terminated, info = self.step_env(k_step, state, action, params)
+        truncated = info["truncated"]
+        done = terminated | truncated
         if params.reset_pool is not None:
             pool = params.reset_pool
             k_idx, k_noise = (
@@ -403,10 +447,10 @@ class CorridorEnv:
                 else pool.obs[idx]
             )
         else:
-            obs_re, state_re = self.reset(k_reset, params)
+            obs_re, state_re = self.reset_env(k_reset, params)
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
         obs = jnp.where(done, obs_re, obs_st)
-        return obs, state, reward, done, info
+        return obs, state, reward, terminated, truncated, {**info, "final_observation": obs_st}
 
     @staticmethod
     def _check_action(action, config: CorridorConfig):

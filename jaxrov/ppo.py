@@ -22,7 +22,7 @@ the environment gives its spaces, and the outcome rates it wants logged as
 What it does beyond PureJaxRL:
 
 * **Truncation bootstrap.** A time-limit truncation is not a terminal state. For a
-  transition with ``info["truncated"]`` the reward becomes ``r + gamma * V(final_obs)``
+  transition with ``truncated`` the reward becomes ``r + gamma * V(final_observation)``
   (``info["final_observation"]``, the observation reached before the auto-reset) and the
   GAE trace is still cut there, since the next observation belongs to a new episode.
 * **Observation normalisation in the train state** (parallel mean/variance merge of every
@@ -68,6 +68,18 @@ from jaxrov.networks import (
 # ---------------------------------------------------------------------------------------
 # 1. Configuration
 # ---------------------------------------------------------------------------------------
+
+
+_POSITIVE_INTS = ("num_envs", "num_steps", "total_steps", "update_epochs", "num_minibatches")
+_POSITIVE_INTS += ("num_seeds", "updates_per_chunk", "keep_checkpoints", "eval_layouts")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,37 +156,19 @@ class PPOConfig:
     def validate(self, num_devices: int = 1) -> PPOConfig:
         """Raise ``ValueError`` listing every bad value; cheap, runs before any compilation."""
         errors = []
-        ints_pos = (
-            "num_envs",
-            "num_steps",
-            "total_steps",
-            "update_epochs",
-            "num_minibatches",
-            "num_seeds",
-            "updates_per_chunk",
-            "keep_checkpoints",
-            "eval_layouts",
-        )
-        for name in ints_pos:
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                errors.append(f"{name} must be a positive integer, got {v!r}")
-        for name in ("checkpoint_every", "pool_size"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 0:
-                errors.append(f"{name} must be a non-negative integer, got {v!r}")
-        for name in ("lr", "adam_eps", "clip_eps", "vf_clip", "obs_clip"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                errors.append(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("vf_coef", "ent_coef", "kl_target", "kl_coeff", "max_grad_norm"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                errors.append(f"{name} must be a finite number >= 0, got {v!r}")
-        for name in ("gamma", "gae_lambda"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-                errors.append(f"{name} must lie in [0, 1], got {v!r}")
+        checks = (  # (fields, test, what they must be)
+            (_POSITIVE_INTS, lambda v: _is_int(v) and v > 0, "be a positive integer"),
+            (("checkpoint_every", "pool_size"), lambda v: _is_int(v) and v >= 0,
+             "be a non-negative integer"),
+            (("lr", "adam_eps", "clip_eps", "vf_clip", "obs_clip"),
+             lambda v: _is_finite(v) and v > 0, "be a finite number > 0"),
+            (("vf_coef", "ent_coef", "kl_target", "kl_coeff", "max_grad_norm"),
+             lambda v: _is_finite(v) and v >= 0, "be a finite number >= 0"),
+            (("gamma", "gae_lambda"), lambda v: _is_finite(v) and 0 <= v <= 1, "lie in [0, 1]"),
+        )  # fmt: skip
+        for names, ok, what in checks:
+            errors += [f"{n} must {what}, got {getattr(self, n)!r}" for n in names
+                       if not ok(getattr(self, n))]  # fmt: skip
         if self.vf_clip_mode not in ("value", "loss"):
             errors.append(f"vf_clip_mode must be 'value' or 'loss', got {self.vf_clip_mode!r}")
         hs = self.hidden_sizes
@@ -221,29 +215,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     # of 30); we run 15 minibatches of 130. RLlib's vf_clip_param clips the squared value
     # error itself (vf_clip_mode "loss"); lr is constant; no gradient clipping (RLlib's
     # grad_clip=None); advantages are standardised (per minibatch here).
-    "paper": dict(
-        num_envs=65,
-        num_steps=30,
-        num_minibatches=15,
-        update_epochs=30,
-        lr=2.5e-4,
-        anneal_lr=False,
-        gamma=0.95,
-        gae_lambda=1.0,
-        clip_eps=0.3,
-        kl_target=0.01,
-        kl_coeff=0.2,
-        ent_coef=0.0,
-        vf_coef=1.0,
-        vf_clip=10.0,
-        vf_clip_mode="loss",
-        max_grad_norm=0.0,
-        total_steps=7020 * 1950,
-        updates_per_chunk=20,
+    "paper": {
+        **dict(num_envs=65, num_steps=30, num_minibatches=15, update_epochs=30),
+        **dict(lr=2.5e-4, anneal_lr=False, max_grad_norm=0.0, gamma=0.95, gae_lambda=1.0),
+        **dict(clip_eps=0.3, kl_target=0.01, kl_coeff=0.2, ent_coef=0.0, vf_coef=1.0),
+        **dict(vf_clip=10.0, vf_clip_mode="loss", total_steps=7020 * 1950, updates_per_chunk=20),
         # 450 sequential gradient steps on 130 samples per update: split the two networks
         # over two devices (two CPU cores) rather than the 65 environments, which don't split.
-        parallel="networks",
-    ),
+        "parallel": "networks",
+    },
 }
 
 
@@ -441,6 +421,17 @@ def metric_names(env) -> tuple[str, ...]:
     return (*getattr(env, "outcome_metrics", {}), *EPISODE_METRICS, *LOSS_METRICS)
 
 
+def _episode_stats(info: dict, reward):
+    """``(return, length)`` of the episode a transition belongs to, as the env reports it
+    (the corridor env's keys, else gymnax's ``LogWrapper``'s); read where episodes end."""
+    if "episode_return" in info:
+        return info["episode_return"], info["episode_length"]
+    if "returned_episode_returns" in info:
+        return info["returned_episode_returns"], info["returned_episode_lengths"]
+    nan = jnp.full(reward.shape, jnp.nan, jnp.float32)
+    return nan, jnp.zeros(reward.shape, jnp.int32)
+
+
 class Trainer(NamedTuple):
     """What :func:`make_train` returns. ``init(key) -> TrainState`` (seeds batched),
     ``update(state) -> (state, metrics)`` one pure iteration on one seed and one device,
@@ -463,15 +454,18 @@ class Trainer(NamedTuple):
 
 
 def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = None) -> Trainer:
-    """Build the PPO trainer for a gymnax-style ``env`` (``reset``/``step`` with ``info``
-    holding ``truncated`` and ``final_obs``). ``devices``: default ``jax.devices()``; with
-    more than one, environments are sharded across them."""
+    """Build the PPO trainer for a gymnax 1.x ``env`` (a discrete ``action_space``, a flat
+    ``observation_space``; ``step`` returns ``(obs, state, reward, terminated, truncated,
+    info)`` with ``info["final_observation"]``). Episode returns and lengths come from
+    ``info["episode_return"]``/``["episode_length"]`` (the corridor env) or gymnax's
+    ``LogWrapper`` keys; ``info["outcome"]`` feeds ``env.outcome_metrics``. ``devices``:
+    default ``jax.devices()``; with more than one, environments are sharded across them."""
     devices = list(devices if devices is not None else jax.devices())
     n_dev = len(devices)
     config.validate(n_dev)
     lay = DeviceLayout(*config.device_split(n_dev))
-    num_actions = env.num_actions
-    obs_size = env.observation_size(env_params)
+    num_actions = int(env.action_space(env_params).n)
+    (obs_size,) = env.observation_space(env_params).shape
     outcome_metrics = dict(getattr(env, "outcome_metrics", {}))
     actor, critic = make_networks(config, num_actions)
     envs_local = config.num_envs // lay.n_shard
@@ -543,15 +537,17 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             value = critic.apply(params["critic"], nobs)[..., 0]
             action = jax.random.categorical(k_act, logits)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
-            next_obs, env_state, reward, done, info = v_step(
+            next_obs, env_state, reward, term, trunc, info = v_step(
                 jax.random.split(k_env, envs_local), env_state, action, env_params
             )
             # Truncation bootstrap: the time limit is not terminal, so the return goes on
-            # past it as V(final_obs) (computed with the rollout's statistics).
+            # past it as V(final_observation) (computed with the rollout's statistics).
             v_final = critic.apply(
-                params["critic"], stats.normalise(info["final_obs"], config.obs_clip)
+                params["critic"], stats.normalise(info["final_observation"], config.obs_clip)
             )[..., 0]
-            reward = bootstrap_truncated(reward, info["truncated"], v_final, config.gamma)
+            reward = bootstrap_truncated(reward, trunc & ~term, v_final, config.gamma)
+            ep_return, ep_length = _episode_stats(info, reward)
+            outcome = info.get("outcome", jnp.zeros(term.shape, jnp.int32))
             tr = Transition(
                 nobs,
                 action,
@@ -559,10 +555,10 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
                 logits,
                 value,
                 reward,
-                done,
-                info["outcome"],
-                info["episode_return"],
-                info["episode_length"],
+                term | trunc,
+                outcome,
+                ep_return,
+                ep_length,
             )
             return (env_state, next_obs), (tr, obs)
 

@@ -73,7 +73,8 @@ def rollout(
         obs, state, done, outcome, steps, ret, length, min_clear = carry
         k_pol, k_env = jax.random.split(k)
         a = act(jax.random.split(k_pol, b), obs, state)
-        obs2, state2, r, done2, info = step(jax.random.split(k_env, b), state, a, env_params)
+        obs2, state2, r, term, info = step(jax.random.split(k_env, b), state, a, env_params)
+        done2 = term | info["truncated"]
         live = ~done
         seg = jnp.linalg.norm(state2.pos_ned - state.pos_ned, axis=-1)
         length = jnp.where(live, length + seg, length)

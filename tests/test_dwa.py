@@ -31,9 +31,14 @@ def _terms(config, params, pos, heading, obstacles, radii):
 
 
 def decide(pos, heading, obstacles, radii, params=PAPER, config=CFG):
-    idx, a, none_ok = _decide(config, params, jnp.asarray(pos, jnp.float32),
-                              jnp.float32(heading), jnp.asarray(obstacles, jnp.float32),
-                              jnp.asarray(radii, jnp.float32))
+    idx, a, none_ok = _decide(
+        config,
+        params,
+        jnp.asarray(pos, jnp.float32),
+        jnp.float32(heading),
+        jnp.asarray(obstacles, jnp.float32),
+        jnp.asarray(radii, jnp.float32),
+    )
     return int(idx), int(a), bool(none_ok)
 
 
@@ -63,8 +68,7 @@ def test_must_turn_away_from_an_obstacle_ahead():
     # r_i + r_robot = 1.5 m from it; both come as close to the goal (straight ahead), so
     # the clearance term decides: port, away from the obstacle.
     o, r = with_obstacles((7.2, 10.15, 1.0))
-    t = _terms(CFG, PAPER, jnp.array([5.0, 10.0]), jnp.float32(0.0), jnp.asarray(o),
-               jnp.asarray(r))
+    t = _terms(CFG, PAPER, jnp.array([5.0, 10.0]), jnp.float32(0.0), jnp.asarray(o), jnp.asarray(r))
     assert np.asarray(t["admissible"]).tolist() == [True] + [False] * 5 + [True]
     np.testing.assert_allclose(t["c_goal"][0], t["c_goal"][6], rtol=1e-6)
     assert t["s_clear"][0] > t["s_clear"][6]
@@ -93,8 +97,10 @@ def numpy_terms(p: dict, pos, heading, obstacles, radii, config=CFG):
     for dth, d in zip(p["dtheta"], p["d"], strict=True):
         x = pos + d * np.array([math.cos(heading + dth), math.sin(heading + dth)])
         c_goal = float(np.hypot(*(x - config.goal)))
-        delta = min(float(np.hypot(*(x - o))) - ri - config.safety_radius_m - p["margin"]
-                    for o, ri in zip(obstacles, radii, strict=True))
+        delta = min(
+            float(np.hypot(*(x - o))) - ri - config.safety_radius_m - p["margin"]
+            for o, ri in zip(obstacles, radii, strict=True)
+        )
         s_clear = min(1.0, delta / p["dmax"])
         j = -p["alpha"] * c_goal + p["beta"] * s_clear + p["gamma"] * d
         for k, v in zip(out, (c_goal, delta, s_clear, d, j), strict=True):
@@ -105,19 +111,37 @@ def numpy_terms(p: dict, pos, heading, obstacles, radii, config=CFG):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_cost_terms_match_numpy(seed):
     rng = np.random.default_rng(seed)
-    kw = dict(alpha=rng.uniform(0.2, 2), beta=rng.uniform(0.2, 5), gamma=rng.uniform(0, 2),
-              margin_m=rng.uniform(0, 0.5), clear_max_m=rng.uniform(0.5, 3),
-              headings_rad=[-0.7, -0.2, 0.0, 0.35], distances_m=[0.5, 1.0, 2.5])
+    kw = dict(
+        alpha=rng.uniform(0.2, 2),
+        beta=rng.uniform(0.2, 5),
+        gamma=rng.uniform(0, 2),
+        margin_m=rng.uniform(0, 0.5),
+        clear_max_m=rng.uniform(0.5, 3),
+        headings_rad=[-0.7, -0.2, 0.0, 0.35],
+        distances_m=[0.5, 1.0, 2.5],
+    )
     params = dwa.make_params(CFG, **kw)
     pos = rng.uniform([2, 2], [20, 18])
     heading = rng.uniform(-math.pi, math.pi)
     obs = rng.uniform([0, 0], [25, 20], (CFG.n_obstacles, 2))
     radii = rng.uniform(0.75, 2.0, CFG.n_obstacles)
-    t = _terms(CFG, params, jnp.asarray(pos, jnp.float32), jnp.float32(heading),
-               jnp.asarray(obs, jnp.float32), jnp.asarray(radii, jnp.float32))
-    p = {"dtheta": np.asarray(params.cand_dtheta_rad), "d": np.asarray(params.cand_d_m),
-         "alpha": kw["alpha"], "beta": kw["beta"], "gamma": kw["gamma"],
-         "margin": kw["margin_m"], "dmax": kw["clear_max_m"]}
+    t = _terms(
+        CFG,
+        params,
+        jnp.asarray(pos, jnp.float32),
+        jnp.float32(heading),
+        jnp.asarray(obs, jnp.float32),
+        jnp.asarray(radii, jnp.float32),
+    )
+    p = {
+        "dtheta": np.asarray(params.cand_dtheta_rad),
+        "d": np.asarray(params.cand_d_m),
+        "alpha": kw["alpha"],
+        "beta": kw["beta"],
+        "gamma": kw["gamma"],
+        "margin": kw["margin_m"],
+        "dmax": kw["clear_max_m"],
+    }
     ref = numpy_terms(p, pos, heading, obs, radii)
     for k, v in ref.items():
         np.testing.assert_allclose(np.asarray(t[k]), v, rtol=1e-4, atol=1e-4, err_msg=k)
@@ -148,8 +172,14 @@ def test_wall_clearance_and_boundary_extension():
     o, r = with_obstacles()
     pos, heading = [12.0, 19.4], math.radians(90.0)
     walls = dwa.make_params(CFG, boundary=True, margin_m=0.0)
-    t = _terms(CFG, walls, jnp.asarray(pos, jnp.float32), jnp.float32(heading),
-               jnp.asarray(o), jnp.asarray(r))
+    t = _terms(
+        CFG,
+        walls,
+        jnp.asarray(pos, jnp.float32),
+        jnp.float32(heading),
+        jnp.asarray(o),
+        jnp.asarray(r),
+    )
     x = np.asarray(t["x_pred"])
     outside = x[:, 1] > 20.0
     assert outside.any()
@@ -182,17 +212,34 @@ def test_vmapped_over_settings_and_layouts_matches_single_calls():
     lay = env.layouts(3, 6, env.default_params)
     sweep = [dict(), dict(beta=8.0, margin_m=0.5), dict(distances_m=[1.0, 2.0, 3.0], gamma=0.0)]
     settings = dwa.build_settings(CFG, sweep)  # padded to 21 candidates
-    f = jax.jit(jax.vmap(jax.vmap(
-        lambda p, pos, h, o, r: dwa.decide(p, CFG, pos, h, o, r)[1], (None, 0, 0, 0, 0)),
-        (0, None, None, None, None)))
-    got = np.asarray(f(settings, lay.start_pos_ned, lay.start_heading_rad, lay.obstacles_ned,
-                       lay.obstacle_radii_m))
+    f = jax.jit(
+        jax.vmap(
+            jax.vmap(
+                lambda p, pos, h, o, r: dwa.decide(p, CFG, pos, h, o, r)[1], (None, 0, 0, 0, 0)
+            ),
+            (0, None, None, None, None),
+        )
+    )
+    got = np.asarray(
+        f(
+            settings,
+            lay.start_pos_ned,
+            lay.start_heading_rad,
+            lay.obstacles_ned,
+            lay.obstacle_radii_m,
+        )
+    )
     assert got.shape == (3, 6)
     for s, kw in enumerate(sweep):
         p = dwa.make_params(CFG, **kw)
         for i in range(6):
-            _, a, _ = decide(lay.start_pos_ned[i], lay.start_heading_rad[i],
-                             lay.obstacles_ned[i], lay.obstacle_radii_m[i], p)
+            _, a, _ = decide(
+                lay.start_pos_ned[i],
+                lay.start_heading_rad[i],
+                lay.obstacles_ned[i],
+                lay.obstacle_radii_m[i],
+                p,
+            )
             assert got[s, i] == a
 
 
@@ -201,14 +248,16 @@ def test_policy_runs_an_open_corridor_to_the_gate():
     env = CorridorEnv(cfg, pool_size=0)
     params = env.default_params
     policy = dwa.dwa_policy(dwa.paper_params(cfg), cfg)
-    lay = Layout(jnp.array([1.0, 4.0]), jnp.float32(0.3), jnp.zeros((0, 2)), jnp.zeros((0,)),
-                 jnp.zeros(2))
+    lay = Layout(
+        jnp.array([1.0, 4.0]), jnp.float32(0.3), jnp.zeros((0, 2)), jnp.zeros((0,)), jnp.zeros(2)
+    )
     _, state = env.reset_to_layout(lay, params)
 
     @jax.jit
     def run(state):
         def body(s, k):
-            _, s2, _, done, info = env.step_env(k, s, policy(k, None, s), params)
+            _, s2, _, term, info = env.step_env(k, s, policy(k, None, s), params)
+            done = term | info["truncated"]
             return s2, (done, info["outcome"])
 
         return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(0), 30))

@@ -40,9 +40,13 @@ def _random_rollout(key, params, n_envs, n_steps):
     def body(state, k):
         k_a, k_s = jax.random.split(k)
         action = jax.random.randint(k_a, (n_envs,), 0, CFG.num_actions)
-        obs, state, r, done, info = step(jax.random.split(k_s, n_envs), state, action, params)
+        obs, state, r, term, trunc, info = step(
+            jax.random.split(k_s, n_envs), state, action, params
+        )
+        done = term | trunc
         rec = {
-            "finite": jnp.all(jnp.isfinite(obs), -1) & jnp.all(jnp.isfinite(info["final_obs"]), -1),
+            "finite": jnp.all(jnp.isfinite(obs), -1)
+            & jnp.all(jnp.isfinite(info["final_observation"]), -1),
             "in_unit": jnp.all((obs >= 0) & (obs <= 1), -1),
             "reward": r,
             "done": done,
@@ -70,7 +74,8 @@ def _scripted_rollout(env):
             obs0, s0 = env.reset_to_layout(layout, params)
 
             def body(s, a):
-                obs, s, r, done, info = env.step_env(jax.random.PRNGKey(0), s, a, params)
+                obs, s, r, term, info = env.step_env(jax.random.PRNGKey(0), s, a, params)
+                done = term | info["truncated"]
                 return s, {
                     "pos": s.pos_ned,
                     "heading": s.heading_rad,
@@ -191,7 +196,7 @@ def test_auto_reset_starts_fresh_episodes_and_returns_add_up(long_rollout):
         ret[done[t]] = 0.0
 
 
-def test_auto_reset_obs_comes_from_the_pool_and_final_obs_is_the_state_reached(params):
+def test_auto_reset_obs_comes_from_the_pool_and_final_observation_is_the_state_reached(params):
     pool = params.reset_pool
     n = N_VSTEP
     keys = jax.random.split(jax.random.PRNGKey(3), n)
@@ -199,18 +204,19 @@ def test_auto_reset_obs_comes_from_the_pool_and_final_obs_is_the_state_reached(p
     _, state = _VRESET_TO(layouts, params)
     state = state.replace(step_count=jnp.full((n,), CFG.max_steps - 1, jnp.int32))  # all end now
     action = jnp.full((n,), 3, jnp.int32)
-    obs, new_state, _, done, info = _VSTEP(keys, state, action, params)
+    obs, new_state, _, term, trunc, info = _VSTEP(keys, state, action, params)
+    done = term | trunc
     assert np.asarray(done).all()
     # The step limit truncates (uniform random rollouts rarely reach it, so check it here).
     trunc = np.asarray(info["truncated"])
     assert trunc.sum() > n // 2
     np.testing.assert_array_equal(np.asarray(info["outcome"])[trunc], TIMEOUT)
     np.testing.assert_array_equal(np.asarray(info["episode_length"]), CFG.max_steps)
-    # final_obs is observe(state before the reset), the same state step_env reaches.
+    # final_observation is observe(state before the reset), the same state step_env reaches.
     k_step = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
     obs_st, state_st, *_ = _VSTEP_ENV(k_step, state, action, params)
-    np.testing.assert_array_equal(info["final_obs"], obs_st)
-    np.testing.assert_allclose(info["final_obs"], _OBSERVE(state_st, params), atol=1e-6)
+    np.testing.assert_array_equal(info["final_observation"], obs_st)
+    np.testing.assert_allclose(info["final_observation"], _OBSERVE(state_st, params), atol=1e-6)
     # The new episode is a pool layout, with that layout's pre-computed observation.
     pool_obs, pool_start = np.asarray(pool.obs), np.asarray(pool.layouts.start_pos_ned)
     for i in range(n):
@@ -221,7 +227,7 @@ def test_auto_reset_obs_comes_from_the_pool_and_final_obs_is_the_state_reached(p
     np.testing.assert_array_equal(new_state.step_count, 0)
     assert not np.asarray(new_state.milestones_done).any()
     np.testing.assert_array_equal(new_state.episode_return, 0.0)
-    assert not np.allclose(obs, info["final_obs"])
+    assert not np.allclose(obs, info["final_observation"])
 
 
 def test_full_reset_without_a_pool():
@@ -233,7 +239,8 @@ def test_full_reset_without_a_pool():
         jax.tree_util.tree_map(lambda x: x[0], ENV.default_params.reset_pool.layouts), p
     )
     s = s.replace(step_count=jnp.int32(CFG.max_steps - 1))
-    obs, s2, _, done, info = jax.jit(env.step)(jax.random.PRNGKey(1), s, 3, p)
+    obs, s2, _, term, trunc, info = jax.jit(env.step)(jax.random.PRNGKey(1), s, 3, p)
+    done = term | trunc
     assert bool(done) and int(s2.step_count) == 0
     assert not np.array_equal(s2.obstacles_ned, s.obstacles_ned)
     _check_layout_constraints(
@@ -299,17 +306,18 @@ def test_timeout_truncates_and_termination_wins_at_the_limit(params):
     step = _STEP_ENV
     key = jax.random.PRNGKey(0)
     s = _state_at(params, [10.0, 10.0], 0.0, step_count=CFG.max_steps - 1)
-    _, s2, r, done, info = step(key, s, 3, params)
-    assert bool(done) and bool(info["truncated"]) and not bool(info["terminated"])
+    _, s2, r, term, info = step(key, s, 3, params)
+    # step_env (gymnax's hook) returns terminated; the step limit is info["truncated"]
+    assert not bool(term) and bool(info["truncated"]) and not bool(info["terminated"])
     assert int(info["outcome"]) == TIMEOUT and int(s2.step_count) == CFG.max_steps
     assert float(r) == pytest.approx(CFG.b_prog * 11.0 / 25.0, rel=1e-5)  # still a progress reward
     s_wall = _state_at(params, [10.0, 19.5], np.pi / 2, step_count=CFG.max_steps - 1)
-    _, _, r, done, info = step(key, s_wall, 3, params)
+    _, _, r, term, info = step(key, s_wall, 3, params)
     assert bool(info["terminated"]) and not bool(info["truncated"])
     assert int(info["outcome"]) == OUT_OF_AREA and float(r) == CFG.b_fail
     s_mid = _state_at(params, [10.0, 10.0], 0.0, step_count=5)
-    _, _, _, done, info = step(key, s_mid, 3, params)
-    assert not bool(done) and int(info["outcome"]) == RUNNING
+    _, _, _, term, info = step(key, s_mid, 3, params)
+    assert not bool(term | info["truncated"]) and int(info["outcome"]) == RUNNING
 
 
 def test_outcomes_through_env_step(params):
@@ -332,8 +340,8 @@ def test_outcomes_through_env_step(params):
         )
     )
     for s, outcome, reward in cases:
-        _, _, r, done, info = step(key, s, 3, params)
-        assert int(info["outcome"]) == outcome and bool(info["terminated"]) and bool(done)
+        _, _, r, term, info = step(key, s, 3, params)
+        assert int(info["outcome"]) == outcome and bool(info["terminated"]) and bool(term)
         assert float(r) == reward
 
 
@@ -648,8 +656,12 @@ def test_obstacle_free_world_samples_and_steps():
 
 def test_unplaceable_clutter_is_refused_not_silently_overlapped():
     # Passes the config's density estimate, but the clearance zones leave too little room.
-    cfg = CorridorConfig(n_obstacles=14, obstacle_radius_range_m=(2.0, 2.5),
-                         start_clearance_m=8.0, gate_clearance_m=8.0)
+    cfg = CorridorConfig(
+        n_obstacles=14,
+        obstacle_radius_range_m=(2.0, 2.5),
+        start_clearance_m=8.0,
+        gate_clearance_m=8.0,
+    )
     env = CorridorEnv(cfg, pool_size=64)
     with pytest.raises(ValueError, match="could not place 14 obstacles"):
         env.layouts(0, 16)

@@ -14,15 +14,25 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import struct
+from gymnax.environments import spaces
 
 from jaxrov import export, networks, ppo, rollout, train
 
 # Learns the corridor with 4 obstacles within ~200k steps (a few seconds once compiled); the
 # KL penalty is on so that the adaptive coefficient is exercised. Every run-level test below
 # uses this configuration so that they share one compilation (see train.cached_trainer).
-LEARN = dict(num_envs=256, num_steps=16, total_steps=200_000, hidden_sizes=(64, 64),
-             pool_size=1024, updates_per_chunk=10, eval_layouts=200, checkpoint_every=2,
-             lr=2e-3, kl_target=0.01)
+LEARN = dict(
+    num_envs=256,
+    num_steps=16,
+    total_steps=200_000,
+    hidden_sizes=(64, 64),
+    pool_size=1024,
+    updates_per_chunk=10,
+    eval_layouts=200,
+    checkpoint_every=2,
+    lr=2e-3,
+    kl_target=0.01,
+)
 EASY_ENV = {"n_obstacles": 4}
 
 
@@ -34,7 +44,12 @@ def quiet(_):
 def test_presets_and_validation_errors():
     paper = ppo.make_config("paper")
     assert (paper.lr, paper.gamma, paper.gae_lambda, paper.clip_eps, paper.kl_target) == (
-        2.5e-4, 0.95, 1.0, 0.3, 0.01)
+        2.5e-4,
+        0.95,
+        1.0,
+        0.3,
+        0.01,
+    )
     assert (paper.update_epochs, paper.num_steps, paper.batch_size) == (30, 30, 1950)
     assert abs(paper.minibatch_size - 128) <= 2 and paper.batch_size % paper.num_minibatches == 0
     assert ppo.make_config().num_envs == 2048
@@ -97,8 +112,9 @@ def test_stacked_networks_round_trip_and_forward():
     x = jax.random.normal(jax.random.PRNGKey(4), (50, 84))
     out = jax.vmap(networks.stacked_forward, in_axes=(0, None))(stacked, x)
     np.testing.assert_allclose(out[0], actor.apply(params["actor"], x), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(out[1, :, :1], critic.apply(params["critic"], x), rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        out[1, :, :1], critic.apply(params["critic"], x), rtol=1e-5, atol=1e-6
+    )
     assert np.all(out[1, :, 1:] == 0)  # the critic's padded head outputs nothing
 
 
@@ -126,8 +142,9 @@ def test_gae_matches_brute_force():
     v = rng.normal(size=(t, b)).astype(np.float32)
     d = rng.random((t, b)) < 0.3
     last = rng.normal(size=b).astype(np.float32)
-    adv, tgt = ppo.compute_gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last),
-                               gamma, lam)
+    adv, tgt = ppo.compute_gae(
+        jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), gamma, lam
+    )
     # Brute force: A_t = sum_k (gamma lam)^k delta_{t+k}, stopping after an episode end.
     v_next = np.concatenate([v[1:], last[None]], 0)
     delta = r + gamma * v_next * (1 - d) - v
@@ -165,12 +182,14 @@ class _ClockState:
 class _ForeverEnv:
     """Reward 1 every step, the same observation, truncated (never terminated) every 5
     steps: the true value is 1 / (1 - gamma); without the truncation bootstrap a critic
-    that cannot see the clock learns the mean of the 5..1-step partial sums instead."""
+    that cannot see the clock learns the mean of the 5..1-step partial sums instead.
+    (gymnax 1.x's step API, with only the spaces the trainer reads.)"""
 
-    num_actions = 2
+    def action_space(self, params=None):
+        return spaces.Discrete(2)
 
-    def observation_size(self, params=None):
-        return 3
+    def observation_space(self, params=None):
+        return spaces.Box(0.0, 1.0, (3,), jnp.float32)
 
     def reset(self, key, params):
         return jnp.ones(3), _ClockState(jnp.int32(0))
@@ -179,26 +198,48 @@ class _ForeverEnv:
         t = state.t + 1
         trunc = t >= 5
         obs = jnp.ones(3)
-        info = {"terminated": jnp.bool_(False), "truncated": trunc, "outcome": jnp.int32(0),
-                "final_obs": obs, "episode_return": t.astype(jnp.float32),
-                "episode_length": t}
-        return obs, _ClockState(jnp.where(trunc, 0, t)), jnp.float32(1.0), trunc, info
+        info = {
+            "outcome": jnp.int32(0),
+            "final_observation": obs,
+            "episode_return": t.astype(jnp.float32),
+            "episode_length": t,
+        }
+        return (
+            obs,
+            _ClockState(jnp.where(trunc, 0, t)),
+            jnp.float32(1.0),
+            jnp.bool_(False),
+            trunc,
+            info,
+        )
 
 
 def test_truncation_is_bootstrapped_not_terminal():
     gamma = 0.8  # true value 5; the truncated-as-terminal value would be about 2.3
-    cfg = ppo.make_config(num_envs=16, num_steps=10, total_steps=16 * 10 * 60, hidden_sizes=(8,),
-                          gamma=gamma, gae_lambda=0.95, lr=1e-2, anneal_lr=False,
-                          updates_per_chunk=60, vf_coef=1.0)
+    cfg = ppo.make_config(
+        num_envs=16,
+        num_steps=10,
+        total_steps=16 * 10 * 60,
+        hidden_sizes=(8,),
+        gamma=gamma,
+        gae_lambda=0.95,
+        lr=1e-2,
+        anneal_lr=False,
+        updates_per_chunk=60,
+        vf_coef=1.0,
+    )
     env = _ForeverEnv()
     trainer = ppo.make_train(cfg, env, None)
     ts, _ = trainer.run_chunk(trainer.init(jax.random.PRNGKey(0)), 60)
     s0 = ppo.seed_slice(ts, 0)
     v = trainer.critic.apply(s0.params["critic"], s0.obs_stats.normalise(jnp.ones(3), 10.0))
     assert abs(float(v[0]) - 1.0 / (1.0 - gamma)) < 0.5, float(v[0])
-    np.testing.assert_allclose(ppo.bootstrap_truncated(jnp.array([1.0, 1.0]),
-                                                       jnp.array([True, False]),
-                                                       jnp.array([4.0, 4.0]), 0.5), [3.0, 1.0])
+    np.testing.assert_allclose(
+        ppo.bootstrap_truncated(
+            jnp.array([1.0, 1.0]), jnp.array([True, False]), jnp.array([4.0, 4.0]), 0.5
+        ),
+        [3.0, 1.0],
+    )
 
 
 # ---- a run that learns, and its folder ------------------------------------------------
@@ -220,12 +261,18 @@ def test_ci_run_learns(learned):
     assert ev["episodes"] == 200 and ev["success"] > 0.6, ev
     assert abs(ev["success"] + ev["collision"] + ev["out_of_area"] + ev["timeout"] - 1) < 1e-6
     # The same held-out layouts with the untrained network: far worse.
-    env, env_params, trainer = train.cached_trainer(cfg, train.make_env_config(EASY_ENV),
-                                                   tuple(jax.devices()))
+    env, env_params, trainer = train.cached_trainer(
+        cfg, train.make_env_config(EASY_ENV), tuple(jax.devices())
+    )
     ts0 = ppo.seed_slice(trainer.init(jax.random.PRNGKey(123)), 0)
-    ev0 = rollout.evaluate_greedy(networks.ActorLogits(trainer.actor, cfg.obs_clip),
-                              (ts0.params["actor"], ts0.obs_stats), env, env_params, 200,
-                              cfg.eval_seed)
+    ev0 = rollout.evaluate_greedy(
+        networks.ActorLogits(trainer.actor, cfg.obs_clip),
+        (ts0.params["actor"], ts0.obs_stats),
+        env,
+        env_params,
+        200,
+        cfg.eval_seed,
+    )
     assert ev0["success"] < 0.2 and ev["success"] > ev0["success"] + 0.4
 
 
@@ -236,8 +283,15 @@ def test_run_folder_contents(learned):
     rows = train.read_metrics(out)
     assert len(rows) == cfg.num_updates
     assert [r["env_steps"] for r in rows] == [(i + 1) * cfg.batch_size for i in range(len(rows))]
-    for key in ("arrival_success_mean", "episode_return_mean", "steps_per_s", "policy_loss",
-                "value_loss", "kl", "entropy"):
+    for key in (
+        "arrival_success_mean",
+        "episode_return_mean",
+        "steps_per_s",
+        "policy_loss",
+        "value_loss",
+        "kl",
+        "entropy",
+    ):
         assert all(np.isfinite(r[key]) for r in rows), key
     with open(os.path.join(out, "metrics.csv")) as f:
         assert f.readline().strip().split(",")[:4] == ["update", "seed", "env_steps", "steps_per_s"]
@@ -257,8 +311,9 @@ def test_exported_policy_matches_trained_actor_on_real_observations(learned):
     cfg, out, res = learned
     pol = export.NumpyPolicy.load(os.path.join(out, "policy.npz"))
     ts = ppo.seed_slice(res["state"], 0)
-    env, env_params, trainer = train.cached_trainer(cfg, train.make_env_config(EASY_ENV),
-                                                   tuple(jax.devices()))
+    env, env_params, trainer = train.cached_trainer(
+        cfg, train.make_env_config(EASY_ENV), tuple(jax.devices())
+    )
     obs = np.asarray(env_params.reset_pool.obs[:500])
     obs = np.concatenate([obs, np.asarray(ts.obs)])  # starts and mid-episode states
     want = np.asarray(trainer.actor_logits(ts.params, ts.obs_stats, jnp.asarray(obs)))
@@ -268,15 +323,17 @@ def test_exported_policy_matches_trained_actor_on_real_observations(learned):
 
 def test_checkpoint_restore_round_trip(learned):
     cfg, out, res = learned
-    env, env_params, trainer = train.cached_trainer(cfg, train.make_env_config(EASY_ENV),
-                                                   tuple(jax.devices()))
+    env, env_params, trainer = train.cached_trainer(
+        cfg, train.make_env_config(EASY_ENV), tuple(jax.devices())
+    )
     template = trainer.init(jax.random.PRNGKey(99))
     ck = train.Checkpointer(out, cfg.keep_checkpoints)
     restored, meta = ck.restore(template)
     ck.close()
     assert meta["update"] == cfg.num_updates
-    for a, b in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(res["state"]),
-                    strict=True):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(res["state"]), strict=True
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
@@ -297,8 +354,11 @@ def test_resume_and_determinism(learned, tmp_path):
     res_b2 = train.train(cfg, EASY_ENV, resume=b, log=quiet)
     # Stopped + resumed == straight through: identical metrics, final state and evaluation.
     assert _rows(a) == _rows(b) and len(_rows(b)) == cfg.num_updates
-    for x, y in zip(jax.tree_util.tree_leaves(res_a["state"]),
-                    jax.tree_util.tree_leaves(res_b2["state"]), strict=True):
+    for x, y in zip(
+        jax.tree_util.tree_leaves(res_a["state"]),
+        jax.tree_util.tree_leaves(res_b2["state"]),
+        strict=True,
+    ):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert res_a["greedy_eval"] == res_b2["greedy_eval"]
     # Another seed gives another run.
@@ -316,15 +376,23 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
     out = str(tmp_path / "cli")
     argv = ["--out", out, "--env", "n_obstacles=4"]
     for k, v in LEARN.items():
-        argv += [f"--{k.replace('_', '-')}",
-                 ",".join(map(str, v)) if isinstance(v, tuple) else str(v)]
+        argv += [
+            f"--{k.replace('_', '-')}",
+            ",".join(map(str, v)) if isinstance(v, tuple) else str(v),
+        ]
     res = train.main(argv)
     text = capsys.readouterr().out
     assert "steps/s" in text and "ETA" in text
     assert "arrival_success_mean  mean" in text and "Greedy evaluation" in text
     assert "out-of-area" in text and res["env_steps"] == 50 * 4096
-    for name in ("policy.npz", "metrics.jsonl", "metrics.csv", "training_curves.png",
-                 "config.json", "summary.json"):
+    for name in (
+        "policy.npz",
+        "metrics.jsonl",
+        "metrics.csv",
+        "training_curves.png",
+        "config.json",
+        "summary.json",
+    ):
         assert os.path.isfile(os.path.join(out, name)), name
     with pytest.raises(SystemExit):
         train.main(["--resume", out, "--lr", "0.1"])
@@ -349,10 +417,14 @@ def _run_on_host_devices(code: str, n: int):
     """Run ``code`` in a fresh interpreter whose JAX sees ``n`` forced CPU host devices (the
     count is fixed when JAX starts, so it cannot be changed in this process); it must print
     OK."""
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}",
-           "JAX_PLATFORMS": "cpu"}
-    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                       timeout=300)
+    env = {
+        **os.environ,
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}",
+        "JAX_PLATFORMS": "cpu",
+    }
+    p = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
     assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
 
 
@@ -417,4 +489,3 @@ def test_sharded_training_on_two_host_devices():
         print("OK")
     """)
     _run_on_host_devices(code, 2)
-
