@@ -1,8 +1,9 @@
 """The evaluation protocol: every method on the same seeded layouts, one jitted scan each.
 
-``python -m jaxrov.eval --compare dwa`` reproduces the paper's table (section "Comparison
-with the Reference Algorithm (DWA)": DWA 8 / 76 / 16 % and PPO 55 / 17 / 28 % success /
-collisions / out-of-area over 100 episodes) for our policy, with what the paper leaves out:
+``python -m jaxrov.eval --compare dwa`` (its CLI is :func:`jaxrov.figures.eval_main`)
+reproduces the paper's table (section "Comparison with the Reference Algorithm (DWA)":
+DWA 8 / 76 / 16 % and PPO 55 / 17 / 28 % success / collisions / out-of-area over 100
+episodes) for our policy, with what the paper leaves out:
 1000 layouts by default, 95 % Wilson intervals, the timeout share, a tuned DWA, a random
 policy, and an oracle that says which layouts can be crossed at all.
 
@@ -11,10 +12,10 @@ The protocol, step by step:
 1. **Layouts.** ``env.layouts(seed, episodes)``: layout ``i`` of seed ``s`` is a fixed
    function of ``(s, i)``, so every method sees exactly the same worlds
    (``tests/test_eval.py`` checks the start states are identical across methods).
-2. **Rollout.** ``env.reset_to_layout`` then ``env.step_env`` for ``config.max_steps``
-   decisions in one ``lax.scan`` over the whole batch; a done mask freezes finished
-   episodes, so each layout yields one episode and one outcome (success, collision,
-   out of area, timeout: they sum to 1).
+2. **Rollout** (:func:`jaxrov.rollout.rollout`). ``env.reset_to_layout`` then
+   ``env.step_env`` for ``config.max_steps`` decisions in one ``lax.scan`` over the whole
+   batch; a done mask freezes finished episodes, so each layout yields one episode and
+   one outcome (success, collision, out of area, timeout: they sum to 1).
 3. **Policies** share one signature, ``policy(key, obs, state) -> action index ()``, for
    one vehicle (the rollout vmaps it): PPO reads ``obs``, DWA reads the state (positions
    and obstacles), the random policy reads ``key``. Every method gets the same key

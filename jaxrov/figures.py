@@ -23,7 +23,14 @@ import sys
 from collections.abc import Sequence
 
 import jax
-import matplotlib.pyplot as plt
+import matplotlib
+
+# A figure-making CLI must run headless; the library functions never choose a backend (a
+# notebook keeps its inline backend).
+if __name__ == "__main__":  # pragma: no cover - exercised through the CLI test
+    matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np
 
 from jaxrov import eval as jeval

@@ -33,7 +33,7 @@ from jaxrov.task import CorridorConfig
 DEFAULT_RESOLUTION_M = 0.1
 
 
-def _cell_centres(config: CorridorConfig, resolution_m: float):
+def cell_centres(config: CorridorConfig, resolution_m: float):
     """Cell centres ``(H, W, 2)`` (NED metres) of a grid over the workspace's bounding box,
     with its origin (min corner) and shape."""
     ws = config.workspace.astype(np.float64)
@@ -69,7 +69,7 @@ def free_space(
     instead of a ``(B, H*W, N, 2)`` tensor (``tests/test_eval.py`` checks it against
     :func:`jaxrov.grid.circle_clearance`).
     """
-    centres, _, shape = _cell_centres(config, resolution_m)
+    centres, _, shape = cell_centres(config, resolution_m)
     inside, _ = _static_masks(config, centres, resolution_m)
     xs, ys = centres[:, 0, 0], centres[0, :, 1]  # (H,), (W,)
     obstacles = np.asarray(obstacles_ned, np.float32)
@@ -100,7 +100,7 @@ def solvable(
     start = np.asarray(start_pos_ned, np.float64)
     obstacles = np.asarray(obstacles_ned, np.float32)
     radii = np.asarray(radii_m, np.float32)
-    centres, lo, shape = _cell_centres(config, resolution_m)
+    centres, lo, shape = cell_centres(config, resolution_m)
     _, gate = _static_masks(config, centres, resolution_m)
     idx = np.clip(np.floor((start - lo) / resolution_m).astype(int), 0, np.array(shape) - 1)
     # 4-connected in the plane, never across layouts (the chunk's leading axis).

@@ -32,13 +32,10 @@ What it does beyond PureJaxRL:
 * **Adaptive KL coefficient** (RLlib): ``kl_coeff`` x1.5 when the update's mean KL exceeds
   ``2 kl_target``, x0.5 when it falls under ``kl_target / 2``.
 * **Metrics reduced inside the scan**: one row of scalars per update, never per step.
-* **Several devices** (``jax.shard_map``). ``parallel="envs"`` (default): environments are
-  split across the ``D`` devices; each rolls out and differentiates its share and gradients
-  are averaged (``pmean``), so the update equals the single-device one on the whole batch.
-  ``parallel="networks"`` (the paper preset): the actor's and the critic's gradient steps
-  run at once on two halves of the devices (they share no parameters), which is what makes
-  two CPU cores useful for the paper's 450 small sequential steps per update; the
-  environments are split within each half. On one device both are the same program.
+* **Several devices** (:mod:`jaxrov.devices`): ``parallel="envs"`` splits the environments
+  and averages gradients (the update equals the one-device update on the whole batch);
+  ``parallel="networks"`` (the paper preset) steps the actor and the critic at once on two
+  halves of the devices, which makes two CPU cores useful for 450 small sequential steps.
 * **Several seeds** (``num_seeds``): independent runs ``vmap``-ed in one program.
 """
 
@@ -403,16 +400,8 @@ def compute_ppo_loss(params, is_actor, kl_coeff, mb: dict, config: PPOConfig, pm
 # ---------------------------------------------------------------------------------------
 
 EPISODE_METRICS = ("episode_return_mean", "episode_length_mean", "num_episodes")
-LOSS_METRICS = (
-    "policy_loss",
-    "value_loss",
-    "entropy",
-    "kl",
-    "kl_coeff",
-    "clip_frac",
-    "explained_variance",
-    "lr",
-)
+LOSS_METRICS = ("policy_loss", "value_loss", "entropy", "kl", "kl_coeff", "clip_frac")
+LOSS_METRICS += ("explained_variance", "lr")
 
 
 def metric_names(env) -> tuple[str, ...]:
@@ -495,16 +484,9 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
     def init_one(key, params) -> TrainState:
         _, _, k_env, k_run = jax.random.split(key, 4)
         obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), env_params)
-        return TrainState(
-            params=params,
-            opt_state=tx.init(stack_networks(params)),
-            obs_stats=ObsStats.create(obs_size),
-            env_state=env_state,
-            obs=obs,
-            rng=k_run,
-            kl_coeff=jnp.float32(config.kl_coeff),
-            update_step=jnp.int32(0),
-        )
+        opt_state, stats = tx.init(stack_networks(params)), ObsStats.create(obs_size)
+        kl0 = jnp.float32(config.kl_coeff)
+        return TrainState(params, opt_state, stats, env_state, obs, k_run, kl0, jnp.int32(0))
 
     # The actor and the critic share no parameters and have the same hidden sizes, so they
     # are stepped as one stacked network (stack_networks): on one device a vmap over the
@@ -548,18 +530,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             reward = bootstrap_truncated(reward, trunc & ~term, v_final, config.gamma)
             ep_return, ep_length = _episode_stats(info, reward)
             outcome = info.get("outcome", jnp.zeros(term.shape, jnp.int32))
-            tr = Transition(
-                nobs,
-                action,
-                logp,
-                logits,
-                value,
-                reward,
-                term | trunc,
-                outcome,
-                ep_return,
-                ep_length,
-            )
+            tr = Transition(nobs, action, logp, logits, value, reward, term | trunc, outcome,
+                            ep_return, ep_length)  # fmt: skip
             return (env_state, next_obs), (tr, obs)
 
         (env_state, last_obs), (traj, raw_obs) = jax.lax.scan(
@@ -587,15 +559,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             upd, opt_state = tx.update(grads, opt_state, p)
             return (optax.apply_updates(p, upd), opt_state), aux
 
-        flat = {
-            "obs": traj.obs,
-            "action": traj.action,
-            "logp": traj.logp,
-            "logits": traj.logits,
-            "value": traj.value,
-            "adv": adv,
-            "target": targets,
-        }
+        flat = {"obs": traj.obs, "action": traj.action, "logp": traj.logp, "logits": traj.logits,
+                "value": traj.value, "adv": adv, "target": targets}  # fmt: skip
         flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_local,) + x.shape[2:]), flat)
 
         def epoch(carry, key):
@@ -640,30 +605,15 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             for name, code in outcome_metrics.items()
         }
         metrics.update(
-            {
-                "episode_return_mean": ep_mean(traj.episode_return),
-                "episode_length_mean": ep_mean(traj.episode_length.astype(jnp.float32)),
-                "num_episodes": jnp.where(has_ep, n_ep, 0.0),
-                "policy_loss": aux["pg"],
-                "value_loss": aux["vf"],
-                "entropy": aux["ent"],
-                "kl": kl,
-                "kl_coeff": ts.kl_coeff,
-                "clip_frac": aux["clip_frac"],
-                "explained_variance": ev,
-                "lr": jnp.asarray(lr_schedule(step), jnp.float32),
-            }
-        )
-        new_ts = TrainState(
-            params=params,
-            opt_state=opt_state,
-            obs_stats=obs_stats,
-            env_state=env_state,
-            obs=last_obs,
-            rng=rng,
-            kl_coeff=kl_coeff,
-            update_step=ts.update_step + 1,
-        )
+            episode_return_mean=ep_mean(traj.episode_return),
+            episode_length_mean=ep_mean(traj.episode_length.astype(jnp.float32)),
+            num_episodes=jnp.where(has_ep, n_ep, 0.0),
+            policy_loss=aux["pg"], value_loss=aux["vf"], entropy=aux["ent"], kl=kl,
+            kl_coeff=ts.kl_coeff, clip_frac=aux["clip_frac"], explained_variance=ev,
+            lr=jnp.asarray(lr_schedule(step), jnp.float32),
+        )  # fmt: skip
+        new_ts = TrainState(params, opt_state, obs_stats, env_state, last_obs, rng, kl_coeff,
+                            ts.update_step + 1)  # fmt: skip
         return new_ts, metrics
 
     vmapped_init = jax.jit(jax.vmap(init_one))

@@ -24,27 +24,20 @@ axes ``x_img``/``y_img`` instead and inverts the vertical axis, giving the same 
 Geometry is never recomputed here: the grid and rays come from :mod:`jaxrov.task`
 (``occupancy``, ``boundary_rays``), unit vectors from :mod:`jaxrov.grid`. Inputs may be
 NumPy or JAX arrays (they are converted with ``np.asarray``); this module does not import
-JAX, except :func:`readme_figures`, which samples layouts with :mod:`jaxrov.env`. It never
+JAX and knows nothing of evaluation (:mod:`jaxrov.figures` draws evaluations with it). It never
 calls ``plt.show()`` and works on the Agg backend.
 
 Every artist it draws carries a ``gid`` (``"workspace"``, ``"obstacle"``,
 ``"obstacle_inflated"``, ``"grid_cell_occupied"``, ``"trajectory"``, ...), so tests and
 users can find them.
 
-CLI: ``python -m jaxrov.render --out docs/figures`` writes the README's figures.
+The README's figures: ``python -m jaxrov.figures --out docs/figures`` (:mod:`jaxrov.figures`).
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-
-import matplotlib
-
-# A figure-making CLI must run headless; the library functions below never choose a
-# backend (a notebook keeps its inline backend).
-if __name__ == "__main__":  # pragma: no cover - exercised through the CLI test
-    matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np

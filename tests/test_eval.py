@@ -201,7 +201,7 @@ def test_oracle_blocked_and_open_corridors(removed, radius, expected):
 def test_oracle_free_space_matches_the_geometry_kernel(evaluation):
     lay = jax.tree_util.tree_map(lambda x: np.asarray(x)[:3], evaluation.layouts)
     free = oracle.free_space(CFG, lay.obstacles_ned, lay.obstacle_radii_m)
-    centres, _, shape = oracle._cell_centres(CFG, oracle.DEFAULT_RESOLUTION_M)
+    centres, _, shape = oracle.cell_centres(CFG, oracle.DEFAULT_RESOLUTION_M)
     assert free.shape == (3,) + shape == (3, 250, 200)
     clear = grid.circle_clearance(
         centres.reshape(-1, 2)[None],

@@ -58,7 +58,7 @@ def test_free_space_matches_brute_force_distances():
     radii = rng.uniform(0.75, 2.0, (2, 6)).astype(np.float32)
     res = 0.5
     free = oracle.free_space(CFG, centres, radii, res)
-    cells, _, shape = oracle._cell_centres(CFG, res)
+    cells, _, shape = oracle.cell_centres(CFG, res)
     pts = cells.reshape(-1, 2)
     for b in range(2):
         d = np.linalg.norm(pts[:, None] - centres[b][None], axis=-1) - radii[b] - 0.5
