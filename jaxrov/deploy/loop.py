@@ -153,15 +153,23 @@ class MissionLog:
     def __init__(self, path: str | os.PathLike | None):
         self.path = None if path is None else os.fspath(path)
         self._f = None
+        # --- twin (issue 15): callables given every record dict, exactly as written ---
+        self.subscribers: list = []
         if self.path is not None:
             os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
             self._f = open(self.path, "w", buffering=1)
 
     def write(self, kind: str, t: float, **fields) -> None:
-        if self._f is None:
+        if self._f is None and not self.subscribers:  # twin (issue 15): "and not ..."
             return
-        rec = {"kind": kind, "t": round(float(t), 4), **fields}
-        self._f.write(json.dumps(_clean(rec)) + "\n")
+        rec = _clean({"kind": kind, "t": round(float(t), 4), **fields})
+        if self._f is not None:
+            self._f.write(json.dumps(rec) + "\n")
+        for fn in self.subscribers:  # --- twin (issue 15): a subscriber never stops the loop
+            try:
+                fn(rec)
+            except Exception:  # noqa: BLE001
+                pass
 
     def close(self) -> None:
         if self._f is not None:

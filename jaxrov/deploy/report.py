@@ -174,6 +174,11 @@ def plot(records: list[dict], out_png: str) -> str:
 
 
 def main(argv=None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if "--serve" in args:  # --- twin (issue 15): the replay page, jaxrov.deploy.twin ---
+        from jaxrov.deploy.twin.__main__ import main as twin_main
+
+        return twin_main(["replay", *[x for x in args if x != "--serve"]])
     ap = argparse.ArgumentParser(
         prog="python -m jaxrov.deploy.report",
         description="Vehicle vs shadow simulation of a mission log.",
@@ -181,7 +186,13 @@ def main(argv=None) -> int:
     ap.add_argument("log", help="mission log (JSONL) written by python -m jaxrov.deploy.run")
     ap.add_argument("--out", help="PNG path (default: LOG with .png)")
     ap.add_argument("--json", action="store_true", help="print the statistics as JSON")
-    a = ap.parse_args(argv)
+    ap.add_argument(  # twin (issue 15): handled above, listed for --help
+        "--serve",
+        action="store_true",
+        help="play the log on the twin page instead (python -m jaxrov.deploy.twin replay "
+        "LOG [--speed X] [--port P] [--policy FILE])",
+    )
+    a = ap.parse_args(args)
     if not os.path.isfile(a.log):
         print(f"error: log not found: {a.log}", file=sys.stderr)
         return 3

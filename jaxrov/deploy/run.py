@@ -107,6 +107,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--source-system", type=int, default=1, help="our MAVLink system id (default 1)"
     )
     ap.add_argument("--quiet", action="store_true")
+    # --- twin (issue 15) ---
+    ap.add_argument(
+        "--twin",
+        metavar="[HOST:]PORT",
+        help="serve the live digital twin page on PORT (bound to 127.0.0.1 unless HOST is "
+        'given; needs pip install "jaxrov[twin]")',
+    )
+    ap.add_argument(
+        "--twin-divergence-m",
+        type=float,
+        default=0.5,
+        help="twin alarm: the vehicle is farther than this (m) from the part of the twin's "
+        "predicted path covered since the last decision (default 0.5)",
+    )
+    # --- end twin ---
     return ap
 
 
@@ -121,6 +136,17 @@ def prepare(args) -> tuple:
         )
     if args.sim_require_signing and not args.signing_key:
         raise InputError("--sim-require-signing needs --signing-key")
+    if args.twin is not None:  # --- twin (issue 15) ---
+        from jaxrov.deploy.twin import check_web_stack
+        from jaxrov.deploy.twin.server import parse_host_port
+
+        try:
+            parse_host_port(args.twin)
+            check_web_stack()
+        except (ValueError, ImportError) as e:
+            raise InputError(str(e)) from e
+        if not (math.isfinite(args.twin_divergence_m) and args.twin_divergence_m > 0):
+            raise InputError(f"--twin-divergence-m must be > 0 m, got {args.twin_divergence_m}")
     try:
         mission = load_mission(args.mission)
     except MissionError as e:
@@ -187,6 +213,21 @@ def main(argv=None) -> int:
             sim.stop()
         return int(ExitCode.NO_VEHICLE)
     log = MissionLog(log_path)
+    twin = None
+    if args.twin is not None:  # --- twin (issue 15): off the control path, own thread ---
+        from jaxrov.deploy.twin import start_twin
+
+        try:
+            twin = start_twin(args.twin, policy=policy, divergence_m=args.twin_divergence_m)
+        except (OSError, RuntimeError) as e:
+            print(f"error: --twin {args.twin}: {e}", file=sys.stderr)
+            log.close()
+            link.close()
+            if sim:
+                sim.stop()
+            return int(ExitCode.BAD_INPUT)
+        log.subscribers.append(twin.publish)
+        say(f"digital twin: {twin.url}")
     runner = MissionRunner(
         link,
         policy,
@@ -225,6 +266,8 @@ def main(argv=None) -> int:
         link.close()
         if sim:
             sim.stop()
+        if twin is not None:  # twin (issue 15)
+            twin.stop()
     say(f"mission log: {log_path}  (python -m jaxrov.deploy.report {log_path})")
     return int(result.exit_code)
 
