@@ -148,7 +148,10 @@ class TwinServer:
     :mod:`jaxrov.deploy.twin.model`); ``horizon_steps``: prediction length limit;
     ``rate_hz``: page updates per second; ``replay``: a :class:`ReplaySource` (then
     :meth:`publish` is not used); ``max_pending``: records held between two ticks before the
-    oldest are dropped (counted in ``stats["dropped"]``).
+    oldest are dropped (counted in ``stats["dropped"]``); ``send_timeout_s``: a page that
+    takes no update for this long is disconnected; ``send_buffer_bytes``: the kernel send
+    buffer of each page's connection (default: the system's), which with uvicorn's 64 KiB
+    write buffer bounds the memory a stalled page can hold.
 
     ``start()`` binds (raising ``OSError`` with the address if it cannot) and returns once
     serving; ``stop()`` ends the thread."""
@@ -165,6 +168,7 @@ class TwinServer:
         replay: ReplaySource | None = None,
         max_pending: int = 20000,
         send_timeout_s: float = 10.0,
+        send_buffer_bytes: int | None = None,
     ):
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 100):
             raise ValueError(f"rate_hz must be in (0, 100], got {rate_hz}")
@@ -173,6 +177,7 @@ class TwinServer:
         self.rate_hz = float(rate_hz)
         self.replay = replay
         self.send_timeout_s = float(send_timeout_s)
+        self.send_buffer_bytes = send_buffer_bytes
         self._queue: collections.deque = collections.deque(maxlen=int(max_pending))
         self._max_pending = int(max_pending)
         self._clients: set = set()
@@ -227,6 +232,8 @@ class TwinServer:
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if self.send_buffer_bytes:  # inherited by every accepted connection (Linux)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(self.send_buffer_bytes))
         try:
             sock.bind((self.host, self._port))
         except OSError as e:

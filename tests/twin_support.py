@@ -1,0 +1,48 @@
+"""Shared by tests/test_twin*.py: the demo policy (the same cached fit as
+tests/test_deploy_loop.py's ``demo_policy``) and a small mission."""
+
+import hashlib
+import json
+
+from jaxrov.deploy.mission import mission_from_dict
+from jaxrov.export import NumpyPolicy, save_policy
+from jaxrov.task import CorridorConfig
+
+MISSION = {
+    "name": "twin-small",
+    "workspace_ned": [[0, 0], [0, 12], [14, 12], [14, 0]],
+    "gate_width_m": 6.0,
+    "obstacles": [{"ned": [6.0, 6.5], "radius_m": 1.2}],
+    "depth_m": 1.0,
+    # generous setup timeouts (mission s): at time scale 10 on a loaded CI machine
+    "timeouts": {"heartbeat_wait_s": 30, "command_s": 10, "hold_max_s": 10, "max_duration_s": 80},
+    "sim": {"start_ned": [1, 6], "start_heading_deg": 0},
+}
+
+
+def mission(**kw):
+    d = json.loads(json.dumps(MISSION))
+    d.update(kw)
+    return mission_from_dict(d, "twin-test-mission")
+
+
+def demo_policy(request, tmp_path_factory) -> NumpyPolicy:
+    """The imitation demo policy, cached under the same key as test_deploy_loop's fixture."""
+    import jaxrov.deploy.imitation as imitation
+    import jaxrov.task
+
+    kw = dict(seed=0, samples=12000, epochs=8, dagger_rounds=2)
+    h = hashlib.sha256(repr(kw).encode())
+    for mod in (imitation, jaxrov.task):
+        with open(mod.__file__, "rb") as f:
+            h.update(f.read())
+    try:
+        cache = request.config.cache.mkdir("jaxrov-deploy")
+    except Exception:  # noqa: BLE001 - no cache (e.g. -p no:cacheprovider)
+        cache = tmp_path_factory.mktemp("policy")
+    path = cache / f"imitation-{h.hexdigest()[:16]}.npz"
+    if not path.exists():
+        config = CorridorConfig()
+        layers, mean, var, _ = imitation.fit_imitation_policy(config, **kw)
+        save_policy(path, layers, mean, var, config, info={"kind": "imitation-demo"})
+    return NumpyPolicy.load(path)
