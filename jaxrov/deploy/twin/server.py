@@ -252,7 +252,18 @@ class TwinServer:
             raise RuntimeError(f"twin server failed to start: {self._startup_error}")
         return self
 
-    def stop(self, timeout_s: float = 5.0) -> None:
+    def stop(self, timeout_s: float = 5.0, flush_s: float = 1.0) -> None:
+        """Stop serving. First waits (up to ``flush_s``) until the records published so far
+        have reached the pages, so they show how the mission ended."""
+        t_end = time.monotonic() + max(0.0, flush_s)
+        tick = self._tick
+        while (
+            self._thread is not None
+            and self._thread.is_alive()
+            and time.monotonic() < t_end
+            and (self._queue or self._tick < tick + 2)
+        ):
+            time.sleep(0.01)
         srv, loop = self._server, self._loop
         if srv is not None:
             srv.should_exit = True

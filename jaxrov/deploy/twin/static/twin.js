@@ -117,10 +117,6 @@
           else { ctx.beginPath(); ctx.arc(x, y, 1.8, 0, 2 * Math.PI); ctx.strokeStyle = "rgba(148,103,189,0.7)"; ctx.lineWidth = 0.7; ctx.stroke(); }
         })));
       }
-      if (num(d.target_heading_rad)) {
-        const u = unit(d.target_heading_rad);
-        polyline([d.pos_ned, [d.pos_ned[0] + 1.6 * u[0], d.pos_ned[1] + 1.6 * u[1]]], "#2ca02c", 3);
-      }
     }
     // raw fixes, trail, twin prediction
     for (const f of twin.fixes) {
@@ -132,6 +128,11 @@
     if (tw && tw.path_ned) {
       polyline(tw.path_ned, tw.alarm ? "#d32f2f" : "#e377c2", 2.2);
       tw.path_ned.forEach((p, i) => { if (i) dot(p, 2, tw.alarm ? "#d32f2f" : "#e377c2"); });
+    }
+    // the chosen heading (the decision's target), over the paths
+    if (d && d.pos_ned && num(d.target_heading_rad)) {
+      const u = unit(d.target_heading_rad);
+      polyline([d.pos_ned, [d.pos_ned[0] + 1.6 * u[0], d.pos_ned[1] + 1.6 * u[1]]], "#2ca02c", 3.5);
     }
     // the vehicle
     if (S.pose && S.pose.pos_ned) {
