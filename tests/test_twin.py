@@ -3,7 +3,6 @@ records, and the server (publish from another thread, slow clients, replay)."""
 
 import dataclasses
 import json
-import math
 import socket
 import threading
 import time
@@ -13,7 +12,6 @@ import numpy as np
 import pytest
 import twin_support
 
-from jaxrov import task
 from jaxrov.deploy.imitation import save_constant_policy
 from jaxrov.deploy.loop import _clean, read_log, shadow_run
 from jaxrov.deploy.mission import check_policy_compatible
@@ -412,5 +410,32 @@ def test_run_cli_refuses_a_bad_twin_address(capsys):
     assert "[HOST:]PORT" in capsys.readouterr().err
     assert main(["--sim", "--twin", "0", "--twin-divergence-m", "-1"]) == 3
     assert "--twin-divergence-m" in capsys.readouterr().err
-    assert not math.isnan(0.0)
-    assert task.OUTCOME_NAMES[task.SUCCESS] == "success"
+
+
+def test_replay_cli_refuses_bad_logs(tmp_path, capsys):
+    from jaxrov.deploy.report import main as report_main
+    from jaxrov.deploy.twin.__main__ import main as twin_main
+
+    assert twin_main(["replay", str(tmp_path / "missing.jsonl")]) == 3
+    assert "not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"kind": "telemetry", "t": 1.0}\n')
+    assert report_main([str(bad), "--serve", "--port", "0"]) == 3  # delegates to the replay
+    assert "no 'start' record" in capsys.readouterr().err
+    assert twin_main(["replay", str(bad), "--speed", "0"]) == 3
+
+
+def test_bare_loop_imports_no_web_stack_and_the_twin_no_jax():
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, jaxrov.deploy.run, jaxrov.deploy.loop, jaxrov.deploy.twin, "
+        "jaxrov.deploy.twin.server, jaxrov.deploy.twin.model\n"
+        "bad = [m for m in ('starlette', 'uvicorn', 'websockets', 'jax') if m in sys.modules]\n"
+        "assert not bad, bad"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=root)
