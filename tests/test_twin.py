@@ -6,6 +6,7 @@ import json
 import socket
 import threading
 import time
+import urllib.error
 import urllib.request
 
 import numpy as np
@@ -410,6 +411,8 @@ def test_run_cli_refuses_a_bad_twin_address(capsys):
     assert "[HOST:]PORT" in capsys.readouterr().err
     assert main(["--sim", "--twin", "0", "--twin-divergence-m", "-1"]) == 3
     assert "--twin-divergence-m" in capsys.readouterr().err
+    assert main(["--sim", "--twin-stop"]) == 3
+    assert "--twin-stop needs --twin" in capsys.readouterr().err
 
 
 def test_replay_cli_refuses_bad_logs(tmp_path, capsys):
@@ -439,3 +442,36 @@ def test_bare_loop_imports_no_web_stack_and_the_twin_no_jax():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "PYTHONPATH": root}
     subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=root)
+
+
+def test_stop_endpoint_needs_its_header_and_token_and_calls_the_safety_path():
+    calls = []
+
+    def post(server, headers):
+        req = urllib.request.Request(
+            f"http://127.0.0.1:{server.port}/api/stop", data=b"", method="POST", headers=headers
+        )
+        try:
+            with urllib.request.urlopen(req) as r:
+                return r.status
+        except urllib.error.HTTPError as e:
+            return e.code
+
+    with TwinServer(port=0) as server:  # read-only by default
+        assert post(server, {"X-Twin-Stop": "1"}) == 404
+        assert json.loads(server._message(None))["state"]["server"]["stop_enabled"] is False
+    with TwinServer(port=0, on_stop=lambda: calls.append(1)) as server:  # loopback: no token
+        assert server.token is None and "token" not in server.url
+        assert post(server, {}) == 403 and not calls  # a plain cross-site form post
+        assert post(server, {"X-Twin-Stop": "1"}) == 200 and calls == [1]
+        # a DNS-rebinding page names another Host: refused on a loopback bind
+        assert post(server, {"X-Twin-Stop": "1", "Host": "evil.example"}) == 400
+        assert calls == [1]
+    with TwinServer(port=0, on_stop=lambda: calls.append(2), require_token=True) as server:
+        assert server.token and f"?token={server.token}" in server.url
+        assert post(server, {"X-Twin-Stop": "1"}) == 403
+        assert post(server, {"X-Twin-Stop": "1", "X-Twin-Token": "x" + server.token}) == 403
+        assert calls == [1]
+        assert post(server, {"X-Twin-Stop": "1", "X-Twin-Token": server.token}) == 200
+        assert calls == [1, 2] and server.stop_requests == 1
+    assert TwinServer("192.0.2.1", 0, on_stop=print).require_token  # beyond loopback (unbound)

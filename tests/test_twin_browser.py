@@ -179,3 +179,35 @@ def test_replay_plays_the_saved_log(live_mission, policy_path, browser):
     finally:
         proc.kill()
         proc.wait(10)
+
+
+def test_stop_button_stops_the_mission_through_the_safety_path(policy_path, browser, tmp_path):
+    mission = tmp_path / "mission.json"
+    mission.write_text(json.dumps(twin_support.MISSION))
+    cmd = [sys.executable, "-m", "jaxrov.deploy.run", "--sim", "--time-scale", "4"]
+    cmd += ["--policy", policy_path, "--mission", str(mission), "--log", str(tmp_path / "m.jsonl")]
+    cmd += ["--twin", "127.0.0.1:0", "--twin-stop"]
+    proc, url, lines = start_and_read_url(cmd, "STOP button enabled:")
+    try:
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_function(
+            "document.getElementById('safety-state').textContent === 'active'", timeout=30000
+        )
+        page.wait_for_selector("#stop", state="visible")
+        page.click("#stop")
+        assert text(page, "#stop") == "confirm STOP" and proc.poll() is None  # one click: armed
+        page.click("#stop")
+        page.wait_for_function(
+            "document.getElementById('stop-status').textContent === 'stop requested'"
+        )
+        assert proc.wait(60) == 130, "".join(lines)  # ExitCode.SIGINT, as Ctrl-C
+        page.wait_for_function(
+            "document.getElementById('exit').textContent.startsWith('SIGINT')", timeout=10000
+        )
+        assert "STOP requested" in "".join(lines)
+        page.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)

@@ -121,6 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="twin alarm: the vehicle is farther than this (m) from the part of the twin's "
         "predicted path covered since the last decision (default 0.5)",
     )
+    ap.add_argument(
+        "--twin-stop",
+        action="store_true",
+        help="add a STOP button to the twin page: it stops the mission as Ctrl-C does; "
+        "bound beyond 127.0.0.1 it needs the token printed in the page's URL",
+    )
     # --- end twin ---
     return ap
 
@@ -136,6 +142,8 @@ def prepare(args) -> tuple:
         )
     if args.sim_require_signing and not args.signing_key:
         raise InputError("--sim-require-signing needs --signing-key")
+    if args.twin_stop and args.twin is None:  # --- twin (issue 15) ---
+        raise InputError("--twin-stop needs --twin [HOST:]PORT")
     if args.twin is not None:  # --- twin (issue 15) ---
         from jaxrov.deploy.twin import check_web_stack
         from jaxrov.deploy.twin.server import parse_host_port
@@ -238,6 +246,14 @@ def main(argv=None) -> int:
         log=log,
         printer=say,
     )
+    if twin is not None and args.twin_stop:  # --- twin (issue 15): STOP = Ctrl-C's path ---
+
+        def twin_stop():
+            print("twin page: STOP requested (handled as Ctrl-C)", file=sys.stderr, flush=True)
+            runner.request_stop(signal.SIGINT)
+
+        twin.on_stop = twin_stop
+        say(f"digital twin STOP button enabled: {twin.url}")
     previous = {
         s: signal.signal(s, lambda signum, _f: runner.request_stop(signum))
         for s in (signal.SIGINT, signal.SIGTERM)

@@ -12,8 +12,9 @@ trail points the page has not yet received.
 
 Routes: ``/`` the page, ``/static/*`` its assets (package data: no CDN, no web font),
 ``/api/state`` the latest state as JSON, ``/ws`` the WebSocket (JSON messages, see
-:meth:`TwinServer._message`). Read-only: the only messages a page may send are replay
-controls (play, pause, seek, speed), and only to a replay. Bound to loopback, requests
+:meth:`TwinServer._message`), ``/api/stop`` (POST; only with ``on_stop``, see
+:class:`TwinServer`). Read-only by default: otherwise the only messages a page may send are
+replay controls (play, pause, seek, speed), and only to a replay. Bound to loopback, requests
 must name a loopback ``Host`` (a DNS-rebinding page cannot read the twin).
 """
 
@@ -21,10 +22,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import hmac
 import ipaddress
 import json
 import math
 import os
+import secrets
 import socket
 import threading
 import time
@@ -153,6 +156,13 @@ class TwinServer:
     buffer of each page's connection (default: the system's), which with uvicorn's 64 KiB
     write buffer bounds the memory a stalled page can hold.
 
+    ``on_stop``: a callable that requests the mission's stop through the loop's safety path
+    (``lambda: runner.request_stop(signal.SIGINT)``, the same as Ctrl-C); given, the page
+    shows a STOP button (two clicks) that POSTs ``/api/stop``. The request must carry the
+    header ``X-Twin-Stop: 1`` (a cross-site page cannot send it without a CORS preflight,
+    which is never granted) and, when ``require_token`` (default: bound beyond loopback),
+    ``X-Twin-Token``: :attr:`token`, which :attr:`url` carries as ``?token=``.
+
     ``start()`` binds (raising ``OSError`` with the address if it cannot) and returns once
     serving; ``stop()`` ends the thread."""
 
@@ -169,6 +179,8 @@ class TwinServer:
         max_pending: int = 20000,
         send_timeout_s: float = 10.0,
         send_buffer_bytes: int | None = None,
+        on_stop=None,
+        require_token: bool | None = None,
     ):
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 100):
             raise ValueError(f"rate_hz must be in (0, 100], got {rate_hz}")
@@ -178,6 +190,10 @@ class TwinServer:
         self.replay = replay
         self.send_timeout_s = float(send_timeout_s)
         self.send_buffer_bytes = send_buffer_bytes
+        self.on_stop = on_stop  # may be set after start(); read at each request
+        self.require_token = (not is_loopback(host)) if require_token is None else require_token
+        self.token = secrets.token_urlsafe(16) if self.require_token else None
+        self.stop_requests = 0
         self._queue: collections.deque = collections.deque(maxlen=int(max_pending))
         self._max_pending = int(max_pending)
         self._clients: set = set()
@@ -226,7 +242,8 @@ class TwinServer:
             h = socket.gethostname()
         elif ":" in h:
             h = f"[{h}]"
-        return f"http://{h}:{self._port}/"
+        tok = f"?token={self.token}" if self.token and self.on_stop is not None else ""
+        return f"http://{h}:{self._port}/{tok}"
 
     def start(self, timeout_s: float = 15.0) -> TwinServer:
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
@@ -305,6 +322,22 @@ class TwinServer:
         async def favicon(_request):
             return Response(status_code=204)
 
+        async def stop(request):
+            if self.on_stop is None or self.replay is not None:
+                return JSONResponse({"error": "this twin is read-only (no STOP)"}, 404)
+            if request.headers.get("x-twin-stop") != "1":
+                return JSONResponse({"error": "missing header X-Twin-Stop: 1"}, 403)
+            if self.require_token and not hmac.compare_digest(
+                request.headers.get("x-twin-token", ""), self.token or ""
+            ):
+                return JSONResponse({"error": "wrong or missing X-Twin-Token"}, 403)
+            self.stop_requests += 1
+            try:
+                self.on_stop()
+            except Exception as e:  # noqa: BLE001 - say so; Ctrl-C still works
+                return JSONResponse({"error": f"stop failed: {type(e).__name__}: {e}"}, 500)
+            return JSONResponse({"stopping": True})
+
         async def state(_request):
             return JSONResponse(json.loads(self._message(None)))
 
@@ -318,6 +351,7 @@ class TwinServer:
                 Route("/", index),
                 Route("/api/state", state),
                 Route("/favicon.ico", favicon),
+                Route("/api/stop", stop, methods=["POST"]),
                 WebSocketRoute("/ws", self._ws),
                 Mount("/static", StaticFiles(directory=STATIC_DIR), name="static"),
             ],
@@ -391,6 +425,9 @@ class TwinServer:
                 else time.monotonic() - self._last_publish,
                 "stats": dict(self.stats),
                 "replay": None if self.replay is None else self.replay.info(),
+                "stop_enabled": self.on_stop is not None and self.replay is None,
+                "stop_needs_token": self.require_token,
+                "stop_requests": self.stop_requests,
             }
             js = json.dumps(_clean(st), allow_nan=False)
             self._state_cache = (self._tick, js)

@@ -215,6 +215,7 @@
     setText("prediction", tw.path_ned ? `${tw.path_ned.length - 1} steps, ${tw.outcome}` : (tw.error || (tw.has_policy ? DASH : "no policy: shadow run only")));
     setText("agrees", tw.agrees === true ? "yes" : tw.agrees === false ? "NO" : DASH);
     $("alarm").hidden = !tw.alarm;
+    $("stopbox").hidden = !server.stop_enabled;
     // replay controls
     const r = server.replay;
     $("replay").hidden = !r;
@@ -236,6 +237,25 @@
   const slider = $("slider");
   slider.addEventListener("input", () => { sliderBusy = true; send({ cmd: "seek", t: parseFloat(slider.value) }); });
   slider.addEventListener("change", () => { send({ cmd: "seek", t: parseFloat(slider.value) }); setTimeout(() => (sliderBusy = false), 300); });
+
+  // STOP (only when the server offers it): two clicks within 4 s, then the loop's safety
+  // path (as Ctrl-C). The token, needed beyond localhost, comes from the page's URL.
+  let stopArmed = null;
+  const token = new URLSearchParams(location.search).get("token") || "";
+  $("stop").addEventListener("click", async () => {
+    const b = $("stop");
+    if (!stopArmed) {
+      b.textContent = "confirm STOP"; b.classList.add("armed");
+      stopArmed = setTimeout(() => { stopArmed = null; b.textContent = "STOP"; b.classList.remove("armed"); }, 4000);
+      return;
+    }
+    clearTimeout(stopArmed); stopArmed = null; b.textContent = "STOP"; b.classList.remove("armed");
+    try {
+      const r = await fetch("/api/stop", { method: "POST", headers: { "X-Twin-Stop": "1", "X-Twin-Token": token } });
+      const j = await r.json();
+      setText("stop-status", r.ok ? "stop requested" : "refused: " + (j.error || r.status));
+    } catch (e) { setText("stop-status", "stop failed: " + e); }
+  });
 
   function onMessage(ev) {
     const m = JSON.parse(ev.data);
