@@ -475,3 +475,14 @@ def test_stop_endpoint_needs_its_header_and_token_and_calls_the_safety_path():
         assert post(server, {"X-Twin-Stop": "1", "X-Twin-Token": server.token}) == 200
         assert calls == [1, 2] and server.stop_requests == 1
     assert TwinServer("192.0.2.1", 0, on_stop=print).require_token  # beyond loopback (unbound)
+
+
+def test_live_telemetry_age_grows_while_no_fix_arrives():
+    with TwinServer(port=0, rate_hz=20) as server:
+        server.publish({"kind": "start", "t": 0.0, "time_scale": 2.0})
+        server.publish({"kind": "telemetry", "t": 1.0, "pos_ned": [1, 2, 0], "accepted": True})
+        time.sleep(0.2)
+        a1 = json.loads(server._message(None))["state"]["link"]["telemetry_age_s"]
+        time.sleep(0.5)
+        a2 = json.loads(server._message(None))["state"]["link"]["telemetry_age_s"]
+        assert a1 is not None and a2 - a1 == pytest.approx(1.0, abs=0.3)  # 0.5 s wall x 2

@@ -115,13 +115,17 @@ def test_live_page_follows_the_mission_and_raises_the_divergence_alarm(live_miss
         "document.getElementById('safety-state').textContent === 'active'", timeout=30000
     )
     assert text(page, "#mode") == "live" and text(page, "#mission") == "twin-small"
-    m1, t1, tel1 = marker(page), text(page, "#t"), text(page, "#tel-age")
-    page.wait_for_timeout(800)
-    m2, t2, tel2 = marker(page), text(page, "#t"), text(page, "#tel-age")
+    m1, t1 = marker(page), text(page, "#t")
+    tel = []
+    for _ in range(6):
+        page.wait_for_timeout(130)
+        tel.append(text(page, "#tel-age"))
+    m2, t2 = marker(page), text(page, "#t")
     moved = ((m2["n"] - m1["n"]) ** 2 + (m2["e"] - m1["e"]) ** 2) ** 0.5
     assert moved > 0.3, (m1, m2)  # ~0.8 s wall x 4 = 3.2 mission s at ~0.5 m/s
     assert t1 != t2 and t2 != "—"
-    assert tel1 != "—" and tel2 != "—" and float(tel2.split()[0]) < 1.0
+    assert "—" not in tel and len(set(tel)) >= 2, tel  # the telemetry age updates
+    assert all(float(v.split()[0]) < 1.0 for v in tel), tel
     assert text(page, "#wall-age") != "—"
     assert text(page, "#rejected-fixes") == "0"
     assert page.evaluate("window.twin.rate") >= 5.0  # updates per second, measured in the page

@@ -471,11 +471,14 @@ class TwinModel:
         self.alarm = alarm
 
     # ---- output -------------------------------------------------------------------------
-    def state(self) -> dict:
-        """The latest values, JSON-safe (``None`` where unknown)."""
+    def state(self, now_t: float | None = None) -> dict:
+        """The latest values, JSON-safe (``None`` where unknown). ``now_t``: the mission time
+        now (live: extrapolated from the last record by the wall clock; replay: the playback
+        time), so the telemetry age grows while no fix arrives; default the last record's."""
         tel_age = self.link.get("telemetry_age_s")
-        if tel_age is None and self.t is not None and self.t_fix is not None:
-            tel_age = max(0.0, self.t - self.t_fix)
+        now = self.t if now_t is None or self.t is None else max(self.t, float(now_t))
+        if tel_age is None and now is not None and self.t_fix is not None:
+            tel_age = max(0.0, now - self.t_fix)
         pred = self.prediction
         return _clean(
             {

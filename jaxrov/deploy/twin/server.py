@@ -24,6 +24,7 @@ import asyncio
 import collections
 import hmac
 import ipaddress
+import itertools
 import json
 import math
 import os
@@ -203,6 +204,10 @@ class TwinServer:
         self._ready = threading.Event()
         self._startup_error = None
         self._last_publish = None
+        self._last_fed = None
+        self._publish_count = itertools.count(1)
+        self._n_published = 0
+        self._n_popped = 0
         self._tick = 0
         self._state_cache = (None, None)
         self.stats = {
@@ -223,12 +228,10 @@ class TwinServer:
         """Hand one mission-log record to the twin. Thread-safe, O(1), never blocks, never
         raises for a bad record (the server thread skips it). Do not mutate ``record``
         afterwards."""
-        q = self._queue
-        if len(q) >= self._max_pending:
-            self.stats["dropped"] += 1
-        q.append(record)
-        self.stats["published"] += 1
-        self._last_publish = time.monotonic()
+        now = time.monotonic()
+        self._queue.append((now, record))  # a full deque drops its oldest entry
+        self._n_published = next(self._publish_count)  # atomic in CPython, any thread
+        self._last_publish = now
 
     # ---- life cycle -------------------------------------------------------------------
     @property
@@ -385,10 +388,11 @@ class TwinServer:
             for c in list(self._clients):
                 c.wake.set()
 
-    def _feed(self, rec) -> None:
+    def _feed(self, rec, published_at: float | None = None) -> None:
         try:
             self.model.feed(rec)
             self.stats["fed"] += 1
+            self._last_fed = published_at
         except Exception as e:  # noqa: BLE001 - one bad record must not stop the twin
             self.stats["feed_errors"] += 1
             self.stats["last_feed_error"] = f"{type(e).__name__}: {e}"
@@ -400,7 +404,12 @@ class TwinServer:
             t0 = time.monotonic()
             q = self._queue
             while q:
-                self._feed(q.popleft())
+                at, rec = q.popleft()
+                self._n_popped += 1
+                self._feed(rec, at)
+            # exact once the producer pauses: published = popped + queued + dropped
+            self.stats["published"] = n_pub = self._n_published
+            self.stats["dropped"] = max(0, n_pub - self._n_popped - len(q))
             if self.replay is not None:
                 self.replay.advance(self.model, self._feed)
             self._tick += 1
@@ -412,10 +421,21 @@ class TwinServer:
             nxt = max(nxt + period, time.monotonic() + 0.2 * period)
             await asyncio.sleep(nxt - time.monotonic())
 
+    def _now_t(self):
+        """Mission time now: the replay's clock, or live the last record's time plus the wall
+        time since it was published, times the mission's time scale."""
+        if self.replay is not None:
+            return self.replay.t
+        m = self.model
+        if m.t is None or self._last_fed is None:
+            return None
+        scale = m.static.get("time_scale") or 1.0
+        return m.t + (time.monotonic() - self._last_fed) * float(scale)
+
     def _state_json(self) -> str:
         tick, js = self._state_cache
         if tick != self._tick or js is None:
-            st = self.model.state()
+            st = self.model.state(self._now_t())
             st["server"] = {
                 "mode": "replay" if self.replay is not None else "live",
                 "rate_hz": self.rate_hz,

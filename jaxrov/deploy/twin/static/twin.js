@@ -192,7 +192,7 @@
     setText("exit", e ? `${e.exit_name ?? DASH} (${e.exit_code ?? DASH}): ${e.reason ?? DASH}` : DASH);
     const L = S.link || {};
     const [ta, tc] = ageText(L.telemetry_age_s, 1.0);
-    setText("tel-age", ta + (L.telemetry_age_source === "log" ? " (from log)" : ""), tc);
+    setText("tel-age", ta + (L.telemetry_age_source === "log" ? " (since last fix)" : ""), tc);
     const [ha, hc] = ageText(L.heartbeat_age_s, 3.0);
     setText("hb-age", ha, hc);
     setText("rejected", num(L.rejected_frames) ? String(L.rejected_frames) + (num(L.signature_rejects) && L.signature_rejects ? ` (${L.signature_rejects} signature)` : "") : DASH);
