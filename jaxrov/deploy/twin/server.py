@@ -411,7 +411,11 @@ class TwinServer:
             self.stats["published"] = n_pub = self._n_published
             self.stats["dropped"] = max(0, n_pub - self._n_popped - len(q))
             if self.replay is not None:
-                self.replay.advance(self.model, self._feed)
+                try:
+                    self.replay.advance(self.model, self._feed)
+                except Exception as e:  # noqa: BLE001 - the page goes on with what it has
+                    self.stats["feed_errors"] += 1
+                    self.stats["last_feed_error"] = f"replay: {type(e).__name__}: {e}"
             self._tick += 1
             self.stats["ticks"] = self._tick
             for c in self._clients:
@@ -435,7 +439,10 @@ class TwinServer:
     def _state_json(self) -> str:
         tick, js = self._state_cache
         if tick != self._tick or js is None:
-            st = self.model.state(self._now_t())
+            try:
+                st = self.model.state(self._now_t())
+            except Exception as e:  # noqa: BLE001 - a page that says why beats a dead page
+                st = {"error": f"twin state failed: {type(e).__name__}: {e}"}
             st["server"] = {
                 "mode": "replay" if self.replay is not None else "live",
                 "rate_hz": self.rate_hz,
@@ -449,7 +456,7 @@ class TwinServer:
                 "stop_needs_token": self.require_token,
                 "stop_requests": self.stop_requests,
             }
-            js = json.dumps(_clean(st), allow_nan=False)
+            js = json.dumps(_clean(st), allow_nan=False, default=str)
             self._state_cache = (self._tick, js)
         return js
 
@@ -469,7 +476,9 @@ class TwinServer:
         if client is not None:
             client.epoch, client.static_version = m.epoch, m.static_version
             client.n_trail, client.n_fixes = n_trail + len(trail), n_fixes + len(fixes)
-        body = json.dumps(_clean({**head, "trail": trail, "fixes": fixes}), allow_nan=False)
+        body = json.dumps(
+            _clean({**head, "trail": trail, "fixes": fixes}), allow_nan=False, default=str
+        )
         return body[:-1] + ', "state": ' + self._state_json() + "}"
 
     async def _ws(self, ws) -> None:
