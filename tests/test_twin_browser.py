@@ -215,3 +215,40 @@ def test_stop_button_stops_the_mission_through_the_safety_path(policy_path, brow
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(policy_path, browser):
+    """Tomorrow's fields (link health, safety state, the shield's mask) when present, "—"
+    for what a record lacks; served in-process from a replay of hand-made records."""
+    import dataclasses
+
+    from jaxrov.deploy.loop import _clean
+    from jaxrov.deploy.mission import check_policy_compatible
+    from jaxrov.deploy.twin.server import ReplaySource, TwinServer
+    from jaxrov.export import NumpyPolicy
+
+    policy = NumpyPolicy.load(policy_path)
+    m = twin_support.mission()
+    config = check_policy_compatible(m, policy)
+    recs = [
+        _clean({"kind": "start", "t": 0.0, "mission": m.to_dict(),
+                "config": dataclasses.asdict(config)}),
+        {"kind": "telemetry", "t": 0.5, "pos_ned": [1.0, 6.0, 1.0], "accepted": True},
+        {"kind": "decision", "t": 1.0, "index": 1, "pos_ned": [1.0, 6.0, 1.0],
+         "heading_rad": 0.0, "action": 3, "probs": [0.1, 0.1, 0.1, 0.4, 0.1, 0.1, 0.1],
+         "shield_mask": [True, True, False, True, True, False, True],
+         "heartbeat_age_s": 0.42, "rejected_frames": 3, "safety_state": "active"},
+    ]  # fmt: skip
+    with TwinServer(port=0, policy=policy, replay=ReplaySource(recs, speed=50)) as server:
+        page = browser.new_page()
+        page.goto(server.url)
+        page.wait_for_function(
+            "document.getElementById('action').textContent.includes('shield allows 5/7')",
+            timeout=15000,
+        )
+        assert text(page, "#hb-age") == "0.42 s" and text(page, "#rejected") == "3"
+        assert text(page, "#safety-state") == "active"
+        assert text(page, "#heading") == "—"  # the telemetry record has no heading
+        assert text(page, "#exit") == "—" and text(page, "#command") == "—"
+        assert "steps" in text(page, "#prediction")
+        page.close()
