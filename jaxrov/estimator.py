@@ -1,0 +1,284 @@
+"""The vehicle's state estimate, written once for NumPy and JAX.
+
+One filter for training (vectorised in JAX), for the NumPy simulator and for the companion
+computer (:mod:`jaxrov.deploy` never imports JAX): every function picks its array namespace
+from its inputs (:func:`jaxrov.grid.namespace`) and uses no Python control flow on values,
+so it jits and vmaps.
+
+The model, per NED axis, is a constant-velocity Kalman filter in which the *velocity* is the
+unmodelled drift (current, speed mismatch), since the commanded motion is known::
+
+    predict:  p' = p + u + v dt        v' = v            (u: the commanded step, metres)
+    update:   z  = p + noise           (the position fix, when it is fresh)
+
+Both axes share one 2 x 2 covariance (``p_pp``, ``p_pv``, ``p_vv``): the process and fix
+noise are modelled isotropic, so the covariance is the same on north and east and the filter
+is a handful of scalar operations per vehicle. The heading is a scalar filter on the angle
+(prediction with the commanded turn, innovations wrapped).
+
+Robustness: an update is gated on the Mahalanobis distance of its innovation (2 degrees of
+freedom for the position, 1 for the heading) so a multipath jump of metres is rejected; a
+stale fix (``valid = False``, a dropout) only predicts, so the uncertainty grows; after
+``max_rejects`` consecutive rejections the filter trusts the fix again (re-acquires: it is
+the filter that must be lost, not the fixes). Optionally the fix noise variance adapts to the
+innovations of accepted fixes (``adapt_rate``), since the USBL's accuracy varies by site and
+day. The reported 1-sigma position uncertainty adds the assumed slowly varying fix bias,
+which no filter on these fixes alone can remove; the safety shield inflates its margin by it.
+
+With :func:`passthrough_params` (zero fix noise, no gate) the estimate is the fix bit for
+bit, so an environment built on the estimate reproduces the noiseless world exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxrov import grid
+from jaxrov.grid import namespace
+
+_TINY = 1e-12  # guards 0 / 0 in the gain when both variances are exactly zero
+
+#: chi-square quantiles at p = 0.001 (a good fix is rejected once in a thousand).
+CHI2_2DOF_999 = 13.8155
+CHI2_1DOF_999 = 10.8276
+
+
+class EstimatorParams(NamedTuple):
+    """Noise model of the filter (scalars; traced leaves, so a sweep does not recompile).
+
+    fix_std_m: assumed (initial) sigma of the fix noise per axis, metres.
+    fix_std_min_m, fix_std_max_m: bounds of the adapted sigma.
+    adapt_rate: weight of one accepted innovation in the fix-noise estimate (0: fixed).
+    bias_std_m: assumed sigma of the slow fix bias, added to the reported uncertainty.
+    step_std_m: position process noise per decision, metres (unmodelled motion).
+    step_std_frac: process noise proportional to the commanded step (speed mismatch).
+    drift_std_mps: prior sigma of the drift velocity at init.
+    drift_walk_mps: random walk of the drift velocity, m/s per sqrt(s).
+    heading_fix_std_rad: assumed sigma of the heading measurement.
+    heading_step_std_rad: heading process noise per decision (turn execution error).
+    gate_chi2, heading_gate_chi2: Mahalanobis gates (inf: accept every fresh fix).
+    max_rejects: after this many consecutive rejections the fix is trusted again.
+    """
+
+    fix_std_m: np.ndarray = np.float32(0.5)
+    fix_std_min_m: np.ndarray = np.float32(0.05)
+    fix_std_max_m: np.ndarray = np.float32(2.0)
+    adapt_rate: np.ndarray = np.float32(0.05)
+    bias_std_m: np.ndarray = np.float32(0.15)
+    step_std_m: np.ndarray = np.float32(0.05)
+    step_std_frac: np.ndarray = np.float32(0.12)
+    drift_std_mps: np.ndarray = np.float32(0.2)
+    drift_walk_mps: np.ndarray = np.float32(0.01)
+    heading_fix_std_rad: np.ndarray = np.float32(math.radians(3.0))
+    heading_step_std_rad: np.ndarray = np.float32(math.radians(4.0))
+    gate_chi2: np.ndarray = np.float32(CHI2_2DOF_999)
+    heading_gate_chi2: np.ndarray = np.float32(CHI2_1DOF_999)
+    max_rejects: np.ndarray = np.int32(3)
+
+
+def make_params(**fields) -> EstimatorParams:
+    """``EstimatorParams`` with the given fields, float32 (``max_rejects`` int32), validated."""
+    out = {}
+    for k, v in fields.items():
+        if k not in EstimatorParams._fields:
+            raise ValueError(
+                f"unknown estimator parameter {k!r}; known: {list(EstimatorParams._fields)}"
+            )
+        out[k] = np.int32(v) if k == "max_rejects" else np.float32(v)
+    p = EstimatorParams()._replace(**out)
+    errors = [
+        f"{k} must be >= 0 (NaN not allowed), got {float(v)}"
+        for k, v in p._asdict().items()
+        if not float(v) >= 0.0
+    ]
+    if not float(p.fix_std_min_m) <= float(p.fix_std_m) <= float(p.fix_std_max_m):
+        errors.append(
+            f"need fix_std_min_m <= fix_std_m <= fix_std_max_m, got {float(p.fix_std_min_m)}, "
+            f"{float(p.fix_std_m)}, {float(p.fix_std_max_m)}"
+        )
+    if not float(p.adapt_rate) <= 1.0:
+        errors.append(f"adapt_rate must lie in [0, 1], got {float(p.adapt_rate)}")
+    if errors:
+        raise ValueError("invalid EstimatorParams: " + "; ".join(errors))
+    return p
+
+
+def passthrough_params() -> EstimatorParams:
+    """The estimate *is* the fix (zero fix noise, every fresh fix accepted): the noiseless
+    world's observation, bit for bit. A stale fix still predicts with the commanded step."""
+    return make_params(
+        fix_std_m=0.0,
+        fix_std_min_m=0.0,
+        adapt_rate=0.0,
+        bias_std_m=0.0,
+        heading_fix_std_rad=0.0,
+        gate_chi2=np.inf,
+        heading_gate_chi2=np.inf,
+    )
+
+
+class EstimatorState(NamedTuple):
+    """Filter state (leading batch axes allowed on every field).
+
+    pos_ned (2,) metres; drift_ned_mps (2,) estimated drift velocity; p_pp, p_pv, p_vv ()
+    the per-axis covariance (m^2, m^2/s, m^2/s^2); fix_var () the (adapted) fix noise
+    variance, m^2; heading_rad () wrapped; p_h () rad^2; rejects, heading_rejects () int32
+    consecutive gated-out fixes."""
+
+    pos_ned: np.ndarray
+    drift_ned_mps: np.ndarray
+    p_pp: np.ndarray
+    p_pv: np.ndarray
+    p_vv: np.ndarray
+    fix_var: np.ndarray
+    heading_rad: np.ndarray
+    p_h: np.ndarray
+    rejects: np.ndarray
+    heading_rejects: np.ndarray
+
+
+def init(fix_pos_ned, fix_heading_rad, params: EstimatorParams) -> EstimatorState:
+    """Start from the first fix: position and heading as measured, drift zero."""
+    xp = namespace(fix_pos_ned, fix_heading_rad, *params)
+    pos = xp.asarray(fix_pos_ned, dtype=np.float32)
+    h = xp.asarray(fix_heading_rad, dtype=np.float32)
+    ones = xp.ones(h.shape, np.float32)
+    r = xp.asarray(params.fix_std_m, dtype=np.float32) ** 2
+    return EstimatorState(
+        pos_ned=pos,
+        drift_ned_mps=xp.zeros_like(pos),
+        p_pp=r * ones,
+        p_pv=0.0 * ones,
+        p_vv=xp.asarray(params.drift_std_mps, np.float32) ** 2 * ones,
+        fix_var=r * ones,
+        heading_rad=h,
+        p_h=xp.asarray(params.heading_fix_std_rad, np.float32) ** 2 * ones,
+        rejects=xp.zeros(h.shape, np.int32),
+        heading_rejects=xp.zeros(h.shape, np.int32),
+    )
+
+
+def predict(
+    state: EstimatorState,
+    commanded_step_ned,
+    dt_s,
+    params: EstimatorParams,
+    heading_change_rad=0.0,
+) -> EstimatorState:
+    """Propagate over one decision with the commanded step ``(..., 2)`` metres (and the
+    commanded heading change, radians): ``p += u + v dt``, ``P = F P F' + Q``."""
+    xp = namespace(*state, commanded_step_ned, heading_change_rad, *params)
+    s = state
+    u = xp.asarray(commanded_step_ned, dtype=np.float32)
+    step_len2 = xp.sum(u * u, axis=-1)
+    q_p = params.step_std_m**2 + params.step_std_frac**2 * step_len2
+    q_v = params.drift_walk_mps**2 * dt_s
+    p_pp = s.p_pp + 2.0 * dt_s * s.p_pv + dt_s * dt_s * s.p_vv + q_p
+    p_pv = s.p_pv + dt_s * s.p_vv
+    h = s.heading_rad + heading_change_rad
+    h = xp.where((h >= -np.pi) & (h < np.pi), h, grid.wrap_angle(h))
+    return s._replace(
+        pos_ned=(s.pos_ned + u + dt_s * s.drift_ned_mps).astype(np.float32),
+        p_pp=p_pp.astype(np.float32),
+        p_pv=p_pv.astype(np.float32),
+        p_vv=(s.p_vv + q_v).astype(np.float32),
+        heading_rad=h.astype(np.float32),
+        p_h=(s.p_h + params.heading_step_std_rad**2).astype(np.float32),
+    )
+
+
+def update(
+    state: EstimatorState, fix_pos_ned, fix_heading_rad, fix_valid, params: EstimatorParams
+) -> EstimatorState:
+    """Fuse a fix (position ``(..., 2)``, heading ``(...)``, ``fix_valid`` ``(...)`` bool).
+
+    A stale fix changes nothing. A fresh one is accepted when its Mahalanobis distance is
+    within the gate (or after ``max_rejects`` rejections in a row, when the filter restarts
+    its position at the fix). The update is written ``x' = z - (R / S) nu`` (the same as
+    ``x + (P / S) nu``) so that ``R = 0`` gives ``x' = z`` exactly."""
+    xp = namespace(*state, fix_pos_ned, fix_heading_rad, fix_valid, *params)
+    s = state
+    z = xp.asarray(fix_pos_ned, dtype=np.float32)
+    valid = xp.asarray(fix_valid, dtype=bool)
+
+    # ---- position (2 dof, isotropic) ----
+    r = s.fix_var
+    nu = z - s.pos_ned
+    nu2 = xp.sum(nu * nu, axis=-1)
+    big_s = xp.maximum(s.p_pp + r, _TINY)
+    d2 = nu2 / big_s
+    within = d2 <= params.gate_chi2
+    forced = ~within & (s.rejects + 1 > params.max_rejects)
+    accept = valid & within
+    restart = valid & forced
+    k_v = s.p_pv / big_s
+    upd_pos = z - (r / big_s)[..., None] * nu
+    upd_drift = s.drift_ned_mps + k_v[..., None] * nu
+    upd_pp = s.p_pp * (r / big_s)
+    upd_pv = s.p_pv * (r / big_s)
+    upd_vv = s.p_vv - s.p_pv * k_v
+    # Adapt R from accepted innovations: E[nu nu'] = P + R per axis.
+    r_obs = 0.5 * nu2 - s.p_pp
+    lo, hi = params.fix_std_min_m**2, params.fix_std_max_m**2
+    r_new = xp.clip((1.0 - params.adapt_rate) * r + params.adapt_rate * r_obs, lo, hi)
+    r_new = xp.where(params.adapt_rate > 0.0, r_new, r)
+
+    pos = xp.where(accept[..., None], upd_pos, xp.where(restart[..., None], z, s.pos_ned))
+    drift = xp.where(accept[..., None], upd_drift, s.drift_ned_mps)
+    p_pp = xp.where(accept, upd_pp, xp.where(restart, r, s.p_pp))
+    p_pv = xp.where(accept, upd_pv, xp.where(restart, 0.0, s.p_pv))
+    p_vv = xp.where(accept, upd_vv, s.p_vv)
+    fix_var = xp.where(accept, r_new, r)
+    rejects = xp.where(valid, xp.where(accept | restart, 0, s.rejects + 1), s.rejects)
+
+    # ---- heading (1 dof, wrapped) ----
+    zh = xp.asarray(fix_heading_rad, dtype=np.float32)
+    rh = params.heading_fix_std_rad**2
+    nu_h = grid.wrap_angle(zh - s.heading_rad)
+    s_h = xp.maximum(s.p_h + rh, _TINY)
+    h_within = nu_h * nu_h / s_h <= params.heading_gate_chi2
+    h_forced = ~h_within & (s.heading_rejects + 1 > params.max_rejects)
+    h_new = zh - (rh / s_h) * nu_h
+    h_new = xp.where((h_new >= -np.pi) & (h_new < np.pi), h_new, grid.wrap_angle(h_new))
+    h_accept = h_within | h_forced
+    heading = xp.where(h_accept, h_new, s.heading_rad)
+    p_h = xp.where(h_within, s.p_h * (rh / s_h), xp.where(h_forced, rh, s.p_h))
+    h_rejects = xp.where(h_accept, 0, s.heading_rejects + 1)
+
+    f32 = lambda x: x.astype(np.float32)  # noqa: E731
+    return EstimatorState(
+        pos_ned=f32(pos),
+        drift_ned_mps=f32(drift),
+        p_pp=f32(p_pp),
+        p_pv=f32(p_pv),
+        p_vv=f32(p_vv),
+        fix_var=f32(fix_var),
+        heading_rad=f32(heading),
+        p_h=f32(p_h),
+        rejects=rejects.astype(np.int32),
+        heading_rejects=h_rejects.astype(np.int32),
+    )
+
+
+def estimate(state: EstimatorState, params: EstimatorParams):
+    """``(pos_ned (..., 2), heading_rad (...), pos_std_m (...), heading_std_rad (...))``: the
+    estimate the observation is built from, and its 1-sigma uncertainty per axis (the filter's
+    own plus the assumed fix bias that no filter on these fixes can remove)."""
+    xp = namespace(*state, *params)
+    pos_std = xp.sqrt(state.p_pp + params.bias_std_m**2)
+    return state.pos_ned, state.heading_rad, pos_std.astype(np.float32), xp.sqrt(state.p_h)
+
+
+__all__ = [
+    "EstimatorParams",
+    "EstimatorState",
+    "estimate",
+    "init",
+    "make_params",
+    "passthrough_params",
+    "predict",
+    "update",
+]
