@@ -424,13 +424,14 @@ class FixState(NamedTuple):
     """What the positioning system carries between decisions.
 
     bias_ned (2,) metres (the AR(1) bias); last_fix_ned (2,) (what a dropout reuses);
-    dropout_left () int32 decisions still to drop; have_fix () bool (no dropout before the
-    first fix: there is nothing to reuse)."""
+    dropout_left () int32 decisions still to drop; last_valid () bool, whether the last fix was
+    fresh: a dropout starts only after a fresh fix (none before the first fix: there is
+    nothing to reuse; none straight after one: so a stale run never exceeds N)."""
 
     bias_ned: np.ndarray
     last_fix_ned: np.ndarray
     dropout_left: np.ndarray
-    have_fix: np.ndarray
+    last_valid: np.ndarray
 
 
 def init_fix_state(episode: EpisodeDisturbance) -> FixState:
@@ -474,14 +475,12 @@ def fix_from_draws(u, episode: EpisodeDisturbance, state: FixState, true_pos_ned
 
     in_dropout = state.dropout_left > 0
     n_max = e.dropout_max_steps
-    start = ~in_dropout & state.have_fix & (n_max >= 1) & (u[..., 9] < e.dropout_prob)
+    start = ~in_dropout & state.last_valid & (n_max >= 1) & (u[..., 9] < e.dropout_prob)
     length = xp.minimum(1 + xp.floor(u[..., 10] * n_max), n_max).astype(np.int32)
     dropped = in_dropout | start
     left = xp.where(in_dropout, state.dropout_left - 1, xp.where(start, length - 1, 0))
     fix = xp.where(dropped[..., None], state.last_fix_ned, fresh).astype(np.float32)
-    new_state = FixState(
-        bias.astype(np.float32), fix, left.astype(np.int32), state.have_fix | ~dropped
-    )
+    new_state = FixState(bias.astype(np.float32), fix, left.astype(np.int32), ~dropped)
     return fix, fresh_h.astype(np.float32), ~dropped, new_state
 
 
