@@ -19,11 +19,12 @@ is a handful of scalar operations per vehicle. The heading is a scalar filter on
 Robustness: an update is gated on the Mahalanobis distance of its innovation (2 degrees of
 freedom for the position, 1 for the heading) so a multipath jump of metres is rejected; a
 stale fix (``valid = False``, a dropout) only predicts, so the uncertainty grows; after
-``max_rejects`` consecutive rejections the filter trusts the fix again (re-acquires: it is
-the filter that must be lost, not the fixes). Optionally the fix noise variance adapts to the
-innovations of accepted fixes (``adapt_rate``), since the USBL's accuracy varies by site and
-day. The reported 1-sigma position uncertainty adds the assumed slowly varying fix bias,
-which no filter on these fixes alone can remove; the safety shield inflates its margin by it.
+``max_rejects`` consecutive rejections the filter restarts at the fix, drift forgotten
+(re-acquires: it is the filter that must be lost, not the fixes). Optionally the fix noise
+variance adapts to the innovations of accepted fixes (``adapt_rate``), since the USBL's
+accuracy varies by site and day. The reported 1-sigma position uncertainty adds the assumed
+slowly varying fix bias, which no filter on these fixes alone can remove; the safety shield
+inflates its margin by it.
 
 With :func:`passthrough_params` (zero fix noise, no gate) the estimate is the fix bit for
 bit, so an environment built on the estimate reproduces the noiseless world exactly.
@@ -227,10 +228,14 @@ def update(
     r_new = xp.where(params.adapt_rate > 0.0, r_new, r)
 
     pos = xp.where(accept[..., None], upd_pos, xp.where(restart[..., None], z, s.pos_ned))
-    drift = xp.where(accept[..., None], upd_drift, s.drift_ned_mps)
+    # A restart also forgets the drift: a wrong drift is what usually lost the filter (an
+    # accepted outlier kicks the velocity, and the good fixes after it are gated out).
+    drift = xp.where(
+        accept[..., None], upd_drift, xp.where(restart[..., None], 0.0, s.drift_ned_mps)
+    )
     p_pp = xp.where(accept, upd_pp, xp.where(restart, r, s.p_pp))
     p_pv = xp.where(accept, upd_pv, xp.where(restart, 0.0, s.p_pv))
-    p_vv = xp.where(accept, upd_vv, s.p_vv)
+    p_vv = xp.where(accept, upd_vv, xp.where(restart, params.drift_std_mps**2, s.p_vv))
     fix_var = xp.where(accept, r_new, r)
     rejects = xp.where(valid, xp.where(accept | restart, 0, s.rejects + 1), s.rejects)
 
