@@ -321,12 +321,31 @@ def scale_uniform(u, lo, hi):
 
 # ---- draws ------------------------------------------------------------------------------
 def uniforms(key_or_rng, n: int, shape=()):
-    """``shape + (n,)`` float32 uniforms in [0, 1) from a JAX key or a ``np.random.Generator``."""
+    """``shape + (n,)`` float32 uniforms in [0, 1) from a JAX key or a ``np.random.Generator``.
+
+    On JAX each 32-bit word of ``jax.random.bits`` gives two 16-bit uniforms (``k / 2**16``):
+    threefry is the dearest part of a disturbed env-step on CPU and this halves it. The cost:
+    probabilities resolve to 2**-16 and Box-Muller normals are cut at 4.7 sigma (a 3e-6 tail),
+    both far below anything a harbour test can tell apart. NumPy draws full float32."""
     if isinstance(key_or_rng, np.random.Generator):
         return key_or_rng.random(tuple(shape) + (n,), dtype=np.float32)
     import jax
+    import jax.numpy as jnp
 
-    return jax.random.uniform(key_or_rng, tuple(shape) + (n,))
+    words = jax.random.bits(key_or_rng, tuple(shape) + ((n + 1) // 2,), jnp.uint32)
+    return uniforms_from_bits(words)[..., :n]
+
+
+def uniforms_from_bits(words):
+    """``(..., m)`` uint32 words -> ``(..., 2m)`` float32 uniforms ``k / 2**16`` in [0, 1).
+
+    Lets an env-step draw *one* ``jax.random.bits`` for everything (say word 0 for the
+    reset-pool index, the rest for the disturbances) instead of splitting its key again:
+    under vmap on CPU a split costs more than the 8 words the disturbances need."""
+    xp = namespace(words)
+    halves = xp.stack([words >> 16, words & 0xFFFF], axis=-1)  # interleaved: fuses better
+    halves = xp.reshape(halves, words.shape[:-1] + (2 * words.shape[-1],))
+    return halves.astype(np.float32) * np.float32(1.0 / 65536.0)
 
 
 def _normal_pair(u0, u1):
@@ -564,5 +583,6 @@ __all__ = [
     "step_fix",
     "sweep_value",
     "uniforms",
+    "uniforms_from_bits",
     "validate",
 ]

@@ -136,6 +136,17 @@ def test_scale_uniform_matches_jax_random_uniform_bounds():
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
 
 
+def test_uniforms_from_bits():
+    """Each 32-bit word gives its high then its low 16 bits as k / 2**16 in [0, 1)."""
+    words = np.asarray([[0x00000000, 0xFFFFFFFF], [0x80000001, 0x0001FFFF]], np.uint32)
+    want = np.asarray([[0, 0, 65535, 65535], [32768, 1, 1, 65535]], np.float32) / 65536
+    np.testing.assert_array_equal(D.uniforms_from_bits(words), want)
+    np.testing.assert_array_equal(np.asarray(D.uniforms_from_bits(jnp.asarray(words))), want)
+    u = np.asarray(D.uniforms(jax.random.PRNGKey(0), 15, (4000,)))
+    assert u.shape == (4000, 15) and u.min() >= 0 and u.max() < 1
+    assert abs(u.mean() - 0.5) < 0.005 and abs(u.var() - 1 / 12) < 0.002
+
+
 # ---- statistics match the parameters ----------------------------------------------------
 def _run_fixes(params, b=2000, t=60, seed=0, pos=None):
     rng = np.random.default_rng(seed)
