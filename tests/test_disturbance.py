@@ -361,3 +361,20 @@ def test_sweep_names_and_validation():
         D.make_params(obstacle_count=(5, 7.5))
     with pytest.raises(ValueError, match="is a scalar"):
         D.make_params(bias_tau_s=(1.0, 2.0))
+
+
+def test_jax_key_properties_phase_2_relies_on():
+    """Two properties of JAX's (partitionable) threefry that let the wired env keep today's
+    draws exactly: padding the obstacle scan from K to k_pad keys leaves the first K keys
+    (so the first K slots of a padded layout are today's K-obstacle layout), and word 0 of
+    ``bits(key, (9,))`` is ``bits(key, ())`` (today's reset-pool index), so one draw can
+    serve the pool index and the 16 disturbance uniforms. A JAX upgrade that breaks either
+    fails here first."""
+    key = jax.random.PRNGKey(11)
+    np.testing.assert_array_equal(
+        np.asarray(jax.random.key_data(jax.random.split(key, 10))),
+        np.asarray(jax.random.key_data(jax.random.split(key, 20)[:10])),
+    )
+    one = jax.random.bits(key, (), jnp.uint32)
+    nine = jax.random.bits(key, (1 + 8,), jnp.uint32)
+    assert int(one) == int(nine[0])
