@@ -10,8 +10,10 @@ vehicles in one jitted ``lax.scan``:
   :func:`jaxrov.disturbance.fix_from_draws`, :func:`jaxrov.disturbance.drift_from_draws`,
   :func:`jaxrov.estimator.predict`, ``update`` and ``estimate``, under the ``robust`` ranges.
 
-and reports the throughput an env doing both would keep, ``t_env / (t_env + t_extra)``
-(an estimate: in one fused program XLA may overlap part of it). Usage::
+and reports the throughput an env doing both would keep, ``t_env / (t_env + t_extra)``:
+gross, and net of the per-env key split, the actions and the reset-pool word that the env
+step already pays for (timed alone and subtracted). Estimates: in one fused program XLA may
+overlap part of the work, or lose some fusion. Usage::
 
     python benchmarks/disturbance_overhead.py --num-envs 2048 --steps 100
 """
@@ -98,21 +100,48 @@ def main(argv=None):
         (*_, acc), _ = jax.lax.scan(body, init, jax.random.split(key, t))
         return acc
 
+    @jax.jit
+    def run_keys(key):
+        """What ``run_extra`` shares with the env step: the per-env keys, the actions and
+        the env's own reset-pool word (subtracted from ``run_extra`` for the net figure)."""
+
+        def body(acc, k):
+            ka, ks = jax.random.split(k)
+            turn = jnp.asarray(cfg.action_angles_rad)[
+                jax.random.randint(ka, (n,), 0, cfg.num_actions)
+            ]
+            words = jax.vmap(lambda kk: jax.random.bits(kk, (), jnp.uint32))(
+                jax.random.split(ks, n)
+            )
+            return acc + turn.sum() + (words >> 16).astype(jnp.float32).sum(), None
+
+        acc, _ = jax.lax.scan(body, 0.0, jax.random.split(key, t))
+        return acc
+
     args_extra = (fs0, est0, pos0, head0, ep.current0_ned_mps)
     run_env(jax.random.PRNGKey(1), state0).block_until_ready()  # compile
     run_extra(jax.random.PRNGKey(1), *args_extra).block_until_ready()
-    best_env, best_extra = np.inf, np.inf
+    run_keys(jax.random.PRNGKey(1)).block_until_ready()
+    best_env, best_extra, best_keys = np.inf, np.inf, np.inf
     for r in range(a.repeats):
         t0 = time.perf_counter()
         run_env(jax.random.PRNGKey(2 + r), state0).block_until_ready()
         t1 = time.perf_counter()
         run_extra(jax.random.PRNGKey(2 + r), *args_extra).block_until_ready()
         t2 = time.perf_counter()
+        run_keys(jax.random.PRNGKey(2 + r)).block_until_ready()
+        t3 = time.perf_counter()
         best_env, best_extra = min(best_env, t1 - t0), min(best_extra, t2 - t1)
+        best_keys = min(best_keys, t3 - t2)
+    net = max(best_extra - best_keys, 0.0)
     sps = n * t / best_env
-    print(f"env step:            {best_env:.3f} s for {n} x {t}  ({sps:,.0f} env-steps/s)")
-    print(f"disturbance+filter:  {best_extra:.3f} s  ({best_extra / best_env:.1%} of an env step)")
-    print(f"throughput kept:     {best_env / (best_env + best_extra):.1%} (estimate)")
+    print(f"env step:              {best_env:.3f} s for {n} x {t}  ({sps:,.0f} env-steps/s)")
+    print(f"disturbance+filter:    {best_extra:.3f} s gross, {net:.3f} s net of what the env")
+    print(f"                       step already pays: keys, actions, pool word ({best_keys:.3f} s)")
+    print(
+        f"throughput kept:       {best_env / (best_env + net):.1%} net, "
+        f"{best_env / (best_env + best_extra):.1%} gross (estimates)"
+    )
 
 
 if __name__ == "__main__":
