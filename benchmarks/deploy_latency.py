@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from jaxrov.deploy.imitation import save_constant_policy
+from jaxrov.imitation import save_constant_policy
 from jaxrov.deploy.loop import decide
 from jaxrov.deploy.mission import check_policy_compatible, load_mission
 from jaxrov.deploy.sim import simulated_run

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from jaxrov.deploy import link as L
-from jaxrov.deploy.imitation import save_constant_policy
+from jaxrov.imitation import save_constant_policy
 from jaxrov.deploy.loop import read_log
 from jaxrov.deploy.mission import mission_from_dict
 from jaxrov.deploy.safety import ExitCode

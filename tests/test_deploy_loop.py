@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jaxrov.deploy import link as L
-from jaxrov.deploy.imitation import fit_imitation_policy, save_constant_policy
+from jaxrov.imitation import fit_imitation_policy, save_constant_policy
 from jaxrov.deploy.loop import LoopOptions, read_log
 from jaxrov.deploy.mission import mission_from_dict
 from jaxrov.deploy.report import main as report_main
@@ -43,16 +43,19 @@ def mission(**kw):
 
 @pytest.fixture(scope="module")
 def demo_policy(request, tmp_path_factory):
-    """A small imitation policy fitted in NumPy (~3 s, see jaxrov.deploy.imitation), cached
-    in pytest's cache under a hash of the code that produces it."""
+    """A small imitation policy fitted in NumPy (~3 s, see jaxrov.imitation), cached
+    in pytest's cache under a hash of every module that produces it."""
     import hashlib
 
-    import jaxrov.deploy.imitation as imitation
+    import jaxrov.export
+    import jaxrov.grid
+    import jaxrov.imitation
     import jaxrov.task
 
     kw = dict(seed=0, samples=12000, epochs=8, dagger_rounds=2)
     h = hashlib.sha256(repr(kw).encode())
-    for mod in (imitation, jaxrov.task):
+    # every module that shapes the fitted file: the fitter, the rules, geometry, the format
+    for mod in (jaxrov.imitation, jaxrov.task, jaxrov.grid, jaxrov.export):
         with open(mod.__file__, "rb") as f:
             h.update(f.read())
     try:
@@ -311,7 +314,7 @@ def test_cli_sim_runs_without_jax_and_sigterm_stops_it(tmp_path):
         "threading.Thread(target=kill, daemon=True).start()\n"
         f"rc = run.main(['--sim', '--policy', {str(pol)!r}, '--time-scale', '10', '--quiet',\n"
         f"               '--log', {str(log)!r}])\n"
-        "import jaxrov.deploy.report, jaxrov.deploy.imitation\n"
+        "import jaxrov.deploy.report, jaxrov.imitation\n"
         "print('RC', rc, 'JAX', any(m == 'jax' or m.startswith('jax.') for m in sys.modules))\n"
     )
     r = subprocess.run(

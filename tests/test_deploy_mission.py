@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from jaxrov.deploy.imitation import save_constant_policy
+from jaxrov.imitation import save_constant_policy
 from jaxrov.deploy.loop import decide
 from jaxrov.deploy.mission import (
     MissionError,

@@ -179,7 +179,7 @@ def test_mode_before_engaging_is_not_an_override_but_disarm_after_is():
 def test_signals_stop_with_128_plus_signal(sig, code):
     m = monitor()
     fresh(m, 0.0)
-    m.request_stop(0.1, sig)
+    m.request_stop(sig)
     v = m.evaluate(0.1)
     assert v.command == "stop" and int(v.exit_code) == code
 

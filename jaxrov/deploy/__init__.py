@@ -11,10 +11,12 @@ vehicle (:mod:`~jaxrov.deploy.sim`) so all of it runs and is tested without a ve
 Modules: :mod:`~jaxrov.deploy.mission` (mission file, validation, policy compatibility),
 :mod:`~jaxrov.deploy.safety` (pure failsafe state machine and exit codes),
 :mod:`~jaxrov.deploy.link` (MAVLink connection, ArduSub protocol),
-:mod:`~jaxrov.deploy.loop` (decisions, setpoints, log, shadow run),
-:mod:`~jaxrov.deploy.run` (CLI), :mod:`~jaxrov.deploy.sim` (simulated vehicle),
-:mod:`~jaxrov.deploy.report` (digital-twin figure and statistics),
-:mod:`~jaxrov.deploy.imitation` (a small behaviour-cloned demonstration policy).
+:mod:`~jaxrov.deploy.loop` (decisions, setpoints, shadow run),
+:mod:`~jaxrov.deploy.log` (the JSONL mission log and its live subscribers),
+:mod:`~jaxrov.deploy.run` (CLI), :mod:`~jaxrov.deploy.sim` (simulated vehicle, fault
+injection, link fuzzer), :mod:`~jaxrov.deploy.report` (digital-twin figure and statistics).
+A small behaviour-cloned demonstration policy is fitted outside this package, by
+:mod:`jaxrov.imitation`.
 
 Nothing in this package imports JAX, directly or indirectly (``tests/test_deploy_loop.py``
 checks it in a fresh interpreter), so it runs on a BlueOS companion computer with NumPy and

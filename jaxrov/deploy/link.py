@@ -38,6 +38,7 @@ most boards) and RADIO_STATUS, so check which channel the companion computer use
 from __future__ import annotations
 
 import os
+import socket
 import time
 
 # pymavlink picks MAVLink 1 or 2 from the environment when the dialect is loaded; signing
@@ -72,13 +73,22 @@ POS_IGNORE = 0x007
 VEL_IGNORE = 0x038
 ACC_IGNORE = 0x1C0
 YAW_IGNORE = 0x400
-YAW_RATE_IGNORE = 0x800
 
 MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED  # 32
 MSG_ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE  # 30
 
 #: Our component id: MAV_COMP_ID_ONBOARD_COMPUTER.
 ONBOARD_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+#: The vehicle's autopilot component: MAV_COMP_ID_AUTOPILOT1.
+AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+
+
+def check_id(name: str, value) -> int:
+    """A MAVLink system or component id: an integer 1..255 (0 is the broadcast address).
+    Raises ``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
+        raise ValueError(f"{name} must be an integer 1..255 (a MAVLink id), got {value!r}")
+    return value
 
 
 class LinkError(RuntimeError):
@@ -125,27 +135,35 @@ def _reset_parser(mav) -> None:
     mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
 
-def receive(conn, max_messages: int = 1000) -> list:
+def receive(conn, max_messages: int = 1000, learn_clients: bool = True) -> list:
     """Every message available now on a pymavlink connection (non-blocking), including
     BAD_DATA ones. On UDP each datagram is parsed on its own and any partial frame left at
     its end is dropped: a MAVLink frame never spans datagrams, so a corrupt length byte can
     cost at most its own datagram instead of swallowing the next, valid, frames (pymavlink's
-    stream parser would). Exceptions from corrupt input are counted as BAD_DATA."""
+    stream parser would). Exceptions from corrupt input are counted as BAD_DATA.
+
+    On UDP every message carries the sender's address as ``m._addr`` (None elsewhere). A
+    listening (``udpin``) connection replies to every address it has heard from, as
+    pymavlink does, unless ``learn_clients`` is False (the loop pins the vehicle's)."""
     out = []
     if isinstance(conn, mavutil.mavudp):
         for _ in range(max_messages):
             try:
-                data = conn.recv()
+                data, addr = conn.port.recvfrom(65535)
             except OSError:
                 break
             if not data:
                 break
+            if conn.udp_server and learn_clients:
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
             try:
                 msgs = conn.mav.parse_buffer(data) or []
             except Exception as e:  # noqa: BLE001 - corrupt input is data, not a crash
                 msgs = [mavlink.MAVLink_bad_data(bytearray(data), f"parser error: {e}")]
             _reset_parser(conn.mav)
             for m in msgs:
+                m._addr = addr
                 if m.get_type() != "BAD_DATA":
                     try:
                         conn.post_message(m)
@@ -160,6 +178,7 @@ def receive(conn, max_messages: int = 1000) -> list:
             m = mavlink.MAVLink_bad_data(bytearray(), f"parser error: {e}")
         if m is None:
             break
+        m._addr = None
         out.append(m)
     return out
 
@@ -171,6 +190,14 @@ class VehicleLink:
     ``udpout:192.168.2.2:14550``, ``/dev/ttyACM0``, ``tcp:host:port``). Receiving never
     raises on bad bytes: pymavlink's robust parser turns them into BAD_DATA, which we count
     (:attr:`bad_messages`) and drop.
+
+    The vehicle is pinned: only messages from system ``vehicle_system``, component
+    ``vehicle_component`` (the autopilot) are the vehicle's, and every command is addressed
+    to it. On UDP the vehicle's address is pinned too: with ``udpout`` the address we call,
+    with ``udpin`` the address its first HEARTBEAT came from; datagrams from any other
+    address are dropped (:attr:`foreign_frames`) and nothing is sent anywhere else. Without
+    signing this stops a second sender on the link, not a spoofer that forges the vehicle's
+    address and ids.
     """
 
     def __init__(
@@ -180,7 +207,15 @@ class VehicleLink:
         source_component: int = ONBOARD_COMPONENT,
         signing_key: bytes | None = None,
         baud: int = 115200,
+        vehicle_system: int = 1,
+        vehicle_component: int = AUTOPILOT_COMPONENT,
     ):
+        check_id("source system id", source_system)
+        check_id("source component id", source_component)
+        check_id("vehicle system id", vehicle_system)
+        check_id("vehicle component id", vehicle_component)
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("signing key must be 32 bytes")
         try:
             self.conn = mavutil.mavlink_connection(
                 url,
@@ -192,16 +227,25 @@ class VehicleLink:
         except Exception as e:  # noqa: BLE001 - any failure to open is the same for the user
             raise LinkError(f"cannot open MAVLink connection {url!r}: {e}") from e
         self.url = url
-        self.target_system = 0
-        self.target_component = 0
+        self.target_system = vehicle_system
+        self.target_component = vehicle_component
+        self.pinned = False  # a HEARTBEAT of the vehicle was heard (from its address)
+        self.vehicle_addr = None
         self.bad_messages = 0
         self.signature_rejects = 0
+        self.foreign_frames = 0  # well-formed frames not from the pinned vehicle
+        self.vehicle_signs: bool | None = None  # the vehicle's heartbeats carry a signature
         self.errors = 0
         self.signed = signing_key is not None
         self._t0 = time.monotonic()
+        self._udp = isinstance(self.conn, mavutil.mavudp)
+        if self._udp and not self.conn.udp_server:
+            host, port = self.conn.destination_addr
+            try:
+                self.vehicle_addr = (socket.gethostbyname(host), int(port))
+            except OSError as e:
+                raise LinkError(f"cannot resolve {host!r} in {url!r}: {e}") from e
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise ValueError("signing key must be 32 bytes")
             # allow_unsigned_callback None: unsigned or wrongly signed input is rejected.
             self.conn.setup_signing(
                 signing_key,
@@ -234,31 +278,48 @@ class VehicleLink:
                 time.sleep(min(timeout_s, 0.05))
 
     def poll(self, max_messages: int = 1000) -> list:
-        """Every message available now (non-blocking). Bad bytes are counted, never raised."""
+        """Every message available now (non-blocking) from the vehicle's address (all
+        addresses before a ``udpin`` link has pinned one). Bad bytes are counted, never
+        raised."""
         out = []
-        for m in receive(self.conn, max_messages):
+        for m in receive(self.conn, max_messages, learn_clients=False):
             kind = m.get_type()
             if kind == "BAD_DATA":
                 self.bad_messages += 1
                 if "signature" in str(getattr(m, "reason", "")).lower():
                     self.signature_rejects += 1
                 continue
+            addr = getattr(m, "_addr", None)
+            if self.vehicle_addr is not None and addr is not None and addr != self.vehicle_addr:
+                self.foreign_frames += 1
+                continue
             out.append(m)
         return out
 
     def is_vehicle_heartbeat(self, m) -> bool:
+        """A submarine / ArduPilot HEARTBEAT (from any system)."""
         return (
             m.get_type() == "HEARTBEAT"
             and m.type == mavlink.MAV_TYPE_SUBMARINE
             and m.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
         )
 
-    def lock_target(self, heartbeat) -> None:
-        self.target_system = heartbeat.get_srcSystem()
-        self.target_component = heartbeat.get_srcComponent()
-
     def from_vehicle(self, m) -> bool:
-        return self.target_system == 0 or m.get_srcSystem() == self.target_system
+        """From the pinned system and component id (the address is checked in poll)."""
+        return (
+            m.get_srcSystem() == self.target_system
+            and m.get_srcComponent() == self.target_component
+        )
+
+    def pin(self, heartbeat) -> None:
+        """The vehicle's first HEARTBEAT: pin its address (``udpin``) and reply only there."""
+        self.pinned = True
+        self.vehicle_signs = bool(heartbeat.get_signed())
+        addr = getattr(heartbeat, "_addr", None)
+        if self._udp and self.conn.udp_server and addr is not None:
+            self.vehicle_addr = addr
+            self.conn.clients = {addr}
+            self.conn.clients_last_alive = {addr: time.time()}
 
     # ---- sending -------------------------------------------------------------------
     def time_boot_ms(self) -> int:

@@ -11,28 +11,65 @@ between decisions. Every pass asks :class:`~jaxrov.deploy.safety.SafetyMonitor` 
 sent. The vehicle stops and holds once its track crosses the gate
 (:func:`jaxrov.task.classify` says SUCCESS).
 
-Every run writes a JSONL log (:class:`MissionLog`): a ``start`` record (mission, policy
-info, options), ``telemetry``, ``decision`` (observation, action, probabilities, command,
-compute time), ``command``, ``safety`` transitions, a ``shadow`` record (the same policy on
-the same mission from the same start in the training rules, the digital twin) and an
-``end`` record (exit code, reason).
+The policy decides only at its trained period: a hold (stale or implausible telemetry)
+sends zero velocity and keeps the schedule, and a resume continues the current step's
+command until the next scheduled decision, so there is never more than one decision per
+``decision_period_s`` (within 5 % scheduling jitter). Every command passes one envelope
+check before it is sent (:meth:`MissionRunner._send`): finite, horizontal speed at most
+``speed_mps``, vertical at most ``max_depth_rate_mps``; anything else is sent as a stop.
+
+One pass of :meth:`MissionRunner._fly` is a sequence of small named steps: ingest what the
+link brought (:meth:`~MissionRunner._ingest`, a fix through
+:meth:`~MissionRunner._ingest_fix`), check the gate, ask the safety monitor
+(:meth:`~MissionRunner._verdict`), pick the command for that verdict
+(:meth:`~MissionRunner._command_for`, which calls :meth:`~MissionRunner._decide` at the
+trained period), then heartbeats, re-sends and the status record
+(:meth:`~MissionRunner._keepalive`). :meth:`~MissionRunner._decide` applies the optional
+``action_filter`` (e.g. a safety shield) between the policy and the command.
+
+Every run writes a JSONL log (:class:`~jaxrov.deploy.log.MissionLog`, record kinds and
+fields listed there), with a ``shadow`` record: the same policy on the same mission from the
+same start in the training rules, the digital twin.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 import signal
+import sys
 import time
 
 import numpy as np
 
 from jaxrov import grid, task
-from jaxrov.deploy import link as L
+from jaxrov.deploy.link import (
+    GUIDED,
+    MODE_NAMES,
+    MSG_ATTITUDE,
+    MSG_LOCAL_POSITION_NED,
+    VehicleLink,
+    mavlink,
+)
+from jaxrov.deploy.log import MissionLog, read_log
 from jaxrov.deploy.safety import ExitCode, SafetyLimits, SafetyMonitor, Verdict
 from jaxrov.frames import heading_to_mavlink_yaw, mavlink_yaw_to_heading
+
+__all__ = [
+    "Clock",
+    "Decision",
+    "LoopOptions",
+    "MissionLog",
+    "MissionRunner",
+    "RunResult",
+    "SetupError",
+    "decide",
+    "read_log",
+    "shadow_run",
+]
+
+#: A decision may come this fraction of a period early (scheduling jitter), never earlier.
+DECISION_JITTER = 0.05
 
 
 class Clock:
@@ -56,7 +93,8 @@ class Clock:
 
 @dataclasses.dataclass(frozen=True)
 class Decision:
-    """One decision. obs (D,) float32; action index; heading change and target, rad."""
+    """One decision. obs (D,) float32; action index; heading change and target, rad;
+    the pose it was taken from (``pos_ned`` (2,), ``heading_rad``)."""
 
     obs: np.ndarray
     action: int
@@ -64,6 +102,8 @@ class Decision:
     delta_theta_rad: float
     target_heading_rad: float
     compute_us: float
+    pos_ned: np.ndarray | None = None
+    heading_rad: float | None = None
 
 
 def decide(
@@ -82,7 +122,9 @@ def decide(
     dt_us = (time.perf_counter() - t0) * 1e6
     dtheta = float(config.action_angles_rad[action])
     target = float(grid.wrap_angle(float(heading_rad) + dtheta))
-    return Decision(obs, action, probs, dtheta, target, dt_us)
+    return Decision(
+        obs, action, probs, dtheta, target, dt_us, np.asarray(pos_ned), float(heading_rad)
+    )
 
 
 def shadow_run(
@@ -129,58 +171,6 @@ def shadow_run(
     }
 
 
-def _clean(x):
-    """JSON-safe copy: arrays -> lists, non-finite floats -> None."""
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
-class MissionLog:
-    """JSONL mission log, one record per line, flushed as written (a crash keeps the log)."""
-
-    def __init__(self, path: str | os.PathLike | None):
-        self.path = None if path is None else os.fspath(path)
-        self._f = None
-        if self.path is not None:
-            os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-            self._f = open(self.path, "w", buffering=1)
-
-    def write(self, kind: str, t: float, **fields) -> None:
-        if self._f is None:
-            return
-        rec = {"kind": kind, "t": round(float(t), 4), **fields}
-        self._f.write(json.dumps(_clean(rec)) + "\n")
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-
-
-def read_log(path) -> list[dict]:
-    """The records of a mission log (skips a truncated last line)."""
-    out = []
-    with open(path) as f:
-        for line in f:
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return out
-
-
 @dataclasses.dataclass
 class LoopOptions:
     """arm: send the arming command (else wait for the pilot to arm). dry_run: decide and log
@@ -213,12 +203,14 @@ class MissionRunner:
     """Runs one mission over an open :class:`~jaxrov.deploy.link.VehicleLink`.
 
     ``config`` is the task configuration from
-    :func:`~jaxrov.deploy.mission.check_policy_compatible`.
+    :func:`~jaxrov.deploy.mission.check_policy_compatible`. ``action_filter``, if given, is
+    called as ``action_filter(decision)`` with each :class:`Decision` and returns the action
+    index to fly or None for "no safe action" (that step is flown as a zero-velocity hold).
     Call :meth:`run` once; :meth:`request_stop` may be called from a signal handler."""
 
     def __init__(
         self,
-        link: L.VehicleLink,
+        link: VehicleLink,
         policy,
         mission,
         config: task.CorridorConfig,
@@ -226,71 +218,121 @@ class MissionRunner:
         clock: Clock | None = None,
         log: MissionLog | None = None,
         printer=print,
+        action_filter=None,
     ):
         self.link, self.policy, self.mission, self.config = link, policy, mission, config
         self.opt = options or LoopOptions()
         self.clock = clock or Clock()
         self.log = log or MissionLog(None)
         self.print = printer if self.opt.verbose else (lambda *a, **k: None)
+        self.action_filter = action_filter
         self.safety = SafetyMonitor(SafetyLimits.from_mission(mission), self.clock.now())
         self.obstacles, self.radii = mission.obstacles, mission.radii
         self.acks: dict = {}
-        self.pos3: np.ndarray | None = None  # last LOCAL_POSITION_NED (n, e, d), accepted
-        self.att: tuple | None = None  # (stamp_s, yaw)
+        self.raw_fix: np.ndarray | None = None  # last LOCAL_POSITION_NED (n, e, d), as received
+        self.att: tuple | None = None  # (stamp_s, yaw) of the last ATTITUDE
         self.new_fix = False
         self.other_heartbeats: list = []
+        self.other_vehicles: set = set()  # (sysid, compid) of submarine heartbeats not pinned
         self._signal: int | None = None
         self.decisions = 0
+        self.decision_times: list = []  # mission time of every decision
+        self.guarded = 0  # commands the envelope check replaced by a stop (must stay 0)
         self.finished = False  # set when run() has decided how it ends
         self._state = None
+        self._verdict_now: Verdict | None = None
+        self._found: tuple | None = None  # (mode, armed) before we changed anything
+        self._we_armed = self._we_set_mode = False
+        # flight schedule (mission seconds) and the current step
+        self._next_decision = self._next_setpoint = self._next_hb = self._next_status = 0.0
+        self._cmd = (0.0, 0.0, 0.0)  # the current step's (vn, ve, heading_rad)
+        self._cmd_kind = "motion"
+        self._sent_kind = None
+        self._gate_t: float | None = None
+        self._prev_fix: np.ndarray | None = None
 
     # ---- inputs ----------------------------------------------------------------------
     def request_stop(self, signum: int) -> None:
         self._signal = signum
 
     def _ingest(self, t: float) -> None:
+        """Everything the link brought: vehicle heartbeats, attitude, fixes, ACKs."""
         for m in self.link.poll():
             kind = m.get_type()
             if kind == "HEARTBEAT":
-                if self.link.is_vehicle_heartbeat(m):
-                    if self.link.target_system == 0:
-                        self.link.lock_target(m)
-                    if m.get_srcSystem() == self.link.target_system:
-                        armed = bool(m.base_mode & L.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                        self.safety.heartbeat(t, m.custom_mode, armed)
-                elif m.type not in (L.mavlink.MAV_TYPE_GCS, L.mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
-                    self.other_heartbeats.append((m.type, m.autopilot))
+                self._ingest_heartbeat(t, m)
+            elif not self.link.pinned:
                 continue
-            if not self.link.from_vehicle(m) or self.link.target_system == 0:
+            elif not self.link.from_vehicle(m):
+                self.link.foreign_frames += 1  # another system or component id
                 continue
-            if kind == "ATTITUDE":
+            elif kind == "ATTITUDE":
                 self.att = (m.time_boot_ms * 1e-3, float(m.yaw))
             elif kind == "LOCAL_POSITION_NED":
-                self._position(t, m)
+                self._ingest_fix(t, m)
             elif kind == "COMMAND_ACK":
                 self.acks[int(m.command)] = (int(m.result), t)
 
-    def _position(self, t, m) -> None:
+    def _ingest_heartbeat(self, t: float, m) -> None:
+        if self.link.is_vehicle_heartbeat(m):
+            if not self.link.from_vehicle(m):
+                self.other_vehicles.add((m.get_srcSystem(), m.get_srcComponent()))
+                self.link.foreign_frames += 1
+                return
+            if not self.link.pinned:
+                self.link.pin(m)
+            armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.safety.heartbeat(t, m.custom_mode, armed)
+        elif m.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
+            self.other_heartbeats.append((m.type, m.autopilot))
+
+    def _ingest_fix(self, t: float, m) -> None:
+        """A LOCAL_POSITION_NED with the ATTITUDE of the same moment -> the safety monitor."""
         stamp = m.time_boot_ms * 1e-3
-        pos3 = np.array([m.x, m.y, m.z], np.float64)
+        raw = np.array([m.x, m.y, m.z], np.float64)
+        self.raw_fix = raw
         if self.att is None or abs(self.att[0] - stamp) > self.mission.timeouts.telemetry_stale_s:
             return  # no attitude for this fix: not a complete sample
-        heading = (
-            float(mavlink_yaw_to_heading(self.att[1])) if math.isfinite(self.att[1]) else math.nan
-        )
-        ok = self.safety.telemetry(t, pos3[:2], heading, stamp)
+        yaw = self.att[1]
+        # an out-of-range yaw is passed on unwrapped, so the monitor refuses it
+        heading = float(mavlink_yaw_to_heading(yaw)) if abs(yaw) <= math.pi else yaw
+        ok = self.safety.telemetry(t, raw, heading, stamp)
         if ok:
-            self.pos3 = pos3
             self.new_fix = True
         if self.opt.log_telemetry:
+            extra = {} if ok else {"reason": self.safety.last_reject}
             self.log.write(
-                "telemetry", t, pos_ned=pos3, heading_rad=heading, stamp_s=stamp, accepted=ok
+                "telemetry",
+                t,
+                pos_ned=raw,
+                heading_rad=heading,
+                stamp_s=stamp,
+                accepted=ok,
+                **extra,
             )
+
+    def link_health(self, t: float) -> dict:
+        s, lk = self.safety, self.link
+        return {
+            "telemetry_age_s": None if s.last_fresh_s is None else t - s.last_fresh_s,
+            "heartbeat_age_s": None if s.last_heartbeat_s is None else t - s.last_heartbeat_s,
+            "bad_frames": lk.bad_messages,
+            "foreign_frames": lk.foreign_frames,
+            "rejected_fixes": s.rejected_fixes,
+            "signature_rejects": lk.signature_rejects,
+        }
+
+    def _pose(self) -> dict:
+        return {
+            "pos_ned": self.safety.position_ned,
+            "depth_m": self.safety.depth_m,
+            "heading_rad": self.safety.heading_rad,
+        }
 
     # ---- setup -----------------------------------------------------------------------
     def _pump(self, t_end: float, until, period_s: float = 0.02, action=None) -> bool:
         """Poll (and send our heartbeat) until ``until()`` is true or mission time
-        ``t_end``; ``action(t)`` runs once per mission second (re-sending a request)."""
+        ``t_end``; ``action()`` runs once per mission second (re-sending a request)."""
         next_hb = next_action = self.clock.now()
         while True:
             t = self.clock.now()
@@ -298,7 +340,7 @@ class MissionRunner:
             if self._signal is not None:
                 raise SetupError(
                     ExitCode.SIGTERM if self._signal == signal.SIGTERM else ExitCode.SIGINT,
-                    "stopped by signal during setup (nothing was commanded)",
+                    "stopped by signal during setup (no motion was commanded)",
                 )
             if until():
                 return True
@@ -308,146 +350,238 @@ class MissionRunner:
                 self.link.send_heartbeat()
                 next_hb = t + 1.0
             if action is not None and t >= next_action:
-                action(t)
+                action()
                 next_action = t + 1.0
             self.link.wait(min(period_s, self.clock.to_wall(min(next_hb, t_end) - t) + 1e-3))
 
     def _setup(self) -> None:
-        tmo = self.mission.timeouts
-        t0 = self.clock.now()
-        self.print(f"waiting for an ArduSub HEARTBEAT on {self.link.url} ...")
-        if not self._pump(
-            t0 + tmo.heartbeat_wait_s, lambda: self.safety.last_heartbeat_s is not None
-        ):
-            extra = ""
-            if self.other_heartbeats:
-                mt, ap = self.other_heartbeats[-1]
-                extra = (
-                    f"; heard a HEARTBEAT of MAV_TYPE {mt}, autopilot {ap}, which is not ArduSub"
-                )
-            if self.link.signature_rejects:
-                extra += (
-                    f"; {self.link.signature_rejects} message(s) rejected for a missing or wrong "
-                    "signature: the vehicle must sign with the same key"
-                )
-            raise SetupError(
-                ExitCode.NO_VEHICLE,
-                f"no ArduSub vehicle HEARTBEAT (MAV_TYPE_SUBMARINE, "
-                f"ArduPilot) within {tmo.heartbeat_wait_s} s on {self.link.url}{extra}",
-            )
-        self.print(
-            f"vehicle sysid {self.link.target_system}, mode "
-            f"{L.MODE_NAMES.get(self.safety.custom_mode, self.safety.custom_mode)}, "
-            f"{'armed' if self.safety.armed else 'disarmed'}"
-        )
-        interval = 1.0 / self.mission.telemetry_rate_hz
-
-        def request_streams(_t):
-            for msg_id in (L.MSG_LOCAL_POSITION_NED, L.MSG_ATTITUDE):
-                self.link.request_message_interval(msg_id, interval)
-
-        t1 = self.clock.now()
-        if not self._pump(
-            t1 + tmo.command_s, lambda: self.safety.last_fresh_s is not None, action=request_streams
-        ):
-            raise SetupError(
-                ExitCode.SETUP_REFUSED,
-                f"no plausible LOCAL_POSITION_NED + ATTITUDE telemetry within "
-                f"{tmo.command_s} s after MAV_CMD_SET_MESSAGE_INTERVAL (ArduSub needs "
-                "a position source, e.g. USBL or DVL, and an EKF origin)",
-            )
-        self.log.write(
-            "setup",
-            self.clock.now(),
-            event="telemetry",
-            pos_ned=self.safety.position_ned,
-            heading_rad=self.safety.heading_rad,
-        )
+        """Everything checkable before arming, then (unless a dry run) GUIDED and arming."""
+        self._wait_for_vehicle()
+        self._start_telemetry()
+        self._check_start()
         if self.opt.dry_run:
             self.print("dry run: no mode change, no arming, no motion command will be sent")
             return
-        if not self.safety.armed:
-            if self.opt.arm:
-                self.print("arming (--arm)")
-                ok = self._pump(
-                    self.clock.now() + tmo.command_s,
-                    lambda: bool(self.safety.armed),
-                    action=lambda _t: self.link.request_arm(True),
-                )
-                if not ok:
-                    raise SetupError(
-                        ExitCode.SETUP_REFUSED,
-                        f"vehicle not armed {tmo.command_s} s "
-                        f"after MAV_CMD_COMPONENT_ARM_DISARM ({self._ack_text(400)})",
-                    )
-            else:
-                self.print(f"waiting up to {tmo.arm_wait_s} s for the pilot to arm (or pass --arm)")
-                if not self._pump(
-                    self.clock.now() + tmo.arm_wait_s, lambda: bool(self.safety.armed)
-                ):
-                    raise SetupError(
-                        ExitCode.SETUP_REFUSED,
-                        f"vehicle not armed within {tmo.arm_wait_s} s; arm it or pass --arm",
-                    )
-        if self.safety.custom_mode != L.GUIDED:
-            self.acks.pop(L.mavlink.MAV_CMD_DO_SET_MODE, None)
-            self.print("requesting GUIDED (custom mode 4)")
-
-            def refused():
-                a = self.acks.get(L.mavlink.MAV_CMD_DO_SET_MODE)
-                return a is not None and a[0] not in (
-                    L.mavlink.MAV_RESULT_ACCEPTED,
-                    L.mavlink.MAV_RESULT_IN_PROGRESS,
-                )
-
-            self._pump(
-                self.clock.now() + tmo.command_s,
-                lambda: refused() or self.safety.custom_mode == L.GUIDED,
-                action=lambda _t: self.link.request_mode(L.GUIDED),
-            )
-            if refused():
-                raise SetupError(
-                    ExitCode.SETUP_REFUSED,
-                    f"vehicle refused GUIDED "
-                    f"({self._ack_text(L.mavlink.MAV_CMD_DO_SET_MODE)}); ArduSub "
-                    "needs a position estimate for GUIDED",
-                )
-            if self.safety.custom_mode != L.GUIDED:
-                raise SetupError(
-                    ExitCode.SETUP_REFUSED,
-                    f"GUIDED not confirmed by HEARTBEAT within "
-                    f"{tmo.command_s} s ({self._ack_text(L.mavlink.MAV_CMD_DO_SET_MODE)})",
-                )
+        self._found = (self.safety.custom_mode, bool(self.safety.armed))
+        if self.opt.arm:
+            self._enter_guided()  # before arming: a refusal leaves the vehicle disarmed
+            self._arm()
+        else:
+            self._wait_for_pilot()
+            self._enter_guided()
+        if self.safety.custom_mode != GUIDED:
+            raise SetupError(ExitCode.SETUP_REFUSED, "vehicle left GUIDED during setup")
         if not self.safety.armed:
             raise SetupError(ExitCode.SETUP_REFUSED, "vehicle disarmed during setup")
         self.safety.engage()
-        self.print("GUIDED confirmed from HEARTBEAT.custom_mode: starting the crossing")
+        self.print("GUIDED and armed, confirmed from HEARTBEAT: starting the crossing")
+
+    def _wait_for_vehicle(self) -> None:
+        tmo, lk = self.mission.timeouts, self.link
+        t0 = self.clock.now()
+        self.print(
+            f"waiting for an ArduSub HEARTBEAT from system {lk.target_system}, component "
+            f"{lk.target_component} on {lk.url} ..."
+        )
+        if self._pump(t0 + tmo.heartbeat_wait_s, lambda: self.safety.last_heartbeat_s is not None):
+            self.print(
+                f"vehicle sysid {lk.target_system}, mode "
+                f"{MODE_NAMES.get(self.safety.custom_mode, self.safety.custom_mode)}, "
+                f"{'armed' if self.safety.armed else 'disarmed'}"
+            )
+            return
+        extra = ""
+        if self.other_vehicles:
+            ids = ", ".join(f"system {a} component {b}" for a, b in sorted(self.other_vehicles))
+            extra += (
+                f"; heard ArduSub HEARTBEATs from {ids}, not the pinned vehicle "
+                "(--vehicle-sysid picks the system)"
+            )
+        if self.other_heartbeats:
+            mt, ap = self.other_heartbeats[-1]
+            extra += f"; heard a HEARTBEAT of MAV_TYPE {mt}, autopilot {ap}, which is not ArduSub"
+        if lk.signature_rejects:
+            extra += (
+                f"; {lk.signature_rejects} message(s) rejected for a missing or wrong "
+                "signature: the vehicle must sign with the same key"
+            )
+        if lk.foreign_frames:
+            extra += f"; {lk.foreign_frames} frame(s) from other addresses than {lk.vehicle_addr}"
+        raise SetupError(
+            ExitCode.NO_VEHICLE,
+            f"no ArduSub vehicle HEARTBEAT (MAV_TYPE_SUBMARINE, ArduPilot, system "
+            f"{lk.target_system} component {lk.target_component}) within "
+            f"{tmo.heartbeat_wait_s} s on {lk.url}{extra}",
+        )
+
+    def _start_telemetry(self) -> None:
+        tmo = self.mission.timeouts
+        interval = 1.0 / self.mission.telemetry_rate_hz
+
+        def request_streams():
+            for msg_id in (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE):
+                self.link.request_message_interval(msg_id, interval)
+
+        t1 = self.clock.now()
+        if self._pump(
+            t1 + tmo.command_s, lambda: self.safety.last_fresh_s is not None, action=request_streams
+        ):
+            self.log.write("setup", self.clock.now(), event="telemetry", **self._pose())
+            return
+        if self.link.vehicle_signs and not self.link.signed:
+            why = (
+                "the vehicle signs its messages and rejects our unsigned commands (signing "
+                "mismatch): pass --signing-key with the vehicle's key"
+            )
+        elif self.safety.last_reject is not None:
+            why = f"the last sample was refused: {self.safety.last_reject}"
+        else:
+            why = "ArduSub needs a position source, e.g. USBL or DVL, and an EKF origin"
+        raise SetupError(
+            ExitCode.SETUP_REFUSED,
+            f"no plausible LOCAL_POSITION_NED + ATTITUDE telemetry within {tmo.command_s} s "
+            f"after MAV_CMD_SET_MESSAGE_INTERVAL ({why})",
+        )
+
+    def _check_start(self) -> None:
+        """The start fix against the geofence and the obstacles, before anything is armed."""
+        v = self.safety.start_check()
+        if v is not None:
+            raise SetupError(v.exit_code, f"at the start: {v.reason}; nothing was armed")
+
+    def _enter_guided(self) -> None:
+        if self.safety.custom_mode == GUIDED:
+            return
+        tmo = self.mission.timeouts
+        self.acks.pop(mavlink.MAV_CMD_DO_SET_MODE, None)
+        self.print("requesting GUIDED (custom mode 4)")
+
+        def refused():
+            a = self.acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+            return a is not None and a[0] not in (
+                mavlink.MAV_RESULT_ACCEPTED,
+                mavlink.MAV_RESULT_IN_PROGRESS,
+            )
+
+        self._we_set_mode = True
+        self._pump(
+            self.clock.now() + tmo.command_s,
+            lambda: refused() or self.safety.custom_mode == GUIDED,
+            action=lambda: self.link.request_mode(GUIDED),
+        )
+        if refused():
+            raise SetupError(
+                ExitCode.SETUP_REFUSED,
+                f"vehicle refused GUIDED ({self._ack_text(mavlink.MAV_CMD_DO_SET_MODE)}); "
+                "ArduSub needs a position estimate for GUIDED",
+            )
+        if self.safety.custom_mode != GUIDED:
+            raise SetupError(
+                ExitCode.SETUP_REFUSED,
+                f"GUIDED not confirmed by HEARTBEAT within "
+                f"{tmo.command_s} s ({self._ack_text(mavlink.MAV_CMD_DO_SET_MODE)})",
+            )
+        self.log.write("setup", self.clock.now(), event="guided", **self._pose())
+
+    def _arm(self) -> None:
+        if self.safety.armed:
+            return
+        tmo = self.mission.timeouts
+        self.print("arming (--arm)")
+        self._we_armed = True
+        if not self._pump(
+            self.clock.now() + tmo.command_s,
+            lambda: bool(self.safety.armed),
+            action=lambda: self.link.request_arm(True),
+        ):
+            raise SetupError(
+                ExitCode.SETUP_REFUSED,
+                f"vehicle not armed {tmo.command_s} s after MAV_CMD_COMPONENT_ARM_DISARM "
+                f"({self._ack_text(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)})",
+            )
+        self.log.write("setup", self.clock.now(), event="armed", **self._pose())
+
+    def _wait_for_pilot(self) -> None:
+        if self.safety.armed:
+            return
+        tmo = self.mission.timeouts
+        self.print(f"waiting up to {tmo.arm_wait_s} s for the pilot to arm (or pass --arm)")
+        if not self._pump(self.clock.now() + tmo.arm_wait_s, lambda: bool(self.safety.armed)):
+            raise SetupError(
+                ExitCode.SETUP_REFUSED,
+                f"vehicle not armed within {tmo.arm_wait_s} s; arm it or pass --arm",
+            )
+
+    def _restore(self) -> str:
+        """After a set-up failure: undo what we changed (disarm if we armed, the mode we
+        found if we changed it). Returns what was done, for the reason."""
+        if self.opt.dry_run or self._found is None:
+            return ""
+        mode0, _ = self._found
+        tmo, done = self.mission.timeouts, []
+        self._signal = None  # a second Ctrl-C must not skip the disarm
+        try:
+            if self._we_armed and self.safety.armed:
+                ok = self._pump(
+                    self.clock.now() + tmo.command_s,
+                    lambda: self.safety.armed is False,
+                    action=lambda: self.link.request_arm(False),
+                )
+                done.append("disarmed" if ok else "disarm NOT confirmed")
+            if self._we_set_mode and mode0 is not None and self.safety.custom_mode != mode0:
+                ok = self._pump(
+                    self.clock.now() + tmo.command_s,
+                    lambda: self.safety.custom_mode == mode0,
+                    action=lambda: self.link.request_mode(mode0),
+                )
+                name = MODE_NAMES.get(mode0, mode0)
+                done.append(f"mode {name} restored" if ok else f"mode {name} NOT restored")
+        except SetupError:
+            done.append("interrupted by a signal")
+        if done:
+            self.log.write("setup", self.clock.now(), event="restored", actions=done)
+        return "; ".join(done)
 
     def _ack_text(self, command: int) -> str:
         a = self.acks.get(command)
         if a is None:
             return "no COMMAND_ACK"
-        name = L.mavlink.enums["MAV_RESULT"].get(a[0])
+        name = mavlink.enums["MAV_RESULT"].get(a[0])
         return f"COMMAND_ACK {name.name if name else a[0]}"
 
     # ---- commands --------------------------------------------------------------------
     def _depth_rate(self) -> float:
-        m = self.mission
-        if m.depth_m is None or self.pos3 is None:
+        m, z = self.mission, self.safety.depth_m
+        if m.depth_m is None or z is None:
             return 0.0
         return float(
             np.clip(
-                m.depth_gain_per_s * (m.depth_m - self.pos3[2]),
-                -m.max_depth_rate_mps,
-                m.max_depth_rate_mps,
+                m.depth_gain_per_s * (m.depth_m - z), -m.max_depth_rate_mps, m.max_depth_rate_mps
             )
         )
 
-    def _send(self, t, cmd) -> None:
-        """Send setpoint ``cmd = (vn, ve, yaw_rad)`` (never in a dry run)."""
+    def _envelope(self, cmd) -> tuple:
+        """``(vn, ve, vd, yaw_rad)`` to send for ``cmd = (vn, ve, heading_rad)``: finite,
+        horizontal speed <= ``speed_mps``, vertical <= ``max_depth_rate_mps``; anything
+        else becomes a stop (counted in :attr:`guarded`, which must stay 0)."""
+        m = self.mission
+        vn, ve, heading = (float(c) for c in cmd)
         vd = self._depth_rate()
+        ok = all(math.isfinite(x) for x in (vn, ve, vd, heading))
+        ok = ok and math.hypot(vn, ve) <= m.speed_mps * (1 + 1e-9) + 1e-12
+        ok = ok and abs(vd) <= m.max_depth_rate_mps * (1 + 1e-9) + 1e-12
+        if not ok:
+            self.guarded += 1
+            h = self.safety.heading_rad
+            heading = h if h is not None and math.isfinite(h) else 0.0
+            vn = ve = vd = 0.0
+        return vn, ve, vd, float(heading_to_mavlink_yaw(heading))
+
+    def _send(self, cmd) -> None:
+        """Send setpoint ``cmd = (vn, ve, heading_rad)`` (never in a dry run)."""
+        vn, ve, vd, yaw = self._envelope(cmd)
         if not self.opt.dry_run:
-            self.link.send_velocity_yaw(cmd[0], cmd[1], vd, heading_to_mavlink_yaw(cmd[2]))
+            self.link.send_velocity_yaw(vn, ve, vd, yaw)
 
     def _stop_cmd(self):
         h = self.safety.heading_rad if self.safety.heading_rad is not None else 0.0
@@ -466,144 +600,189 @@ class MissionRunner:
             time_scale=self.clock.time_scale,
             url=self.link.url,
             signed=self.link.signed,
+            vehicle={"system": self.link.target_system, "component": self.link.target_component},
         )
         try:
             self._setup()
         except SetupError as e:
-            return self._end(
-                self.clock.now(), Verdict("none", "stopped", e.reason, e.code), send=False
-            )
+            undone = self._restore()
+            reason = e.reason + (f" (left as found: {undone})" if undone else "")
+            return self._end(self.clock.now(), Verdict("none", "stopped", reason, e.code), False)
         return self._fly()
 
     def _fly(self) -> RunResult:
-        m, cfg = self.mission, self.config
         t = self.clock.now()
         self.safety.start_time_s = t
         start_pos, start_heading = self.safety.position_ned.copy(), float(self.safety.heading_rad)
-        self.log.write(
-            "shadow",
-            t,
-            **shadow_run(self.policy, cfg, self.obstacles, self.radii, start_pos, start_heading),
+        shadow = shadow_run(
+            self.policy, self.config, self.obstacles, self.radii, start_pos, start_heading
         )
-        period, sp_period = m.decision_period_s, 1.0 / m.setpoint_rate_hz
-        next_decision = next_setpoint = next_hb = t
-        prev_fix = start_pos
-        cmd = self._stop_cmd()
-        cmd_kind = "hold"
-        gate_t = None
+        self.log.write("shadow", t, **shadow)
+        self._next_decision = self._next_setpoint = self._next_hb = self._next_status = t
+        self._prev_fix = start_pos
+        self._cmd = self._stop_cmd()
         while True:
             t = self.clock.now()
             self._ingest(t)
             if self._signal is not None:
-                self.safety.request_stop(t, self._signal)
-            if t >= next_hb:
-                self.link.send_heartbeat()
-                next_hb = t + 1.0
+                self.safety.request_stop(self._signal)
             if self.new_fix:
-                self.new_fix = False
-                fix = self.safety.position_ned
-                if gate_t is None:
-                    code = int(
-                        task.classify(
-                            cfg,
-                            prev_fix.astype(np.float32),
-                            fix.astype(np.float32),
-                            self.obstacles,
-                            self.radii,
-                        )
-                    )
-                    if code == task.SUCCESS:
-                        gate_t = t
-                        self.print(f"gate reached at {fix.round(2).tolist()}: stopping and holding")
-                        self.log.write("gate", t, pos_ned=fix)
-                prev_fix = fix
-            v = self.safety.evaluate(t)
-            if self._state != v.state:
-                self.log.write(
-                    "safety",
-                    t,
-                    state=v.state,
-                    reason=v.reason,
-                    exit_code=None if v.exit_code is None else int(v.exit_code),
-                )
-                if self._state is not None:
-                    self.print(f"[{t:7.2f} s] safety: {v.state} ({v.reason})")
-                self._state = v.state
+                self._check_gate(t)
+            v = self._verdict(t)
             if v.terminal:
                 return self._end(t, v, send=v.command == "stop")
-            if gate_t is not None:
-                new, kind = self._stop_cmd(), "gate-hold"
-                if t - gate_t >= self.opt.hold_at_gate_s:
-                    self._send(t, new)
-                    v = self.safety.finish(t, "gate reached: holding", ExitCode.GATE_REACHED)
-                    return self._end(t, v, send=True, gate=True)
-            elif v.command == "hold":
-                new, kind = self._stop_cmd(), "hold"
-                next_decision = t  # decide again as soon as telemetry is usable
-            else:
-                if t >= next_decision:
-                    d = decide(
-                        self.policy,
-                        cfg,
-                        self.obstacles,
-                        self.radii,
-                        self.safety.position_ned,
-                        self.safety.heading_rad,
-                    )
-                    self.decisions += 1
-                    vn, ve = (
-                        m.speed_mps * math.cos(d.target_heading_rad),
-                        m.speed_mps * math.sin(d.target_heading_rad),
-                    )
-                    cmd = (vn, ve, d.target_heading_rad)
-                    self.log.write(
-                        "decision",
-                        t,
-                        index=self.decisions,
-                        pos_ned=self.pos3,
-                        heading_rad=self.safety.heading_rad,
-                        obs=d.obs,
-                        action=d.action,
-                        probs=d.probs,
-                        delta_theta_rad=d.delta_theta_rad,
-                        target_heading_rad=d.target_heading_rad,
-                        command={
-                            "vn": vn,
-                            "ve": ve,
-                            "vd": self._depth_rate(),
-                            "yaw_rad": heading_to_mavlink_yaw(d.target_heading_rad),
-                        },
-                        compute_us=d.compute_us,
-                        dry_run=self.opt.dry_run,
-                    )
-                    next_decision = max(next_decision + period, t + 0.5 * period)
-                    next_setpoint = t  # send the new setpoint now
-                    cmd_kind = None
-                new, kind = cmd, "motion"
-            if kind != cmd_kind:
-                self.log.write(
-                    "command",
-                    t,
-                    mode=kind,
-                    vn=new[0],
-                    ve=new[1],
-                    yaw_rad=new[2],
-                    sent=not self.opt.dry_run,
-                )
-                cmd_kind = kind
-                next_setpoint = t
-            if t >= next_setpoint:
-                self._send(t, new)
-                next_setpoint = t + sp_period
-            nxt = min(next_setpoint, next_hb, next_decision if kind == "motion" else next_setpoint)
+            if self._gate_t is not None and t - self._gate_t >= self.opt.hold_at_gate_s:
+                self._send(self._stop_cmd())
+                v = self.safety.finish(t, "gate reached: holding", ExitCode.GATE_REACHED)
+                return self._end(t, v, send=True, gate=True)
+            cmd, kind = self._command_for(t, v)
+            self._keepalive(t, cmd, kind, v)
+            nxt = min(self._next_setpoint, self._next_hb)
+            if kind == "motion":
+                nxt = min(nxt, self._next_decision)
             self.link.wait(min(0.02, self.clock.to_wall(nxt - t)))
+
+    def _check_gate(self, t: float) -> None:
+        """A new accepted fix: did the track cross the gate since the last one?"""
+        self.new_fix = False
+        fix = self.safety.position_ned
+        if self._gate_t is None:
+            code = int(
+                task.classify(
+                    self.config,
+                    self._prev_fix.astype(np.float32),
+                    fix.astype(np.float32),
+                    self.obstacles,
+                    self.radii,
+                )
+            )
+            if code == task.SUCCESS:
+                self._gate_t = t
+                self.print(f"gate reached at {fix.round(2).tolist()}: stopping and holding")
+                self.log.write("gate", t, pos_ned=fix)
+        self._prev_fix = fix
+
+    def _verdict(self, t: float) -> Verdict:
+        """The safety monitor's verdict now; transitions are logged and printed."""
+        v = self.safety.evaluate(t)
+        if self._state != v.state:
+            self.log.write(
+                "safety",
+                t,
+                state=v.state,
+                reason=v.reason,
+                exit_code=None if v.exit_code is None else int(v.exit_code),
+            )
+            if self._state is not None:
+                self.print(f"[{t:7.2f} s] safety: {v.state} ({v.reason})")
+            self._state = v.state
+        self._verdict_now = v
+        return v
+
+    def _command_for(self, t: float, v: Verdict) -> tuple:
+        """``(cmd, kind)`` for the verdict: a stop at the gate or in a hold (the decision
+        schedule is kept), else the current step's command, decided at the trained period."""
+        if self._gate_t is not None:
+            return self._stop_cmd(), "gate-hold"
+        if v.command == "hold":
+            return self._stop_cmd(), "hold"
+        if t >= self._next_decision:
+            self._decide(t)
+        return self._cmd, self._cmd_kind
+
+    def _decide(self, t: float) -> None:
+        """One decision: observation + policy (:func:`decide`), the action filter, the
+        step's command; the next decision one trained period later."""
+        m, period = self.mission, self.mission.decision_period_s
+        s = self.safety
+        d = decide(
+            self.policy, self.config, self.obstacles, self.radii, s.position_ned, s.heading_rad
+        )
+        action, filtered = d.action, None
+        if self.action_filter is not None:
+            action = self.action_filter(d)
+            filtered = (
+                "kept"
+                if action == d.action
+                else ("no safe action" if action is None else "changed")
+            )
+        if action is None:
+            dtheta = target = None
+            self._cmd, self._cmd_kind = self._stop_cmd(), "hold"
+        else:
+            dtheta = float(self.config.action_angles_rad[int(action)])
+            target = float(grid.wrap_angle(float(s.heading_rad) + dtheta))
+            self._cmd = (m.speed_mps * math.cos(target), m.speed_mps * math.sin(target), target)
+            self._cmd_kind = "motion"
+        self.decisions += 1
+        self.decision_times.append(t)
+        vn, ve, vd, yaw = self._envelope(self._cmd)
+        self.log.write(
+            "decision",
+            t,
+            index=self.decisions,
+            pos_ned=self.raw_fix,
+            heading_rad=s.heading_rad,
+            pose=self._pose(),
+            obs=d.obs,
+            action=None if action is None else int(action),
+            policy_action=d.action,
+            probs=d.probs,
+            delta_theta_rad=dtheta,
+            target_heading_rad=target,
+            command={"vn": vn, "ve": ve, "vd": vd, "yaw_rad": yaw},
+            compute_us=d.compute_us,
+            dry_run=self.opt.dry_run,
+            filtered=filtered,
+            safety={"state": self._verdict_now.state, "reason": self._verdict_now.reason},
+            link=self.link_health(t),
+        )
+        self._next_decision = max(self._next_decision + period, t + (1 - DECISION_JITTER) * period)
+        self._next_setpoint = t  # send the new setpoint now
+        self._sent_kind = None
+
+    def _keepalive(self, t: float, cmd, kind: str, v: Verdict) -> None:
+        """Our heartbeat (1 Hz), the setpoint (on a change, else re-sent at
+        ``setpoint_rate_hz``) and the status record (1 Hz)."""
+        if t >= self._next_hb:
+            self.link.send_heartbeat()
+            self._next_hb = t + 1.0
+        if kind != self._sent_kind:
+            self.log.write(
+                "command",
+                t,
+                mode=kind,
+                vn=cmd[0],
+                ve=cmd[1],
+                yaw_rad=cmd[2],
+                sent=not self.opt.dry_run,
+            )
+            self._sent_kind = kind
+            self._next_setpoint = t
+        if t >= self._next_setpoint:
+            self._send(cmd)
+            self._next_setpoint = t + 1.0 / self.mission.setpoint_rate_hz
+        if t >= self._next_status:
+            vn, ve, vd, yaw = self._envelope(cmd)
+            self.log.write(
+                "status",
+                t,
+                pose=self._pose(),
+                raw_fix=self.raw_fix,
+                command={"mode": kind, "vn": vn, "ve": ve, "vd": vd, "yaw_rad": yaw},
+                safety={"state": v.state, "reason": v.reason},
+                last_exit_reason=self.safety.events[-1][1] if self.safety.events else None,
+                decisions=self.decisions,
+                link=self.link_health(t),
+            )
+            self._next_status = t + 1.0
 
     def _end(self, t, v: Verdict, send: bool, gate: bool = False) -> RunResult:
         self.finished = True
         if send and not self.opt.dry_run and self.safety.engaged:
             stop = self._stop_cmd()
             for _ in range(3):  # UDP may drop one; a zero-velocity setpoint is idempotent
-                self._send(t, stop)
+                self._send(stop)
             self.log.write("command", t, mode="stop", vn=0.0, ve=0.0, yaw_rad=stop[2], sent=True)
         if not self.opt.dry_run and v.command == "release":
             self.print("the pilot has control: no further setpoints are sent")
@@ -619,7 +798,12 @@ class MissionRunner:
             signature_rejects=self.link.signature_rejects,
             link_errors=self.link.errors,
             safety_events=self.safety.events,
+            link=self.link_health(t),
+            guarded_commands=self.guarded,
         )
-        level = "done" if v.exit_code == ExitCode.GATE_REACHED else "stopped"
-        self.print(f"{level}: {v.reason} (exit {int(v.exit_code)} {v.exit_code.name})")
+        line = f"{v.reason} (exit {int(v.exit_code)} {v.exit_code.name})"
+        if v.exit_code == ExitCode.GATE_REACHED:
+            self.print(f"done: {line}")
+        else:  # the reason for a non-zero exit always reaches stderr, even with --quiet
+            print(f"stopped: {line}", file=sys.stderr, flush=True)
         return RunResult(v.exit_code, v.reason, self.decisions, self.log.path, gate)

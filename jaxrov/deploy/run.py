@@ -21,7 +21,7 @@ import sys
 import time
 from urllib.parse import urlparse
 
-from jaxrov.deploy import link as L
+from jaxrov.deploy import link
 from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
 from jaxrov.deploy.mission import MissionError, check_policy_compatible, load_mission, sim_start
 from jaxrov.deploy.safety import ExitCode
@@ -41,7 +41,7 @@ def latest_policy(runs_dir: str = "runs") -> str:
         raise InputError(
             f"no --policy given and no {runs_dir}/*/policy.npz found (searched "
             f"{os.path.abspath(runs_dir)}). Train one, pass --policy FILE, or fit the NumPy "
-            "imitation demo policy: python -m jaxrov.deploy.imitation --out "
+            "imitation demo policy: python -m jaxrov.imitation --out "
             "runs/demo-imitation/policy.npz"
         )
     return max(found, key=os.path.getmtime)
@@ -54,6 +54,15 @@ def _is_loopback(url: str) -> bool:
         "127.0.0.1",
         "localhost",
     )
+
+
+def _mavlink_id(text: str) -> int:
+    try:
+        return link.check_id("a MAVLink id", int(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"a MAVLink system id must be an integer 1..255, got {text!r}"
+        ) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -104,7 +113,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="run all timers this many times faster (only with --sim or a loopback URL)",
     )
     ap.add_argument(
-        "--source-system", type=int, default=1, help="our MAVLink system id (default 1)"
+        "--source-system",
+        type=_mavlink_id,
+        default=1,
+        help="our MAVLink system id, 1..255 (default 1: the vehicle's, as a companion computer)",
+    )
+    ap.add_argument(
+        "--vehicle-sysid",
+        type=_mavlink_id,
+        default=1,
+        help="the vehicle's MAVLink system id, 1..255 (default 1); only its autopilot "
+        "component (1) is listened to and commanded",
     )
     ap.add_argument("--quiet", action="store_true")
     return ap
@@ -125,19 +144,23 @@ def prepare(args) -> tuple:
         mission = load_mission(args.mission)
     except MissionError as e:
         raise InputError(str(e)) from e
+    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input, not a crash
+        raise InputError(f"mission {args.mission}: cannot be read ({type(e).__name__}: {e})") from e
     path = args.policy or latest_policy()
     try:
         policy = NumpyPolicy.load(path)
     except PolicyFileError as e:
         raise InputError(str(e)) from e
+    except Exception as e:  # noqa: BLE001
+        raise InputError(f"policy {path}: cannot be read ({type(e).__name__}: {e})") from e
     try:
         config = check_policy_compatible(mission, policy)
-    except MissionError as e:
+    except (MissionError, ValueError, TypeError) as e:
         raise InputError(f"{path} cannot fly {mission.source}: {e}") from e
     key = None
     if args.signing_key:
         try:
-            key = L.read_signing_key(args.signing_key)
+            key = link.read_signing_key(args.signing_key)
         except ValueError as e:
             raise InputError(str(e)) from e
     return mission, path, policy, config, key
@@ -149,7 +172,7 @@ def main(argv=None) -> int:
     try:
         mission, path, policy, config, key = prepare(args)
     except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e} (exit {int(ExitCode.BAD_INPUT)}; nothing was sent)", file=sys.stderr)
         return int(ExitCode.BAD_INPUT)
     info = policy.meta.get("info", {})
     say(
@@ -179,16 +202,29 @@ def main(argv=None) -> int:
     log_path = args.log or os.path.join(
         "runs", "deploy", time.strftime("%Y%m%d-%H%M%S"), "mission.jsonl"
     )
+    if key is None and not args.sim and not _is_loopback(url):
+        print(
+            f"WARNING: MAVLink signing is OFF on {url}, which is not a loopback link: anyone "
+            "who can reach it can read the telemetry, stop the mission (a forged HEARTBEAT "
+            "ends it) or feed a false position. Use --signing-key on any shared network.",
+            file=sys.stderr,
+            flush=True,
+        )
     try:
-        link = L.VehicleLink(url, source_system=args.source_system, signing_key=key)
-    except (L.LinkError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        vehicle_link = link.VehicleLink(
+            url,
+            source_system=args.source_system,
+            signing_key=key,
+            vehicle_system=args.vehicle_sysid,
+        )
+    except (link.LinkError, ValueError) as e:
+        print(f"error: {e} (exit {int(ExitCode.NO_VEHICLE)})", file=sys.stderr)
         if sim:
             sim.stop()
         return int(ExitCode.NO_VEHICLE)
     log = MissionLog(log_path)
     runner = MissionRunner(
-        link,
+        vehicle_link,
         policy,
         mission,
         config,
@@ -207,7 +243,7 @@ def main(argv=None) -> int:
         try:
             if not args.dry_run and runner.safety.engaged:
                 for _ in range(3):
-                    link.send_velocity_yaw(
+                    vehicle_link.send_velocity_yaw(
                         0.0,
                         0.0,
                         0.0,
@@ -216,13 +252,17 @@ def main(argv=None) -> int:
                         else float(runner.safety.heading_rad),
                     )
         finally:
-            print(f"error: internal error {type(e).__name__}: {e}", file=sys.stderr)
+            print(
+                f"error: internal error {type(e).__name__}: {e} (exit {int(ExitCode.ERROR)}; "
+                "a stop was sent if we had engaged)",
+                file=sys.stderr,
+            )
         return int(ExitCode.ERROR)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
         log.close()
-        link.close()
+        vehicle_link.close()
         if sim:
             sim.stop()
     say(f"mission log: {log_path}  (python -m jaxrov.deploy.report {log_path})")

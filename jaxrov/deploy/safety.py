@@ -29,7 +29,8 @@ Rules, in order of precedence:
 8. otherwise ``motion``.
 
 A position track that jumped is re-acquired only after ``confirm_samples`` consecutive
-samples agree with one another (a genuine re-localisation), never from one sample.
+samples agree with one another (a genuine re-localisation), never from one sample; the same
+holds for a new vehicle clock (see :meth:`SafetyMonitor.telemetry`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ import signal
 import numpy as np
 
 from jaxrov import grid
+
+#: Deepest plausible |z| (m) in LOCAL_POSITION_NED; a BlueROV2 is rated to 300 m.
+MAX_DEPTH_M = 1000.0
 
 
 class ExitCode(enum.IntEnum):
@@ -144,7 +148,13 @@ class SafetyMonitor:
         self.last_fresh_s: float | None = None  # local time of the last accepted sample
         self.position_ned: np.ndarray | None = None  # last accepted (2,)
         self.heading_rad: float | None = None
+        self.depth_m: float | None = None
         self._last_stamp_s: float | None = None  # vehicle time of the last accepted sample
+        self._clock_offset_s = -math.inf  # vehicle time - local time, least-latency estimate
+        self._resync: list = []  # consecutive samples on a new vehicle clock (t, stamp)
+        self.clock_resyncs = 0
+        self.rejected_fixes = 0
+        self.last_reject: str | None = None  # why the last sample was not accepted
         self._implausible_reason: str | None = None
         self._candidate: list = []  # consecutive implausible samples (stamp, pos)
         self._hold_since_s: float | None = None
@@ -180,42 +190,114 @@ class SafetyMonitor:
 
     def telemetry(self, t_s: float, position_ned, heading_rad: float, stamp_s: float) -> bool:
         """A position + heading sample: local receipt time ``t_s``, vehicle time ``stamp_s``
-        (``time_boot_ms / 1000``). Returns True when it was accepted as fresh and plausible.
-        A sample whose vehicle time does not advance is not fresh (frozen telemetry)."""
-        pos = np.asarray(position_ned, np.float64).reshape(-1)[:2]
-        heading = float(heading_rad)
+        (``time_boot_ms / 1000``), ``position_ned`` (n, e, d) or (n, e). Returns True when
+        it was accepted as fresh and plausible; else :attr:`last_reject` says why.
+
+        Every field that reaches the observation or a command must be finite and in range
+        (north, east within 1e5 m, depth within :data:`MAX_DEPTH_M`, heading within +-pi).
+        Timestamps are checked against the local clock: the first sample fixes the offset
+        between the vehicle's clock and ours; a sample stamped more than
+        ``telemetry_stale_s`` ahead of it is rejected (a single far-future frame costs one
+        sample, nothing more), one stamped that far behind is stale. The vehicle's clock is
+        re-synchronised when it restarts (a reboot or ``time_boot_ms`` restart: stamps go
+        backwards) or jumps, once ``confirm_samples`` consecutive samples agree on the new
+        offset. A sample whose vehicle time does not advance is not fresh (frozen)."""
+        lim = self.limits
+        p = np.asarray(position_ned, np.float64).reshape(-1)
+        heading, stamp_s, t_s = float(heading_rad), float(stamp_s), float(t_s)
         if self._last_stamp_s is not None and stamp_s == self._last_stamp_s:
+            self.last_reject = "frozen telemetry (vehicle time did not advance)"
             return False  # the same sample again: frozen telemetry is not fresh telemetry
-        reason = None
-        if pos.shape != (2,) or not np.all(np.isfinite(pos)) or not math.isfinite(heading):
-            reason = "non-finite telemetry"
-        elif np.any(np.abs(pos) > 1e5):
-            reason = f"position {pos.tolist()} out of range"
-        elif self.position_ned is not None:
-            dt = stamp_s - self._last_stamp_s
-            if dt <= 0:
-                reason = f"telemetry time went backwards ({dt:+.3f} s)"
-            else:
-                jump = float(np.linalg.norm(pos - self.position_ned))
-                allowed = self.limits.max_speed_mps * dt + self.limits.jump_tolerance_m
-                if jump > allowed:
-                    reason = f"position jumped {jump:.2f} m in {dt:.2f} s (allowed {allowed:.2f} m)"
+        reason = clock = None
+        resynced = False
+        if p.shape not in ((2,), (3,)):
+            reason = f"position has {p.size} fields"
+        elif not (np.all(np.isfinite(p)) and math.isfinite(heading) and math.isfinite(stamp_s)):
+            bad = [n for n, v in zip("xyz", p, strict=False) if not math.isfinite(v)]
+            bad += [] if math.isfinite(heading) else ["yaw"]
+            bad += [] if math.isfinite(stamp_s) else ["time_boot_ms"]
+            reason = f"non-finite telemetry ({', '.join(bad)})"
+        elif np.any(np.abs(p[:2]) > 1e5):
+            reason = f"position {p[:2].tolist()} out of range"
+        elif len(p) == 3 and abs(p[2]) > MAX_DEPTH_M:
+            reason = f"depth {p[2]:.4g} m out of range (|z| <= {MAX_DEPTH_M} m)"
+        elif abs(heading) > math.pi + 1e-3:
+            reason = f"heading {heading:.4g} rad out of range (-pi..pi)"
+        else:
+            clock = self._check_clock(t_s, stamp_s)
+            if clock == "resync":
+                resynced, clock = True, None
+            reason = clock
+        pos = p if reason is None else None
+        if reason is None and self.position_ned is not None:
+            # elapsed vehicle time; across a clock re-synchronisation, our own clock
+            dt = t_s - self.last_fresh_s if resynced else stamp_s - self._last_stamp_s
+            n = 3 if len(pos) == 3 and self.depth_m is not None else 2
+            prev = np.r_[self.position_ned, [self.depth_m]] if n == 3 else self.position_ned
+            jump = float(np.linalg.norm(pos[:n] - prev))
+            allowed = lim.max_speed_mps * max(dt, 0.0) + lim.jump_tolerance_m
+            if jump > allowed:
+                reason = f"position jumped {jump:.2f} m in {dt:.2f} s (allowed {allowed:.2f} m)"
+                if self._confirm(stamp_s, pos):
+                    self._event(t_s, f"new position track accepted after {reason}")
+                    reason = None
         if reason is not None:
-            if reason.startswith("position jumped") and self._confirm(stamp_s, pos):
-                self._event(t_s, f"new position track accepted after {reason}")
-                reason = None
-            else:
-                if self._implausible_reason is None:
-                    self._event(t_s, f"implausible telemetry: {reason}")
-                self._implausible_reason = reason
-                return False
+            self.rejected_fixes += 1
+            self.last_reject = reason
+            if self._implausible_reason is None:
+                self._event(t_s, f"implausible telemetry: {reason}")
+            self._implausible_reason = reason
+            return False
         self._candidate = []
         self._implausible_reason = None
-        self.position_ned, self.heading_rad = pos, heading
-        self._last_stamp_s = float(stamp_s)
-        self.last_fresh_s = float(t_s)
-        self._check_geofence(t_s)
+        self.last_reject = None
+        self.position_ned, self.heading_rad = pos[:2].copy(), heading
+        if len(pos) == 3:
+            self.depth_m = float(pos[2])
+        self._last_stamp_s = stamp_s
+        self.last_fresh_s = t_s
+        self._clock_offset_s = max(self._clock_offset_s, stamp_s - t_s)
+        self._check_geofence()
         return True
+
+    def _check_clock(self, t_s: float, stamp_s: float) -> str | None:
+        """None (plausible), "resync" (a new vehicle clock confirmed), or why not."""
+        tol = self.limits.telemetry_stale_s
+        offset = stamp_s - t_s
+        if self._clock_offset_s == -math.inf:
+            self._clock_offset_s = offset  # the first sample fixes the offset
+            return None
+        skew = offset - self._clock_offset_s
+        backwards = self._last_stamp_s is not None and stamp_s < self._last_stamp_s
+        if abs(skew) <= tol and not backwards:
+            self._resync = []
+            return None
+        if skew < -tol and not backwards:
+            self._resync = []
+            return f"stale sample (stamped {-skew:.2f} s behind the vehicle clock)"
+        # ahead of the vehicle's clock, or its clock went backwards: a one-off frame, or
+        # a new clock (reboot, time_boot_ms restart) that consecutive samples confirm
+        r = self._resync
+        if r and not (stamp_s > r[-1][1] and abs(offset - (r[-1][1] - r[-1][0])) <= tol):
+            r.clear()
+        r.append((t_s, stamp_s))
+        if len(r) >= self.limits.confirm_samples:
+            self._event(
+                t_s,
+                f"vehicle clock re-synchronised ({skew:+.2f} s: autopilot reboot or "
+                "time_boot_ms restart) after "
+                f"{len(r)} consistent samples",
+            )
+            self._resync = []
+            self._clock_offset_s = offset
+            self.clock_resyncs += 1
+            return "resync"
+        if backwards:
+            return (
+                f"telemetry time went backwards ({stamp_s - self._last_stamp_s:+.3f} s): "
+                "re-synchronising the vehicle clock"
+            )
+        return f"timestamp {skew:+.2f} s ahead of the vehicle clock"
 
     def _confirm(self, stamp_s, pos) -> bool:
         """Track consecutive jumped samples; True once ``confirm_samples`` agree."""
@@ -231,7 +313,7 @@ class SafetyMonitor:
         c.append((stamp_s, pos))
         return len(c) >= self.limits.confirm_samples
 
-    def _check_geofence(self, t_s) -> None:
+    def _check_geofence(self) -> None:
         if self._pending is not None or self._terminal is not None:
             return
         p = self.position_ned
@@ -256,7 +338,12 @@ class SafetyMonitor:
                     ExitCode.OBSTACLE,
                 )
 
-    def request_stop(self, t_s: float, signum: int) -> None:
+    def start_check(self) -> Verdict | None:
+        """Before arming: the stop the first accepted fix already calls for (outside the
+        workspace, inside an obstacle's stop distance), or None."""
+        return self._pending
+
+    def request_stop(self, signum: int) -> None:
         """SIGINT / SIGTERM received."""
         code = ExitCode.SIGTERM if signum == signal.SIGTERM else ExitCode.SIGINT
         if self._terminal is None:

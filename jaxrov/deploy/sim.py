@@ -24,8 +24,16 @@ What it does, as ArduSub does (see :mod:`jaxrov.deploy.link` for the sources che
 
 Fault injection for tests (attributes/methods of :class:`SimulatedSub`): :meth:`kill`,
 ``freeze`` (telemetry stops, heartbeat goes on), ``repeat`` (the same sample is re-sent
-with the same timestamp), ``nan`` (NaN positions), ``jump_ned`` (an offset on reported
-positions), :meth:`pilot_mode` (the pilot switches mode), :meth:`send_raw` (bytes).
+with the same timestamp), ``nan`` (NaN north/east), ``override`` (a field of the reported
+fix, ``x y z yaw``, replaced by a value: NaN, inf, 1e30...), ``jump_ned`` (an offset on
+reported positions), ``clock_offset_s`` (added to ``time_boot_ms``),
+:meth:`restart_clock` (``time_boot_ms`` restarts from 0, as after an autopilot reboot),
+:meth:`future_frame` (one fix stamped far ahead), :meth:`pilot_mode` (the pilot switches
+mode), :meth:`send_as` (a frame packed with any system/component id, sent from the
+vehicle's own address), :meth:`send_raw` (bytes). :class:`SecondSender` is another
+MAVLink peer on another address; :class:`LinkFuzzer` sends random, truncated, bit-flipped,
+MAVLink 1, foreign-id and implausible frames from the vehicle's address. Every setpoint
+that arrives, accepted or not, is kept in ``raw_setpoints`` (the envelope checks).
 Every time in here is *mission* time: wall time multiplied by ``time_scale``.
 """
 
@@ -40,7 +48,7 @@ import time
 
 import numpy as np
 
-from jaxrov.deploy import link as L
+from jaxrov.deploy import link
 from jaxrov.deploy.link import mavlink
 
 GUIDED_VEL_TIMEOUT_S = 3.0  # ArduSub GUIDED_VEL_TIMEOUT_MS
@@ -81,7 +89,7 @@ class SimulatedSub:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
         self.p = params or SimParams()
         self.time_scale = float(time_scale)
-        self.conn = L.mavutil.mavlink_connection(
+        self.conn = link.mavutil.mavlink_connection(
             url, source_system=system_id, source_component=1, dialect="ardupilotmega"
         )
         self.require_signing = signing_key is not None
@@ -90,7 +98,7 @@ class SimulatedSub:
                 signing_key,
                 sign_outgoing=True,
                 allow_unsigned_callback=None,
-                initial_timestamp=L.signing_timestamp(),
+                initial_timestamp=link.signing_timestamp(),
             )
         self.rng = np.random.default_rng(self.p.seed)
         self.lock = threading.Lock()
@@ -98,7 +106,7 @@ class SimulatedSub:
         self.pos = np.asarray(self.p.start_ned, np.float64).copy()
         self.vel = np.zeros(3)
         self.yaw = float(self.p.start_heading_rad)
-        self.custom_mode = L.ARDUSUB_MODES["MANUAL"]
+        self.custom_mode = link.ARDUSUB_MODES["MANUAL"]
         self.armed = False
         self.target_vel = np.zeros(3)
         self.target_yaw: float | None = None
@@ -111,7 +119,11 @@ class SimulatedSub:
         self.freeze = False
         self.repeat = False
         self.nan = False
+        self.override: dict = {}  # field (x, y, z, yaw) -> reported value
         self.jump_ned = np.zeros(2)
+        self.clock_offset_s = 0.0
+        self._boot_s = 0.0  # mission time at which time_boot_ms was 0
+        self._future: list = []  # pending one-off far-future frames (seconds ahead)
         self._killed = False
         self.killed_at_s = None
         self.freeze_at_s = None
@@ -130,11 +142,16 @@ class SimulatedSub:
             "arm_requests": 0,
             "interval_requests": 0,
             "peer_heartbeats": 0,
+            "setpoints_misaddressed": 0,
         }
         self.nonzero_setpoints = 0
         self.peer_heartbeat_types = set()
         self.track = []  # (t, n, e, d, yaw, mode, armed)
         self.setpoint_log = []  # (t, vn, ve, vd, yaw) of every accepted setpoint
+        # (t, vx, vy, vz, yaw, type_mask, target_system, target_component) of every
+        # SET_POSITION_TARGET_LOCAL_NED received, whatever happened to it
+        self.raw_setpoints = []
+        self.system_id = system_id
         self.heartbeat_times = []  # t of every HEARTBEAT sent
         self.mode_log = []  # (t, mode, source) of every mode change
         self._t0_wall = time.monotonic()
@@ -148,7 +165,22 @@ class SimulatedSub:
         return self.conn.port.getsockname()[1]
 
     def time_boot_ms(self, t=None) -> int:
-        return int((self.now() if t is None else t) * 1000) & 0xFFFFFFFF
+        t = self.now() if t is None else t
+        return int(max(0.0, t - self._boot_s + self.clock_offset_s) * 1000) & 0xFFFFFFFF
+
+    def restart_clock(self) -> None:
+        """``time_boot_ms`` restarts from 0 (the clock side of an autopilot reboot)."""
+        self._boot_s = self.now()
+
+    def future_frame(self, ahead_s: float = 3600.0) -> None:
+        """Send one LOCAL_POSITION_NED + ATTITUDE pair stamped ``ahead_s`` in the future."""
+        self._future.append(float(ahead_s))
+
+    def send_as(self, msg, system: int, component: int = 1, mavlink1: bool = False) -> None:
+        """Pack ``msg`` (a pymavlink message object) as system/component, unsigned, and send
+        it from the vehicle's own socket (a spoofer on the vehicle's address)."""
+        mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+        self.send_raw(bytes(msg.pack(mav, force_mavlink1=mavlink1)))
 
     # ---- control of the thread -------------------------------------------------------
     def start(self) -> SimulatedSub:
@@ -178,7 +210,7 @@ class SimulatedSub:
     def pilot_mode(self, mode: int | str) -> None:
         """The pilot switches the mode from the joystick (no ACK goes to the loop)."""
         with self.lock:
-            self.custom_mode = L.ARDUSUB_MODES[mode] if isinstance(mode, str) else int(mode)
+            self.custom_mode = link.ARDUSUB_MODES[mode] if isinstance(mode, str) else int(mode)
             self.mode_log.append((self.now(), self.custom_mode, "pilot"))
 
     def send_raw(self, data: bytes) -> None:
@@ -212,7 +244,7 @@ class SimulatedSub:
                 time.sleep(0.002)
 
     def _receive(self, t):
-        for m in L.receive(self.conn, 200):
+        for m in link.receive(self.conn, 200):
             try:
                 self._handle(t, m)
             except Exception:  # noqa: BLE001
@@ -226,12 +258,12 @@ class SimulatedSub:
 
     def _set_mode(self, mode: int) -> int:
         self.stats["mode_requests"] += 1
-        if mode not in L.MODE_NAMES:
+        if mode not in link.MODE_NAMES:
             return mavlink.MAV_RESULT_UNSUPPORTED
-        if mode == L.GUIDED and not self.p.has_position:
+        if mode == link.GUIDED and not self.p.has_position:
             return mavlink.MAV_RESULT_FAILED  # ModeGuided::init needs position_ok()
         with self.lock:
-            if mode == L.GUIDED and self.custom_mode != L.GUIDED:
+            if mode == link.GUIDED and self.custom_mode != link.GUIDED:
                 self.target_vel[:] = 0.0  # GUIDED starts holding position
                 self.target_yaw = None
             self.custom_mode = mode
@@ -272,7 +304,7 @@ class SimulatedSub:
             elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
                 self.stats["interval_requests"] += 1
                 msg_id, us = int(m.param1), float(m.param2)
-                if msg_id not in (L.MSG_LOCAL_POSITION_NED, L.MSG_ATTITUDE):
+                if msg_id not in (link.MSG_LOCAL_POSITION_NED, link.MSG_ATTITUDE):
                     self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
                     return
                 if us < 0:
@@ -288,8 +320,23 @@ class SimulatedSub:
             self._handle_setpoint(t, m)
 
     def _handle_setpoint(self, t, m):
+        self.raw_setpoints.append(
+            (
+                t,
+                float(m.vx),
+                float(m.vy),
+                float(m.vz),
+                float(m.yaw),
+                int(m.type_mask),
+                int(m.target_system),
+                int(m.target_component),
+            )
+        )
+        if m.target_system not in (0, self.system_id):
+            self.stats["setpoints_misaddressed"] += 1
+            return
         with self.lock:
-            if self.custom_mode != L.GUIDED:
+            if self.custom_mode != link.GUIDED:
                 self.stats["setpoints_ignored_mode"] += 1
                 return
             if m.coordinate_frame not in (
@@ -302,8 +349,8 @@ class SimulatedSub:
                 self.stats["setpoints_ignored_frame"] += 1
                 return
             mask = int(m.type_mask)
-            pos_ignore, vel_ignore = bool(mask & L.POS_IGNORE), bool(mask & L.VEL_IGNORE)
-            acc_ignore, yaw_ignore = bool(mask & L.ACC_IGNORE), bool(mask & L.YAW_IGNORE)
+            pos_ignore, vel_ignore = bool(mask & link.POS_IGNORE), bool(mask & link.VEL_IGNORE)
+            acc_ignore, yaw_ignore = bool(mask & link.ACC_IGNORE), bool(mask & link.YAW_IGNORE)
             if not (pos_ignore and not vel_ignore and acc_ignore):
                 # position targets are not modelled; anything else ArduSub drops silently
                 self.stats["setpoints_ignored_mask"] += 1
@@ -335,7 +382,7 @@ class SimulatedSub:
         n = max(1, int(math.ceil(dt_total / p.physics_dt_s)))
         dt = dt_total / n
         for _ in range(n):
-            guided = self.custom_mode == L.GUIDED and self.armed
+            guided = self.custom_mode == link.GUIDED and self.armed
             if guided and t1 - self.last_setpoint_s > GUIDED_VEL_TIMEOUT_S:
                 self.target_vel = np.zeros(3)  # ArduSub: velocity times out after 3 s
             target = self.target_vel if guided else np.zeros(3)
@@ -373,7 +420,7 @@ class SimulatedSub:
         base = (
             mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         )
-        if self.custom_mode == L.GUIDED:
+        if self.custom_mode == link.GUIDED:
             base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -393,6 +440,12 @@ class SimulatedSub:
     def _send_telemetry(self, t):
         if self.freeze or t < self.dropout_until_s:
             return
+        while self._future:
+            ahead = self._future.pop(0)
+            with self.lock:
+                pos, vel, yaw = self.pos.copy(), self.vel.copy(), self.yaw
+            stamp = self.time_boot_ms(t + ahead)
+            self._send_fix(stamp, pos, vel, yaw, both=True)
         for msg_id, interval in list(self.intervals.items()):
             if t < self._next_send.get(msg_id, 0.0):
                 continue
@@ -406,15 +459,227 @@ class SimulatedSub:
                     if self.nan:
                         pos[:2] = np.nan
                     vel, yaw = self.vel.copy(), self.yaw
+                    for i, k in enumerate("xyz"):
+                        if k in self.override:
+                            pos[i] = self.override[k]
+                    yaw = self.override.get("yaw", yaw)
                 stamp = self.time_boot_ms(t)
                 self._last_tel = (stamp, pos, vel, yaw)
-            try:
-                if msg_id == L.MSG_LOCAL_POSITION_NED:
-                    self.conn.mav.local_position_ned_send(stamp, *pos.tolist(), *vel.tolist())
-                else:
-                    self.conn.mav.attitude_send(stamp, 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
-            except Exception:  # noqa: BLE001
-                pass
+            self._send_fix(stamp, pos, vel, yaw, position=msg_id == link.MSG_LOCAL_POSITION_NED)
+
+    def _send_fix(self, stamp, pos, vel, yaw, position=True, both=False):
+        try:
+            if both or not position:
+                self.conn.mav.attitude_send(stamp, 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
+            if both or position:
+                self.conn.mav.local_position_ned_send(stamp, *pos.tolist(), *vel.tolist())
+        except Exception:  # noqa: BLE001
+            pass
+
+
+class SecondSender:
+    """Another MAVLink peer on another UDP address (a spoofer, a second GCS), sending to
+    ``port`` on 127.0.0.1 as system/component ``system``/``component``."""
+
+    def __init__(self, port: int, system: int = 1, component: int = 1):
+        self.conn = link.mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{port}",
+            source_system=system,
+            source_component=component,
+            dialect="ardupilotmega",
+        )
+        self.sent = 0
+
+    def heartbeat(self, mode: int | str = "MANUAL", armed: bool = True) -> None:
+        mode = link.ARDUSUB_MODES[mode] if isinstance(mode, str) else int(mode)
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        self.conn.mav.heartbeat_send(
+            mavlink.MAV_TYPE_SUBMARINE,
+            mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            base,
+            mode,
+            mavlink.MAV_STATE_ACTIVE,
+        )
+        self.sent += 1
+
+    def fix(self, stamp_ms: int, ned, yaw: float = 0.0) -> None:
+        self.conn.mav.attitude_send(stamp_ms, 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
+        self.conn.mav.local_position_ned_send(stamp_ms, *[float(x) for x in ned], 0.0, 0.0, 0.0)
+        self.sent += 2
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class LinkFuzzer:
+    """Hostile and broken frames from the vehicle's own address (the hardest place: address
+    pinning cannot help there). :meth:`burst` sends one frame of a random kind and counts it
+    in :attr:`sent` by kind:
+
+    * ``random``: random bytes; ``truncated``: a valid frame cut short; ``bitflip``: a valid
+      frame with one to four flipped bits; ``mavlink1``: a valid frame in MAVLink 1;
+    * ``foreign``: HEARTBEAT / fix / ACK frames from another system or component id;
+    * ``implausible``: a fix from the vehicle's ids with a NaN, inf, 1e30 or jumped field,
+      or a time stamp far ahead, far behind or repeated.
+
+    Spoofed vehicle heartbeats with a non-GUIDED mode are left out unless
+    ``spoof_heartbeats``: one of those ends the mission by design (exit 9; without signing,
+    anyone on the link can stop it)."""
+
+    KINDS = ("random", "truncated", "bitflip", "mavlink1", "foreign", "implausible")
+
+    def __init__(self, sim: SimulatedSub, seed: int = 0, spoof_heartbeats: bool = False):
+        self.sim, self.rng = sim, np.random.default_rng(seed)
+        self.spoof_heartbeats = spoof_heartbeats
+        self.sent = {k: 0 for k in self.KINDS}
+
+    def _fix_msgs(self, stamp_ms, pos, yaw):
+        stamp_ms = int(stamp_ms) & 0xFFFFFFFF
+        return [
+            mavlink.MAVLink_attitude_message(stamp_ms, 0.0, 0.0, yaw, 0.0, 0.0, 0.0),
+            mavlink.MAVLink_local_position_ned_message(stamp_ms, *pos, 0.0, 0.0, 0.0),
+        ]
+
+    def _valid(self):
+        sim, r = self.sim, self.rng
+        with sim.lock:
+            pos, yaw = [float(x) for x in sim.pos], float(sim.yaw)
+        stamp = sim.time_boot_ms()
+        choices = self._fix_msgs(stamp, pos, yaw) + [
+            mavlink.MAVLink_command_ack_message(int(r.integers(0, 600)), int(r.integers(0, 10))),
+            mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 19, 3, 3
+            ),
+        ]
+        return choices[int(r.integers(0, len(choices)))]
+
+    def burst(self) -> str:
+        sim, r = self.sim, self.rng
+        kind = self.KINDS[int(r.integers(0, len(self.KINDS)))]
+        mav = mavlink.MAVLink(None, srcSystem=sim.system_id, srcComponent=1)
+        if kind == "random":
+            sim.send_raw(r.integers(0, 256, size=int(r.integers(1, 300)), dtype=np.uint8).tobytes())
+        elif kind in ("truncated", "bitflip"):
+            frame = bytearray(self._valid().pack(mav))
+            if kind == "truncated":
+                frame = frame[: int(r.integers(1, len(frame)))]
+            else:
+                for _ in range(int(r.integers(1, 5))):
+                    frame[int(r.integers(0, len(frame)))] ^= 1 << int(r.integers(0, 8))
+            sim.send_raw(bytes(frame))
+        elif kind == "mavlink1":
+            msg = self._valid()
+            if msg.get_type() == "HEARTBEAT" and not self.spoof_heartbeats:
+                msg = self._fix_msgs(sim.time_boot_ms(), [0.0, 0.0, 0.0], 0.0)[1]
+            sim.send_as(msg, sim.system_id, 1, mavlink1=True)
+        elif kind == "foreign":
+            system = int(r.integers(1, 256))
+            component = int(r.integers(2, 256)) if system == sim.system_id else 1
+            msg = self._valid()
+            sim.send_as(msg, system, component)
+        else:
+            self._implausible()
+        self.sent[kind] += 1
+        return kind
+
+    def _implausible(self):
+        sim, r = self.sim, self.rng
+        with sim.lock:
+            pos, yaw = [float(x) for x in sim.pos], float(sim.yaw)
+        stamp = sim.time_boot_ms()
+        bad = [math.nan, math.inf, -math.inf, 1e30, -1e30]
+        how = int(r.integers(0, 6))
+        if how <= 2:  # a bad value in x, y or z (or yaw)
+            field = int(r.integers(0, 4))
+            value = bad[int(r.integers(0, len(bad)))]
+            if field == 3:
+                yaw = value
+            else:
+                pos[field] = value
+        elif how == 3:  # a jump
+            pos[int(r.integers(0, 2))] += float(r.choice([-1, 1]) * r.uniform(5, 500))
+        elif how == 4:  # far ahead / far behind
+            stamp += int(r.choice([-1, 1]) * r.uniform(5e3, 4e9))
+        else:  # the same stamp as a real one just sent
+            stamp = sim._last_tel[0] if sim._last_tel else stamp
+        for m in self._fix_msgs(stamp, pos, yaw):
+            sim.send_as(m, sim.system_id, 1)
+
+    @property
+    def total(self) -> int:
+        return sum(self.sent.values())
+
+
+def simulated_run(
+    mission,
+    policy,
+    *,
+    time_scale: float = 10.0,
+    params: SimParams | None = None,
+    vehicle_signing_key: bytes | None = None,
+    signing_key: bytes | None = None,
+    options=None,
+    log_path=None,
+    during=None,
+    join_timeout_s: float = 120.0,
+    vehicle_system: int = 1,
+    sim_system: int | None = None,
+    action_filter=None,
+    subscribers=(),
+):
+    """Fly ``policy`` on ``mission`` against a :class:`SimulatedSub` over UDP loopback
+    (127.0.0.1, ephemeral port), the way ``run --sim`` does, for tests and notebooks.
+
+    ``during(sim, runner)`` runs in a second thread alongside the loop (fault injection).
+    The loop pins system ``vehicle_system``; the simulated vehicle is system ``sim_system``
+    (default: the same). ``action_filter`` and ``subscribers`` go to the runner and its log.
+    Returns ``(result, sim, runner)``; the simulated vehicle is stopped."""
+    from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
+    from jaxrov.deploy.mission import check_policy_compatible, sim_start
+
+    config = check_policy_compatible(mission, policy)
+    if params is None:
+        start, heading = sim_start(mission)
+        depth = mission.depth_m or 0.0
+        params = SimParams(start_ned=(start[0], start[1], depth), start_heading_rad=heading)
+    sim = SimulatedSub(
+        "udpin:127.0.0.1:0",
+        params,
+        time_scale=time_scale,
+        signing_key=vehicle_signing_key,
+        system_id=vehicle_system if sim_system is None else sim_system,
+    ).start()
+    vl = link.VehicleLink(
+        f"udpout:127.0.0.1:{sim.local_port}",
+        signing_key=signing_key,
+        vehicle_system=vehicle_system,
+    )
+    log = MissionLog(log_path, subscribers=subscribers)
+    runner = MissionRunner(
+        vl,
+        policy,
+        mission,
+        config,
+        options or LoopOptions(arm=True, verbose=False),
+        clock=Clock(time_scale),
+        log=log,
+        action_filter=action_filter,
+    )
+    worker = None
+    if during is not None:
+        worker = threading.Thread(target=during, args=(sim, runner), daemon=True)
+        worker.start()
+    try:
+        result = runner.run()
+    finally:
+        log.close()
+        vl.close()
+        if worker is not None:
+            worker.join(timeout=join_timeout_s)
+        sim.stop()
+    return result, sim, runner
 
 
 def main(argv=None) -> int:
@@ -475,7 +740,7 @@ def main(argv=None) -> int:
     key = None
     if a.require_signing:
         try:
-            key = L.read_signing_key(a.require_signing)
+            key = link.read_signing_key(a.require_signing)
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 3
@@ -492,58 +757,3 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-
-
-def simulated_run(
-    mission,
-    policy,
-    *,
-    time_scale: float = 10.0,
-    params: SimParams | None = None,
-    vehicle_signing_key: bytes | None = None,
-    signing_key: bytes | None = None,
-    options=None,
-    log_path=None,
-    during=None,
-    join_timeout_s: float = 120.0,
-):
-    """Fly ``policy`` on ``mission`` against a :class:`SimulatedSub` over UDP loopback
-    (127.0.0.1, ephemeral port), the way ``run --sim`` does, for tests and notebooks.
-
-    ``during(sim, runner)`` runs in a second thread alongside the loop (fault injection).
-    Returns ``(result, sim, runner)``; the simulated vehicle is stopped."""
-    from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
-    from jaxrov.deploy.mission import check_policy_compatible, sim_start
-
-    config = check_policy_compatible(mission, policy)
-    if params is None:
-        start, heading = sim_start(mission)
-        depth = mission.depth_m or 0.0
-        params = SimParams(start_ned=(start[0], start[1], depth), start_heading_rad=heading)
-    sim = SimulatedSub(
-        "udpin:127.0.0.1:0", params, time_scale=time_scale, signing_key=vehicle_signing_key
-    ).start()
-    vl = L.VehicleLink(f"udpout:127.0.0.1:{sim.local_port}", signing_key=signing_key)
-    log = MissionLog(log_path)
-    runner = MissionRunner(
-        vl,
-        policy,
-        mission,
-        config,
-        options or LoopOptions(arm=True, verbose=False),
-        clock=Clock(time_scale),
-        log=log,
-    )
-    worker = None
-    if during is not None:
-        worker = threading.Thread(target=during, args=(sim, runner), daemon=True)
-        worker.start()
-    try:
-        result = runner.run()
-    finally:
-        log.close()
-        vl.close()
-        if worker is not None:
-            worker.join(timeout=join_timeout_s)
-        sim.stop()
-    return result, sim, runner

@@ -1,5 +1,8 @@
 """A small demonstration policy fitted by imitation in NumPy (not the paper's PPO policy).
 
+NumPy only (no JAX), outside the vehicle package: the vehicle flies any ``policy.npz``;
+this fits one for demos and tests.
+
 The deployment loop flies any ``policy.npz``; to exercise it end to end before a PPO run
 exists (and in the tests) we fit one here, honestly labelled: an MLP on the paper's
 84-dimensional observation, trained by behaviour cloning plus a few DAgger rounds to copy
@@ -8,7 +11,7 @@ and the boundary rays): turn towards the gate unless the path along that heading
 within a few metres. The student only sees the observation, exactly as a PPO policy would.
 It is saved with :func:`jaxrov.export.save_policy` (``info.kind = "imitation-demo"``).
 
-    python -m jaxrov.deploy.imitation --out runs/demo-imitation/policy.npz
+    python -m jaxrov.imitation --out runs/demo-imitation/policy.npz
 
 It is good enough to cross sparse missions; it is not a substitute for the trained policy
 (its success rate on the paper's 10-obstacle layouts is printed, not assumed).
@@ -205,9 +208,33 @@ def evaluate(config, act, seed: int, num: int, n_obstacles: int) -> dict:
     return {name: float(np.mean(outcome == i)) for i, name in enumerate(task.OUTCOME_NAMES) if i}
 
 
+def save_constant_policy(
+    path, config: CorridorConfig | None = None, action: int | None = None, info: dict | None = None
+) -> str:
+    """A ``policy.npz`` that always picks ``action`` (default: hold heading, the zero turn):
+    zero weights, one bias. For bench tests of the link and the failsafes, where the vehicle
+    must go straight on whatever it sees."""
+    config = config or CorridorConfig()
+    angles = np.asarray(config.action_angles_rad)
+    a = int(np.argmin(np.abs(angles))) if action is None else int(action)
+    if not 0 <= a < config.num_actions:
+        raise ValueError(f"action {a} out of range 0..{config.num_actions - 1}")
+    d = config.observation_size
+    b = np.zeros(config.num_actions, np.float32)
+    b[a] = 5.0
+    return save_policy(
+        path,
+        [(np.zeros((d, config.num_actions), np.float32), b)],
+        np.zeros(d),
+        np.ones(d),
+        config,
+        info={"kind": "constant", "action": a, **(info or {})},
+    )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m jaxrov.deploy.imitation",
+        prog="python -m jaxrov.imitation",
         description="Fit the NumPy imitation demo policy (not PPO).",
     )
     ap.add_argument("--out", default="runs/demo-imitation/policy.npz")
@@ -251,27 +278,3 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-
-
-def save_constant_policy(
-    path, config: CorridorConfig | None = None, action: int | None = None, info: dict | None = None
-) -> str:
-    """A ``policy.npz`` that always picks ``action`` (default: hold heading, the zero turn):
-    zero weights, one bias. For bench tests of the link and the failsafes, where the vehicle
-    must go straight on whatever it sees."""
-    config = config or CorridorConfig()
-    angles = np.asarray(config.action_angles_rad)
-    a = int(np.argmin(np.abs(angles))) if action is None else int(action)
-    if not 0 <= a < config.num_actions:
-        raise ValueError(f"action {a} out of range 0..{config.num_actions - 1}")
-    d = config.observation_size
-    b = np.zeros(config.num_actions, np.float32)
-    b[a] = 5.0
-    return save_policy(
-        path,
-        [(np.zeros((d, config.num_actions), np.float32), b)],
-        np.zeros(d),
-        np.ones(d),
-        config,
-        info={"kind": "constant", "action": a, **(info or {})},
-    )
