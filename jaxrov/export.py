@@ -131,16 +131,53 @@ class NumpyPolicy:
                 data = {k: z[k] for k in z.files}
         except Exception as e:  # noqa: BLE001 - any unreadable file is the same error
             raise PolicyFileError(f"{path} is not a readable policy .npz file ({e})") from e
+        try:
+            return cls._from_arrays(path, data)
+        except PolicyFileError:
+            raise
+        except (TypeError, ValueError, KeyError, IndexError, OverflowError, RecursionError) as e:
+            raise PolicyFileError(f"{path}: malformed policy file ({type(e).__name__}: {e})") from e
+
+    @classmethod
+    def _from_arrays(cls, path: str, data: dict) -> NumpyPolicy:
+        """Check every field of a loaded ``policy.npz`` (see the module docstring)."""
         if "format_version" not in data:
             raise PolicyFileError(f"{path} has no format_version: not a jaxrov policy file")
-        version = int(data["format_version"])
+        fv = data["format_version"]
+        if fv.shape != () or fv.dtype.kind not in "iu":
+            raise PolicyFileError(
+                f"{path}: format_version must be an integer scalar, found {fv.dtype} {fv.shape}"
+            )
+        version = int(fv)
         if version != FORMAT_VERSION:
             raise PolicyFileError(
                 f"{path} has policy format version {version}; this jaxrov "
                 f"reads version {FORMAT_VERSION}. Re-export the policy."
             )
+        if "meta_json" not in data:
+            raise PolicyFileError(f"{path} is missing field 'meta_json'")
+        mj = data["meta_json"]
+        if mj.shape != () or mj.dtype.kind not in "US":
+            raise PolicyFileError(f"{path}: meta_json must be one JSON string, found {mj.dtype}")
         try:
-            meta = json.loads(str(data["meta_json"]))
+            meta = json.loads(str(mj))
+        except (ValueError, RecursionError) as e:
+            raise PolicyFileError(f"{path}: meta_json is not valid JSON ({e})") from e
+        if not isinstance(meta, dict):
+            raise PolicyFileError(
+                f"{path}: meta_json must be a JSON object, got {type(meta).__name__}"
+            )
+        for key in ("config", "spec"):
+            if not isinstance(meta.get(key), dict):
+                raise PolicyFileError(f"{path}: meta_json has no '{key}' object")
+        d = meta["spec"].get("observation_size")
+        if isinstance(d, bool) or not isinstance(d, int) or not 0 < d < 1_000_000:
+            raise PolicyFileError(
+                f"{path}: spec.observation_size must be a positive integer, got {d!r}"
+            )
+        if not isinstance(meta.get("info", {}), dict):
+            raise PolicyFileError(f"{path}: meta_json 'info' must be an object")
+        try:
             n = sum(1 for k in data if k.startswith("actor_w"))
             layers = [(data[f"actor_w{i}"], data[f"actor_b{i}"]) for i in range(n)]
             mean, var, clip = data["obs_mean"], data["obs_var"], data["obs_clip"]
@@ -148,7 +185,17 @@ class NumpyPolicy:
             raise PolicyFileError(f"{path} is missing field {e}") from e
         if n == 0:
             raise PolicyFileError(f"{path} holds no actor layers")
-        d = int(meta["spec"]["observation_size"])
+        arrays = [mean, var, clip] + [a for wb in layers for a in wb]
+        if any(a.dtype.kind not in "fiu" for a in arrays):
+            raise PolicyFileError(f"{path}: weights and statistics must be numeric arrays")
+        for i, (w, b) in enumerate(layers):
+            if w.ndim != 2 or b.shape != (w.shape[1],):
+                raise PolicyFileError(
+                    f"{path}: layer {i} must be a (in, out) kernel and an (out,) bias, "
+                    f"got {w.shape} and {b.shape}"
+                )
+        if clip.shape != () or not np.isfinite(clip) or not clip > 0:
+            raise PolicyFileError(f"{path}: obs_clip must be one positive number, got {clip!r}")
         if mean.shape != (d,) or var.shape != (d,) or layers[0][0].shape[0] != d:
             raise PolicyFileError(
                 f"{path}: observation size mismatch (spec {d}, statistics {mean.shape}, "
@@ -157,7 +204,12 @@ class NumpyPolicy:
         for i in range(1, n):
             if layers[i][0].shape[0] != layers[i - 1][0].shape[1]:
                 raise PolicyFileError(f"{path}: layer {i} input size does not match layer {i - 1}")
-        if np.any(var < 0) or not all(np.all(np.isfinite(a)) for w, b in layers for a in (w, b)):
+        if (
+            not np.all(np.isfinite(mean))
+            or not np.all(np.isfinite(var))
+            or np.any(var < 0)
+            or not all(np.all(np.isfinite(a)) for w, b in layers for a in (w, b))
+        ):
             raise PolicyFileError(f"{path} holds non-finite weights or negative variances")
         try:
             policy = cls(layers, mean, var, clip, meta)

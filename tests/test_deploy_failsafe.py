@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from jaxrov.deploy import link as L
+from jaxrov.deploy import link as deploy_link
 from jaxrov.imitation import save_constant_policy
 from jaxrov.deploy.loop import read_log
 from jaxrov.deploy.mission import mission_from_dict
@@ -150,7 +150,7 @@ def test_pilot_takes_over_and_is_never_fought(straight):
         mission(), straight, time_scale=SCALE, during=after_decisions(2, take_over, watch)
     )
     assert result.exit_code == ExitCode.PILOT_OVERRIDE
-    assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"]
+    assert sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
     assert not [
         m for m in sim.mode_log if m[0] > marks["t"] and m[2] == "command"
     ]  # never switched back

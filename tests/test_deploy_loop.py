@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from jaxrov.deploy import link as L
+from jaxrov.deploy import link as deploy_link
 from jaxrov.imitation import fit_imitation_policy, save_constant_policy
 from jaxrov.deploy.loop import LoopOptions, read_log
 from jaxrov.deploy.mission import mission_from_dict
@@ -94,8 +94,8 @@ def test_gate_reached_with_no_collision_and_a_complete_log(demo_policy, tmp_path
     assert abs(sim.track[-1][3] - 1.0) < 0.3  # depth held near 1 m
     # protocol: streams requested, GUIDED via the command, armed, our heartbeat typed correctly
     assert sim.stats["interval_requests"] >= 2 and sim.stats["arm_requests"] >= 1
-    assert sim.custom_mode == L.GUIDED and sim.armed
-    assert sim.peer_heartbeat_types == {L.mavlink.MAV_TYPE_ONBOARD_CONTROLLER}
+    assert sim.custom_mode == deploy_link.GUIDED and sim.armed
+    assert sim.peer_heartbeat_types == {deploy_link.mavlink.MAV_TYPE_ONBOARD_CONTROLLER}
     assert sim.stats["setpoints_ignored_mask"] == 0 and sim.stats["setpoints_accepted"] > 50
     # re-sent at 10 Hz (>= 5 Hz) between decisions, never near ArduSub's 3 s timeout. Loose
     # bounds on purpose: mission time runs 10x wall time, so a 20 ms scheduler stall on a
@@ -136,11 +136,11 @@ def test_dry_run_sends_no_motion_mode_or_arming_command(straight_policy, tmp_pat
     )
     assert received == 0
     assert sim.stats["mode_requests"] == 0 and sim.stats["arm_requests"] == 0
-    assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"] and not sim.armed
+    assert sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"] and not sim.armed
 
 
 def _garbage_sender(rng, period_s):
-    hb = L.mavlink.MAVLink_heartbeat_message(12, 3, 0, 0, 0, 3)
+    hb = deploy_link.mavlink.MAVLink_heartbeat_message(12, 3, 0, 0, 0, 3)
 
     def garbage(sim, runner):
         frame = bytes(hb.pack(sim.conn.mav))
@@ -211,7 +211,7 @@ def test_signing_with_the_right_key_is_accepted(straight_policy, keys):
         during=stop_after(3),
     )
     assert result.exit_code == ExitCode.SIGINT and result.decisions >= 3
-    assert sim.custom_mode == L.GUIDED and sim.stats["setpoints_accepted"] > 10
+    assert sim.custom_mode == deploy_link.GUIDED and sim.stats["setpoints_accepted"] > 10
     assert sim.stats["rejected_signature"] == 0
 
 
@@ -222,7 +222,7 @@ def test_unsigned_commands_are_rejected_by_a_vehicle_that_requires_signing(strai
     )
     assert result.exit_code == ExitCode.SETUP_REFUSED  # its stream requests were rejected
     assert sim.stats["rejected_signature"] > 0 and sim.stats["interval_requests"] == 0
-    assert sim.stats["setpoints_accepted"] == 0 and sim.custom_mode != L.GUIDED
+    assert sim.stats["setpoints_accepted"] == 0 and sim.custom_mode != deploy_link.GUIDED
 
 
 def test_wrongly_signed_commands_are_rejected(straight_policy, keys):
@@ -241,12 +241,12 @@ def test_signing_key_file_formats(tmp_path):
     (tmp_path / "raw").write_bytes(key)
     (tmp_path / "hex").write_text(key.hex() + "\n")
     (tmp_path / "short").write_bytes(key[:16])
-    assert L.read_signing_key(tmp_path / "raw") == key == L.read_signing_key(tmp_path / "hex")
+    assert deploy_link.read_signing_key(tmp_path / "raw") == key == deploy_link.read_signing_key(tmp_path / "hex")
     with pytest.raises(ValueError, match="32 raw bytes"):
-        L.read_signing_key(tmp_path / "short")
+        deploy_link.read_signing_key(tmp_path / "short")
     import hashlib
 
-    assert L.key_from_passphrase("harbour") == hashlib.sha256(b"harbour").digest()  # MAVProxy
+    assert deploy_link.key_from_passphrase("harbour") == hashlib.sha256(b"harbour").digest()  # MAVProxy
 
 
 def run_cli(*args, timeout=60, **kw):
@@ -360,7 +360,7 @@ def test_guided_refused_without_a_position_estimate(straight_policy):
         params=SimParams(start_ned=(1.0, 6.0, 1.0), has_position=False),
     )
     assert result.exit_code == ExitCode.SETUP_REFUSED and "refused GUIDED" in result.reason
-    assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"] and sim.stats["setpoints_accepted"] == 0
+    assert sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"] and sim.stats["setpoints_accepted"] == 0
 
 
 def test_threads_do_not_leak():

@@ -21,7 +21,9 @@ from jaxrov.task import CorridorConfig
 
 BASE = {
     "workspace_ned": [[0, 0], [0, 20], [25, 20], [25, 0]],
+    "gate_width_m": 8.0,
     "obstacles": [{"ned": [8, 10], "radius_m": 1.5}, {"ned": [15, 5], "radius_m": 1.0}],
+    "depth_m": None,
 }
 
 
@@ -58,7 +60,10 @@ def test_bundled_example_loads_and_fits_a_default_policy(policy):
         ({"speed_mps": float("nan")}, "speed_mps"),
         ({"setpoint_rate_hz": 2}, "3 s"),
         ({"telemetry_rate_hz": 0.5}, "stale"),
-        ({"timeouts": {"telemetry_stale_s": 5.0}}, "shorter than heartbeat_lost_s"),
+        (
+            {"timeouts": {"telemetry_stale_s": 2.0, "heartbeat_lost_s": 2.0}},
+            "shorter than heartbeat_lost_s",
+        ),
         ({"timeouts": {"telemetry_stale": 1.0}}, "unknown timeouts"),
         ({"gate_width_m": 30.0}, "exit side"),
         ({"speed_mps": 2.0}, "max_vehicle_speed_mps"),

@@ -6,11 +6,11 @@ import time
 import numpy as np
 import pytest
 
-from jaxrov.deploy import link as L
+from jaxrov.deploy import link as deploy_link
 from jaxrov.deploy.sim import GUIDED_VEL_TIMEOUT_S, SimParams, SimulatedSub
 
 SCALE = 10.0
-mav = L.mavlink
+mav = deploy_link.mavlink
 
 
 @pytest.fixture
@@ -19,7 +19,7 @@ def pair():
 
     def make(**kw):
         sim = SimulatedSub("udpin:127.0.0.1:0", SimParams(**kw), time_scale=SCALE).start()
-        link = L.VehicleLink(f"udpout:127.0.0.1:{sim.local_port}")
+        link = deploy_link.VehicleLink(f"udpout:127.0.0.1:{sim.local_port}")
         made.append((sim, link))
         return sim, link
 
@@ -53,32 +53,32 @@ def test_heartbeat_mode_ack_and_guided_needs_position(pair):
     sim, link = pair()
     msgs = collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT"))
     hb = first(msgs, "HEARTBEAT")
-    assert link.is_vehicle_heartbeat(hb) and hb.custom_mode == L.ARDUSUB_MODES["MANUAL"]
+    assert link.is_vehicle_heartbeat(hb) and hb.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
-    link.lock_target(hb)
-    link.request_mode(L.GUIDED)
-    msgs = collect(link, sim, 2.5, until=lambda ms: first(ms, "HEARTBEAT", custom_mode=L.GUIDED))
+    link.pin(hb)
+    link.request_mode(deploy_link.GUIDED)
+    msgs = collect(link, sim, 2.5, until=lambda ms: first(ms, "HEARTBEAT", custom_mode=deploy_link.GUIDED))
     ack = first(msgs, "COMMAND_ACK", command=mav.MAV_CMD_DO_SET_MODE)
     assert ack.result == mav.MAV_RESULT_ACCEPTED
-    assert first(msgs, "HEARTBEAT", custom_mode=L.GUIDED) is not None
+    assert first(msgs, "HEARTBEAT", custom_mode=deploy_link.GUIDED) is not None
     # the SET_MODE message path, and the refusal without a position estimate
     sim2, link2 = pair(has_position=False)
-    link2.lock_target(
+    link2.pin(
         first(collect(link2, sim2, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
     )
-    link2.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, L.GUIDED)
+    link2.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, deploy_link.GUIDED)
     msgs = collect(link2, sim2, 1.0, until=lambda ms: first(ms, "COMMAND_ACK"))
     assert first(msgs, "COMMAND_ACK").result == mav.MAV_RESULT_FAILED
-    assert sim2.custom_mode == L.ARDUSUB_MODES["MANUAL"]
+    assert sim2.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
 
 
 def test_message_intervals_are_honoured(pair):
     sim, link = pair()
-    link.lock_target(
+    link.pin(
         first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
     )
-    link.request_message_interval(L.MSG_LOCAL_POSITION_NED, 0.2)  # 5 Hz
-    link.request_message_interval(L.MSG_ATTITUDE, 0.1)  # 10 Hz
+    link.request_message_interval(deploy_link.MSG_LOCAL_POSITION_NED, 0.2)  # 5 Hz
+    link.request_message_interval(deploy_link.MSG_ATTITUDE, 0.1)  # 10 Hz
     msgs = collect(link, sim, 4.0)
     n_pos = sum(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
     n_att = sum(m.get_type() == "ATTITUDE" for m in msgs)
@@ -90,18 +90,18 @@ def test_message_intervals_are_honoured(pair):
 
 
 def guided_armed(sim, link):
-    link.lock_target(
+    link.pin(
         first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
     )
     link.request_arm(True)
-    link.request_mode(L.GUIDED)
+    link.request_mode(deploy_link.GUIDED)
     collect(link, sim, 0.5)
-    assert sim.armed and sim.custom_mode == L.GUIDED
+    assert sim.armed and sim.custom_mode == deploy_link.GUIDED
 
 
 def test_setpoint_type_mask_rules_timeout_and_limits(pair):
     sim, link = pair(start_ned=(0.0, 0.0, 0.0), max_speed_mps=1.0, max_accel_mps2=0.5)
-    link.lock_target(
+    link.pin(
         first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
     )
     link.send_velocity_yaw(0.5, 0.0, 0.0, 0.0)  # MANUAL: ignored
@@ -143,10 +143,10 @@ def test_current_drifts_and_noise_is_on_the_reported_position_only(pair):
         position_noise_m=0.3,
         noise_correlation_s=0.2,
     )
-    link.lock_target(
+    link.pin(
         first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
     )
-    link.request_message_interval(L.MSG_LOCAL_POSITION_NED, 0.1)
+    link.request_message_interval(deploy_link.MSG_LOCAL_POSITION_NED, 0.1)
     t0, e0 = sim.now(), sim.pos[1]
     msgs = collect(link, sim, 5.0)
     drift = (sim.pos[1] - e0) / (sim.now() - t0)

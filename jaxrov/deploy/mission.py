@@ -42,6 +42,7 @@ from jaxrov import grid
 from jaxrov.task import CorridorConfig
 
 EXAMPLE_MISSION = "example.json"
+MAX_MISSION_BYTES = 1 << 20
 
 
 class MissionError(ValueError):
@@ -136,12 +137,22 @@ class Mission:
         return json.loads(json.dumps(d))
 
 
+_REQUIRED = object()
+
+
 def _num(d, key, default, *, lo=None, hi=None, lo_open=False, allow_none=False, where=""):
+    if default is _REQUIRED and key not in d:
+        raise MissionError(f"{where}{key} is required")
     v = d.get(key, default)
     if v is None and allow_none:
         return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise MissionError(f"{where}{key} must be a finite number, got {v!r}")
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    except OverflowError:  # an integer too large for a float
+        ok = False
+    if not ok:
+        shown = repr(v) if not isinstance(v, int) else f"an integer of {len(str(abs(v)))} digits"
+        raise MissionError(f"{where}{key} must be a finite number, got {shown[:80]}")
     v = float(v)
     if lo is not None and (v <= lo if lo_open else v < lo):
         raise MissionError(f"{where}{key} must be {'>' if lo_open else '>='} {lo}, got {v}")
@@ -174,16 +185,54 @@ _TOP_KEYS = {
 }
 
 
+#: Hard bounds on the limits a mission may set: ``(lo, hi)``, seconds / Hz / m / m/s. A
+#: mission can tighten a failsafe, never loosen it past these (README, "Failsafes").
+TIMEOUT_BOUNDS = {
+    # the loop keeps re-sending the last setpoint while telemetry is fresh, so ArduSub's own
+    # 3 s guided-velocity timeout never fires: 2 s of dead reckoning is one 1 m step at 0.5 m/s
+    "telemetry_stale_s": (0.1, 2.0),
+    # after this we stop commanding; ArduSub's GCS failsafe (FS_GCS_TIMEOUT, 5 s default)
+    # covers the other direction (our heartbeats lost)
+    "heartbeat_lost_s": (0.5, 10.0),
+    "hold_max_s": (1.0, 120.0),
+    "heartbeat_wait_s": (1.0, 300.0),
+    "command_s": (0.5, 30.0),
+    "arm_wait_s": (1.0, 600.0),
+    "max_duration_s": (1.0, 3600.0),
+}
+#: (lo, hi) of the other limits: below 5 Hz ArduSub's 3 s guided-velocity timeout is too
+#: close; above 50 Hz the setpoints flood a radio link for nothing.
+SETPOINT_RATE_BOUNDS_HZ = (5.0, 50.0)
+TELEMETRY_RATE_MAX_HZ = 50.0
+MAX_DEPTH_M = 300.0  # a BlueROV2's rated depth
+REQUIRED_FIELDS = ("workspace_ned", "gate_width_m", "obstacles", "depth_m")
+
+
 def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
-    """Validate a mission dictionary (the parsed JSON). Raises :class:`MissionError`."""
+    """Validate a mission dictionary (the parsed JSON). Raises :class:`MissionError`,
+    naming the field, for every malformed or out-of-bounds value."""
+    try:
+        return _mission_from_dict(d, source)
+    except MissionError:
+        raise
+    except (TypeError, ValueError, OverflowError, RecursionError, KeyError, IndexError) as e:
+        raise MissionError(f"{source}: malformed mission ({type(e).__name__}: {e})") from e
+
+
+def _mission_from_dict(d: dict, source: str) -> Mission:
     w = f"{source}: "
     if not isinstance(d, dict):
         raise MissionError(f"{w}a mission must be a JSON object, got {type(d).__name__}")
     unknown = sorted(set(d) - _TOP_KEYS)
     if unknown:
         raise MissionError(f"{w}unknown mission field(s) {unknown}; known: {sorted(_TOP_KEYS)}")
-    if "workspace_ned" not in d:
-        raise MissionError(f"{w}workspace_ned (4 corners [north, east] in metres) is required")
+    missing = [k for k in REQUIRED_FIELDS if k not in d]
+    if missing:
+        raise MissionError(
+            f"{w}required field(s) missing: {missing} (workspace_ned: 4 corners [north, east] "
+            "m; gate_width_m; obstacles: a list, [] for none; depth_m: metres, null to keep "
+            "the current depth)"
+        )
     try:
         ws = grid.validate_convex_quadrilateral(d["workspace_ned"])
     except (ValueError, TypeError) as e:
@@ -230,10 +279,17 @@ def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
         bad = sorted(set(sub) - cls_keys - {"comment"})
         if bad:
             raise MissionError(f"{w}unknown {name} field(s) {bad}; known: {sorted(cls_keys)}")
-    safety_radius = _num(d, "safety_radius_m", 0.5, lo=0.0, where=w)
+    safety_radius = _num(d, "safety_radius_m", 0.5, lo=0.0, hi=5.0, where=w)
     timeouts = Timeouts(
         **{
-            f.name: _num(tmo, f.name, f.default, lo=0.0, lo_open=True, where=f"{w}timeouts.")
+            f.name: _num(
+                tmo,
+                f.name,
+                f.default,
+                lo=TIMEOUT_BOUNDS[f.name][0],
+                hi=TIMEOUT_BOUNDS[f.name][1],
+                where=f"{w}timeouts.",
+            )
             for f in dataclasses.fields(Timeouts)
         }
     )
@@ -242,14 +298,18 @@ def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
             f"{w}timeouts.telemetry_stale_s ({timeouts.telemetry_stale_s}) must be "
             f"shorter than heartbeat_lost_s ({timeouts.heartbeat_lost_s})"
         )
-    setpoint_rate = _num(d, "setpoint_rate_hz", 10.0, lo=0.0, lo_open=True, where=w)
-    if setpoint_rate < 5.0:
+    setpoint_rate = _num(
+        d, "setpoint_rate_hz", 10.0, lo=0.0, lo_open=True, hi=SETPOINT_RATE_BOUNDS_HZ[1], where=w
+    )
+    if setpoint_rate < SETPOINT_RATE_BOUNDS_HZ[0]:
         raise MissionError(
             f"{w}setpoint_rate_hz must be >= 5 (ArduSub drops a guided velocity "
             f"after 3 s without a setpoint; we re-send well inside that), got "
             f"{setpoint_rate}"
         )
-    telemetry_rate = _num(d, "telemetry_rate_hz", 10.0, lo=0.0, lo_open=True, hi=100.0, where=w)
+    telemetry_rate = _num(
+        d, "telemetry_rate_hz", 10.0, lo=0.0, lo_open=True, hi=TELEMETRY_RATE_MAX_HZ, where=w
+    )
     if 1.0 / telemetry_rate >= timeouts.telemetry_stale_s:
         raise MissionError(
             f"{w}telemetry_rate_hz {telemetry_rate} is too slow for "
@@ -272,22 +332,26 @@ def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
     m = Mission(
         name=name,
         workspace_ned=tuple(tuple(float(c) for c in p) for p in ws),
-        gate_width_m=_num(d, "gate_width_m", 8.0, lo=0.0, lo_open=True, where=w),
+        gate_width_m=_num(d, "gate_width_m", _REQUIRED, lo=0.0, lo_open=True, where=w),
         obstacles_ned=tuple(centres),
         obstacle_radii_m=tuple(radii),
-        depth_m=_num(d, "depth_m", None, lo=0.0, allow_none=True, where=w),
+        depth_m=_num(d, "depth_m", _REQUIRED, lo=0.0, hi=MAX_DEPTH_M, allow_none=True, where=w),
         speed_mps=_num(d, "speed_mps", 0.5, lo=0.0, lo_open=True, hi=3.0, where=w),
-        decision_period_s=_num(d, "decision_period_s", 2.0, lo=0.0, lo_open=True, where=w),
+        decision_period_s=_num(d, "decision_period_s", 2.0, lo=0.0, lo_open=True, hi=60.0, where=w),
         safety_radius_m=safety_radius,
-        geofence_margin_m=_num(geo, "margin_m", 2.0, lo=0.0, where=f"{w}geofence."),
-        obstacle_stop_m=_num(geo, "obstacle_stop_m", safety_radius, lo=0.0, where=f"{w}geofence."),
+        geofence_margin_m=_num(geo, "margin_m", 2.0, lo=0.0, hi=10.0, where=f"{w}geofence."),
+        obstacle_stop_m=_num(
+            geo, "obstacle_stop_m", safety_radius, lo=0.0, hi=10.0, where=f"{w}geofence."
+        ),
         timeouts=timeouts,
         setpoint_rate_hz=setpoint_rate,
         telemetry_rate_hz=telemetry_rate,
-        max_vehicle_speed_mps=_num(d, "max_vehicle_speed_mps", 1.5, lo=0.0, lo_open=True, where=w),
-        jump_tolerance_m=_num(d, "jump_tolerance_m", 1.0, lo=0.0, where=w),
-        depth_gain_per_s=_num(d, "depth_gain_per_s", 0.5, lo=0.0, where=w),
-        max_depth_rate_mps=_num(d, "max_depth_rate_mps", 0.2, lo=0.0, where=w),
+        max_vehicle_speed_mps=_num(
+            d, "max_vehicle_speed_mps", 1.5, lo=0.0, lo_open=True, hi=3.0, where=w
+        ),
+        jump_tolerance_m=_num(d, "jump_tolerance_m", 1.0, lo=0.0, hi=10.0, where=w),
+        depth_gain_per_s=_num(d, "depth_gain_per_s", 0.5, lo=0.0, hi=5.0, where=w),
+        max_depth_rate_mps=_num(d, "max_depth_rate_mps", 0.2, lo=0.0, hi=1.0, where=w),
         sim_start_ned=start,
         sim_start_heading_rad=None if heading is None else math.radians(heading),
         source=source,
@@ -313,12 +377,26 @@ def load_mission(path: str | os.PathLike | None = None) -> Mission:
         source = os.fspath(path)
         if not os.path.isfile(source):
             raise MissionError(f"mission file not found: {source}")
-        with open(source) as f:
-            text = f.read()
+        size = os.path.getsize(source)
+        if size > MAX_MISSION_BYTES:
+            raise MissionError(
+                f"{source} is {size} bytes; a mission file is at most {MAX_MISSION_BYTES}"
+            )
+        try:
+            with open(source, "rb") as f:
+                text = f.read().decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise MissionError(f"{source} is not UTF-8 text ({e})") from e
+        except OSError as e:
+            raise MissionError(f"{source} cannot be read ({e})") from e
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
         raise MissionError(f"{source} is not valid JSON ({e})") from e
+    except RecursionError as e:
+        raise MissionError(f"{source} is nested too deeply to be a mission") from e
+    except ValueError as e:  # e.g. an integer with more digits than Python converts
+        raise MissionError(f"{source} is not a valid mission JSON ({e})") from e
     return mission_from_dict(d, source)
 
 
