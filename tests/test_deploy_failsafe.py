@@ -1,18 +1,21 @@
 """Every failsafe by fault injection into the simulated vehicle, over UDP loopback."""
 
 import json
+import math
+import signal
+import threading
 import time
 
 import numpy as np
 import pytest
 
 from jaxrov.deploy import link as deploy_link
-from jaxrov.imitation import save_constant_policy
 from jaxrov.deploy.loop import read_log
 from jaxrov.deploy.mission import mission_from_dict
 from jaxrov.deploy.safety import ExitCode
-from jaxrov.deploy.sim import SimParams, simulated_run
+from jaxrov.deploy.sim import SecondSender, SimParams, simulated_run
 from jaxrov.export import NumpyPolicy
+from jaxrov.imitation import save_constant_policy
 
 SCALE = 10.0
 MISSION = {
@@ -194,3 +197,232 @@ def test_current_and_noise_still_cross(straight):
     final_e = sim.track[-1][2]
     assert final_e > 6.7  # drifted east with the current
     assert not any("jumped" in e for _, e in runner.safety.events)
+
+
+# ---- issue 11: hostile and broken links ----------------------------------------------
+
+
+def envelope_ok(sim, m):
+    """Every setpoint that reached the vehicle is finite and inside the mission's envelope."""
+    raw = np.array([s[1:5] for s in sim.raw_setpoints]).reshape(-1, 4)
+    assert np.all(np.isfinite(raw)), "a non-finite value reached the vehicle"
+    assert np.all(np.hypot(raw[:, 0], raw[:, 1]) <= m.speed_mps + 1e-6)
+    assert np.all(np.abs(raw[:, 2]) <= m.max_depth_rate_mps + 1e-6)
+    # every command is addressed to the pinned vehicle, system 1, autopilot component 1
+    assert {(s[6], s[7]) for s in sim.raw_setpoints} == {(1, 1)}
+
+
+@pytest.mark.parametrize(
+    "field,value,reason",
+    [("z", math.nan, "non-finite"), ("yaw", math.inf, "non-finite"), ("z", 1e30, "depth")],
+)
+def test_a_bad_field_in_a_fix_never_reaches_the_vehicle(straight, tmp_path, field, value, reason):
+    """Issue 11.1: finite x, y with a NaN / inf / 1e30 depth or yaw for 2 s: those fixes are
+    refused (hold), no such value reaches a command, and the crossing completes."""
+    m = mission()
+
+    def inject(sim, runner):
+        when(lambda: runner.decisions >= 2)
+        sim.override = {field: value}
+        t = sim.now()
+        when(lambda: sim.now() > t + 2.0)
+        sim.override = {}
+
+    log = tmp_path / "m.jsonl"
+    result, sim, runner = simulated_run(m, straight, time_scale=SCALE, during=inject, log_path=log)
+    assert result.exit_code == ExitCode.GATE_REACHED
+    assert any(s == "hold" and reason in r for s, r in safety_states(log)), safety_states(log)
+    envelope_ok(sim, m)
+    assert runner.guarded == 0  # nothing had to be caught at the last line either
+    assert abs(sim.track[-1][3] - 1.0) < 0.3  # depth still held
+
+
+def test_one_far_future_frame_costs_one_sample_not_the_mission(straight, tmp_path):
+    """Issue 11.2: a single fix stamped an hour ahead is refused; later real fixes go on."""
+    log = tmp_path / "m.jsonl"
+    result, sim, runner = simulated_run(
+        mission(),
+        straight,
+        time_scale=SCALE,
+        log_path=log,
+        during=after_decisions(2, lambda s: s.future_frame(3600.0)),
+    )
+    assert result.exit_code == ExitCode.GATE_REACHED
+    refused = [r for r in read_log(log) if r["kind"] == "telemetry" and not r["accepted"]]
+    assert any("ahead of the vehicle clock" in r.get("reason", "") for r in refused)
+    assert len(refused) <= 3 and runner.safety.clock_resyncs == 0
+
+
+def test_autopilot_clock_restart_is_resynchronised(straight, tmp_path):
+    """Issue 11.2: time_boot_ms restarts from 0 (reboot): re-synchronised after a few
+    consistent samples, the crossing completes, and 'stale telemetry' is never the reason."""
+    log = tmp_path / "m.jsonl"
+    result, sim, runner = simulated_run(
+        mission(),
+        straight,
+        time_scale=SCALE,
+        log_path=log,
+        during=after_decisions(2, lambda s: s.restart_clock()),
+    )
+    assert result.exit_code == ExitCode.GATE_REACHED
+    assert runner.safety.clock_resyncs == 1
+    assert any("re-synchronised" in e for _, e in runner.safety.events)
+
+
+def test_holds_and_resumes_never_decide_faster_than_trained(straight, tmp_path):
+    """Issue 11.3: a NaN fix twice a second: holds and resumes, but the policy decides at
+    most once per decision period (the resume continues the current step)."""
+    m = mission(
+        timeouts={"heartbeat_wait_s": 3, "command_s": 2, "hold_max_s": 10, "max_duration_s": 14}
+    )
+
+    def flicker(sim, runner):
+        when(lambda: runner.decisions >= 1)
+        while not runner.finished:
+            sim.nan = True
+            t = sim.now()
+            when(lambda t=t: sim.now() > t + 0.1 or runner.finished)
+            sim.nan = False
+            when(lambda t=t: sim.now() > t + 0.5 or runner.finished)
+
+    log = tmp_path / "m.jsonl"
+    result, sim, runner = simulated_run(m, straight, time_scale=SCALE, during=flicker, log_path=log)
+    assert result.exit_code in (ExitCode.GATE_REACHED, ExitCode.MISSION_TIMEOUT)
+    holds = [s for s, _ in safety_states(log)].count("hold")
+    assert holds >= 5  # it did hold and resume many times
+    gaps = np.diff(runner.decision_times)
+    assert len(gaps) >= 3 and gaps.min() >= (1 - 0.05) * m.decision_period_s - 1e-9
+    envelope_ok(sim, m)
+
+
+@pytest.mark.parametrize(
+    "patch,code",
+    [
+        ({"obstacles": [{"ned": [1.2, 6.0], "radius_m": 0.5}]}, ExitCode.OBSTACLE),
+        ({"sim": {"start_ned": [-4, 6], "start_heading_deg": 0}}, ExitCode.GEOFENCE),
+    ],
+)
+def test_a_start_the_geofence_refuses_is_refused_before_arming(straight, patch, code):
+    """Issue 11.4: starting inside an obstacle's stop distance or outside the workspace
+    exits before any mode change or arming."""
+    result, sim, _ = simulated_run(mission(**patch), straight, time_scale=SCALE)
+    assert result.exit_code == code and "at the start" in result.reason
+    assert sim.stats["arm_requests"] == 0 and sim.stats["mode_requests"] == 0
+    assert not sim.armed and sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
+    assert not sim.raw_setpoints
+
+
+def test_refused_guided_leaves_the_vehicle_disarmed(straight):
+    """Issue 11.4: GUIDED is requested before arming, so a refusal leaves it as found."""
+    p = SimParams(start_ned=(1.0, 6.0, 1.0), has_position=False)
+    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE, params=p)
+    assert result.exit_code == ExitCode.SETUP_REFUSED and "refused GUIDED" in result.reason
+    assert not sim.armed and sim.stats["arm_requests"] == 0
+    assert sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
+
+
+def test_refused_arming_restores_the_mode_we_found(straight, tmp_path):
+    p = SimParams(start_ned=(1.0, 6.0, 1.0), arm_refused=True)
+    log = tmp_path / "m.jsonl"
+    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE, params=p, log_path=log)
+    assert result.exit_code == ExitCode.SETUP_REFUSED and "not armed" in result.reason
+    assert not sim.armed and sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
+    assert "MANUAL restored" in result.reason
+    assert not sim.raw_setpoints
+
+
+def test_a_set_up_failure_after_we_armed_disarms(straight):
+    """The pilot switches mode the moment we arm: set-up fails, and we disarm (the pilot's
+    mode is left alone)."""
+
+    def pilot(sim, runner):
+        when(lambda: sim.armed or runner.finished)
+        sim.pilot_mode("STABILIZE")
+
+    result, sim, _ = simulated_run(mission(), straight, time_scale=SCALE, during=pilot)
+    assert result.exit_code == ExitCode.SETUP_REFUSED and "disarmed" in result.reason
+    assert not sim.armed and sim.custom_mode == deploy_link.ARDUSUB_MODES["STABILIZE"]
+    assert not sim.raw_setpoints
+
+
+def _spoof(kind):
+    """Spoofed MANUAL heartbeats (and a false track) during the crossing, every 50 ms wall."""
+
+    def during(sim, runner):
+        when(lambda: runner.decisions >= 2 or runner.finished)
+        hb = deploy_link.mavlink.MAVLink_heartbeat_message(
+            deploy_link.mavlink.MAV_TYPE_SUBMARINE,
+            deploy_link.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            deploy_link.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | deploy_link.mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
+            deploy_link.ARDUSUB_MODES["MANUAL"],
+            4,
+            3,
+        )
+        other = SecondSender(runner.link.local_port) if kind == "second-sender" else None
+        t_end = time.monotonic() + 20
+        while not runner.finished and time.monotonic() < t_end:
+            if kind == "other-component":
+                sim.send_as(hb, 1, 42)
+            elif kind == "other-system":
+                sim.send_as(hb, 2, 1)
+            elif kind == "vehicle-ids":
+                sim.send_as(hb, 1, 1)
+            else:  # another address, the vehicle's ids, and a consistent false track
+                other.heartbeat("MANUAL")
+                other.fix(sim.time_boot_ms(), (6.0, 6.0, 1.0))
+            time.sleep(0.05)
+        if other is not None:
+            other.close()
+
+    return during
+
+
+@pytest.mark.parametrize("kind", ["other-component", "other-system", "second-sender"])
+def test_spoofed_heartbeats_and_tracks_are_ignored(straight, kind):
+    """Issue 11.9: the vehicle is pinned by system id, component id and address."""
+    m = mission(obstacles=[{"ned": [6.0, 8.5], "radius_m": 1.0}])
+    result, sim, runner = simulated_run(m, straight, time_scale=SCALE, during=_spoof(kind))
+    assert result.exit_code == ExitCode.GATE_REACHED, result.reason
+    assert runner.link.foreign_frames > 10
+    envelope_ok(sim, m)
+
+
+def test_without_signing_a_forged_vehicle_heartbeat_stops_the_mission(straight):
+    """What is NOT guaranteed without signing: a frame forged with the vehicle's address and
+    ids is the vehicle's. It can stop the mission (here: exit 9), never make it command
+    beyond its envelope."""
+    m = mission()
+    result, sim, _ = simulated_run(m, straight, time_scale=SCALE, during=_spoof("vehicle-ids"))
+    assert result.exit_code == ExitCode.PILOT_OVERRIDE
+    envelope_ok(sim, m)
+
+
+def test_with_signing_a_forged_vehicle_heartbeat_is_rejected(straight):
+    key = bytes(range(32))
+
+    def during(sim, runner):
+        _spoof("vehicle-ids")(sim, runner)
+
+    def stop_later(sim, runner):
+        threading.Thread(target=during, args=(sim, runner), daemon=True).start()
+        when(lambda: runner.decisions >= 5 or runner.finished)
+        runner.request_stop(signal.SIGINT)
+
+    result, sim, runner = simulated_run(
+        mission(),
+        straight,
+        time_scale=SCALE,
+        vehicle_signing_key=key,
+        signing_key=key,
+        during=stop_later,
+    )
+    assert result.exit_code == ExitCode.SIGINT and result.decisions >= 5
+    assert runner.link.signature_rejects > 10
+
+
+def test_a_vehicle_with_another_system_id_is_not_taken(straight):
+    m = mission(timeouts={"heartbeat_wait_s": 2, "command_s": 2})
+    result, sim, _ = simulated_run(m, straight, time_scale=SCALE, sim_system=2)
+    assert result.exit_code == ExitCode.NO_VEHICLE and "system 2 component 1" in result.reason
+    assert sim.stats["mode_requests"] == 0 and sim.stats["interval_requests"] == 0

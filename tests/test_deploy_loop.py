@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from jaxrov.deploy import link as deploy_link
-from jaxrov.imitation import fit_imitation_policy, save_constant_policy
 from jaxrov.deploy.loop import LoopOptions, read_log
 from jaxrov.deploy.mission import mission_from_dict
 from jaxrov.deploy.report import main as report_main
@@ -20,6 +19,7 @@ from jaxrov.deploy.report import summarise
 from jaxrov.deploy.safety import ExitCode
 from jaxrov.deploy.sim import simulated_run
 from jaxrov.export import NumpyPolicy, save_policy
+from jaxrov.imitation import fit_imitation_policy, save_constant_policy
 from jaxrov.task import CorridorConfig
 
 SCALE = 10.0  # every timer 10x faster than real time (mission time = 10 x wall time)
@@ -241,12 +241,18 @@ def test_signing_key_file_formats(tmp_path):
     (tmp_path / "raw").write_bytes(key)
     (tmp_path / "hex").write_text(key.hex() + "\n")
     (tmp_path / "short").write_bytes(key[:16])
-    assert deploy_link.read_signing_key(tmp_path / "raw") == key == deploy_link.read_signing_key(tmp_path / "hex")
+    assert (
+        deploy_link.read_signing_key(tmp_path / "raw")
+        == key
+        == deploy_link.read_signing_key(tmp_path / "hex")
+    )
     with pytest.raises(ValueError, match="32 raw bytes"):
         deploy_link.read_signing_key(tmp_path / "short")
     import hashlib
 
-    assert deploy_link.key_from_passphrase("harbour") == hashlib.sha256(b"harbour").digest()  # MAVProxy
+    assert (
+        deploy_link.key_from_passphrase("harbour") == hashlib.sha256(b"harbour").digest()
+    )  # MAVProxy
 
 
 def run_cli(*args, timeout=60, **kw):
@@ -360,7 +366,10 @@ def test_guided_refused_without_a_position_estimate(straight_policy):
         params=SimParams(start_ned=(1.0, 6.0, 1.0), has_position=False),
     )
     assert result.exit_code == ExitCode.SETUP_REFUSED and "refused GUIDED" in result.reason
-    assert sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"] and sim.stats["setpoints_accepted"] == 0
+    assert (
+        sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
+        and sim.stats["setpoints_accepted"] == 0
+    )
 
 
 def test_threads_do_not_leak():

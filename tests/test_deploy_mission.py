@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from jaxrov.imitation import save_constant_policy
 from jaxrov.deploy.loop import decide
 from jaxrov.deploy.mission import (
     MissionError,
@@ -17,6 +16,7 @@ from jaxrov.deploy.mission import (
     sim_start,
 )
 from jaxrov.export import NumpyPolicy
+from jaxrov.imitation import save_constant_policy
 from jaxrov.task import CorridorConfig
 
 BASE = {

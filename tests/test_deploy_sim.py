@@ -57,7 +57,9 @@ def test_heartbeat_mode_ack_and_guided_needs_position(pair):
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     link.pin(hb)
     link.request_mode(deploy_link.GUIDED)
-    msgs = collect(link, sim, 2.5, until=lambda ms: first(ms, "HEARTBEAT", custom_mode=deploy_link.GUIDED))
+    msgs = collect(
+        link, sim, 2.5, until=lambda ms: first(ms, "HEARTBEAT", custom_mode=deploy_link.GUIDED)
+    )
     ack = first(msgs, "COMMAND_ACK", command=mav.MAV_CMD_DO_SET_MODE)
     assert ack.result == mav.MAV_RESULT_ACCEPTED
     assert first(msgs, "HEARTBEAT", custom_mode=deploy_link.GUIDED) is not None
@@ -74,9 +76,7 @@ def test_heartbeat_mode_ack_and_guided_needs_position(pair):
 
 def test_message_intervals_are_honoured(pair):
     sim, link = pair()
-    link.pin(
-        first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
-    )
+    link.pin(first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT"))
     link.request_message_interval(deploy_link.MSG_LOCAL_POSITION_NED, 0.2)  # 5 Hz
     link.request_message_interval(deploy_link.MSG_ATTITUDE, 0.1)  # 10 Hz
     msgs = collect(link, sim, 4.0)
@@ -90,9 +90,7 @@ def test_message_intervals_are_honoured(pair):
 
 
 def guided_armed(sim, link):
-    link.pin(
-        first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
-    )
+    link.pin(first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT"))
     link.request_arm(True)
     link.request_mode(deploy_link.GUIDED)
     collect(link, sim, 0.5)
@@ -101,9 +99,7 @@ def guided_armed(sim, link):
 
 def test_setpoint_type_mask_rules_timeout_and_limits(pair):
     sim, link = pair(start_ned=(0.0, 0.0, 0.0), max_speed_mps=1.0, max_accel_mps2=0.5)
-    link.pin(
-        first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
-    )
+    link.pin(first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT"))
     link.send_velocity_yaw(0.5, 0.0, 0.0, 0.0)  # MANUAL: ignored
     collect(link, sim, 0.3)
     assert sim.stats["setpoints_ignored_mode"] == 1
@@ -143,9 +139,7 @@ def test_current_drifts_and_noise_is_on_the_reported_position_only(pair):
         position_noise_m=0.3,
         noise_correlation_s=0.2,
     )
-    link.pin(
-        first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT")
-    )
+    link.pin(first(collect(link, sim, 1.5, until=lambda ms: first(ms, "HEARTBEAT")), "HEARTBEAT"))
     link.request_message_interval(deploy_link.MSG_LOCAL_POSITION_NED, 0.1)
     t0, e0 = sim.now(), sim.pos[1]
     msgs = collect(link, sim, 5.0)

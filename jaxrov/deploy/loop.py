@@ -528,7 +528,12 @@ class MissionRunner:
                     action=lambda: self.link.request_arm(False),
                 )
                 done.append("disarmed" if ok else "disarm NOT confirmed")
-            if self._we_set_mode and mode0 is not None and self.safety.custom_mode != mode0:
+            # our GUIDED back to the mode we found (a mode the pilot chose is left alone)
+            if (
+                self._we_set_mode
+                and mode0 not in (None, GUIDED)
+                and self.safety.custom_mode == GUIDED
+            ):
                 ok = self._pump(
                     self.clock.now() + tmo.command_s,
                     lambda: self.safety.custom_mode == mode0,

@@ -70,6 +70,7 @@ class SimParams:
     dropout_rate_per_s: float = 0.0
     dropout_duration_s: tuple = (0.5, 2.0)
     has_position: bool = True
+    arm_refused: bool = False  # arming checks fail: MAV_CMD_COMPONENT_ARM_DISARM refused
     physics_dt_s: float = 0.02
     seed: int = 0
 
@@ -296,6 +297,9 @@ class SimulatedSub:
                     self._ack(cmd, self._set_mode(int(m.param2)))
             elif cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
                 self.stats["arm_requests"] += 1
+                if m.param1 > 0.5 and self.p.arm_refused:
+                    self._ack(cmd, mavlink.MAV_RESULT_FAILED)
+                    return
                 with self.lock:
                     self.armed = m.param1 > 0.5
                     if not self.armed:
