@@ -183,6 +183,15 @@ def receive(conn, max_messages: int = 1000, learn_clients: bool = True) -> list:
     return out
 
 
+def is_signed(m) -> bool:
+    """The frame carried a MAVLink 2 signature (checked or not: without a key of our own
+    pymavlink does not verify it)."""
+    try:
+        return bool(m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED)
+    except AttributeError:  # MAVLink 1 or a message without a header
+        return False
+
+
 class VehicleLink:
     """A pymavlink connection with the few ArduSub operations the loop needs.
 
@@ -314,7 +323,7 @@ class VehicleLink:
     def pin(self, heartbeat) -> None:
         """The vehicle's first HEARTBEAT: pin its address (``udpin``) and reply only there."""
         self.pinned = True
-        self.vehicle_signs = bool(heartbeat.get_signed())
+        self.vehicle_signs = is_signed(heartbeat)
         addr = getattr(heartbeat, "_addr", None)
         if self._udp and self.conn.udp_server and addr is not None:
             self.vehicle_addr = addr
