@@ -25,11 +25,11 @@ import time
 
 import numpy as np
 
-from jaxrov.imitation import save_constant_policy
 from jaxrov.deploy.loop import decide
 from jaxrov.deploy.mission import check_policy_compatible, load_mission
 from jaxrov.deploy.sim import simulated_run
 from jaxrov.export import NumpyPolicy, save_policy
+from jaxrov.imitation import save_constant_policy
 from jaxrov.task import CorridorConfig
 
 

@@ -742,7 +742,10 @@ class MissionRunner:
             safety={"state": self._verdict_now.state, "reason": self._verdict_now.reason},
             link=self.link_health(t),
         )
-        self._next_decision = max(self._next_decision + period, t + (1 - DECISION_JITTER) * period)
+        if t - self._next_decision <= DECISION_JITTER * period:
+            self._next_decision += period  # on schedule: keep the grid
+        else:
+            self._next_decision = t + period  # late (after a hold): a full period from now
         self._next_setpoint = t  # send the new setpoint now
         self._sent_kind = None
 

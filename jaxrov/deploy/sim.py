@@ -686,6 +686,83 @@ def simulated_run(
     return result, sim, runner
 
 
+def fuzz_run(
+    mission,
+    policy,
+    *,
+    time_scale: float = 10.0,
+    interval_s: float = 0.005,
+    seed: int = 0,
+    spoof_heartbeats: bool = False,
+    max_wall_s: float = 60.0,
+    log_path=None,
+) -> dict:
+    """Fly ``policy`` on ``mission`` while a :class:`LinkFuzzer` sends one hostile frame every
+    ``interval_s`` wall seconds from the vehicle's address. Returns the figures the
+    deployment guarantees rest on: frames sent (by kind), frames rejected (bad bytes,
+    foreign address or ids, refused fixes, bad signatures), commands outside the envelope
+    and commands with a non-finite field (both must be 0), decisions per trained period
+    (must be <= 1: the most decisions in any window of ``1 - DECISION_JITTER`` periods) and
+    the smallest gap between decisions, in periods."""
+    from jaxrov.deploy.loop import DECISION_JITTER
+
+    fuzzers = []
+
+    def during(sim, runner):
+        fz = LinkFuzzer(sim, seed=seed, spoof_heartbeats=spoof_heartbeats)
+        fuzzers.append(fz)
+        t_end = time.monotonic() + max_wall_s
+        while not runner.finished and time.monotonic() < t_end:
+            fz.burst()
+            time.sleep(interval_s)
+        if not runner.finished:
+            runner.request_stop(2)  # SIGINT: the wall-clock budget is spent
+
+    t0 = time.monotonic()
+    result, sim, runner = simulated_run(
+        mission, policy, time_scale=time_scale, during=during, log_path=log_path
+    )
+    raw = np.array([s[1:5] for s in sim.raw_setpoints], np.float64).reshape(-1, 4)
+    finite = np.all(np.isfinite(raw), axis=1)
+    with np.errstate(invalid="ignore"):
+        outside = (np.hypot(raw[:, 0], raw[:, 1]) > mission.speed_mps + 1e-6) | (
+            np.abs(raw[:, 2]) > mission.max_depth_rate_mps + 1e-6
+        )
+    period = mission.decision_period_s
+    times = np.asarray(runner.decision_times)
+    window = (1 - DECISION_JITTER) * period
+    per_period = max(
+        (int(np.sum((times >= t) & (times < t + window - 1e-9))) for t in times), default=0
+    )
+    lk, sf = runner.link, runner.safety
+    fz = fuzzers[0] if fuzzers else LinkFuzzer(sim)
+    return {
+        "exit_code": int(result.exit_code),
+        "exit_name": result.exit_code.name,
+        "reason": result.reason,
+        "wall_s": time.monotonic() - t0,
+        "frames_sent": fz.total,
+        "frames_sent_by_kind": dict(fz.sent),
+        "frames_rejected": lk.bad_messages + lk.foreign_frames + sf.rejected_fixes,
+        "rejected_by_kind": {
+            "bad_bytes": lk.bad_messages,
+            "foreign_address_or_id": lk.foreign_frames,
+            "refused_fixes": sf.rejected_fixes,
+            "bad_signature": lk.signature_rejects,
+        },
+        "commands_sent": int(len(raw)),
+        "commands_outside_envelope": int(np.sum(outside & finite)),
+        "commands_with_nan": int(np.sum(~finite)),
+        "commands_guarded": runner.guarded,
+        "decisions": runner.decisions,
+        "decisions_per_trained_period": per_period,
+        "min_decision_gap_periods": float(np.diff(times).min() / period)
+        if len(times) > 1
+        else None,
+        "clock_resyncs": sf.clock_resyncs,
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m jaxrov.deploy.sim", description=__doc__.split("\n")[0]
