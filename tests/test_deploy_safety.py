@@ -194,3 +194,77 @@ def test_mission_time_limit_and_precedence():
     fresh(m, 0.0)
     # both stale and heartbeat-lost: the heartbeat rule wins (it ends the run)
     assert m.evaluate(3.5).exit_code == ExitCode.HEARTBEAT_LOST
+
+
+# ---- issue 11: every field, and the vehicle's clock against ours ---------------------
+
+
+@pytest.mark.parametrize(
+    "pos,heading,match",
+    [
+        ((5.0, 5.0, math.nan), 0.0, "non-finite telemetry (z)"),
+        ((5.0, 5.0, 1e30), 0.0, "depth"),
+        ((5.0, 5.0, 1.0), math.inf, "non-finite telemetry (yaw)"),
+        ((5.0, 5.0, 1.0), 1e30, "heading"),
+        ((1e30, 5.0, 1.0), 0.0, "out of range"),
+    ],
+)
+def test_every_field_of_a_fix_must_be_finite_and_in_range(pos, heading, match):
+    m = monitor()
+    assert m.telemetry(0.1, np.array([5.0, 5.0, 1.0]), 0.0, 0.1)
+    assert not m.telemetry(0.2, np.array(pos), heading, 0.2)
+    assert match in m.last_reject and m.rejected_fixes == 1
+    v = m.evaluate(0.25)
+    assert v.command == "hold" and match in v.reason
+    assert m.depth_m == 1.0  # the refused depth never replaced the accepted one
+
+
+def test_one_far_future_stamp_is_refused_and_the_next_real_one_accepted():
+    m = monitor()
+    assert fresh(m, 0.1, stamp=1000.1)  # the vehicle's clock: 1000 s ahead of ours
+    assert not fresh(m, 0.2, stamp=1000.2 + 3600)
+    assert "ahead of the vehicle clock" in m.last_reject
+    assert fresh(m, 0.3, stamp=1000.3)
+    assert m.evaluate(0.35).command == "motion" and m.clock_resyncs == 0
+
+
+def test_a_clock_restart_is_resynchronised_after_three_consistent_samples():
+    m = monitor()
+    m.heartbeat(10.0, GUIDED, True)
+    assert fresh(m, 10.0, stamp=500.0)
+    assert fresh(m, 10.1, stamp=500.1)
+    # reboot: time_boot_ms restarts near 0
+    assert not fresh(m, 10.2, stamp=0.1) and "backwards" in m.last_reject
+    assert not fresh(m, 10.3, stamp=0.2)
+    assert m.evaluate(10.3).command == "hold"
+    assert fresh(m, 10.4, stamp=0.3)  # the third consistent sample
+    assert m.clock_resyncs == 1 and m.evaluate(10.45).command == "motion"
+    assert fresh(m, 10.5, stamp=0.4)
+
+
+def test_inconsistent_far_off_samples_never_resynchronise():
+    m = monitor()
+    assert fresh(m, 1.0)
+    for k, off in enumerate((-400.0, 3600.0, -90.0, 7200.0, -30.0)):
+        assert not fresh(m, 1.1 + 0.1 * k, stamp=1.1 + 0.1 * k + off)
+    assert m.clock_resyncs == 0
+    assert fresh(m, 1.7)
+
+
+def test_an_out_of_order_sample_is_not_fresh_but_does_not_hold():
+    m = monitor()
+    assert fresh(m, 1.0) and fresh(m, 1.1)
+    assert not fresh(m, 1.15, stamp=1.05) and "out-of-order" in m.last_reject
+    assert m.evaluate(1.15).command == "motion"
+
+
+def test_the_start_check_knows_the_geofence_before_arming():
+    m = SafetyMonitor(
+        SafetyLimits(workspace_ned=WS, obstacles_ned=((10.0, 10.0),), obstacle_radii_m=(1.0,)),
+        0.0,
+    )
+    assert m.telemetry(0.1, np.array([10.2, 10.0]), 0.0, 0.1)
+    v = m.start_check()
+    assert v is not None and v.exit_code == ExitCode.OBSTACLE
+    m2 = monitor()
+    assert fresh(m2, 0.1) and m2.start_check() is None

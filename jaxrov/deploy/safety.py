@@ -201,13 +201,21 @@ class SafetyMonitor:
         sample, nothing more), one stamped that far behind is stale. The vehicle's clock is
         re-synchronised when it restarts (a reboot or ``time_boot_ms`` restart: stamps go
         backwards) or jumps, once ``confirm_samples`` consecutive samples agree on the new
-        offset. A sample whose vehicle time does not advance is not fresh (frozen)."""
+        offset. A sample whose vehicle time does not advance is not fresh (frozen), nor is
+        one older than the last by less than ``telemetry_stale_s`` (out of order); neither
+        holds. The first sample is trusted for the offset: if it was a far-off frame, the
+        real ones re-synchronise the clock as after a restart."""
         lim = self.limits
         p = np.asarray(position_ned, np.float64).reshape(-1)
         heading, stamp_s, t_s = float(heading_rad), float(stamp_s), float(t_s)
         if self._last_stamp_s is not None and stamp_s == self._last_stamp_s:
             self.last_reject = "frozen telemetry (vehicle time did not advance)"
             return False  # the same sample again: frozen telemetry is not fresh telemetry
+        last = self._last_stamp_s
+        if last is not None and last - lim.telemetry_stale_s <= stamp_s < last:
+            # older than the last accepted one, by less than a clock restart: out of order
+            self.last_reject = f"out-of-order sample ({stamp_s - last:+.3f} s)"
+            return False  # not fresh, not a reason to hold
         reason = clock = None
         resynced = False
         if p.shape not in ((2,), (3,)):
@@ -268,7 +276,7 @@ class SafetyMonitor:
             self._clock_offset_s = offset  # the first sample fixes the offset
             return None
         skew = offset - self._clock_offset_s
-        backwards = self._last_stamp_s is not None and stamp_s < self._last_stamp_s
+        backwards = self._last_stamp_s is not None and stamp_s < self._last_stamp_s - tol
         if abs(skew) <= tol and not backwards:
             self._resync = []
             return None
