@@ -19,8 +19,12 @@ A mission is a JSON object (an example ships as ``jaxrov/deploy/missions/example
     }
 
 Local NED is the frame ArduSub reports in ``LOCAL_POSITION_NED`` (origin at its EKF origin);
-survey the corners and obstacles in that frame. Every field is checked on load and a bad
-file raises :class:`MissionError` naming the field, before anything is sent to a vehicle.
+survey the corners and obstacles in that frame. ``workspace_ned``, ``gate_width_m``,
+``obstacles`` and ``depth_m`` are required (``"obstacles": []`` and ``"depth_m": null`` say
+"none" explicitly). Every field is checked on load against hard bounds
+(:data:`TIMEOUT_BOUNDS` and the others below: a mission may tighten a failsafe, never loosen
+it), and a bad or malformed file (not UTF-8, huge integers, deep nesting, wrong types)
+raises :class:`MissionError` naming the field, before anything is sent to a vehicle.
 
 The task configuration the policy sees is the *policy's* :class:`~jaxrov.task.CorridorConfig`
 with the mission's site substituted (:meth:`Mission.corridor_config`);

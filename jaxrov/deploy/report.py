@@ -23,7 +23,7 @@ import sys
 
 import numpy as np
 
-from jaxrov.deploy.loop import read_log
+from jaxrov.deploy.log import read_log
 
 
 def _point_to_polyline(points, line) -> np.ndarray:

@@ -1,13 +1,16 @@
 """``python -m jaxrov.deploy.run``: fly a policy across a mission on an ArduSub vehicle.
 
     python -m jaxrov.deploy.run --connect udpin:0.0.0.0:14550 --policy policy.npz \\
-        --mission mission.json [--arm] [--dry-run] [--signing-key key.bin]
+        --mission mission.json [--arm] [--dry-run] [--signing-key key.bin] [--vehicle-sysid 1]
     python -m jaxrov.deploy.run --sim          # against an in-process simulated vehicle
 
 Without ``--mission`` the bundled example mission is used; without ``--policy`` the newest
 ``runs/*/policy.npz``. Everything (mission, policy, key, their compatibility) is checked
-before anything is sent to the vehicle. Exit status: see :class:`jaxrov.deploy.safety.ExitCode`
-(0 = gate reached).
+before anything is sent to the vehicle; a bad file is one ``error:`` line and exit 3. The
+vehicle is pinned by system id (``--vehicle-sysid``) and its autopilot component. The reason for
+every non-zero exit goes to stderr, also with ``--quiet``; without ``--signing-key`` on a link
+that is not loopback, a warning says what anyone on it can do. Exit status: see
+:class:`jaxrov.deploy.safety.ExitCode` (0 = gate reached).
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ import time
 from urllib.parse import urlparse
 
 from jaxrov.deploy import link
-from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
+from jaxrov.deploy.log import MissionLog
+from jaxrov.deploy.loop import Clock, LoopOptions, MissionRunner
 from jaxrov.deploy.mission import MissionError, check_policy_compatible, load_mission, sim_start
 from jaxrov.deploy.safety import ExitCode
 from jaxrov.export import NumpyPolicy, PolicyFileError
@@ -166,7 +170,9 @@ def prepare(args) -> tuple:
     return mission, path, policy, config, key
 
 
-def main(argv=None) -> int:
+def main(argv=None, subscribers=()) -> int:
+    """The CLI. ``subscribers``: callables given every mission-log record as it is written
+    (see :class:`jaxrov.deploy.log.MissionLog`), e.g. a live twin."""
     args = build_parser().parse_args(argv)
     say = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, **k, flush=True))
     try:
@@ -222,7 +228,7 @@ def main(argv=None) -> int:
         if sim:
             sim.stop()
         return int(ExitCode.NO_VEHICLE)
-    log = MissionLog(log_path)
+    log = MissionLog(log_path, subscribers=subscribers)
     runner = MissionRunner(
         vehicle_link,
         policy,
