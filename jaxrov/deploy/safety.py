@@ -239,6 +239,7 @@ class SafetyMonitor:
         pos = p if reason is None else None
         if reason is None and self.position_ned is not None:
             # elapsed vehicle time; across a clock re-synchronisation, our own clock
+            resynced = resynced or self._last_stamp_s is None
             dt = t_s - self.last_fresh_s if resynced else stamp_s - self._last_stamp_s
             n = 3 if len(pos) == 3 and self.depth_m is not None else 2
             prev = np.r_[self.position_ned, [self.depth_m]] if n == 3 else self.position_ned
@@ -298,6 +299,7 @@ class SafetyMonitor:
             )
             self._resync = []
             self._clock_offset_s = offset
+            self._last_stamp_s = None  # the old clock's stamps mean nothing on the new one
             self.clock_resyncs += 1
             return "resync"
         if backwards:

@@ -523,7 +523,8 @@ class LinkFuzzer:
     in :attr:`sent` by kind:
 
     * ``random``: random bytes; ``truncated``: a valid frame cut short; ``bitflip``: a valid
-      frame with one to four flipped bits; ``mavlink1``: a valid frame in MAVLink 1;
+      frame with one to four distinct bits flipped; ``mavlink1``: a valid frame in MAVLink 1
+      (a fix, an ACK, or a heartbeat with the vehicle's true state);
     * ``foreign``: HEARTBEAT / fix / ACK frames from another system or component id;
     * ``implausible``: a fix from the vehicle's ids with a NaN, inf, 1e30 or jumped field,
       or a time stamp far ahead, far behind or repeated.
@@ -550,11 +551,18 @@ class LinkFuzzer:
         sim, r = self.sim, self.rng
         with sim.lock:
             pos, yaw = [float(x) for x in sim.pos], float(sim.yaw)
+            mode, armed = sim.custom_mode, sim.armed
+        if self.spoof_heartbeats:  # a forged MANUAL heartbeat: the pilot "took over"
+            mode, armed = link.ARDUSUB_MODES["MANUAL"], True
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
         stamp = sim.time_boot_ms()
         choices = self._fix_msgs(stamp, pos, yaw) + [
             mavlink.MAVLink_command_ack_message(int(r.integers(0, 600)), int(r.integers(0, 10))),
+            # without spoofing: the vehicle's true state, so a frame that survives intact
+            # (two flips of one bit cancel) says nothing new
             mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 19, 3, 3
+                mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode, 3, 3
             ),
         ]
         return choices[int(r.integers(0, len(choices)))]
@@ -570,14 +578,12 @@ class LinkFuzzer:
             if kind == "truncated":
                 frame = frame[: int(r.integers(1, len(frame)))]
             else:
-                for _ in range(int(r.integers(1, 5))):
-                    frame[int(r.integers(0, len(frame)))] ^= 1 << int(r.integers(0, 8))
+                bits = r.choice(8 * len(frame), size=int(r.integers(1, 5)), replace=False)
+                for b in bits:  # distinct bits: the frame really is corrupted
+                    frame[int(b) // 8] ^= 1 << (int(b) % 8)
             sim.send_raw(bytes(frame))
         elif kind == "mavlink1":
-            msg = self._valid()
-            if msg.get_type() == "HEARTBEAT" and not self.spoof_heartbeats:
-                msg = self._fix_msgs(sim.time_boot_ms(), [0.0, 0.0, 0.0], 0.0)[1]
-            sim.send_as(msg, sim.system_id, 1, mavlink1=True)
+            sim.send_as(self._valid(), sim.system_id, 1, mavlink1=True)
         elif kind == "foreign":
             system = int(r.integers(1, 256))
             component = int(r.integers(2, 256)) if system == sim.system_id else 1
