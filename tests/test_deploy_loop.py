@@ -400,3 +400,32 @@ def test_shadow_run_is_the_numpy_env_rollout(demo_policy):
         pos = np.asarray(new_pos, np.float32)
         np.testing.assert_allclose(pos, a["trajectory_ned"][k + 1], atol=1e-5)
     assert task.OUTCOME_NAMES[code if code != task.RUNNING else task.TIMEOUT] == a["outcome"]
+
+
+def test_the_action_filter_sits_between_the_policy_and_the_command(straight_policy, tmp_path):
+    """The place for a safety shield: ``action_filter(decision)`` returns the action to fly,
+    or None for "no safe action" (that step is a zero-velocity hold)."""
+    m = mission(timeouts={"heartbeat_wait_s": 3, "command_s": 2, "max_duration_s": 7})
+    seen = []
+
+    def no_safe_action(d):
+        seen.append(d.action)
+        return None
+
+    log = tmp_path / "l.jsonl"
+    result, sim, _ = simulated_run(
+        m, straight_policy, time_scale=SCALE, action_filter=no_safe_action, log_path=log
+    )
+    assert result.exit_code == ExitCode.MISSION_TIMEOUT and len(seen) == result.decisions >= 3
+    assert sim.setpoint_log and np.allclose([s[1:3] for s in sim.setpoint_log], 0.0)
+    dec = [r for r in read_log(log) if r["kind"] == "decision"]
+    assert all(r["filtered"] == "no safe action" and r["action"] is None for r in dec)
+
+    # a filter that turns: the command follows the filter, not the policy
+    right = int(np.argmax(np.asarray(CorridorConfig().action_angles_rad)))
+    result, sim, _ = simulated_run(
+        m, straight_policy, time_scale=SCALE, action_filter=lambda d: right, log_path=log
+    )
+    dec = [r for r in read_log(log) if r["kind"] == "decision"]
+    assert dec and all(r["action"] == right and r["filtered"] == "changed" for r in dec)
+    assert dec[0]["delta_theta_rad"] == pytest.approx(max(CorridorConfig().action_angles_rad))
