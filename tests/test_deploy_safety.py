@@ -268,3 +268,16 @@ def test_the_start_check_knows_the_geofence_before_arming():
     assert v is not None and v.exit_code == ExitCode.OBSTACLE
     m2 = monitor()
     assert fresh(m2, 0.1) and m2.start_check() is None
+
+
+def test_on_a_vehicle_the_first_fix_needs_three_consistent_samples():
+    lim = SafetyLimits(workspace_ned=WS, acquire_samples=3)
+    m = SafetyMonitor(lim, 0.0)
+    assert not m.telemetry(0.1, np.array([5.0, 5.0]), 0.0, 900.1)  # a stray frame
+    assert not m.telemetry(0.2, np.array([60.0, 5.0]), 0.0, 0.2)  # the real track starts
+    assert not m.telemetry(0.3, np.array([60.0, 5.1]), 0.0, 0.3)
+    assert "acquiring" in m.last_reject and m.position_ned is None
+    assert m.telemetry(0.4, np.array([60.0, 5.2]), 0.0, 0.4)
+    assert m.start_check().exit_code == ExitCode.GEOFENCE  # the real start, outside
+    # a far-future frame after acquisition is refused against the acquired clock
+    assert not m.telemetry(0.5, np.array([60.0, 5.2]), 0.0, 3600.5)

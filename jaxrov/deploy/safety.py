@@ -86,6 +86,7 @@ class SafetyLimits:
     max_speed_mps: float = 1.5
     jump_tolerance_m: float = 1.0
     confirm_samples: int = 3
+    acquire_samples: int = 1  # consistent fixes needed before the first one is believed
     guided_mode: int = 4
 
     @classmethod
@@ -103,6 +104,7 @@ class SafetyLimits:
             max_duration_s=t.max_duration_s,
             max_speed_mps=mission.max_vehicle_speed_mps,
             jump_tolerance_m=mission.jump_tolerance_m,
+            acquire_samples=3,  # on a vehicle, one stray first frame must not be the start
         )
 
 
@@ -152,6 +154,7 @@ class SafetyMonitor:
         self._last_stamp_s: float | None = None  # vehicle time of the last accepted sample
         self._clock_offset_s = -math.inf  # vehicle time - local time, least-latency estimate
         self._resync: list = []  # consecutive samples on a new vehicle clock (t, stamp)
+        self._acquiring: list = []  # consecutive first fixes (t, stamp, pos)
         self.clock_resyncs = 0
         self.rejected_fixes = 0
         self.last_reject: str | None = None  # why the last sample was not accepted
@@ -203,8 +206,9 @@ class SafetyMonitor:
         backwards) or jumps, once ``confirm_samples`` consecutive samples agree on the new
         offset. A sample whose vehicle time does not advance is not fresh (frozen), nor is
         one older than the last by less than ``telemetry_stale_s`` (out of order); neither
-        holds. The first sample is trusted for the offset: if it was a far-off frame, the
-        real ones re-synchronise the clock as after a restart."""
+        holds. The first fix is believed once ``acquire_samples`` consecutive fixes agree
+        (3 on a vehicle, :meth:`SafetyLimits.from_mission`), so one stray frame cannot be the
+        start or fix the clock offset."""
         lim = self.limits
         p = np.asarray(position_ned, np.float64).reshape(-1)
         heading, stamp_s, t_s = float(heading_rad), float(stamp_s), float(t_s)
@@ -231,6 +235,8 @@ class SafetyMonitor:
             reason = f"depth {p[2]:.4g} m out of range (|z| <= {MAX_DEPTH_M} m)"
         elif abs(heading) > math.pi + 1e-3:
             reason = f"heading {heading:.4g} rad out of range (-pi..pi)"
+        elif self.position_ned is None and lim.acquire_samples > 1:
+            reason = self._acquire(t_s, stamp_s, p)
         else:
             clock = self._check_clock(t_s, stamp_s)
             if clock == "resync":
@@ -268,6 +274,28 @@ class SafetyMonitor:
         self._clock_offset_s = max(self._clock_offset_s, stamp_s - t_s)
         self._check_geofence()
         return True
+
+    def _acquire(self, t_s: float, stamp_s: float, pos) -> str | None:
+        """The first fix: believed (None) once ``acquire_samples`` consecutive fixes agree on
+        the vehicle's clock offset and on a track it could have driven."""
+        lim, a = self.limits, self._acquiring
+        if a:
+            t0, s0, p0 = a[-1]
+            dt = stamp_s - s0
+            ok = (
+                dt > 0
+                and abs((stamp_s - t_s) - (s0 - t0)) <= lim.telemetry_stale_s
+                and float(np.linalg.norm(pos[:2] - p0[:2]))
+                <= lim.max_speed_mps * dt + lim.jump_tolerance_m
+            )
+            if not ok:
+                a.clear()
+        a.append((t_s, stamp_s, pos))
+        if len(a) < lim.acquire_samples:
+            return f"acquiring the track: {len(a)} of {lim.acquire_samples} consistent fixes"
+        self._clock_offset_s = max(s - t for t, s, _ in a)
+        self._acquiring = []
+        return None
 
     def _check_clock(self, t_s: float, stamp_s: float) -> str | None:
         """None (plausible), "resync" (a new vehicle clock confirmed), or why not."""
