@@ -157,8 +157,8 @@ def main(argv=None) -> int:
     tmp = tempfile.mkdtemp(prefix="twin-latency-")
     policy = a.policy
     if policy is None:
-        from jaxrov.deploy.imitation import fit_imitation_policy
         from jaxrov.export import save_policy
+        from jaxrov.imitation import fit_imitation_policy
         from jaxrov.task import CorridorConfig
 
         policy = os.path.join(tmp, "policy.npz")

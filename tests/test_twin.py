@@ -13,13 +13,15 @@ import numpy as np
 import pytest
 import twin_support
 
-from jaxrov.deploy.imitation import save_constant_policy
-from jaxrov.deploy.loop import _clean, read_log, shadow_run
+from jaxrov.deploy.log import clean as _clean
+from jaxrov.deploy.log import read_log
+from jaxrov.deploy.loop import shadow_run
 from jaxrov.deploy.mission import check_policy_compatible
 from jaxrov.deploy.sim import SimParams, simulated_run
 from jaxrov.deploy.twin.model import TwinModel, divergence_m, point_polyline_distance, predict_path
 from jaxrov.deploy.twin.server import ReplaySource, TwinServer, is_loopback, parse_host_port
 from jaxrov.export import NumpyPolicy
+from jaxrov.imitation import save_constant_policy
 from jaxrov.numpy_env import NumpyCorridorEnv
 
 
@@ -207,23 +209,40 @@ def test_model_tolerates_missing_unknown_and_future_fields(straight_policy):
             "safety_state": "active",
         }
     )
+    # the rewritten loop's decision record: estimate ("pose"), nested safety and link health,
+    # the policy's own action and what an action filter made of it
     model.feed(
         {
             "kind": "decision",
             "t": 2.0,
-            "pos_ned": [1, 6, 1],
-            "heading_rad": 0.0,
-            "action": 3,
+            "pos_ned": [1.3, 6.2, 1],
+            "heading_rad": 0.3,
+            "pose": {"pos_ned": [1.1, 6.0], "heading_rad": 0.0, "depth_m": 1.0},
+            "action": 2,
+            "policy_action": 3,
+            "filtered": "changed",
             "probs": [0, 0, 0, 1, 0, 0, 0],
             "shield_mask": [1, 1, 0, 1, 1, 1, 0],
+            "safety": {"state": "hold", "reason": "stale telemetry"},
+            "link": {"telemetry_age_s": 0.04, "heartbeat_age_s": 0.7, "bad_frames": 2,
+                     "foreign_frames": 1, "rejected_fixes": 5, "signature_rejects": 0},
         }
-    )
+    )  # fmt: skip
     st = model.state()
-    assert st["link"]["telemetry_age_s"] == 0.04 and st["link"]["telemetry_age_source"] == "record"
-    assert st["link"]["heartbeat_age_s"] == 0.7 and st["link"]["rejected_frames"] == 2
-    assert st["safety"]["state"] == "active"
+    link = st["link"]
+    assert (
+        link["telemetry_age_s"] == pytest.approx(0.04) and link["telemetry_age_source"] == "record"
+    )
+    assert link["heartbeat_age_s"] == pytest.approx(0.7) and link["rejected_frames"] == 2
+    assert link["foreign_frames"] == 1 and link["rejected_fixes"] == 5
+    assert st["safety"]["state"] == "hold" and st["safety"]["reason"] == "stale telemetry"
     assert st["decision"]["shield_mask"] == [1, 1, 0, 1, 1, 1, 0]
-    assert st["pose"]["pos_ned"] == [1.0, 6.0] and st["twin"]["path_ned"] is not None
+    assert st["decision"]["filtered"] == "changed" and st["decision"]["policy_action"] == 3
+    # the twin starts from the estimate the decision used, and runs the bare policy
+    assert st["twin"]["path_ned"][0] == pytest.approx([1.1, 6.0]) and st["twin"]["agrees"]
+    later = model.state(now_t=2.5)["link"]  # ages grow while no record arrives
+    assert later["telemetry_age_s"] == pytest.approx(0.54)
+    assert later["heartbeat_age_s"] == pytest.approx(1.2)
 
 
 def test_model_on_simulated_missions_alarm_only_with_a_current(demo_policy, tmp_path):

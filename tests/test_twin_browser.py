@@ -35,9 +35,7 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def policy_path(request, tmp_path_factory):
-    twin_support.demo_policy(request, tmp_path_factory)  # fits or finds the cached policy
-    cache = request.config.cache.mkdir("jaxrov-deploy")
-    return str(max(cache.glob("imitation-*.npz"), key=os.path.getmtime))
+    return twin_support.demo_policy_path(request, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +125,15 @@ def test_live_page_follows_the_mission_and_raises_the_divergence_alarm(live_miss
     assert "—" not in tel and len(set(tel)) >= 2, tel  # the telemetry age updates
     assert all(float(v.split()[0]) < 1.0 for v in tel), tel
     assert text(page, "#wall-age") != "—"
-    assert text(page, "#rejected-fixes") == "0"
+    assert text(page, "#rejected-fixes").isdigit()  # the first fixes wait for consistency
+    # the loop's link health (decision and 1 Hz status records): heartbeat age, bad frames
+    page.wait_for_function("document.getElementById('hb-age').textContent !== '—'")
+    hb = []
+    for _ in range(4):
+        hb.append(text(page, "#hb-age"))
+        page.wait_for_timeout(150)
+    assert len(set(hb)) >= 2 and all(float(v.split()[0]) < 3.0 for v in hb), hb
+    assert text(page, "#rejected").isdigit() and text(page, "#foreign").isdigit()
     assert page.evaluate("window.twin.rate") >= 5.0  # updates per second, measured in the page
     assert text(page, "#prediction") != "—" and "steps" in text(page, "#prediction")
     page.wait_for_function("!document.getElementById('alarm').hidden", timeout=30000)
@@ -222,7 +228,7 @@ def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(policy_path, b
     for what a record lacks; served in-process from a replay of hand-made records."""
     import dataclasses
 
-    from jaxrov.deploy.loop import _clean
+    from jaxrov.deploy.log import clean as _clean
     from jaxrov.deploy.mission import check_policy_compatible
     from jaxrov.deploy.twin.server import ReplaySource, TwinServer
     from jaxrov.export import NumpyPolicy

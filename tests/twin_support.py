@@ -26,14 +26,17 @@ def mission(**kw):
     return mission_from_dict(d, "twin-test-mission")
 
 
-def demo_policy(request, tmp_path_factory) -> NumpyPolicy:
-    """The imitation demo policy, cached under the same key as test_deploy_loop's fixture."""
-    import jaxrov.deploy.imitation as imitation
+def demo_policy_path(request, tmp_path_factory) -> str:
+    """The imitation demo policy file, cached under the same key as test_deploy_loop's
+    ``demo_policy`` fixture (fitted once, ~3 s)."""
+    import jaxrov.export
+    import jaxrov.grid
+    import jaxrov.imitation
     import jaxrov.task
 
     kw = dict(seed=0, samples=12000, epochs=8, dagger_rounds=2)
     h = hashlib.sha256(repr(kw).encode())
-    for mod in (imitation, jaxrov.task):
+    for mod in (jaxrov.imitation, jaxrov.task, jaxrov.grid, jaxrov.export):
         with open(mod.__file__, "rb") as f:
             h.update(f.read())
     try:
@@ -43,6 +46,10 @@ def demo_policy(request, tmp_path_factory) -> NumpyPolicy:
     path = cache / f"imitation-{h.hexdigest()[:16]}.npz"
     if not path.exists():
         config = CorridorConfig()
-        layers, mean, var, _ = imitation.fit_imitation_policy(config, **kw)
+        layers, mean, var, _ = jaxrov.imitation.fit_imitation_policy(config, **kw)
         save_policy(path, layers, mean, var, config, info={"kind": "imitation-demo"})
-    return NumpyPolicy.load(path)
+    return str(path)
+
+
+def demo_policy(request, tmp_path_factory) -> NumpyPolicy:
+    return NumpyPolicy.load(demo_policy_path(request, tmp_path_factory))

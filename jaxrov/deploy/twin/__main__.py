@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
-    from jaxrov.deploy.loop import read_log
+    from jaxrov.deploy.log import read_log
     from jaxrov.deploy.twin import check_web_stack
     from jaxrov.deploy.twin.server import ReplaySource, TwinServer
 

@@ -42,7 +42,9 @@ from jaxrov import task
 _FIELDS = {
     "telemetry_age_s": ("telemetry_age_s", "tel_age_s", "link_telemetry_age_s"),
     "heartbeat_age_s": ("heartbeat_age_s", "hb_age_s", "link_heartbeat_age_s"),
-    "rejected_frames": ("rejected_frames", "link_rejected_frames", "bad_messages"),
+    "rejected_frames": ("bad_frames", "rejected_frames", "bad_messages"),
+    "foreign_frames": ("foreign_frames",),
+    "rejected_fixes": ("rejected_fixes",),
     "signature_rejects": ("signature_rejects",),
     "safety_state": ("safety_state",),
     "safety_reason": ("safety_reason",),
@@ -229,6 +231,8 @@ class TwinModel:
         self.t_fix = None
         self.rejected_fixes = 0
         self.link: dict = {}
+        self.link_t = None
+        self.last_reject = None
         self.safety = {"state": None, "reason": None}
         self.end = None
         self.decision = None  # dict of the last decision, for the page
@@ -264,16 +268,29 @@ class TwinModel:
         if t is not None:
             self.t = t
         self.last_kind = kind
-        for name in ("telemetry_age_s", "heartbeat_age_s", "rejected_frames", "signature_rejects"):
+        for name in (
+            "telemetry_age_s",
+            "heartbeat_age_s",
+            "rejected_frames",
+            "foreign_frames",
+            "rejected_fixes",
+            "signature_rejects",
+        ):
             v = _get(rec, name)
             if v is not None:
                 self.link[name] = _num(v)
+                self.link_t = t
         st = _get(rec, "safety_state")
         if st is not None:
             self.safety["state"] = str(st)
             reason = _get(rec, "safety_reason")
             if reason is not None:
                 self.safety["reason"] = str(reason)
+        sf = rec.get("safety")
+        if kind != "safety" and isinstance(sf, dict) and sf.get("state") is not None:
+            self.safety = {**self.safety, "state": sf.get("state"), "reason": sf.get("reason")}
+        if rec.get("last_exit_reason") is not None:
+            self.safety = {**self.safety, "last_event": rec.get("last_exit_reason")}
         handler = getattr(self, f"_on_{kind}", None) if isinstance(kind, str) else None
         if handler is not None:
             handler(rec, t)
@@ -341,6 +358,7 @@ class TwinModel:
         self.fixes.append([pos[0], pos[1], bool(accepted)])
         if not accepted:
             self.rejected_fixes += 1
+            self.last_reject = {"t": t, "reason": rec.get("reason")}
             return
         est = _xy(_get(rec, "est_pos_ned")) or pos
         self.trail.append(est)
@@ -355,8 +373,21 @@ class TwinModel:
         if pos is not None and self.pose is None:
             self.pose = (pos[0], pos[1], _num(rec.get("heading_rad")))
 
+    def _on_status(self, rec, t) -> None:
+        pose = rec.get("pose") if isinstance(rec.get("pose"), dict) else {}
+        pos = _xy(pose.get("pos_ned"))
+        if pos is not None and self.t_fix is None:  # no telemetry records: the 1 Hz pose
+            self.pose = (pos[0], pos[1], _num(pose.get("heading_rad")))
+            self.depth = _num(pose.get("depth_m"))
+            self.trail.append(pos)
+        cmd = rec.get("command")
+        if isinstance(cmd, dict):
+            self.command = {k: cmd.get(k) for k in ("mode", "vn", "ve", "yaw_rad")}
+            self.command["t"] = t
+
     def _on_safety(self, rec, t) -> None:
         self.safety = {
+            **self.safety,
             "state": rec.get("state"),
             "reason": rec.get("reason"),
             "exit_code": rec.get("exit_code"),
@@ -394,8 +425,13 @@ class TwinModel:
         }
 
     def _on_decision(self, rec, t) -> None:
-        pos = _xy(rec.get("pos_ned"))
-        heading = _num(rec.get("heading_rad"))
+        # the state the decision was made from: the accepted estimate ("pose") when the
+        # record has one, else the logged fix
+        pose = rec.get("pose") if isinstance(rec.get("pose"), dict) else {}
+        pos = _xy(pose.get("pos_ned")) or _xy(rec.get("pos_ned"))
+        heading = _num(pose.get("heading_rad"))
+        if heading is None:
+            heading = _num(rec.get("heading_rad"))
         if pos is not None:
             self._diverge(pos, t)  # the end of the last interval, against the old prediction
         obs = rec.get("obs")
@@ -424,6 +460,9 @@ class TwinModel:
                 "pos_ned": pos,
                 "heading_rad": heading,
                 "action": rec.get("action"),
+                "policy_action": rec.get("policy_action"),
+                "filtered": rec.get("filtered"),
+                "raw_pos_ned": _xy(rec.get("pos_ned")),
                 "probs": rec.get("probs"),
                 "delta_theta_rad": rec.get("delta_theta_rad"),
                 "target_heading_rad": rec.get("target_heading_rad"),
@@ -452,7 +491,9 @@ class TwinModel:
             self.predictions += 1
             if len(self._pred_cache) < 100000:
                 self._pred_cache[key] = pred
-        action = rec.get("action")
+        # the twin runs the bare policy: compare with the policy's own choice (before any
+        # action filter / shield) when the record has it
+        action = rec.get("policy_action", rec.get("action"))
         agrees = None if action is None or not pred["actions"] else pred["actions"][0] == action
         self.prediction = {**pred, "t": t, "index": rec.get("index"), "agrees": agrees}
 
@@ -475,10 +516,17 @@ class TwinModel:
         """The latest values, JSON-safe (``None`` where unknown). ``now_t``: the mission time
         now (live: extrapolated from the last record by the wall clock; replay: the playback
         time), so the telemetry age grows while no fix arrives; default the last record's."""
-        tel_age = self.link.get("telemetry_age_s")
         now = self.t if now_t is None or self.t is None else max(self.t, float(now_t))
-        if tel_age is None and now is not None and self.t_fix is not None:
-            tel_age = max(0.0, now - self.t_fix)
+        since = 0.0 if now is None or self.link_t is None else max(0.0, now - self.link_t)
+        # ages carried by records (the loop's own), grown by the time since that record;
+        # the telemetry age also from the last accepted fix: the fresher evidence wins
+        rec_age = self.link.get("telemetry_age_s")
+        ages = [] if rec_age is None else [(rec_age + since, "record")]
+        if now is not None and self.t_fix is not None:
+            ages.append((max(0.0, now - self.t_fix), "log"))
+        tel_age, tel_src = min(ages) if ages else (None, None)
+        hb_age = self.link.get("heartbeat_age_s")
+        hb_age = None if hb_age is None else hb_age + since
         pred = self.prediction
         return _clean(
             {
@@ -496,13 +544,13 @@ class TwinModel:
                 "decisions": self.kinds.get("decision", 0),
                 "link": {
                     "telemetry_age_s": tel_age,
-                    "telemetry_age_source": "record"
-                    if self.link.get("telemetry_age_s") is not None
-                    else ("log" if tel_age is not None else None),
-                    "heartbeat_age_s": self.link.get("heartbeat_age_s"),
+                    "telemetry_age_source": tel_src,
+                    "heartbeat_age_s": hb_age,
                     "rejected_frames": self.link.get("rejected_frames"),
                     "signature_rejects": self.link.get("signature_rejects"),
-                    "rejected_fixes": self.rejected_fixes,
+                    "foreign_frames": self.link.get("foreign_frames"),
+                    "rejected_fixes": self.link.get("rejected_fixes", self.rejected_fixes),
+                    "last_reject": self.last_reject,
                 },
                 "shadow": self.shadow,
                 "twin": {

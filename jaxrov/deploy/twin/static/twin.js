@@ -188,6 +188,7 @@
     const sf = S.safety || {};
     setText("safety-state", sf.state || DASH, sf.state ? "state-" + sf.state : "");
     setText("safety-reason", sf.reason || DASH);
+    setText("last-event", sf.last_event || DASH);
     const e = S.end;
     setText("exit", e ? `${e.exit_name ?? DASH} (${e.exit_code ?? DASH}): ${e.reason ?? DASH}` : DASH);
     const L = S.link || {};
@@ -197,15 +198,21 @@
     setText("hb-age", ha, hc);
     setText("rejected", num(L.rejected_frames) ? String(L.rejected_frames) + (num(L.signature_rejects) && L.signature_rejects ? ` (${L.signature_rejects} signature)` : "") : DASH);
     setText("rejected-fixes", num(L.rejected_fixes) ? String(L.rejected_fixes) : DASH);
+    setText("foreign", num(L.foreign_frames) ? String(L.foreign_frames) : DASH);
+    const lr = L.last_reject;
+    setText("last-reject", lr ? `${fmt(lr.t, 1, "s")}: ${lr.reason || "rejected"}` : DASH);
     if (server.mode === "live") {
       const [wa, wc] = ageText(server.wall_age_s, 2.0);
       setText("wall-age", wa === DASH ? DASH : wa + " ago", wc);
     } else setText("wall-age", server.mode === "replay" ? "replay" : DASH, "");
     setText("rate", twin.rate.toFixed(1) + " /s");
     const d = S.decision;
+    const mask = d && Array.isArray(d.shield_mask) ? ` shield allows ${d.shield_mask.filter(Boolean).length}/${d.shield_mask.length}` : "";
+    const filt = d && d.filtered && d.filtered !== "kept" ? ` [filter: ${d.filtered}${num(d.policy_action) ? ", policy a" + d.policy_action : ""}]` : "";
     if (d && num(d.action)) {
-      const mask = Array.isArray(d.shield_mask) ? ` shield allows ${d.shield_mask.filter(Boolean).length}/${d.shield_mask.length}` : "";
-      setText("action", `#${d.index ?? DASH}: a${d.action} (${fmt(deg(d.delta_theta_rad), 0, "deg")}) -> ${fmt(deg(d.target_heading_rad), 0, "deg")}${mask}`);
+      setText("action", `#${d.index ?? DASH}: a${d.action} (${fmt(deg(d.delta_theta_rad), 0, "deg")}) -> ${fmt(deg(d.target_heading_rad), 0, "deg")}${mask}${filt}`);
+    } else if (d && d.index !== undefined && d.index !== null) {
+      setText("action", `#${d.index}: no action (hold)${mask}${filt}`);
     } else setText("action", DASH);
     setText("compute", d ? fmt(d.compute_us, 0, "us") : DASH);
     const tw = S.twin || {};
