@@ -14,7 +14,9 @@ Modules: :mod:`~jaxrov.deploy.mission` (mission file, validation, policy compati
 :mod:`~jaxrov.deploy.loop` (decisions, setpoints, shadow run),
 :mod:`~jaxrov.deploy.log` (the JSONL mission log and its live subscribers),
 :mod:`~jaxrov.deploy.run` (CLI), :mod:`~jaxrov.deploy.sim` (simulated vehicle, fault
-injection, link fuzzer), :mod:`~jaxrov.deploy.report` (digital-twin figure and statistics).
+injection, link fuzzer), :mod:`~jaxrov.deploy.report` (digital-twin figure and statistics),
+:mod:`~jaxrov.deploy.twin` (the live digital twin's web page, ``--twin``, and replay; its web
+stack is the optional ``twin`` extra, imported only when a server starts).
 A small behaviour-cloned demonstration policy is fitted outside this package, by
 :mod:`jaxrov.imitation`.
 
