@@ -1,13 +1,16 @@
 """``python -m jaxrov.deploy.run``: fly a policy across a mission on an ArduSub vehicle.
 
     python -m jaxrov.deploy.run --connect udpin:0.0.0.0:14550 --policy policy.npz \\
-        --mission mission.json [--arm] [--dry-run] [--signing-key key.bin]
+        --mission mission.json [--arm] [--dry-run] [--signing-key key.bin] [--vehicle-sysid 1]
     python -m jaxrov.deploy.run --sim          # against an in-process simulated vehicle
 
 Without ``--mission`` the bundled example mission is used; without ``--policy`` the newest
 ``runs/*/policy.npz``. Everything (mission, policy, key, their compatibility) is checked
-before anything is sent to the vehicle. Exit status: see :class:`jaxrov.deploy.safety.ExitCode`
-(0 = gate reached).
+before anything is sent to the vehicle; a bad file is one ``error:`` line and exit 3. The
+vehicle is pinned by system id (``--vehicle-sysid``) and its autopilot component. The reason for
+every non-zero exit goes to stderr, also with ``--quiet``; without ``--signing-key`` on a link
+that is not loopback, a warning says what anyone on it can do. Exit status: see
+:class:`jaxrov.deploy.safety.ExitCode` (0 = gate reached).
 """
 
 from __future__ import annotations
@@ -21,8 +24,9 @@ import sys
 import time
 from urllib.parse import urlparse
 
-from jaxrov.deploy import link as L
-from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
+from jaxrov.deploy import link
+from jaxrov.deploy.log import MissionLog
+from jaxrov.deploy.loop import Clock, LoopOptions, MissionRunner
 from jaxrov.deploy.mission import MissionError, check_policy_compatible, load_mission, sim_start
 from jaxrov.deploy.safety import ExitCode
 from jaxrov.export import NumpyPolicy, PolicyFileError
@@ -41,7 +45,7 @@ def latest_policy(runs_dir: str = "runs") -> str:
         raise InputError(
             f"no --policy given and no {runs_dir}/*/policy.npz found (searched "
             f"{os.path.abspath(runs_dir)}). Train one, pass --policy FILE, or fit the NumPy "
-            "imitation demo policy: python -m jaxrov.deploy.imitation --out "
+            "imitation demo policy: python -m jaxrov.imitation --out "
             "runs/demo-imitation/policy.npz"
         )
     return max(found, key=os.path.getmtime)
@@ -54,6 +58,15 @@ def _is_loopback(url: str) -> bool:
         "127.0.0.1",
         "localhost",
     )
+
+
+def _mavlink_id(text: str) -> int:
+    try:
+        return link.check_id("a MAVLink id", int(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"a MAVLink system id must be an integer 1..255, got {text!r}"
+        ) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -104,9 +117,40 @@ def build_parser() -> argparse.ArgumentParser:
         help="run all timers this many times faster (only with --sim or a loopback URL)",
     )
     ap.add_argument(
-        "--source-system", type=int, default=1, help="our MAVLink system id (default 1)"
+        "--source-system",
+        type=_mavlink_id,
+        default=1,
+        help="our MAVLink system id, 1..255 (default 1: the vehicle's, as a companion computer)",
+    )
+    ap.add_argument(
+        "--vehicle-sysid",
+        type=_mavlink_id,
+        default=1,
+        help="the vehicle's MAVLink system id, 1..255 (default 1); only its autopilot "
+        "component (1) is listened to and commanded",
     )
     ap.add_argument("--quiet", action="store_true")
+    # --- twin (issue 15) ---
+    ap.add_argument(
+        "--twin",
+        metavar="[HOST:]PORT",
+        help="serve the live digital twin page on PORT (bound to 127.0.0.1 unless HOST is "
+        'given; needs pip install "jaxrov[twin]")',
+    )
+    ap.add_argument(
+        "--twin-divergence-m",
+        type=float,
+        default=0.5,
+        help="twin alarm: the vehicle is farther than this (m) from the part of the twin's "
+        "predicted path covered since the last decision (default 0.5)",
+    )
+    ap.add_argument(
+        "--twin-stop",
+        action="store_true",
+        help="add a STOP button to the twin page: it stops the mission as Ctrl-C does; "
+        "bound beyond 127.0.0.1 it needs the token printed in the page's URL",
+    )
+    # --- end twin ---
     return ap
 
 
@@ -121,35 +165,54 @@ def prepare(args) -> tuple:
         )
     if args.sim_require_signing and not args.signing_key:
         raise InputError("--sim-require-signing needs --signing-key")
+    if args.twin_stop and args.twin is None:  # --- twin (issue 15) ---
+        raise InputError("--twin-stop needs --twin [HOST:]PORT")
+    if args.twin is not None:  # --- twin (issue 15) ---
+        from jaxrov.deploy.twin import check_web_stack
+        from jaxrov.deploy.twin.server import parse_host_port
+
+        try:
+            parse_host_port(args.twin)
+            check_web_stack()
+        except (ValueError, ImportError) as e:
+            raise InputError(str(e)) from e
+        if not (math.isfinite(args.twin_divergence_m) and args.twin_divergence_m > 0):
+            raise InputError(f"--twin-divergence-m must be > 0 m, got {args.twin_divergence_m}")
     try:
         mission = load_mission(args.mission)
     except MissionError as e:
         raise InputError(str(e)) from e
+    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input, not a crash
+        raise InputError(f"mission {args.mission}: cannot be read ({type(e).__name__}: {e})") from e
     path = args.policy or latest_policy()
     try:
         policy = NumpyPolicy.load(path)
     except PolicyFileError as e:
         raise InputError(str(e)) from e
+    except Exception as e:  # noqa: BLE001
+        raise InputError(f"policy {path}: cannot be read ({type(e).__name__}: {e})") from e
     try:
         config = check_policy_compatible(mission, policy)
-    except MissionError as e:
+    except (MissionError, ValueError, TypeError) as e:
         raise InputError(f"{path} cannot fly {mission.source}: {e}") from e
     key = None
     if args.signing_key:
         try:
-            key = L.read_signing_key(args.signing_key)
+            key = link.read_signing_key(args.signing_key)
         except ValueError as e:
             raise InputError(str(e)) from e
     return mission, path, policy, config, key
 
 
-def main(argv=None) -> int:
+def main(argv=None, subscribers=()) -> int:
+    """The CLI. ``subscribers``: callables given every mission-log record as it is written
+    (see :class:`jaxrov.deploy.log.MissionLog`), e.g. a live twin."""
     args = build_parser().parse_args(argv)
     say = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, **k, flush=True))
     try:
         mission, path, policy, config, key = prepare(args)
     except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e} (exit {int(ExitCode.BAD_INPUT)}; nothing was sent)", file=sys.stderr)
         return int(ExitCode.BAD_INPUT)
     info = policy.meta.get("info", {})
     say(
@@ -179,16 +242,48 @@ def main(argv=None) -> int:
     log_path = args.log or os.path.join(
         "runs", "deploy", time.strftime("%Y%m%d-%H%M%S"), "mission.jsonl"
     )
+    if key is None and not args.sim and not _is_loopback(url):
+        print(
+            f"WARNING: MAVLink signing is OFF on {url}, which is not a loopback link: anyone "
+            "who can reach it can read the telemetry, stop the mission (a forged HEARTBEAT "
+            "ends it) or feed a false position. Use --signing-key on any shared network.",
+            file=sys.stderr,
+            flush=True,
+        )
     try:
-        link = L.VehicleLink(url, source_system=args.source_system, signing_key=key)
-    except (L.LinkError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        vehicle_link = link.VehicleLink(
+            url,
+            source_system=args.source_system,
+            signing_key=key,
+            vehicle_system=args.vehicle_sysid,
+        )
+    except (link.LinkError, ValueError) as e:
+        print(f"error: {e} (exit {int(ExitCode.NO_VEHICLE)})", file=sys.stderr)
         if sim:
             sim.stop()
         return int(ExitCode.NO_VEHICLE)
-    log = MissionLog(log_path)
+    log = MissionLog(log_path, subscribers=subscribers)
+    twin = None
+    if args.twin is not None:  # --- twin (issue 15): off the control path, own thread ---
+        from jaxrov.deploy.twin import start_twin
+
+        try:
+            twin = start_twin(args.twin, policy=policy, divergence_m=args.twin_divergence_m)
+        except (OSError, RuntimeError) as e:
+            print(
+                f"error: --twin {args.twin}: {e} "
+                f"(exit {int(ExitCode.BAD_INPUT)}; nothing was sent)",
+                file=sys.stderr,
+            )
+            log.close()
+            vehicle_link.close()
+            if sim:
+                sim.stop()
+            return int(ExitCode.BAD_INPUT)
+        log.subscribe(twin.publish)
+        say(f"digital twin: {twin.url}")
     runner = MissionRunner(
-        link,
+        vehicle_link,
         policy,
         mission,
         config,
@@ -197,6 +292,14 @@ def main(argv=None) -> int:
         log=log,
         printer=say,
     )
+    if twin is not None and args.twin_stop:  # --- twin (issue 15): STOP = Ctrl-C's path ---
+
+        def twin_stop():
+            print("twin page: STOP requested (handled as Ctrl-C)", file=sys.stderr, flush=True)
+            runner.request_stop(signal.SIGINT)
+
+        twin.on_stop = twin_stop
+        say(f"digital twin STOP button enabled: {twin.url}")
     previous = {
         s: signal.signal(s, lambda signum, _f: runner.request_stop(signum))
         for s in (signal.SIGINT, signal.SIGTERM)
@@ -207,7 +310,7 @@ def main(argv=None) -> int:
         try:
             if not args.dry_run and runner.safety.engaged:
                 for _ in range(3):
-                    link.send_velocity_yaw(
+                    vehicle_link.send_velocity_yaw(
                         0.0,
                         0.0,
                         0.0,
@@ -216,15 +319,21 @@ def main(argv=None) -> int:
                         else float(runner.safety.heading_rad),
                     )
         finally:
-            print(f"error: internal error {type(e).__name__}: {e}", file=sys.stderr)
+            print(
+                f"error: internal error {type(e).__name__}: {e} (exit {int(ExitCode.ERROR)}; "
+                "a stop was sent if we had engaged)",
+                file=sys.stderr,
+            )
         return int(ExitCode.ERROR)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
         log.close()
-        link.close()
+        vehicle_link.close()
         if sim:
             sim.stop()
+        if twin is not None:  # twin (issue 15)
+            twin.stop()
     say(f"mission log: {log_path}  (python -m jaxrov.deploy.report {log_path})")
     return int(result.exit_code)
 
