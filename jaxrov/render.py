@@ -24,29 +24,20 @@ axes ``x_img``/``y_img`` instead and inverts the vertical axis, giving the same 
 Geometry is never recomputed here: the grid and rays come from :mod:`jaxrov.task`
 (``occupancy``, ``boundary_rays``), unit vectors from :mod:`jaxrov.grid`. Inputs may be
 NumPy or JAX arrays (they are converted with ``np.asarray``); this module does not import
-JAX, except :func:`readme_figures`, which samples layouts with :mod:`jaxrov.env`. It never
+JAX and knows nothing of evaluation (:mod:`jaxrov.figures` draws evaluations with it). It never
 calls ``plt.show()`` and works on the Agg backend.
 
 Every artist it draws carries a ``gid`` (``"workspace"``, ``"obstacle"``,
 ``"obstacle_inflated"``, ``"grid_cell_occupied"``, ``"trajectory"``, ...), so tests and
 users can find them.
 
-CLI: ``python -m jaxrov.render --out docs/figures`` writes the README's figures.
+The README's figures: ``python -m jaxrov.figures --out docs/figures`` (:mod:`jaxrov.figures`).
 """
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from collections.abc import Mapping, Sequence
-
-import matplotlib
-
-# A figure-making CLI must run headless; the library functions below never choose a
-# backend (a notebook keeps its inline backend).
-if __name__ == "__main__":  # pragma: no cover - exercised through the CLI test
-    matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -656,18 +647,6 @@ def plot_trajectories(
     return ax
 
 
-def outcome_legend_handles():
-    """Legend handles explaining the outcome markers (for a figure-level legend)."""
-    from matplotlib.lines import Line2D
-
-    return [
-        Line2D([], [], ls="none", marker=s["marker"], color=s["color"], ms=10, label=s["label"])
-        for code, s in OUTCOME_STYLE.items()
-        if code != task.RUNNING
-    ]
-
-
-# ---- animation ----------------------------------------------------------------------------
 class _PalettePillowWriter(animation.PillowWriter):
     """matplotlib's PillowWriter, with every frame reduced to one shared palette of at
     most ``colors`` colours, without dithering. Line art has few colours; dithered
@@ -823,166 +802,3 @@ def animate_episode(
     finally:
         plt.close(fig)
     return path
-
-
-# ---- README figures -----------------------------------------------------------------------
-def readme_figures(
-    outdir,
-    *,
-    seed: int = 0,
-    index: int = 0,
-    config: CorridorConfig | None = None,
-    policy=None,
-    dpi: int = 110,
-    gif_dpi: int = 80,
-) -> list[str]:
-    """Make the README's figures and return their paths.
-
-    * ``layout_observation.png`` (no training needed): layout ``index`` of evaluation seed
-      ``seed`` (the layouts ``python -m jaxrov.eval --seed`` uses), the observation at the
-      start drawn on the layout, and the same observation as the policy's input vector.
-    * with ``policy`` (a ``policy.npz`` path or a loaded :class:`jaxrov.export.NumpyPolicy`;
-      its task configuration is then the world): ``trajectories.png``, greedy PPO and the
-      paper-form DWA on layout ``index`` (run by :func:`jaxrov.eval.evaluate`, so they are
-      the evaluation's own episodes), and ``episode.gif``, the PPO episode animated with
-      the grid and rays at each decision.
-
-    Samples layouts with :mod:`jaxrov.env` (imports JAX)."""
-    from jaxrov.env import CorridorEnv  # the only JAX-dependent path of this module
-
-    if policy is not None and not hasattr(policy, "jax_logits_fn"):
-        from jaxrov.export import NumpyPolicy
-
-        policy = NumpyPolicy.load(policy)
-    if config is None:
-        config = policy.config if policy is not None else CorridorConfig()
-    outdir = os.fspath(outdir)
-    os.makedirs(outdir, exist_ok=True)
-    env = CorridorEnv(config, pool_size=0)
-    layouts = env.layouts(seed, index + 1)
-    lay = layout_arrays(layouts, index)
-    obs = task.observe(
-        config,
-        lay["start_pos_ned"].astype(np.float32),
-        np.float32(lay["start_heading_rad"]),
-        lay["obstacles_ned"].astype(np.float32),
-        lay["obstacle_radii_m"].astype(np.float32),
-    )
-
-    fig = plt.figure(figsize=(11.5, 6.2), layout="constrained")
-    top, bottom = fig.subfigures(2, 1, height_ratios=[3.0, 1.0])
-    ax_l, ax_o = top.subplots(1, 2)
-    plot_layout(config, lay, ax_l, legend=True, title=f"layout {index} of evaluation seed {seed}")
-    plot_layout(config, lay, ax_o, legend=False, show_start=False)
-    plot_observation(config, lay["start_pos_ned"], lay["start_heading_rad"], ax=ax_o, obs=obs)
-    ax_o.set_title("observation at the start: grid cells and rays")
-    ax_o.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    n_speed = config.grid_shape[0]
-    plot_observation_vector(
-        config,
-        obs,
-        bottom.subplots(1, 2 + n_speed, width_ratios=[0.4] + [1.2] * n_speed + [1.6]),
-    )
-    out = [os.path.join(outdir, "layout_observation.png")]
-    fig.savefig(out[0], dpi=dpi)
-    plt.close(fig)
-    if policy is None:
-        return out
-
-    from jaxrov import eval as jeval  # imports JAX
-
-    ev = jeval.evaluate(
-        ["ppo", "dwa"],
-        episodes=index + 1,
-        seed=seed,
-        policy=policy,
-        config=config,
-        record_paths=True,
-        log=lambda *_: None,
-    )
-    paths, outcomes = {}, {}
-    for m, name in (("ppo", "PPO"), ("dwa", "DWA")):
-        res = ev.results[m]
-        paths[name] = res["paths_ned"][index, : int(res["steps"][index]) + 1]
-        outcomes[name] = int(res["outcome"][index])
-    ax = plot_trajectories(
-        config,
-        ev.layouts,
-        paths,
-        outcomes=outcomes,
-        index=index,
-        title=f"layout {index} of evaluation seed {seed}",
-    )
-    out.append(os.path.join(outdir, "trajectories.png"))
-    ax.figure.savefig(out[-1], dpi=dpi)
-    plt.close(ax.figure)
-    ppo_path = paths["PPO"]
-    out.append(
-        animate_episode(
-            config,
-            lay,
-            ppo_path,
-            headings_from_path(ppo_path, lay["start_heading_rad"]),
-            os.path.join(outdir, "episode.gif"),
-            outcome=outcomes["PPO"],
-            dpi=gif_dpi,
-            title=f"PPO, layout {index}",
-        )
-    )
-    return out
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m jaxrov.render",
-        description="Write the README's figures: the layout and what the vehicle sees "
-        "(layout_observation.png) and, with --policy, PPO and DWA on that layout "
-        "(trajectories.png) and the PPO episode animated (episode.gif).",
-    )
-    parser.add_argument(
-        "--out", default="docs/figures", help="output directory (default docs/figures)"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="evaluation layout seed (default 0)")
-    parser.add_argument("--index", type=int, default=0, help="layout index in the seed (default 0)")
-    parser.add_argument("--policy", default=None, help="policy.npz (or a run folder holding one)")
-    parser.add_argument("--dpi", type=int, default=110, help="resolution of the PNGs (default 110)")
-    parser.add_argument(
-        "--gif-dpi", type=int, default=80, help="resolution of the GIF (default 80)"
-    )
-    args = parser.parse_args(argv)
-    if args.index < 0:
-        parser.error(f"--index must be >= 0, got {args.index}")
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
-    for name in ("dpi", "gif_dpi"):
-        if not 30 <= getattr(args, name) <= 600:
-            parser.error(
-                f"--{name.replace('_', '-')} must be in 30..600, got {getattr(args, name)}"
-            )
-    policy = None
-    if args.policy is not None:
-        from jaxrov.export import NumpyPolicy, PolicyFileError
-
-        path = args.policy
-        if os.path.isdir(path):
-            path = os.path.join(path, "policy.npz")
-        if not os.path.isfile(path):
-            parser.error(f"--policy: no policy file at {path}")
-        try:
-            policy = NumpyPolicy.load(path)
-        except PolicyFileError as e:
-            parser.error(f"--policy {path}: {e}")
-    for path in readme_figures(
-        args.out,
-        seed=args.seed,
-        index=args.index,
-        policy=policy,
-        dpi=args.dpi,
-        gif_dpi=args.gif_dpi,
-    ):
-        print(f"wrote {path} ({os.path.getsize(path) / 1024:.0f} KB)")
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
