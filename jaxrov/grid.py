@@ -24,18 +24,139 @@ import numpy as np
 NO_HIT = np.inf
 
 
+def _fast_min(a, axis=None, initial=None, keepdims=False):
+    if initial is None:
+        return np.minimum.reduce(a, axis=axis, keepdims=keepdims)
+    return np.minimum.reduce(a, axis=axis, initial=initial, keepdims=keepdims)
+
+
+def _fast_max(a, axis=None, initial=None, keepdims=False):
+    if initial is None:
+        return np.maximum.reduce(a, axis=axis, keepdims=keepdims)
+    return np.maximum.reduce(a, axis=axis, initial=initial, keepdims=keepdims)
+
+
+def _fast_sum(a, axis=None, dtype=None, keepdims=False):
+    return np.add.reduce(a, axis=axis, dtype=dtype, keepdims=keepdims)
+
+
+def _fast_all(a, axis=None, keepdims=False):
+    return np.logical_and.reduce(a, axis=axis, keepdims=keepdims)
+
+
+def _fast_any(a, axis=None, keepdims=False):
+    return np.logical_or.reduce(a, axis=axis, keepdims=keepdims)
+
+
+def _fast_clip(a, a_min, a_max):
+    if a_min is None or a_max is None:
+        return np.clip(a, a_min, a_max)
+    return np.minimum(np.maximum(a, a_min), a_max)
+
+
+def _fast_stack(arrays, axis=0):
+    if axis != -1:
+        return np.stack(arrays, axis=axis)
+    arrays = [np.asarray(a) for a in arrays]
+    if len({a.shape for a in arrays}) != 1:
+        return np.stack(arrays, axis=axis)  # NumPy's own error message
+    return np.concatenate([a[..., None] for a in arrays], axis=-1)
+
+
+def _fast_roll(a, shift, axis=None):
+    if not (isinstance(shift, int) and axis == 0):
+        return np.roll(a, shift, axis=axis)
+    a = np.asarray(a)
+    n = a.shape[0]
+    k = (-shift) % n if n else 0
+    return np.concatenate((a[k:], a[:k]), axis=0)
+
+
+def _fast_reshape(a, shape):
+    return np.asarray(a).reshape(shape)
+
+
+def _make_fast_numpy():
+    """``numpy`` itself, except for a few reductions and shape helpers whose Python
+    wrappers (argument normalisation, ``__array_function__`` dispatch) cost several times
+    the arithmetic on the tiny arrays of one vehicle: ``min``/``max``/``sum``/``all``/``any``
+    call the ufunc reductions that ``np.min`` etc. end in, ``clip`` is ``minimum(maximum)``,
+    ``stack(axis=-1)``, ``roll(axis=0)`` and ``reshape`` are concatenations / views. Each
+    returns exactly what the NumPy function returns (same values, dtype and shape; the
+    parity tests check it); unusual arguments fall through to NumPy."""
+    import types
+
+    mod = types.ModuleType("jaxrov.grid.fast_numpy", _make_fast_numpy.__doc__)
+    mod.__dict__.update({k: v for k, v in vars(np).items() if not k.startswith("__")})
+    mod.min, mod.max, mod.sum = _fast_min, _fast_max, _fast_sum
+    mod.all, mod.any, mod.clip = _fast_all, _fast_any, _fast_clip
+    mod.stack, mod.roll, mod.reshape = _fast_stack, _fast_roll, _fast_reshape
+    return mod
+
+
+#: What :func:`namespace` returns for NumPy inputs: ``numpy`` with faster small-array
+#: reductions (see :func:`_make_fast_numpy`). Use it exactly like ``numpy``.
+fast_numpy = _make_fast_numpy()
+
+# Exact types that are certainly not JAX: checked first, so that NumPy callers pay one set
+# lookup per argument instead of a module-name split.
+_NUMPY_TYPES = frozenset(
+    {np.ndarray, np.float32, np.float64, np.int32, np.int64, np.bool_, float, int, bool, tuple}
+    | {type(None)}
+)
+
+
 def namespace(*arrays):
     """The array module (``numpy`` or ``jax.numpy``) that the inputs belong to.
 
     JAX is imported only when a JAX array or tracer is among the inputs, so NumPy callers
-    never pay for (or depend on) JAX.
+    never pay for (or depend on) JAX. For NumPy inputs it returns :data:`fast_numpy`,
+    ``numpy`` with cheaper small-array reductions (same results).
     """
     for a in arrays:
-        if type(a).__module__.split(".", 1)[0] in ("jax", "jaxlib"):
+        t = type(a)
+        if t in _NUMPY_TYPES:
+            continue
+        if t.__module__.split(".", 1)[0] in ("jax", "jaxlib"):
             import jax.numpy as jnp
 
             return jnp
-    return np
+    return fast_numpy
+
+
+_CONSTANTS: dict = {}
+
+
+def _cached_constant(name, fn, *arrays):
+    """``fn(*arrays)`` for NumPy constant inputs (a polygon's corners, ray angles), computed
+    once per distinct value and kept: these depend only on the configuration, and
+    recomputing them was most of a single NumPy step. Keyed by the bytes, not the object,
+    so an equal array built elsewhere hits the same entry. The result must not be
+    modified (arrays come back read-only)."""
+    key = [name]
+    for a in arrays:
+        if type(a) is tuple:
+            key.append(a)
+        else:
+            a = a if type(a) is np.ndarray else np.asarray(a)
+            key.append((a.shape, a.dtype.str, a.tobytes()))
+    key = tuple(key)
+    out = _CONSTANTS.get(key)
+    if out is None:
+        arrays = tuple(np.asarray(a) for a in arrays)
+        if len(_CONSTANTS) > 256:  # a program that builds many configs: start over
+            _CONSTANTS.clear()
+        out = fn(*arrays)
+        for a in out if isinstance(out, tuple) else (out,):
+            if isinstance(a, np.ndarray):
+                a.setflags(write=False)
+        _CONSTANTS[key] = out
+    return out
+
+
+def _offset_cos_sin(offsets_rad):
+    off = np.asarray(offsets_rad, dtype=np.float64)
+    return np.cos(off).astype(np.float32), np.sin(off).astype(np.float32)
 
 
 def unit_vectors(angle_rad):
@@ -52,9 +173,8 @@ def rotated_unit_vectors(heading_rad, offsets_rad):
     batch pays one ``cos``/``sin`` per vehicle instead of one per ray.
     """
     xp = namespace(heading_rad, offsets_rad)
-    if namespace(offsets_rad) is np:
-        off = np.asarray(offsets_rad, dtype=np.float64)
-        ca, sa = np.cos(off).astype(np.float32), np.sin(off).astype(np.float32)
+    if namespace(offsets_rad) is fast_numpy:
+        ca, sa = _cached_constant("cos_sin", _offset_cos_sin, offsets_rad)
     else:  # traced offsets: same maths, computed in the graph
         ca, sa = xp.cos(offsets_rad), xp.sin(offsets_rad)
     ch = xp.cos(heading_rad)[..., None]
@@ -156,6 +276,17 @@ def ray_polygon_distance(origin, direction, vertices):
     return xp.min(xp.where(valid, t, NO_HIT), axis=-1)
 
 
+def _convex_halfplanes(vertices):
+    """Outward unit normals ``n`` ``(V, 2)`` and offsets ``n_i . a_i`` ``(V,)`` (float32) of
+    a convex polygon's sides, computed in float64."""
+    v = np.asarray(vertices, dtype=np.float64)
+    e = np.roll(v, -1, axis=0) - v
+    sign = np.sign(float(signed_area(v)))
+    n = sign * np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
+    off = np.sum(n * v, axis=-1)  # n_i . a_i
+    return n.astype(np.float32), off.astype(np.float32)
+
+
 def ray_convex_exit_distance(origin, direction, vertices):
     """Distance along each ray from a point inside a convex polygon to its boundary.
 
@@ -169,14 +300,9 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
     """
     xp = namespace(origin, direction)
-    v = np.asarray(vertices, dtype=np.float64)
-    e = np.roll(v, -1, axis=0) - v
-    sign = np.sign(float(signed_area(v)))
-    n = sign * np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
-    off = np.sum(n * v, axis=-1)  # n_i . a_i
-    n = n.astype(np.float32)
+    n, off = _cached_constant("halfplanes", _convex_halfplanes, vertices)
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
-    d = off.astype(np.float32) - (origin[..., 0, None] * n[:, 0] + origin[..., 1, None] * n[:, 1])
+    d = off - (origin[..., 0, None] * n[:, 0] + origin[..., 1, None] * n[:, 1])
     toward = direction[..., 0][..., :, None] * n[:, 0] + direction[..., 1][..., :, None] * n[:, 1]
     t = xp.where(toward > 1e-12, d[..., None, :] / xp.where(toward > 1e-12, toward, 1.0), NO_HIT)
     inside = xp.all(d >= 0.0, axis=-1)
@@ -210,6 +336,14 @@ def line_distance(points, a, b):
     return _cross(e, points - a) / xp.sqrt(xp.sum(e * e))
 
 
+def _inward_signs(entry_a, entry_b, exit_a, exit_b):
+    """Signs that make the distances to the entry and exit lines positive inside."""
+    xp = namespace(entry_a, entry_b, exit_a, exit_b)
+    inward_in = xp.sign(line_distance(0.5 * (exit_a + exit_b), entry_a, entry_b))
+    inward_out = xp.sign(line_distance(0.5 * (entry_a + entry_b), exit_a, exit_b))
+    return inward_in, inward_out
+
+
 def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     """Normalised progress ``p in [0, 1]`` from the entry side to the exit side.
 
@@ -220,8 +354,12 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     it clip there instead of folding back).
     """
     xp = namespace(points, entry_a, exit_a)
-    inward_in = xp.sign(line_distance(0.5 * (exit_a + exit_b), entry_a, entry_b))
-    inward_out = xp.sign(line_distance(0.5 * (entry_a + entry_b), exit_a, exit_b))
+    if namespace(entry_a, entry_b, exit_a, exit_b) is fast_numpy:  # constant sides
+        inward_in, inward_out = _cached_constant(
+            "inward", _inward_signs, entry_a, entry_b, exit_a, exit_b
+        )
+    else:
+        inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
     d_in = inward_in * line_distance(points, entry_a, entry_b)
     d_out = inward_out * line_distance(points, exit_a, exit_b)
     return xp.clip(d_in / xp.maximum(d_in + d_out, 1e-12), 0.0, 1.0)

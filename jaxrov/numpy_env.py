@@ -190,6 +190,7 @@ class NumpyCorridorEnv:
             raise ValueError(f"config must be a CorridorConfig, got {type(self.config).__name__}")
         self.rng = np.random.default_rng(seed)
         self._angles = np.asarray(self.config.action_angles_rad, np.float32)
+        self._num_actions = self.config.num_actions
         self.pos_ned = None
         self.done = True
 
@@ -239,11 +240,13 @@ class NumpyCorridorEnv:
             raise RuntimeError("call reset() before step()")
         if self.done:
             raise RuntimeError("the episode is over (terminated or truncated); call reset()")
-        a = np.asarray(action)
-        if a.shape != () or not np.issubdtype(a.dtype, np.integer):
-            raise ValueError(f"action must be a scalar integer index, got {action!r}")
-        if not 0 <= int(a) < self.num_actions:
-            raise ValueError(f"action {int(a)} out of range: expected 0..{self.num_actions - 1}")
+        if type(action) is not int:  # the common case (a Python int) skips the checks below
+            a = np.asarray(action)
+            if a.shape != () or not np.issubdtype(a.dtype, np.integer):
+                raise ValueError(f"action must be a scalar integer index, got {action!r}")
+            action = int(a)
+        if not 0 <= action < self._num_actions:
+            raise ValueError(f"action {action} out of range: expected 0..{self._num_actions - 1}")
         c = self.config
         noise = (
             np.float32(c.heading_noise_std_rad * self.rng.standard_normal())
@@ -252,7 +255,7 @@ class NumpyCorridorEnv:
         )
         current = self.current_ned_mps if c.current_max_mps > 0.0 else None
         prev = self.pos_ned
-        pos, heading = task.move(c, prev, self.heading_rad, self._angles[int(a)], current, noise)
+        pos, heading = task.move(c, prev, self.heading_rad, self._angles[action], current, noise)
         pos = np.asarray(pos, np.float32)
         outcome = int(task.classify(c, prev, pos, self.obstacles_ned, self.obstacle_radii_m))
         p = np.float32(task.progress(c, pos))

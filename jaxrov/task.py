@@ -14,6 +14,7 @@ Section references are to the reference paper (``shared/reference/paper.tex``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -30,6 +31,11 @@ OUTCOME_NAMES = ("running", "success", "collision", "out_of_area", "timeout")
 PAPER_ACTION_ANGLES_RAD = tuple(
     math.radians(d) for d in (-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0)
 )
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 def _tuple(x) -> tuple:
@@ -215,39 +221,55 @@ class CorridorConfig:
                 "start_clearance_m / gate_clearance_m or the obstacle radii"
             )
 
-    # ---- derived geometry (NumPy, computed at trace time) ------------------------------
-    @property
+    # ---- derived geometry (NumPy constants) ----------------------------------------------
+    # Computed once per config and cached (the config is frozen, so they cannot go stale;
+    # ``cached_property`` writes the instance dict directly, which a frozen dataclass
+    # allows, and hashing / equality still see only the fields). The arrays are read-only
+    # so a caller cannot corrupt the cache. Recomputing them on every call cost the
+    # single-env NumPy simulator about a third of its step time.
+    @functools.cached_property
     def workspace(self) -> np.ndarray:
         """``(4, 2)`` corners, NED metres."""
-        return np.asarray(self.workspace_ned, dtype=np.float32)
+        return _frozen(np.asarray(self.workspace_ned, dtype=np.float32))
 
-    @property
+    @functools.cached_property
     def entry_side(self) -> np.ndarray:
-        return self.workspace[0:2]
+        return _frozen(self.workspace[0:2].copy())
 
-    @property
+    @functools.cached_property
     def exit_side(self) -> np.ndarray:
-        return self.workspace[2:4]
+        return _frozen(self.workspace[2:4].copy())
 
-    @property
+    @functools.cached_property
     def goal(self) -> np.ndarray:
         """Goal ``g``: the centre of the exit gate, NED metres."""
-        return self.exit_side.mean(axis=0)
+        return _frozen(self.exit_side.mean(axis=0))
 
-    @property
+    @functools.cached_property
     def gate(self) -> np.ndarray:
         """``(2, 2)`` gate end points on the exit side, NED metres."""
         a, b = self.exit_side
         u = (b - a) / np.linalg.norm(b - a)
-        return np.stack(
-            [self.goal - 0.5 * self.gate_width_m * u, self.goal + 0.5 * self.gate_width_m * u]
+        return _frozen(
+            np.stack(
+                [self.goal - 0.5 * self.gate_width_m * u, self.goal + 0.5 * self.gate_width_m * u]
+            )
         )
 
-    @property
+    @functools.cached_property
     def d_max(self) -> float:
         """Normaliser of the goal distance: the largest distance between two corners."""
         w = self.workspace
         return float(np.max(np.linalg.norm(w[:, None] - w[None], axis=-1)))
+
+    @functools.cached_property
+    def grid_distance_table(self) -> np.ndarray:
+        """``(S, J)`` float32 detection distances of the occupancy grid, one row per speed
+        scale: ``grid_speed_scales[s] * grid_distances_m[j]``."""
+        return _frozen(
+            np.asarray(self.grid_speed_scales, np.float32)[:, None]
+            * np.asarray(self.grid_distances_m, np.float32)[None, :]
+        )
 
     @property
     def step_length_m(self) -> float:
@@ -271,6 +293,10 @@ class CorridorConfig:
         return 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad)
 
     def entry_inward_normal(self) -> np.ndarray:
+        return self._entry_inward_normal.copy()
+
+    @functools.cached_property
+    def _entry_inward_normal(self) -> np.ndarray:
         a, b = self.entry_side
         e = (b - a) / np.linalg.norm(b - a)
         n = np.array([-e[1], e[0]], dtype=np.float32)
@@ -319,17 +345,13 @@ def occupancy(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii
     """o2: the occupancy grid ``(..., S, J, K)`` over obstacles inflated by the safety
     radius; ``S`` is the optional velocity dimension (``grid_speed_scales``)."""
     xp = namespace(pos_ned, heading_rad, obstacles_ned)
-    dists = (
-        np.asarray(config.grid_speed_scales, np.float32)[:, None]
-        * np.asarray(config.grid_distances_m, np.float32)[None, :]
-    )  # (S, J)
     return grid.occupancy_grid(
         pos_ned,
         heading_rad,
         obstacles_ned,
         radii_m + config.safety_radius_m,
         config.grid_directions_rad,
-        xp.asarray(dists),
+        xp.asarray(config.grid_distance_table),
     )
 
 
