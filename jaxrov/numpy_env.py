@@ -133,6 +133,18 @@ def sample_layout(
     }
 
 
+def seeded_layout(config: CorridorConfig, seed: int, index: int) -> dict:
+    """Layout ``index`` of the NumPy seeded layout set ``seed``: :func:`sample_layout` from
+    a generator seeded by ``(seed, index)`` alone, so the same pair gives the same layout in
+    every process and on every machine (for a given NumPy bit generator, PCG64), whatever
+    was drawn before. A different set from the JAX env's :meth:`jaxrov.env.CorridorEnv.layouts`
+    (another sampler); pass one of those to :meth:`NumpyCorridorEnv.reset` to face it."""
+    for name, v in (("seed", seed), ("index", index)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+            raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+    return sample_layout(np.random.default_rng([int(seed), int(index)]), config)
+
+
 def _layout_dict(layout: Any, config: CorridorConfig) -> dict:
     """A layout given as a dict or as an object with the Layout attributes (for instance
     one element of :meth:`jaxrov.env.CorridorEnv.layouts`) -> validated NumPy dict."""
