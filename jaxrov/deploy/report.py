@@ -106,8 +106,14 @@ def plot(records: list[dict], out_png: str) -> str:
     """Write the digital-twin figure (matplotlib Agg) to ``out_png``."""
     # A bare Figure (Agg canvas) instead of pyplot: no global backend switch, so calling
     # this from a notebook leaves its inline plots alone.
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Circle, Polygon
+    try:
+        from matplotlib.figure import Figure
+        from matplotlib.patches import Circle, Polygon
+    except ImportError as exc:  # the vehicle install (numpy + pymavlink) has no matplotlib
+        raise ImportError(
+            f"the digital-twin figure needs matplotlib ({exc}): pip install matplotlib (or "
+            "'jaxrov[train]'); the statistics, summarise(read_log(path)), need only NumPy"
+        ) from None
 
     from jaxrov.export import config_from_dict
 
