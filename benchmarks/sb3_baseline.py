@@ -17,9 +17,10 @@ jaxrov. Install them into the project's venv, the CPU build of torch first (a pl
 plain ``pip install torch==2.13.0`` picks it up; pinning torch on the second line stops pip
 from replacing it.)
 
-The environment is :class:`jaxrov.numpy_env.NumpyCorridorEnv` (the NumPy single-vehicle
-simulator over the same rules, :mod:`jaxrov.task`) wrapped as a ``gymnasium.Env``
-(``Discrete(7)`` actions, ``Box(84,)`` float32 observations), 65 copies in a
+The environment is jaxrov's registered Gymnasium env, ``gymnasium.make("jaxrov/Corridor-v0")``
+(:class:`jaxrov.gymnasium_env.CorridorGymEnv`: the NumPy single-vehicle simulator over the
+same rules, :mod:`jaxrov.task`; ``Discrete(7)`` actions, ``Box(84,)`` float32 observations),
+exactly what an SB3 user gets, 65 copies in a
 ``DummyVecEnv`` (65 envs x 30 steps = the paper's 1950-step train batch, as our ``paper``
 preset), observations normalised by ``VecNormalize`` (running mean/variance, clip 10, no
 reward normalisation). The paper's RLlib table mapped to SB3 ``PPO("MlpPolicy")``:
@@ -65,13 +66,11 @@ import warnings
 
 import numpy as np
 
-from jaxrov.numpy_env import NumpyCorridorEnv
-from jaxrov.task import CorridorConfig
-
 PAPER_ITERATIONS = 7020
 NUM_ENVS = 65
 NUM_STEPS = 30
 VARIANTS = ("target_kl", "no_target_kl")
+ENV_ID = "jaxrov/Corridor-v0"
 
 _INSTALL_HINT = (
     "this benchmark needs the benchmark-only extras stable-baselines3, gymnasium and torch "
@@ -92,39 +91,6 @@ def _import_extras():
     return torch, gymnasium, stable_baselines3
 
 
-def make_gym_env_class(gymnasium):
-    """The ``gymnasium.Env`` wrapper class of :class:`NumpyCorridorEnv` (built lazily so the
-    module imports without gymnasium, to print the install hint)."""
-
-    class GymCorridorEnv(gymnasium.Env):
-        """:class:`NumpyCorridorEnv` as a Gymnasium env: ``Discrete(num_actions)`` actions,
-        ``Box(observation_size,)`` float32 observations; ``reset(seed=...)`` reseeds the
-        simulator's layout/noise generator."""
-
-        metadata = {"render_modes": []}
-
-        def __init__(self, config: CorridorConfig | None = None, seed: int = 0):
-            super().__init__()
-            self.sim = NumpyCorridorEnv(config, seed=seed)
-            self.action_space = gymnasium.spaces.Discrete(self.sim.num_actions)
-            self.observation_space = gymnasium.spaces.Box(
-                -np.inf, np.inf, shape=(self.sim.observation_size,), dtype=np.float32
-            )
-
-        def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            if seed is not None:
-                self.sim.rng = np.random.default_rng(seed)
-            layout = None if options is None else options.get("layout")
-            return np.asarray(self.sim.reset(layout=layout), np.float32), {}
-
-        def step(self, action):
-            obs, reward, terminated, truncated, info = self.sim.step(int(action))
-            return np.asarray(obs, np.float32), float(reward), terminated, truncated, info
-
-    return GymCorridorEnv
-
-
 def make_model(variant: str, seed: int = 0, verbose: int = 0, threads: int | None = None):
     """SB3 PPO with the paper's settings (see the module docstring) on 65 vectorised,
     observation-normalised corridor envs; ``variant`` is ``"target_kl"`` or
@@ -135,9 +101,9 @@ def make_model(variant: str, seed: int = 0, verbose: int = 0, threads: int | Non
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     torch.set_num_threads(threads or os.cpu_count() or 1)
-    env_cls = make_gym_env_class(gymnasium)
-    config = CorridorConfig()
-    venv = DummyVecEnv([lambda i=i: env_cls(config, seed=seed * 1000 + i) for i in range(NUM_ENVS)])
+    import jaxrov.gymnasium_env  # noqa: F401 - registers jaxrov/Corridor-v0 (import jaxrov does too)
+
+    venv = DummyVecEnv([lambda: gymnasium.make(ENV_ID) for _ in range(NUM_ENVS)])
     venv.seed(seed)
     venv = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=10.0, gamma=0.95)
     with warnings.catch_warnings():
@@ -263,11 +229,15 @@ def compare_with_jaxrov(rounds: int, iterations: int, seed: int, threads: int) -
         ours = time_jaxrov()
         ratios.append(ours / sb3_sps)
         load = os.getloadavg() if hasattr(os, "getloadavg") else None
-        print(f"round {r + 1}/{rounds}: SB3 {sb3_sps:,.0f} env-steps/s (median of "
-              f"{sb3['iterations_timed']} iterations), jaxrov paper preset {ours:,.0f} "
-              f"({note}): {ratios[-1]:.1f}x; load average {load}")
-    print(f"jaxrov / SB3, paper settings: median {np.median(ratios):.1f}x over {rounds} rounds "
-          f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)")
+        print(
+            f"round {r + 1}/{rounds}: SB3 {sb3_sps:,.0f} env-steps/s (median of "
+            f"{sb3['iterations_timed']} iterations), jaxrov paper preset {ours:,.0f} "
+            f"({note}): {ratios[-1]:.1f}x; load average {load}"
+        )
+    print(
+        f"jaxrov / SB3, paper settings: median {np.median(ratios):.1f}x over {rounds} rounds "
+        f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)"
+    )
 
 
 def _cpu_name() -> str:

@@ -55,12 +55,17 @@ def _fast_clip(a, a_min, a_max):
 
 
 def _fast_stack(arrays, axis=0):
-    if axis != -1:
+    # axis=-1 on NumPy arrays / scalars of one shape: fill one new array (what np.stack
+    # returns, without its expand_dims + concatenate); anything else goes to np.stack.
+    if axis != -1 or not all(isinstance(a, np.ndarray | np.generic) for a in arrays):
         return np.stack(arrays, axis=axis)
-    arrays = [np.asarray(a) for a in arrays]
-    if len({a.shape for a in arrays}) != 1:
+    shape = arrays[0].shape
+    if any(a.shape != shape for a in arrays):
         return np.stack(arrays, axis=axis)  # NumPy's own error message
-    return np.concatenate([a[..., None] for a in arrays], axis=-1)
+    out = np.empty(shape + (len(arrays),), np.result_type(*arrays))
+    for i, a in enumerate(arrays):
+        out[..., i] = a
+    return out
 
 
 def _fast_roll(a, shift, axis=None):
@@ -208,13 +213,16 @@ def ray_circle_hit(origin, direction, centres, radii):
     ux = direction[..., 0][..., :, None]  # (..., R, 1)
     uy = direction[..., 1][..., :, None]
     b = ux * wx[..., None, :] + uy * wy[..., None, :]  # (..., R, N): w . u
-    c = (wx * wx + wy * wy - radii * radii)[..., None, :]  # (..., 1, N): |w|^2 - r^2
-    disc = b * b - c
+    c = wx * wx + wy * wy - radii * radii  # (..., N): |w|^2 - r^2
+    disc = b * b - c[..., None, :]
     # Nearest root of t^2 + 2 b t + c = 0; clamp keeps the untaken branch finite.
     t_near = -b - xp.sqrt(xp.maximum(disc, 0.0))
-    hit = (disc >= 0.0) & (t_near >= 0.0)
-    t = xp.where(c <= 0.0, 0.0, xp.where(hit, t_near, NO_HIT))
-    return xp.min(t, axis=-1, initial=NO_HIT)  # initial: no circles (N = 0) -> no hit
+    t = xp.where((disc >= 0.0) & (t_near >= 0.0), t_near, NO_HIT)
+    # An origin inside (or on) a circle is at distance 0 along every ray; every other entry
+    # is >= 0, so this equals taking 0 for that circle inside the min (one (..., N) test
+    # instead of an (..., R, N) select).
+    inside = xp.any(c <= 0.0, axis=-1)
+    return xp.where(inside[..., None], 0.0, xp.min(t, axis=-1, initial=NO_HIT))  # N = 0: inf
 
 
 def segment_circle_hit(start, end, centres, radii):
@@ -302,9 +310,11 @@ def ray_convex_exit_distance(origin, direction, vertices):
     xp = namespace(origin, direction)
     n, off = _cached_constant("halfplanes", _convex_halfplanes, vertices)
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
-    d = off - (origin[..., 0, None] * n[:, 0] + origin[..., 1, None] * n[:, 1])
-    toward = direction[..., 0][..., :, None] * n[:, 0] + direction[..., 1][..., :, None] * n[:, 1]
-    t = xp.where(toward > 1e-12, d[..., None, :] / xp.where(toward > 1e-12, toward, 1.0), NO_HIT)
+    n0, n1 = n[:, 0], n[:, 1]
+    d = off - (origin[..., 0, None] * n0 + origin[..., 1, None] * n1)
+    toward = direction[..., 0][..., :, None] * n0 + direction[..., 1][..., :, None] * n1
+    moving_out = toward > 1e-12
+    t = xp.where(moving_out, d[..., None, :] / xp.where(moving_out, toward, 1.0), NO_HIT)
     inside = xp.all(d >= 0.0, axis=-1)
     return xp.where(inside[..., None], xp.min(t, axis=-1), 0.0)
 
@@ -344,6 +354,14 @@ def _inward_signs(entry_a, entry_b, exit_a, exit_b):
     return inward_in, inward_out
 
 
+def _progress_sides(entry_a, entry_b, exit_a, exit_b):
+    """:func:`_inward_signs`, then each side's vector ``b - a`` and length, as
+    :func:`line_distance` computes them."""
+    e_in, e_out = entry_b - entry_a, exit_b - exit_a
+    len_in, len_out = np.sqrt(np.sum(e_in * e_in)), np.sqrt(np.sum(e_out * e_out))
+    return (*_inward_signs(entry_a, entry_b, exit_a, exit_b), e_in, len_in, e_out, len_out)
+
+
 def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     """Normalised progress ``p in [0, 1]`` from the entry side to the exit side.
 
@@ -355,13 +373,17 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     """
     xp = namespace(points, entry_a, exit_a)
     if namespace(entry_a, entry_b, exit_a, exit_b) is fast_numpy:  # constant sides
-        inward_in, inward_out = _cached_constant(
-            "inward", _inward_signs, entry_a, entry_b, exit_a, exit_b
+        # The sides' directions and lengths too: line_distance's own arithmetic on them,
+        # done once (the same float32 values it would compute on every call).
+        inward_in, inward_out, e_in, len_in, e_out, len_out = _cached_constant(
+            "progress_sides", _progress_sides, entry_a, entry_b, exit_a, exit_b
         )
+        d_in = inward_in * (_cross(e_in, points - entry_a) / len_in)
+        d_out = inward_out * (_cross(e_out, points - exit_a) / len_out)
     else:
         inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
-    d_in = inward_in * line_distance(points, entry_a, entry_b)
-    d_out = inward_out * line_distance(points, exit_a, exit_b)
+        d_in = inward_in * line_distance(points, entry_a, entry_b)
+        d_out = inward_out * line_distance(points, exit_a, exit_b)
     return xp.clip(d_in / xp.maximum(d_in + d_out, 1e-12), 0.0, 1.0)
 
 

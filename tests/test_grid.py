@@ -340,16 +340,22 @@ def test_ray_convex_exit_distance_equals_polygon_distance_inside_and_zero_outsid
     rect = np.array([[0.0, 0.0], [0.0, 20.0], [25.0, 20.0], [25.0, 0.0]])
     u = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     for q in (rect, rect[::-1]):
-        np.testing.assert_allclose(grid.ray_convex_exit_distance(np.array([5.0, 3.0]), u, q),
-                                   [20.0, 17.0, 5.0, 3.0], rtol=1e-6)
+        np.testing.assert_allclose(
+            grid.ray_convex_exit_distance(np.array([5.0, 3.0]), u, q),
+            [20.0, 17.0, 5.0, 3.0],
+            rtol=1e-6,
+        )
 
 
 def test_rotated_unit_vectors_equal_unit_vectors_of_the_sum():
     rng = np.random.default_rng(12)
     heading = rng.uniform(-4, 4, size=(8,))
     off = np.radians([-45.0, -10.0, 0.0, 30.0, 170.0])
-    np.testing.assert_allclose(grid.rotated_unit_vectors(heading, off),
-                               grid.unit_vectors(heading[:, None] + off), atol=1e-6)
+    np.testing.assert_allclose(
+        grid.rotated_unit_vectors(heading, off),
+        grid.unit_vectors(heading[:, None] + off),
+        atol=1e-6,
+    )
 
 
 def test_numpy_jax_parity_of_every_kernel():
@@ -416,3 +422,45 @@ def test_no_circles_means_no_hit_in_numpy_and_jax():
         origin, np.float32(0.0), centres, radii, np.zeros(3, np.float32), np.ones(4, np.float32)
     )
     assert occ.shape == (4, 3) and not occ.any()
+
+
+def test_fast_numpy_matches_numpy_exactly():
+    """grid.namespace hands NumPy callers ``fast_numpy``: same values, dtypes and shapes
+    as the NumPy functions it replaces, including NaN, inf and empty reductions."""
+    from jaxrov.grid import fast_numpy as fnp
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3, 4, 5)).astype(np.float32)
+    x[0, 0, 0], x[1, 2, 3], x[2, 1, 0] = np.nan, np.inf, -np.inf
+    b = x > 0
+    empty = np.zeros((3, 0), np.float32)
+
+    def same(a, r):
+        a, r = np.asarray(a), np.asarray(r)
+        assert a.dtype == r.dtype and a.shape == r.shape
+        np.testing.assert_array_equal(a, r)
+
+    assert grid.namespace(x, 1.0, np.float32(2), None) is fnp
+    for axis in (None, 0, -1):
+        same(fnp.min(x, axis=axis), np.min(x, axis=axis))
+        same(fnp.max(x, axis=axis), np.max(x, axis=axis))
+        same(fnp.sum(x, axis=axis), np.sum(x, axis=axis))
+        same(fnp.all(b, axis=axis), np.all(b, axis=axis))
+        same(fnp.any(b, axis=axis), np.any(b, axis=axis))
+        same(fnp.sum(b, axis=axis), np.sum(b, axis=axis))
+    same(fnp.min(empty, axis=-1, initial=np.inf), np.min(empty, axis=-1, initial=np.inf))
+    same(fnp.clip(x, 0.0, 1.0), np.clip(x, 0.0, 1.0))
+    same(fnp.roll(x, -1, axis=0), np.roll(x, -1, axis=0))
+    same(fnp.roll(x, 2, axis=0), np.roll(x, 2, axis=0))
+    same(fnp.roll(x, 1, axis=1), np.roll(x, 1, axis=1))
+    same(fnp.reshape(x, (12, 5)), np.reshape(x, (12, 5)))
+    for arrays in (
+        [x, x + 1],
+        [np.float32(1), np.float32(2)],
+        [np.zeros(3, np.float32), np.ones(3)],
+        [np.int32(1), np.float32(2)],
+    ):
+        same(fnp.stack(arrays, axis=-1), np.stack(arrays, axis=-1))
+        same(fnp.stack(arrays, axis=0), np.stack(arrays, axis=0))
+    with pytest.raises(ValueError):
+        fnp.stack([np.zeros(2), np.zeros(3)], axis=-1)
