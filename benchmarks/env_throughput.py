@@ -7,11 +7,13 @@ uniform random actions, the full 84-dim observation and auto-reset:
   one jitted ``lax.scan``; finished episodes are reset from the env's pre-sampled pool.
   Every observation is folded into a checksum so XLA cannot drop its computation.
   Compilation is timed separately and excluded; the figure is the best of ``--repeats``.
-* **NumPy**: one :class:`jaxrov.numpy_env.NumpyCorridorEnv` stepped in a Python loop for
-  ``--numpy-steps`` steps, what a Gymnasium-style implementation costs. Measured twice:
-  auto-reset by ``reset()`` (a fresh layout from the NumPy rejection sampler) and by
-  ``reset(layout)`` from pre-sampled layouts (the JAX env's trick, for a like-for-like
-  reset cost). The ratio is reported against both.
+* **NumPy**: one :class:`jaxrov.numpy_env.NumpyCorridorEnv` (the simulator behind
+  ``gymnasium.make("jaxrov/Corridor-v0")``) stepped in a Python loop for ``--numpy-steps``
+  steps, what a Gymnasium user's env costs. Measured twice: auto-reset by ``reset()`` (a
+  fresh layout from the NumPy rejection sampler) and by ``reset(layout)`` from pre-sampled
+  layouts (the JAX env's trick, for a like-for-like reset cost); each the best of
+  ``--numpy-repeats`` runs (a shared machine's load comes and goes). The ratio is reported
+  against both.
 
 Usage::
 
@@ -78,6 +80,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=None,
         help="host (CPU) devices to split the JAX batch across, one thread each "
         "(default: the CPU count; 1 = a single XLA:CPU device, which runs one thread)",
+    )
+    p.add_argument(
+        "--numpy-repeats",
+        type=_positive_int,
+        default=3,
+        help="timed NumPy loops per reset mode; the best is reported (default 3)",
     )
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
@@ -176,28 +184,34 @@ def bench_jax(num_envs: int, steps: int, repeats: int, pool_size: int, seed: int
     }
 
 
-def bench_numpy(numpy_steps: int, seed: int, pooled: bool) -> dict:
+def bench_numpy(numpy_steps: int, seed: int, pooled: bool, repeats: int = 1) -> dict:
+    """The single-env NumPy loop, ``repeats`` times from the same seed (same layouts and
+    actions each time); the fastest run is reported."""
     from jaxrov.numpy_env import NumpyCorridorEnv, sample_layout
 
-    env = NumpyCorridorEnv(seed=seed)
-    rng = np.random.default_rng(seed + 1)
-    pool = [sample_layout(rng, env.config) for _ in range(256)] if pooled else None
-    actions = rng.integers(0, env.num_actions, size=numpy_steps)
-    env.reset(pool[0] if pooled else None)
-    episodes = 0
-    t0, c0 = time.perf_counter(), time.process_time()
-    for i in range(numpy_steps):
-        _, _, terminated, truncated, _ = env.step(int(actions[i]))
-        if terminated or truncated:
-            episodes += 1
-            env.reset(pool[episodes % len(pool)] if pooled else None)
-    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return {
-        "steps_per_s": numpy_steps / dt,
-        "steps_per_cpu_s": numpy_steps / cpu,
-        "seconds": dt,
-        "episodes": episodes,
-    }
+    best = None
+    for _ in range(repeats):
+        env = NumpyCorridorEnv(seed=seed)
+        rng = np.random.default_rng(seed + 1)
+        pool = [sample_layout(rng, env.config) for _ in range(256)] if pooled else None
+        actions = rng.integers(0, env.num_actions, size=numpy_steps).tolist()
+        env.reset(pool[0] if pooled else None)
+        episodes = 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        for i in range(numpy_steps):
+            _, _, terminated, truncated, _ = env.step(actions[i])
+            if terminated or truncated:
+                episodes += 1
+                env.reset(pool[episodes % len(pool)] if pooled else None)
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        if best is None or dt < best["seconds"]:
+            best = {
+                "steps_per_s": numpy_steps / dt,
+                "steps_per_cpu_s": numpy_steps / cpu,
+                "seconds": dt,
+                "episodes": episodes,
+            }
+    return best
 
 
 def main(argv=None) -> int:
@@ -227,13 +241,14 @@ def main(argv=None) -> int:
         (False, "reset() samples a fresh layout"),
         (True, "reset(layout) from pre-sampled layouts"),
     ):
-        npy = bench_numpy(args.numpy_steps, args.seed, pooled)
+        npy = bench_numpy(args.numpy_steps, args.seed, pooled, args.numpy_repeats)
         ratio = jx["steps_per_s"] / npy["steps_per_s"]
         cpu_ratio = jx["steps_per_cpu_s"] / npy["steps_per_cpu_s"]
         ratios.append(ratio)
         cpu_ratios.append(cpu_ratio)
         print(
-            f"NumPy single env, {label}: {args.numpy_steps} steps in {npy['seconds']:.2f} s "
+            f"NumPy single env, {label}: best of {args.numpy_repeats}, "
+            f"{args.numpy_steps} steps in {npy['seconds']:.2f} s "
             f"({npy['episodes']} episodes) -> {npy['steps_per_s']:.0f} env-steps/s wall-clock "
             f"({npy['steps_per_cpu_s']:.0f} per CPU-second); "
             f"JAX/NumPy = {ratio:.0f}x wall-clock, {cpu_ratio:.0f}x per CPU-second"

@@ -323,6 +323,13 @@ def signed_area(vertices):
     """Shoelace signed area of a polygon ``(V, 2)``: positive when the corners run
     counter-clockwise in the (north, east) plane."""
     xp = namespace(vertices)
+    if xp is fast_numpy:  # a NumPy polygon is a constant (the workspace): computed once
+        return _cached_constant("signed_area", _shoelace, vertices)
+    return _shoelace(vertices)
+
+
+def _shoelace(vertices):
+    xp = namespace(vertices)
     return 0.5 * xp.sum(_cross(vertices, xp.roll(vertices, -1, axis=0)))
 
 
