@@ -11,8 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from jaxrov.deploy import link as L
-from jaxrov.deploy.imitation import fit_imitation_policy, save_constant_policy
+from jaxrov.deploy import link as deploy_link
 from jaxrov.deploy.loop import LoopOptions, read_log
 from jaxrov.deploy.mission import mission_from_dict
 from jaxrov.deploy.report import main as report_main
@@ -20,6 +19,7 @@ from jaxrov.deploy.report import summarise
 from jaxrov.deploy.safety import ExitCode
 from jaxrov.deploy.sim import simulated_run
 from jaxrov.export import NumpyPolicy, save_policy
+from jaxrov.imitation import fit_imitation_policy, save_constant_policy
 from jaxrov.task import CorridorConfig
 
 SCALE = 10.0  # every timer 10x faster than real time (mission time = 10 x wall time)
@@ -43,16 +43,19 @@ def mission(**kw):
 
 @pytest.fixture(scope="module")
 def demo_policy(request, tmp_path_factory):
-    """A small imitation policy fitted in NumPy (~3 s, see jaxrov.deploy.imitation), cached
-    in pytest's cache under a hash of the code that produces it."""
+    """A small imitation policy fitted in NumPy (~3 s, see jaxrov.imitation), cached
+    in pytest's cache under a hash of every module that produces it."""
     import hashlib
 
-    import jaxrov.deploy.imitation as imitation
+    import jaxrov.export
+    import jaxrov.grid
+    import jaxrov.imitation
     import jaxrov.task
 
     kw = dict(seed=0, samples=12000, epochs=8, dagger_rounds=2)
     h = hashlib.sha256(repr(kw).encode())
-    for mod in (imitation, jaxrov.task):
+    # every module that shapes the fitted file: the fitter, the rules, geometry, the format
+    for mod in (jaxrov.imitation, jaxrov.task, jaxrov.grid, jaxrov.export):
         with open(mod.__file__, "rb") as f:
             h.update(f.read())
     try:
@@ -91,8 +94,8 @@ def test_gate_reached_with_no_collision_and_a_complete_log(demo_policy, tmp_path
     assert abs(sim.track[-1][3] - 1.0) < 0.3  # depth held near 1 m
     # protocol: streams requested, GUIDED via the command, armed, our heartbeat typed correctly
     assert sim.stats["interval_requests"] >= 2 and sim.stats["arm_requests"] >= 1
-    assert sim.custom_mode == L.GUIDED and sim.armed
-    assert sim.peer_heartbeat_types == {L.mavlink.MAV_TYPE_ONBOARD_CONTROLLER}
+    assert sim.custom_mode == deploy_link.GUIDED and sim.armed
+    assert sim.peer_heartbeat_types == {deploy_link.mavlink.MAV_TYPE_ONBOARD_CONTROLLER}
     assert sim.stats["setpoints_ignored_mask"] == 0 and sim.stats["setpoints_accepted"] > 50
     # re-sent at 10 Hz (>= 5 Hz) between decisions, never near ArduSub's 3 s timeout. Loose
     # bounds on purpose: mission time runs 10x wall time, so a 20 ms scheduler stall on a
@@ -133,11 +136,11 @@ def test_dry_run_sends_no_motion_mode_or_arming_command(straight_policy, tmp_pat
     )
     assert received == 0
     assert sim.stats["mode_requests"] == 0 and sim.stats["arm_requests"] == 0
-    assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"] and not sim.armed
+    assert sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"] and not sim.armed
 
 
 def _garbage_sender(rng, period_s):
-    hb = L.mavlink.MAVLink_heartbeat_message(12, 3, 0, 0, 0, 3)
+    hb = deploy_link.mavlink.MAVLink_heartbeat_message(12, 3, 0, 0, 0, 3)
 
     def garbage(sim, runner):
         frame = bytes(hb.pack(sim.conn.mav))
@@ -208,7 +211,7 @@ def test_signing_with_the_right_key_is_accepted(straight_policy, keys):
         during=stop_after(3),
     )
     assert result.exit_code == ExitCode.SIGINT and result.decisions >= 3
-    assert sim.custom_mode == L.GUIDED and sim.stats["setpoints_accepted"] > 10
+    assert sim.custom_mode == deploy_link.GUIDED and sim.stats["setpoints_accepted"] > 10
     assert sim.stats["rejected_signature"] == 0
 
 
@@ -219,7 +222,7 @@ def test_unsigned_commands_are_rejected_by_a_vehicle_that_requires_signing(strai
     )
     assert result.exit_code == ExitCode.SETUP_REFUSED  # its stream requests were rejected
     assert sim.stats["rejected_signature"] > 0 and sim.stats["interval_requests"] == 0
-    assert sim.stats["setpoints_accepted"] == 0 and sim.custom_mode != L.GUIDED
+    assert sim.stats["setpoints_accepted"] == 0 and sim.custom_mode != deploy_link.GUIDED
 
 
 def test_wrongly_signed_commands_are_rejected(straight_policy, keys):
@@ -238,12 +241,18 @@ def test_signing_key_file_formats(tmp_path):
     (tmp_path / "raw").write_bytes(key)
     (tmp_path / "hex").write_text(key.hex() + "\n")
     (tmp_path / "short").write_bytes(key[:16])
-    assert L.read_signing_key(tmp_path / "raw") == key == L.read_signing_key(tmp_path / "hex")
+    assert (
+        deploy_link.read_signing_key(tmp_path / "raw")
+        == key
+        == deploy_link.read_signing_key(tmp_path / "hex")
+    )
     with pytest.raises(ValueError, match="32 raw bytes"):
-        L.read_signing_key(tmp_path / "short")
+        deploy_link.read_signing_key(tmp_path / "short")
     import hashlib
 
-    assert L.key_from_passphrase("harbour") == hashlib.sha256(b"harbour").digest()  # MAVProxy
+    assert (
+        deploy_link.key_from_passphrase("harbour") == hashlib.sha256(b"harbour").digest()
+    )  # MAVProxy
 
 
 def run_cli(*args, timeout=60, **kw):
@@ -311,7 +320,7 @@ def test_cli_sim_runs_without_jax_and_sigterm_stops_it(tmp_path):
         "threading.Thread(target=kill, daemon=True).start()\n"
         f"rc = run.main(['--sim', '--policy', {str(pol)!r}, '--time-scale', '10', '--quiet',\n"
         f"               '--log', {str(log)!r}])\n"
-        "import jaxrov.deploy.report, jaxrov.deploy.imitation\n"
+        "import jaxrov.deploy.report, jaxrov.imitation\n"
         "print('RC', rc, 'JAX', any(m == 'jax' or m.startswith('jax.') for m in sys.modules))\n"
     )
     r = subprocess.run(
@@ -357,7 +366,10 @@ def test_guided_refused_without_a_position_estimate(straight_policy):
         params=SimParams(start_ned=(1.0, 6.0, 1.0), has_position=False),
     )
     assert result.exit_code == ExitCode.SETUP_REFUSED and "refused GUIDED" in result.reason
-    assert sim.custom_mode == L.ARDUSUB_MODES["MANUAL"] and sim.stats["setpoints_accepted"] == 0
+    assert (
+        sim.custom_mode == deploy_link.ARDUSUB_MODES["MANUAL"]
+        and sim.stats["setpoints_accepted"] == 0
+    )
 
 
 def test_threads_do_not_leak():
@@ -388,3 +400,32 @@ def test_shadow_run_is_the_numpy_env_rollout(demo_policy):
         pos = np.asarray(new_pos, np.float32)
         np.testing.assert_allclose(pos, a["trajectory_ned"][k + 1], atol=1e-5)
     assert task.OUTCOME_NAMES[code if code != task.RUNNING else task.TIMEOUT] == a["outcome"]
+
+
+def test_the_action_filter_sits_between_the_policy_and_the_command(straight_policy, tmp_path):
+    """The place for a safety shield: ``action_filter(decision)`` returns the action to fly,
+    or None for "no safe action" (that step is a zero-velocity hold)."""
+    m = mission(timeouts={"heartbeat_wait_s": 3, "command_s": 2, "max_duration_s": 7})
+    seen = []
+
+    def no_safe_action(d):
+        seen.append(d.action)
+        return None
+
+    log = tmp_path / "l.jsonl"
+    result, sim, _ = simulated_run(
+        m, straight_policy, time_scale=SCALE, action_filter=no_safe_action, log_path=log
+    )
+    assert result.exit_code == ExitCode.MISSION_TIMEOUT and len(seen) == result.decisions >= 3
+    assert sim.setpoint_log and np.allclose([s[1:3] for s in sim.setpoint_log], 0.0)
+    dec = [r for r in read_log(log) if r["kind"] == "decision"]
+    assert all(r["filtered"] == "no safe action" and r["action"] is None for r in dec)
+
+    # a filter that turns: the command follows the filter, not the policy
+    right = int(np.argmax(np.asarray(CorridorConfig().action_angles_rad)))
+    result, sim, _ = simulated_run(
+        m, straight_policy, time_scale=SCALE, action_filter=lambda d: right, log_path=log
+    )
+    dec = [r for r in read_log(log) if r["kind"] == "decision"]
+    assert dec and all(r["action"] == right and r["filtered"] == "changed" for r in dec)
+    assert dec[0]["delta_theta_rad"] == pytest.approx(max(CorridorConfig().action_angles_rad))
