@@ -4,7 +4,7 @@ Everything here is a pure array function: points, rays, circles and convex polyg
 local NED metres (x north, y east). No rewards, no episodes. The same source runs on
 ``numpy`` arrays (the deployment loop on the companion computer, which must not import
 JAX) and on ``jax.numpy`` arrays (the batched environment, the DWA planner), because each
-kernel picks its array namespace from its inputs (:func:`namespace`) and uses only
+kernel picks its array namespace from its inputs (:func:`kernel_namespace`) and uses only
 operations that both namespaces share. Parity between the two is a test
 (``tests/test_grid.py``), not a hope.
 
@@ -99,7 +99,7 @@ def _make_fast_numpy():
     return mod
 
 
-#: What :func:`namespace` returns for NumPy inputs: ``numpy`` with faster small-array
+#: What :func:`kernel_namespace` returns for NumPy inputs: ``numpy`` with faster small-array
 #: reductions (see :func:`_make_fast_numpy`). Use it exactly like ``numpy``.
 fast_numpy = _make_fast_numpy()
 
@@ -111,13 +111,11 @@ _NUMPY_TYPES = frozenset(
 )
 
 
-def namespace(*arrays):
-    """The array module (``numpy`` or ``jax.numpy``) that the inputs belong to.
-
-    JAX is imported only when a JAX array or tracer is among the inputs, so NumPy callers
-    never pay for (or depend on) JAX. For NumPy inputs it returns :data:`fast_numpy`,
-    ``numpy`` with cheaper small-array reductions (same results).
-    """
+def kernel_namespace(*arrays):
+    """The array module for the kernels of this module and :mod:`jaxrov.task`:
+    ``jax.numpy`` when a JAX array or tracer is among the inputs, else :data:`fast_numpy`
+    (``numpy`` with cheaper small-array reductions; same results). JAX is imported only when
+    a JAX input is present, so NumPy callers never pay for (or depend on) JAX."""
     for a in arrays:
         t = type(a)
         if t in _NUMPY_TYPES:
@@ -127,6 +125,18 @@ def namespace(*arrays):
 
             return jnp
     return fast_numpy
+
+
+def namespace(*arrays):
+    """The array module (``numpy`` or ``jax.numpy``) that the inputs belong to.
+
+    JAX is imported only when a JAX array or tracer is among the inputs, so NumPy callers
+    never pay for (or depend on) JAX. Returns the ``numpy`` module itself for NumPy inputs
+    (callers may test ``namespace(x) is np``); the kernels here use
+    :func:`kernel_namespace`, its faster twin.
+    """
+    xp = kernel_namespace(*arrays)
+    return np if xp is fast_numpy else xp
 
 
 _CONSTANTS: dict = {}
@@ -166,7 +176,7 @@ def _offset_cos_sin(offsets_rad):
 
 def unit_vectors(angle_rad):
     """Unit vectors ``(..., 2)`` (north, east) of headings ``angle_rad`` ``(...)``."""
-    xp = namespace(angle_rad)
+    xp = kernel_namespace(angle_rad)
     return xp.stack([xp.cos(angle_rad), xp.sin(angle_rad)], axis=-1)
 
 
@@ -177,8 +187,8 @@ def rotated_unit_vectors(heading_rad, offsets_rad):
     cosines and sines are then computed once in NumPy and rotated by the heading, so a
     batch pays one ``cos``/``sin`` per vehicle instead of one per ray.
     """
-    xp = namespace(heading_rad, offsets_rad)
-    if namespace(offsets_rad) is fast_numpy:
+    xp = kernel_namespace(heading_rad, offsets_rad)
+    if kernel_namespace(offsets_rad) is fast_numpy:
         ca, sa = _cached_constant("cos_sin", _offset_cos_sin, offsets_rad)
     else:  # traced offsets: same maths, computed in the graph
         ca, sa = xp.cos(offsets_rad), xp.sin(offsets_rad)
@@ -206,7 +216,7 @@ def ray_circle_hit(origin, direction, centres, radii):
       the origin lies inside (or on) a circle; ``inf`` when the ray misses every circle.
       A tangent ray counts as a hit.
     """
-    xp = namespace(origin, direction, centres, radii)
+    xp = kernel_namespace(origin, direction, centres, radii)
     # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
     wx = origin[..., 0, None] - centres[..., 0]  # (..., N): from centre to origin
     wy = origin[..., 1, None] - centres[..., 1]
@@ -232,7 +242,7 @@ def segment_circle_hit(start, end, centres, radii):
     positions). Shapes: ``start``, ``end`` ``(..., 2)``; ``centres`` ``(..., N, 2)``;
     ``radii`` ``(..., N)``. Returns ``(...)`` bool.
     """
-    xp = namespace(start, end, centres, radii)
+    xp = kernel_namespace(start, end, centres, radii)
     delta = end - start
     length = xp.sqrt(xp.sum(delta * delta, axis=-1))
     safe = xp.maximum(length, 1e-12)
@@ -247,7 +257,7 @@ def circle_clearance(points, centres, radii):
     ``points`` ``(..., 2)``; ``centres`` ``(..., N, 2)``; ``radii`` ``(..., N)``.
     Returns ``(...)``.
     """
-    xp = namespace(points, centres, radii)
+    xp = kernel_namespace(points, centres, radii)
     d = points[..., None, :] - centres
     return xp.min(xp.sqrt(xp.sum(d * d, axis=-1)) - radii, axis=-1, initial=NO_HIT)
 
@@ -269,7 +279,7 @@ def ray_polygon_distance(origin, direction, vertices):
       when no edge is crossed (only possible from outside). Rays parallel to an edge do
       not cross it.
     """
-    xp = namespace(origin, direction, vertices)
+    xp = kernel_namespace(origin, direction, vertices)
     a = vertices
     e = xp.roll(vertices, -1, axis=0) - vertices  # (V, 2) edge vectors
     # Solve origin + t u = a + s e for each ray and edge.
@@ -307,7 +317,7 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``origin`` ``(..., 2)``; ``direction`` ``(..., R, 2)`` unit vectors; ``vertices``
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
     """
-    xp = namespace(origin, direction)
+    xp = kernel_namespace(origin, direction)
     n, off = _cached_constant("halfplanes", _convex_halfplanes, vertices)
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
     n0, n1 = n[:, 0], n[:, 1]
@@ -322,14 +332,14 @@ def ray_convex_exit_distance(origin, direction, vertices):
 def signed_area(vertices):
     """Shoelace signed area of a polygon ``(V, 2)``: positive when the corners run
     counter-clockwise in the (north, east) plane."""
-    xp = namespace(vertices)
+    xp = kernel_namespace(vertices)
     if xp is fast_numpy:  # a NumPy polygon is a constant (the workspace): computed once
         return _cached_constant("signed_area", _shoelace, vertices)
     return _shoelace(vertices)
 
 
 def _shoelace(vertices):
-    xp = namespace(vertices)
+    xp = kernel_namespace(vertices)
     return 0.5 * xp.sum(_cross(vertices, xp.roll(vertices, -1, axis=0)))
 
 
@@ -338,7 +348,7 @@ def point_in_convex_polygon(points, vertices):
 
     Works for either corner orientation. Returns ``(...)`` bool.
     """
-    xp = namespace(points, vertices)
+    xp = kernel_namespace(points, vertices)
     e = xp.roll(vertices, -1, axis=0) - vertices
     rel = points[..., None, :] - vertices  # (..., V, 2)
     side = _cross(e, rel) * xp.sign(signed_area(vertices))  # >= 0 inside
@@ -348,14 +358,14 @@ def point_in_convex_polygon(points, vertices):
 def line_distance(points, a, b):
     """Signed distance from points ``(..., 2)`` to the infinite line through ``a`` and
     ``b`` (``(2,)`` each), positive on the left of ``a -> b`` in the (north, east) plane."""
-    xp = namespace(points, a, b)
+    xp = kernel_namespace(points, a, b)
     e = b - a
     return _cross(e, points - a) / xp.sqrt(xp.sum(e * e))
 
 
 def _inward_signs(entry_a, entry_b, exit_a, exit_b):
     """Signs that make the distances to the entry and exit lines positive inside."""
-    xp = namespace(entry_a, entry_b, exit_a, exit_b)
+    xp = kernel_namespace(entry_a, entry_b, exit_a, exit_b)
     inward_in = xp.sign(line_distance(0.5 * (exit_a + exit_b), entry_a, entry_b))
     inward_out = xp.sign(line_distance(0.5 * (entry_a + entry_b), exit_a, exit_b))
     return inward_in, inward_out
@@ -378,8 +388,8 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     the exit side. Behind the entry line it is 0 and beyond the exit line 1 (the signs make
     it clip there instead of folding back).
     """
-    xp = namespace(points, entry_a, exit_a)
-    if namespace(entry_a, entry_b, exit_a, exit_b) is fast_numpy:  # constant sides
+    xp = kernel_namespace(points, entry_a, exit_a)
+    if kernel_namespace(entry_a, entry_b, exit_a, exit_b) is fast_numpy:  # constant sides
         # The sides' directions and lengths too: line_distance's own arithmetic on them,
         # done once (the same float32 values it would compute on every call).
         inward_in, inward_out, e_in, len_in, e_out, len_out = _cached_constant(
@@ -396,7 +406,7 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
 
 def segments_intersect(p0, p1, a, b):
     """Whether segments ``p0 -> p1`` (``(..., 2)``) and ``a -> b`` (``(2,)``) intersect."""
-    xp = namespace(p0, p1, a, b)
+    xp = kernel_namespace(p0, p1, a, b)
     d = p1 - p0
     e = b - a
     denom = _cross(d, e)
@@ -427,7 +437,7 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
     Returns:
       ``(..., J, K)`` (or ``(..., S, J, K)``) in {0, 1}, the dtype of ``position``.
     """
-    xp = namespace(position, heading_rad, centres, directions_rad, distances_m)
+    xp = kernel_namespace(position, heading_rad, centres, directions_rad, distances_m)
     t = ray_circle_hit(position, rotated_unit_vectors(heading_rad, directions_rad), centres, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
     return (t <= distances_m[..., None]).astype(position.dtype)

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from jaxrov import grid
-from jaxrov.grid import namespace
+from jaxrov.grid import kernel_namespace as namespace  # numpy's fast twin for NumPy
 
 # Outcome codes reported in ``info["outcome"]`` (0 while an episode is running).
 RUNNING, SUCCESS, COLLISION, OUT_OF_AREA, TIMEOUT = 0, 1, 2, 3, 4

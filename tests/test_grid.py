@@ -440,7 +440,8 @@ def test_fast_numpy_matches_numpy_exactly():
         assert a.dtype == r.dtype and a.shape == r.shape
         np.testing.assert_array_equal(a, r)
 
-    assert grid.namespace(x, 1.0, np.float32(2), None) is fnp
+    assert grid.kernel_namespace(x, 1.0, np.float32(2), None) is fnp
+    assert grid.namespace(x, 1.0, np.float32(2), None) is np  # the public contract
     for axis in (None, 0, -1):
         same(fnp.min(x, axis=axis), np.min(x, axis=axis))
         same(fnp.max(x, axis=axis), np.max(x, axis=axis))

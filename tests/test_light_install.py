@@ -98,7 +98,7 @@ def test_vehicle_install_without_jax_flies_the_sim(tmp_path):
             py,
             "-c",
             "import sys\n"
-            "from jaxrov.deploy.imitation import fit_imitation_policy\n"
+            "from jaxrov.imitation import fit_imitation_policy\n"
             "from jaxrov.export import save_policy\n"
             "from jaxrov.task import CorridorConfig\n"
             "c = CorridorConfig()\n"
