@@ -4,7 +4,7 @@ Everything here is a pure array function: points, rays, circles and convex polyg
 local NED metres (x north, y east). No rewards, no episodes. The same source runs on
 ``numpy`` arrays (the deployment loop on the companion computer, which must not import
 JAX) and on ``jax.numpy`` arrays (the batched environment, the DWA planner), because each
-kernel picks its array namespace from its inputs (:func:`namespace`) and uses only
+kernel picks its array namespace from its inputs (:func:`kernel_namespace`) and uses only
 operations that both namespaces share. Parity between the two is a test
 (``tests/test_grid.py``), not a hope.
 
@@ -24,23 +24,159 @@ import numpy as np
 NO_HIT = np.inf
 
 
+def _fast_min(a, axis=None, initial=None, keepdims=False):
+    if initial is None:
+        return np.minimum.reduce(a, axis=axis, keepdims=keepdims)
+    return np.minimum.reduce(a, axis=axis, initial=initial, keepdims=keepdims)
+
+
+def _fast_max(a, axis=None, initial=None, keepdims=False):
+    if initial is None:
+        return np.maximum.reduce(a, axis=axis, keepdims=keepdims)
+    return np.maximum.reduce(a, axis=axis, initial=initial, keepdims=keepdims)
+
+
+def _fast_sum(a, axis=None, dtype=None, keepdims=False):
+    return np.add.reduce(a, axis=axis, dtype=dtype, keepdims=keepdims)
+
+
+def _fast_all(a, axis=None, keepdims=False):
+    return np.logical_and.reduce(a, axis=axis, keepdims=keepdims)
+
+
+def _fast_any(a, axis=None, keepdims=False):
+    return np.logical_or.reduce(a, axis=axis, keepdims=keepdims)
+
+
+def _fast_clip(a, a_min, a_max):
+    if a_min is None or a_max is None:
+        return np.clip(a, a_min, a_max)
+    return np.minimum(np.maximum(a, a_min), a_max)
+
+
+def _fast_stack(arrays, axis=0):
+    # axis=-1 on NumPy arrays / scalars of one shape: fill one new array (what np.stack
+    # returns, without its expand_dims + concatenate); anything else goes to np.stack.
+    if axis != -1 or not all(isinstance(a, np.ndarray | np.generic) for a in arrays):
+        return np.stack(arrays, axis=axis)
+    shape = arrays[0].shape
+    if any(a.shape != shape for a in arrays):
+        return np.stack(arrays, axis=axis)  # NumPy's own error message
+    out = np.empty(shape + (len(arrays),), np.result_type(*arrays))
+    for i, a in enumerate(arrays):
+        out[..., i] = a
+    return out
+
+
+def _fast_roll(a, shift, axis=None):
+    if not (isinstance(shift, int) and axis == 0):
+        return np.roll(a, shift, axis=axis)
+    a = np.asarray(a)
+    n = a.shape[0]
+    k = (-shift) % n if n else 0
+    return np.concatenate((a[k:], a[:k]), axis=0)
+
+
+def _fast_reshape(a, shape):
+    return np.asarray(a).reshape(shape)
+
+
+def _make_fast_numpy():
+    """``numpy`` itself, except for a few reductions and shape helpers whose Python
+    wrappers (argument normalisation, ``__array_function__`` dispatch) cost several times
+    the arithmetic on the tiny arrays of one vehicle: ``min``/``max``/``sum``/``all``/``any``
+    call the ufunc reductions that ``np.min`` etc. end in, ``clip`` is ``minimum(maximum)``,
+    ``stack(axis=-1)``, ``roll(axis=0)`` and ``reshape`` are concatenations / views. Each
+    returns exactly what the NumPy function returns (same values, dtype and shape; the
+    parity tests check it); unusual arguments fall through to NumPy."""
+    import types
+
+    mod = types.ModuleType("jaxrov.grid.fast_numpy", _make_fast_numpy.__doc__)
+    mod.__dict__.update({k: v for k, v in vars(np).items() if not k.startswith("__")})
+    mod.min, mod.max, mod.sum = _fast_min, _fast_max, _fast_sum
+    mod.all, mod.any, mod.clip = _fast_all, _fast_any, _fast_clip
+    mod.stack, mod.roll, mod.reshape = _fast_stack, _fast_roll, _fast_reshape
+    return mod
+
+
+#: What :func:`kernel_namespace` returns for NumPy inputs: ``numpy`` with faster small-array
+#: reductions (see :func:`_make_fast_numpy`). Use it exactly like ``numpy``.
+fast_numpy = _make_fast_numpy()
+
+# Exact types that are certainly not JAX: checked first, so that NumPy callers pay one set
+# lookup per argument instead of a module-name split.
+_NUMPY_TYPES = frozenset(
+    {np.ndarray, np.float32, np.float64, np.int32, np.int64, np.bool_, float, int, bool, tuple}
+    | {type(None)}
+)
+
+
+def kernel_namespace(*arrays):
+    """The array module for the kernels of this module and :mod:`jaxrov.task`:
+    ``jax.numpy`` when a JAX array or tracer is among the inputs, else :data:`fast_numpy`
+    (``numpy`` with cheaper small-array reductions; same results). JAX is imported only when
+    a JAX input is present, so NumPy callers never pay for (or depend on) JAX."""
+    for a in arrays:
+        t = type(a)
+        if t in _NUMPY_TYPES:
+            continue
+        if t.__module__.split(".", 1)[0] in ("jax", "jaxlib"):
+            import jax.numpy as jnp
+
+            return jnp
+    return fast_numpy
+
+
 def namespace(*arrays):
     """The array module (``numpy`` or ``jax.numpy``) that the inputs belong to.
 
     JAX is imported only when a JAX array or tracer is among the inputs, so NumPy callers
-    never pay for (or depend on) JAX.
+    never pay for (or depend on) JAX. Returns the ``numpy`` module itself for NumPy inputs
+    (callers may test ``namespace(x) is np``); the kernels here use
+    :func:`kernel_namespace`, its faster twin.
     """
-    for a in arrays:
-        if type(a).__module__.split(".", 1)[0] in ("jax", "jaxlib"):
-            import jax.numpy as jnp
+    xp = kernel_namespace(*arrays)
+    return np if xp is fast_numpy else xp
 
-            return jnp
-    return np
+
+_CONSTANTS: dict = {}
+
+
+def _cached_constant(name, fn, *arrays):
+    """``fn(*arrays)`` for NumPy constant inputs (a polygon's corners, ray angles), computed
+    once per distinct value and kept: these depend only on the configuration, and
+    recomputing them was most of a single NumPy step. Keyed by the bytes, not the object,
+    so an equal array built elsewhere hits the same entry. The result must not be
+    modified (arrays come back read-only)."""
+    key = [name]
+    for a in arrays:
+        if type(a) is tuple:
+            key.append(a)
+        else:
+            a = a if type(a) is np.ndarray else np.asarray(a)
+            key.append((a.shape, a.dtype.str, a.tobytes()))
+    key = tuple(key)
+    out = _CONSTANTS.get(key)
+    if out is None:
+        arrays = tuple(np.asarray(a) for a in arrays)
+        if len(_CONSTANTS) > 256:  # a program that builds many configs: start over
+            _CONSTANTS.clear()
+        out = fn(*arrays)
+        for a in out if isinstance(out, tuple) else (out,):
+            if isinstance(a, np.ndarray):
+                a.setflags(write=False)
+        _CONSTANTS[key] = out
+    return out
+
+
+def _offset_cos_sin(offsets_rad):
+    off = np.asarray(offsets_rad, dtype=np.float64)
+    return np.cos(off).astype(np.float32), np.sin(off).astype(np.float32)
 
 
 def unit_vectors(angle_rad):
     """Unit vectors ``(..., 2)`` (north, east) of headings ``angle_rad`` ``(...)``."""
-    xp = namespace(angle_rad)
+    xp = kernel_namespace(angle_rad)
     return xp.stack([xp.cos(angle_rad), xp.sin(angle_rad)], axis=-1)
 
 
@@ -51,10 +187,9 @@ def rotated_unit_vectors(heading_rad, offsets_rad):
     cosines and sines are then computed once in NumPy and rotated by the heading, so a
     batch pays one ``cos``/``sin`` per vehicle instead of one per ray.
     """
-    xp = namespace(heading_rad, offsets_rad)
-    if namespace(offsets_rad) is np:
-        off = np.asarray(offsets_rad, dtype=np.float64)
-        ca, sa = np.cos(off).astype(np.float32), np.sin(off).astype(np.float32)
+    xp = kernel_namespace(heading_rad, offsets_rad)
+    if kernel_namespace(offsets_rad) is fast_numpy:
+        ca, sa = _cached_constant("cos_sin", _offset_cos_sin, offsets_rad)
     else:  # traced offsets: same maths, computed in the graph
         ca, sa = xp.cos(offsets_rad), xp.sin(offsets_rad)
     ch = xp.cos(heading_rad)[..., None]
@@ -81,20 +216,23 @@ def ray_circle_hit(origin, direction, centres, radii):
       the origin lies inside (or on) a circle; ``inf`` when the ray misses every circle.
       A tangent ray counts as a hit.
     """
-    xp = namespace(origin, direction, centres, radii)
+    xp = kernel_namespace(origin, direction, centres, radii)
     # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
     wx = origin[..., 0, None] - centres[..., 0]  # (..., N): from centre to origin
     wy = origin[..., 1, None] - centres[..., 1]
     ux = direction[..., 0][..., :, None]  # (..., R, 1)
     uy = direction[..., 1][..., :, None]
     b = ux * wx[..., None, :] + uy * wy[..., None, :]  # (..., R, N): w . u
-    c = (wx * wx + wy * wy - radii * radii)[..., None, :]  # (..., 1, N): |w|^2 - r^2
-    disc = b * b - c
+    c = wx * wx + wy * wy - radii * radii  # (..., N): |w|^2 - r^2
+    disc = b * b - c[..., None, :]
     # Nearest root of t^2 + 2 b t + c = 0; clamp keeps the untaken branch finite.
     t_near = -b - xp.sqrt(xp.maximum(disc, 0.0))
-    hit = (disc >= 0.0) & (t_near >= 0.0)
-    t = xp.where(c <= 0.0, 0.0, xp.where(hit, t_near, NO_HIT))
-    return xp.min(t, axis=-1, initial=NO_HIT)  # initial: no circles (N = 0) -> no hit
+    t = xp.where((disc >= 0.0) & (t_near >= 0.0), t_near, NO_HIT)
+    # An origin inside (or on) a circle is at distance 0 along every ray; every other entry
+    # is >= 0, so this equals taking 0 for that circle inside the min (one (..., N) test
+    # instead of an (..., R, N) select).
+    inside = xp.any(c <= 0.0, axis=-1)
+    return xp.where(inside[..., None], 0.0, xp.min(t, axis=-1, initial=NO_HIT))  # N = 0: inf
 
 
 def segment_circle_hit(start, end, centres, radii):
@@ -104,7 +242,7 @@ def segment_circle_hit(start, end, centres, radii):
     positions). Shapes: ``start``, ``end`` ``(..., 2)``; ``centres`` ``(..., N, 2)``;
     ``radii`` ``(..., N)``. Returns ``(...)`` bool.
     """
-    xp = namespace(start, end, centres, radii)
+    xp = kernel_namespace(start, end, centres, radii)
     delta = end - start
     length = xp.sqrt(xp.sum(delta * delta, axis=-1))
     safe = xp.maximum(length, 1e-12)
@@ -119,7 +257,7 @@ def circle_clearance(points, centres, radii):
     ``points`` ``(..., 2)``; ``centres`` ``(..., N, 2)``; ``radii`` ``(..., N)``.
     Returns ``(...)``.
     """
-    xp = namespace(points, centres, radii)
+    xp = kernel_namespace(points, centres, radii)
     d = points[..., None, :] - centres
     return xp.min(xp.sqrt(xp.sum(d * d, axis=-1)) - radii, axis=-1, initial=NO_HIT)
 
@@ -141,7 +279,7 @@ def ray_polygon_distance(origin, direction, vertices):
       when no edge is crossed (only possible from outside). Rays parallel to an edge do
       not cross it.
     """
-    xp = namespace(origin, direction, vertices)
+    xp = kernel_namespace(origin, direction, vertices)
     a = vertices
     e = xp.roll(vertices, -1, axis=0) - vertices  # (V, 2) edge vectors
     # Solve origin + t u = a + s e for each ray and edge.
@@ -154,6 +292,17 @@ def ray_polygon_distance(origin, direction, vertices):
     s = _cross(ao, u) / safe
     valid = (~parallel) & (t >= 0.0) & (s >= 0.0) & (s <= 1.0)
     return xp.min(xp.where(valid, t, NO_HIT), axis=-1)
+
+
+def _convex_halfplanes(vertices):
+    """Outward unit normals ``n`` ``(V, 2)`` and offsets ``n_i . a_i`` ``(V,)`` (float32) of
+    a convex polygon's sides, computed in float64."""
+    v = np.asarray(vertices, dtype=np.float64)
+    e = np.roll(v, -1, axis=0) - v
+    sign = np.sign(float(signed_area(v)))
+    n = sign * np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
+    off = np.sum(n * v, axis=-1)  # n_i . a_i
+    return n.astype(np.float32), off.astype(np.float32)
 
 
 def ray_convex_exit_distance(origin, direction, vertices):
@@ -169,21 +318,18 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``origin`` ``(..., 2)``; ``direction`` ``(..., R, 2)`` unit vectors; ``vertices``
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
     """
-    xp = namespace(origin, direction)
-    v = np.asarray(vertices, dtype=np.float64)
-    e = np.roll(v, -1, axis=0) - v
-    sign = np.sign(float(signed_area(v)))
-    n = sign * np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
-    off = np.sum(n * v, axis=-1)  # n_i . a_i
-    n = n.astype(np.float32)
+    xp = kernel_namespace(origin, direction)
+    n, off = _cached_constant("halfplanes", _convex_halfplanes, vertices)
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
-    d = off.astype(np.float32) - (origin[..., 0, None] * n[:, 0] + origin[..., 1, None] * n[:, 1])
-    toward = direction[..., 0][..., :, None] * n[:, 0] + direction[..., 1][..., :, None] * n[:, 1]
+    n0, n1 = n[:, 0], n[:, 1]
+    d = off - (origin[..., 0, None] * n0 + origin[..., 1, None] * n1)
+    toward = direction[..., 0][..., :, None] * n0 + direction[..., 1][..., :, None] * n1
     # Inside as the outcome check decides it (point_in_convex_polygon, with its tolerance):
     # a point on a side within rounding must not read as outside here while the episode
     # goes on. There d_i may be a hair below 0: the ray towards that side reads 0.
     d = xp.maximum(d, 0.0)
-    t = xp.where(toward > 1e-12, d[..., None, :] / xp.where(toward > 1e-12, toward, 1.0), NO_HIT)
+    moving_out = toward > 1e-12
+    t = xp.where(moving_out, d[..., None, :] / xp.where(moving_out, toward, 1.0), NO_HIT)
     inside = point_in_convex_polygon(origin, vertices)
     return xp.where(inside[..., None], xp.min(t, axis=-1), 0.0)
 
@@ -191,7 +337,14 @@ def ray_convex_exit_distance(origin, direction, vertices):
 def signed_area(vertices):
     """Shoelace signed area of a polygon ``(V, 2)``: positive when the corners run
     counter-clockwise in the (north, east) plane."""
-    xp = namespace(vertices)
+    xp = kernel_namespace(vertices)
+    if xp is fast_numpy:  # a NumPy polygon is a constant (the workspace): computed once
+        return _cached_constant("signed_area", _shoelace, vertices)
+    return _shoelace(vertices)
+
+
+def _shoelace(vertices):
+    xp = kernel_namespace(vertices)
     return 0.5 * xp.sum(_cross(vertices, xp.roll(vertices, -1, axis=0)))
 
 
@@ -200,7 +353,7 @@ def point_in_convex_polygon(points, vertices):
 
     Works for either corner orientation. Returns ``(...)`` bool.
     """
-    xp = namespace(points, vertices)
+    xp = kernel_namespace(points, vertices)
     e = xp.roll(vertices, -1, axis=0) - vertices
     rel = points[..., None, :] - vertices  # (..., V, 2)
     side = _cross(e, rel) * xp.sign(signed_area(vertices))  # >= 0 inside
@@ -210,9 +363,25 @@ def point_in_convex_polygon(points, vertices):
 def line_distance(points, a, b):
     """Signed distance from points ``(..., 2)`` to the infinite line through ``a`` and
     ``b`` (``(2,)`` each), positive on the left of ``a -> b`` in the (north, east) plane."""
-    xp = namespace(points, a, b)
+    xp = kernel_namespace(points, a, b)
     e = b - a
     return _cross(e, points - a) / xp.sqrt(xp.sum(e * e))
+
+
+def _inward_signs(entry_a, entry_b, exit_a, exit_b):
+    """Signs that make the distances to the entry and exit lines positive inside."""
+    xp = kernel_namespace(entry_a, entry_b, exit_a, exit_b)
+    inward_in = xp.sign(line_distance(0.5 * (exit_a + exit_b), entry_a, entry_b))
+    inward_out = xp.sign(line_distance(0.5 * (entry_a + entry_b), exit_a, exit_b))
+    return inward_in, inward_out
+
+
+def _progress_sides(entry_a, entry_b, exit_a, exit_b):
+    """:func:`_inward_signs`, then each side's vector ``b - a`` and length, as
+    :func:`line_distance` computes them."""
+    e_in, e_out = entry_b - entry_a, exit_b - exit_a
+    len_in, len_out = np.sqrt(np.sum(e_in * e_in)), np.sqrt(np.sum(e_out * e_out))
+    return (*_inward_signs(entry_a, entry_b, exit_a, exit_b), e_in, len_in, e_out, len_out)
 
 
 def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
@@ -224,17 +393,25 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     the exit side. Behind the entry line it is 0 and beyond the exit line 1 (the signs make
     it clip there instead of folding back).
     """
-    xp = namespace(points, entry_a, exit_a)
-    inward_in = xp.sign(line_distance(0.5 * (exit_a + exit_b), entry_a, entry_b))
-    inward_out = xp.sign(line_distance(0.5 * (entry_a + entry_b), exit_a, exit_b))
-    d_in = inward_in * line_distance(points, entry_a, entry_b)
-    d_out = inward_out * line_distance(points, exit_a, exit_b)
+    xp = kernel_namespace(points, entry_a, exit_a)
+    if kernel_namespace(entry_a, entry_b, exit_a, exit_b) is fast_numpy:  # constant sides
+        # The sides' directions and lengths too: line_distance's own arithmetic on them,
+        # done once (the same float32 values it would compute on every call).
+        inward_in, inward_out, e_in, len_in, e_out, len_out = _cached_constant(
+            "progress_sides", _progress_sides, entry_a, entry_b, exit_a, exit_b
+        )
+        d_in = inward_in * (_cross(e_in, points - entry_a) / len_in)
+        d_out = inward_out * (_cross(e_out, points - exit_a) / len_out)
+    else:
+        inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
+        d_in = inward_in * line_distance(points, entry_a, entry_b)
+        d_out = inward_out * line_distance(points, exit_a, exit_b)
     return xp.clip(d_in / xp.maximum(d_in + d_out, 1e-12), 0.0, 1.0)
 
 
 def segments_intersect(p0, p1, a, b):
     """Whether segments ``p0 -> p1`` (``(..., 2)``) and ``a -> b`` (``(2,)``) intersect."""
-    xp = namespace(p0, p1, a, b)
+    xp = kernel_namespace(p0, p1, a, b)
     d = p1 - p0
     e = b - a
     denom = _cross(d, e)
@@ -265,7 +442,7 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
     Returns:
       ``(..., J, K)`` (or ``(..., S, J, K)``) in {0, 1}, the dtype of ``position``.
     """
-    xp = namespace(position, heading_rad, centres, directions_rad, distances_m)
+    xp = kernel_namespace(position, heading_rad, centres, directions_rad, distances_m)
     t = ray_circle_hit(position, rotated_unit_vectors(heading_rad, directions_rad), centres, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
     return (t <= distances_m[..., None]).astype(position.dtype)

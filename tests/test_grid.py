@@ -487,3 +487,46 @@ def test_boundary_rays_agree_with_the_outcome_check_on_a_slanted_side():
         out = xp.asarray(np.array([13.0, -3.0], np.float32))
         assert not bool(grid.point_in_convex_polygon(out, c.workspace))
         assert np.all(np.asarray(task.boundary_rays(c, out, xp.float32(0.3))) == 0)
+
+
+def test_fast_numpy_matches_numpy_exactly():
+    """grid.namespace hands NumPy callers ``fast_numpy``: same values, dtypes and shapes
+    as the NumPy functions it replaces, including NaN, inf and empty reductions."""
+    from jaxrov.grid import fast_numpy as fnp
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3, 4, 5)).astype(np.float32)
+    x[0, 0, 0], x[1, 2, 3], x[2, 1, 0] = np.nan, np.inf, -np.inf
+    b = x > 0
+    empty = np.zeros((3, 0), np.float32)
+
+    def same(a, r):
+        a, r = np.asarray(a), np.asarray(r)
+        assert a.dtype == r.dtype and a.shape == r.shape
+        np.testing.assert_array_equal(a, r)
+
+    assert grid.kernel_namespace(x, 1.0, np.float32(2), None) is fnp
+    assert grid.namespace(x, 1.0, np.float32(2), None) is np  # the public contract
+    for axis in (None, 0, -1):
+        same(fnp.min(x, axis=axis), np.min(x, axis=axis))
+        same(fnp.max(x, axis=axis), np.max(x, axis=axis))
+        same(fnp.sum(x, axis=axis), np.sum(x, axis=axis))
+        same(fnp.all(b, axis=axis), np.all(b, axis=axis))
+        same(fnp.any(b, axis=axis), np.any(b, axis=axis))
+        same(fnp.sum(b, axis=axis), np.sum(b, axis=axis))
+    same(fnp.min(empty, axis=-1, initial=np.inf), np.min(empty, axis=-1, initial=np.inf))
+    same(fnp.clip(x, 0.0, 1.0), np.clip(x, 0.0, 1.0))
+    same(fnp.roll(x, -1, axis=0), np.roll(x, -1, axis=0))
+    same(fnp.roll(x, 2, axis=0), np.roll(x, 2, axis=0))
+    same(fnp.roll(x, 1, axis=1), np.roll(x, 1, axis=1))
+    same(fnp.reshape(x, (12, 5)), np.reshape(x, (12, 5)))
+    for arrays in (
+        [x, x + 1],
+        [np.float32(1), np.float32(2)],
+        [np.zeros(3, np.float32), np.ones(3)],
+        [np.int32(1), np.float32(2)],
+    ):
+        same(fnp.stack(arrays, axis=-1), np.stack(arrays, axis=-1))
+        same(fnp.stack(arrays, axis=0), np.stack(arrays, axis=0))
+    with pytest.raises(ValueError):
+        fnp.stack([np.zeros(2), np.zeros(3)], axis=-1)

@@ -62,6 +62,8 @@ def test_make_passes_options_and_rejects_unknown_ones():
     env, params = gymnax.make("jaxrov/Corridor-5-v0", pool_size=8, max_steps=30)
     assert isinstance(env, CorridorEnv) and env.config.max_steps == 30
     assert params.max_steps_in_episode == 30 and params.reset_pool.obs.shape == (8, 84)
+    # the dense variant's sampler gets the candidates it needs for a full reset pool
+    assert gymnax.make("jaxrov/Corridor-20-v0", pool_size=8)[0].config.candidates_per_obstacle == 64
     with pytest.raises(ValueError, match="unknown option"):
         gymnax.make("jaxrov/Corridor-v0", bogus=1)
 
