@@ -294,3 +294,24 @@ def validate_convex_quadrilateral(vertices, *, min_area_m2: float = 1e-3) -> np.
             f"(no three collinear, no crossing sides), got {v.tolist()}"
         )
     return v
+
+
+def segment_circle_clearance(start, end, centres, radii):
+    """Signed clearance ``min_i(dist(segment, c_i) - r_i)`` of the straight segment
+    ``start -> end`` from circles, metres; ``<= 0`` exactly when the segment touches a circle
+    (the continuous counterpart of :func:`segment_circle_hit`, for ranking how close a swept
+    step comes, e.g. by the safety shield).
+
+    ``start``, ``end`` ``(..., 2)``; ``centres`` ``(..., N, 2)``; ``radii`` ``(..., N)``.
+    Returns ``(...)``; ``inf`` when there are no circles. A zero-length segment is a point.
+    """
+    xp = namespace(start, end, centres, radii)
+    dx = (end[..., 0] - start[..., 0])[..., None]  # (..., 1)
+    dy = (end[..., 1] - start[..., 1])[..., None]
+    wx = centres[..., 0] - start[..., 0, None]  # (..., N): from start to centre
+    wy = centres[..., 1] - start[..., 1, None]
+    len2 = dx * dx + dy * dy
+    # Parameter of the closest point on the segment, clamped to its ends.
+    s = xp.clip((wx * dx + wy * dy) / xp.maximum(len2, 1e-12), 0.0, 1.0)
+    ex, ey = wx - s * dx, wy - s * dy
+    return xp.min(xp.sqrt(ex * ex + ey * ey) - radii, axis=-1, initial=NO_HIT)

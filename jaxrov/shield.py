@@ -1,0 +1,559 @@
+"""A safety shield between a method's action and the vehicle, written once for NumPy and JAX.
+
+Preemptive shielding (Alshiekh et al., "Safe Reinforcement Learning via Shielding", 2018):
+before an action is executed, the shield decides which of the ``A`` heading changes are
+*safe* from the current state, and replaces an unsafe choice. Training masks the policy's
+logits instead (invalid-action masking, Huang & Ontanon 2020), with the masked categorical's
+log-probabilities, entropy and KL over the allowed actions only (helpers at the bottom).
+
+**What "safe" means.** An action is safe when
+
+* its swept step (:func:`jaxrov.task.move`, the environment's kinematics and step length)
+  stays farther than ``margin_m`` from every obstacle inflated by the safety radius, i.e.
+  the segment's clearance (:func:`jaxrov.grid.segment_circle_clearance`) exceeds the margin
+  -- :func:`jaxrov.task.classify` calls a collision at clearance <= 0;
+* and either the step crosses the exit gate (success ends the episode, as in
+  :func:`jaxrov.task.classify`, where collision is checked first, then the gate), or its end
+  point lies more than ``margin_m`` inside the workspace walls (the exit side level with the
+  gate is not a wall; :func:`jaxrov.task.classify` calls leaving the area on the end point
+  alone, and the workspace is convex, so a step between two inside points stays inside);
+* and, from the end of that step, some action is again safe, recursively, for the next
+  ``lookahead_steps`` steps (a step that crosses the gate needs no continuation).
+
+All of it is one max-min recursion over the ``A ** (k + 1)`` action sequences of the
+look-ahead tree, evaluated as a single vectorised array expression per level: the *k-step
+clearance* of an action is ``min(step clearance, max over the next action of its k-1-step
+clearance)``, and an action is safe exactly when its k-step clearance exceeds the margin.
+The same number ranks unsafe actions for the fallback (largest clearance = least unsafe).
+
+**What it does not cover.** The model is the noiseless kinematics from the *estimated*
+state: heading noise, drift currents and position error are covered only
+by the margin (``margin_m`` is a per-call, possibly traced, value so it can grow with a
+state estimator's uncertainty). Beyond the look-ahead horizon it promises nothing: a
+corridor can close after ``k + 1`` steps. When no action is safe, the simulation takes the
+least-unsafe action; the vehicle must stop and hold (``any_safe`` is False).
+
+Every function takes one vehicle's state or a batch with any leading dimensions, picks its
+array namespace from the inputs (:func:`jaxrov.grid.namespace`; NumPy callers never import
+JAX), and is jit/vmap-able with :class:`ShieldConfig` and :class:`~jaxrov.task.CorridorConfig`
+static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+
+from jaxrov import grid, task
+from jaxrov.grid import namespace
+from jaxrov.task import CorridorConfig
+
+#: Logit given to disallowed actions by :func:`mask_logits`: finite, so ``0 * logit`` terms
+#: stay 0 (``-inf`` would turn entropy and KL into NaN), and far enough below any real logit
+#: that ``exp`` of it underflows to exactly 0 in float32.
+MASKED_LOGIT = -1e9
+
+#: The largest look-ahead accepted: the tree has ``A ** (k + 1)`` leaves (7**5 = 16 807 at
+#: k = 4), beyond which a decision no longer fits a control period on a companion computer.
+MAX_LOOKAHEAD_STEPS = 4
+
+#: Two heading changes closer than this (radians) count as equally far from the proposed one
+#: when the shield picks a replacement (float rounding of the action table).
+_ANGLE_TIE_RAD = 1e-4
+
+
+@dataclasses.dataclass(frozen=True)
+class ShieldConfig:
+    """Static settings of the shield. Hashable, so JAX treats it as static.
+
+    * ``lookahead_steps`` ``k``: after the action's own step, some action must stay safe for
+      ``k`` more steps (0 = only the next step is checked). The default is the measured
+      choice (README, "Safety shield"): zero collisions of shielded random and DWA
+      proposals from k = 1 on, at a fraction of the millisecond budget.
+    * ``margin_m``: clearance, metres, demanded beyond the safety radius from every obstacle
+      and inside the walls; a call's ``margin_m`` argument overrides it (for instance with a
+      traced value grown from a state estimator's uncertainty).
+    """
+
+    lookahead_steps: int = 1
+    margin_m: float = 0.05
+    hold_pattern: bool = True
+    hold_straight_steps: int = 3
+
+    def __post_init__(self):
+        k = self.lookahead_steps
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+            raise ValueError(f"lookahead_steps must be an int, got {k!r}")
+        if not 0 <= int(k) <= MAX_LOOKAHEAD_STEPS:
+            raise ValueError(
+                f"lookahead_steps must be in 0..{MAX_LOOKAHEAD_STEPS} (the tree has "
+                f"A**(k+1) leaves), got {k}"
+            )
+        object.__setattr__(self, "lookahead_steps", int(k))
+        m = float(self.margin_m)
+        if not (math.isfinite(m) and m >= 0.0):
+            raise ValueError(f"margin_m must be finite and >= 0 metres, got {self.margin_m!r}")
+        object.__setattr__(self, "margin_m", m)
+        if not isinstance(self.hold_pattern, (bool, np.bool_)):
+            raise ValueError(f"hold_pattern must be True or False, got {self.hold_pattern!r}")
+        object.__setattr__(self, "hold_pattern", bool(self.hold_pattern))
+        m = self.hold_straight_steps
+        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 0 <= m <= 20:
+            raise ValueError(f"hold_straight_steps must be an int in 0..20, got {m!r}")
+        object.__setattr__(self, "hold_straight_steps", int(m))
+
+    def as_dict(self) -> dict:
+        """Plain settings for a policy file or a log (``ShieldConfig(**d)`` rebuilds it)."""
+        return {
+            "lookahead_steps": self.lookahead_steps,
+            "margin_m": self.margin_m,
+            "hold_pattern": self.hold_pattern,
+            "hold_straight_steps": self.hold_straight_steps,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ShieldConfig:
+        """Rebuild from :meth:`as_dict`; unknown keys are an error (a newer file format)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown shield setting(s) {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+
+# ---- geometry of one step --------------------------------------------------------------
+@functools.lru_cache(maxsize=64)
+def _walls(config: CorridorConfig):
+    """Per-config constants of :func:`wall_clearance`, computed once (NumPy, float32).
+
+    ``grid.line_distance`` is affine in the point, so each side's signed distance (positive
+    inside) is ``p . w_i + b_i``; the coefficients are read off ``grid.line_distance`` itself
+    at three points, so the geometry stays grid.py's. Also the gate's end points and the
+    exit side's direction, for the stretch level with the gate.
+    """
+    ws = config.workspace.astype(np.float64)
+    orient = float(np.sign(grid.signed_area(ws)))  # interior on the left when positive
+    basis = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    w, b = [], []
+    for i in range(4):
+        d = grid.line_distance(basis, ws[i], ws[(i + 1) % 4]) * orient
+        w.append(d[1:] - d[0])
+        b.append(d[0])
+    c, e = ws[2], ws[3]
+    u = (e - c) / np.linalg.norm(e - c)
+    s0, s1 = sorted(float((g - c) @ u) for g in config.gate.astype(np.float64))
+    f = np.float32
+    return {
+        "w": np.asarray(w, f),  # (4, 2)
+        "b": np.asarray(b, f),  # (4,)
+        "u": u.astype(f),
+        "u_off": f(c @ u),  # s = p . u - c . u, the position along the exit side
+        "s0": f(s0),
+        "s1": f(s1),
+        "gate": config.gate.astype(f),
+    }
+
+
+def wall_clearance(config: CorridorConfig, points_ned):
+    """Signed distance, metres, of points ``(..., 2)`` inside the workspace walls (negative
+    outside). The gate is not a wall: level with it the exit side's nearest wall point is a
+    gate post (once past the exit line, a point counts as outside: a step that gets there
+    without crossing the gate has left the area). Inside the convex workspace this is the
+    distance to the nearest wall."""
+    xp = namespace(points_ned)
+    k = _walls(config)
+    x, y = points_ned[..., 0, None], points_ned[..., 1, None]
+    d = x * k["w"][:, 0] + y * k["w"][:, 1] + k["b"]  # (..., 4) to each side's line
+    s = points_ned[..., 0] * k["u"][0] + points_ned[..., 1] * k["u"][1] - k["u_off"]
+    d_exit = d[..., 2]
+    level_with_gate = (s >= k["s0"]) & (s <= k["s1"]) & (d_exit >= 0.0)
+    # Level with the gate (and inside) the nearest exit wall is where it ends: a gate post.
+    d_posts = grid.circle_clearance(points_ned, k["gate"], np.zeros(2, np.float32))
+    d_exit = xp.where(level_with_gate, d_posts, d_exit)
+    return xp.minimum(xp.minimum(d[..., 0], d[..., 1]), xp.minimum(d_exit, d[..., 3]))
+
+
+def step_clearance(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii_m):
+    """Clearance, metres, of the step ``prev -> pos`` and whether it crosses the gate.
+
+    ``min(segment clearance from the obstacles inflated by the safety radius, wall clearance
+    of the end point)``, the wall term dropped when the step crosses the gate (success, the
+    test of :func:`jaxrov.task.classify`). Shapes broadcast: ``prev_pos_ned``, ``pos_ned``
+    ``(..., 2)``, ``obstacles_ned`` ``(..., N, 2)``, ``radii_m`` ``(..., N)`` true radii.
+    Returns ``((...), (...) bool)``.
+    """
+    xp = namespace(prev_pos_ned, pos_ned, obstacles_ned, radii_m)
+    obs = grid.segment_circle_clearance(
+        prev_pos_ned, pos_ned, obstacles_ned, radii_m + config.safety_radius_m
+    )
+    gate = _walls(config)["gate"]
+    through_gate = grid.segments_intersect(prev_pos_ned, pos_ned, gate[0], gate[1])
+    walls = xp.where(through_gate, np.inf, wall_clearance(config, pos_ned))
+    return xp.minimum(obs, walls), through_gate
+
+
+# ---- the look-ahead tree ---------------------------------------------------------------
+def _check_shapes(pos_ned, heading_rad, obstacles_ned, radii_m):
+    """Shapes are static even under jit, so they are checked for JAX and NumPy alike."""
+    p, h, o, r = (np.shape(x) for x in (pos_ned, heading_rad, obstacles_ned, radii_m))
+    problems = []
+    if len(p) < 1 or p[-1] != 2:
+        problems.append(f"pos_ned must be (..., 2) NED metres, got shape {p}")
+    elif h != p[:-1]:
+        problems.append(f"heading_rad must have shape {p[:-1]} (pos_ned's leading dims), got {h}")
+    if len(o) < 2 or o[-1] != 2:
+        problems.append(f"obstacles_ned must be (..., N, 2) NED metres, got shape {o}")
+    elif r != o[:-1]:
+        problems.append(f"radii_m must have shape {o[:-1]} (obstacles_ned's (..., N)), got {r}")
+    if problems:
+        raise ValueError("shield input: " + "; ".join(problems))
+
+
+def _evaluate(
+    config: CorridorConfig,
+    shield_cfg: ShieldConfig,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+):
+    """The look-ahead tree (:class:`_Tree`) and the first step's end points
+    ``(..., A, 2)``."""
+    if not isinstance(config, CorridorConfig):
+        raise ValueError(f"config must be a CorridorConfig, got {type(config).__name__}")
+    if not isinstance(shield_cfg, ShieldConfig):
+        raise ValueError(f"shield_cfg must be a ShieldConfig, got {type(shield_cfg).__name__}")
+    _check_shapes(pos_ned, heading_rad, obstacles_ned, radii_m)
+    xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m)
+    f32 = np.float32
+    p = xp.asarray(pos_ned, dtype=f32)
+    h = xp.asarray(heading_rad, dtype=f32)
+    obs = xp.asarray(obstacles_ned, dtype=f32)
+    rad = xp.asarray(radii_m, dtype=f32)
+    angles = np.asarray(config.action_angles_rad, f32)
+    levels = []
+    first_end = None
+    for _ in range(shield_cfg.lookahead_steps + 1):
+        # One more action axis per level: (..., A, ..., A) nodes; the world broadcasts.
+        p_prev, h_prev = p[..., None, :], h[..., None]
+        obs, rad = obs[..., None, :, :], rad[..., None, :]
+        p, h = task.move(config, p_prev, h_prev, angles)
+        levels.append(step_clearance(config, p_prev, p, obs, rad))
+        if first_end is None:
+            first_end = p
+    leaf = levels[-1][0]
+    if shield_cfg.hold_pattern:
+        # The leaf must also be able to circle in a holding pattern, so that the set of
+        # states the shield allows is closed under its own choices (module docstring).
+        loop = _backup_clearance(config, shield_cfg.hold_straight_steps, p, h, obs, rad)
+        leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, loop))
+    return _Tree(levels, leaf, xp), first_end
+
+
+@functools.lru_cache(maxsize=64)
+def _hold_discs(config: CorridorConfig):
+    """The two holding patterns of a config, in the vehicle's frame (NumPy constants).
+
+    A holding pattern repeats the sharpest left (or right) action ``n = 360 deg / |angle|``
+    times: a closed regular polygon of side ``step_length_m``, flown forever by a vehicle
+    that can fly it once. Its corners are found by flying it with :func:`jaxrov.task.move`
+    from the origin at heading 0; returned: the polygon's centre ``(2, 2)`` (left, right) in
+    (forward, starboard) metres and its circumradius, metres (every leg is a chord of that
+    circle, so a clear disc means a clear pattern).
+    """
+    centres, radii = [], []
+    for angle in (min(config.action_angles_rad), max(config.action_angles_rad)):
+        n = 2.0 * math.pi / abs(angle) if angle != 0.0 else math.inf
+        if not (math.isfinite(n) and abs(n - round(n)) < 1e-6 and round(n) >= 3):
+            raise ValueError(
+                f"hold_pattern needs the sharpest turn to divide 360 degrees (a closed "
+                f"polygon), got {math.degrees(angle):.4g} deg; use ShieldConfig("
+                "hold_pattern=False) with these action angles"
+            )
+        p, h, corners = np.zeros(2), 0.0, []
+        for _ in range(round(n)):
+            p, h = task.move(config, p, h, angle)
+            corners.append(p)
+        corners = np.asarray(corners, np.float64)
+        if np.linalg.norm(corners[-1]) > 1e-6 * config.step_length_m * n:
+            raise ValueError("hold pattern does not close: action angles or step length odd")
+        c = corners.mean(axis=0)
+        centres.append(c)
+        radii.append(float(np.max(np.linalg.norm(corners - c, axis=-1))))
+    return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6))
+
+
+def _hold_pattern_clearance(config, pos_ned, heading_rad, obstacles_ned, radii_m):
+    """Clearance ``(...)`` of the better of the two holding patterns begun at each state
+    (position ``(..., 2)``, heading ``(...)``): the clearance of the pattern's circumscribed
+    disc from the obstacles inflated by the safety radius and from the walls (conservative
+    by at most ``R (1 - cos(angle / 2))``, 0.10 m for 1 m steps at 45 deg). World arrays
+    broadcast against the states with an ``N`` axis."""
+    xp = namespace(pos_ned, heading_rad, obstacles_ned)
+    local, radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
+    ch, sh = xp.cos(heading_rad)[..., None], xp.sin(heading_rad)[..., None]  # (..., 1)
+    # Rotate (forward, starboard) into NED by the heading: forward = (cos, sin).
+    cn = pos_ned[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., 2)
+    ce = pos_ned[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
+    centres = xp.stack([cn, ce], axis=-1)  # (..., 2, 2)
+    obs = grid.circle_clearance(
+        centres, obstacles_ned[..., None, :, :], radii_m[..., None, :] + config.safety_radius_m
+    )
+    disc = xp.minimum(obs, wall_clearance(config, centres)) - radius
+    return xp.max(disc, axis=-1)
+
+
+def _backup_clearance(config, straight_steps, pos_ned, heading_rad, obstacles_ned, radii_m):
+    """Clearance ``(...)`` of the best backup manoeuvre from each state: ``m`` straight steps
+    (``0 <= m <= straight_steps``), then a holding pattern. The family is closed under
+    taking its first step (what is left of ``m`` straight steps and a loop is ``m - 1``
+    straight steps and a loop; what is left of a loop is the same loop), which is what makes
+    the shield's safe set invariant. A straight stretch that crosses the gate needs no loop.
+    """
+    xp = namespace(pos_ned, heading_rad, obstacles_ned)
+    m = straight_steps
+    if m == 0:
+        return _hold_pattern_clearance(config, pos_ned, heading_rad, obstacles_ned, radii_m)
+    zero = np.zeros(2, np.float32)
+    legs, _ = task.move(config, zero, heading_rad[..., None], np.zeros(m, np.float32))
+    ends = pos_ned[..., None, :] + xp.cumsum(legs, axis=-2)  # (..., m, 2)
+    starts = xp.concatenate([pos_ned[..., None, :], ends[..., :-1, :]], axis=-2)
+    obs, rad = obstacles_ned[..., None, :, :], radii_m[..., None, :]
+    clear, through_gate = step_clearance(config, starts, ends, obs, rad)  # (..., m)
+    gate_by = xp.cumsum(through_gate.astype(np.int32), axis=-1) > 0  # gate crossed by leg i
+    leg = xp.where(gate_by & ~through_gate, np.inf, clear)  # legs after the gate do not count
+    prefix = xp.minimum.accumulate(leg, axis=-1) if xp is np else _cummin(leg)
+    origins = xp.concatenate([pos_ned[..., None, :], ends], axis=-2)  # (..., m + 1, 2)
+    heads = xp.broadcast_to(heading_rad[..., None], origins.shape[:-1])
+    loops = _hold_pattern_clearance(config, origins, heads, obs, rad)  # (..., m + 1)
+    inf = xp.full(prefix[..., :1].shape, np.inf, dtype=prefix.dtype)
+    prefix = xp.concatenate([inf, prefix], axis=-1)  # clearance of the first j legs
+    done = xp.concatenate([xp.zeros_like(gate_by[..., :1]), gate_by], axis=-1)
+    return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
+
+
+def _cummin(x):
+    import jax
+
+    return jax.lax.cummin(x, axis=x.ndim - 1)
+
+
+class _Tree:
+    """The per-level step clearances of the look-ahead tree; ``value(j)`` is the j-step
+    clearance ``(..., A)`` (computed on demand: the fallback needs every horizon, a safe
+    proposal only the deepest)."""
+
+    def __init__(self, levels, leaf, xp):
+        self.levels, self.leaf, self.xp, self._cache = levels, leaf, xp, {}
+        self.k = len(levels) - 1
+
+    def value(self, j: int):
+        if j not in self._cache:
+            xp = self.xp
+            value = self.leaf if j == self.k else self.levels[j][0]
+            for clear, through_gate in reversed(self.levels[:j]):
+                best_next = xp.max(value, axis=-1)  # the best continuation from each node
+                value = xp.minimum(clear, xp.where(through_gate, np.inf, best_next))
+            self._cache[j] = value
+        return self._cache[j]
+
+    def values(self):
+        return [self.value(j) for j in range(self.k + 1)]
+
+
+def _margin(shield_cfg: ShieldConfig, margin_m, xp):
+    """The margin as a float32 array ``(..., 1)`` that broadcasts against ``(..., A)``."""
+    if margin_m is None:
+        return xp.asarray(shield_cfg.margin_m, dtype=np.float32)[..., None]
+    if namespace(margin_m) is np:
+        m = np.asarray(margin_m, dtype=np.float32)
+        if not np.all(np.isfinite(m) & (m >= 0.0)):
+            raise ValueError(f"margin_m must be finite and >= 0 metres, got {margin_m!r}")
+    # traced: the caller's estimator is trusted to give metres >= 0
+    return xp.asarray(margin_m, dtype=np.float32)[..., None]
+
+
+def _least_unsafe(values, m):
+    """Index ``(...)`` of the least-unsafe action: the one safe for the most steps (j-step
+    clearance > margin for the largest j), then, among those, the largest clearance at the
+    first horizon it fails (first index on ties). The clearances shrink with j, so counting
+    the horizons that pass gives how many steps an action stays safe."""
+    xp = namespace(values[0], m)
+    horizon = sum((v > m).astype(np.int32) for v in values)  # (..., A) in 0..k+1
+    stacked = xp.stack(values, axis=-1)  # (..., A, k+1)
+    k = len(values) - 1
+    at_fail = xp.take_along_axis(stacked, xp.minimum(horizon, k)[..., None], axis=-1)[..., 0]
+    longest = horizon == xp.max(horizon, axis=-1, keepdims=True)
+    return xp.argmax(xp.where(longest, at_fail, -np.inf), axis=-1).astype(np.int32)
+
+
+def clearance(
+    config: CorridorConfig,
+    shield_cfg: ShieldConfig,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+):
+    """The k-step clearance of every action, metres: ``(..., A)`` float32.
+
+    For action ``a``: the largest, over continuations of ``k`` more actions, of the smallest
+    clearance along the path (obstacles inflated by the safety radius; walls; the gate ends
+    the path). Positive means no collision and no exit for ``k + 1`` steps along the best
+    continuation; an action is safe when it exceeds the margin (:func:`safe_mask`).
+
+    ``pos_ned`` ``(..., 2)`` estimated position, NED metres; ``heading_rad`` ``(...)``;
+    ``obstacles_ned`` ``(..., N, 2)``; ``radii_m`` ``(..., N)`` true radii (the safety radius
+    is added here).
+    """
+    tree, _ = _evaluate(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
+    return tree.value(tree.k)
+
+
+def safe_mask(
+    config: CorridorConfig,
+    shield_cfg: ShieldConfig,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+    margin_m=None,
+):
+    """Which actions are safe: ``(..., A)`` bool, k-step clearance > ``margin_m`` (default
+    ``shield_cfg.margin_m``; may be a traced ``()`` or ``(...)`` array). May be all False."""
+    value = clearance(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
+    return value > _margin(shield_cfg, margin_m, namespace(value, margin_m))
+
+
+def action_mask(
+    config: CorridorConfig,
+    shield_cfg: ShieldConfig,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+    margin_m=None,
+):
+    """The actions a masked policy may choose, never empty: the safe ones, or, where none
+    is safe, only the least-unsafe one (the fallback of :func:`filter_action`). Returns
+    ``(allowed (..., A) bool, any_safe (...) bool)``; pass ``allowed`` to
+    :func:`mask_logits` and the ``masked_*`` helpers."""
+    tree, _ = _evaluate(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
+    xp = namespace(tree.value(tree.k), margin_m)
+    m = _margin(shield_cfg, margin_m, xp)
+    safe = tree.value(tree.k) > m
+    any_safe = xp.any(safe, axis=-1)
+    least_unsafe = xp.arange(safe.shape[-1]) == _least_unsafe(tree.values(), m)[..., None]
+    return xp.where(any_safe[..., None], safe, least_unsafe), any_safe
+
+
+def filter_action(
+    config: CorridorConfig,
+    shield_cfg: ShieldConfig,
+    action,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+    margin_m=None,
+):
+    """Shield one proposed action (or a batch). Returns ``(action, intervened, any_safe)``.
+
+    * the proposed ``action`` ``(...)`` int when it is safe (``intervened`` False);
+    * otherwise the safe action whose heading change is nearest the proposed one; ties
+      (one on each side) go to the one whose step ends with more corridor progress
+      (:func:`jaxrov.task.progress`), then to the lower index;
+    * when no action is safe (``any_safe`` False), the least-unsafe one: the action safe for
+      the most steps, then the largest clearance at the step it fails (lower index on
+      ties). In simulation this is executed; on the vehicle, ``any_safe`` False means stop
+      and hold.
+
+    Returns ``action`` int32 ``(...)``, ``intervened`` bool ``(...)`` (the action was
+    changed), ``any_safe`` bool ``(...)``.
+    """
+    tree, end = _evaluate(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
+    xp = namespace(tree.value(tree.k), action, margin_m)
+    n = config.num_actions
+    m = _margin(shield_cfg, margin_m, xp)
+    safe = tree.value(tree.k) > m
+    if namespace(action) is np:
+        a = np.asarray(action)
+        if not np.issubdtype(a.dtype, np.integer) or np.any((a < 0) | (a >= n)):
+            raise ValueError(f"action must be integer indices in 0..{n - 1}, got {action!r}")
+        if xp is np and safe.ndim == 1 and safe[int(a)]:
+            # One vehicle, proposal safe (the common case on the vehicle): nothing to pick.
+            return np.int32(a), np.False_, np.True_
+    else:
+        a = xp.clip(xp.asarray(action), 0, n - 1)  # traced: clipped, as env indexing does
+    a = xp.broadcast_to(a, safe.shape[:-1]).astype(np.int32)
+    any_safe = xp.any(safe, axis=-1)
+    proposed_safe = xp.take_along_axis(safe, a[..., None], axis=-1)[..., 0]
+    angles = np.asarray(config.action_angles_rad, np.float32)
+    turn = xp.abs(xp.asarray(angles)[a][..., None] - angles)  # (..., A)
+    turn = xp.where(safe, turn, np.inf)
+    nearest = safe & (turn <= xp.min(turn, axis=-1, keepdims=True) + _ANGLE_TIE_RAD)
+    prog = task.progress(config, end)  # (..., A)
+    replacement = xp.argmax(xp.where(nearest, prog, -np.inf), axis=-1).astype(np.int32)
+    fallback = _least_unsafe(tree.values(), m)
+    chosen = xp.where(proposed_safe, a, xp.where(any_safe, replacement, fallback))
+    chosen = chosen.astype(np.int32)
+    return chosen, chosen != a, any_safe
+
+
+# ---- masked categorical (training) -----------------------------------------------------
+def mask_logits(logits, mask):
+    """Logits ``(..., A)`` with disallowed actions set to :data:`MASKED_LOGIT`. A row whose
+    ``mask`` ``(..., A)`` bool is all False is left unmasked (never the case for
+    :func:`action_mask`'s output, which always allows the least-unsafe action)."""
+    xp = namespace(logits, mask)
+    keep = mask | ~xp.any(mask, axis=-1, keepdims=True)
+    return xp.where(keep, logits, xp.asarray(MASKED_LOGIT, dtype=logits.dtype))
+
+
+def _effective_mask(mask):
+    xp = namespace(mask)
+    return mask | ~xp.any(mask, axis=-1, keepdims=True)
+
+
+def masked_log_softmax(logits, mask):
+    """Log-probabilities ``(..., A)`` of the masked categorical: normalised over the allowed
+    actions; disallowed entries are :data:`MASKED_LOGIT`-sized negatives (probability 0)."""
+    xp = namespace(logits, mask)
+    z = mask_logits(logits, mask)
+    z = z - xp.max(z, axis=-1, keepdims=True)
+    return z - xp.log(xp.sum(xp.exp(z), axis=-1, keepdims=True))
+
+
+def masked_log_prob(logits, mask, action):
+    """``log pi(action)`` ``(...)`` under the masked categorical (``action`` ``(...)`` int)."""
+    xp = namespace(logits, mask, action)
+    logp = masked_log_softmax(logits, mask)
+    return xp.take_along_axis(logp, xp.asarray(action)[..., None].astype(np.int32), axis=-1)[..., 0]
+
+
+def masked_entropy(logits, mask):
+    """Entropy ``(...)`` of the masked categorical, a sum over the allowed actions only."""
+    xp = namespace(logits, mask)
+    logp = masked_log_softmax(logits, mask)
+    keep = _effective_mask(mask)
+    return -xp.sum(xp.where(keep, xp.exp(logp) * logp, 0.0), axis=-1)
+
+
+def masked_kl(logits_p, logits_q, mask):
+    """``KL(p || q)`` ``(...)`` of two masked categoricals sharing one mask (the same state
+    under the old and the new policy), a sum over the allowed actions only."""
+    xp = namespace(logits_p, logits_q, mask)
+    logp = masked_log_softmax(logits_p, mask)
+    logq = masked_log_softmax(logits_q, mask)
+    keep = _effective_mask(mask)
+    return xp.sum(xp.where(keep, xp.exp(logp) * (logp - logq), 0.0), axis=-1)
+
+
+def masked_sample(key, logits, mask):
+    """Sample actions ``(...)`` from the masked categorical (JAX only: needs a PRNG key)."""
+    import jax
+
+    return jax.random.categorical(key, mask_logits(logits, mask), axis=-1)
