@@ -17,21 +17,35 @@ log-probabilities, entropy and KL over the allowed actions only (helpers at the 
   point lies more than ``margin_m`` inside the workspace walls (the exit side level with the
   gate is not a wall; :func:`jaxrov.task.classify` calls leaving the area on the end point
   alone, and the workspace is convex, so a step between two inside points stays inside);
-* and, from the end of that step, some action is again safe, recursively, for the next
-  ``lookahead_steps`` steps (a step that crosses the gate needs no continuation).
+* and, from the end of that step, ``lookahead_steps`` (``k``) more steps of some actions
+  stay clear in the same sense (a step that crosses the gate needs no continuation);
+* and (``hold_pattern``, on by default) from the end of those, a *backup manoeuvre* is
+  clear: ``j`` straight steps (``0 <= j <= hold_straight_steps``) and then a holding
+  pattern, the sharpest turn repeated until the vehicle is back where it began (an octagon
+  of 1 m sides for 45-degree turns; tested through its circumscribed disc).
 
-All of it is one max-min recursion over the ``A ** (k + 1)`` action sequences of the
-look-ahead tree, evaluated as a single vectorised array expression per level: the *k-step
-clearance* of an action is ``min(step clearance, max over the next action of its k-1-step
-clearance)``, and an action is safe exactly when its k-step clearance exceeds the margin.
-The same number ranks unsafe actions for the fallback (largest clearance = least unsafe).
+All of it is one max-min over the ``A ** (k + 1)`` action sequences of the look-ahead tree,
+evaluated as vectorised array expressions: the *k-step clearance* of an action is
+``min(step clearance, max over the next action of its (k-1)-step clearance)``, with the
+backup's clearance at the leaves, and an action is safe exactly when its k-step clearance
+exceeds the margin. The same number ranks unsafe actions for the fallback.
+
+**Why the backup.** A look-ahead alone promises ``k + 1`` steps, not more: a vehicle that
+cannot stop and turns at most 45 degrees a step needs room to turn round, and a k-step
+shield walks into dead ends from which no action is safe (measured: README). With the
+backup the set of allowed states is invariant: if action ``a`` is safe at ``s``, then at the
+next state the rest of its certificate (the remaining tree path, then what is left of the
+backup -- fewer straight steps, or the same closed loop) certifies some action again. So,
+with an exact state estimate and the shield's kinematics, a shielded vehicle that starts
+with a safe action never collides and never leaves the area, whatever it proposes.
 
 **What it does not cover.** The model is the noiseless kinematics from the *estimated*
-state: heading noise, drift currents and position error are covered only
-by the margin (``margin_m`` is a per-call, possibly traced, value so it can grow with a
-state estimator's uncertainty). Beyond the look-ahead horizon it promises nothing: a
-corridor can close after ``k + 1`` steps. When no action is safe, the simulation takes the
-least-unsafe action; the vehicle must stop and hold (``any_safe`` is False).
+state: heading noise, drift currents and position error are covered only by the margin
+(``margin_m`` is a per-call, possibly traced, value so it can grow with a state estimator's
+uncertainty). The episode's step limit is not modelled (a holding pattern can time out).
+When no action is safe (only possible from a state the shield did not lead to, or under
+estimation error), the simulation takes the least-unsafe action -- the one clear for the
+most steps, then the largest clearance; the vehicle must stop and hold (``any_safe`` False).
 
 Every function takes one vehicle's state or a batch with any leading dimensions, picks its
 array namespace from the inputs (:func:`jaxrov.grid.namespace`; NumPy callers never import
@@ -69,19 +83,27 @@ _ANGLE_TIE_RAD = 1e-4
 class ShieldConfig:
     """Static settings of the shield. Hashable, so JAX treats it as static.
 
-    * ``lookahead_steps`` ``k``: after the action's own step, some action must stay safe for
-      ``k`` more steps (0 = only the next step is checked). The default is the measured
-      choice (README, "Safety shield"): zero collisions of shielded random and DWA
-      proposals from k = 1 on, at a fraction of the millisecond budget.
+    * ``lookahead_steps`` ``k``: after the action's own step, ``k`` more steps of any actions
+      must stay clear (0 = only the action's own step, then the backup).
     * ``margin_m``: clearance, metres, demanded beyond the safety radius from every obstacle
       and inside the walls; a call's ``margin_m`` argument overrides it (for instance with a
       traced value grown from a state estimator's uncertainty).
+    * ``hold_pattern``: the end of the look-ahead must also be able to fly a backup
+      manoeuvre, ``0..hold_straight_steps`` straight steps and then a closed holding
+      pattern (the sharpest turn repeated, a 45-degree octagon of 1 m sides here). Without
+      it the shield only looks ``k + 1`` steps ahead and can lead the vehicle into a state
+      with no safe action; with it the safe set is invariant (module docstring).
+
+    The defaults are the measured choice (README, "Safety shield"): with the backup, zero
+    collisions and zero decisions without a safe action for random and DWA proposals on 1000
+    held-out layouts at every k; k = 1 with 6 straight steps intervenes least at a cost
+    inside the 0.5 ms budget; larger k costs 7x per step of look-ahead.
     """
 
     lookahead_steps: int = 1
     margin_m: float = 0.05
     hold_pattern: bool = True
-    hold_straight_steps: int = 3
+    hold_straight_steps: int = 6
 
     def __post_init__(self):
         k = self.lookahead_steps
@@ -171,7 +193,13 @@ def wall_clearance(config: CorridorConfig, points_ned):
     d_exit = d[..., 2]
     level_with_gate = (s >= k["s0"]) & (s <= k["s1"]) & (d_exit >= 0.0)
     # Level with the gate (and inside) the nearest exit wall is where it ends: a gate post.
-    d_posts = grid.circle_clearance(points_ned, k["gate"], np.zeros(2, np.float32))
+    g = k["gate"]
+    d_posts = xp.sqrt(
+        xp.minimum(
+            (x[..., 0] - g[0, 0]) ** 2 + (y[..., 0] - g[0, 1]) ** 2,
+            (x[..., 0] - g[1, 0]) ** 2 + (y[..., 0] - g[1, 1]) ** 2,
+        )
+    )
     d_exit = xp.where(level_with_gate, d_posts, d_exit)
     return xp.minimum(xp.minimum(d[..., 0], d[..., 1]), xp.minimum(d_exit, d[..., 3]))
 
@@ -220,8 +248,12 @@ def _evaluate(
     obstacles_ned,
     radii_m,
 ):
-    """The look-ahead tree (:class:`_Tree`) and the first step's end points
-    ``(..., A, 2)``."""
+    """The look-ahead tree (:class:`_Tree`) and the first step's end points ``(..., A, 2)``.
+
+    Every segment (the tree's steps, the backups' straight legs) and every holding-pattern
+    disc is laid out first; the geometry then runs once on the flattened lot, because on one
+    vehicle in NumPy the number of array operations, not their size, is the cost.
+    """
     if not isinstance(config, CorridorConfig):
         raise ValueError(f"config must be a CorridorConfig, got {type(config).__name__}")
     if not isinstance(shield_cfg, ShieldConfig):
@@ -231,26 +263,76 @@ def _evaluate(
     f32 = np.float32
     p = xp.asarray(pos_ned, dtype=f32)
     h = xp.asarray(heading_rad, dtype=f32)
-    obs = xp.asarray(obstacles_ned, dtype=f32)
-    rad = xp.asarray(radii_m, dtype=f32)
+    obs = xp.asarray(obstacles_ned, dtype=f32)[..., None, :, :]  # (..., 1, N, 2)
+    rad = xp.asarray(radii_m, dtype=f32)[..., None, :] + f32(config.safety_radius_m)
+    lead = p.shape[:-1]
     angles = np.asarray(config.action_angles_rad, f32)
-    levels = []
-    first_end = None
-    for _ in range(shield_cfg.lookahead_steps + 1):
-        # One more action axis per level: (..., A, ..., A) nodes; the world broadcasts.
+    k, m = shield_cfg.lookahead_steps, shield_cfg.hold_straight_steps
+    hold = shield_cfg.hold_pattern
+
+    # 1. Lay out the segments: the tree, one more action axis per level ...
+    starts, ends = [], []
+    for _ in range(k + 1):
         p_prev, h_prev = p[..., None, :], h[..., None]
-        obs, rad = obs[..., None, :, :], rad[..., None, :]
         p, h = task.move(config, p_prev, h_prev, angles)
-        levels.append(step_clearance(config, p_prev, p, obs, rad))
-        if first_end is None:
-            first_end = p
+        starts.append(xp.broadcast_to(p_prev, p.shape))
+        ends.append(p)
+    centres = None
+    if hold:
+        # ... then, from every leaf, the backups: m straight legs, and the holding-pattern
+        # discs begun at the leaf and after each leg (_backup_value).
+        origins = p[..., None, :]
+        if m:
+            legs, _ = task.move(config, np.zeros(2, f32), h[..., None], np.zeros(m, f32))
+            s_ends = p[..., None, :] + xp.cumsum(legs, axis=-2)  # (..., m, 2)
+            starts.append(xp.concatenate([origins, s_ends[..., :-1, :]], axis=-2))
+            ends.append(s_ends)
+            origins = xp.concatenate([origins, s_ends], axis=-2)  # (..., m + 1, 2)
+        local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
+        ch, sh = xp.cos(h)[..., None, None], xp.sin(h)[..., None, None]  # (..., 1, 1)
+        cn = origins[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., m + 1, 2)
+        ce = origins[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
+        centres = xp.stack([cn, ce], axis=-1)  # (..., m + 1, 2, 2)
+
+    # 2. The geometry, once.
+    def flat(x):
+        return xp.reshape(x, lead + (-1, 2))
+
+    seg_start = xp.concatenate([flat(x) for x in starts], axis=-2)
+    seg_end = xp.concatenate([flat(x) for x in ends], axis=-2)
+    n_seg = seg_start.shape[-2]
+    gate = _walls(config)["gate"]
+    through = grid.segments_intersect(seg_start, seg_end, gate[0], gate[1])
+    if centres is not None:  # a disc's centre is a zero-length segment: one kernel call
+        seg_start = xp.concatenate([seg_start, flat(centres)], axis=-2)
+        seg_end = xp.concatenate([seg_end, flat(centres)], axis=-2)
+    obs_clear = grid.segment_circle_clearance(seg_start, seg_end, obs, rad)  # (..., S [+ C])
+    walls = wall_clearance(config, seg_end)
+    step = xp.minimum(obs_clear[..., :n_seg], xp.where(through, np.inf, walls[..., :n_seg]))
+
+    # 3. Back to the tree's shapes.
+    pieces, off = [], 0
+    for x in ends:
+        n = int(np.prod(x.shape[len(lead) : -1]))
+        shape = x.shape[:-1]
+        pieces.append(
+            (
+                xp.reshape(step[..., off : off + n], shape),
+                xp.reshape(through[..., off : off + n], shape),
+            )
+        )
+        off += n
+    levels = pieces[: k + 1]
     leaf = levels[-1][0]
-    if shield_cfg.hold_pattern:
-        # The leaf must also be able to circle in a holding pattern, so that the set of
-        # states the shield allows is closed under its own choices (module docstring).
-        loop = _backup_clearance(config, shield_cfg.hold_straight_steps, p, h, obs, rad)
-        leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, loop))
-    return _Tree(levels, leaf, xp), first_end
+    if hold:
+        disc = xp.minimum(obs_clear[..., n_seg:], walls[..., n_seg:]) - disc_radius
+        loops = xp.max(xp.reshape(disc, centres.shape[:-1]), axis=-1)  # (..., m + 1)
+        legs = pieces[k + 1] if m else None
+        backup = _backup_value(xp, legs, loops)
+        # The leaf must also be able to fly a backup, so that the set of states the shield
+        # allows is closed under its own choices (module docstring).
+        leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, backup))
+    return _Tree(levels, leaf, xp), ends[0]
 
 
 @functools.lru_cache(maxsize=64)
@@ -286,49 +368,21 @@ def _hold_discs(config: CorridorConfig):
     return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6))
 
 
-def _hold_pattern_clearance(config, pos_ned, heading_rad, obstacles_ned, radii_m):
-    """Clearance ``(...)`` of the better of the two holding patterns begun at each state
-    (position ``(..., 2)``, heading ``(...)``): the clearance of the pattern's circumscribed
-    disc from the obstacles inflated by the safety radius and from the walls (conservative
-    by at most ``R (1 - cos(angle / 2))``, 0.10 m for 1 m steps at 45 deg). World arrays
-    broadcast against the states with an ``N`` axis."""
-    xp = namespace(pos_ned, heading_rad, obstacles_ned)
-    local, radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
-    ch, sh = xp.cos(heading_rad)[..., None], xp.sin(heading_rad)[..., None]  # (..., 1)
-    # Rotate (forward, starboard) into NED by the heading: forward = (cos, sin).
-    cn = pos_ned[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., 2)
-    ce = pos_ned[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
-    centres = xp.stack([cn, ce], axis=-1)  # (..., 2, 2)
-    obs = grid.circle_clearance(
-        centres, obstacles_ned[..., None, :, :], radii_m[..., None, :] + config.safety_radius_m
-    )
-    disc = xp.minimum(obs, wall_clearance(config, centres)) - radius
-    return xp.max(disc, axis=-1)
-
-
-def _backup_clearance(config, straight_steps, pos_ned, heading_rad, obstacles_ned, radii_m):
-    """Clearance ``(...)`` of the best backup manoeuvre from each state: ``m`` straight steps
-    (``0 <= m <= straight_steps``), then a holding pattern. The family is closed under
-    taking its first step (what is left of ``m`` straight steps and a loop is ``m - 1``
-    straight steps and a loop; what is left of a loop is the same loop), which is what makes
-    the shield's safe set invariant. A straight stretch that crosses the gate needs no loop.
+def _backup_value(xp, legs, loops):
+    """Clearance ``(...)`` of the best backup manoeuvre from each leaf: ``j`` straight legs
+    (``0 <= j <= m``), then a holding pattern. ``legs`` is ``(clearance, crosses gate)`` of
+    the ``m`` straight legs ``(..., m)`` (None for m = 0); ``loops`` ``(..., m + 1)`` the
+    better holding pattern's clearance begun after ``j`` legs. The family is closed under
+    taking its first step (what is left of ``j`` straight legs and a loop is ``j - 1`` legs
+    and a loop; what is left of a loop is the same loop), which is what makes the shield's
+    safe set invariant. Straight legs that cross the gate need no loop after them.
     """
-    xp = namespace(pos_ned, heading_rad, obstacles_ned)
-    m = straight_steps
-    if m == 0:
-        return _hold_pattern_clearance(config, pos_ned, heading_rad, obstacles_ned, radii_m)
-    zero = np.zeros(2, np.float32)
-    legs, _ = task.move(config, zero, heading_rad[..., None], np.zeros(m, np.float32))
-    ends = pos_ned[..., None, :] + xp.cumsum(legs, axis=-2)  # (..., m, 2)
-    starts = xp.concatenate([pos_ned[..., None, :], ends[..., :-1, :]], axis=-2)
-    obs, rad = obstacles_ned[..., None, :, :], radii_m[..., None, :]
-    clear, through_gate = step_clearance(config, starts, ends, obs, rad)  # (..., m)
+    if legs is None:
+        return loops[..., 0]
+    clear, through_gate = legs
     gate_by = xp.cumsum(through_gate.astype(np.int32), axis=-1) > 0  # gate crossed by leg i
     leg = xp.where(gate_by & ~through_gate, np.inf, clear)  # legs after the gate do not count
     prefix = xp.minimum.accumulate(leg, axis=-1) if xp is np else _cummin(leg)
-    origins = xp.concatenate([pos_ned[..., None, :], ends], axis=-2)  # (..., m + 1, 2)
-    heads = xp.broadcast_to(heading_rad[..., None], origins.shape[:-1])
-    loops = _hold_pattern_clearance(config, origins, heads, obs, rad)  # (..., m + 1)
     inf = xp.full(prefix[..., :1].shape, np.inf, dtype=prefix.dtype)
     prefix = xp.concatenate([inf, prefix], axis=-1)  # clearance of the first j legs
     done = xp.concatenate([xp.zeros_like(gate_by[..., :1]), gate_by], axis=-1)
