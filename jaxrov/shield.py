@@ -247,8 +247,10 @@ def _evaluate(
     heading_rad,
     obstacles_ned,
     radii_m,
+    first_action: int | None = None,
 ):
     """The look-ahead tree (:class:`_Tree`) and the first step's end points ``(..., A, 2)``.
+    ``first_action`` (a Python int) builds only that action's subtree: ``(..., 1)``.
 
     Every segment (the tree's steps, the backups' straight legs) and every holding-pattern
     disc is laid out first; the geometry then runs once on the flattened lot, because on one
@@ -272,9 +274,14 @@ def _evaluate(
 
     # 1. Lay out the segments: the tree, one more action axis per level ...
     starts, ends = [], []
-    for _ in range(k + 1):
+    for level in range(k + 1):
         p_prev, h_prev = p[..., None, :], h[..., None]
-        p, h = task.move(config, p_prev, h_prev, angles)
+        turn = (
+            angles[first_action : first_action + 1]
+            if level == 0 and first_action is not None
+            else angles
+        )
+        p, h = task.move(config, p_prev, h_prev, turn)
         starts.append(xp.broadcast_to(p_prev, p.shape))
         ends.append(p)
     centres = None
@@ -528,18 +535,24 @@ def filter_action(
     Returns ``action`` int32 ``(...)``, ``intervened`` bool ``(...)`` (the action was
     changed), ``any_safe`` bool ``(...)``.
     """
-    tree, end = _evaluate(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
-    xp = namespace(tree.value(tree.k), action, margin_m)
     n = config.num_actions
-    m = _margin(shield_cfg, margin_m, xp)
-    safe = tree.value(tree.k) > m
+    args = (config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
     if namespace(action) is np:
         a = np.asarray(action)
         if not np.issubdtype(a.dtype, np.integer) or np.any((a < 0) | (a >= n)):
             raise ValueError(f"action must be integer indices in 0..{n - 1}, got {action!r}")
-        if xp is np and safe.ndim == 1 and safe[int(a)]:
-            # One vehicle, proposal safe (the common case on the vehicle): nothing to pick.
-            return np.int32(a), np.False_, np.True_
+        if a.ndim == 0 and namespace(pos_ned, heading_rad, obstacles_ned, radii_m) is np:
+            # One vehicle in NumPy (the vehicle loop): the proposal's own subtree first, a
+            # seventh of the work; when it is safe there is nothing to choose.
+            sub, _ = _evaluate(*args, first_action=int(a))
+            if bool(np.all(sub.value(sub.k) > _margin(shield_cfg, margin_m, np))):
+                return np.int32(a), np.False_, np.True_
+    tree, end = _evaluate(*args)
+    xp = namespace(tree.value(tree.k), action, margin_m)
+    m = _margin(shield_cfg, margin_m, xp)
+    safe = tree.value(tree.k) > m
+    if namespace(action) is np:
+        a = np.asarray(action)
     else:
         a = xp.clip(xp.asarray(action), 0, n - 1)  # traced: clipped, as env indexing does
     a = xp.broadcast_to(a, safe.shape[:-1]).astype(np.int32)

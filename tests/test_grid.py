@@ -416,3 +416,38 @@ def test_no_circles_means_no_hit_in_numpy_and_jax():
         origin, np.float32(0.0), centres, radii, np.zeros(3, np.float32), np.ones(4, np.float32)
     )
     assert occ.shape == (4, 3) and not occ.any()
+
+
+def test_segment_circle_clearance_against_dense_sampling_and_hit_test():
+    rng = np.random.default_rng(4)
+    start = rng.uniform(-5, 5, size=(64, 2))
+    end = start + rng.uniform(-3, 3, size=(64, 2))
+    centres = rng.uniform(-6, 6, size=(64, 5, 2))
+    radii = rng.uniform(0.2, 2.0, size=(64, 5))
+    got = grid.segment_circle_clearance(start, end, centres, radii)
+    t = np.linspace(0.0, 1.0, 4001)
+    pts = start[:, None] + t[None, :, None] * (end - start)[:, None]  # (64, T, 2)
+    d = np.linalg.norm(pts[:, :, None] - centres[:, None], axis=-1) - radii[:, None]
+    want = d.min(axis=(1, 2))
+    assert got.shape == (64,)
+    # Sampling finds the minimum to within half a sample spacing along the segment.
+    seg_len = np.linalg.norm(end - start, axis=-1)
+    assert np.all(got <= want + 1e-9)
+    assert np.all(want - got <= seg_len / 4000 + 1e-9)
+    hit = grid.segment_circle_hit(start, end, centres, radii)
+    away = np.abs(got) > 1e-6
+    np.testing.assert_array_equal(hit[away], (got <= 0)[away])
+    assert 0 < hit.sum() < 64
+    # A zero-length segment is a point; no circles -> inf; JAX parity.
+    np.testing.assert_allclose(
+        grid.segment_circle_clearance(start, start, centres, radii),
+        grid.circle_clearance(start, centres, radii),
+        atol=1e-12,
+    )
+    assert grid.segment_circle_clearance(start[0], end[0], np.zeros((0, 2)), np.zeros(0)) == np.inf
+    f32 = [x.astype(np.float32) for x in (start, end, centres, radii)]
+    np.testing.assert_allclose(
+        np.asarray(grid.segment_circle_clearance(*map(jnp.asarray, f32))),
+        grid.segment_circle_clearance(*f32),
+        atol=1e-5,
+    )

@@ -1,0 +1,103 @@
+"""Per-decision cost of the safety shield in NumPy on one core (the vehicle's budget).
+
+    python benchmarks/shield_latency.py [--decisions 2000] [--ks 0,1,2,3]
+
+One :func:`jaxrov.shield.filter_action` call per decision, as the vehicle loop makes it (one
+vehicle, NumPy float32, 10 obstacles), from states along shielded random-proposal episodes of
+the NumPy simulator (so proposals are unsafe about a quarter of the time, the slow path).
+Pinned to one CPU core with BLAS threads off. Reports the median and 99th percentile of the
+wall time and the mean CPU time per decision, for each k with the default backup and with it
+off, plus the load average (the figure is noisy on a shared machine).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from jaxrov import shield  # noqa: E402
+from jaxrov.numpy_env import NumpyCorridorEnv  # noqa: E402
+from jaxrov.task import CorridorConfig  # noqa: E402
+
+
+def states(config: CorridorConfig, n: int, seed: int = 0):
+    """``n`` decision states (pos, heading, obstacles, radii, proposed action) from shielded
+    random-proposal episodes."""
+    env = NumpyCorridorEnv(config, seed=seed)
+    rng = np.random.default_rng(seed)
+    sh = shield.ShieldConfig()
+    out = []
+    env.reset()
+    while len(out) < n:
+        proposed = int(rng.integers(config.num_actions))
+        s = (env.pos_ned.copy(), env.heading_rad, env.obstacles_ned, env.obstacle_radii_m)
+        out.append((*s, proposed))
+        a, _, _ = shield.filter_action(config, sh, proposed, *s)
+        _, _, term, trunc, _ = env.step(int(a))
+        if term or trunc:
+            env.reset()
+    return out
+
+
+def time_config(config, sh, samples):
+    wall = np.empty(len(samples))
+    cpu0 = time.process_time()
+    for i, (p, h, o, r, a) in enumerate(samples):
+        t = time.perf_counter()
+        shield.filter_action(config, sh, a, p, h, o, r)
+        wall[i] = time.perf_counter() - t
+    cpu = (time.process_time() - cpu0) / len(samples)
+    kept = np.array(
+        [bool(shield.safe_mask(config, sh, p, h, o, r)[a]) for p, h, o, r, a in samples]
+    )
+    return {
+        "median": np.median(wall),
+        "p99": np.percentile(wall, 99),
+        "cpu": cpu,
+        "median_safe": np.median(wall[kept]) if kept.any() else np.nan,
+        "median_unsafe": np.median(wall[~kept]) if (~kept).any() else np.nan,
+        "unsafe_share": float(np.mean(~kept)),
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--decisions", type=int, default=2000)
+    ap.add_argument("--ks", default="0,1,2,3")
+    args = ap.parse_args(argv)
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    config = CorridorConfig()
+    samples = states(config, args.decisions)
+    default = shield.ShieldConfig()
+    print(f"load average before: {open('/proc/loadavg').read().split()[:3]}")
+    print(f"{args.decisions} decisions, one core, NumPy; default {default.as_dict()}")
+    print(
+        "| k | backup | median (ms) | proposal safe: median | proposal unsafe: median "
+        "(share) | p99 (ms) | CPU mean (ms) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for k in [int(x) for x in args.ks.split(",")]:
+        for hold in (True, False):
+            sh = shield.ShieldConfig(lookahead_steps=k, hold_pattern=hold)
+            n = args.decisions if k < 3 or not hold else max(200, args.decisions // 10)
+            time_config(config, sh, samples[:50])  # warm caches
+            t = time_config(config, sh, samples[:n])
+            label = f"{sh.hold_straight_steps} straight + loop" if hold else "off"
+            print(
+                f"| {k} | {label} | {t['median'] * 1e3:.3f} | {t['median_safe'] * 1e3:.3f} | "
+                f"{t['median_unsafe'] * 1e3:.3f} ({t['unsafe_share']:.0%}) | "
+                f"{t['p99'] * 1e3:.3f} | {t['cpu'] * 1e3:.3f} |"
+            )
+    print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
+
+
+if __name__ == "__main__":
+    main()
