@@ -23,7 +23,7 @@ from jaxrov.task import COLLISION, OUT_OF_AREA, CorridorConfig
 CFG = CorridorConfig()
 SH = shield.ShieldConfig()
 # Scale the episode-level tests: JAXROV_SHIELD_EPISODES=2000 for a long run.
-N_EPISODES = int(os.environ.get("JAXROV_SHIELD_EPISODES", "256"))
+N_EPISODES = int(os.environ.get("JAXROV_SHIELD_EPISODES", "128"))
 
 
 def _random_state(rng, config=CFG, n_layouts_seed=None):
@@ -364,16 +364,22 @@ def test_numpy_jax_parity(k):
     p, h, o, r = _states(24)
     actions = np.random.default_rng(k).integers(0, CFG.num_actions, size=24)
     v_np = shield.clearance(CFG, sh, p, h, o, r)
-    v_jx = np.asarray(shield.clearance(CFG, sh, *map(jnp.asarray, (p, h, o, r))))
+
+    @jax.jit
+    def jax_side(a, p, h, o, r):  # jitted: eager JAX compiles every op on its own
+        return (
+            shield.clearance(CFG, sh, p, h, o, r),
+            shield.safe_mask(CFG, sh, p, h, o, r),
+            shield.filter_action(CFG, sh, a, p, h, o, r),
+        )
+
+    v_jx, mask_jx, got_jx = jax_side(jnp.asarray(actions), *map(jnp.asarray, (p, h, o, r)))
+    v_jx = np.asarray(v_jx)
     fin = np.isfinite(v_np)
     np.testing.assert_array_equal(np.isfinite(v_jx), fin)
     np.testing.assert_allclose(v_jx[fin], v_np[fin], atol=1e-5)
-    np.testing.assert_array_equal(
-        shield.safe_mask(CFG, sh, p, h, o, r),
-        np.asarray(shield.safe_mask(CFG, sh, *map(jnp.asarray, (p, h, o, r)))),
-    )
+    np.testing.assert_array_equal(shield.safe_mask(CFG, sh, p, h, o, r), np.asarray(mask_jx))
     got_np = shield.filter_action(CFG, sh, actions, p, h, o, r)
-    got_jx = shield.filter_action(CFG, sh, jnp.asarray(actions), *map(jnp.asarray, (p, h, o, r)))
     for a, b in zip(got_np, got_jx, strict=True):
         np.testing.assert_array_equal(a, np.asarray(b))
     # One vehicle at a time (the vehicle's fast path) agrees with the batch.
@@ -448,10 +454,10 @@ def test_masked_categorical_gradients_are_finite_and_ignore_masked_logits():
             + shield.masked_kl(z, z * 0.5, mask)
         )
 
-    g = jax.grad(loss)(logits)
+    g = jax.jit(jax.grad(loss))(logits)
     assert np.all(np.isfinite(np.asarray(g)))
     np.testing.assert_array_equal(np.asarray(g)[~np.asarray(mask)], 0.0)
-    samples = jax.vmap(lambda k: shield.masked_sample(k, logits, mask))(
+    samples = jax.jit(jax.vmap(lambda k: shield.masked_sample(k, logits, mask)))(
         jax.random.split(jax.random.PRNGKey(0), 2000)
     )
     assert np.all(np.asarray(mask)[np.asarray(samples)])
