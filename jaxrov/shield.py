@@ -96,8 +96,9 @@ class ShieldConfig:
 
     The defaults are the measured choice (README, "Safety shield"): with the backup, zero
     collisions and zero decisions without a safe action for random and DWA proposals on 1000
-    held-out layouts at every k; k = 1 with 6 straight steps intervenes least at a cost
-    inside the 0.5 ms budget; larger k costs 7x per step of look-ahead.
+    held-out layouts at every k tried (0..2); k = 1 with 6 straight steps gives DWA 97.7 %
+    success (93.4 % at k = 0, 98.7 % at k = 2) at about the 0.5 ms NumPy budget; each further
+    step of look-ahead costs about 7x.
     """
 
     lookahead_steps: int = 1
