@@ -51,6 +51,7 @@ from jaxrov.deploy.link import (
     VehicleLink,
     mavlink,
 )
+from jaxrov.deploy.estimate import VehicleEstimator
 from jaxrov.deploy.log import MissionLog, read_log
 from jaxrov.deploy.safety import ExitCode, SafetyLimits, SafetyMonitor, Verdict
 from jaxrov.frames import heading_to_mavlink_yaw, mavlink_yaw_to_heading
@@ -219,6 +220,7 @@ class MissionRunner:
         log: MissionLog | None = None,
         printer=print,
         action_filter=None,
+        estimator: VehicleEstimator | None = None,
     ):
         self.link, self.policy, self.mission, self.config = link, policy, mission, config
         self.opt = options or LoopOptions()
@@ -227,6 +229,9 @@ class MissionRunner:
         self.print = printer if self.opt.verbose else (lambda *a, **k: None)
         self.action_filter = action_filter
         self.safety = SafetyMonitor(SafetyLimits.from_mission(mission), self.clock.now())
+        # the geofence / obstacle rules run on the state estimate (passthrough: the fix)
+        self.safety.check_on_accept = False
+        self.est = estimator or VehicleEstimator(None, mission.decision_period_s, "passthrough")
         self.obstacles, self.radii = mission.obstacles, mission.radii
         self.acks: dict = {}
         self.raw_fix: np.ndarray | None = None  # last LOCAL_POSITION_NED (n, e, d), as received
@@ -256,7 +261,10 @@ class MissionRunner:
         self._signal = signum
 
     def _ingest(self, t: float) -> None:
-        """Everything the link brought: vehicle heartbeats, attitude, fixes, ACKs."""
+        """Everything the link brought: vehicle heartbeats, attitude, fixes, ACKs (a filter
+        step first when one is due on its timer: set-up, holds)."""
+        if self.est.due(t):
+            self.est.step(t)
         for m in self.link.poll():
             kind = m.get_type()
             if kind == "HEARTBEAT":
@@ -299,6 +307,11 @@ class MissionRunner:
         ok = self.safety.telemetry(t, raw, heading, stamp)
         if ok:
             self.new_fix = True
+            # the implausible-jump rejection is in front of the filter (only accepted fixes
+            # reach it); the geofence and obstacle rules run on the estimate + 1 sigma
+            self.est.fix(t, raw, heading, stamp)
+            pos, _, std, _ = self.est.current(t)
+            self.safety.check_position(pos, std)
         if self.opt.log_telemetry:
             extra = {} if ok else {"reason": self.safety.last_reject}
             self.log.write(
@@ -587,6 +600,7 @@ class MissionRunner:
         vn, ve, vd, yaw = self._envelope(cmd)
         if not self.opt.dry_run:
             self.link.send_velocity_yaw(vn, ve, vd, yaw)
+            self.est.command(self.clock.now(), (vn, ve), float(cmd[2]))
 
     def _stop_cmd(self):
         h = self.safety.heading_rad if self.safety.heading_rad is not None else 0.0
@@ -603,6 +617,7 @@ class MissionRunner:
             policy_info=getattr(self.policy, "meta", {}).get("info", {}),
             options=dataclasses.asdict(self.opt),
             time_scale=self.clock.time_scale,
+            estimator=self.est.describe(),
             url=self.link.url,
             signed=self.link.signed,
             vehicle={"system": self.link.target_system, "component": self.link.target_component},
@@ -618,7 +633,7 @@ class MissionRunner:
     def _fly(self) -> RunResult:
         t = self.clock.now()
         self.safety.start_time_s = t
-        start_pos, start_heading = self.safety.position_ned.copy(), float(self.safety.heading_rad)
+        start_pos, start_heading, _, _ = self.est.current(t)
         shadow = shadow_run(
             self.policy, self.config, self.obstacles, self.radii, start_pos, start_heading
         )
@@ -648,9 +663,9 @@ class MissionRunner:
             self.link.wait(min(0.02, self.clock.to_wall(nxt - t)))
 
     def _check_gate(self, t: float) -> None:
-        """A new accepted fix: did the track cross the gate since the last one?"""
+        """A new accepted fix: did the estimated track cross the gate since the last one?"""
         self.new_fix = False
-        fix = self.safety.position_ned
+        fix = self.est.current(t)[0]
         if self._gate_t is None:
             code = int(
                 task.classify(
@@ -699,10 +714,10 @@ class MissionRunner:
         """One decision: observation + policy (:func:`decide`), the action filter, the
         step's command; the next decision one trained period later."""
         m, period = self.mission, self.mission.decision_period_s
-        s = self.safety
-        d = decide(
-            self.policy, self.config, self.obstacles, self.radii, s.position_ned, s.heading_rad
-        )
+        est = self.est
+        gate = est.step(t)  # the filter steps at every decision (passthrough: nothing to do)
+        pos, heading, pos_std, heading_std = est.current(t)
+        d = decide(self.policy, self.config, self.obstacles, self.radii, pos, heading)
         action, filtered = d.action, None
         if self.action_filter is not None:
             action = self.action_filter(d)
@@ -716,7 +731,7 @@ class MissionRunner:
             self._cmd, self._cmd_kind = self._stop_cmd(), "hold"
         else:
             dtheta = float(self.config.action_angles_rad[int(action)])
-            target = float(grid.wrap_angle(float(s.heading_rad) + dtheta))
+            target = float(grid.wrap_angle(float(heading) + dtheta))
             self._cmd = (m.speed_mps * math.cos(target), m.speed_mps * math.sin(target), target)
             self._cmd_kind = "motion"
         self.decisions += 1
@@ -727,8 +742,16 @@ class MissionRunner:
             t,
             index=self.decisions,
             pos_ned=self.raw_fix,
-            heading_rad=s.heading_rad,
+            heading_rad=self.safety.heading_rad,
             pose=self._pose(),
+            estimate={
+                "pos_ned": pos,
+                "heading_rad": heading,
+                "pos_std_m": pos_std,
+                "heading_std_rad": heading_std,
+            },
+            fix_gate=gate,
+            fix_stamp_s=est.last_fix_stamp_s,
             obs=d.obs,
             action=None if action is None else int(action),
             policy_action=d.action,
@@ -808,6 +831,7 @@ class MissionRunner:
             safety_events=self.safety.events,
             link=self.link_health(t),
             guarded_commands=self.guarded,
+            estimator_gate=dict(self.est.gate_counts),
         )
         line = f"{v.reason} (exit {int(v.exit_code)} {v.exit_code.name})"
         if v.exit_code == ExitCode.GATE_REACHED:

@@ -15,7 +15,8 @@ A mission is a JSON object (an example ships as ``jaxrov/deploy/missions/example
       "timeouts": {"telemetry_stale_s": 1.0, "heartbeat_lost_s": 3.0, ...},
       "setpoint_rate_hz": 10, "telemetry_rate_hz": 10,
       "max_vehicle_speed_mps": 1.5, "jump_tolerance_m": 1.0,
-      "sim": {"start_ned": [1, 10], "start_heading_deg": 0}   # only for the simulated vehicle
+      "sim": {"start_ned": [1, 10], "start_heading_deg": 0},  # only for the simulated vehicle
+      "estimator": {"fix_std_m": 0.3, "update_period_s": 2.0}  # optional, see deploy.estimate
     }
 
 Local NED is the frame ArduSub reports in ``LOCAL_POSITION_NED`` (origin at its EKF origin);
@@ -43,6 +44,7 @@ import os
 import numpy as np
 
 from jaxrov import grid
+from jaxrov.deploy.estimate import mission_block
 from jaxrov.task import CorridorConfig
 
 EXAMPLE_MISSION = "example.json"
@@ -100,6 +102,8 @@ class Mission:
     sim_start_ned: tuple | None
     sim_start_heading_rad: float | None
     source: str = "<dict>"
+    #: the optional ``estimator`` block, validated (:func:`jaxrov.deploy.estimate.mission_block`)
+    estimator: dict | None = None
 
     @property
     def obstacles(self) -> np.ndarray:
@@ -185,6 +189,7 @@ _TOP_KEYS = {
     "depth_gain_per_s",
     "max_depth_rate_mps",
     "sim",
+    "estimator",
     "comment",
 }
 
@@ -330,6 +335,12 @@ def _mission_from_dict(d: dict, source: str) -> Mission:
             raise MissionError(f"{w}sim.start_ned must be [north, east] metres, got {start!r}")
         start = (float(s[0]), float(s[1]))
     heading = _num(sim, "start_heading_deg", None, allow_none=True, where=f"{w}sim.")
+    est = None
+    if "estimator" in d:
+        try:
+            est = mission_block(d["estimator"], f"{w}estimator")
+        except ValueError as e:
+            raise MissionError(str(e)) from e
     name = d.get("name", os.path.splitext(os.path.basename(source))[0])
     if not isinstance(name, str):
         raise MissionError(f"{w}name must be a string")
@@ -359,6 +370,7 @@ def _mission_from_dict(d: dict, source: str) -> Mission:
         sim_start_ned=start,
         sim_start_heading_rad=None if heading is None else math.radians(heading),
         source=source,
+        estimator=est,
     )
     if m.speed_mps > m.max_vehicle_speed_mps:
         raise MissionError(

@@ -25,6 +25,7 @@ import time
 from urllib.parse import urlparse
 
 from jaxrov.deploy import link
+from jaxrov.deploy.estimate import VehicleEstimator
 from jaxrov.deploy.log import MissionLog
 from jaxrov.deploy.loop import Clock, LoopOptions, MissionRunner
 from jaxrov.deploy.mission import MissionError, check_policy_compatible, load_mission, sim_start
@@ -104,7 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("N", "E"),
         help="simulated drift current, m/s",
     )
-    ap.add_argument("--sim-noise", type=float, default=0.0, help="simulated USBL noise std, m")
+    ap.add_argument(
+        "--sim-noise",
+        type=float,
+        default=0.0,
+        help="simulated position noise std, m (legacy Gauss-Markov model; see --sim-fix-noise-m)",
+    )
     ap.add_argument(
         "--sim-require-signing",
         action="store_true",
@@ -129,6 +135,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="the vehicle's MAVLink system id, 1..255 (default 1); only its autopilot "
         "component (1) is listened to and commanded",
     )
+    ap.add_argument(
+        "--estimator",
+        choices=("auto", "off", "default"),
+        default="auto",
+        help="state estimate: auto = the policy meta's 'estimator', else the mission's, else "
+        "passthrough (estimate = fix); off = passthrough; default = jaxrov.estimator defaults",
+    )
+    from jaxrov.deploy.sim import add_harbour_flags
+
+    add_harbour_flags(ap)
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -167,16 +183,29 @@ def prepare(args) -> tuple:
             key = link.read_signing_key(args.signing_key)
         except ValueError as e:
             raise InputError(str(e)) from e
-    return mission, path, policy, config, key
+    try:
+        est = VehicleEstimator.for_mission(policy.meta, mission, args.estimator)
+    except ValueError as e:
+        raise InputError(f"estimator: {e}") from e
+    return mission, path, policy, config, key, est
 
 
 def main(argv=None, subscribers=()) -> int:
     """The CLI. ``subscribers``: callables given every mission-log record as it is written
     (see :class:`jaxrov.deploy.log.MissionLog`), e.g. a live twin."""
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    from jaxrov.deploy.sim import harbour_from_args
+
+    try:
+        harbour, usbl_rate, sim_seed = harbour_from_args(args)
+    except ValueError as e:
+        ap.error(str(e))
+    if harbour is not None and not args.sim:
+        ap.error("the --sim-* harbour flags need --sim (they shape the simulated vehicle)")
     say = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, **k, flush=True))
     try:
-        mission, path, policy, config, key = prepare(args)
+        mission, path, policy, config, key, est = prepare(args)
     except InputError as e:
         print(f"error: {e} (exit {int(ExitCode.BAD_INPUT)}; nothing was sent)", file=sys.stderr)
         return int(ExitCode.BAD_INPUT)
@@ -185,6 +214,8 @@ def main(argv=None, subscribers=()) -> int:
         f"policy {path} ({info.get('kind', 'trained')}), mission {mission.name!r} "
         f"({len(mission.obstacles_ned)} virtual obstacles)"
     )
+    d = est.describe()
+    say(f"state estimate: {d['mode']} ({d['source']})")
     sim = None
     url = args.connect
     if args.sim:
@@ -199,12 +230,19 @@ def main(argv=None, subscribers=()) -> int:
                 start_heading_rad=heading,
                 current_ned_mps=tuple(args.sim_current),
                 position_noise_m=args.sim_noise,
+                harbour=harbour,
+                usbl_rate_hz=usbl_rate,
+                seed=sim_seed,
             ),
             time_scale=args.time_scale,
             signing_key=key if args.sim_require_signing else None,
         ).start()
         url = f"udpout:127.0.0.1:{sim.local_port}"
         say(f"simulated ArduSub vehicle on {url} (time scale {args.time_scale})")
+        if harbour is not None:
+            from jaxrov.deploy.sim import describe_episode
+
+            say(f"rough harbour: {describe_episode(sim)}")
     log_path = args.log or os.path.join(
         "runs", "deploy", time.strftime("%Y%m%d-%H%M%S"), "mission.jsonl"
     )
@@ -238,6 +276,7 @@ def main(argv=None, subscribers=()) -> int:
         clock=Clock(args.time_scale),
         log=log,
         printer=say,
+        estimator=est,
     )
     previous = {
         s: signal.signal(s, lambda signum, _f: runner.request_stop(signum))
@@ -271,6 +310,10 @@ def main(argv=None, subscribers=()) -> int:
         vehicle_link.close()
         if sim:
             sim.stop()
+    truth = ""
+    if sim:  # the simulator's truth, beside the log; the loop never read it
+        truth = sim.write_truth(os.path.join(os.path.dirname(log_path) or ".", "sim_truth.jsonl"))
+        say(f"simulator truth log: {truth}")
     say(f"mission log: {log_path}  (python -m jaxrov.deploy.report {log_path})")
     return int(result.exit_code)
 

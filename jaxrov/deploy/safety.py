@@ -164,6 +164,9 @@ class SafetyMonitor:
         self._terminal: Verdict | None = None
         self._pending: Verdict | None = None  # a stop found while ingesting telemetry
         self.events: list = []  # (time, message) of every rule that fired
+        # geofence / obstacle rules on every accepted fix; False: the caller runs
+        # :meth:`check_position` itself (the loop, on its state estimate)
+        self.check_on_accept = True
 
     # ---- inputs --------------------------------------------------------------------
     def heartbeat(self, t_s: float, custom_mode: int, armed: bool) -> None:
@@ -352,27 +355,47 @@ class SafetyMonitor:
         return len(c) >= self.limits.confirm_samples
 
     def _check_geofence(self) -> None:
+        if self.check_on_accept:
+            self.check_position(self.position_ned)
+
+    def check_position(self, pos_ned, std_m: float = 0.0) -> None:
+        """The geofence (exit 7) and obstacle (exit 8) rules on a position ``(2,)``.
+
+        ``std_m``: its 1-sigma uncertainty (the vehicle's state estimate), counted against
+        us on both rules: outside the workspace by more than ``geofence_margin_m - std_m``,
+        or within ``obstacle_stop_m + std_m`` of an obstacle's edge, stops. With ``std_m = 0``
+        (no estimator: the accepted fix itself) these are the plain rules."""
         if self._pending is not None or self._terminal is not None:
             return
-        p = self.position_ned
+        p = np.asarray(pos_ned, np.float64)[:2]
+        std = float(std_m)
+        if not (np.all(np.isfinite(p)) and math.isfinite(std) and std >= 0.0):
+            self._pending = Verdict(
+                "stop",
+                "stopped",
+                f"position estimate not finite ({p.tolist()}, 1-sigma {std})",
+                ExitCode.GEOFENCE,
+            )
+            return
+        where = "" if std == 0.0 else f" (estimate, 1-sigma {std:.2f} m counted)"
         out = distance_outside_polygon(p, self._ws)
-        if out > self.limits.geofence_margin_m:
+        if out + std > self.limits.geofence_margin_m:
             self._pending = Verdict(
                 "stop",
                 "stopped",
                 f"geofence: {out:.2f} m outside the workspace (margin "
-                f"{self.limits.geofence_margin_m} m) at {p.round(2).tolist()}",
+                f"{self.limits.geofence_margin_m} m) at {p.round(2).tolist()}{where}",
                 ExitCode.GEOFENCE,
             )
         elif len(self._radii):
             gap = np.linalg.norm(self._obs - p, axis=1) - self._radii
             i = int(np.argmin(gap))
-            if gap[i] < self.limits.obstacle_stop_m:
+            if gap[i] - std < self.limits.obstacle_stop_m:
                 self._pending = Verdict(
                     "stop",
                     "stopped",
                     f"geofence: {gap[i]:.2f} m from virtual obstacle {i} "
-                    f"(stop distance {self.limits.obstacle_stop_m} m)",
+                    f"(stop distance {self.limits.obstacle_stop_m} m){where}",
                     ExitCode.OBSTACLE,
                 )
 

@@ -22,6 +22,25 @@ What it does, as ArduSub does (see :mod:`jaxrov.deploy.link` for the sources che
   Gauss-Markov) and telemetry dropouts, and required MAVLink 2 signing (unsigned or
   wrongly signed input is rejected and counted).
 
+The rough harbour (``SimParams.harbour``, a :class:`jaxrov.disturbance.DisturbanceParams`;
+flags ``--sim-*`` on this module and on ``deploy.run --sim``): one episode is drawn at start
+(:func:`jaxrov.disturbance.sample_episode`, NumPy, seeded). At every USBL update
+(``usbl_rate_hz``, default 1 Hz: the low end of a Water Linked-class USBL's 1-4 Hz)
+:func:`jaxrov.disturbance.step_fix` draws what the positioning system reports: the error
+``fix - truth`` (i.i.d. noise, the AR(1) bias, a multipath jump with ``outlier_prob``) is
+held until the next update, while ArduSub keeps re-publishing LOCAL_POSITION_NED at the
+requested interval as truth + that error (its EKF carries the relative motion between USBL
+fixes); a dropout (``dropout_prob``, up to ``dropout_max_steps`` updates) publishes *no*
+LOCAL_POSITION_NED until the next good update, as a USBL gap looks on the link (ATTITUDE goes
+on: the compass is on the vehicle). ATTITUDE's yaw gets compass noise
+(``heading_fix_noise_std_rad``, drawn per message). The true motion gets the speed mismatch
+(thrust gives ``speed_factor`` x the commanded velocity) and the current (the episode's mean
+plus its AR(1) wander, updated per USBL update with :func:`jaxrov.disturbance.drift`'s
+formula), added to the ground velocity. ``heading_exec_noise_std_rad`` and the obstacle
+count/radius ranges are not used here: yaw follows its own rate-limited controller, and the
+obstacles are the mission's. The truth stays on this side (:attr:`SimulatedSub.track`,
+:attr:`SimulatedSub.usbl_log`, :meth:`SimulatedSub.write_truth`); the loop only sees the link.
+
 Fault injection for tests (attributes/methods of :class:`SimulatedSub`): :meth:`kill`,
 ``freeze`` (telemetry stops, heartbeat goes on), ``repeat`` (the same sample is re-sent
 with the same timestamp), ``nan`` (NaN north/east), ``override`` (a field of the reported
@@ -48,6 +67,7 @@ import time
 
 import numpy as np
 
+from jaxrov import disturbance, grid
 from jaxrov.deploy import link
 from jaxrov.deploy.link import mavlink
 
@@ -73,6 +93,11 @@ class SimParams:
     arm_refused: bool = False  # arming checks fail: MAV_CMD_COMPONENT_ARM_DISARM refused
     physics_dt_s: float = 0.02
     seed: int = 0
+    #: the rough harbour (:mod:`jaxrov.disturbance`, NumPy): None = off. One episode is
+    #: drawn at start (seeded by ``seed``); see :class:`SimulatedSub` for what it does.
+    harbour: disturbance.DisturbanceParams | None = None
+    #: USBL update rate: a new position error (noise, bias, multipath, dropout) per update
+    usbl_rate_hz: float = 1.0
 
 
 class SimulatedSub:
@@ -102,6 +127,7 @@ class SimulatedSub:
                 initial_timestamp=link.signing_timestamp(),
             )
         self.rng = np.random.default_rng(self.p.seed)
+        self._init_harbour()
         self.lock = threading.Lock()
         # vehicle state
         self.pos = np.asarray(self.p.start_ned, np.float64).copy()
@@ -156,6 +182,81 @@ class SimulatedSub:
         self.heartbeat_times = []  # t of every HEARTBEAT sent
         self.mode_log = []  # (t, mode, source) of every mode change
         self._t0_wall = time.monotonic()
+
+    # ---- the rough harbour ---------------------------------------------------------------
+    def _init_harbour(self) -> None:
+        p = self.p
+        self.episode = None
+        self.current = np.zeros(2)  # the harbour current now (m/s), on top of current_ned_mps
+        self.speed_factor = 1.0
+        self.fix_error = np.zeros(2)  # fix - truth of the last good USBL update (held)
+        self.usbl_dropout = False  # True: no LOCAL_POSITION_NED until the next good update
+        self.usbl_log: list = []  # (t, true n, e, fix n, e, valid) per USBL update
+        self._next_usbl: float | None = None
+        if p.harbour is None:
+            return
+        rate = p.usbl_rate_hz
+        if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0.1 <= rate <= 10.0):
+            raise ValueError(f"usbl_rate_hz must lie in [0.1, 10] Hz, got {rate!r}")
+        params = disturbance.validate(p.harbour)
+        self._h_rng = np.random.default_rng([int(p.seed), 12])  # apart from the legacy noise
+        self._usbl_dt = 1.0 / float(rate)
+        self.episode = disturbance.sample_episode(self._h_rng, params, self._usbl_dt)
+        self.fix_state = disturbance.init_fix_state(self.episode)
+        self.current = np.asarray(self.episode.current0_ned_mps, np.float64)
+        self.speed_factor = float(self.episode.speed_factor)
+
+    def _usbl(self, t: float) -> None:
+        """One USBL update when due: a new held fix error (or a dropout), the current's
+        wander one step on."""
+        if self.episode is None or (self._next_usbl is not None and t < self._next_usbl):
+            return
+        nxt = (t if self._next_usbl is None else self._next_usbl) + self._usbl_dt
+        self._next_usbl = nxt if nxt > t else t + self._usbl_dt
+        with self.lock:
+            truth = self.pos[:2].astype(np.float32)
+            yaw = np.float32(self.yaw)
+        ep, f32 = self.episode, np.float32
+        fix, _, valid, self.fix_state = disturbance.step_fix(
+            self._h_rng, ep, self.fix_state, truth, yaw
+        )
+        _, _, cur = disturbance.drift(
+            self._h_rng, ep, self.current.astype(f32), truth, yaw, f32(0.0), 0.0, self._usbl_dt
+        )
+        with self.lock:
+            if bool(valid):
+                self.fix_error = np.asarray(fix, np.float64) - np.asarray(truth, np.float64)
+            self.usbl_dropout = not bool(valid)
+            self.current = np.asarray(cur, np.float64)
+        self.usbl_log.append((t, *truth.tolist(), *np.asarray(fix).tolist(), bool(valid)))
+
+    def write_truth(self, path) -> str:
+        """The simulator's own truth log (JSONL), for ``deploy.report --truth``: a header,
+        then every physics sample (``track``: t, stamp_s on the vehicle's clock as sent in
+        ``time_boot_ms``, pos_ned, yaw) and every USBL update (``usbl``)."""
+        import json
+
+        boot, off = self._boot_s, self.clock_offset_s
+        head = {
+            "kind": "truth_start",
+            "harbour": None if self.p.harbour is None else disturbance.as_dict(self.p.harbour),
+            "episode": None
+            if self.episode is None
+            else {k: np.asarray(v).tolist() for k, v in self.episode._asdict().items()},
+            "usbl_rate_hz": self.p.usbl_rate_hz,
+            "seed": self.p.seed,
+        }
+        with open(path, "w") as f:
+            f.write(json.dumps(head) + "\n")
+            for t, n, e, d, yaw, *_ in list(self.track):
+                rec = {"kind": "track", "t": t, "stamp_s": t - boot + off}
+                rec.update(pos_ned=[n, e, d], yaw=yaw)
+                f.write(json.dumps(rec) + "\n")
+            for t, tn, te, fn, fe, valid in list(self.usbl_log):
+                rec = {"kind": "usbl", "t": t, "stamp_s": t - boot + off, "truth_ned": [tn, te]}
+                rec.update(fix_ned=[fn, fe], valid=valid)
+                f.write(json.dumps(rec) + "\n")
+        return str(path)
 
     # ---- time ------------------------------------------------------------------------
     def now(self) -> float:
@@ -234,6 +335,7 @@ class SimulatedSub:
             self._receive(t)
             with self.lock:
                 self._physics(t_prev, t)
+            self._usbl(t)
             t_prev = t
             if t >= next_hb:
                 self._send_heartbeat()
@@ -391,7 +493,7 @@ class SimulatedSub:
                 self.target_vel = np.zeros(3)  # ArduSub: velocity times out after 3 s
             target = self.target_vel if guided else np.zeros(3)
             # horizontal velocity: acceleration-limited tracking, speed cap
-            dv = target[:2] - self.vel[:2]
+            dv = self.speed_factor * target[:2] - self.vel[:2]  # thrust: speed mismatch
             nd = np.linalg.norm(dv)
             lim = p.max_accel_mps2 * dt
             if nd > lim:
@@ -407,7 +509,13 @@ class SimulatedSub:
                 step = p.max_yaw_rate_rps * dt
                 self.yaw += float(np.clip(err, -step, step))
                 self.yaw = (self.yaw + math.pi) % (2 * math.pi) - math.pi
-            drift = np.array([p.current_ned_mps[0], p.current_ned_mps[1], 0.0])
+            drift = np.array(
+                [
+                    p.current_ned_mps[0] + self.current[0],
+                    p.current_ned_mps[1] + self.current[1],
+                    0.0,
+                ]
+            )
             self.pos = self.pos + (self.vel + drift) * dt
         # USBL-like noise: first-order Gauss-Markov, stationary std position_noise_m
         if p.position_noise_m > 0 and dt_total > 0:
@@ -454,22 +562,30 @@ class SimulatedSub:
             if t < self._next_send.get(msg_id, 0.0):
                 continue
             self._next_send[msg_id] = max(self._next_send.get(msg_id, t) + interval, t)
+            is_pos = msg_id == link.MSG_LOCAL_POSITION_NED
+            if is_pos and self.usbl_dropout:
+                continue  # a USBL gap: no position to publish (the compass goes on)
             if self.repeat and self._last_tel is not None:
                 stamp, pos, vel, yaw = self._last_tel
             else:
                 with self.lock:
                     pos = self.pos.copy()
-                    pos[:2] += self.noise + self.jump_ned
+                    pos[:2] += self.noise + self.jump_ned + self.fix_error
                     if self.nan:
                         pos[:2] = np.nan
                     vel, yaw = self.vel.copy(), self.yaw
+                    sigma_h = (
+                        0.0 if self.episode is None else self.episode.heading_fix_noise_std_rad
+                    )
+                    if float(sigma_h) > 0.0:
+                        yaw = float(grid.wrap_angle(yaw + float(sigma_h) * self._h_rng.normal()))
                     for i, k in enumerate("xyz"):
                         if k in self.override:
                             pos[i] = self.override[k]
                     yaw = self.override.get("yaw", yaw)
                 stamp = self.time_boot_ms(t)
                 self._last_tel = (stamp, pos, vel, yaw)
-            self._send_fix(stamp, pos, vel, yaw, position=msg_id == link.MSG_LOCAL_POSITION_NED)
+            self._send_fix(stamp, pos, vel, yaw, position=is_pos)
 
     def _send_fix(self, stamp, pos, vel, yaw, position=True, both=False):
         try:
@@ -638,6 +754,7 @@ def simulated_run(
     sim_system: int | None = None,
     action_filter=None,
     subscribers=(),
+    estimator="auto",
 ):
     """Fly ``policy`` on ``mission`` against a :class:`SimulatedSub` over UDP loopback
     (127.0.0.1, ephemeral port), the way ``run --sim`` does, for tests and notebooks.
@@ -645,11 +762,16 @@ def simulated_run(
     ``during(sim, runner)`` runs in a second thread alongside the loop (fault injection).
     The loop pins system ``vehicle_system``; the simulated vehicle is system ``sim_system``
     (default: the same). ``action_filter`` and ``subscribers`` go to the runner and its log.
+    ``estimator``: a :class:`~jaxrov.deploy.estimate.VehicleEstimator`, or a choice for
+    :func:`~jaxrov.deploy.estimate.resolve` (``auto``: policy meta, mission, passthrough).
     Returns ``(result, sim, runner)``; the simulated vehicle is stopped."""
+    from jaxrov.deploy.estimate import VehicleEstimator
     from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
     from jaxrov.deploy.mission import check_policy_compatible, sim_start
 
     config = check_policy_compatible(mission, policy)
+    if not isinstance(estimator, VehicleEstimator):
+        estimator = VehicleEstimator.for_mission(getattr(policy, "meta", {}), mission, estimator)
     if params is None:
         start, heading = sim_start(mission)
         depth = mission.depth_m or 0.0
@@ -676,6 +798,7 @@ def simulated_run(
         clock=Clock(time_scale),
         log=log,
         action_filter=action_filter,
+        estimator=estimator,
     )
     worker = None
     if during is not None:
@@ -769,6 +892,120 @@ def fuzz_run(
     }
 
 
+# ---- the rough-harbour flags (this module's CLI and ``deploy.run --sim``) ----------------
+#: flag -> (DisturbanceParams field, hard bound (lo, hi) on the values, unit conversion)
+HARBOUR_FLAGS = {
+    "--sim-fix-noise-m": ("fix_noise_std_m", (0.0, 5.0), 1.0),
+    "--sim-bias-m": ("bias_std_m", (0.0, 5.0), 1.0),
+    "--sim-outlier-prob": ("outlier_prob", (0.0, 1.0), 1.0),
+    "--sim-outlier-jump-m": ("outlier_jump_m", (0.0, 20.0), 1.0),
+    "--sim-dropout-prob": ("dropout_prob", (0.0, 1.0), 1.0),
+    "--sim-compass-noise-deg": ("heading_fix_noise_std_rad", (0.0, 30.0), math.pi / 180.0),
+    "--sim-current-mps": ("current_speed_mps", (0.0, 2.0), 1.0),
+    "--sim-speed-factor": ("speed_factor", (0.5, 1.5), 1.0),
+}
+HARBOUR_HELP = {
+    "--sim-fix-noise-m": "sigma of the USBL fix noise per axis, m (per update)",
+    "--sim-bias-m": "stationary sigma of the slowly varying (AR(1), 60 s) fix bias, m",
+    "--sim-outlier-prob": "probability that a USBL update is a multipath jump",
+    "--sim-outlier-jump-m": "multipath jump size, m (default 1,5 with an outlier prob)",
+    "--sim-dropout-prob": "probability that a USBL dropout starts at an update",
+    "--sim-compass-noise-deg": "sigma of the compass (ATTITUDE yaw) noise, degrees",
+    "--sim-current-mps": "harbour current speed, m/s (direction drawn, slowly veering)",
+    "--sim-speed-factor": "speed travelled / commanded (thrust mismatch)",
+}
+
+
+def _range_arg(flag: str):
+    field, (lo, hi), _ = HARBOUR_FLAGS[flag]
+
+    def parse(text: str):
+        try:
+            vals = [float(x) for x in str(text).split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{flag} takes a number or a range LO,HI, got {text!r}"
+            ) from None
+        if len(vals) not in (1, 2) or not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(
+                f"{flag} takes a finite number or a range LO,HI, got {text!r}"
+            )
+        a, b = vals[0], vals[-1]
+        if a > b or a < lo or b > hi:
+            raise argparse.ArgumentTypeError(
+                f"{flag} must lie in [{lo}, {hi}] (a range LO,HI with LO <= HI), got {text!r}"
+            )
+        return (a, b)
+
+    return parse
+
+
+def add_harbour_flags(ap: argparse.ArgumentParser) -> None:
+    """The ``--sim-*`` rough-harbour flags (see the module docstring)."""
+    g = ap.add_argument_group(
+        "simulated rough harbour (jaxrov.disturbance; values: a number or a range LO,HI drawn "
+        "once per run)"
+    )
+    g.add_argument(
+        "--sim-harbour",
+        choices=("calm", "rough"),
+        default="calm",
+        help="calm: no disturbance (default); rough: the robust training preset "
+        "(jaxrov.disturbance.robust_params); the flags below override its fields",
+    )
+    for flag, help_ in HARBOUR_HELP.items():
+        g.add_argument(flag, type=_range_arg(flag), metavar="V|LO,HI", help=help_)
+    g.add_argument(
+        "--sim-dropout-max",
+        type=int,
+        metavar="N",
+        help="a dropout lasts 1..N USBL updates (default 3)",
+    )
+    g.add_argument(
+        "--sim-usbl-rate-hz",
+        type=float,
+        default=1.0,
+        metavar="HZ",
+        help="USBL update rate, 0.1-10 Hz (default 1: a Water Linked-class USBL does 1-4 Hz); "
+        "LOCAL_POSITION_NED is still streamed at the requested interval",
+    )
+    g.add_argument("--sim-seed", type=int, default=0, help="seed of the harbour draws")
+
+
+def harbour_from_args(a) -> tuple:
+    """``(DisturbanceParams or None, usbl_rate_hz, seed)`` from the parsed flags; raises
+    ValueError (what was wrong, which flag) for a bad combination."""
+    fields = {}
+    for flag, (field, _, scale) in HARBOUR_FLAGS.items():
+        v = getattr(a, flag[2:].replace("-", "_"))
+        if v is not None:
+            fields[field] = (v[0] * scale, v[1] * scale)
+    n = a.sim_dropout_max
+    if n is not None:
+        if not 1 <= n <= 20:
+            raise ValueError(f"--sim-dropout-max must be 1..20 USBL updates, got {n}")
+        fields["dropout_max_steps"] = n
+    rate = a.sim_usbl_rate_hz
+    if not (math.isfinite(rate) and 0.1 <= rate <= 10.0):
+        raise ValueError(f"--sim-usbl-rate-hz must lie in [0.1, 10] Hz, got {rate}")
+    if a.sim_harbour == "calm" and not fields:
+        return None, rate, a.sim_seed
+    base = disturbance.robust_params() if a.sim_harbour == "rough" else disturbance.make_params()
+    if a.sim_harbour == "calm":
+        if float(fields.get("outlier_prob", (0.0, 0.0))[1]) > 0 and "outlier_jump_m" not in fields:
+            fields["outlier_jump_m"] = (1.0, 5.0)
+        if (
+            float(fields.get("dropout_prob", (0.0, 0.0))[1]) > 0
+            and "dropout_max_steps" not in fields
+        ):
+            fields["dropout_max_steps"] = 3
+        # no obstacle sampling here: the mission's obstacles are the obstacles
+    try:
+        return disturbance.replace(base, **fields), rate, a.sim_seed
+    except ValueError as e:
+        raise ValueError(f"--sim-* harbour flags: {e}") from e
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m jaxrov.deploy.sim", description=__doc__.split("\n")[0]
@@ -799,12 +1036,21 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--time-scale", type=float, default=1.0)
     ap.add_argument("--duration", type=float, help="stop after this many (mission) seconds")
+    ap.add_argument("--truth-log", help="write the simulator's truth log (JSONL) here at exit")
+    add_harbour_flags(ap)
     a = ap.parse_args(argv)
+    try:
+        harbour, usbl_rate, seed = harbour_from_args(a)
+    except ValueError as e:
+        ap.error(str(e))
     params = SimParams(
         current_ned_mps=tuple(a.current_ned),
         position_noise_m=a.noise_m,
         dropout_rate_per_s=a.dropout_rate,
         has_position=not a.no_position,
+        harbour=harbour,
+        usbl_rate_hz=usbl_rate,
+        seed=seed,
     )
     start, heading = a.start_ned, a.start_heading_deg
     if a.mission:
@@ -835,11 +1081,32 @@ def main(argv=None) -> int:
     print(
         f"simulated ArduSub on {a.connect} (time scale {a.time_scale}); Ctrl-C to stop", flush=True
     )
+    if harbour is not None:
+        print(f"rough harbour: {describe_episode(sim)}", flush=True)
     try:
         sim.run(a.duration)
     except KeyboardInterrupt:
         pass
+    if a.truth_log:
+        print(f"truth log: {sim.write_truth(a.truth_log)}", flush=True)
     return 0
+
+
+def describe_episode(sim: SimulatedSub) -> str:
+    """One line: the drawn harbour episode."""
+    e = sim.episode
+    if e is None:
+        return "calm"
+    cur = np.asarray(e.current_mean_ned_mps, np.float64)
+    return (
+        f"fix noise {float(e.fix_noise_std_m):.2f} m, bias {float(e.bias_std_m):.2f} m, "
+        f"multipath {float(e.outlier_prob):.1%} ({float(e.outlier_jump_lo_m):.1f}-"
+        f"{float(e.outlier_jump_hi_m):.1f} m), dropouts {float(e.dropout_prob):.1%} (<= "
+        f"{int(e.dropout_max_steps)} updates), compass "
+        f"{math.degrees(float(e.heading_fix_noise_std_rad)):.1f} deg, current "
+        f"{float(np.hypot(*cur)):.2f} m/s, speed x{float(e.speed_factor):.2f}, USBL "
+        f"{sim.p.usbl_rate_hz:g} Hz (seed {sim.p.seed})"
+    )
 
 
 if __name__ == "__main__":
