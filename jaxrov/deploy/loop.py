@@ -43,6 +43,7 @@ import time
 import numpy as np
 
 from jaxrov import grid, task
+from jaxrov.deploy.estimate import VehicleEstimator
 from jaxrov.deploy.link import (
     GUIDED,
     MODE_NAMES,
@@ -51,7 +52,6 @@ from jaxrov.deploy.link import (
     VehicleLink,
     mavlink,
 )
-from jaxrov.deploy.estimate import VehicleEstimator
 from jaxrov.deploy.log import MissionLog, read_log
 from jaxrov.deploy.safety import ExitCode, SafetyLimits, SafetyMonitor, Verdict
 from jaxrov.frames import heading_to_mavlink_yaw, mavlink_yaw_to_heading
