@@ -11,7 +11,19 @@ the gate and the virtual obstacles (true and inflated by the safety radius), in 
   max), which does not care about timing;
 * ``action_agreement``: fraction of decisions where the vehicle's action equals the shadow's
   at the same step (meaningful while the two tracks are close);
-* both outcomes, decision counts and path lengths.
+* both outcomes, decision counts and path lengths;
+* the state estimate against the raw fix (:mod:`jaxrov.deploy.estimate`): ``estimator``
+  (mode, source, filter gate counts, mean 1-sigma), and the deviation from the shadow of the
+  raw fix and of the estimate at each decision (``raw_fix_step_deviation_m``,
+  ``estimate_step_deviation_m``, and the same to the shadow's polyline: ``*_path_deviation_m``);
+* with the simulator's truth log (``--truth``; ``deploy.run --sim`` writes
+  ``sim_truth.jsonl`` beside the mission log, found by default): ``truth_error_m``, the
+  distance of the raw fix and of the estimate at each decision from the true position at
+  the fix's vehicle time stamp, and the true track on the figure. The vehicle side never
+  reads this file.
+
+The figure shows the shadow, the accepted telemetry, the raw fix and the estimate at each
+decision, and the true track when a truth log is given.
 """
 
 from __future__ import annotations
@@ -45,8 +57,44 @@ def _path_length(p) -> float:
     return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) if len(p) > 1 else 0.0
 
 
-def summarise(records: list[dict]) -> dict:
-    """Deviation statistics of a mission log (see the module docstring)."""
+def _stats(x) -> dict:
+    x = np.asarray(x, np.float64)
+    return {
+        "mean": float(x.mean()),
+        "p95": float(np.percentile(x, 95)),
+        "max": float(x.max()),
+        "n": int(len(x)),
+    }
+
+
+def read_truth(path) -> dict:
+    """The simulator's truth log: ``{"header", "track" (T, 3) [stamp_s, n, e], "usbl"}``."""
+    rows = read_log(path)
+    if not rows or rows[0].get("kind") != "truth_start":
+        raise ValueError(f"{path} is not a simulator truth log (no 'truth_start' record)")
+    track = np.array(
+        [[r["stamp_s"], *r["pos_ned"][:2]] for r in rows if r["kind"] == "track"], np.float64
+    ).reshape(-1, 3)
+    return {
+        "header": rows[0],
+        "track": track,
+        "usbl": [r for r in rows if r["kind"] == "usbl"],
+    }
+
+
+def truth_at(truth: dict, stamps) -> np.ndarray:
+    """True (n, e) ``(K, 2)`` at vehicle time stamps (linear between physics samples)."""
+    tr = truth["track"]
+    stamps = np.asarray(stamps, np.float64)
+    i = np.clip(np.searchsorted(tr[:, 0], stamps), 1, len(tr) - 1)
+    t0, t1 = tr[i - 1, 0], tr[i, 0]
+    w = np.clip((stamps - t0) / np.maximum(t1 - t0, 1e-9), 0.0, 1.0)[:, None]
+    return tr[i - 1, 1:] * (1 - w) + tr[i, 1:] * w
+
+
+def summarise(records: list[dict], truth: dict | None = None) -> dict:
+    """Deviation statistics of a mission log (see the module docstring); ``truth``: a
+    :func:`read_truth` result."""
     by = {}
     for r in records:
         by.setdefault(r["kind"], []).append(r)
@@ -69,6 +117,27 @@ def summarise(records: list[dict]) -> dict:
         "vehicle_decisions": len(dec),
         "vehicle_path_m": _path_length(tel),
     }
+    est_dec = [d for d in dec if d.get("estimate") is not None]
+    est_pos = np.array([d["estimate"]["pos_ned"] for d in est_dec], np.float64).reshape(-1, 2)
+    raw_pos = np.array([d["pos_ned"][:2] for d in est_dec], np.float64).reshape(-1, 2)
+    info = by["start"][0].get("estimator")
+    if info is not None:
+        out["estimator"] = {
+            "mode": info.get("mode"),
+            "source": info.get("source"),
+            "gate": end.get("estimator_gate"),
+            "mean_pos_std_m": float(np.mean([d["estimate"]["pos_std_m"] for d in est_dec]))
+            if est_dec
+            else None,
+        }
+    if truth is not None and est_dec:
+        keep = [i for i, d in enumerate(est_dec) if d.get("fix_stamp_s") is not None]
+        if keep:
+            true = truth_at(truth, [est_dec[i]["fix_stamp_s"] for i in keep])
+            out["truth_error_m"] = {
+                "raw_fix": _stats(np.linalg.norm(raw_pos[keep] - true, axis=1)),
+                "estimate": _stats(np.linalg.norm(est_pos[keep] - true, axis=1)),
+            }
     if shadow is None:
         out["shadow_outcome"] = "none (the run ended before the crossing started)"
         return out
@@ -91,6 +160,12 @@ def summarise(records: list[dict]) -> dict:
         acts = [d["action"] for d in dec][: len(shadow["actions"])]
         same = np.asarray(acts) == np.asarray(shadow["actions"][: len(acts)])
         out["action_agreement"] = float(same.mean()) if len(same) else None
+    k = min(len(est_pos), len(sh))
+    if k:
+        out["raw_fix_step_deviation_m"] = _stats(np.linalg.norm(raw_pos[:k] - sh[:k], axis=1))
+        out["estimate_step_deviation_m"] = _stats(np.linalg.norm(est_pos[:k] - sh[:k], axis=1))
+        out["raw_fix_path_deviation_m"] = _stats(_point_to_polyline(raw_pos, sh))
+        out["estimate_path_deviation_m"] = _stats(_point_to_polyline(est_pos, sh))
     if len(tel):
         pd = _point_to_polyline(tel, sh)
         out["path_deviation_m"] = {
@@ -102,7 +177,7 @@ def summarise(records: list[dict]) -> dict:
     return out
 
 
-def plot(records: list[dict], out_png: str) -> str:
+def plot(records: list[dict], out_png: str, truth: dict | None = None) -> str:
     """Write the digital-twin figure (matplotlib Agg) to ``out_png``."""
     # A bare Figure (Agg canvas) instead of pyplot: no global backend switch, so calling
     # this from a notebook leaves its inline plots alone.
@@ -157,9 +232,18 @@ def plot(records: list[dict], out_png: str) -> str:
             lw=1.5,
             label=f"vehicle ({end.get('exit_name', 'no end record')})",
         )
-    dec = np.array([r["pos_ned"][:2] for r in records if r["kind"] == "decision"]).reshape(-1, 2)
+    decs = [r for r in records if r["kind"] == "decision"]
+    dec = np.array([r["pos_ned"][:2] for r in decs]).reshape(-1, 2)
     if len(dec):
-        ax.plot(*en(dec), "x", color="tab:blue", ms=5, label="decisions")
+        ax.plot(*en(dec), "x", color="tab:blue", ms=5, label="raw fix at each decision")
+    est = np.array(
+        [r["estimate"]["pos_ned"] for r in decs if r.get("estimate") is not None]
+    ).reshape(-1, 2)
+    start = next(r for r in records if r["kind"] == "start")
+    if len(est) and (start.get("estimator") or {}).get("mode") not in (None, "passthrough"):
+        ax.plot(*en(est), "s-", color="tab:purple", ms=3, lw=1.2, label="estimate (decisions)")
+    if truth is not None and len(truth["track"]):
+        ax.plot(*en(truth["track"][:, 1:]), "--", color="k", lw=0.8, label="true track (sim)")
     ax.set_aspect("equal")
     pad = 2.0
     ax.set_xlim(ws[:, 1].min() - pad, ws[:, 1].max() + pad)
@@ -181,23 +265,44 @@ def main(argv=None) -> int:
     ap.add_argument("log", help="mission log (JSONL) written by python -m jaxrov.deploy.run")
     ap.add_argument("--out", help="PNG path (default: LOG with .png)")
     ap.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    ap.add_argument(
+        "--truth",
+        help="the simulator's truth log (default: sim_truth.jsonl beside LOG, if there)",
+    )
     a = ap.parse_args(argv)
     if not os.path.isfile(a.log):
         print(f"error: log not found: {a.log}", file=sys.stderr)
         return 3
     records = read_log(a.log)
+    truth_path = a.truth
+    if truth_path is None:
+        guess = os.path.join(os.path.dirname(a.log) or ".", "sim_truth.jsonl")
+        truth_path = guess if os.path.isfile(guess) else None
+    elif not os.path.isfile(truth_path):
+        print(f"error: truth log not found: {truth_path}", file=sys.stderr)
+        return 3
     try:
-        stats = summarise(records)
+        truth = None if truth_path is None else read_truth(truth_path)
+        stats = summarise(records, truth)
     except ValueError as e:
-        print(f"error: {a.log}: {e}", file=sys.stderr)
+        print(f"error: {e}", file=sys.stderr)
         return 3
     out = a.out or os.path.splitext(a.log)[0] + ".png"
-    plot(records, out)
+    plot(records, out, truth)
     if a.json:
         print(json.dumps(stats, indent=2))
     else:
         for k, v in stats.items():
-            if isinstance(v, dict):
+            if isinstance(v, dict) and all(isinstance(x, dict) for x in v.values()):
+                v = "; ".join(
+                    f"{kk}: "
+                    + ", ".join(
+                        f"{a}: {b:.3f}" if isinstance(b, float) else f"{a}: {b}"
+                        for a, b in vv.items()
+                    )
+                    for kk, vv in v.items()
+                )
+            elif isinstance(v, dict):
                 v = ", ".join(
                     f"{kk} {vv:.3f}" if isinstance(vv, float) else f"{kk} {vv}"
                     for kk, vv in v.items()
