@@ -16,6 +16,7 @@ smallest gap to an obstacle's edge. Without ``--policy``: the imitation demo pol
 from __future__ import annotations
 
 import argparse
+import importlib.resources
 import json
 import math
 import os
@@ -29,7 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from jaxrov import disturbance  # noqa: E402
 from jaxrov.deploy.estimate import VehicleEstimator  # noqa: E402
 from jaxrov.deploy.loop import LoopOptions  # noqa: E402
-from jaxrov.deploy.mission import load_mission, sim_start  # noqa: E402
+from jaxrov.deploy.mission import load_mission, mission_from_dict, sim_start  # noqa: E402
 from jaxrov.deploy.sim import SimParams, simulated_run  # noqa: E402
 from jaxrov.export import NumpyPolicy  # noqa: E402
 
@@ -107,9 +108,23 @@ def main(argv=None) -> int:
     ap.add_argument("--harbour", choices=("rough", "moderate"), default="rough")
     ap.add_argument("--arms", default="off,default", help="comma list: off, default, default@P")
     ap.add_argument("--time-scale", type=float, default=5.0)
+    ap.add_argument(
+        "--obstacle-stop-m",
+        type=float,
+        help="override the mission's geofence.obstacle_stop_m (default: the mission's)",
+    )
     ap.add_argument("--json", help="write every run here")
     a = ap.parse_args(argv)
     mission = load_mission(a.mission)
+    if a.obstacle_stop_m is not None:  # the same mission with another stop distance
+        if a.mission:
+            with open(a.mission) as f:
+                raw = json.load(f)
+        else:
+            res = importlib.resources.files("jaxrov.deploy").joinpath("missions", "example.json")
+            raw = json.loads(res.read_text())
+        raw.setdefault("geofence", {})["obstacle_stop_m"] = a.obstacle_stop_m
+        mission = mission_from_dict(raw, f"{mission.source}, obstacle_stop_m {a.obstacle_stop_m}")
     if a.policy:
         policy = NumpyPolicy.load(a.policy)
     else:
@@ -152,7 +167,8 @@ def main(argv=None) -> int:
                 flush=True,
             )
     print(
-        f"\nharbour {a.harbour}, {a.runs} seeds, time scale {a.time_scale}, load {os.getloadavg()}"
+        f"\nharbour {a.harbour}, {a.runs} seeds, time scale {a.time_scale}, obstacle_stop_m "
+        f"{mission.obstacle_stop_m}, load {os.getloadavg()}"
     )
     print("| arm | gate reached | exits | mean abs(estimate - truth) | mean abs(raw fix - truth) |")
     print("|---|---|---|---|---|")

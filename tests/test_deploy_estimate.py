@@ -16,6 +16,8 @@ from jaxrov.deploy import estimate as dest
 from jaxrov.deploy import link as deploy_link
 from jaxrov.deploy.loop import read_log
 from jaxrov.deploy.mission import MissionError, mission_from_dict
+from jaxrov.deploy.report import main as report_main
+from jaxrov.deploy.report import read_truth, summarise
 from jaxrov.deploy.safety import ExitCode, SafetyLimits, SafetyMonitor
 from jaxrov.deploy.sim import SimParams, SimulatedSub, simulated_run
 from jaxrov.export import NumpyPolicy
@@ -324,9 +326,18 @@ def test_a_multipath_jump_stops_on_the_raw_fix_but_not_with_the_estimator(straig
     assert r.exit_code == ExitCode.GATE_REACHED, r.reason
     assert any("new position track" in e for _, e in runner.safety.events)  # it got through
     assert runner.est.gate_counts["rejected"] >= 1 and runner.est.gate_counts["restart"] == 0
-    dec = [x for x in read_log(log) if x["kind"] == "decision"]
+    recs = read_log(log)
+    dec = [x for x in recs if x["kind"] == "decision"]
     assert all(x["estimate"]["pos_std_m"] > 0 for x in dec)
     assert max(abs(x["estimate"]["pos_ned"][1] - 6.0) for x in dec) < 0.6
+    # the report, with the simulator's truth: the estimate is nearer the truth than the fixes
+    truth = sim.write_truth(tmp_path / "sim_truth.jsonl")
+    stats = summarise(recs, read_truth(truth))
+    err = stats["truth_error_m"]
+    assert err["estimate"]["max"] < 0.6 and err["raw_fix"]["max"] > 2.5
+    assert stats["estimator"]["mode"] == "kalman" and stats["estimator"]["gate"]["rejected"] >= 1
+    png = tmp_path / "twin.png"
+    assert report_main([str(log), "--out", str(png)]) == 0 and png.stat().st_size > 10_000
 
 
 def _dropouts_only():

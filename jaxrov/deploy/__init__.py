@@ -9,6 +9,7 @@ shadow simulation (the digital twin, :mod:`~jaxrov.deploy.report`) and a simulat
 vehicle (:mod:`~jaxrov.deploy.sim`) so all of it runs and is tested without a vehicle.
 
 Modules: :mod:`~jaxrov.deploy.mission` (mission file, validation, policy compatibility),
+:mod:`~jaxrov.deploy.estimate` (the state estimate: :mod:`jaxrov.estimator` on the vehicle),
 :mod:`~jaxrov.deploy.safety` (pure failsafe state machine and exit codes),
 :mod:`~jaxrov.deploy.link` (MAVLink connection, ArduSub protocol),
 :mod:`~jaxrov.deploy.loop` (decisions, setpoints, shadow run),

@@ -4,7 +4,8 @@ One record per line, flushed as written (a crash keeps the log). Every record is
 object ``{"kind": ..., "t": mission seconds, **fields}``; non-finite floats are written as
 ``null``. Record kinds (fields are only ever added, never renamed):
 
-* ``start``: mission, config, policy_info, options, time_scale, url, signed, vehicle
+* ``start``: mission, config, policy_info, options, time_scale, estimator (mode
+  ``passthrough`` | ``kalman``, source, params, update_period_s), url, signed, vehicle
   (system/component id we pinned to);
 * ``setup``: event (``telemetry``, ``armed``, ``guided``, ``restored``...), pos_ned,
   heading_rad;
@@ -13,7 +14,11 @@ object ``{"kind": ..., "t": mission seconds, **fields}``; non-finite floats are 
 * ``decision``: index, pos_ned (raw fix n, e, d), heading_rad, pose (accepted estimate:
   pos_ned, heading_rad), obs, action, probs, delta_theta_rad, target_heading_rad, command
   (vn, ve, vd, yaw_rad), compute_us, dry_run, filtered (what the action filter said),
-  safety (state, reason), link (health, see below);
+  safety (state, reason), link (health, see below); estimate (what the observation was
+  built from: pos_ned (n, e), heading_rad, pos_std_m, heading_std_rad, 1-sigma), fix_gate
+  (the filter step at this decision: ``accepted`` | ``rejected`` | ``restart`` by its
+  Mahalanobis gate, ``no-fix`` when no fix came since the last step, ``passthrough``),
+  fix_stamp_s (vehicle time of the newest accepted fix);
 * ``command``: mode (motion | hold | gate-hold | stop), vn, ve, yaw_rad, sent;
 * ``safety``: state, reason, exit_code (a transition);
 * ``status``: once per mission second: pose, raw_fix, command, safety, last_exit_reason,
@@ -21,7 +26,8 @@ object ``{"kind": ..., "t": mission seconds, **fields}``; non-finite floats are 
 * ``gate``: pos_ned;
 * ``shadow``: the digital twin's rollout (see :func:`jaxrov.deploy.loop.shadow_run`);
 * ``end``: exit_code, exit_name, reason, decisions, gate_reached, bad_messages,
-  signature_rejects, link_errors, safety_events, link.
+  signature_rejects, link_errors, safety_events, link, guarded_commands, estimator_gate
+  (filter steps by gate result).
 
 ``link`` (link health) is ``{"telemetry_age_s", "heartbeat_age_s", "bad_frames",
 "foreign_frames", "rejected_fixes", "signature_rejects"}``.

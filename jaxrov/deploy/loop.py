@@ -1,15 +1,20 @@
 """The deployment loop: telemetry -> observation -> policy -> setpoint, under the failsafes.
 
 One thread, one socket, no JAX. Per decision (every ``decision_period_s``, paper section
-"Action Space"): the observation is :func:`jaxrov.task.observe` of the latest accepted
-position and heading with the mission's virtual obstacles, exactly as in training; the
+"Action Space"): the observation is :func:`jaxrov.task.observe` of the state estimate
+(:mod:`jaxrov.deploy.estimate`: :mod:`jaxrov.estimator` fed with the accepted fixes and the
+commanded motion; passthrough, the default, is the latest accepted position and heading
+themselves) with the mission's virtual obstacles, exactly as in training; the
 policy's heading change ``delta_theta`` gives the target heading ``theta + delta_theta``; the
 setpoint is a velocity of ``speed_mps`` along it (local NED, so the vehicle tracks the same
 straight 1 m step as the training kinematics, whatever its yaw lag) with yaw = the target
 heading and a depth-hold vertical velocity. The setpoint is re-sent at ``setpoint_rate_hz``
 between decisions. Every pass asks :class:`~jaxrov.deploy.safety.SafetyMonitor` what may be
-sent. The vehicle stops and holds once its track crosses the gate
-(:func:`jaxrov.task.classify` says SUCCESS).
+sent. The vehicle stops and holds once its estimated track crosses the gate
+(:func:`jaxrov.task.classify` says SUCCESS). Which position each rule uses: the
+implausible-jump and staleness rules judge the raw fixes (in front of the filter); the
+observation, the gate and the geofence / obstacle stops use the estimate, the latter two
+with its 1-sigma counted against us (:meth:`~jaxrov.deploy.safety.SafetyMonitor.check_position`).
 
 The policy decides only at its trained period: a hold (stale or implausible telemetry)
 sends zero velocity and keeps the schedule, and a resume continues the current step's

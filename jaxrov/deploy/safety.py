@@ -20,8 +20,11 @@ Rules, in order of precedence:
 3. no vehicle HEARTBEAT for ``heartbeat_lost_s`` -> ``stop`` (exit 6);
 4. the vehicle left GUIDED or was disarmed after we engaged -> ``release`` (exit 9); we never
    switch it back;
-5. an accepted position outside the workspace by more than ``geofence_margin_m`` -> ``stop``
-   (exit 7); within ``obstacle_stop_m`` of a virtual obstacle's edge -> ``stop`` (exit 8);
+5. a position outside the workspace by more than ``geofence_margin_m`` -> ``stop``
+   (exit 7); within ``obstacle_stop_m`` of a virtual obstacle's edge -> ``stop`` (exit 8).
+   On the vehicle these run on the state estimate after every accepted fix, its 1-sigma
+   counted against us (:meth:`SafetyMonitor.check_position`; passthrough: the fix itself,
+   sigma 0); standalone (``check_on_accept``) on every accepted fix;
 6. the mission has run longer than ``max_duration_s`` -> ``stop`` (exit 11);
 7. telemetry older than ``telemetry_stale_s``, or the latest sample implausible (non-finite,
    or a jump faster than ``max_speed_mps`` allows plus ``jump_tolerance_m``) -> ``hold``;
