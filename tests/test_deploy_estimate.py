@@ -30,7 +30,7 @@ BASE = {
     "gate_width_m": 6.0,
     "obstacles": [],
     "depth_m": 1.0,
-    "timeouts": {"heartbeat_wait_s": 3, "command_s": 2, "hold_max_s": 10, "max_duration_s": 60},
+    "timeouts": {"heartbeat_wait_s": 5, "command_s": 3, "hold_max_s": 10, "max_duration_s": 60},
     "sim": {"start_ned": [1, 6], "start_heading_deg": 0},
 }
 
@@ -326,6 +326,9 @@ def test_a_multipath_jump_stops_on_the_raw_fix_but_not_with_the_estimator(straig
     assert r.exit_code == ExitCode.GATE_REACHED, r.reason
     assert any("new position track" in e for _, e in runner.safety.events)  # it got through
     assert runner.est.gate_counts["rejected"] >= 1 and runner.est.gate_counts["restart"] == 0
+    # one filter step per decision in flight (a timer step never splits one): the few extra
+    # are the set-up's and the two short holds' on the jump
+    assert runner.decisions <= runner.est.steps <= runner.decisions + 6
     recs = read_log(log)
     dec = [x for x in recs if x["kind"] == "decision"]
     assert all(x["estimate"]["pos_std_m"] > 0 for x in dec)

@@ -268,7 +268,7 @@ class MissionRunner:
     def _ingest(self, t: float) -> None:
         """Everything the link brought: vehicle heartbeats, attitude, fixes, ACKs (a filter
         step first when one is due on its timer: set-up, holds)."""
-        if self.est.due(t):
+        if self.est.due(t) and not self._decision_near(t):
             self.est.step(t)
         for m in self.link.poll():
             kind = m.get_type()
@@ -285,6 +285,14 @@ class MissionRunner:
                 self._ingest_fix(t, m)
             elif kind == "COMMAND_ACK":
                 self.acks[int(m.command)] = (int(m.result), t)
+
+    def _decision_near(self, t: float) -> bool:
+        """A decision (which steps the filter itself) is due within half a filter period:
+        the timer step would only split it (set-up and holds: never)."""
+        v = self._verdict_now
+        if v is None or v.command != "motion" or self._gate_t is not None:
+            return False
+        return self._next_decision - t <= 0.5 * self.est.period_s  # due, or overdue
 
     def _ingest_heartbeat(self, t: float, m) -> None:
         if self.link.is_vehicle_heartbeat(m):
