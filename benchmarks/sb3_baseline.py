@@ -234,11 +234,11 @@ def jaxrov_paper_timer(updates: int = 20):
     ``(time_call, note)``; ``time_call()`` runs ``updates`` updates and returns env-steps/s."""
     import jax
 
+    from jaxrov import devices, ppo
     from jaxrov import env as env_mod
-    from jaxrov import ppo
 
     cfg = ppo.make_config("paper", updates_per_chunk=updates)
-    n = min(ppo.use_cpu_devices(ppo.auto_cpu_devices(cfg)), len(jax.devices()))
+    n = min(devices.use_cpu_devices(devices.auto_cpu_devices(cfg)), len(jax.devices()))
     env = env_mod.CorridorEnv(pool_size=cfg.pool_size)
     trainer = ppo.make_train(cfg, env, env.default_params, jax.devices()[:n])
     state = {"ts": trainer.init(jax.random.PRNGKey(0))}
@@ -251,7 +251,7 @@ def jaxrov_paper_timer(updates: int = 20):
         return updates * cfg.batch_size / (time.perf_counter() - t0)
 
     time_call()  # warm-up
-    return time_call, ppo._device_note(cfg, n)
+    return time_call, devices.device_note(cfg, n)
 
 
 def compare_with_jaxrov(rounds: int, iterations: int, seed: int, threads: int) -> None:
@@ -263,11 +263,15 @@ def compare_with_jaxrov(rounds: int, iterations: int, seed: int, threads: int) -
         ours = time_jaxrov()
         ratios.append(ours / sb3_sps)
         load = os.getloadavg() if hasattr(os, "getloadavg") else None
-        print(f"round {r + 1}/{rounds}: SB3 {sb3_sps:,.0f} env-steps/s (median of "
-              f"{sb3['iterations_timed']} iterations), jaxrov paper preset {ours:,.0f} "
-              f"({note}): {ratios[-1]:.1f}x; load average {load}")
-    print(f"jaxrov / SB3, paper settings: median {np.median(ratios):.1f}x over {rounds} rounds "
-          f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)")
+        print(
+            f"round {r + 1}/{rounds}: SB3 {sb3_sps:,.0f} env-steps/s (median of "
+            f"{sb3['iterations_timed']} iterations), jaxrov paper preset {ours:,.0f} "
+            f"({note}): {ratios[-1]:.1f}x; load average {load}"
+        )
+    print(
+        f"jaxrov / SB3, paper settings: median {np.median(ratios):.1f}x over {rounds} rounds "
+        f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)"
+    )
 
 
 def _cpu_name() -> str:

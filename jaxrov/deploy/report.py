@@ -258,6 +258,11 @@ def plot(records: list[dict], out_png: str, truth: dict | None = None) -> str:
 
 
 def main(argv=None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if "--serve" in args:  # --- twin (issue 15): the replay page, jaxrov.deploy.twin ---
+        from jaxrov.deploy.twin.__main__ import main as twin_main
+
+        return twin_main(["replay", *[x for x in args if x != "--serve"]])
     ap = argparse.ArgumentParser(
         prog="python -m jaxrov.deploy.report",
         description="Vehicle vs shadow simulation of a mission log.",
@@ -269,7 +274,13 @@ def main(argv=None) -> int:
         "--truth",
         help="the simulator's truth log (default: sim_truth.jsonl beside LOG, if there)",
     )
-    a = ap.parse_args(argv)
+    ap.add_argument(  # twin (issue 15): handled above, listed for --help
+        "--serve",
+        action="store_true",
+        help="play the log on the twin page instead (python -m jaxrov.deploy.twin replay "
+        "LOG [--speed X] [--port P] [--policy FILE])",
+    )
+    a = ap.parse_args(args)
     if not os.path.isfile(a.log):
         print(f"error: log not found: {a.log}", file=sys.stderr)
         return 3

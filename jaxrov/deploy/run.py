@@ -146,6 +146,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_harbour_flags(ap)
     ap.add_argument("--quiet", action="store_true")
+    # --- twin (issue 15) ---
+    ap.add_argument(
+        "--twin",
+        metavar="[HOST:]PORT",
+        help="serve the live digital twin page on PORT (bound to 127.0.0.1 unless HOST is "
+        'given; needs pip install "jaxrov[twin]")',
+    )
+    ap.add_argument(
+        "--twin-divergence-m",
+        type=float,
+        default=0.5,
+        help="twin alarm: the vehicle is farther than this (m) from the part of the twin's "
+        "predicted path covered since the last decision (default 0.5)",
+    )
+    ap.add_argument(
+        "--twin-stop",
+        action="store_true",
+        help="add a STOP button to the twin page: it stops the mission as Ctrl-C does; "
+        "bound beyond 127.0.0.1 it needs the token printed in the page's URL",
+    )
+    # --- end twin ---
     return ap
 
 
@@ -160,6 +181,19 @@ def prepare(args) -> tuple:
         )
     if args.sim_require_signing and not args.signing_key:
         raise InputError("--sim-require-signing needs --signing-key")
+    if args.twin_stop and args.twin is None:  # --- twin (issue 15) ---
+        raise InputError("--twin-stop needs --twin [HOST:]PORT")
+    if args.twin is not None:  # --- twin (issue 15) ---
+        from jaxrov.deploy.twin import check_web_stack
+        from jaxrov.deploy.twin.server import parse_host_port
+
+        try:
+            parse_host_port(args.twin)
+            check_web_stack()
+        except (ValueError, ImportError) as e:
+            raise InputError(str(e)) from e
+        if not (math.isfinite(args.twin_divergence_m) and args.twin_divergence_m > 0):
+            raise InputError(f"--twin-divergence-m must be > 0 m, got {args.twin_divergence_m}")
     try:
         mission = load_mission(args.mission)
     except MissionError as e:
@@ -267,6 +301,25 @@ def main(argv=None, subscribers=()) -> int:
             sim.stop()
         return int(ExitCode.NO_VEHICLE)
     log = MissionLog(log_path, subscribers=subscribers)
+    twin = None
+    if args.twin is not None:  # --- twin (issue 15): off the control path, own thread ---
+        from jaxrov.deploy.twin import start_twin
+
+        try:
+            twin = start_twin(args.twin, policy=policy, divergence_m=args.twin_divergence_m)
+        except (OSError, RuntimeError) as e:
+            print(
+                f"error: --twin {args.twin}: {e} "
+                f"(exit {int(ExitCode.BAD_INPUT)}; nothing was sent)",
+                file=sys.stderr,
+            )
+            log.close()
+            vehicle_link.close()
+            if sim:
+                sim.stop()
+            return int(ExitCode.BAD_INPUT)
+        log.subscribe(twin.publish)
+        say(f"digital twin: {twin.url}")
     runner = MissionRunner(
         vehicle_link,
         policy,
@@ -278,6 +331,14 @@ def main(argv=None, subscribers=()) -> int:
         printer=say,
         estimator=est,
     )
+    if twin is not None and args.twin_stop:  # --- twin (issue 15): STOP = Ctrl-C's path ---
+
+        def twin_stop():
+            print("twin page: STOP requested (handled as Ctrl-C)", file=sys.stderr, flush=True)
+            runner.request_stop(signal.SIGINT)
+
+        twin.on_stop = twin_stop
+        say(f"digital twin STOP button enabled: {twin.url}")
     previous = {
         s: signal.signal(s, lambda signum, _f: runner.request_stop(signum))
         for s in (signal.SIGINT, signal.SIGTERM)
@@ -310,6 +371,8 @@ def main(argv=None, subscribers=()) -> int:
         vehicle_link.close()
         if sim:
             sim.stop()
+        if twin is not None:  # twin (issue 15)
+            twin.stop()
     truth = ""
     if sim:  # the simulator's truth, beside the log; the loop never read it
         truth = sim.write_truth(os.path.join(os.path.dirname(log_path) or ".", "sim_truth.jsonl"))
