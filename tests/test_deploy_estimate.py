@@ -30,7 +30,7 @@ BASE = {
     "gate_width_m": 6.0,
     "obstacles": [],
     "depth_m": 1.0,
-    "timeouts": {"heartbeat_wait_s": 5, "command_s": 3, "hold_max_s": 10, "max_duration_s": 60},
+    "timeouts": {"heartbeat_wait_s": 5, "command_s": 5, "hold_max_s": 10, "max_duration_s": 60},
     "sim": {"start_ned": [1, 6], "start_heading_deg": 0},
 }
 
