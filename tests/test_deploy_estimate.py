@@ -307,21 +307,21 @@ def _jump_for(mission_s, east_m):
 
 
 def test_a_multipath_jump_stops_on_the_raw_fix_but_not_with_the_estimator(straight, tmp_path):
-    """A 3 m multipath jump towards an obstacle held for 2.5 s (the USBL's error is held
+    """A 3 m multipath jump towards an obstacle held for 3.5 s (the USBL's error is held
     between updates, so the safety monitor re-acquires it as a new track after 3 agreeing
     fixes). On the raw fix (passthrough) that ends in exit 8 although the true track stays
     2 m from the obstacle; with the estimator the filter's gate rejects it and the vehicle
     crosses (the true position would not have caused an exit either)."""
     m_raw = mission(obstacles=SIDE)
-    r, sim, _ = simulated_run(m_raw, straight, time_scale=SCALE, during=_jump_for(2.5, 3.0))
+    r, sim, _ = simulated_run(m_raw, straight, time_scale=SCALE, during=_jump_for(3.5, 3.0))
     true_gap = np.min(
         np.linalg.norm(np.array([t[1:3] for t in sim.track]) - m_raw.obstacles[0], axis=1)
     )
     assert r.exit_code == ExitCode.OBSTACLE and true_gap - 0.8 > m_raw.obstacle_stop_m + 1.0
-    m_est = mission(obstacles=SIDE, estimator={"fix_std_m": 0.3})
+    m_est = mission(obstacles=SIDE, estimator={"fix_std_m": 0.3, "max_rejects": 4})
     log = tmp_path / "est.jsonl"
     r, sim, runner = simulated_run(
-        m_est, straight, time_scale=SCALE, during=_jump_for(2.5, 3.0), log_path=log
+        m_est, straight, time_scale=SCALE, during=_jump_for(3.5, 3.0), log_path=log
     )
     assert r.exit_code == ExitCode.GATE_REACHED, r.reason
     assert any("new position track" in e for _, e in runner.safety.events)  # it got through
