@@ -535,3 +535,13 @@ def segment_circle_clearance(start, end, centres, radii):
     s = xp.clip((wx * dx + wy * dy) / xp.maximum(len2, 1e-12), 0.0, 1.0)
     ex, ey = wx - s * dx, wy - s * dy
     return xp.min(xp.sqrt(ex * ex + ey * ey) - radii, axis=-1, initial=NO_HIT)
+
+
+def inward_normal(a, b, vertices) -> np.ndarray:
+    """Unit normal of the side ``a -> b`` of the convex polygon ``vertices`` ``(V, 2)`` that
+    points into the polygon (towards its vertex mean). NumPy constants; float64 ``(2,)``."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    e = (b - a) / np.linalg.norm(b - a)
+    n = np.array([-e[1], e[0]])
+    centre = np.asarray(vertices, np.float64).mean(axis=0)
+    return n if np.dot(centre - a, n) > 0 else -n

@@ -298,10 +298,7 @@ class CorridorConfig:
     @functools.cached_property
     def _entry_inward_normal(self) -> np.ndarray:
         a, b = self.entry_side
-        e = (b - a) / np.linalg.norm(b - a)
-        n = np.array([-e[1], e[0]], dtype=np.float32)
-        centre = self.workspace.mean(axis=0)
-        return n if np.dot(centre - a, n) > 0 else -n
+        return grid.inward_normal(a, b, self.workspace).astype(np.float32)
 
     def start_point(self, lateral):
         """Start position for a lateral coordinate ``lateral`` in [0, 1] along the central

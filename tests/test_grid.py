@@ -565,3 +565,13 @@ def test_segment_circle_clearance_against_dense_sampling_and_hit_test():
         grid.segment_circle_clearance(*f32),
         atol=1e-5,
     )
+
+
+def test_inward_normal_points_into_the_polygon_for_either_orientation():
+    quad = np.array([[0.0, 0.0], [-2.0, 20.0], [26.0, 24.0], [23.0, -3.0]])
+    for q in (quad, quad[::-1]):
+        n = grid.inward_normal(q[0], q[1], q)
+        assert abs(np.linalg.norm(n) - 1.0) < 1e-12 and abs(np.dot(n, q[1] - q[0])) < 1e-9
+        mid = 0.5 * (q[0] + q[1])
+        assert grid.point_in_convex_polygon(mid + 0.1 * n, q)
+        assert not grid.point_in_convex_polygon(mid - 0.1 * n, q)

@@ -491,10 +491,7 @@ def sim_start(mission: Mission, offset_m: float = 1.0) -> tuple[tuple, float]:
     Returns ``((north, east), heading_rad)``."""
     ws = mission.workspace
     a, b = ws[0], ws[1]
-    e = (b - a) / np.linalg.norm(b - a)
-    n = np.array([-e[1], e[0]])
-    if np.dot(ws.mean(axis=0) - a, n) < 0:
-        n = -n
+    n = grid.inward_normal(a, b, ws)
     start = mission.sim_start_ned
     if start is None:
         p = 0.5 * (a + b) + offset_m * n

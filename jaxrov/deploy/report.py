@@ -35,6 +35,7 @@ import sys
 
 import numpy as np
 
+from jaxrov import grid
 from jaxrov.deploy.log import read_log
 
 
@@ -44,12 +45,7 @@ def _point_to_polyline(points, line) -> np.ndarray:
     line = np.asarray(line, np.float64).reshape(-1, 2)
     if len(line) == 1:
         return np.linalg.norm(points - line[0], axis=1)
-    a, b = line[:-1], line[1:]
-    ab = b - a
-    denom = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-    t = np.clip(np.einsum("pld,ld->pl", points[:, None] - a[None], ab) / denom, 0.0, 1.0)
-    proj = a[None] + t[..., None] * ab[None]
-    return np.min(np.linalg.norm(points[:, None] - proj, axis=-1), axis=1)
+    return grid.point_segment_distance(points, line)
 
 
 def _path_length(p) -> float:

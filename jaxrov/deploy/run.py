@@ -16,7 +16,6 @@ that is not loopback, a warning says what anyone on it can do. Exit status: see
 from __future__ import annotations
 
 import argparse
-import glob
 import math
 import os
 import signal
@@ -30,7 +29,7 @@ from jaxrov.deploy.log import MissionLog
 from jaxrov.deploy.loop import Clock, LoopOptions, MissionRunner
 from jaxrov.deploy.mission import MissionError, check_policy_compatible, load_mission, sim_start
 from jaxrov.deploy.safety import ExitCode
-from jaxrov.export import NumpyPolicy, PolicyFileError
+from jaxrov.export import NumpyPolicy, PolicyFileError, find_policy
 
 EXIT_CODE_HELP = "\n".join(f"  {int(c):3d}  {c.name}" for c in ExitCode)
 
@@ -40,16 +39,16 @@ class InputError(Exception):
 
 
 def latest_policy(runs_dir: str = "runs") -> str:
-    """The newest ``runs/*/policy.npz`` (by modification time)."""
-    found = glob.glob(os.path.join(runs_dir, "*", "policy.npz"))
-    if not found:
+    """The newest ``runs/*/policy.npz`` (by modification time): :func:`export.find_policy`."""
+    try:
+        return find_policy(None, runs_dir)
+    except FileNotFoundError:
         raise InputError(
             f"no --policy given and no {runs_dir}/*/policy.npz found (searched "
             f"{os.path.abspath(runs_dir)}). Train one, pass --policy FILE, or fit the NumPy "
             "imitation demo policy: python -m jaxrov.imitation --out "
             "runs/demo-imitation/policy.npz"
-        )
-    return max(found, key=os.path.getmtime)
+        ) from None
 
 
 def _is_loopback(url: str) -> bool:

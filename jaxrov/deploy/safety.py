@@ -131,10 +131,7 @@ def distance_outside_polygon(point, vertices) -> float:
     v = np.asarray(vertices, np.float64)
     if bool(grid.point_in_convex_polygon(p, v)):
         return 0.0
-    a, b = v, np.roll(v, -1, axis=0)
-    ab = b - a
-    t = np.clip(np.sum((p - a) * ab, axis=1) / np.sum(ab * ab, axis=1), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+    return float(grid.point_segment_distance(p, np.concatenate([v, v[:1]])))  # closed ring
 
 
 class SafetyMonitor:
