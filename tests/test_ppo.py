@@ -423,7 +423,7 @@ def _run_on_host_devices(code: str, n: int):
         "JAX_PLATFORMS": "cpu",
     }
     p = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
     )
     assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
 

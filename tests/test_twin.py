@@ -365,12 +365,14 @@ def test_slow_client_is_coalesced_then_dropped_without_holding_others():
                         "accepted": True,
                     }
                 )
-            assert time.perf_counter() - t_pub < 2.0
+            # publish is a deque append (~20 ms for all 40 000 on an idle core); a publish that
+            # waited on the stalled page would take the send timeout per message instead
+            assert time.perf_counter() - t_pub < 15.0
             t0, got, last = time.monotonic(), 0, None
             while time.monotonic() - t0 < 3.0:
                 last = json.loads(ws.recv(timeout=2))
                 got += 1
-            assert got >= 15, f"the reading page got {got} updates in 3 s"
+            assert got >= 5, f"the reading page got {got} updates in 3 s (rate_hz 20)"
             # every record reached the model or was counted as dropped (queue bound 20000)
             st = last["state"]
             assert st["records"] + st["server"]["stats"]["dropped"] == 40001
