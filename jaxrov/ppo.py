@@ -5,8 +5,9 @@ Read top to bottom:
 1. :class:`PPOConfig` and :data:`PRESETS`: every hyperparameter, validated before anything
    compiles. ``paper`` is the paper's RLlib table; ``default`` is tuned for fast learning
    with 2048 environments on a CPU.
-2. Networks (:class:`MLP`), running observation statistics (:class:`ObsStats`) and the
-   :class:`TrainState` (networks, optimiser, statistics, environments, key, KL coefficient).
+2. Networks (:class:`MLP`), running observation statistics (:class:`ObsStats`), the traced
+   hyperparameters (:class:`HParams`) and the :class:`TrainState` (networks, optimiser,
+   statistics, environments, key, KL coefficient, hyperparameters).
 3. :func:`compute_ppo_loss`: one network's loss on a minibatch (Brax-style, top level).
 4. :func:`make_train` ``(config, env, env_params)`` -> :class:`Trainer` whose pure
    ``update`` does one PPO iteration: a rollout of ``num_steps x num_envs`` transitions,
@@ -37,6 +38,10 @@ What it does beyond PureJaxRL:
   ``parallel="networks"`` (the paper preset) steps the actor and the critic at once on two
   halves of the devices, which makes two CPU cores useful for 450 small sequential steps.
 * **Several seeds** (``num_seeds``): independent runs ``vmap``-ed in one program.
+* **Hyperparameters as values** (as rejax does): :data:`HPARAM_FIELDS` (learning rate, clip,
+  coefficients, gamma, lambda, gradient-norm bound) are leaves of the train state, not
+  constants of the program, so ``init(key, HParams.create(config, points))`` trains a grid
+  of G points x ``num_seeds`` seeds in one compiled program (:mod:`jaxrov.sweep`).
 """
 
 from __future__ import annotations
@@ -272,10 +277,64 @@ class ObsStats:
         return ObsStats(mean, m2 / total, total)
 
 
+#: The PPOConfig fields that are values of the compiled program (float32 leaves of
+#: ``TrainState.hparams``). Every other field changes shapes or control flow and is compiled
+#: in; gradient clipping is compiled in when ``config.max_grad_norm > 0``, and a member with
+#: ``max_grad_norm`` 0 is then left unclipped.
+HPARAM_FIELDS = ("lr", "clip_eps", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm")
+
+
+@struct.dataclass
+class HParams:
+    """The traced hyperparameters of one run (leaves ``()``) or of G grid points (``(G,)``)."""
+
+    lr: jax.Array  # the base learning rate (annealed linearly to 0 when anneal_lr)
+    clip_eps: jax.Array
+    ent_coef: jax.Array
+    vf_coef: jax.Array
+    gamma: jax.Array
+    gae_lambda: jax.Array
+    max_grad_norm: jax.Array
+
+    @classmethod
+    def create(cls, config: PPOConfig, points: Sequence[dict] | None = None) -> HParams:
+        """``config``'s values, or one grid point per dict of ``points`` (leaves ``(G,)``),
+        each overriding ``config``'s values (checked by :func:`grid_configs`)."""
+        if points is None:
+            return cls(**{n: jnp.float32(getattr(config, n)) for n in HPARAM_FIELDS})
+        rows = grid_configs(config, points)
+        return cls(**{n: jnp.asarray([getattr(c, n) for c in rows], jnp.float32)
+                      for n in HPARAM_FIELDS})  # fmt: skip
+
+
+def grid_configs(config: PPOConfig, points: Sequence[dict]) -> list[PPOConfig]:
+    """``config`` at each grid point, validated; ``ValueError`` for a field that is not in
+    :data:`HPARAM_FIELDS` or a bad value. Pure Python (runs before JAX starts)."""
+    rows = []
+    for i, pt in enumerate(points):
+        bad = sorted(set(pt) - set(HPARAM_FIELDS))
+        if bad:
+            raise ValueError(
+                f"grid point {i}: {bad} cannot vary within one program (compiled in: they change "
+                f"shapes or control flow; run one job per value); sweepable: {list(HPARAM_FIELDS)}"
+            )
+        if pt.get("max_grad_norm", 0) > 0 and not config.max_grad_norm > 0:
+            raise ValueError(
+                f"grid point {i}: max_grad_norm {pt['max_grad_norm']} > 0 needs gradient "
+                "clipping compiled in: give the configuration a max_grad_norm > 0"
+            )
+        try:
+            rows.append(dataclasses.replace(config, **pt).validate())
+        except ValueError as e:
+            raise ValueError(f"grid point {i} {pt}: {e}") from None
+    return rows
+
+
 @struct.dataclass
 class TrainState:
-    """Everything a run needs to continue. With ``num_seeds`` K every leaf has a leading
-    ``(K,)`` axis; ``env_state``/``obs`` then have ``(K, num_envs, ...)``."""
+    """Everything a run needs to continue. Every leaf has a leading member axis: ``(K,)``
+    for ``num_seeds`` K, ``(G * K,)`` for a grid of G points (member ``g * K + s``: point g,
+    seed s); ``env_state``/``obs`` then have ``(members, num_envs, ...)``."""
 
     params: dict  # {"actor": ..., "critic": ...}
     opt_state: Any  # optax Adam's state over stack_networks(params)
@@ -285,6 +344,7 @@ class TrainState:
     rng: jax.Array
     kl_coeff: jax.Array  # () adaptive KL coefficient (unused when kl_target == 0)
     update_step: jax.Array  # () int32 updates done
+    hparams: HParams  # the traced hyperparameters of this member (leaves ())
 
 
 class Transition(NamedTuple):
@@ -353,17 +413,21 @@ def permutation(key, n: int, rounds: int = 2):
 # ---------------------------------------------------------------------------------------
 
 
-def compute_ppo_loss(params, is_actor, kl_coeff, mb: dict, config: PPOConfig, pmean=None):
+def compute_ppo_loss(
+    params, is_actor, kl_coeff, mb: dict, config: PPOConfig, pmean=None, hp: HParams | None = None
+):
     """One network's loss on a minibatch: the actor's (clipped surrogate, entropy bonus,
     KL penalty) or the critic's (value error), both on one network of
     :func:`stack_networks` (``params``), so the two are one program under ``vmap``.
 
     ``mb``: ``obs`` (normalised), ``action``, ``logp``, ``logits`` and ``value`` of the
     rollout, ``adv`` and ``target`` from GAE. ``pmean``: the mean over environment shards
-    (advantages are standardised over the global minibatch). Returns ``(loss, aux)``;
+    (advantages are standardised over the global minibatch). ``hp``: the traced clip and
+    coefficients (default ``config``'s). Returns ``(loss, aux)``;
     ``aux`` holds ``pg``, ``ent``, ``kl``, ``clip_frac`` (0 for the critic) and ``vf``
     (0 for the actor)."""
     pmean = pmean or (lambda x: x)
+    hp = HParams.create(config) if hp is None else hp
     out = stacked_forward(params, mb["obs"])
     logp_all = jax.nn.log_softmax(out)
     logp = jnp.take_along_axis(logp_all, mb["action"][:, None], -1)[:, 0]
@@ -373,15 +437,15 @@ def compute_ppo_loss(params, is_actor, kl_coeff, mb: dict, config: PPOConfig, pm
         m = pmean(a.mean())
         s = jnp.sqrt(pmean(((a - m) ** 2).mean()))
         a = (a - m) / (s + 1e-8)
-    clipped = jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps)
+    clipped = jnp.clip(ratio, 1 - hp.clip_eps, 1 + hp.clip_eps)
     pg = -jnp.minimum(ratio * a, clipped * a).mean()
     old_logp_all = jax.nn.log_softmax(mb["logits"])
     kl = jnp.sum(jnp.exp(old_logp_all) * (old_logp_all - logp_all), -1).mean()  # old||new
     ent = -jnp.sum(jnp.exp(logp_all) * logp_all, -1).mean()
-    actor_total = pg - config.ent_coef * ent
+    actor_total = pg - hp.ent_coef * ent
     if config.kl_target > 0:
         actor_total = actor_total + kl_coeff * kl
-    clip_frac = jnp.mean(jnp.abs(ratio - 1.0) > config.clip_eps)
+    clip_frac = jnp.mean(jnp.abs(ratio - 1.0) > hp.clip_eps)
 
     v, tgt = out[:, 0], mb["target"]
     if config.vf_clip_mode == "value":
@@ -389,7 +453,7 @@ def compute_ppo_loss(params, is_actor, kl_coeff, mb: dict, config: PPOConfig, pm
         vf = 0.5 * jnp.maximum((v - tgt) ** 2, (v_clipped - tgt) ** 2).mean()
     else:
         vf = jnp.clip((v - tgt) ** 2, 0.0, config.vf_clip).mean()
-    total = jnp.where(is_actor, actor_total, config.vf_coef * vf)
+    total = jnp.where(is_actor, actor_total, hp.vf_coef * vf)
     aux = {"pg": pg, "ent": ent, "kl": kl, "clip_frac": clip_frac}
     aux = {k: jnp.where(is_actor, x, 0.0) for k, x in aux.items()}
     return total, {**aux, "vf": jnp.where(is_actor, 0.0, vf)}
@@ -422,7 +486,8 @@ def _episode_stats(info: dict, reward):
 
 
 class Trainer(NamedTuple):
-    """What :func:`make_train` returns. ``init(key) -> TrainState`` (seeds batched),
+    """What :func:`make_train` returns. ``init(key, hparams=None) -> TrainState`` (seeds
+    batched; ``hparams`` an :class:`HParams` of G points: G x K members, default config's),
     ``update(state) -> (state, metrics)`` one pure iteration on one seed and one device,
     ``run_chunk(state, n) -> (state, metrics (n, K) each)`` jitted and sharded,
     ``actor_logits(params, obs_stats, raw_obs) -> logits``, ``place(state)`` puts a state
@@ -461,13 +526,18 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
     batch_local = envs_local * config.num_steps
     mb_local = batch_local // config.num_minibatches
     n_opt_steps = config.num_updates * config.update_epochs * config.num_minibatches
-    if config.anneal_lr:
-        lr_schedule = optax.linear_schedule(config.lr, 0.0, n_opt_steps)
-    else:
-        lr_schedule = optax.constant_schedule(config.lr)
-    # Adam over the stacked networks (stack_networks); the global-norm clip, which spans
-    # both networks, is applied by hand so that it also works with them on two devices.
-    tx = optax.adam(lr_schedule, eps=config.adam_eps)
+
+    def lr_schedule(lr):  # lr: the member's traced base learning rate
+        if config.anneal_lr:
+            return optax.linear_schedule(lr, 0.0, n_opt_steps)
+        return optax.constant_schedule(lr)
+
+    def make_tx(lr):
+        # Adam over the stacked networks (stack_networks); the global-norm clip, which spans
+        # both networks, is applied by hand so that it also works with them on two devices.
+        # Built inside the update around the traced lr; its state does not depend on lr.
+        return optax.adam(lr_schedule(lr), eps=config.adam_eps)
+
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     pmean = lay.pmean
@@ -481,20 +551,19 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         dummy = jnp.zeros((obs_size,), jnp.float32)
         return {"actor": actor.init(k_a, dummy), "critic": critic.init(k_c, dummy)}
 
-    def init_one(key, params) -> TrainState:
+    def init_one(key, params, hp) -> TrainState:
         _, _, k_env, k_run = jax.random.split(key, 4)
         obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), env_params)
-        opt_state, stats = tx.init(stack_networks(params)), ObsStats.create(obs_size)
+        opt_state, stats = make_tx(hp.lr).init(stack_networks(params)), ObsStats.create(obs_size)
         kl0 = jnp.float32(config.kl_coeff)
-        return TrainState(params, opt_state, stats, env_state, obs, k_run, kl0, jnp.int32(0))
+        return TrainState(params, opt_state, stats, env_state, obs, k_run, kl0, jnp.int32(0), hp)
 
     # The actor and the critic share no parameters and have the same hidden sizes, so they
     # are stepped as one stacked network (stack_networks): on one device a vmap over the
     # pair, which batches their matmuls; with parallel "networks" each device group holds
     # and steps one of them and the groups exchange results at the end of the epochs.
-    net_loss = functools.partial(compute_ppo_loss, config=config, pmean=pmean)
-
-    def loss_fn(p, kl_coeff, mb):
+    def loss_fn(p, kl_coeff, mb, hp):
+        net_loss = functools.partial(compute_ppo_loss, config=config, pmean=pmean, hp=hp)
         if lay.n_net == 1:
             totals, aux = jax.vmap(net_loss, in_axes=(0, 0, None, None))(
                 p, jnp.array([True, False]), kl_coeff, mb
@@ -508,7 +577,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         """One PPO iteration for one seed on this device's share of the environments."""
         rng, k_roll, k_perm = jax.random.split(ts.rng, 3)
         k_roll, k_perm = lay.shard_key(k_roll), lay.shard_key(k_perm)
-        stats, params = ts.obs_stats, ts.params
+        stats, params, hp = ts.obs_stats, ts.params, ts.hparams
+        tx = make_tx(hp.lr)
 
         # -- rollout: num_steps x envs_local transitions, statistics frozen --------------
         def env_step(carry, key):
@@ -527,7 +597,7 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             v_final = critic.apply(
                 params["critic"], stats.normalise(info["final_observation"], config.obs_clip)
             )[..., 0]
-            reward = bootstrap_truncated(reward, trunc & ~term, v_final, config.gamma)
+            reward = bootstrap_truncated(reward, trunc & ~term, v_final, hp.gamma)
             ep_return, ep_length = _episode_stats(info, reward)
             outcome = info.get("outcome", jnp.zeros(term.shape, jnp.int32))
             tr = Transition(nobs, action, logp, logits, value, reward, term | trunc, outcome,
@@ -542,19 +612,20 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
 
         # -- GAE (the trace is cut at every episode end, truncations included) ----------
         adv, targets = compute_gae(
-            traj.reward, traj.value, traj.done, last_val, config.gamma, config.gae_lambda
+            traj.reward, traj.value, traj.done, last_val, hp.gamma, hp.gae_lambda
         )
 
         # -- epochs x minibatches ------------------------------------------------------
         def minibatch(carry, mb):
             p, opt_state = carry
-            (_, aux), grads = grad_fn(p, ts.kl_coeff, mb)
+            (_, aux), grads = grad_fn(p, ts.kl_coeff, mb, hp)
             grads = pmean(grads)
-            if config.max_grad_norm > 0:
+            if config.max_grad_norm > 0:  # compiled in; a member's bound 0 leaves it unclipped
                 # optax.clip_by_global_norm over both networks.
                 sq = sum(jnp.sum(g * g) for g in jax.tree_util.tree_leaves(grads))
                 norm = jnp.sqrt(lay.psum_networks(sq))
-                scale = jnp.where(norm < config.max_grad_norm, 1.0, config.max_grad_norm / norm)
+                bound = hp.max_grad_norm
+                scale = jnp.where((norm < bound) | (bound <= 0), 1.0, bound / norm)
                 grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
             upd, opt_state = tx.update(grads, opt_state, p)
             return (optax.apply_updates(p, upd), opt_state), aux
@@ -610,28 +681,34 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             num_episodes=jnp.where(has_ep, n_ep, 0.0),
             policy_loss=aux["pg"], value_loss=aux["vf"], entropy=aux["ent"], kl=kl,
             kl_coeff=ts.kl_coeff, clip_frac=aux["clip_frac"], explained_variance=ev,
-            lr=jnp.asarray(lr_schedule(step), jnp.float32),
+            lr=jnp.asarray(lr_schedule(hp.lr)(step), jnp.float32),
         )  # fmt: skip
         new_ts = TrainState(params, opt_state, obs_stats, env_state, last_obs, rng, kl_coeff,
-                            ts.update_step + 1)  # fmt: skip
+                            ts.update_step + 1, hp)  # fmt: skip
         return new_ts, metrics
 
     vmapped_init = jax.jit(jax.vmap(init_one))
 
-    def init_seeds(key):
+    def init_seeds(key, hparams: HParams | None = None):
         keys = jax.random.split(key, config.num_seeds)
         # Networks are initialised seed by seed, outside vmap: a vmapped orthogonal init
         # runs a batched QR (LAPACK) that was seen to hang intermittently on XLA:CPU.
         ps = [init_params(k) for k in keys]
         params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
-        return vmapped_init(keys, params)
+        hp = HParams.create(config) if hparams is None else hparams
+        # A grid of G points: member g * K + s is point g with seed s (the same K seeds at
+        # every point, so grid points are compared on the same initialisations and layouts).
+        g = hp.lr.shape[0] if hp.lr.ndim else 1
+        tile = functools.partial(jax.tree_util.tree_map, lambda x: jnp.concatenate([x] * g))
+        hp = jax.tree_util.tree_map(lambda x: jnp.repeat(jnp.reshape(x, (-1,)), keys.shape[0]), hp)
+        return vmapped_init(tile(keys), tile(params), hp)
 
     def chunk(ts: TrainState, num_updates: int):
         # vmap over seeds inside the scan: one row of (K,) scalars per update.
         return jax.lax.scan(lambda s, _: jax.vmap(update)(s), ts, None, length=num_updates)
 
     run_chunk, place = shard_run(chunk, devices, lay)
-    init = (lambda key: place(init_seeds(key))) if n_dev > 1 else init_seeds
+    init = (lambda key, hp=None: place(init_seeds(key, hp))) if n_dev > 1 else init_seeds
     return Trainer(
         config,
         env,
@@ -649,7 +726,7 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
 
 
 def seed_slice(tree, k: int):
-    """Seed ``k`` of a seed-batched pytree."""
+    """Member ``k`` (a seed, or a grid point's seed) of a member-batched pytree."""
     return jax.tree_util.tree_map(lambda x: x[k], tree)
 
 

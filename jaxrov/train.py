@@ -15,6 +15,10 @@
    greedy evaluation on held-out layouts (:func:`jaxrov.rollout.evaluate_greedy`) and
    ``summary.json``.
 
+With ``sweep`` (``--sweep NAME=V1,V2,...``) the members are grid points x seeds of one
+program (:mod:`jaxrov.sweep`: rows carry member, point and values; ``sweep_curves.png``;
+``policies/``; ``policy.npz`` is the best member's); see :func:`_finish_sweep`.
+
 The corridor task comes in here (and only here): :func:`cached_trainer` builds the
 :class:`jaxrov.env.CorridorEnv` for a configuration and keeps its compiled trainer.
 """
@@ -40,9 +44,19 @@ import numpy as np
 
 from jaxrov import env as env_mod
 from jaxrov import export, rollout, task
+from jaxrov import sweep as sweep_mod
 from jaxrov.devices import auto_cpu_devices, device_note, use_cpu_devices
 from jaxrov.networks import ActorLogits, actor_layers
-from jaxrov.ppo import PRESETS, PPOConfig, TrainState, make_config, make_train, seed_slice
+from jaxrov.ppo import (
+    HPARAM_FIELDS,
+    PRESETS,
+    HParams,
+    PPOConfig,
+    TrainState,
+    make_config,
+    make_train,
+    seed_slice,
+)
 
 
 class Checkpointer:
@@ -192,6 +206,9 @@ def _fmt_time(s: float) -> str:
 # Fields that do not change the compiled program: runs differing only in these share one
 # trainer (and its compilations) within a process, e.g. a run and its resumption.
 RUN_ONLY_FIELDS = ("seed", "checkpoint_every", "keep_checkpoints", "eval_layouts", "eval_seed")
+# The traced hyperparameters (values in the train state) do not change it either, except
+# max_grad_norm's sign: clipping is compiled in when it is > 0.
+TRACED_FIELDS = tuple(f for f in HPARAM_FIELDS if f != "max_grad_norm")
 _TRAINERS: dict = {}
 
 
@@ -206,10 +223,13 @@ def make_env_config(env_overrides: dict) -> task.CorridorConfig:
 
 def cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: Sequence):
     """``(env, env_params, trainer)`` for a run; runs that differ only in
-    :data:`RUN_ONLY_FIELDS` share one (the last four are kept)."""
+    :data:`RUN_ONLY_FIELDS` and traced hyperparameters share one (the last four are kept):
+    give its ``init`` the run's :class:`HParams`, not the trainer config's defaults."""
     devices = tuple(devices)
+    same = {f: getattr(PPOConfig, f) for f in (*RUN_ONLY_FIELDS, *TRACED_FIELDS)}
+    same["max_grad_norm"] = float(config.max_grad_norm > 0)
     key = (
-        dataclasses.replace(config, **{f: getattr(PPOConfig, f) for f in RUN_ONLY_FIELDS}),
+        dataclasses.replace(config, **same),
         env_cfg,
         devices,
     )
@@ -291,18 +311,23 @@ def train(
     devices: Sequence | None = None,
     stop_after_chunks: int | None = None,
     progress_fn: Callable[[int, dict], None] | None = None,
+    sweep: dict | None = None,
 ) -> dict:
     """Run PPO end to end and write the run folder. Returns a dict with the run folder, the
     curves' summary and the greedy evaluation. ``resume``: a run folder to continue (its
     saved configuration is used; ``config`` may only raise ``total_steps``).
     ``stop_after_chunks``: stop (with a checkpoint) after that many chunks in this call, as a
     time-boxed job or Ctrl-C does; the run folder can then be resumed. ``progress_fn(env
-    steps, metrics)`` is called after every chunk (default :func:`log_progress`)."""
+    steps, metrics)`` is called after every chunk (default :func:`log_progress`).
+    ``sweep``: ``{name: values}`` of :data:`jaxrov.ppo.HPARAM_FIELDS` (:mod:`jaxrov.sweep`):
+    the grid x ``num_seeds`` members in one program (a resumed run keeps its saved grid)."""
     env_overrides = dict(env_overrides or {})
     devices = list(devices if devices is not None else jax.devices())
     config.validate(len(devices))
     env_cfg = make_env_config(env_overrides)
     run_dir = _run_dir(out, resume)
+    sweep = _check_sweep(config, sweep, resume)
+    members = sweep_mod.Members(config, sweep)
     os.makedirs(run_dir, exist_ok=True)
     resolved = {
         "ppo": dataclasses.asdict(config),
@@ -312,6 +337,7 @@ def train(
         "batch_size": config.batch_size,
         "minibatch_size": config.minibatch_size,
         "num_updates": config.num_updates,
+        **({"sweep": {k: list(v) for k, v in sweep.items()}} if sweep else {}),
     }
 
     def write_config():
@@ -322,8 +348,9 @@ def train(
         write_config()
     t_start = time.time()
     env, env_params, trainer = cached_trainer(config, env_cfg, devices)
-    header = [*ROW_KEYS, *trainer.metric_names]
-    ts = trainer.init(jax.random.PRNGKey(config.seed))
+    header = [*ROW_KEYS, *members.header(), *trainer.metric_names]
+    hparams = HParams.create(config, members.points if sweep else None)
+    ts = trainer.init(jax.random.PRNGKey(config.seed), hparams)
     ckpt = Checkpointer(run_dir, config.keep_checkpoints)
     rows = []
     if resume is not None:
@@ -331,12 +358,14 @@ def train(
         write_config()  # only once the run is known to continue (a new total_steps)
 
     done_updates = int(np.asarray(ts.update_step).reshape(-1)[0])
-    total, k_seeds, chunk_n = config.num_updates, config.num_seeds, config.updates_per_chunk
+    total, n_mem, chunk_n = config.num_updates, members.count, config.updates_per_chunk
     progress_fn = progress_fn or log_progress(log, total * config.batch_size, t_start)
     log(
         f"PPO on {env.name}: {config.num_envs} envs x {config.num_steps} steps = "
         f"{config.batch_size} per update, {total} updates ({total * config.batch_size:,} env "
-        f"steps), {k_seeds} seed(s), {device_note(config, len(devices))} -> {run_dir}"
+        f"steps), {len(members.points)} grid point(s) x "
+        * bool(sweep)
+        + f"{config.num_seeds} seed(s), {device_note(config, len(devices))} -> {run_dir}"
     )
     compile_s, n_chunks, session_steps = None, 0, 0
     best_success = ckpt.best_metric()
@@ -354,18 +383,18 @@ def train(
             break
         dt = time.time() - t0
         compile_s = dt if compile_s is None else compile_s  # includes the first run time
-        steps = chunk_n * config.batch_size * k_seeds
+        steps = chunk_n * config.batch_size * n_mem
         session_steps += steps
         new_rows = [
             {
                 "update": done_updates + i,
-                "seed": config.seed + s,
+                **members.fields(m),
                 "env_steps": (done_updates + i + 1) * config.batch_size,
                 "steps_per_s": round(steps / dt, 1),
-                **{k: _json_value(metrics[k][i, s]) for k in trainer.metric_names},
+                **{k: _json_value(metrics[k][i, m]) for k in trainer.metric_names},
             }
             for i in range(chunk_n)
-            for s in range(k_seeds)
+            for m in range(n_mem)
         ]
         _write_metrics(run_dir, new_rows, header, first=not rows)
         rows.extend(new_rows)
@@ -376,7 +405,7 @@ def train(
             {
                 **metrics,
                 "steps_per_s": steps / dt,
-                "steps_per_s_session": session_steps / k_seeds / (time.time() - t_loop),
+                "steps_per_s_session": session_steps / n_mem / (time.time() - t_loop),
             },
         )
         succ = float(np.nanmean(metrics["arrival_success_mean"]))
@@ -414,7 +443,8 @@ def train(
         )
     ckpt.close()
     train_s = time.time() - t_start
-    result = _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupted, log)
+    finish = functools.partial(_finish_sweep, members=members) if sweep else _finish
+    result = finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupted, log)
     result.update(train_seconds=train_s, first_chunk_seconds=compile_s)
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(result, f, indent=2, default=str)
@@ -498,6 +528,14 @@ def _log_summary(result, config, train_s, compile_s, log):
         f"\nTraining: {result['env_steps']:,} env steps x {config.num_seeds} seed(s) in "
         f"{_fmt_time(train_s)} (first chunk incl. compilation {compile_s or 0:.1f} s)"
     )
+    if "sweep" in result:
+        for line in sweep_mod.summary_lines(result):
+            log(line)
+        log(
+            f"Run folder: {result['run_dir']} (policy.npz: the best member's, policies/, "
+            "metrics.jsonl/csv, sweep_curves.png, checkpoints/, config.json, summary.json)"
+        )
+        return
     for s, cs in result["curves"].items():
         for key in ("arrival_success_mean", "episode_return_mean"):
             c = cs[key]
@@ -519,6 +557,94 @@ def _log_summary(result, config, train_s, compile_s, log):
         f"Run folder: {result['run_dir']} (policy.npz, metrics.jsonl/csv, training_curves.png, "
         "checkpoints/, config.json, summary.json)"
     )
+
+
+# ---------------------------------------------------------------------------------------
+# Sweeps: grid points x seeds in one program (bookkeeping in jaxrov.sweep)
+# ---------------------------------------------------------------------------------------
+
+
+def _check_sweep(config: PPOConfig, sweep: dict | None, resume: str | None) -> dict:
+    """The run's grid as ``{name: tuple of values}`` (empty: a plain run), checked against
+    ``config``; a resumed run keeps the grid saved in its ``config.json``."""
+    sweep = {k: tuple(float(x) for x in v) for k, v in (sweep or {}).items()}
+    if resume is not None:
+        path = os.path.join(resume, "config.json")
+        saved = {}
+        if os.path.exists(path):
+            with open(path) as f:
+                saved = {k: tuple(v) for k, v in json.load(f).get("sweep", {}).items()}
+        if sweep and sweep != saved:
+            raise ResumeError(
+                f"--resume {resume}: its grid is {saved or 'none (a plain run)'}, not {sweep}; "
+                "a resumed run keeps its grid (leave --sweep out)"
+            )
+        sweep = saved
+    if sweep:
+        sweep_mod.grid_configs(config, sweep_mod.grid_points(sweep))
+    return sweep
+
+
+def _finish_sweep(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupted, log,
+                  members):  # fmt: skip
+    """The end of a sweep: ``sweep_curves.png``, every member's greedy evaluation (skipped
+    when interrupted) and ``policies/member<m>.npz``, ``policy.npz`` = the best member's
+    (:data:`jaxrov.sweep.BEST_RULE`), and the summary of every member and grid point."""
+    sweep_mod.plot_comparison(run_dir, rows, members)
+    actor_fn = ActorLogits(trainer.actor, config.obs_clip)
+    os.makedirs(os.path.join(run_dir, "policies"), exist_ok=True)
+    member_rows, evals = [], []
+    for m in range(members.count):
+        params, stats = seed_slice(ts.params, m), seed_slice(ts.obs_stats, m)
+        res = None
+        if not interrupted:
+            res = rollout.evaluate_greedy(
+                actor_fn, (params["actor"], stats), trainer.env, trainer.env_params,
+                config.eval_layouts, config.eval_seed,
+            )  # fmt: skip
+        evals.append(res)
+        fields = members.fields(m)
+        point = members.points[fields["point"]]
+        rel = os.path.join("policies", f"member{m}.npz")
+        info = {"run": os.path.abspath(run_dir), **fields, "hparams": point,
+                "env_steps": done_updates * config.batch_size, "greedy_eval": res}  # fmt: skip
+        export.save_policy(
+            os.path.join(run_dir, rel), actor_layers(jax.device_get(params["actor"])),
+            np.asarray(stats.mean), np.asarray(stats.var), env_cfg, obs_clip=config.obs_clip,
+            info=info,
+        )  # fmt: skip
+        mine = [r for r in rows if r["member"] == m]
+        member_rows.append({
+            "member": m, "point": fields["point"], "seed": fields["seed"], "hparams": point,
+            "final_train_success": _json_value(
+                sweep_mod.final_success(rows, m, config.updates_per_chunk)
+            ),
+            "curves": {k: curve_summary([r[k] for r in mine])
+                       for k in ("arrival_success_mean", "episode_return_mean")},
+            "greedy_eval": res, "policy": rel,
+        })  # fmt: skip
+    finals = [
+        math.nan if r["final_train_success"] is None else r["final_train_success"]
+        for r in member_rows
+    ]
+    best = sweep_mod.best_member(evals, finals)
+    shutil.copyfile(
+        os.path.join(run_dir, member_rows[best]["policy"]), os.path.join(run_dir, "policy.npz")
+    )
+    return {
+        "run_dir": run_dir,
+        "env_steps": done_updates * config.batch_size,
+        "sweep": {k: list(v) for k, v in members.sweep.items()},
+        "num_seeds": config.num_seeds,
+        "best": {
+            **{k: member_rows[best][k] for k in ("member", "point", "seed", "hparams")},
+            "greedy_eval": evals[best],
+            "rule": sweep_mod.BEST_RULE,
+        },  # fmt: skip
+        "points": sweep_mod.point_summary(member_rows, members),
+        "members": member_rows,
+        "greedy_eval": evals,
+    }
 
 
 # ---------------------------------------------------------------------------------------
@@ -604,6 +730,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="environment (CorridorConfig) override, e.g. --env n_obstacles=5",
     )
     p.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="NAME=V1,V2,...",
+        help="train a grid in one program, e.g. --sweep lr=3e-4,1e-3 --sweep ent_coef=0,0.01 "
+        f"(the product, x --num-seeds each); NAME one of {', '.join(HPARAM_FIELDS)}",
+    )
+    p.add_argument(
         "--cpu-devices",
         type=parse_cpu_devices,
         default="auto",
@@ -644,6 +778,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     }
     env_overrides = dict(args.env)
     try:
+        sweep = sweep_mod.parse_sweep(args.sweep)
         if args.resume is not None:
             path = os.path.join(args.resume, "config.json")
             if not os.path.exists(path):
@@ -671,6 +806,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
             env_overrides = saved.get("env_overrides", {})
         else:
             config = make_config(args.preset, **given)
+            if sweep:
+                config = sweep_mod.sweep_config(config, sweep)
         make_env_config(env_overrides)
         config.validate()
         if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
@@ -691,6 +828,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             out=args.out,
             resume=args.resume,
             log=functools.partial(print, flush=True),
+            sweep=sweep,
         )
     except ResumeError as e:
         parser.error(str(e))
