@@ -13,7 +13,8 @@ The run folder is the plain run's (``config.json`` with a ``sweep`` entry, ``che
 of the whole member batch, resumable), and:
 
 * ``metrics.jsonl``/``.csv``: one row per update and member, carrying ``member``, ``point``,
-  ``seed`` and the member's swept values;
+  ``seed`` and the member's swept values as ``hp_<name>`` (``hp_lr``: the base learning
+  rate; the metric ``lr`` stays the update's annealed rate);
 * ``sweep_curves.png``: the training curves per grid point, the mean over its seeds with a
   min-max band;
 * ``policies/member<m>.npz``: every member's policy; ``policy.npz``: the best member's
@@ -45,6 +46,9 @@ BEST_RULE = (
     "mean over the last chunk); the winner's held-out figure is selection-biased upward"
 )
 MEMBER_KEYS = ("member", "point")
+HP_PREFIX = (
+    "hp_"  # a row's swept values: hp_lr, hp_ent_coef, ... (the metric lr is the annealed rate)
+)
 
 
 def parse_sweep(specs: Sequence[str]) -> dict[str, tuple[float, ...]]:
@@ -124,14 +128,14 @@ class Members:
 
     def header(self) -> tuple[str, ...]:
         """The row keys a sweep adds (none for a plain run: its rows stay as they were)."""
-        return (*MEMBER_KEYS, *self.sweep) if self.sweep else ()
+        return (*MEMBER_KEYS, *(HP_PREFIX + k for k in self.sweep)) if self.sweep else ()
 
     def fields(self, m: int) -> dict:
         """Member ``m``'s row fields: ``seed`` (and for a sweep member, point, values)."""
         g, s = divmod(m, self.config.num_seeds)
         out = {"seed": self.config.seed + s}
         if self.sweep:
-            out.update(member=m, point=g, **self.points[g])
+            out.update(member=m, point=g, **{HP_PREFIX + k: v for k, v in self.points[g].items()})
         return out
 
 
