@@ -105,4 +105,16 @@ def test_seeds_and_sweeps(tmp_path, monkeypatch, jax_cache):
     assert [int(r[0]) for r in rows] == [0, 1, 2]
     for r in rows:
         assert abs(sum(float(v) for v in r[1:5]) - 1.0) < 1e-2
-    assert _images(nb) >= 2  # the spread of the curves, the per-seed outcomes
+    # The grid: 2 x 2 points x 2 seeds in one program, a held-out row per grid point.
+    assert "4 grid points x 2 seeds = 8 members in one program" in text
+    points = re.findall(
+        r"^lr=([\d.e-]+) ent_coef=([\d.e-]+)\s+([\d.]+) ± ([\d.]+)", text, flags=re.M
+    )
+    assert [(float(a), float(b)) for a, b, _, _ in points] == [
+        (1e-3, 0.0),
+        (1e-3, 0.01),
+        (3e-3, 0.0),
+        (3e-3, 0.01),
+    ]
+    assert re.search(r"best member: \d", text)
+    assert _images(nb) >= 3  # the spread of the curves, the per-seed outcomes, the grid
