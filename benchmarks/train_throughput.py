@@ -3,6 +3,11 @@ epochs x minibatches), for the default and the paper preset; compilation timed a
 
     python benchmarks/train_throughput.py                # both presets
     python benchmarks/train_throughput.py --preset paper --updates 40 --cpu-devices 2
+    python benchmarks/train_throughput.py --preset default --shield none,0,1   # shield cost
+
+``--shield`` lists look-aheads ``k`` to time with the safety shield's action mask in the
+rollout and the masked loss (``none``: unshielded; one after the other in one process,
+so the ratios share the machine's load, though not the same instants: rerun to see the noise).
 
 The figure is env steps (transitions collected and learned from) per second of wall clock,
 after compilation, with everything the update does; environment construction (the reset
@@ -27,10 +32,10 @@ from jaxrov import env as env_mod
 from jaxrov import ppo, train
 
 
-def measure(preset: str, updates: int, repeats: int, devices, **overrides) -> dict:
+def measure(preset: str, updates: int, repeats: int, devices, shield=None, **overrides) -> dict:
     cfg = ppo.make_config(preset, updates_per_chunk=updates, **overrides)
     t0 = time.perf_counter()
-    env = env_mod.CorridorEnv(pool_size=cfg.pool_size)
+    env = train._make_env(env_mod.CorridorEnv().config, cfg.pool_size, shield)
     params = env.default_params
     jax.block_until_ready(params.reset_pool.obs)
     t_env = time.perf_counter() - t0
@@ -90,7 +95,14 @@ def main(argv=None):
     p.add_argument(
         "--no-single-device", action="store_true", help="skip the one-device comparison run"
     )
+    p.add_argument(
+        "--shield",
+        default=None,
+        help="comma-separated shield look-aheads to compare, 'none' = unshielded (e.g. none,0,1)",
+    )
     args = p.parse_args(argv)
+    if args.shield:
+        return shield_main(args)
     presets = ["default", "paper"] if args.preset == "both" else [args.preset]
     over = {
         k: v
@@ -130,6 +142,31 @@ def main(argv=None):
                     f"          the paper's 7020 x 1950 steps would take {hours:.2f} h{runs} "
                     "(compare: python benchmarks/sb3_baseline.py --threads 1)"
                 )
+
+
+def shield_main(args) -> None:
+    """Cost per update of the shield's action mask, one preset, on one device."""
+    from jaxrov.shield import ShieldConfig
+
+    preset = "default" if args.preset == "both" else args.preset
+    n = args.updates or (10 if preset == "default" else 20)
+    over = {k: v for k, v in (("num_envs", args.num_envs),) if v is not None}
+    jdevices.use_cpu_devices(1)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    print(f"devices: {jax.devices()[:1]}  cpus: {os.cpu_count()}  load average: {load}")
+    kinds = [s.strip() for s in args.shield.split(",") if s.strip()]
+    cfgs = {k: None if k == "none" else ShieldConfig(lookahead_steps=int(k)) for k in kinds}
+    rows = {k: measure(preset, n, args.repeats, jax.devices()[:1], c, **over)
+            for k, c in cfgs.items()}  # fmt: skip
+    base = rows.get("none")
+    for k, r in rows.items():
+        rel = f"  {r['s_per_update'] / base['s_per_update']:.2f}x unshielded" if base else ""
+        print(
+            f"shield {k:>4}: {r['num_envs']} envs x {r['num_steps']} steps: "
+            f"{r['s_per_update'] * 1e3:.1f} ms/update, {r['steps_per_s_best']:,.0f} env-steps/s "
+            f"best; compile {r['compile_s']:.1f} s{rel}"
+        )
+    print(f"load average after: {os.getloadavg() if hasattr(os, 'getloadavg') else None}")
 
 
 if __name__ == "__main__":

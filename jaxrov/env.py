@@ -465,6 +465,41 @@ class CorridorEnv(gymnax_env.Environment):
             )
 
 
+class ShieldedCorridorEnv(CorridorEnv):
+    """:class:`CorridorEnv` that also offers ``action_mask(state, params)``: the safety
+    shield's allowed actions (:func:`jaxrov.shield.action_mask`, never empty) from the
+    true state. A trainer that finds the method masks its policy (``jaxrov.ppo``); the
+    dynamics, observations and rewards are :class:`CorridorEnv`'s, unchanged."""
+
+    def __init__(
+        self,
+        config: CorridorConfig | None = None,
+        pool_size: int = 16384,
+        pool_seed: int = 0,
+        shield=None,
+    ):
+        from jaxrov import shield as shield_mod
+
+        super().__init__(config, pool_size, pool_seed)
+        self.shield = shield if shield is not None else shield_mod.ShieldConfig()
+        if not isinstance(self.shield, shield_mod.ShieldConfig):
+            raise ValueError(f"shield must be a ShieldConfig, got {type(self.shield).__name__}")
+
+    def action_mask(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """``(A,)`` bool: the actions the shield allows from ``state``."""
+        from jaxrov import shield as shield_mod
+
+        allowed, _ = shield_mod.action_mask(
+            params.config,
+            self.shield,
+            state.pos_ned,
+            state.heading_rad,
+            state.obstacles_ned,
+            state.obstacle_radii_m,
+        )
+        return allowed
+
+
 def _layouts_from_keys(keys, config: CorridorConfig) -> Layout:
     return jax.vmap(lambda k: sample_layout(k, config))(keys)
 

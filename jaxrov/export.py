@@ -8,7 +8,9 @@ observation the policy was trained on and to check it matches a mission:
 * ``meta_json``: JSON with the task configuration (``config``: every
   :class:`~jaxrov.task.CorridorConfig` field), the observation/action specification
   (``spec``), the network description (``activation``, ``hidden_sizes``) and free-form
-  ``info`` (run, steps, ...).
+  ``info`` (run, steps, ...), and ``shield`` (optional): the safety shield's settings
+  (:meth:`jaxrov.shield.ShieldConfig.as_dict`) the policy was trained with, which
+  :meth:`NumpyPolicy.shielded_act` applies.
 * ``obs_mean``, ``obs_var`` ``(D,)`` float32 and ``obs_clip``: running observation
   statistics; the network sees ``clip((obs - mean) / sqrt(var + eps), -clip, clip)``.
 * ``actor_w{i}`` ``(in, out)``, ``actor_b{i}`` ``(out,)``: the actor MLP, tanh between
@@ -24,6 +26,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from jaxrov import shield as shield_mod
 from jaxrov.task import CorridorConfig
 
 FORMAT_VERSION = 1
@@ -55,9 +58,11 @@ def save_policy(
     config: CorridorConfig,
     obs_clip: float = 10.0,
     info: dict | None = None,
+    shield: dict | None = None,
 ) -> str:
     """Write ``policy.npz``. ``layers`` are ``(kernel (in, out), bias (out,))`` pairs from
-    the observation to the logits. Returns the path written."""
+    the observation to the logits; ``shield``: the shield settings the policy was trained
+    with (:meth:`~jaxrov.shield.ShieldConfig.as_dict`; checked here). Returns the path."""
     layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
     d = config.observation_size
     if layers[0][0].shape[0] != d:
@@ -76,6 +81,8 @@ def save_policy(
         "hidden_sizes": [int(w.shape[1]) for w, _ in layers[:-1]],
         "info": info or {},
     }
+    if shield is not None:
+        meta["shield"] = shield_mod.ShieldConfig.from_dict(shield).as_dict()
     arrays = {
         "format_version": np.int64(FORMAT_VERSION),
         "meta_json": np.array(json.dumps(meta)),
@@ -108,6 +115,10 @@ class NumpyPolicy:
         self.meta = meta
         self.config = config_from_dict(meta["config"])
         self.spec = meta["spec"]
+        #: The shield the policy was trained with (meta ``shield``), or None.
+        self.shield = (
+            shield_mod.ShieldConfig.from_dict(meta["shield"]) if meta.get("shield") else None
+        )
 
     @property
     def observation_size(self) -> int:
@@ -177,6 +188,13 @@ class NumpyPolicy:
             )
         if not isinstance(meta.get("info", {}), dict):
             raise PolicyFileError(f"{path}: meta_json 'info' must be an object")
+        if meta.get("shield") is not None:
+            if not isinstance(meta["shield"], dict):
+                raise PolicyFileError(f"{path}: meta_json 'shield' must be an object")
+            try:
+                shield_mod.ShieldConfig.from_dict(meta["shield"])
+            except (TypeError, ValueError) as e:
+                raise PolicyFileError(f"{path}: meta_json 'shield': {e}") from e
         try:
             n = sum(1 for k in data if k.startswith("actor_w"))
             layers = [(data[f"actor_w{i}"], data[f"actor_b{i}"]) for i in range(n)]
@@ -244,6 +262,36 @@ class NumpyPolicy:
     def act(self, obs) -> np.ndarray:
         """Greedy action index (``argmax`` of the logits)."""
         return np.argmax(self.logits(obs), axis=-1)
+
+    @property
+    def shield_config(self) -> shield_mod.ShieldConfig:
+        """The shield to apply: the recorded one, else the defaults."""
+        return self.shield if self.shield is not None else shield_mod.ShieldConfig()
+
+    def shielded_act(
+        self, obs, pos_ned, heading_rad, obstacles_ned, radii_m, margin_m=None, shield=None
+    ):
+        """The greedy action through the safety shield, for one vehicle (NumPy only).
+
+        ``obs`` (D,); the geometry the shield needs: the estimated ``pos_ned`` (2,) and
+        ``heading_rad`` (the pose the observation was built from), ``obstacles_ned``
+        (N, 2), true ``radii_m`` (N,). ``margin_m`` overrides the shield's margin (grow it
+        with the estimate's uncertainty); ``shield`` overrides :attr:`shield_config`.
+        Returns ``(action, proposed, intervened, any_safe)`` as Python values; when
+        ``any_safe`` is False the vehicle must stop and hold (``action`` is then the
+        simulation's least-unsafe fallback)."""
+        proposed = int(self.act(obs))
+        action, intervened, any_safe = shield_mod.filter_action(
+            self.config,
+            shield if shield is not None else self.shield_config,
+            np.int64(proposed),
+            np.asarray(pos_ned, np.float32),
+            np.float32(heading_rad),
+            np.asarray(obstacles_ned, np.float32),
+            np.asarray(radii_m, np.float32),
+            margin_m,
+        )
+        return int(action), proposed, bool(intervened), bool(any_safe)
 
     def jax_logits_fn(self):
         """The same policy as a pure ``jax.numpy`` function ``obs (..., D) -> logits``,

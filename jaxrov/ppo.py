@@ -37,6 +37,13 @@ What it does beyond PureJaxRL:
   ``parallel="networks"`` (the paper preset) steps the actor and the critic at once on two
   halves of the devices, which makes two CPU cores useful for 450 small sequential steps.
 * **Several seeds** (``num_seeds``): independent runs ``vmap``-ed in one program.
+* **Invalid-action masking** (MaskablePPO, Huang & Ontanon 2020), only when the env has an
+  ``action_mask(state, params) -> (A,) bool`` method (e.g. a safety shield,
+  :class:`jaxrov.env.ShieldedCorridorEnv`): actions are sampled from the masked
+  categorical, the mask of each state is stored with the transition, and log-probabilities,
+  entropy and KL of old and new policy are taken over the allowed actions only
+  (:func:`masked_policy_terms`). The observation is unchanged; without the method nothing
+  of it is traced, so unmasked runs are bit-exact as before.
 """
 
 from __future__ import annotations
@@ -298,6 +305,7 @@ class Transition(NamedTuple):
     outcome: jax.Array  # task outcome code of the transition (0 while running)
     episode_return: jax.Array
     episode_length: jax.Array
+    mask: Any = None  # (B, A) bool allowed actions, only for an env with action_mask
 
 
 def bootstrap_truncated(reward, truncated, final_value, gamma: float):
@@ -365,7 +373,29 @@ def compute_ppo_loss(params, is_actor, kl_coeff, mb: dict, config: PPOConfig, pm
     (0 for the actor)."""
     pmean = pmean or (lambda x: x)
     out = stacked_forward(params, mb["obs"])
-    logp_all = jax.nn.log_softmax(out)
+    if "mask" in mb:  # invalid-action masking: the stored mask for old and new policy
+        return _ppo_loss_terms(out, is_actor, kl_coeff, mb, config, pmean, mb["mask"])
+    return _ppo_loss_terms(out, is_actor, kl_coeff, mb, config, pmean, None)
+
+
+def masked_policy_terms(logits, old_logits, mask):
+    """``(log pi_new (B, A), log pi_old (B, A), entropy (B,), KL(old || new) (B,))`` of the
+    categorical over the allowed actions only (``mask`` (B, A) bool, never all False):
+    the masked helpers of :mod:`jaxrov.shield`, which are environment-agnostic."""
+    from jaxrov import shield
+
+    logp_all = shield.masked_log_softmax(logits, mask)
+    old_logp_all = shield.masked_log_softmax(old_logits, mask)
+    ent = shield.masked_entropy(logits, mask)
+    kl = shield.masked_kl(old_logits, logits, mask)
+    return logp_all, old_logp_all, ent, kl
+
+
+def _ppo_loss_terms(out, is_actor, kl_coeff, mb, config, pmean, mask):
+    if mask is not None:
+        logp_all, old_logp_all, ent_b, kl_b = masked_policy_terms(out, mb["logits"], mask)
+    else:
+        logp_all = jax.nn.log_softmax(out)
     logp = jnp.take_along_axis(logp_all, mb["action"][:, None], -1)[:, 0]
     ratio = jnp.exp(logp - mb["logp"])
     a = mb["adv"]
@@ -375,9 +405,12 @@ def compute_ppo_loss(params, is_actor, kl_coeff, mb: dict, config: PPOConfig, pm
         a = (a - m) / (s + 1e-8)
     clipped = jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps)
     pg = -jnp.minimum(ratio * a, clipped * a).mean()
-    old_logp_all = jax.nn.log_softmax(mb["logits"])
-    kl = jnp.sum(jnp.exp(old_logp_all) * (old_logp_all - logp_all), -1).mean()  # old||new
-    ent = -jnp.sum(jnp.exp(logp_all) * logp_all, -1).mean()
+    if mask is not None:
+        kl, ent = kl_b.mean(), ent_b.mean()
+    else:
+        old_logp_all = jax.nn.log_softmax(mb["logits"])
+        kl = jnp.sum(jnp.exp(old_logp_all) * (old_logp_all - logp_all), -1).mean()  # old||new
+        ent = -jnp.sum(jnp.exp(logp_all) * logp_all, -1).mean()
     actor_total = pg - config.ent_coef * ent
     if config.kl_target > 0:
         actor_total = actor_total + kl_coeff * kl
@@ -471,6 +504,9 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     pmean = lay.pmean
+    # Invalid-action masking when the env offers it (see the module docstring).
+    mask_fn = getattr(env, "action_mask", None)
+    v_mask = jax.vmap(mask_fn, in_axes=(0, None)) if mask_fn is not None else None
 
     def actor_logits(params, obs_stats, raw_obs):
         return actor.apply(params["actor"], obs_stats.normalise(raw_obs, config.obs_clip))
@@ -517,8 +553,13 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             nobs = stats.normalise(obs, config.obs_clip)
             logits = actor.apply(params["actor"], nobs)
             value = critic.apply(params["critic"], nobs)[..., 0]
-            action = jax.random.categorical(k_act, logits)
-            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+            if v_mask is None:
+                mask = None
+                action = jax.random.categorical(k_act, logits)
+                logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)
+                logp = logp[:, 0]
+            else:
+                action, logp, mask = _masked_action(k_act, logits, v_mask(env_state, env_params))
             next_obs, env_state, reward, term, trunc, info = v_step(
                 jax.random.split(k_env, envs_local), env_state, action, env_params
             )
@@ -531,7 +572,7 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
             ep_return, ep_length = _episode_stats(info, reward)
             outcome = info.get("outcome", jnp.zeros(term.shape, jnp.int32))
             tr = Transition(nobs, action, logp, logits, value, reward, term | trunc, outcome,
-                            ep_return, ep_length)  # fmt: skip
+                            ep_return, ep_length, mask)  # fmt: skip
             return (env_state, next_obs), (tr, obs)
 
         (env_state, last_obs), (traj, raw_obs) = jax.lax.scan(
@@ -561,6 +602,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
 
         flat = {"obs": traj.obs, "action": traj.action, "logp": traj.logp, "logits": traj.logits,
                 "value": traj.value, "adv": adv, "target": targets}  # fmt: skip
+        if traj.mask is not None:
+            flat["mask"] = traj.mask
         flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_local,) + x.shape[2:]), flat)
 
         def epoch(carry, key):
@@ -646,6 +689,15 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         place,
         metric_names(env),
     )
+
+
+def _masked_action(key, logits, mask):
+    """Sample from the masked categorical: ``(action (B,), log pi(action) (B,), mask)``."""
+    from jaxrov import shield
+
+    action = jax.random.categorical(key, shield.mask_logits(logits, mask))
+    logp_all = shield.masked_log_softmax(logits, mask)
+    return action, jnp.take_along_axis(logp_all, action[:, None], -1)[:, 0], mask
 
 
 def seed_slice(tree, k: int):

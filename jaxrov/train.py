@@ -43,6 +43,7 @@ from jaxrov import export, rollout, task
 from jaxrov.devices import auto_cpu_devices, device_note, use_cpu_devices
 from jaxrov.networks import ActorLogits, actor_layers
 from jaxrov.ppo import PRESETS, PPOConfig, TrainState, make_config, make_train, seed_slice
+from jaxrov.shield import ShieldConfig
 
 
 class Checkpointer:
@@ -204,22 +205,36 @@ def make_env_config(env_overrides: dict) -> task.CorridorConfig:
     return dataclasses.replace(task.CorridorConfig(), **env_overrides)
 
 
-def cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: Sequence):
+def cached_trainer(
+    config: PPOConfig,
+    env_cfg: task.CorridorConfig,
+    devices: Sequence,
+    shield: ShieldConfig | None = None,
+):
     """``(env, env_params, trainer)`` for a run; runs that differ only in
-    :data:`RUN_ONLY_FIELDS` share one (the last four are kept)."""
+    :data:`RUN_ONLY_FIELDS` share one (the last four are kept). ``shield``: train with the
+    safety shield's action mask (:class:`jaxrov.env.ShieldedCorridorEnv`)."""
     devices = tuple(devices)
     key = (
         dataclasses.replace(config, **{f: getattr(PPOConfig, f) for f in RUN_ONLY_FIELDS}),
         env_cfg,
         devices,
+        shield,
     )
     if key not in _TRAINERS:
         if len(_TRAINERS) >= 4:  # bound the memory held by compiled programs
             _TRAINERS.pop(next(iter(_TRAINERS)))
-        env = env_mod.CorridorEnv(env_cfg, pool_size=config.pool_size)
+        env = _make_env(env_cfg, config.pool_size, shield)
         env_params = env.default_params
         _TRAINERS[key] = (env, env_params, make_train(config, env, env_params, list(devices)))
     return _TRAINERS[key]
+
+
+def _make_env(env_cfg, pool_size: int, shield: ShieldConfig | None):
+    """The training env: shielded (an ``action_mask`` PPO masks with) or plain."""
+    if shield is None:
+        return env_mod.CorridorEnv(env_cfg, pool_size=pool_size)
+    return env_mod.ShieldedCorridorEnv(env_cfg, pool_size=pool_size, shield=shield)
 
 
 class ResumeError(ValueError):
@@ -291,13 +306,16 @@ def train(
     devices: Sequence | None = None,
     stop_after_chunks: int | None = None,
     progress_fn: Callable[[int, dict], None] | None = None,
+    shield: ShieldConfig | None = None,
 ) -> dict:
     """Run PPO end to end and write the run folder. Returns a dict with the run folder, the
     curves' summary and the greedy evaluation. ``resume``: a run folder to continue (its
     saved configuration is used; ``config`` may only raise ``total_steps``).
     ``stop_after_chunks``: stop (with a checkpoint) after that many chunks in this call, as a
     time-boxed job or Ctrl-C does; the run folder can then be resumed. ``progress_fn(env
-    steps, metrics)`` is called after every chunk (default :func:`log_progress`)."""
+    steps, metrics)`` is called after every chunk (default :func:`log_progress`). ``shield``:
+    mask the policy with the safety shield (``--shield``); recorded in config.json and in
+    ``policy.npz`` (meta ``shield``)."""
     env_overrides = dict(env_overrides or {})
     devices = list(devices if devices is not None else jax.devices())
     config.validate(len(devices))
@@ -312,6 +330,7 @@ def train(
         "batch_size": config.batch_size,
         "minibatch_size": config.minibatch_size,
         "num_updates": config.num_updates,
+        "shield": shield.as_dict() if shield is not None else None,
     }
 
     def write_config():
@@ -321,7 +340,7 @@ def train(
     if resume is None:
         write_config()
     t_start = time.time()
-    env, env_params, trainer = cached_trainer(config, env_cfg, devices)
+    env, env_params, trainer = cached_trainer(config, env_cfg, devices, shield)
     header = [*ROW_KEYS, *trainer.metric_names]
     ts = trainer.init(jax.random.PRNGKey(config.seed))
     ckpt = Checkpointer(run_dir, config.keep_checkpoints)
@@ -463,6 +482,7 @@ def _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupt
                 env_cfg,
                 obs_clip=config.obs_clip,
                 info=info,
+                shield=_shield_meta(trainer.env),
             )
         )
     if k_seeds > 1:
@@ -491,6 +511,12 @@ def _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupt
         "curves": summary,
         "greedy_eval": evals,
     }
+
+
+def _shield_meta(env) -> dict | None:
+    """The shield a policy was trained with, for ``policy.npz`` (None: unshielded)."""
+    shield = getattr(env, "shield", None)
+    return shield.as_dict() if shield is not None else None
 
 
 def _log_summary(result, config, train_s, compile_s, log):
@@ -612,6 +638,29 @@ def build_parser() -> argparse.ArgumentParser:
         "auto_cpu_devices; 2 on a 2-core CPU). No effect on an accelerator, or "
         "when XLA_FLAGS sets --xla_force_host_platform_device_count",
     )
+    # --- shield (issue 13) ---
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="mask the policy with the safety shield (jaxrov.shield): sample, log-probs, "
+        "entropy and KL over the shield's allowed actions; recorded in policy.npz",
+    )
+    p.add_argument(
+        "--shield-lookahead",
+        type=int,
+        default=None,
+        metavar="K",
+        help=f"shield look-ahead steps during training (default {TRAIN_SHIELD_LOOKAHEAD}: "
+        "with the hold-pattern backup it keeps the guarantee at a fraction of k=1's cost)",
+    )
+    p.add_argument(
+        "--shield-margin",
+        type=float,
+        default=None,
+        metavar="M",
+        help=f"shield clearance margin, metres (default {ShieldConfig().margin_m})",
+    )
+    # --- end shield ---
     g = p.add_argument_group("PPO hyperparameters (defaults: the 'default' preset)")
     defaults = PPOConfig()
     for f in dataclasses.fields(PPOConfig):
@@ -632,6 +681,26 @@ def build_parser() -> argparse.ArgumentParser:
         help_ = (_HELP[f.name] + " " if f.name in _HELP else "") + f"(default {d!r})"
         g.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, help=help_, **kw)
     return p
+
+
+#: The shield's look-ahead while training (``--shield-lookahead``): see the README's
+#: "Safety shield" section for the measured cost per update of k = 0 vs 1.
+TRAIN_SHIELD_LOOKAHEAD = 0
+
+
+def shield_from_args(args) -> ShieldConfig | None:
+    """The training shield from ``--shield``/``--shield-lookahead``/``--shield-margin``
+    (None without ``--shield``). Bad values: ValueError."""
+    if not args.shield:
+        if args.shield_lookahead is not None or args.shield_margin is not None:
+            raise ValueError("--shield-lookahead/--shield-margin need --shield")
+        return None
+    k = TRAIN_SHIELD_LOOKAHEAD if args.shield_lookahead is None else args.shield_lookahead
+    m = ShieldConfig().margin_m if args.shield_margin is None else args.shield_margin
+    try:
+        return ShieldConfig(lookahead_steps=k, margin_m=m)
+    except ValueError as e:
+        raise ValueError(f"--shield: {e}") from None
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -658,7 +727,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 and (tuple(v) if isinstance(v, tuple) else v)
                 != (tuple(base[k]) if isinstance(base[k], list) else base[k])
             }
-            if changed or env_overrides or args.preset != "default":
+            if changed or env_overrides or args.preset != "default" or args.shield:
                 raise ValueError(
                     "--resume continues a run with its saved configuration; only "
                     f"--total-steps may change (got {sorted(changed) or ''}"
@@ -669,8 +738,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
             base["hidden_sizes"] = tuple(base["hidden_sizes"])
             config = PPOConfig(**base)
             env_overrides = saved.get("env_overrides", {})
+            saved_shield = saved.get("shield")
+            shield = ShieldConfig.from_dict(saved_shield) if saved_shield else None
         else:
             config = make_config(args.preset, **given)
+            shield = shield_from_args(args)
         make_env_config(env_overrides)
         config.validate()
         if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
@@ -691,6 +763,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             out=args.out,
             resume=args.resume,
             log=functools.partial(print, flush=True),
+            shield=shield,
         )
     except ResumeError as e:
         parser.error(str(e))
