@@ -45,11 +45,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrov import dwa, oracle, rollout, task
+from jaxrov import dwa, oracle, rollout, shield, task
 from jaxrov.env import CorridorEnv, EnvParams, Layout
 from jaxrov.task import CorridorConfig
 
-METHODS = ("ppo", "dwa", "dwa-tuned", "random", "oracle")
+BASE_METHODS = ("ppo", "dwa", "dwa-tuned", "random", "oracle")
+#: ``METHOD+shield``: the method's action through the safety shield (:mod:`jaxrov.shield`).
+SHIELD_SUFFIX = "+shield"
+SHIELDED = tuple(m + SHIELD_SUFFIX for m in ("ppo", "dwa", "dwa-tuned", "random"))
+METHODS = BASE_METHODS + SHIELDED
 OUTCOMES = ("success", "collision", "out_of_area", "timeout")
 #: The paper's table (100 episodes, 10 obstacles), percent: success, collisions, out of area.
 PAPER_TABLE = {"dwa": (8, 76, 16), "ppo": (55, 17, 28)}
@@ -60,6 +64,9 @@ LABELS = {
     "random": "Random",
     "oracle": "Oracle",
 }
+LABELS.update({m: LABELS[m.removesuffix(SHIELD_SUFFIX)] + " + shield" for m in SHIELDED})
+#: Layouts per compiled rollout call in :func:`evaluate`: bounds memory for any --episodes.
+EVAL_CHUNK = 10_000
 #: Tuning layouts are indices TUNE_START.. of the evaluation seed: never evaluated on.
 TUNE_START = 1_000_000
 MAX_EPISODES = TUNE_START
@@ -104,6 +111,81 @@ def random_policy(config: CorridorConfig) -> Policy:
 
     policy.uses_obs = False
     return policy
+
+
+def shielded_policy(
+    policy: Policy,
+    config: CorridorConfig,
+    shield_cfg: shield.ShieldConfig,
+    margin_m: float | None = None,
+) -> Policy:
+    """``policy`` with the safety shield between its choice and the environment.
+
+    The shield sees the state estimate: the true position, plus an independent
+    ``N(0, position_noise_std_m**2)`` draw when the config has position noise (the same
+    error the observation gets, drawn from ``fold_in(key, 1)`` so the method's own key is
+    unchanged). Returns ``(action, counts)``: ``intervened`` (the method's choice was
+    replaced) and ``no_safe_action`` (the least-unsafe fallback was flown; the vehicle
+    would stop and hold), summed per episode by :func:`jaxrov.rollout.rollout`."""
+    sigma = float(config.position_noise_std_m)
+
+    def shielded(key, obs, state):
+        proposed = policy(key, obs, state)
+        pos = state.pos_ned
+        if sigma > 0.0:  # static
+            pos = pos + sigma * jax.random.normal(jax.random.fold_in(key, 1), (2,))
+        action, intervened, any_safe = shield.filter_action(
+            config,
+            shield_cfg,
+            proposed,
+            pos,
+            state.heading_rad,
+            state.obstacles_ned,
+            state.obstacle_radii_m,
+            margin_m,
+        )
+        return action, {"intervened": intervened, "no_safe_action": ~any_safe}
+
+    shielded.uses_obs = getattr(policy, "uses_obs", True)
+    shielded.count_names = ("intervened", "no_safe_action")
+    return shielded
+
+
+def run_chunked(run, layouts: Layout, key, chunk: int = EVAL_CHUNK) -> tuple[dict, float, float]:
+    """``run(layouts, key) -> (results, compile s, run s)`` over ``chunk`` layouts at a time
+    (the last chunk padded to the same shape, so one program serves all): memory stays
+    bounded for any number of episodes. Chunk ``i > 0`` runs with ``fold_in(key, i)``; one
+    chunk is exactly ``run(layouts, key)``. Returns the concatenated results and the summed
+    times."""
+    n = int(layouts.start_pos_ned.shape[0])
+    if n <= chunk:
+        return run(layouts, key)
+    parts, t_compile, t_run = [], 0.0, 0.0
+    for i, lo in enumerate(range(0, n, chunk)):
+        idx = np.minimum(np.arange(lo, lo + chunk), n - 1)
+        part = jax.tree_util.tree_map(lambda x: x[idx], layouts)  # noqa: B023
+        res, tc, tr = run(part, key if i == 0 else jax.random.fold_in(key, i))
+        keep = min(chunk, n - lo)
+        parts.append(jax.tree_util.tree_map(lambda x: x[:keep], res))  # noqa: B023
+        t_compile, t_run = t_compile + tc, t_run + tr
+    return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts), t_compile, t_run
+
+
+def shield_summary(result: dict, shield_cfg: shield.ShieldConfig, margin_m) -> dict:
+    """The shield's share of the decisions: ``intervention_rate`` (the method's choice
+    was overridden), ``no_safe_action_rate`` (no action was safe: the least-unsafe one was
+    flown), over all decisions of all episodes, with 95 % Wilson intervals."""
+    decisions = int(np.sum(result["steps"]))
+    out = {"shield": shield_cfg.as_dict(), "shield_margin_m": margin_m, "decisions": decisions}
+    for name, key in (("intervention_rate", "intervened"), ("no_safe_action_rate",
+                                                             "no_safe_action")):  # fmt: skip
+        k = int(np.sum(result["counts"][key]))
+        out[name] = k / decisions if decisions else None
+        out[name.replace("_rate", "_count")] = k
+        out.setdefault("ci95", {})[name] = list(wilson_interval(k, decisions))
+    out["episodes_with_intervention"] = float(np.mean(result["counts"]["intervened"] > 0))
+    out["episodes_without_safe_action"] = float(np.mean(result["counts"]["no_safe_action"] > 0))
+    return out
 
 
 # ---- running the methods -------------------------------------------------------------
@@ -360,6 +442,9 @@ def evaluate(
     record_paths: bool = False,
     oracle_resolution_m: float = oracle.DEFAULT_RESOLUTION_M,
     log=print,
+    shield_cfg: shield.ShieldConfig | None = None,
+    shield_margin_m: float | None = None,
+    chunk: int = EVAL_CHUNK,
 ) -> Evaluation:
     """Run ``methods`` on layouts ``0 .. episodes - 1`` of ``seed``.
 
@@ -368,6 +453,10 @@ def evaluate(
     density). ``tuned``: a cached setting (a ``DWAParams.describe()`` dict, as
     :func:`load_tuned` returns) to skip the sweep.
     The oracle always runs (it is cheap) so success over solvable layouts is reported.
+    ``METHOD+shield`` runs METHOD through :func:`shielded_policy` with ``shield_cfg``
+    (default :class:`~jaxrov.shield.ShieldConfig`, the vehicle's) and ``shield_margin_m``
+    (default the config's margin); its summary adds :func:`shield_summary`. Rollouts run
+    ``chunk`` layouts per compiled call (:func:`run_chunked`).
     """
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(
@@ -377,8 +466,11 @@ def evaluate(
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
-    if "ppo" in methods and policy is None:
+    if any(m.removesuffix(SHIELD_SUFFIX) == "ppo" for m in methods) and policy is None:
         raise ValueError("method ppo needs a policy")
+    if not (isinstance(chunk, int) and chunk >= 1):
+        raise ValueError(f"chunk must be a positive int, got {chunk!r}")
+    shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
     if config is None:
         config = policy.config if policy is not None else CorridorConfig()
     if obstacles is not None:
@@ -394,7 +486,16 @@ def evaluate(
     key = jax.random.PRNGKey(seed)
 
     t0 = time.perf_counter()
-    solvable = oracle.solvable_layouts(config, layouts, oracle_resolution_m)
+    solvable = np.concatenate(
+        [
+            oracle.solvable_layouts(
+                config,
+                jax.tree_util.tree_map(lambda x: x[lo : lo + chunk], layouts),  # noqa: B023
+                oracle_resolution_m,
+            )
+            for lo in range(0, episodes, chunk)
+        ]
+    )
     t_oracle = time.perf_counter() - t0
     report = {
         "episodes": int(episodes),
@@ -409,6 +510,7 @@ def evaluate(
     )
 
     results = {}
+    tuned_params = None  # dwa-tuned and dwa-tuned+shield share one tuning
     for m in methods:
         if m == "oracle":
             k = int(np.sum(solvable))
@@ -420,16 +522,19 @@ def evaluate(
             }
             continue
         extra = {}
-        if m == "ppo":
+        base, shielded = m.removesuffix(SHIELD_SUFFIX), m.endswith(SHIELD_SUFFIX)
+        if base == "ppo":
             extra["policy_info"] = policy.meta.get("info", {})
-            res, t_compile, t_run = run_policy(
-                ppo_policy(policy.jax_logits_fn()), env, env_params, layouts, key, record_paths
-            )
-        elif m == "random":
-            res, t_compile, t_run = run_random(env_params, layouts, key, record_paths)
+            extra["policy_shield"] = policy.meta.get("shield")
+            pol = ppo_policy(policy.jax_logits_fn())
+        elif base == "random":
+            pol = random_policy(config) if shielded else None
         else:
-            if m == "dwa":
+            if base == "dwa":
                 p = dwa.paper_params(config)
+            elif tuned_params is not None:
+                p = tuned_params
+                extra["tuning"] = {"shared_with": "dwa-tuned"}
             elif tuned is None:
                 log(
                     f"dwa-tuned: sweeping {len(dwa.default_sweep(config))} settings on "
@@ -441,10 +546,27 @@ def evaluate(
             else:
                 p = params_from_description(config, tuned)
                 extra["tuning"] = {"cached": True}
+            if base == "dwa-tuned":
+                tuned_params = p
             extra["params"] = p.describe()
-            res, t_compile, t_run = run_dwa(p, env_params, layouts, key, record_paths)
+            pol = dwa.dwa_policy(p, config) if shielded else None
+        if shielded:
+            pol = shielded_policy(pol, config, shield_cfg, shield_margin_m)
+        if pol is not None:
+            fn = _policy_rollout_fn(pol, env, env_params, record_paths)
+            run = lambda lay, k: rollout.compile_and_run(fn, lay, k)  # noqa: E731, B023
+        elif base == "random":
+            run = lambda lay, k: run_random(env_params, lay, k, record_paths)  # noqa: E731
+        else:
+            run = lambda lay, k: run_dwa(p, env_params, lay, k, record_paths)  # noqa: E731, B023
+        res, t_compile, t_run = run_chunked(run, layouts, key, chunk)
         results[m] = res
         summary = summarise(res, solvable)
+        if shielded:
+            margin = shield_cfg.margin_m if shield_margin_m is None else float(shield_margin_m)
+            sh = shield_summary(res, shield_cfg, margin)
+            summary["ci95"].update(sh.pop("ci95"))
+            summary.update(sh)
         summary.update(extra)
         summary["seconds"] = t_run
         summary["compile_seconds"] = t_compile
@@ -454,6 +576,12 @@ def evaluate(
             f"(compile {t_compile:.1f} s)"
         )
     return Evaluation(report, results, solvable, layouts, config)
+
+
+def _policy_rollout_fn(pol, env, env_params, record_paths):
+    """One rollout function per method, built once, so that every chunk of
+    :func:`run_chunked` hits :func:`jaxrov.rollout.compile_and_run`'s cache."""
+    return lambda lay, k: rollout.rollout(pol, env, env_params, lay, k, record_paths)
 
 
 # ---- presentation ---------------------------------------------------------------------
@@ -499,6 +627,17 @@ def markdown_table(report: dict) -> str:
             f"{f(s['success_steps'], '.1f')} | {f(s['success_min_clearance_m'], '.2f')} | "
             f"{s['seconds']:.2f} |"
         )
+    shielded = {m: s for m, s in report["methods"].items() if "intervention_rate" in s}
+    if shielded:
+        lines += ["", "| Method | Interventions % of decisions | No safe action % | Shield |",
+                  "|---|---|---|---|"]  # fmt: skip
+        for m, s in shielded.items():
+            c = s["shield"]
+            lines.append(
+                f"| {LABELS[m]} | {_pct(s, 'intervention_rate')} | "
+                f"{_pct(s, 'no_safe_action_rate')} | k={c['lookahead_steps']}, margin "
+                f"{s['shield_margin_m']} m |"
+            )
     lines.append("")
     lines.append(
         "Path length, steps and clearance: means over successful episodes; clearance "

@@ -328,6 +328,7 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         default=oracle.DEFAULT_RESOLUTION_M,
         help="oracle grid cell, metres (default 0.1)",
     )
+    add_shield_args(ap)  # shield (issue 13)
     args = ap.parse_args(argv)
     errors = []
     if args.compare and args.methods:
@@ -359,9 +360,70 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             parent = os.path.dirname(os.path.abspath(v))
             if not os.path.isdir(parent):
                 errors.append(f"--{name}: folder {parent} does not exist")
+    errors += check_shield_args(args)  # shield (issue 13)
     if errors:
         ap.error("; ".join(errors))
     return args
+
+
+# ---- shield (issue 13): METHOD+shield options ------------------------------------------
+def add_shield_args(ap: argparse.ArgumentParser) -> None:
+    from jaxrov.shield import ShieldConfig
+
+    d = ShieldConfig()
+    ap.add_argument(
+        "--shield-lookahead",
+        type=int,
+        default=d.lookahead_steps,
+        help=f"look-ahead of the shield for METHOD+shield (default {d.lookahead_steps})",
+    )
+    ap.add_argument(
+        "--shield-margin",
+        type=float,
+        default=None,
+        help=f"shield margin, metres (default {d.margin_m}; grow it with position noise)",
+    )
+    ap.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="evaluation-world (CorridorConfig) override, e.g. --env position_noise_std_m=0.5",
+    )
+    ap.add_argument(
+        "--chunk",
+        type=int,
+        default=jeval.EVAL_CHUNK,
+        help=f"layouts per compiled rollout call (default {jeval.EVAL_CHUNK}; bounds memory)",
+    )
+
+
+def check_shield_args(args) -> list[str]:
+    """Errors in the shield options; sets ``args.shield_cfg`` and ``args.env_overrides``."""
+    import ast
+
+    from jaxrov.shield import ShieldConfig
+
+    errors = []
+    try:
+        margin = ShieldConfig().margin_m if args.shield_margin is None else args.shield_margin
+        args.shield_cfg = ShieldConfig(lookahead_steps=args.shield_lookahead, margin_m=margin)
+    except ValueError as e:
+        errors.append(f"--shield-lookahead/--shield-margin: {e}")
+    if args.chunk < 1:
+        errors.append(f"--chunk must be >= 1, got {args.chunk}")
+    args.env_overrides = {}
+    fields = {f.name for f in dataclasses.fields(CorridorConfig)}
+    for item in args.env:
+        k, sep, v = item.partition("=")
+        if not sep or k.strip() not in fields:
+            errors.append(f"--env {item!r}: expected KEY=VALUE with KEY a CorridorConfig field")
+            continue
+        try:
+            args.env_overrides[k.strip()] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            args.env_overrides[k.strip()] = v
+    return errors
 
 
 def eval_main(argv: Sequence[str] | None = None) -> dict:
@@ -371,7 +433,7 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
 
     # Everything a user can get wrong is checked here, before any compilation.
     policy = None
-    if "ppo" in args.method_list:
+    if any(m.removesuffix(jeval.SHIELD_SUFFIX) == "ppo" for m in args.method_list):
         try:
             path = find_policy(args.policy, args.runs_dir)
             policy = NumpyPolicy.load(path)
@@ -388,6 +450,11 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
             config = dataclasses.replace(config, n_obstacles=args.obstacles)
         except ValueError as e:
             raise SystemExit(f"error: --obstacles {args.obstacles}: {e}") from None
+    if args.env_overrides:  # shield (issue 13): e.g. position noise for the shield's estimate
+        try:
+            config = dataclasses.replace(config, **args.env_overrides)
+        except (TypeError, ValueError) as e:
+            raise SystemExit(f"error: --env {args.env_overrides}: {e}") from None
     tuned = None
     if "dwa-tuned" in args.method_list and args.tuned and os.path.isfile(args.tuned):
         try:
@@ -406,6 +473,9 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
         tuned=tuned,
         record_paths=args.plots is not None,
         oracle_resolution_m=args.oracle_resolution,
+        shield_cfg=args.shield_cfg,
+        shield_margin_m=args.shield_margin,
+        chunk=args.chunk,
     )
     print()
     print(jeval.markdown_table(ev.report))

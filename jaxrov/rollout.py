@@ -7,6 +7,9 @@ greedy evaluation at the end of a run):
   of ``config.max_steps`` decisions; a done mask freezes finished episodes, so each layout
   yields exactly one outcome. Policies have one signature,
   ``policy(key, obs, state) -> action index ()`` for one vehicle (the scan vmaps it).
+  A policy with a ``count_names`` attribute returns ``(action, {name: () bool/int})``
+  instead; the rollout sums each count over the episode's decisions (``out["counts"]``),
+  e.g. a safety shield's interventions.
 * :func:`compile_and_run`: compile a rollout function ahead of time (cached by function,
   static values and argument shapes) and run it, timing compilation and run apart.
 * :func:`evaluate_greedy`: greedy (argmax) episodes of a logits function on the held-out
@@ -60,6 +63,7 @@ def rollout(
     if not uses_obs:
         obs = None
     inflated = state.obstacle_radii_m + config.safety_radius_m
+    count_names = tuple(getattr(policy, "count_names", ()))
 
     def clearance(pos):
         if config.n_obstacles == 0:
@@ -70,9 +74,12 @@ def rollout(
     act = jax.vmap(policy)
 
     def body(carry, k):
-        obs, state, done, outcome, steps, ret, length, min_clear = carry
+        obs, state, done, outcome, steps, ret, length, min_clear, counts = carry
         k_pol, k_env = jax.random.split(k)
         a = act(jax.random.split(k_pol, b), obs, state)
+        if count_names:  # the policy's per-decision counts, summed over live decisions
+            a, c = a
+            counts = {n: counts[n] + jnp.where(~done, c[n], 0).astype(jnp.int32) for n in counts}
         obs2, state2, r, term, info = step(jax.random.split(k_env, b), state, a, env_params)
         done2 = term | info["truncated"]
         live = ~done
@@ -89,7 +96,7 @@ def rollout(
             state,
         )
         obs = jnp.where(live[:, None], obs2, obs) if uses_obs else None
-        carry = (obs, state, done | done2, outcome, steps, ret, length, min_clear)
+        carry = (obs, state, done | done2, outcome, steps, ret, length, min_clear, counts)
         return carry, (state.pos_ned if record_paths else None)
 
     zeros_i = jnp.zeros((b,), jnp.int32)
@@ -102,9 +109,10 @@ def rollout(
         jnp.zeros((b,), jnp.float32),
         jnp.zeros((b,)),
         clearance(state.pos_ned),
+        {n: zeros_i for n in count_names},
     )
     keys = jax.random.split(key, config.max_steps)
-    (_, _, _, outcome, steps, ret, length, min_clear), path = jax.lax.scan(body, init, keys)
+    (_, _, _, outcome, steps, ret, length, min_clear, counts), path = jax.lax.scan(body, init, keys)
     out = {
         "outcome": outcome,
         "steps": steps,
@@ -114,6 +122,8 @@ def rollout(
         "start_pos_ned": layouts.start_pos_ned,
         "start_heading_rad": layouts.start_heading_rad,
     }
+    if count_names:
+        out["counts"] = counts
     if record_paths:
         out["paths_ned"] = jnp.concatenate(
             [layouts.start_pos_ned[:, None], jnp.swapaxes(path, 0, 1)], axis=1
