@@ -7,6 +7,11 @@
    the policy's forward pass (``NumpyPolicy.probs``) -- exactly :func:`jaxrov.deploy.loop.decide`
    -- for random states; NumPy only. Measured for the given policy file, or for policies with
    random weights of a few sizes (the cost does not depend on the weights' values).
+3. The safety shield's decision (target <= 0.5 ms, NumPy, one core), ``--shield-ks``:
+   :class:`jaxrov.deploy.shielding.ShieldFilter` exactly as the vehicle calls it after
+   :func:`~jaxrov.deploy.loop.decide`, for each look-ahead ``k``, split by what happened
+   (proposal safe: only its subtree is evaluated; intervention: the full tree plus the
+   logged mask; no safe action: the same, then hold), and the whole decision + shield.
 2. Reaction time from telemetry loss to the stop command (target <= 1.5 s): in real time
    (``--time-scale 1``), the simulated vehicle stops sending telemetry while the loop drives
    it; we measure, on the vehicle's clock, from the freeze (and from the last sample it sent)
@@ -71,6 +76,52 @@ def bench_decision(policy, label, n=3000, seed=0):
     return a
 
 
+def bench_shield(policy, ks, n=600, seed=1):
+    """Shield latency per case (see the module docstring, item 3). Returns
+    ``{k: {case: microseconds array}}``."""
+    from jaxrov import shield
+    from jaxrov.deploy.shielding import ShieldFilter
+
+    mission = load_mission()
+    config = check_policy_compatible(mission, policy)
+    rng = np.random.default_rng(seed)
+    ws = mission.workspace
+    pos = rng.uniform(ws.min(0), ws.max(0), size=(n, 2)).astype(np.float32)
+    head = rng.uniform(-np.pi, np.pi, size=n).astype(np.float32)
+    decisions = [decide(policy, config, mission.obstacles, mission.radii, p, h)
+                 for p, h in zip(pos, head, strict=True)]  # fmt: skip
+    out = {}
+    for k in ks:
+        f = ShieldFilter(
+            config, shield.ShieldConfig(lookahead_steps=k), mission.obstacles, mission.radii,
+            stderr=open(os.devnull, "w"),  # noqa: SIM115 - the no-safe message, muted
+        )  # fmt: skip
+        for d in decisions[:20]:  # warm-up
+            f(d)
+        cases = {"safe proposal": [], "intervention": [], "no safe action": [], "all": []}
+        total = []
+        for d in decisions:
+            before = (f.interventions, f.no_safe)
+            t0 = time.perf_counter()
+            f(d)
+            dt = (time.perf_counter() - t0) * 1e6
+            case = "safe proposal"
+            if f.no_safe > before[1]:
+                case = "no safe action"
+            elif f.interventions > before[0]:
+                case = "intervention"
+            cases[case].append(dt)
+            cases["all"].append(dt)
+            total.append(dt + d.compute_us)
+        line = ", ".join(
+            f"{c} {len(v)}x p50 {np.median(v):7.1f} p99 {np.percentile(v, 99):7.1f}"
+            for c, v in cases.items() if v
+        )  # fmt: skip
+        print(f"  k={k}: {line} us;  decide+shield p50 {np.median(total):7.1f} us")
+        out[k] = {c: np.array(v) for c, v in cases.items()}
+    return out
+
+
 def bench_reaction(trials: int, time_scale: float):
     mission = load_mission()
     with tempfile.TemporaryDirectory() as tmp:
@@ -124,8 +175,13 @@ def main(argv=None) -> int:
         help="1 = real time (the figure to report); >1 only for a quick check",
     )
     ap.add_argument("--skip-reaction", action="store_true")
+    ap.add_argument(
+        "--shield-ks", default="0,1", help="shield look-aheads to time ('' to skip; default 0,1)"
+    )
     a = ap.parse_args(argv)
     print(f"python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} CPUs")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    print(f"load average: {load}")
     print("1. per-decision compute (observation + policy), example mission, NumPy:")
     if a.policy:
         bench_decision(NumpyPolicy.load(a.policy), os.path.basename(a.policy))
@@ -134,6 +190,14 @@ def main(argv=None) -> int:
             for hidden in ((64, 64), (256, 256)):
                 pol = random_policy(os.path.join(tmp, f"p{hidden[0]}.npz"), hidden)
                 bench_decision(pol, f"MLP 84-{'-'.join(map(str, hidden))}-7")
+    ks = [int(k) for k in a.shield_ks.split(",") if k.strip()]
+    if ks:
+        print("3. safety shield decision (ShieldFilter, as on the vehicle), example mission:")
+        with tempfile.TemporaryDirectory() as tmp:
+            pol = NumpyPolicy.load(a.policy) if a.policy else random_policy(
+                os.path.join(tmp, "p.npz"), (64, 64)
+            )  # fmt: skip
+            bench_shield(pol, ks)
     if not a.skip_reaction:
         print(
             f"2. reaction time, telemetry loss -> zero-velocity setpoint (time scale "

@@ -11,7 +11,9 @@ the gate and the virtual obstacles (true and inflated by the safety radius), in 
   max), which does not care about timing;
 * ``action_agreement``: fraction of decisions where the vehicle's action equals the shadow's
   at the same step (meaningful while the two tracks are close);
-* both outcomes, decision counts and path lengths.
+* both outcomes, decision counts and path lengths;
+* ``shield``: the safety shield's decisions, interventions and stops without a safe action
+  (``shield`` records; marked on the figure).
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ def summarise(records: list[dict]) -> dict:
         "vehicle_decisions": len(dec),
         "vehicle_path_m": _path_length(tel),
     }
+    out.update(shield_summary(records))  # shield (issue 13)
     if shadow is None:
         out["shadow_outcome"] = "none (the run ended before the crossing started)"
         return out
@@ -100,6 +103,35 @@ def summarise(records: list[dict]) -> dict:
             "n": int(len(pd)),
         }
     return out
+
+
+def shield_summary(records: list[dict]) -> dict:
+    """``{"shield": {decisions, interventions, no_safe_action, max_compute_us}}`` from the
+    ``shield`` records, or ``{"shield": "off"}`` when the mission flew without it."""
+    sh = [r for r in records if r["kind"] == "shield"]
+    if not sh:
+        return {"shield": "off (no shield records)"}
+    us = [r["compute_us"] for r in sh if r.get("compute_us") is not None]
+    return {
+        "shield": {
+            "decisions": len(sh),
+            "interventions": sum(1 for r in sh if r.get("intervened")),
+            "no_safe_action": sum(1 for r in sh if not r.get("any_safe")),
+            "max_compute_us": float(max(us)) if us else None,
+        }
+    }
+
+
+def _plot_shield(ax, records: list[dict], en) -> None:
+    """Interventions (orange triangles) and stops without a safe action (black squares)."""
+    for marker, colour, label, pick in (
+        ("^", "tab:orange", "shield intervened", lambda r: r.get("intervened") and r["any_safe"]),
+        ("s", "black", "no safe action: hold", lambda r: not r.get("any_safe")),
+    ):
+        pts = [r["pos_ned"][:2] for r in records if r["kind"] == "shield" and pick(r)]
+        pts = np.array([p for p in pts if p is not None and None not in p], np.float64)
+        if len(pts):
+            ax.plot(*en(pts.reshape(-1, 2)), marker, color=colour, ms=7, ls="", label=label)
 
 
 def plot(records: list[dict], out_png: str) -> str:
@@ -166,6 +198,7 @@ def plot(records: list[dict], out_png: str) -> str:
     dec = np.array([r["pos_ned"][:2] for r in records if r["kind"] == "decision"]).reshape(-1, 2)
     if len(dec):
         ax.plot(*en(dec), "x", color="tab:blue", ms=5, label="decisions")
+    _plot_shield(ax, records, en)  # shield (issue 13)
     ax.set_aspect("equal")
     pad = 2.0
     ax.set_xlim(ws[:, 1].min() - pad, ws[:, 1].max() + pad)

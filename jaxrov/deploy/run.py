@@ -151,6 +151,21 @@ def build_parser() -> argparse.ArgumentParser:
         "bound beyond 127.0.0.1 it needs the token printed in the page's URL",
     )
     # --- end twin ---
+    # --- shield (issue 13) ---
+    ap.add_argument(
+        "--no-shield",
+        action="store_true",
+        help="switch the safety shield off (on by default: the policy's recorded settings, "
+        "else the defaults; no safe action -> stop and hold)",
+    )
+    ap.add_argument(
+        "--shield-margin",
+        type=float,
+        default=None,
+        help="shield clearance margin, metres (default: the policy's; grow it with the "
+        "position error)",
+    )
+    # --- end shield ---
     return ap
 
 
@@ -282,6 +297,27 @@ def main(argv=None, subscribers=()) -> int:
             return int(ExitCode.BAD_INPUT)
         log.subscribe(twin.publish)
         say(f"digital twin: {twin.url}")
+    # --- shield (issue 13): the NumPy shield before every command, unless --no-shield ---
+    shield_filter = None
+    if not args.no_shield:
+        from jaxrov.deploy.shielding import make_filter
+
+        try:
+            shield_filter = make_filter(policy, config, mission, args.shield_margin)
+        except ValueError as e:
+            print(f"error: --shield-margin: {e} (exit {int(ExitCode.BAD_INPUT)})", file=sys.stderr)
+            log.close()
+            vehicle_link.close()
+            if sim:
+                sim.stop()
+            return int(ExitCode.BAD_INPUT)
+        say(
+            f"safety shield on: {shield_filter.shield_cfg.as_dict()}, "
+            f"margin {shield_filter.margin} m"
+        )
+    else:
+        print("WARNING: --no-shield: the safety shield is OFF", file=sys.stderr, flush=True)
+    # --- end shield ---
     runner = MissionRunner(
         vehicle_link,
         policy,
@@ -291,7 +327,10 @@ def main(argv=None, subscribers=()) -> int:
         clock=Clock(args.time_scale),
         log=log,
         printer=say,
+        action_filter=shield_filter,  # shield (issue 13)
     )
+    if shield_filter is not None:  # shield (issue 13)
+        shield_filter.bind(log, runner.clock)
     if twin is not None and args.twin_stop:  # --- twin (issue 15): STOP = Ctrl-C's path ---
 
         def twin_stop():

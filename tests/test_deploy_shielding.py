@@ -1,0 +1,113 @@
+"""The shield on the vehicle (issue 13): the NumPy action filter, its log records, the
+report, and ``deploy.run`` flying a straight-ahead policy past an obstacle with it on."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from jaxrov import shield
+from jaxrov.deploy import report, run
+from jaxrov.deploy.log import MissionLog, read_log
+from jaxrov.deploy.loop import Decision
+from jaxrov.deploy.safety import ExitCode
+from jaxrov.deploy.shielding import ShieldFilter
+from jaxrov.imitation import save_constant_policy
+from jaxrov.task import CorridorConfig
+
+C = CorridorConfig()
+STRAIGHT = int(np.argmin(np.abs(np.asarray(C.action_angles_rad))))
+MISSION = {
+    "name": "shield-test",
+    "workspace_ned": [[0, 0], [0, 12], [14, 12], [14, 0]],
+    "gate_width_m": 6.0,
+    "obstacles": [{"ned": [6.0, 6.0], "radius_m": 1.0}],
+    "depth_m": 1.0,
+    "timeouts": {"heartbeat_wait_s": 5, "command_s": 5, "hold_max_s": 5, "max_duration_s": 30},
+    "sim": {"start_ned": [1, 6], "start_heading_deg": 0},
+}
+
+
+def _decision(pos, heading, action):
+    return Decision(np.zeros(3, np.float32), action, np.ones(7) / 7, 0.0, 0.0, 0.0,
+                    np.asarray(pos, np.float64), float(heading))  # fmt: skip
+
+
+def _filter(obstacles, radii, **kw):
+    records = []
+    log = MissionLog(None, subscribers=[records.append])
+    f = ShieldFilter(C, shield.ShieldConfig(), obstacles, radii, log=log, **kw)
+    return f, records
+
+
+def test_filter_keeps_safe_changes_unsafe_and_holds_without_a_safe_action(capsys):
+    # Open water in the middle of the default workspace: straight on is safe.
+    mid = np.asarray(C.workspace, np.float64).mean(axis=0)
+    far = np.array([[100.0, 100.0]], np.float32)
+    f, recs = _filter(far, np.array([0.5], np.float32))
+    assert f(_decision(mid, 0.0, STRAIGHT)) == STRAIGHT
+    assert recs[-1]["intervened"] is False and recs[-1]["shield_mask"] is None
+    # An obstacle dead ahead: the proposal is replaced by a safe one, as filter_action says.
+    obs = (mid + np.array([2.5, 0.0])).astype(np.float32)[None]
+    f, recs = _filter(obs, np.array([0.6], np.float32))
+    got = f(_decision(mid, 0.0, STRAIGHT))
+    want, intervened, any_safe = shield.filter_action(
+        C, shield.ShieldConfig(), np.int64(STRAIGHT), mid.astype(np.float32), np.float32(0.0),
+        obs, np.array([0.6], np.float32),
+    )  # fmt: skip
+    assert intervened and any_safe and got == int(want) != STRAIGHT
+    r = recs[-1]
+    assert r["kind"] == "shield" and r["policy_action"] == STRAIGHT and r["action"] == got
+    assert (
+        r["intervened"]
+        and r["any_safe"]
+        and r["shield_mask"][got]
+        and not r["shield_mask"][STRAIGHT]
+    )
+    # Boxed in: a ring of obstacles around the vehicle, no action safe -> None (hold).
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    ring = (mid + 1.2 * np.stack([np.cos(ang), np.sin(ang)], -1)).astype(np.float32)
+    f, recs = _filter(ring, np.full(12, 0.3, np.float32))
+    assert f(_decision(mid, 0.0, STRAIGHT)) is None
+    assert recs[-1]["any_safe"] is False and recs[-1]["action"] is None
+    assert "no safe action" in capsys.readouterr().err and f.no_safe == 1
+    with pytest.raises(ValueError, match="margin"):
+        ShieldFilter(C, shield.ShieldConfig(), ring, np.full(12, 0.3), margin_m=-1.0)
+
+
+def test_run_flies_a_straight_policy_around_an_obstacle_with_the_shield(tmp_path, capsys):
+    """Without the shield, straight ahead ends at the obstacle's hard stop (exit 8); with
+    it (the default) the vehicle is steered round (or stopped and held) and the mission
+    ends without a geofence stop, every intervention in the log and the report. (A
+    constant policy need not find the gate: the mission times out.) Time scale 3: at 10x
+    on a loaded machine a 50 ms shield decision is half a second of mission time late,
+    and the vehicle was seen to reach the hard stop.)"""
+    pol = save_constant_policy(tmp_path / "straight.npz", action=STRAIGHT)
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps(MISSION))
+    common = ["--sim", "--quiet", "--policy", pol, "--mission", str(m)]
+    rc_off = run.main(
+        common + ["--time-scale", "10", "--log", str(tmp_path / "off.jsonl"), "--no-shield"]
+    )
+    assert rc_off == ExitCode.OBSTACLE
+    assert "shield is OFF" in capsys.readouterr().err
+    log = tmp_path / "on.jsonl"
+    rc = run.main(common + ["--time-scale", "3", "--log", str(log)])
+    assert rc in (ExitCode.GATE_REACHED, ExitCode.MISSION_TIMEOUT), capsys.readouterr().err
+    recs = read_log(log)
+    sh = [r for r in recs if r["kind"] == "shield"]
+    dec = [r for r in recs if r["kind"] == "decision"]
+    assert len(sh) == len(dec) and any(r["intervened"] for r in sh)
+    assert all(d["action"] == s["action"] for d, s in zip(dec, sh, strict=True))
+    stats = report.summarise(recs)
+    assert stats["shield"]["interventions"] == sum(r["intervened"] for r in sh) > 0
+    assert stats["shield"]["no_safe_action"] == sum(not r["any_safe"] for r in sh)
+    assert report.main([str(log), "--out", str(tmp_path / "on.png")]) == 0
+    assert (tmp_path / "on.png").stat().st_size > 0
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))
