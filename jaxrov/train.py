@@ -57,6 +57,7 @@ from jaxrov.ppo import (
     make_train,
     seed_slice,
 )
+from jaxrov.shield import ShieldConfig
 
 
 class Checkpointer:
@@ -221,10 +222,17 @@ def make_env_config(env_overrides: dict) -> task.CorridorConfig:
     return dataclasses.replace(task.CorridorConfig(), **env_overrides)
 
 
-def cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: Sequence):
+def cached_trainer(
+    config: PPOConfig,
+    env_cfg: task.CorridorConfig,
+    devices: Sequence,
+    shield: ShieldConfig | None = None,
+):
     """``(env, env_params, trainer)`` for a run; runs that differ only in
     :data:`RUN_ONLY_FIELDS` and traced hyperparameters share one (the last four are kept):
-    give its ``init`` the run's :class:`HParams`, not the trainer config's defaults."""
+    give its ``init`` the run's :class:`HParams`, not the trainer config's defaults.
+    ``shield``: train with the safety shield's action mask
+    (:class:`jaxrov.env.ShieldedCorridorEnv`)."""
     devices = tuple(devices)
     same = {f: getattr(PPOConfig, f) for f in (*RUN_ONLY_FIELDS, *TRACED_FIELDS)}
     same["max_grad_norm"] = float(config.max_grad_norm > 0)
@@ -232,14 +240,22 @@ def cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: Seq
         dataclasses.replace(config, **same),
         env_cfg,
         devices,
+        shield,
     )
     if key not in _TRAINERS:
         if len(_TRAINERS) >= 4:  # bound the memory held by compiled programs
             _TRAINERS.pop(next(iter(_TRAINERS)))
-        env = env_mod.CorridorEnv(env_cfg, pool_size=config.pool_size)
+        env = _make_env(env_cfg, config.pool_size, shield)
         env_params = env.default_params
         _TRAINERS[key] = (env, env_params, make_train(config, env, env_params, list(devices)))
     return _TRAINERS[key]
+
+
+def _make_env(env_cfg, pool_size: int, shield: ShieldConfig | None):
+    """The training env: shielded (an ``action_mask`` PPO masks with) or plain."""
+    if shield is None:
+        return env_mod.CorridorEnv(env_cfg, pool_size=pool_size)
+    return env_mod.ShieldedCorridorEnv(env_cfg, pool_size=pool_size, shield=shield)
 
 
 class ResumeError(ValueError):
@@ -312,6 +328,7 @@ def train(
     stop_after_chunks: int | None = None,
     progress_fn: Callable[[int, dict], None] | None = None,
     sweep: dict | None = None,
+    shield: ShieldConfig | None = None,
 ) -> dict:
     """Run PPO end to end and write the run folder. Returns a dict with the run folder, the
     curves' summary and the greedy evaluation. ``resume``: a run folder to continue (its
@@ -320,7 +337,9 @@ def train(
     time-boxed job or Ctrl-C does; the run folder can then be resumed. ``progress_fn(env
     steps, metrics)`` is called after every chunk (default :func:`log_progress`).
     ``sweep``: ``{name: values}`` of :data:`jaxrov.ppo.HPARAM_FIELDS` (:mod:`jaxrov.sweep`):
-    the grid x ``num_seeds`` members in one program (a resumed run keeps its saved grid)."""
+    the grid x ``num_seeds`` members in one program (a resumed run keeps its saved grid).
+    ``shield``: mask the policy with the safety shield (``--shield``); recorded in
+    config.json and in ``policy.npz`` (meta ``shield``)."""
     env_overrides = dict(env_overrides or {})
     devices = list(devices if devices is not None else jax.devices())
     config.validate(len(devices))
@@ -338,6 +357,7 @@ def train(
         "minibatch_size": config.minibatch_size,
         "num_updates": config.num_updates,
         **({"sweep": {k: list(v) for k, v in sweep.items()}} if sweep else {}),
+        "shield": shield.as_dict() if shield is not None else None,
     }
 
     def write_config():
@@ -347,7 +367,7 @@ def train(
     if resume is None:
         write_config()
     t_start = time.time()
-    env, env_params, trainer = cached_trainer(config, env_cfg, devices)
+    env, env_params, trainer = cached_trainer(config, env_cfg, devices, shield)
     header = [*ROW_KEYS, *members.header(), *trainer.metric_names]
     hparams = HParams.create(config, members.points if sweep else None)
     ts = trainer.init(jax.random.PRNGKey(config.seed), hparams)
@@ -493,6 +513,7 @@ def _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupt
                 env_cfg,
                 obs_clip=config.obs_clip,
                 info=info,
+                shield=_shield_meta(trainer.env),
             )
         )
     if k_seeds > 1:
@@ -521,6 +542,12 @@ def _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupt
         "curves": summary,
         "greedy_eval": evals,
     }
+
+
+def _shield_meta(env) -> dict | None:
+    """The shield a policy was trained with, for ``policy.npz`` (None: unshielded)."""
+    shield = getattr(env, "shield", None)
+    return shield.as_dict() if shield is not None else None
 
 
 def _log_summary(result, config, train_s, compile_s, log):
@@ -611,7 +638,7 @@ def _finish_sweep(config, trainer, env_cfg, ts, rows, run_dir, done_updates, int
         export.save_policy(
             os.path.join(run_dir, rel), actor_layers(jax.device_get(params["actor"])),
             np.asarray(stats.mean), np.asarray(stats.var), env_cfg, obs_clip=config.obs_clip,
-            info=info,
+            info=info, shield=_shield_meta(trainer.env),
         )  # fmt: skip
         mine = [r for r in rows if r["member"] == m]
         member_rows.append({
@@ -746,6 +773,29 @@ def build_parser() -> argparse.ArgumentParser:
         "auto_cpu_devices; 2 on a 2-core CPU). No effect on an accelerator, or "
         "when XLA_FLAGS sets --xla_force_host_platform_device_count",
     )
+    # --- shield (issue 13) ---
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="mask the policy with the safety shield (jaxrov.shield): sample, log-probs, "
+        "entropy and KL over the shield's allowed actions; recorded in policy.npz",
+    )
+    p.add_argument(
+        "--shield-lookahead",
+        type=int,
+        default=None,
+        metavar="K",
+        help=f"shield look-ahead steps during training (default {TRAIN_SHIELD_LOOKAHEAD}: "
+        "with the hold-pattern backup it keeps the guarantee at a fraction of k=1's cost)",
+    )
+    p.add_argument(
+        "--shield-margin",
+        type=float,
+        default=None,
+        metavar="M",
+        help=f"shield clearance margin, metres (default {ShieldConfig().margin_m})",
+    )
+    # --- end shield ---
     g = p.add_argument_group("PPO hyperparameters (defaults: the 'default' preset)")
     defaults = PPOConfig()
     for f in dataclasses.fields(PPOConfig):
@@ -766,6 +816,26 @@ def build_parser() -> argparse.ArgumentParser:
         help_ = (_HELP[f.name] + " " if f.name in _HELP else "") + f"(default {d!r})"
         g.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, help=help_, **kw)
     return p
+
+
+#: The shield's look-ahead while training (``--shield-lookahead``): see the README's
+#: "Safety shield" section for the measured cost per update of k = 0 vs 1.
+TRAIN_SHIELD_LOOKAHEAD = 0
+
+
+def shield_from_args(args) -> ShieldConfig | None:
+    """The training shield from ``--shield``/``--shield-lookahead``/``--shield-margin``
+    (None without ``--shield``). Bad values: ValueError."""
+    if not args.shield:
+        if args.shield_lookahead is not None or args.shield_margin is not None:
+            raise ValueError("--shield-lookahead/--shield-margin need --shield")
+        return None
+    k = TRAIN_SHIELD_LOOKAHEAD if args.shield_lookahead is None else args.shield_lookahead
+    m = ShieldConfig().margin_m if args.shield_margin is None else args.shield_margin
+    try:
+        return ShieldConfig(lookahead_steps=k, margin_m=m)
+    except ValueError as e:
+        raise ValueError(f"--shield: {e}") from None
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -793,7 +863,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 and (tuple(v) if isinstance(v, tuple) else v)
                 != (tuple(base[k]) if isinstance(base[k], list) else base[k])
             }
-            if changed or env_overrides or args.preset != "default":
+            if changed or env_overrides or args.preset != "default" or args.shield:
                 raise ValueError(
                     "--resume continues a run with its saved configuration; only "
                     f"--total-steps may change (got {sorted(changed) or ''}"
@@ -804,10 +874,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
             base["hidden_sizes"] = tuple(base["hidden_sizes"])
             config = PPOConfig(**base)
             env_overrides = saved.get("env_overrides", {})
+            saved_shield = saved.get("shield")
+            shield = ShieldConfig.from_dict(saved_shield) if saved_shield else None
         else:
             config = make_config(args.preset, **given)
             if sweep:
                 config = sweep_mod.sweep_config(config, sweep)
+            shield = shield_from_args(args)
         make_env_config(env_overrides)
         config.validate()
         if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
@@ -829,6 +902,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             resume=args.resume,
             log=functools.partial(print, flush=True),
             sweep=sweep,
+            shield=shield,
         )
     except ResumeError as e:
         parser.error(str(e))
