@@ -38,8 +38,7 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
-from jaxrov import env as env_mod
-from jaxrov import export, rollout, task
+from jaxrov import distributed, export, rollout, task
 from jaxrov.devices import auto_cpu_devices, device_note, use_cpu_devices
 from jaxrov.networks import ActorLogits, actor_layers
 from jaxrov.ppo import PRESETS, PPOConfig, TrainState, make_config, make_train, seed_slice
@@ -54,10 +53,22 @@ class Checkpointer:
 
         self.ocp = ocp
         root = os.path.join(os.path.abspath(run_dir), "checkpoints")
-        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+
+        # With several processes both managers save the same steps: their barriers need
+        # distinct names (orbax keys them by step), else the second waits on the first's.
+        def mp(name):
+            return ocp.options.MultiprocessingOptions(barrier_sync_key_prefix=name)
+
+        opts = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, multiprocessing_options=mp("latest")
+        )
         self.latest = ocp.CheckpointManager(os.path.join(root, "latest"), options=opts)
         best_opts = ocp.CheckpointManagerOptions(
-            max_to_keep=1, create=True, best_fn=lambda m: m["arrival_success_mean"], best_mode="max"
+            max_to_keep=1,
+            create=True,
+            best_fn=lambda m: m["arrival_success_mean"],
+            best_mode="max",
+            multiprocessing_options=mp("best"),
         )
         self.best = ocp.CheckpointManager(os.path.join(root, "best"), options=best_opts)
 
@@ -214,6 +225,11 @@ def cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: Seq
         devices,
     )
     if key not in _TRAINERS:
+        # Imported here, not at the top: gymnax's import runs a JAX computation, which
+        # starts the backends, and the CLI must choose the devices (--cpu-devices,
+        # --distributed) before that.
+        from jaxrov import env as env_mod
+
         if len(_TRAINERS) >= 4:  # bound the memory held by compiled programs
             _TRAINERS.pop(next(iter(_TRAINERS)))
         env = env_mod.CorridorEnv(env_cfg, pool_size=config.pool_size)
@@ -253,13 +269,15 @@ def _restore(ckpt: Checkpointer, trainer, ts, run_dir: str, header, log) -> tupl
             f"start a new run. Orbax said: {str(e).strip().splitlines()[0]}"
         ) from e
     log(f"resumed {run_dir} at update {int(meta['update'])} ({int(meta['env_steps']):,} env steps)")
-    rows = [r for r in read_metrics(run_dir) if r["update"] < int(meta["update"])]
-    for name in ("metrics.jsonl", "metrics.csv"):
-        p = os.path.join(run_dir, name)
-        if os.path.exists(p):
-            os.remove(p)
-    if rows:
-        _write_metrics(run_dir, rows, header, first=True)
+    rows = []
+    if distributed.is_primary():  # the metric files are process 0's
+        rows = [r for r in read_metrics(run_dir) if r["update"] < int(meta["update"])]
+        for name in ("metrics.jsonl", "metrics.csv"):
+            p = os.path.join(run_dir, name)
+            if os.path.exists(p):
+                os.remove(p)
+        if rows:
+            _write_metrics(run_dir, rows, header, first=True)
     return trainer.place(ts), rows
 
 
@@ -302,19 +320,26 @@ def train(
     devices = list(devices if devices is not None else jax.devices())
     config.validate(len(devices))
     env_cfg = make_env_config(env_overrides)
-    run_dir = _run_dir(out, resume)
+    run_dir = _agree_run_dir(out, resume)
+    if resume is not None:
+        check_resume_processes(run_dir)
+    primary = distributed.is_primary()
+    log = log if primary else _no_log
     os.makedirs(run_dir, exist_ok=True)
     resolved = {
         "ppo": dataclasses.asdict(config),
         "env_overrides": env_overrides,
         "env": export.config_to_dict(env_cfg),
         "devices": [str(d) for d in devices],
+        "processes": jax.process_count(),
         "batch_size": config.batch_size,
         "minibatch_size": config.minibatch_size,
         "num_updates": config.num_updates,
     }
 
     def write_config():
+        if not primary:
+            return
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump(resolved, f, indent=2)
 
@@ -342,12 +367,17 @@ def train(
     best_success = ckpt.best_metric()
     t_loop = time.time()
     interrupted = False
+    multi = jax.process_count() > 1
+    stop_request = distributed.StopRequest() if multi else None
+    if stop_request:
+        stop_request.__enter__()
     while done_updates < total:
         t0 = time.time()
         try:
-            ts, metrics = trainer.run_chunk(ts, chunk_n)
-            metrics = jax.tree_util.tree_map(np.asarray, metrics)
+            ts, metrics = _run_chunk_checked(trainer, ts, chunk_n, run_dir)
         except KeyboardInterrupt:
+            if multi:  # a second Ctrl-C: the processes cannot agree on a checkpoint now
+                raise
             # The chunk in flight is lost; the state before it is still valid.
             log(f"interrupted: saving update {done_updates}; continue with --resume {run_dir}")
             interrupted = True
@@ -367,8 +397,9 @@ def train(
             for i in range(chunk_n)
             for s in range(k_seeds)
         ]
-        _write_metrics(run_dir, new_rows, header, first=not rows)
-        rows.extend(new_rows)
+        if primary:
+            _write_metrics(run_dir, new_rows, header, first=not rows)
+            rows.extend(new_rows)
         done_updates += chunk_n
         n_chunks += 1
         progress_fn(
@@ -381,6 +412,9 @@ def train(
         )
         succ = float(np.nanmean(metrics["arrival_success_mean"]))
         stop = stop_after_chunks is not None and n_chunks >= stop_after_chunks
+        if stop_request and stop_request.agreed() and not stop:
+            log(f"stop requested: saving update {done_updates}; continue with --resume {run_dir}")
+            stop = True
         if (
             (config.checkpoint_every and n_chunks % config.checkpoint_every == 0)
             or done_updates >= total
@@ -413,7 +447,14 @@ def train(
             None,
         )
     ckpt.close()
+    if stop_request:
+        stop_request.__exit__()
     train_s = time.time() - t_start
+    if multi:  # every process: the whole state as NumPy (a collective), for export
+        ts = distributed.host_copy(ts)
+    if not primary:  # process 0 evaluates and writes the files
+        steps = done_updates * config.batch_size
+        return {"run_dir": run_dir, "env_steps": steps, "state": ts, "interrupted": interrupted}
     result = _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupted, log)
     result.update(train_seconds=train_s, first_chunk_seconds=compile_s)
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
@@ -518,6 +559,124 @@ def _log_summary(result, config, train_s, compile_s, log):
     log(
         f"Run folder: {result['run_dir']} (policy.npz, metrics.jsonl/csv, training_curves.png, "
         "checkpoints/, config.json, summary.json)"
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Several processes (python -m jaxrov.ppo --distributed; jaxrov.distributed)
+# ---------------------------------------------------------------------------------------
+
+
+def _no_log(_msg: str) -> None:
+    """The log of processes other than 0: the run's lines come from process 0 only."""
+
+
+def _agree_run_dir(out: str | None, resume: str | None) -> str:
+    """:func:`_run_dir` decided by process 0 for every process: the default folder's name
+    holds the time, which processes need not read alike, and an existing run must stop all
+    of them, not only the one that looked first. The folder must be on a file system that
+    every process sees under the same path (orbax's multi-process checkpoints need it too)."""
+    if jax.process_count() == 1:
+        return _run_dir(out, resume)
+    answer = ""
+    if distributed.is_primary():
+        try:
+            answer = "ok:" + _run_dir(out, resume)
+        except FileExistsError as e:
+            answer = "exists:" + str(e)
+    answer = distributed.broadcast_text(answer)
+    kind, _, text = answer.partition(":")
+    if kind == "exists":
+        raise FileExistsError(text)
+    return text
+
+
+def check_resume_processes(run_dir: str) -> None:
+    """Refuse to resume ``run_dir`` with another number of processes than wrote it: every
+    process restores its own environment shards and random streams, so another process
+    count would not continue the same run. (Runs from before multi-process training hold
+    no count: one process.)"""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        saved = json.load(f).get("processes", 1)
+    if saved != jax.process_count():
+        how = (
+            f"python -m jaxrov.launch -n {saved} -- python -m jaxrov.ppo --distributed "
+            f"--resume {run_dir}"
+            if saved > 1
+            else f"python -m jaxrov.ppo --resume {run_dir} (without --distributed)"
+        )
+        raise ResumeError(
+            f"--resume {run_dir}: the run was trained by {saved} process(es), this one has "
+            f"{jax.process_count()}; resume it with the same number of processes: {how}"
+        )
+
+
+def _run_chunk_checked(trainer, ts, chunk_n: int, run_dir: str):
+    """``trainer.run_chunk`` and its metrics on the host; with several processes a failed
+    collective (a peer that died) becomes :class:`jaxrov.distributed.PeerLost`."""
+    try:
+        ts, metrics = trainer.run_chunk(ts, chunk_n)
+        return ts, jax.tree_util.tree_map(np.asarray, metrics)
+    except jax.errors.JaxRuntimeError as e:
+        if jax.process_count() == 1:
+            raise
+        raise distributed.PeerLost(distributed.peer_lost_message(e, run_dir)) from e
+
+
+def add_distributed_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "several processes (jax.distributed; python -m jaxrov.launch starts them on one host)"
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a multi-process run: one global mesh over every process's devices. "
+        "Without the three flags below: JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+        "JAX_PROCESS_ID, else SLURM / Open MPI detection",
+    )
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service")  # fmt: skip
+    g.add_argument("--num-processes", type=_parse_int, default=None, metavar="N")
+    g.add_argument("--process-id", type=_parse_int, default=None, metavar="I")
+    g.add_argument("--heartbeat-timeout", type=_parse_int, default=10, metavar="S",
+                   help="seconds without heartbeats after which a process counts as dead "
+                   "and the others stop")  # fmt: skip
+
+
+def start_distributed(args, config: PPOConfig) -> None:
+    """Join the runtime before JAX's first computation (``--distributed``). On CPU each
+    process gets ``--cpu-devices`` devices (auto: 1; start one process per core)."""
+    if not args.distributed:
+        if args.coordinator or args.num_processes is not None or args.process_id is not None:
+            raise ValueError("--coordinator, --num-processes and --process-id need --distributed")
+        return
+    cpu = None
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        cpu = 1 if args.cpu_devices == "auto" else args.cpu_devices
+    distributed.init_distributed(
+        args.coordinator,
+        args.num_processes,
+        args.process_id,
+        cpu_devices=cpu,
+        heartbeat_timeout_s=args.heartbeat_timeout,
+    )
+
+
+def _exit_distributed(e: BaseException) -> None:
+    """End a multi-process run's process on an error without JAX's shutdown barrier,
+    which would wait for the other processes and then abort."""
+    if isinstance(e, distributed.PeerLost):
+        distributed.exit_now(str(e))
+    import traceback
+
+    traceback.print_exc()
+    distributed.exit_now(
+        f"process {jax.process_index()}: stopped by the error above; the other processes stop "
+        "when their next collective fails",
+        1,
     )
 
 
@@ -631,6 +790,7 @@ def build_parser() -> argparse.ArgumentParser:
             kw = dict(type=str)
         help_ = (_HELP[f.name] + " " if f.name in _HELP else "") + f"(default {d!r})"
         g.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, help=help_, **kw)
+    add_distributed_args(p)
     return p
 
 
@@ -673,7 +833,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
             config = make_config(args.preset, **given)
         make_env_config(env_overrides)
         config.validate()
-        if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        start_distributed(args, config)
+        if not args.distributed and (
+            "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
+        ):
             want = auto_cpu_devices(config) if args.cpu_devices == "auto" else args.cpu_devices
             got = use_cpu_devices(want)
             if args.cpu_devices != "auto" and got != want:
@@ -682,6 +845,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     "device(s); it can only be set before JAX's first computation"
                 )
         config.validate(len(jax.devices()))
+        if args.resume is not None:
+            check_resume_processes(args.resume)  # before anything compiles
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     try:
@@ -692,8 +857,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
             resume=args.resume,
             log=functools.partial(print, flush=True),
         )
-    except ResumeError as e:
+    except (ResumeError, FileExistsError) as e:
         parser.error(str(e))
+    except Exception as e:
+        if jax.process_count() > 1:
+            _exit_distributed(e)
+        raise
 
 
 if __name__ == "__main__":
