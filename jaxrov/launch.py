@@ -10,7 +10,9 @@ that lines arrive as they are printed), and streams every line of their output p
 with ``[i]`` (stdout to stdout, stderr to stderr). Ctrl-C and SIGTERM are forwarded to every
 process (the trainer then saves a checkpoint at the same update on all of them and stops);
 when one process fails, the others get SIGTERM, then SIGKILL after ``--grace`` seconds. The
-launcher's exit status is the worst of the processes' (a signal ``s`` counts as ``128 + s``).
+launcher's exit status is the worst of the processes' (a signal ``s`` counts as ``128 + s``),
+leaving out those it stopped itself because another had failed (their SIGTERM is not the
+cause).
 
     python -m jaxrov.launch -n 2 -- python -m jaxrov.ppo --distributed --num-envs 2048
 
@@ -96,7 +98,7 @@ def launch(
             stderr.write(f"[launch] {msg}\n")
             stderr.flush()
 
-    procs, pumps = [], []
+    procs, pumps, stopped = [], [], set()
     for i in range(n):
         # Each process in its own session: a terminal's Ctrl-C reaches the launcher only,
         # which forwards it once to every process (a second one would abort them).
@@ -141,6 +143,7 @@ def launch(
             if failed and kill_at is None:
                 i = failed[0]
                 say(f"process {i} failed ({_describe(codes[i])}); stopping the others")
+                stopped.update(j for j, c in enumerate(codes) if c is None)
                 signal_all(signal.SIGTERM)
                 kill_at = time.monotonic() + grace_s
             if kill_at is not None and time.monotonic() > kill_at:
@@ -157,7 +160,8 @@ def launch(
     statuses = [exit_code(p.returncode) for p in procs]
     if any(statuses):
         say("exit statuses: " + ", ".join(f"[{i}] {c}" for i, c in enumerate(statuses)))
-    return max(statuses)
+    causes = [c for i, c in enumerate(statuses) if i not in stopped]
+    return max(causes or statuses)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
