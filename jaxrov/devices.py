@@ -23,6 +23,7 @@ import numpy as np
 
 ENV_SHARD_AXIS = "env_shards"  # environments split across devices
 NET_AXIS = "networks"  # with parallel "networks": 0 actor, 1 critic
+MEMBER_AXIS = "members"  # the state's leading (seed) axis split across device groups
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +33,7 @@ class DeviceLayout:
 
     n_net: int = 1
     n_shard: int = 1
+    n_member: int = 1  # groups of devices, each with its share of the seeds (no collective)
 
     def pmean(self, x):
         """Mean over the environment shards."""
@@ -77,7 +79,11 @@ def shard_run(
     static) and ``place(state)``, which puts a state (e.g. restored from a checkpoint)
     where ``run_chunk`` expects it. With several devices the state's ``env_state`` and
     ``obs`` (axis 1, after the seed axis) are split across the environment shards and the
-    rest is replicated; metrics come back replicated."""
+    rest is replicated; metrics come back replicated. With ``layout.n_member`` > 1 the
+    mesh gets a third axis (:data:`MEMBER_AXIS`, outermost, so that on several processes a
+    group is one process's devices when the counts allow) and every leaf's leading (seed)
+    axis is split across it, metrics' too (``(updates, seeds)``); the update's collectives
+    name only the other two axes, so each group trains its own seeds."""
     devices = list(devices)
     if len(devices) == 1:
         run_chunk = jax.jit(chunk, static_argnums=1)
@@ -90,15 +96,17 @@ def shard_run(
         return run_chunk, place
 
     mesh = jax.sharding.Mesh(
-        np.asarray(devices).reshape(layout.n_net, layout.n_shard), (NET_AXIS, ENV_SHARD_AXIS)
+        np.asarray(devices).reshape(layout.n_member, layout.n_net, layout.n_shard),
+        (MEMBER_AXIS, NET_AXIS, ENV_SHARD_AXIS),
     )
     P = jax.sharding.PartitionSpec
+    member = MEMBER_AXIS if layout.n_member > 1 else None  # None: replicated, as before
 
     def specs(ts):
-        rep = jax.tree_util.tree_map(lambda _: P(), ts)
-        return rep.replace(
-            env_state=jax.tree_util.tree_map(lambda _: P(None, ENV_SHARD_AXIS), ts.env_state),
-            obs=P(None, ENV_SHARD_AXIS),
+        lead = jax.tree_util.tree_map(lambda x: P(member) if member and x.ndim else P(), ts)
+        return lead.replace(
+            env_state=jax.tree_util.tree_map(lambda _: P(member, ENV_SHARD_AXIS), ts.env_state),
+            obs=P(member, ENV_SHARD_AXIS),
         )
 
     def place(ts):
@@ -112,7 +120,7 @@ def shard_run(
             lambda s: chunk(s, num_updates),
             mesh=mesh,
             in_specs=(specs(ts),),
-            out_specs=(specs(ts), P()),
+            out_specs=(specs(ts), P(None, member)),
             check_vma=False,
         )
         return f(ts)

@@ -36,7 +36,9 @@ What it does beyond PureJaxRL:
   and averages gradients (the update equals the one-device update on the whole batch);
   ``parallel="networks"`` (the paper preset) steps the actor and the critic at once on two
   halves of the devices, which makes two CPU cores useful for 450 small sequential steps.
-* **Several seeds** (``num_seeds``): independent runs ``vmap``-ed in one program.
+* **Several seeds** (``num_seeds``): independent runs ``vmap``-ed in one program; with
+  ``member_shards`` M they are split across M groups of the devices (``num_seeds / M``
+  each), e.g. one group per process of a multi-process run.
 """
 
 from __future__ import annotations
@@ -68,7 +70,8 @@ from jaxrov.networks import (
 
 
 _POSITIVE_INTS = ("num_envs", "num_steps", "total_steps", "update_epochs", "num_minibatches")
-_POSITIVE_INTS += ("num_seeds", "updates_per_chunk", "keep_checkpoints", "eval_layouts")
+_POSITIVE_INTS += ("num_seeds", "member_shards", "updates_per_chunk", "keep_checkpoints")
+_POSITIVE_INTS += ("eval_layouts",)
 
 
 def _is_int(v) -> bool:
@@ -116,6 +119,9 @@ class PPOConfig:
     # run
     seed: int = 0
     num_seeds: int = 1
+    # the seeds (the state's leading, vmapped axis) split across this many groups of the
+    # devices; each group splits its environments (or networks) within itself
+    member_shards: int = 1
     updates_per_chunk: int = 10  # updates scanned in one jitted call (at most the run)
     checkpoint_every: int = 5  # chunks between checkpoints (0: only at the end)
     keep_checkpoints: int = 3
@@ -132,7 +138,9 @@ class PPOConfig:
         return self.batch_size // self.num_minibatches
 
     def device_split(self, num_devices: int) -> tuple[int, int]:
-        """``(network groups, environment shards)`` for ``num_devices`` devices."""
+        """``(network groups, environment shards)`` for ``num_devices`` devices (within each
+        of the ``member_shards`` groups of them)."""
+        num_devices = max(1, num_devices // max(1, self.member_shards))
         if self.parallel == "networks" and num_devices > 1:
             return 2, num_devices // 2
         return 1, num_devices
@@ -171,12 +179,25 @@ class PPOConfig:
         hs = self.hidden_sizes
         if not hs or not all(isinstance(h, int) and h > 0 for h in hs):
             errors.append(f"hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
+        ms = self.member_shards
+        per_group = num_devices // ms if _is_int(ms) and ms > 0 else num_devices
+        if _is_int(ms) and ms > 0 and _is_int(self.num_seeds) and self.num_seeds % ms:
+            errors.append(
+                f"num_seeds {self.num_seeds} is not divisible by member_shards {ms} (each "
+                "group of devices runs the same number of seeds)"
+            )
+        elif _is_int(ms) and ms > 0 and num_devices % ms:
+            errors.append(
+                f"member_shards {ms} does not divide the {num_devices} device(s) (each "
+                "group of seeds gets the same number of devices)"
+            )
         if self.parallel not in ("envs", "networks"):
             errors.append(f"parallel must be 'envs' or 'networks', got {self.parallel!r}")
-        elif self.parallel == "networks" and num_devices > 1 and num_devices % 2:
+        elif self.parallel == "networks" and per_group > 1 and per_group % 2:
             errors.append(
                 f"parallel 'networks' needs an even number of devices (the actor on "
-                f"one half, the critic on the other), got {num_devices}"
+                f"one half, the critic on the other), got {per_group}"
+                + (" per group of seeds" if per_group != num_devices else "")
             )
         if not errors:
             _, shards = self.device_split(num_devices)
@@ -186,7 +207,7 @@ class PPOConfig:
                     "devices it is split across"
                     + (
                         " (parallel 'networks' splits them within each half of the devices)"
-                        if shards != num_devices
+                        if shards != per_group
                         else ""
                     )
                 )
@@ -452,7 +473,7 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
     devices = list(devices if devices is not None else jax.devices())
     n_dev = len(devices)
     config.validate(n_dev)
-    lay = DeviceLayout(*config.device_split(n_dev))
+    lay = DeviceLayout(*config.device_split(n_dev), n_member=config.member_shards)
     num_actions = int(env.action_space(env_params).n)
     (obs_size,) = env.observation_space(env_params).shape
     outcome_metrics = dict(getattr(env, "outcome_metrics", {}))

@@ -355,7 +355,7 @@ def train(
         ts, rows = _restore(ckpt, trainer, ts, run_dir, header, log)
         write_config()  # only once the run is known to continue (a new total_steps)
 
-    done_updates = int(np.asarray(ts.update_step).reshape(-1)[0])
+    done_updates = _local_update_step(ts)
     total, k_seeds, chunk_n = config.num_updates, config.num_seeds, config.updates_per_chunk
     progress_fn = progress_fn or log_progress(log, total * config.batch_size, t_start)
     log(
@@ -614,11 +614,23 @@ def check_resume_processes(run_dir: str) -> None:
         )
 
 
+def _local_update_step(ts) -> int:
+    """The update count, read from this process's first shard (the seeds may be split
+    across processes, ``member_shards``; they all count alike)."""
+    x = ts.update_step
+    if isinstance(x, jax.Array):
+        x = x.addressable_shards[0].data
+    return int(np.asarray(x).reshape(-1)[0])
+
+
 def _run_chunk_checked(trainer, ts, chunk_n: int, run_dir: str):
-    """``trainer.run_chunk`` and its metrics on the host; with several processes a failed
-    collective (a peer that died) becomes :class:`jaxrov.distributed.PeerLost`."""
+    """``trainer.run_chunk`` and its metrics on the host (every seed's, also those other
+    processes train); with several processes a failed collective (a peer that died)
+    becomes :class:`jaxrov.distributed.PeerLost`."""
     try:
         ts, metrics = trainer.run_chunk(ts, chunk_n)
+        if jax.process_count() > 1:
+            return ts, distributed.host_copy(metrics)
         return ts, jax.tree_util.tree_map(np.asarray, metrics)
     except jax.errors.JaxRuntimeError as e:
         if jax.process_count() == 1:

@@ -264,3 +264,49 @@ def test_init_distributed_rejects_bad_settings(monkeypatch):
         distributed.init_distributed("127.0.0.1:1234", 2, 2)
     with pytest.raises(ValueError, match="expected HOST:PORT"):
         distributed.init_distributed("localhost", 2, 0)
+
+
+def test_seeds_split_across_device_groups_equal_the_vmapped_seeds():
+    """member_shards 2: each device (a process, in a multi-process run) trains its own half
+    of the seeds; the seeds' metrics and weights are those of all seeds on one device."""
+    code = textwrap.dedent("""
+        import jax, numpy as np
+        from jaxrov import env as env_mod, ppo
+        devs = jax.devices()
+        assert len(devs) == 2
+        env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=128)
+
+        def run(devices, **kw):
+            cfg = ppo.make_config(num_envs=8, num_steps=8, total_steps=128, hidden_sizes=(16,),
+                                  num_minibatches=2, update_epochs=2, updates_per_chunk=2,
+                                  num_seeds=2, **kw)
+            tr = ppo.make_train(cfg, env, env.default_params, devices)
+            ts, m = tr.run_chunk(tr.init(jax.random.PRNGKey(0)), 2)
+            return ts, m
+
+        ts, m = run(devs, member_shards=2)
+        leaf = jax.tree_util.tree_leaves(ts.params)[0]
+        assert [s.data.shape[0] for s in leaf.addressable_shards] == [1, 1]  # a seed each
+        assert m["policy_loss"].shape == (2, 2)
+        ref_ts, ref_m = run(devs[:1])
+        for k in m:
+            np.testing.assert_allclose(m[k], ref_m[k], rtol=2e-4, atol=2e-6, err_msg=k)
+        for x, y in zip(jax.tree_util.tree_leaves(jax.device_get(ts.params)),
+                        jax.tree_util.tree_leaves(jax.device_get(ref_ts.params))):
+            np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-6)
+        for bad in (dict(num_seeds=3, member_shards=2), dict(member_shards=3)):
+            try:
+                ppo.make_config(num_envs=8, **bad).validate(2)
+                raise SystemExit(f"accepted {bad}")
+            except ValueError as e:
+                assert "member_shards" in str(e), e
+        print("OK")
+    """)
+    p = subprocess.run(
+        [sys.executable, "-c", code],
+        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
