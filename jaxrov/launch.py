@@ -40,8 +40,12 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def process_env(i: int, n: int, coordinator: str, base: dict | None = None) -> dict:
-    """The environment of process ``i`` of ``n``."""
+def process_env(
+    i: int, n: int, coordinator: str, base: dict | None = None, one_device_each: bool = False
+) -> dict:
+    """The environment of process ``i`` of ``n``. ``one_device_each``: process ``i`` uses
+    accelerator ``i`` only (``JAX_LOCAL_DEVICE_IDS``, read by ``jax.distributed``), the
+    usual layout for N GPUs of one node."""
     env = dict(os.environ if base is None else base)
     env.update(
         JAX_COORDINATOR_ADDRESS=coordinator,
@@ -49,6 +53,8 @@ def process_env(i: int, n: int, coordinator: str, base: dict | None = None) -> d
         JAX_PROCESS_ID=str(i),
         PYTHONUNBUFFERED="1",
     )
+    if one_device_each:
+        env["JAX_LOCAL_DEVICE_IDS"] = str(i)
     return env
 
 
@@ -80,6 +86,7 @@ def launch(
     host: str = "127.0.0.1",
     port: int | None = None,
     grace_s: float = 10.0,
+    one_device_each: bool = False,
     stdout=None,
     stderr=None,
 ) -> int:
@@ -104,7 +111,7 @@ def launch(
         # which forwards it once to every process (a second one would abort them).
         p = subprocess.Popen(
             list(command),
-            env=process_env(i, n, coordinator),
+            env=process_env(i, n, coordinator, one_device_each=one_device_each),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -183,12 +190,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--grace", type=float, default=10.0, metavar="S",
         help="seconds between SIGTERM and SIGKILL for the others when one process fails",
     )  # fmt: skip
+    p.add_argument(
+        "--one-device-each", action="store_true",
+        help="process i uses GPU i only (JAX_LOCAL_DEVICE_IDS=i): N GPUs of one node",
+    )  # fmt: skip
     args = p.parse_args(own)
     if not command:
         p.error("no command after '--': python -m jaxrov.launch -n N -- COMMAND ...")
     if args.num_processes < 1:
         p.error(f"-n must be >= 1, got {args.num_processes}")
-    return launch(command, args.num_processes, args.host, args.port, args.grace)
+    return launch(
+        command, args.num_processes, args.host, args.port, args.grace, args.one_device_each
+    )
 
 
 if __name__ == "__main__":

@@ -253,6 +253,9 @@ def test_launcher_usage_errors():
                        text=True, timeout=30, env=_env())  # fmt: skip
     assert p.returncode == 2 and "no command after '--'" in p.stderr
     assert launch.exit_code(-9) == 137 and launch.exit_code(3) == 3
+    env = launch.process_env(1, 2, "127.0.0.1:5", {}, one_device_each=True)
+    assert env["JAX_LOCAL_DEVICE_IDS"] == "1" and env["JAX_PROCESS_ID"] == "1"
+    assert "JAX_LOCAL_DEVICE_IDS" not in launch.process_env(1, 2, "127.0.0.1:5", {})
 
 
 def test_init_distributed_rejects_bad_settings(monkeypatch):
