@@ -24,17 +24,18 @@ import numpy as np
 
 
 def _chunk_rates(run_dir: str) -> list[float]:
+    """Each chunk's steps/s (its rows share it), without the first (compilation)."""
+    chunk = json.load(open(os.path.join(run_dir, "config.json")))["ppo"]["updates_per_chunk"]
     rows = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
-    per_chunk = {}
+    rates = {}
     for r in rows:
-        per_chunk.setdefault(r["steps_per_s"], r["update"])
-    # one steps_per_s value per chunk, in order; the first includes the compilation
-    rates = [rate for rate, _ in sorted(per_chunk.items(), key=lambda kv: kv[1])]
-    return rates[1:]
+        rates.setdefault(r["update"] // chunk, r["steps_per_s"])
+    return [rates[k] for k in sorted(rates)][1:]
 
 
 def allreduce_bytes(preset: str, **overrides) -> dict:
-    """Bytes one PPO update all-reduces across the environment shards (float32)."""
+    """Bytes one PPO update all-reduces across the environment shards (float32), for
+    ``parallel="envs"`` (with "networks" each half all-reduces its own network only)."""
     from jaxrov import ppo
 
     cfg = ppo.make_config(preset, **overrides)
@@ -69,8 +70,9 @@ def main(argv=None):
             for name in results:
                 out = os.path.join(tmp, f"{r}-{name[0]}")
                 if name.startswith("2"):
-                    cmd = [py, "-m", "jaxrov.launch", "-n", "2", "--", py, "-m", "jaxrov.ppo",
-                           "--distributed", "--cpu-devices", "1", "--out", out, *common]  # fmt: skip
+                    launcher = [py, "-m", "jaxrov.launch", "-n", "2", "--"]
+                    cmd = [*launcher, py, "-m", "jaxrov.ppo", "--distributed",
+                           "--cpu-devices", "1", "--out", out, *common]  # fmt: skip
                 else:
                     cmd = [py, "-m", "jaxrov.ppo", "--cpu-devices", "2", "--out", out, *common]
                 load0 = os.getloadavg()[0]

@@ -58,7 +58,7 @@ def init_distributed(
     process_id: int | None = None,
     cpu_devices: int | None = None,
     heartbeat_timeout_s: int = 10,
-    init_timeout_s: int = 60,
+    init_timeout_s: int = 300,
 ) -> None:
     """Join the multi-controller runtime (``jax.distributed.initialize``); call it before
     JAX's first computation. Arguments left ``None`` come from :data:`DIST_ENV`; what is

@@ -315,7 +315,11 @@ def train(
     saved configuration is used; ``config`` may only raise ``total_steps``).
     ``stop_after_chunks``: stop (with a checkpoint) after that many chunks in this call, as a
     time-boxed job or Ctrl-C does; the run folder can then be resumed. ``progress_fn(env
-    steps, metrics)`` is called after every chunk (default :func:`log_progress`)."""
+    steps, metrics)`` is called after every chunk (default :func:`log_progress`).
+
+    In a multi-process run (:mod:`jaxrov.distributed`) every process calls this with the
+    same arguments; process 0 logs and writes the files and returns the full result, the
+    others return ``run_dir``, ``env_steps``, ``state`` (NumPy, whole) and ``interrupted``."""
     env_overrides = dict(env_overrides or {})
     devices = list(devices if devices is not None else jax.devices())
     config.validate(len(devices))
