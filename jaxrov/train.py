@@ -622,8 +622,8 @@ def _local_update_step(ts) -> int:
     """The update count, read from this process's first shard (the seeds may be split
     across processes, ``member_shards``; they all count alike)."""
     x = ts.update_step
-    if isinstance(x, jax.Array):
-        x = x.addressable_shards[0].data
+    if isinstance(x, jax.Array) and not (x.is_fully_addressable or x.is_fully_replicated):
+        x = x.addressable_data(0)
     return int(np.asarray(x).reshape(-1)[0])
 
 
