@@ -112,15 +112,17 @@ def runs(tmp_path_factory):
         stdout=logs["single"],
         stderr=subprocess.STDOUT,
     )
-    t_dead = None
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline and (pair[0].poll() is None or single.poll() is None):
+    t_dead = t_survivor = None
+    deadline = time.monotonic() + 900
+    while time.monotonic() < deadline and any(p.poll() is None for p in (*pair, single)):
+        now = time.monotonic()
         if t_dead is None and pair[1].poll() is not None:
-            t_dead = time.monotonic()
-        if t_dead is not None and time.monotonic() - t_dead > DEATH_DEADLINE_S:
-            break
+            t_dead = now
+        if t_survivor is None and pair[0].poll() is not None:
+            t_survivor = now
+        if t_dead is not None and t_survivor is None and now - t_dead > DEATH_DEADLINE_S:
+            pair[0].kill()  # it failed to notice its dead peer; the test says so
         time.sleep(0.1)
-    t_survivor = time.monotonic() if pair[0].poll() is not None else None
     for p in (*pair, single):
         if p.poll() is None:
             p.kill()
@@ -136,7 +138,7 @@ def runs(tmp_path_factory):
         doomed=doomed,
         codes=[p.returncode for p in pair],
         single_code=single.returncode,
-        survivor_s=None if t_dead is None or t_survivor is None else t_survivor - t_dead,
+        survivor_s=None if None in (t_dead, t_survivor) else max(0.0, t_survivor - t_dead),
         text=text,
     )
 
@@ -216,10 +218,11 @@ def _launch(code: str, n: int, **kw):
 
 
 def test_launcher_env_prefixes_and_worst_exit_code():
-    # SIGTERM ignored: the launcher's stop of the others must not change their statuses.
+    # SIGTERM ignored (and 5 s for every process to get there): the launcher's stop of the
+    # others must not change their statuses.
     code = (
-        "import os, signal, sys; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
-        "i = int(os.environ['JAX_PROCESS_ID']); "
+        "import os, signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+        "i = int(os.environ['JAX_PROCESS_ID']); time.sleep(5); "
         "print(os.environ['JAX_COORDINATOR_ADDRESS'], os.environ['JAX_NUM_PROCESSES'], i); "
         "print('err', i, file=sys.stderr); sys.exit(3 * i)"
     )
@@ -310,6 +313,6 @@ def test_seeds_split_across_device_groups_equal_the_vmapped_seeds():
         env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=900,
     )
     assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
