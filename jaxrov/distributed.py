@@ -22,6 +22,7 @@ takes the very code path it took before.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -99,6 +100,19 @@ def init_distributed(
         ) from e
 
 
+@contextlib.contextmanager
+def _peer_check():
+    """A failed collective (JAX raises ``JaxRuntimeError``, or ``ValueError`` from
+    ``multihost_utils``: "Gloo AllGather failed ... Connection reset by peer") as
+    :class:`PeerLost`."""
+    try:
+        yield
+    except (jax.errors.JaxRuntimeError, ValueError) as e:
+        if "gloo" in str(e).lower() or isinstance(e, jax.errors.JaxRuntimeError):
+            raise PeerLost(peer_lost_message(e, None)) from e
+        raise
+
+
 def is_primary() -> bool:
     """Whether this process writes the run's files and logs (process 0)."""
     return jax.process_index() == 0
@@ -113,7 +127,8 @@ def broadcast_text(text: str, max_bytes: int = 4096) -> str:
     raw = text.encode()[:max_bytes] if is_primary() else b""
     buf = np.zeros(max_bytes + 1, np.uint8)  # + 1: a zero terminator always fits
     buf[: len(raw)] = np.frombuffer(raw, np.uint8)
-    out = np.asarray(multihost_utils.broadcast_one_to_all(buf))
+    with _peer_check():
+        out = np.asarray(multihost_utils.broadcast_one_to_all(buf))
     return bytes(out[: int(np.argmin(out))]).decode()
 
 
@@ -123,7 +138,8 @@ def agree_max(value: int) -> int:
         return int(value)
     from jax.experimental import multihost_utils
 
-    return int(np.max(multihost_utils.process_allgather(np.int32(value))))
+    with _peer_check():
+        return int(np.max(multihost_utils.process_allgather(np.int32(value))))
 
 
 def host_copy(tree):
@@ -133,7 +149,8 @@ def host_copy(tree):
         return jax.device_get(tree)
     from jax.experimental import multihost_utils
 
-    return multihost_utils.process_allgather(tree, tiled=True)
+    with _peer_check():
+        return multihost_utils.process_allgather(tree, tiled=True)
 
 
 class StopRequest:

@@ -167,7 +167,9 @@ def launch(
     statuses = [exit_code(p.returncode) for p in procs]
     if any(statuses):
         say("exit statuses: " + ", ".join(f"[{i}] {c}" for i, c in enumerate(statuses)))
-    causes = [c for i, c in enumerate(statuses) if i not in stopped]
+    # a process the launcher stopped counts unless it died of that stop (SIGTERM / SIGKILL)
+    ours = (128 + signal.SIGTERM, 128 + signal.SIGKILL)
+    causes = [c for i, c in enumerate(statuses) if i not in stopped or c not in ours]
     return max(causes or statuses)
 
 
