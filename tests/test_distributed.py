@@ -123,6 +123,9 @@ def runs(tmp_path_factory):
         if t_dead is not None and t_survivor is None and now - t_dead > DEATH_DEADLINE_S:
             pair[0].kill()  # it failed to notice its dead peer; the test says so
         time.sleep(0.1)
+    now = time.monotonic()  # both may have ended within the last sleep
+    t_dead = now if t_dead is None and pair[1].poll() is not None else t_dead
+    t_survivor = now if t_survivor is None and pair[0].poll() is not None else t_survivor
     for p in (*pair, single):
         if p.poll() is None:
             p.kill()
