@@ -42,8 +42,7 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
-from jaxrov import env as env_mod
-from jaxrov import export, rollout, task
+from jaxrov import distributed, export, rollout, task
 from jaxrov import sweep as sweep_mod
 from jaxrov.devices import auto_cpu_devices, device_note, use_cpu_devices
 from jaxrov.networks import ActorLogits, actor_layers
@@ -69,10 +68,22 @@ class Checkpointer:
 
         self.ocp = ocp
         root = os.path.join(os.path.abspath(run_dir), "checkpoints")
-        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+
+        # With several processes both managers save the same steps: their barriers need
+        # distinct names (orbax keys them by step), else the second waits on the first's.
+        def mp(name):
+            return ocp.options.MultiprocessingOptions(barrier_sync_key_prefix=name)
+
+        opts = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, multiprocessing_options=mp("latest")
+        )
         self.latest = ocp.CheckpointManager(os.path.join(root, "latest"), options=opts)
         best_opts = ocp.CheckpointManagerOptions(
-            max_to_keep=1, create=True, best_fn=lambda m: m["arrival_success_mean"], best_mode="max"
+            max_to_keep=1,
+            create=True,
+            best_fn=lambda m: m["arrival_success_mean"],
+            best_mode="max",
+            multiprocessing_options=mp("best"),
         )
         self.best = ocp.CheckpointManager(os.path.join(root, "best"), options=best_opts)
 
@@ -253,6 +264,11 @@ def cached_trainer(
 
 def _make_env(env_cfg, pool_size: int, shield: ShieldConfig | None):
     """The training env: shielded (an ``action_mask`` PPO masks with) or plain."""
+    # Imported here, not at the top: gymnax's import runs a JAX computation, which starts
+    # the backends, and the CLI must choose the devices (--cpu-devices, --distributed)
+    # before that.
+    from jaxrov import env as env_mod
+
     if shield is None:
         return env_mod.CorridorEnv(env_cfg, pool_size=pool_size)
     return env_mod.ShieldedCorridorEnv(env_cfg, pool_size=pool_size, shield=shield)
@@ -289,13 +305,15 @@ def _restore(ckpt: Checkpointer, trainer, ts, run_dir: str, header, log) -> tupl
             f"start a new run. Orbax said: {str(e).strip().splitlines()[0]}"
         ) from e
     log(f"resumed {run_dir} at update {int(meta['update'])} ({int(meta['env_steps']):,} env steps)")
-    rows = [r for r in read_metrics(run_dir) if r["update"] < int(meta["update"])]
-    for name in ("metrics.jsonl", "metrics.csv"):
-        p = os.path.join(run_dir, name)
-        if os.path.exists(p):
-            os.remove(p)
-    if rows:
-        _write_metrics(run_dir, rows, header, first=True)
+    rows = []
+    if distributed.is_primary():  # the metric files are process 0's
+        rows = [r for r in read_metrics(run_dir) if r["update"] < int(meta["update"])]
+        for name in ("metrics.jsonl", "metrics.csv"):
+            p = os.path.join(run_dir, name)
+            if os.path.exists(p):
+                os.remove(p)
+        if rows:
+            _write_metrics(run_dir, rows, header, first=True)
     return trainer.place(ts), rows
 
 
@@ -339,12 +357,20 @@ def train(
     ``sweep``: ``{name: values}`` of :data:`jaxrov.ppo.HPARAM_FIELDS` (:mod:`jaxrov.sweep`):
     the grid x ``num_seeds`` members in one program (a resumed run keeps its saved grid).
     ``shield``: mask the policy with the safety shield (``--shield``); recorded in
-    config.json and in ``policy.npz`` (meta ``shield``)."""
+    config.json and in ``policy.npz`` (meta ``shield``).
+
+    In a multi-process run (:mod:`jaxrov.distributed`) every process calls this with the
+    same arguments; process 0 logs and writes the files and returns the full result, the
+    others return ``run_dir``, ``env_steps``, ``state`` (NumPy, whole) and ``interrupted``."""
     env_overrides = dict(env_overrides or {})
     devices = list(devices if devices is not None else jax.devices())
     config.validate(len(devices))
     env_cfg = make_env_config(env_overrides)
-    run_dir = _run_dir(out, resume)
+    run_dir = _agree_run_dir(out, resume)
+    if resume is not None:
+        check_resume_processes(run_dir)
+    primary = distributed.is_primary()
+    log = log if primary else _no_log
     sweep = _check_sweep(config, sweep, resume)
     members = sweep_mod.Members(config, sweep)
     os.makedirs(run_dir, exist_ok=True)
@@ -353,6 +379,7 @@ def train(
         "env_overrides": env_overrides,
         "env": export.config_to_dict(env_cfg),
         "devices": [str(d) for d in devices],
+        "processes": jax.process_count(),
         "batch_size": config.batch_size,
         "minibatch_size": config.minibatch_size,
         "num_updates": config.num_updates,
@@ -361,6 +388,8 @@ def train(
     }
 
     def write_config():
+        if not primary:
+            return
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump(resolved, f, indent=2)
 
@@ -377,7 +406,7 @@ def train(
         ts, rows = _restore(ckpt, trainer, ts, run_dir, header, log)
         write_config()  # only once the run is known to continue (a new total_steps)
 
-    done_updates = int(np.asarray(ts.update_step).reshape(-1)[0])
+    done_updates = _local_update_step(ts)
     total, n_mem, chunk_n = config.num_updates, members.count, config.updates_per_chunk
     progress_fn = progress_fn or log_progress(log, total * config.batch_size, t_start)
     log(
@@ -391,12 +420,17 @@ def train(
     best_success = ckpt.best_metric()
     t_loop = time.time()
     interrupted = False
+    multi = jax.process_count() > 1
+    stop_request = distributed.StopRequest() if multi else None
+    if stop_request:
+        stop_request.__enter__()
     while done_updates < total:
         t0 = time.time()
         try:
-            ts, metrics = trainer.run_chunk(ts, chunk_n)
-            metrics = jax.tree_util.tree_map(np.asarray, metrics)
+            ts, metrics = _run_chunk_checked(trainer, ts, chunk_n, run_dir)
         except KeyboardInterrupt:
+            if multi:  # a second Ctrl-C: the processes cannot agree on a checkpoint now
+                raise
             # The chunk in flight is lost; the state before it is still valid.
             log(f"interrupted: saving update {done_updates}; continue with --resume {run_dir}")
             interrupted = True
@@ -416,8 +450,9 @@ def train(
             for i in range(chunk_n)
             for m in range(n_mem)
         ]
-        _write_metrics(run_dir, new_rows, header, first=not rows)
-        rows.extend(new_rows)
+        if primary:
+            _write_metrics(run_dir, new_rows, header, first=not rows)
+            rows.extend(new_rows)
         done_updates += chunk_n
         n_chunks += 1
         progress_fn(
@@ -430,6 +465,9 @@ def train(
         )
         succ = float(np.nanmean(metrics["arrival_success_mean"]))
         stop = stop_after_chunks is not None and n_chunks >= stop_after_chunks
+        if stop_request and stop_request.agreed() and not stop:
+            log(f"stop requested: saving update {done_updates}; continue with --resume {run_dir}")
+            stop = True
         if (
             (config.checkpoint_every and n_chunks % config.checkpoint_every == 0)
             or done_updates >= total
@@ -462,7 +500,14 @@ def train(
             None,
         )
     ckpt.close()
+    if stop_request:
+        stop_request.__exit__()
     train_s = time.time() - t_start
+    if multi:  # every process: the whole state as NumPy (a collective), for export
+        ts = distributed.host_copy(ts)
+    if not primary:  # process 0 evaluates and writes the files
+        steps = done_updates * config.batch_size
+        return {"run_dir": run_dir, "env_steps": steps, "state": ts, "interrupted": interrupted}
     finish = functools.partial(_finish_sweep, members=members) if sweep else _finish
     result = finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupted, log)
     result.update(train_seconds=train_s, first_chunk_seconds=compile_s)
@@ -675,6 +720,136 @@ def _finish_sweep(config, trainer, env_cfg, ts, rows, run_dir, done_updates, int
 
 
 # ---------------------------------------------------------------------------------------
+# Several processes (python -m jaxrov.ppo --distributed; jaxrov.distributed)
+# ---------------------------------------------------------------------------------------
+
+
+def _no_log(_msg: str) -> None:
+    """The log of processes other than 0: the run's lines come from process 0 only."""
+
+
+def _agree_run_dir(out: str | None, resume: str | None) -> str:
+    """:func:`_run_dir` decided by process 0 for every process: the default folder's name
+    holds the time, which processes need not read alike, and an existing run must stop all
+    of them, not only the one that looked first. The folder must be on a file system that
+    every process sees under the same path (orbax's multi-process checkpoints need it too)."""
+    if jax.process_count() == 1:
+        return _run_dir(out, resume)
+    answer = ""
+    if distributed.is_primary():
+        try:
+            answer = "ok:" + _run_dir(out, resume)
+        except FileExistsError as e:
+            answer = "exists:" + str(e)
+    answer = distributed.broadcast_text(answer)
+    kind, _, text = answer.partition(":")
+    if kind == "exists":
+        raise FileExistsError(text)
+    return text
+
+
+def check_resume_processes(run_dir: str) -> None:
+    """Refuse to resume ``run_dir`` with another number of processes than wrote it: every
+    process restores its own environment shards and random streams, so another process
+    count would not continue the same run. (Runs from before multi-process training hold
+    no count: one process.)"""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        saved = json.load(f).get("processes", 1)
+    if saved != jax.process_count():
+        how = (
+            f"python -m jaxrov.launch -n {saved} -- python -m jaxrov.ppo --distributed "
+            f"--resume {run_dir}"
+            if saved > 1
+            else f"python -m jaxrov.ppo --resume {run_dir} (without --distributed)"
+        )
+        raise ResumeError(
+            f"--resume {run_dir}: the run was trained by {saved} process(es), this one has "
+            f"{jax.process_count()}; resume it with the same number of processes: {how}"
+        )
+
+
+def _local_update_step(ts) -> int:
+    """The update count, read from this process's first shard (the seeds may be split
+    across processes, ``member_shards``; they all count alike)."""
+    x = ts.update_step
+    if isinstance(x, jax.Array) and not (x.is_fully_addressable or x.is_fully_replicated):
+        x = x.addressable_data(0)
+    return int(np.asarray(x).reshape(-1)[0])
+
+
+def _run_chunk_checked(trainer, ts, chunk_n: int, run_dir: str):
+    """``trainer.run_chunk`` and its metrics on the host (every seed's, also those other
+    processes train); with several processes a failed collective (a peer that died)
+    becomes :class:`jaxrov.distributed.PeerLost`."""
+    try:
+        ts, metrics = trainer.run_chunk(ts, chunk_n)
+        if jax.process_count() > 1:
+            return ts, distributed.host_copy(metrics)
+        return ts, jax.tree_util.tree_map(np.asarray, metrics)
+    except jax.errors.JaxRuntimeError as e:
+        if jax.process_count() == 1:
+            raise
+        raise distributed.PeerLost(distributed.peer_lost_message(e, run_dir)) from e
+
+
+def add_distributed_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "several processes (jax.distributed; python -m jaxrov.launch starts them on one host)"
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a multi-process run: one global mesh over every process's devices. "
+        "Without the three flags below: JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+        "JAX_PROCESS_ID, else SLURM / Open MPI detection",
+    )
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service")  # fmt: skip
+    g.add_argument("--num-processes", type=_parse_int, default=None, metavar="N")
+    g.add_argument("--process-id", type=_parse_int, default=None, metavar="I")
+    g.add_argument("--heartbeat-timeout", type=_parse_int, default=10, metavar="S",
+                   help="seconds without heartbeats after which a process counts as dead "
+                   "and the others stop")  # fmt: skip
+
+
+def start_distributed(args, config: PPOConfig) -> None:
+    """Join the runtime before JAX's first computation (``--distributed``). On CPU each
+    process gets ``--cpu-devices`` devices (auto: 1; start one process per core)."""
+    if not args.distributed:
+        if args.coordinator or args.num_processes is not None or args.process_id is not None:
+            raise ValueError("--coordinator, --num-processes and --process-id need --distributed")
+        return
+    cpu = None
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        cpu = 1 if args.cpu_devices == "auto" else args.cpu_devices
+    distributed.init_distributed(
+        args.coordinator,
+        args.num_processes,
+        args.process_id,
+        cpu_devices=cpu,
+        heartbeat_timeout_s=args.heartbeat_timeout,
+    )
+
+
+def _exit_distributed(e: BaseException) -> None:
+    """End a multi-process run's process on an error without JAX's shutdown barrier,
+    which would wait for the other processes and then abort."""
+    if isinstance(e, distributed.PeerLost):
+        distributed.exit_now(str(e))
+    import traceback
+
+    traceback.print_exc()
+    distributed.exit_now(
+        f"process {jax.process_index()}: stopped by the error above; the other processes stop "
+        "when their next collective fails",
+        1,
+    )
+
+
+# ---------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------
 
@@ -815,6 +990,7 @@ def build_parser() -> argparse.ArgumentParser:
             kw = dict(type=str)
         help_ = (_HELP[f.name] + " " if f.name in _HELP else "") + f"(default {d!r})"
         g.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, help=help_, **kw)
+    add_distributed_args(p)
     return p
 
 
@@ -883,7 +1059,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
             shield = shield_from_args(args)
         make_env_config(env_overrides)
         config.validate()
-        if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        start_distributed(args, config)
+        if not args.distributed and (
+            "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
+        ):
             want = auto_cpu_devices(config) if args.cpu_devices == "auto" else args.cpu_devices
             got = use_cpu_devices(want)
             if args.cpu_devices != "auto" and got != want:
@@ -892,6 +1071,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     "device(s); it can only be set before JAX's first computation"
                 )
         config.validate(len(jax.devices()))
+        if args.resume is not None:
+            check_resume_processes(args.resume)  # before anything compiles
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     try:
@@ -904,8 +1085,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
             sweep=sweep,
             shield=shield,
         )
-    except ResumeError as e:
+    except (ResumeError, FileExistsError) as e:
         parser.error(str(e))
+    except Exception as e:
+        if jax.process_count() > 1:
+            _exit_distributed(e)
+        raise
 
 
 if __name__ == "__main__":
