@@ -308,27 +308,31 @@ def decide(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obst
     return idx, nearest_action(config, params.cand_dtheta_rad[idx]), none_ok
 
 
-def action(params: DWAParams, state, config: CorridorConfig):
-    """The DWA action index for one :class:`jaxrov.env.EnvState`."""
-    _, a, _ = decide(
-        params,
-        config,
-        state.pos_ned,
-        state.heading_rad,
-        state.obstacles_ned,
-        state.obstacle_radii_m,
-    )
+def action(params: DWAParams, state, config: CorridorConfig, truth: bool = False):
+    """The DWA action index for one :class:`jaxrov.env.EnvState`.
+
+    It plans from the pose a controller may know: the state estimate in a disturbed world
+    (``state.estimate``, the same noisy estimate PPO's observation is built from), the true
+    pose otherwise. ``truth=True`` plans from the true pose whatever the world (the ceiling
+    of a sweep, not a fair baseline)."""
+    est = getattr(state, "estimate", None)
+    if est is None or truth:
+        pos, heading = state.pos_ned, state.heading_rad
+    else:
+        pos, heading = est.pos_ned, est.heading_rad
+    _, a, _ = decide(params, config, pos, heading, state.obstacles_ned, state.obstacle_radii_m)
     return a
 
 
-def dwa_policy(params: DWAParams, config: CorridorConfig):
+def dwa_policy(params: DWAParams, config: CorridorConfig, truth: bool = False):
     """DWA as a policy with the common signature ``policy(key, obs, state) -> action``
-    (see :mod:`jaxrov.eval`): it ignores ``key`` and ``obs`` and reads positions and
-    obstacles from the state, as the paper's planner does."""
+    (see :mod:`jaxrov.eval`): it ignores ``key`` and ``obs`` and reads the pose (the
+    estimate, see :func:`action`) and the obstacle map from the state, as the paper's
+    planner does."""
 
     def policy(key, obs, state):
         del key, obs
-        return action(params, state, config)
+        return action(params, state, config, truth)
 
     policy.uses_obs = False  # lets the rollout skip computing observations
     return policy

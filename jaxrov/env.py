@@ -59,12 +59,19 @@ from flax import struct
 from gymnax.environments import environment as gymnax_env
 from gymnax.environments import spaces
 
+from jaxrov import disturbance as D
+from jaxrov import estimator as E
 from jaxrov import grid, task
 from jaxrov.task import CorridorConfig
 
 # Key streams: layouts for the reset pool and for evaluation never share keys.
 POOL_STREAM = 0
 EVAL_STREAM = 1
+#: ``fold_in(layout key, DISTURBANCE_STREAM)`` draws an episode's disturbances: from the layout
+#: key alone, never from a method, so every controller faces the same conditions.
+DISTURBANCE_STREAM = 2
+#: Uniforms one disturbed step consumes: the position fix, then the true motion.
+N_STEP_DRAWS = D.N_FIX_DRAWS + D.N_DRIFT_DRAWS
 
 
 @struct.dataclass
@@ -75,6 +82,12 @@ class Layout:
     obstacles_ned: (N, 2) float32 centres, NED metres. obstacle_radii_m: (N,) float32
     (true radii; the safety radius is added by the rules). current_ned_mps: (2,) float32
     drift current (zero unless ``current_max_mps`` > 0).
+
+    With disturbances (``EnvParams.disturbance`` set; None otherwise): ``disturbance`` the
+    episode's drawn conditions (:class:`jaxrov.disturbance.EpisodeDisturbance`; its
+    ``n_obstacles`` active slots come first, the others are parked, radius 0), ``fix`` the
+    positioning system's state after the first fix, ``first_fix_ned`` (2,) and
+    ``first_fix_heading_rad`` () that first fix (the estimator starts from it).
     """
 
     start_pos_ned: chex.Array
@@ -82,6 +95,10 @@ class Layout:
     obstacles_ned: chex.Array
     obstacle_radii_m: chex.Array
     current_ned_mps: chex.Array
+    disturbance: D.EpisodeDisturbance | None = None
+    fix: D.FixState | None = None
+    first_fix_ned: chex.Array | None = None
+    first_fix_heading_rad: chex.Array | None = None
 
 
 @struct.dataclass
@@ -99,6 +116,13 @@ class EnvState:
     pos_ned: (2,) NED metres; heading_rad: () from north, clockwise; obstacles_ned (N, 2);
     obstacle_radii_m (N,); current_ned_mps (2,); progress: () in [0, 1];
     milestones_done: (M,) bool; step_count: () int32; episode_return: () float32.
+
+    ``pos_ned``, ``heading_rad`` and ``current_ned_mps`` are the TRUE pose and current: outcomes
+    are judged on them. With disturbances (None otherwise): ``disturbance`` the episode's
+    conditions, ``fix`` the positioning system's state (:class:`jaxrov.disturbance.FixState`),
+    ``estimate`` the state estimator's (:class:`jaxrov.estimator.EstimatorState`): the
+    observation, and every baseline, use ``estimate.pos_ned`` / ``estimate.heading_rad``
+    (:func:`estimated_pose`).
     """
 
     pos_ned: chex.Array
@@ -110,19 +134,43 @@ class EnvState:
     milestones_done: chex.Array
     step_count: chex.Array
     episode_return: chex.Array
+    disturbance: D.EpisodeDisturbance | None = None
+    fix: D.FixState | None = None
+    estimate: E.EstimatorState | None = None
 
 
 @struct.dataclass
 class EnvParams:
-    """Static configuration plus the (traced) auto-reset pool."""
+    """Static configuration plus the (traced) auto-reset pool and disturbances.
+
+    ``disturbance``: None (today's world, the config's knobs; the disturbances compile out) or
+    :class:`jaxrov.disturbance.DisturbanceParams`, every range a traced leaf, so one compiled
+    program covers a distribution and a sweep does not recompile; ``config.n_obstacles`` is
+    then the static pad ``k_pad >= obstacle_count[1]``. ``estimator``: the filter's noise
+    model (None: :func:`jaxrov.estimator.passthrough_params`, the estimate is the fix).
+    ``observe_truth`` (static): build the observation from the true pose (the ceiling: what
+    a policy with perfect positioning achieves under the same disturbances). Build them with
+    :meth:`CorridorEnv.with_disturbance`, which checks them.
+    """
 
     config: CorridorConfig = struct.field(pytree_node=False, default_factory=CorridorConfig)
     reset_pool: ResetPool | None = None
+    disturbance: D.DisturbanceParams | None = None
+    estimator: E.EstimatorParams | None = None
+    observe_truth: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def max_steps_in_episode(self) -> int:
         """gymnax's name for the step limit (``config.max_steps``)."""
         return self.config.max_steps
+
+
+def estimated_pose(state: EnvState):
+    """``(pos_ned (2,), heading_rad ())`` a controller may use: the estimator's estimate
+    when the world is disturbed, else the (noiseless) true pose."""
+    if state.estimate is None:
+        return state.pos_ned, state.heading_rad
+    return state.estimate.pos_ned, state.estimate.heading_rad
 
 
 def layout_key(seed: int, index, stream: int = EVAL_STREAM) -> chex.PRNGKey:
@@ -154,9 +202,11 @@ def layout_is_valid(layout: Layout, config: CorridorConfig) -> jax.Array:
     start and gate zones clear, no two obstacles overlapping. () bool. (Centres lie inside
     the workspace by construction.)"""
     c, r = layout.obstacles_ned, layout.obstacle_radii_m
+    active = r > 0.0  # parked (padding) slots have radius 0; true radii are > 0
     d = jnp.linalg.norm(c[:, None] - c[None], axis=-1)
     apart = (d > r[:, None] + r[None]) | jnp.eye(config.n_obstacles, dtype=bool)
-    zones = _clear_of_start_and_gate(c, r, layout.start_pos_ned, config)
+    apart |= ~active[:, None] | ~active[None]
+    zones = _clear_of_start_and_gate(c, r, layout.start_pos_ned, config) | ~active
     return jnp.all(apart) & jnp.all(zones)
 
 
@@ -172,7 +222,11 @@ def _raise_if_invalid(n_bad, num: int, config: CorridorConfig) -> None:
         )
 
 
-def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
+def sample_layout(
+    key: chex.PRNGKey,
+    config: CorridorConfig,
+    disturbance: D.DisturbanceParams | None = None,
+) -> Layout:
     """Sample one layout: a start on the entry side facing the goal, and ``n_obstacles``
     non-overlapping circles inside the workspace that keep the start and the gate clear.
 
@@ -182,19 +236,33 @@ def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
     so the shapes stay static; :meth:`CorridorEnv.layouts` and the reset pool check every
     layout with :func:`layout_is_valid` and raise a ``ValueError`` rather than hand out a
     broken one.
+
+    With ``disturbance`` (:class:`jaxrov.disturbance.DisturbanceParams`, traced) the episode's
+    conditions are drawn from ``fold_in(key, DISTURBANCE_STREAM)``: K obstacles from its range
+    (``config.n_obstacles`` is the pad; slots from K on are parked), radii from its range, the
+    current, and the first position fix. The first K slots are exactly the K-obstacle layout
+    of the undisturbed sampler (``split(k, K)`` is a prefix of ``split(k, k_pad)``).
     """
     n, m = config.n_obstacles, config.candidates_per_obstacle
     k_start, k_obs, k_cur, k_cur_dir = jax.random.split(key, 4)
     start = config.start_point(jax.random.uniform(k_start, ()))
     to_goal = jnp.asarray(config.goal) - start
     heading = jnp.arctan2(to_goal[1], to_goal[0])
-    lo, hi = config.obstacle_radius_range_m
+    if disturbance is None:
+        lo, hi = config.obstacle_radius_range_m
+    else:
+        k_dist = jax.random.fold_in(key, DISTURBANCE_STREAM)
+        episode = D.sample_episode(k_dist, disturbance, config.decision_period_s)
+        lo, hi = disturbance.obstacle_radius_m[0], disturbance.obstacle_radius_m[1]
 
     def place(carry, k):
         centres, radii, i = carry
         k_c, k_r = jax.random.split(k)
         cand = _sample_in_quad(k_c, config.workspace, (m,))  # (m, 2)
-        rad = jax.random.uniform(k_r, (m,), minval=lo, maxval=hi)
+        if disturbance is None:
+            rad = jax.random.uniform(k_r, (m,), minval=lo, maxval=hi)
+        else:  # the same draws from a traced range
+            rad = D.scale_uniform(jax.random.uniform(k_r, (m,)), lo, hi)
         ok = _clear_of_start_and_gate(cand, rad, start, config)
         # No overlap with obstacles already placed (slots >= i are not placed yet).
         d_obs = jnp.linalg.norm(cand[:, None] - centres[None], axis=-1)  # (m, n)
@@ -210,6 +278,25 @@ def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
         (centres, radii, _), _ = jax.lax.scan(place, init, jax.random.split(k_obs, n))
     else:
         centres, radii = init[0], init[1]
+    if disturbance is not None:
+        active = D.obstacle_mask(episode.n_obstacles, n)
+        centres, radii = D.mask_obstacles(centres, radii, active)
+        start32, heading32 = start.astype(jnp.float32), heading.astype(jnp.float32)
+        u_fix = D.uniforms(jax.random.fold_in(k_dist, 1), D.N_FIX_DRAWS)
+        fix_pos, fix_h, _, fix_state = D.fix_from_draws(
+            u_fix, episode, D.init_fix_state(episode), start32, heading32
+        )
+        return Layout(
+            start32,
+            heading32,
+            centres,
+            radii,
+            episode.current0_ned_mps,
+            disturbance=episode,
+            fix=fix_state,
+            first_fix_ned=fix_pos,
+            first_fix_heading_rad=fix_h,
+        )
     speed = config.current_max_mps * jax.random.uniform(k_cur, ())
     cur_dir = jax.random.uniform(k_cur_dir, (), minval=-jnp.pi, maxval=jnp.pi)
     current = speed * grid.unit_vectors(cur_dir)
@@ -222,7 +309,17 @@ def sample_layout(key: chex.PRNGKey, config: CorridorConfig) -> Layout:
     )
 
 
-def _initial_state(layout: Layout, config: CorridorConfig) -> EnvState:
+def _initial_state(
+    layout: Layout, config: CorridorConfig, estimator: E.EstimatorParams | None = None
+) -> EnvState:
+    extra = {}
+    if layout.disturbance is not None:
+        est_p = E.passthrough_params() if estimator is None else estimator
+        extra = dict(
+            disturbance=layout.disturbance,
+            fix=layout.fix,
+            estimate=E.init(layout.first_fix_ned, layout.first_fix_heading_rad, est_p),
+        )
     return EnvState(
         pos_ned=layout.start_pos_ned,
         heading_rad=layout.start_heading_rad,
@@ -233,14 +330,16 @@ def _initial_state(layout: Layout, config: CorridorConfig) -> EnvState:
         milestones_done=jnp.zeros((len(config.milestones),), bool),
         step_count=jnp.int32(0),
         episode_return=jnp.float32(0.0),
+        **extra,
     )
 
 
-def _observe_layout(layout: Layout, config: CorridorConfig) -> jax.Array:
+def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool = False):
+    disturbed = layout.disturbance is not None and not observe_truth
     return task.observe(
         config,
-        layout.start_pos_ned,
-        layout.start_heading_rad,
+        layout.first_fix_ned if disturbed else layout.start_pos_ned,
+        layout.first_fix_heading_rad if disturbed else layout.start_heading_rad,
         layout.obstacles_ned,
         layout.obstacle_radii_m,
     )
@@ -312,24 +411,100 @@ class CorridorEnv(gymnax_env.Environment):
         return self._default_params
 
     def with_reset_pool(self, params: EnvParams, key: chex.PRNGKey, size: int) -> EnvParams:
-        """``params`` with a fresh pool of ``size`` layouts drawn from ``key``."""
-        layouts, obs, n_bad = _make_pool(key, size, params.config)
+        """``params`` with a fresh pool of ``size`` layouts drawn from ``key`` (with their
+        episodes' disturbances and first fixes when ``params.disturbance`` is set)."""
+        layouts, obs, n_bad = _make_pool(
+            key, size, params.config, params.disturbance, params.observe_truth
+        )
         _raise_if_invalid(n_bad, size, params.config)
         return params.replace(reset_pool=ResetPool(layouts=layouts, obs=obs))
+
+    def with_disturbance(
+        self,
+        params: EnvParams | None = None,
+        disturbance: D.DisturbanceParams | None = None,
+        estimator: E.EstimatorParams | None = None,
+        observe_truth: bool = False,
+        pool_key: chex.PRNGKey | None = None,
+    ) -> EnvParams:
+        """``params`` (default: this env's) in a disturbed world, checked here.
+
+        ``disturbance`` default :func:`jaxrov.disturbance.from_config` (the config's knobs as
+        ranges: the same world, now with traced leaves); the config's own knobs must then be
+        zero (they would count twice) and ``config.n_obstacles`` (the pad) must hold the
+        largest count. A reset pool, if ``params`` has one, is drawn again (from ``pool_key``,
+        default this env's pool key) so its episodes carry the disturbances."""
+        params = self.default_params if params is None else params
+        c = params.config
+        if disturbance is None:
+            disturbance = D.from_config(c)
+            c = dataclasses.replace(
+                c, position_noise_std_m=0.0, heading_noise_std_rad=0.0, current_max_mps=0.0
+            )
+        if not isinstance(disturbance, D.DisturbanceParams):
+            raise ValueError(
+                f"disturbance must be a DisturbanceParams, got {type(disturbance).__name__}"
+            )
+        D.validate(disturbance)
+        knobs = {
+            k: getattr(c, k)
+            for k in ("position_noise_std_m", "heading_noise_std_rad", "current_max_mps")
+            if getattr(c, k) != 0.0
+        }
+        if knobs:
+            raise ValueError(
+                f"CorridorConfig knobs {knobs} are set and disturbances are given: the knobs "
+                "would count twice; set them to 0 and put them in the DisturbanceParams "
+                "(disturbance.from_config(config) translates them)"
+            )
+        k_max = int(np.max(np.asarray(disturbance.obstacle_count)[..., 1]))
+        if k_max > c.n_obstacles:
+            raise ValueError(
+                f"disturbance.obstacle_count reaches {k_max} but CorridorConfig.n_obstacles "
+                f"(the static pad) is {c.n_obstacles}: set n_obstacles >= {k_max}"
+            )
+        if estimator is not None and not isinstance(estimator, E.EstimatorParams):
+            raise ValueError(
+                f"estimator must be an EstimatorParams, got {type(estimator).__name__}"
+            )
+        out = EnvParams(
+            config=c,
+            disturbance=D.DisturbanceParams(*(jnp.asarray(v) for v in disturbance)),
+            estimator=None
+            if estimator is None
+            else E.EstimatorParams(*(jnp.asarray(v) for v in estimator)),
+            observe_truth=bool(observe_truth),
+        )
+        if params.reset_pool is not None:
+            if pool_key is None:
+                pool_key = jax.random.fold_in(jax.random.PRNGKey(self.pool_seed), POOL_STREAM)
+            out = self.with_reset_pool(out, pool_key, params.reset_pool.obs.shape[0])
+        return out
 
     def layouts(
         self, seed: int, num: int, params: EnvParams | None = None, start: int = 0
     ) -> Layout:
-        """Layouts ``start .. start + num - 1`` of the seeded evaluation set ``seed``."""
-        config = (params or EnvParams(config=self.config)).config
-        layouts, n_bad = _make_layouts(int(seed), jnp.arange(start, start + num), config)
+        """Layouts ``start .. start + num - 1`` of the seeded evaluation set ``seed`` (with
+        their episodes' disturbances when ``params.disturbance`` is set: drawn from the layout
+        key, so every method, and every condition of a sweep, reuses the same draws)."""
+        params = params or EnvParams(config=self.config)
+        config = params.config
+        layouts, n_bad = _make_layouts(
+            int(seed), jnp.arange(start, start + num), config, params.disturbance
+        )
         _raise_if_invalid(n_bad, num, config)
         return layouts
 
     def reset_to_layout(self, layout: Layout, params: EnvParams) -> tuple[jax.Array, EnvState]:
-        """Start an episode on a given layout (deterministic; no observation noise)."""
-        state = _initial_state(layout, params.config)
-        return _observe_layout(layout, params.config), state
+        """Start an episode on a given layout (deterministic: a disturbed layout carries its
+        first fix; the estimator starts from it)."""
+        if (layout.disturbance is None) != (params.disturbance is None):
+            raise ValueError(
+                "the layout and the params disagree on disturbances: make the layouts with "
+                "these params (env.layouts(seed, n, params))"
+            )
+        state = _initial_state(layout, params.config, params.estimator)
+        return _observe_layout(layout, params.config, params.observe_truth), state
 
     def reset(
         self, key: chex.PRNGKey, params: EnvParams | None = None
@@ -340,8 +515,10 @@ class CorridorEnv(gymnax_env.Environment):
     def reset_env(self, key: chex.PRNGKey, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """gymnax's reset hook: a layout from :func:`sample_layout`."""
         k_layout, k_noise = jax.random.split(key)
-        layout = sample_layout(k_layout, params.config)
-        state = _initial_state(layout, params.config)
+        layout = sample_layout(k_layout, params.config, params.disturbance)
+        state = _initial_state(layout, params.config, params.estimator)
+        if params.disturbance is not None:
+            return _observe_layout(layout, params.config, params.observe_truth), state
         return self._noisy_observe(k_noise, state, params.config), state
 
     def is_truncated(self, state: EnvState, params: EnvParams) -> jax.Array:
@@ -353,9 +530,10 @@ class CorridorEnv(gymnax_env.Environment):
         gymnax's ``observe(key, state, action, params)`` hook, which this class does not
         use: its ``step`` and ``reset`` are its own.)"""
         c = params.config
-        return task.observe(
-            c, state.pos_ned, state.heading_rad, state.obstacles_ned, state.obstacle_radii_m
+        pos, heading = (
+            (state.pos_ned, state.heading_rad) if params.observe_truth else estimated_pose(state)
         )
+        return task.observe(c, pos, heading, state.obstacles_ned, state.obstacle_radii_m)
 
     def _noisy_observe(self, key, state: EnvState, config: CorridorConfig) -> jax.Array:
         pos = state.pos_ned
@@ -371,6 +549,9 @@ class CorridorEnv(gymnax_env.Environment):
         ``info["outcome"]`` is ``TIMEOUT``), ``terminated`` never includes it."""
         c = params.config
         self._check_action(action, c)
+        if params.disturbance is not None:
+            u = D.uniforms(key, N_STEP_DRAWS)
+            return self._step_disturbed(u, state, action, params)
         # Keys are split only for the noise that is switched on (static): threefry is a
         # noticeable share of a step on CPU.
         k_head, k_obs = (
@@ -410,6 +591,73 @@ class CorridorEnv(gymnax_env.Environment):
             "episode_return": new_state.episode_return,
             "episode_length": steps,
             "progress": p,
+            # The estimate is the truth here (observation noise, if on, is not filtered).
+            "estimate_error_m": jnp.float32(0.0),
+            "pos_std_m": jnp.float32(c.position_noise_std_m),
+            "fix_valid": jnp.bool_(True),
+        }
+        return obs, new_state, r, terminated, info
+
+    def _step_disturbed(self, u, state: EnvState, action, params: EnvParams):
+        """One disturbed decision from ``u`` (``N_STEP_DRAWS`` uniforms): the estimator
+        predicts with the commanded turn and step (from the estimated heading), the vehicle
+        moves truly (execution error, speed mismatch, current), the outcome and reward are
+        judged on the TRUE move, the positioning system reports a fix of the true pose, the
+        estimator fuses it, and the observation is built from the estimate."""
+        c = params.config
+        est_p = E.passthrough_params() if params.estimator is None else params.estimator
+        e = state.disturbance
+        angles = jnp.asarray(c.action_angles_rad, jnp.float32)
+        dtheta = angles[jnp.clip(action, 0, c.num_actions - 1)]
+        est = state.estimate
+        commanded = c.step_length_m * grid.unit_vectors(est.heading_rad + dtheta)
+        est = E.predict(est, commanded, c.decision_period_s, est_p, dtheta)
+        pos, heading, current = D.drift_from_draws(
+            u[D.N_FIX_DRAWS :],
+            e,
+            state.current_ned_mps,
+            state.pos_ned,
+            state.heading_rad,
+            dtheta,
+            c.step_length_m,
+            c.decision_period_s,
+        )
+        outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
+        p = task.progress(c, pos).astype(jnp.float32)
+        r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome)
+        steps = state.step_count + 1
+        terminated = outcome != task.RUNNING
+        truncated = (~terminated) & (steps >= c.max_steps)
+        outcome = jnp.where(truncated, task.TIMEOUT, outcome).astype(jnp.int32)
+        fix_pos, fix_h, valid, fix_state = D.fix_from_draws(
+            u[: D.N_FIX_DRAWS], e, state.fix, pos, heading
+        )
+        est = E.update(est, fix_pos, fix_h, valid, est_p)
+        est_pos, est_h, pos_std, _ = E.estimate(est, est_p)
+        new_state = state.replace(
+            pos_ned=pos,
+            heading_rad=heading,
+            current_ned_mps=current,
+            progress=p,
+            milestones_done=milestones,
+            step_count=steps,
+            episode_return=state.episode_return + r,
+            fix=fix_state,
+            estimate=est,
+        )
+        if params.observe_truth:
+            est_pos, est_h = pos, heading
+        obs = task.observe(c, est_pos, est_h, state.obstacles_ned, state.obstacle_radii_m)
+        info = {
+            "terminated": terminated,
+            "truncated": truncated,
+            "outcome": outcome,
+            "episode_return": new_state.episode_return,
+            "episode_length": steps,
+            "progress": p,
+            "estimate_error_m": jnp.linalg.norm(est.pos_ned - pos),
+            "pos_std_m": pos_std,
+            "fix_valid": valid,
         }
         return obs, new_state, r, terminated, info
 
@@ -424,6 +672,8 @@ class CorridorEnv(gymnax_env.Environment):
         the returned ``obs`` and ``state`` are those of the new episode where it ended."""
         params = self.default_params if params is None else params
         c = params.config
+        if params.disturbance is not None:
+            return self._step_disturbed_reset(key, state, action, params)
         noisy = c.position_noise_std_m > 0.0 or c.heading_noise_std_rad > 0.0  # static
         # Without noise the step draws no random numbers, so the key goes to the reset draw
         # alone: threefry is a large share of a CPU step (one split saved per env-step).
@@ -452,6 +702,32 @@ class CorridorEnv(gymnax_env.Environment):
         obs = jnp.where(done, obs_re, obs_st)
         return obs, state, reward, terminated, truncated, {**info, "final_observation": obs_st}
 
+    def _step_disturbed_reset(self, key, state: EnvState, action, params: EnvParams):
+        """:meth:`step` in a disturbed world: ONE draw of raw bits per step (word 0 picks the
+        pool entry, as the undisturbed step's single draw does; the rest are the step's
+        uniforms), and the reset branch is a gather that draws nothing."""
+        self._check_action(action, params.config)
+        pool = params.reset_pool
+        if pool is None:
+            k_step, k_reset = jax.random.split(key)
+            u = D.uniforms(k_step, N_STEP_DRAWS)
+        else:
+            words = jax.random.bits(key, (1 + (N_STEP_DRAWS + 1) // 2,), jnp.uint32)
+            u = D.uniforms_from_bits(words[1:])
+        obs_st, state_st, reward, terminated, info = self._step_disturbed(u, state, action, params)
+        truncated = info["truncated"]
+        done = terminated | truncated
+        if pool is None:
+            obs_re, state_re = self.reset_env(k_reset, params)
+        else:
+            idx = words[0] % jnp.uint32(pool.obs.shape[0])
+            layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts)
+            state_re = _initial_state(layout, params.config, params.estimator)
+            obs_re = pool.obs[idx]
+        state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
+        obs = jnp.where(done, obs_re, obs_st)
+        return obs, state, reward, terminated, truncated, {**info, "final_observation": obs_st}
+
     @staticmethod
     def _check_action(action, config: CorridorConfig):
         if _is_tracer(action):
@@ -465,14 +741,14 @@ class CorridorEnv(gymnax_env.Environment):
             )
 
 
-def _layouts_from_keys(keys, config: CorridorConfig) -> Layout:
-    return jax.vmap(lambda k: sample_layout(k, config))(keys)
+def _layouts_from_keys(keys, config: CorridorConfig, disturbance=None) -> Layout:
+    return jax.vmap(lambda k: sample_layout(k, config, disturbance))(keys)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
-def _make_layouts(seed: int, indices, config: CorridorConfig):
+def _make_layouts(seed: int, indices, config: CorridorConfig, disturbance=None):
     keys = jax.vmap(lambda i: layout_key(seed, i))(indices)
-    layouts = _layouts_from_keys(keys, config)
+    layouts = _layouts_from_keys(keys, config, disturbance)
     return layouts, _count_invalid(layouts, config)
 
 
@@ -480,10 +756,10 @@ def _count_invalid(layouts: Layout, config: CorridorConfig) -> jax.Array:
     return jnp.sum(~jax.vmap(lambda lay: layout_is_valid(lay, config))(layouts))
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _make_pool(key, size: int, config: CorridorConfig):
-    layouts = _layouts_from_keys(jax.random.split(key, size), config)
-    obs = jax.vmap(lambda lay: _observe_layout(lay, config))(layouts)
+@functools.partial(jax.jit, static_argnums=(1, 2, 4))
+def _make_pool(key, size: int, config: CorridorConfig, disturbance=None, observe_truth=False):
+    layouts = _layouts_from_keys(jax.random.split(key, size), config, disturbance)
+    obs = jax.vmap(lambda lay: _observe_layout(lay, config, observe_truth))(layouts)
     return layouts, obs, _count_invalid(layouts, config)
 
 

@@ -3,6 +3,7 @@ outcomes and auto-reset, determinism, identical layouts, single compilation, lay
 constraints and clutter, NumPy/JAX parity of whole trajectories, return scale."""
 
 import functools
+import os
 import subprocess
 import sys
 
@@ -680,3 +681,143 @@ def test_layout_is_valid_flags_overlap_and_blocked_start():
     assert not bool(layout_is_valid(overlapping, cfg))
     at_start = lay.replace(obstacles_ned=lay.obstacles_ned.at[1].set(lay.start_pos_ned + 1.0))
     assert not bool(layout_is_valid(at_start, cfg))
+
+
+# ---- disturbances (issue 12): the nominal world is pinned, the disturbed one is checked --
+from jaxrov import disturbance as D  # noqa: E402
+from jaxrov import estimator as E  # noqa: E402
+from jaxrov.env import estimated_pose  # noqa: E402
+
+GOLDEN = os.path.join(os.path.dirname(__file__), "data", "env_golden.npz")
+GOLDEN_CASES = {"nominal10": 10, "nominal15": 15, "nominal5": 5}
+
+
+def _golden_check(name, n, disturbed):
+    """Replays the fixture (recorded from the env before the disturbances were integrated,
+    by tests/data/make_env_golden.py, whose ``record`` this reruns on today's code). The
+    nominal world must be bit-identical (observations, rewards, outcomes, poses, auto-resets
+    from the pool); the same world through the disturbed step (every disturbance zero, traced)
+    has identical outcomes and floats equal to float32 rounding (another XLA program)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "data"))
+    import make_env_golden
+
+    g = np.load(GOLDEN)
+    gv = {k.split("/", 1)[1]: g[k] for k in g.files if k.startswith(name + "/")}
+
+    def adapt(env, params):
+        out = env.with_disturbance(params, D.from_config(env.config))
+        assert out.disturbance is not None and out.reset_pool is not None
+        return out
+
+    rec = make_env_golden.record(CorridorConfig(n_obstacles=n), adapt if disturbed else None)
+    assert gv["terminated"].sum() > 8  # episodes end and auto-reset from the pool
+    for nm, v in rec.items():
+        if disturbed and v.dtype.kind == "f":
+            np.testing.assert_allclose(v, gv[nm], rtol=0, atol=2e-5, err_msg=f"{name} {nm}")
+        else:
+            np.testing.assert_array_equal(v, gv[nm], err_msg=f"{name} {nm}")
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_CASES))
+def test_nominal_world_matches_the_pre_disturbance_env_exactly(name):
+    _golden_check(name, GOLDEN_CASES[name], disturbed=False)
+
+
+@pytest.mark.parametrize("name", ["nominal10", "nominal5"])
+def test_zero_disturbances_through_the_disturbed_step_match_it_exactly(name):
+    _golden_check(name, GOLDEN_CASES[name], disturbed=True)
+
+
+def test_padded_layouts_keep_the_k_obstacle_layouts_and_park_the_rest():
+    env = CorridorEnv(CorridorConfig(n_obstacles=20), pool_size=0)
+    for k in (5, 15):
+        p = env.with_disturbance(env.default_params, D.make_params(obstacle_count=k))
+        lay = env.layouts(4, 6, p)
+        ref = CorridorEnv(CorridorConfig(n_obstacles=k), pool_size=0).layouts(4, 6)
+        np.testing.assert_array_equal(np.asarray(lay.obstacles_ned)[:, :k], ref.obstacles_ned)
+        np.testing.assert_array_equal(np.asarray(lay.obstacle_radii_m)[:, :k], ref.obstacle_radii_m)
+        assert np.all(np.asarray(lay.obstacle_radii_m)[:, k:] == 0)
+        assert np.all(np.asarray(lay.obstacles_ned)[:, k:] == D.PARKED_NED[0])
+        assert np.all(np.asarray(lay.disturbance.n_obstacles) == k)
+        # Observations ignore the parked slots.
+        obs, _ = jax.vmap(env.reset_to_layout, (0, None))(lay, p)
+        ref_obs, _ = jax.vmap(ref_env_reset(k), (0, None))(ref, None)
+        np.testing.assert_array_equal(np.asarray(obs), np.asarray(ref_obs))
+
+
+def ref_env_reset(k):
+    e = CorridorEnv(CorridorConfig(n_obstacles=k), pool_size=0)
+    return lambda lay, _: e.reset_to_layout(lay, e.default_params)
+
+
+def test_with_disturbance_refuses_bad_combinations():
+    env = CorridorEnv(CorridorConfig(), pool_size=0)
+    with pytest.raises(ValueError, match="static pad"):
+        env.with_disturbance(None, D.make_params(obstacle_count=(5, 20)))
+    noisy = CorridorEnv(CorridorConfig(position_noise_std_m=0.5), pool_size=0)
+    with pytest.raises(ValueError, match="count twice"):
+        noisy.with_disturbance(None, D.make_params())
+    p = noisy.with_disturbance()  # the knobs translated, and zeroed in the config
+    assert p.config.position_noise_std_m == 0.0
+    assert float(p.disturbance.fix_noise_std_m[1]) == 0.5
+    with pytest.raises(ValueError, match="disagree"):
+        env.reset_to_layout(env.layouts(0, 1), p)
+
+
+ROBUST_ENV = CorridorEnv(CorridorConfig(n_obstacles=20), pool_size=256)
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+@chex.assert_max_traces(n=1)
+def _robust_run(params, key, n_steps):
+    b = 64
+    _, state = jax.vmap(ROBUST_ENV.reset, (0, None))(jax.random.split(key, b), params)
+    vstep = jax.vmap(ROBUST_ENV.step, (0, 0, 0, None))
+
+    def body(state, k):
+        k_a, k_s = jax.random.split(k)
+        a = jax.random.randint(k_a, (b,), 0, 7)
+        obs, state2, r, term, trunc, info = vstep(jax.random.split(k_s, b), state, a, params)
+        true_obs = jax.vmap(
+            lambda s: task.observe(
+                CorridorConfig(n_obstacles=20),
+                s.pos_ned,
+                s.heading_rad,
+                s.obstacles_ned,
+                s.obstacle_radii_m,
+            )
+        )(state2)
+        est_pos, _ = jax.vmap(estimated_pose)(state2)
+        rec = dict(
+            finite=jnp.all(jnp.isfinite(obs)),
+            err=info["estimate_error_m"],
+            std=info["pos_std_m"],
+            valid=info["fix_valid"],
+            done=term | trunc,
+            outcome=info["outcome"],
+            obs_differs=jnp.any(obs != true_obs, -1),
+            est_err_state=jnp.linalg.norm(est_pos - state2.pos_ned, axis=-1),
+            k=state2.disturbance.n_obstacles,
+        )
+        return state2, rec
+
+    return jax.lax.scan(body, state, jax.random.split(key, n_steps))[1]
+
+
+def test_randomised_world_one_program_many_conditions():
+    base = ROBUST_ENV.with_disturbance(
+        ROBUST_ENV.default_params, D.robust_params(), E.EstimatorParams()
+    )
+    rec = jax.tree_util.tree_map(np.asarray, _robust_run(base, jax.random.PRNGKey(1), 120))
+    assert rec["finite"].all()
+    assert set(np.unique(rec["k"])) <= set(range(5, 21)) and len(np.unique(rec["k"])) > 5
+    assert (~rec["valid"]).any() and rec["valid"].mean() > 0.8  # dropouts happen, rarely
+    assert 0.05 < np.median(rec["err"]) < 1.0  # the estimate is off, by a plausible amount
+    assert (rec["std"] > 0).all()
+    assert rec["obs_differs"].mean() > 0.5  # the policy sees the estimate, not the truth
+    # The same compiled program, a different condition: no recompilation (max_traces=1).
+    calm = ROBUST_ENV.with_disturbance(ROBUST_ENV.default_params, D.make_params(obstacle_count=7))
+    calm = calm.replace(estimator=base.estimator)
+    rec2 = jax.tree_util.tree_map(np.asarray, _robust_run(calm, jax.random.PRNGKey(1), 120))
+    assert (rec2["k"] == 7).all() and rec2["valid"].all()
+    np.testing.assert_allclose(rec2["est_err_state"], 0.0, atol=2e-5)  # noiseless: exact

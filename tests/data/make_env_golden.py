@@ -1,5 +1,5 @@
 """Regenerate tests/data/env_golden.npz: trajectories of the environment as it was before the
-disturbances were integrated (issue 12, commit 5ade4c1), which ``tests/test_env_robust.py``
+disturbances were integrated (issue 12, commit 5ade4c1), which ``tests/test_env.py``
 pins the nominal world to. Run once from the repository root; do not rerun it on newer code
 unless the nominal world is meant to change.
 
@@ -23,9 +23,12 @@ CASES = {
 B, T = 8, 110
 
 
-def record(config):
+def record(config, adapt=None):
+    """The trajectories; ``adapt(env, params) -> params`` (tests) changes the params."""
     env = CorridorEnv(config, pool_size=64, pool_seed=7)
     params = env.default_params
+    if adapt is not None:
+        params = adapt(env, params)
     layouts = env.layouts(3, B, params)
     obs0, state = jax.vmap(env.reset_to_layout, (0, None))(layouts, params)
     actions = jax.random.randint(jax.random.PRNGKey(11), (T, B), 0, config.num_actions)
@@ -35,8 +38,16 @@ def record(config):
     def body(state, xs):
         k, a = xs
         obs, state, r, term, trunc, info = vstep(k, state, a, params)
-        return state, (obs, r, term, trunc, info["outcome"], state.pos_ned, state.heading_rad,
-                       info["final_observation"])
+        return state, (
+            obs,
+            r,
+            term,
+            trunc,
+            info["outcome"],
+            state.pos_ned,
+            state.heading_rad,
+            info["final_observation"],
+        )
 
     _, out = jax.jit(lambda s: jax.lax.scan(body, s, (keys, actions)))(state)
     names = ("obs", "reward", "terminated", "truncated", "outcome", "pos", "heading", "final_obs")
