@@ -35,6 +35,7 @@ the vehicle's safety disc to the obstacles at the decision points (metres; 0 = t
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import sys
@@ -45,7 +46,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrov import disturbance as D
 from jaxrov import dwa, oracle, rollout, task
+from jaxrov import estimator as E
 from jaxrov.env import CorridorEnv, EnvParams, Layout
 from jaxrov.task import CorridorConfig
 
@@ -234,9 +237,15 @@ def tune_dwa(
     sweep = list(dwa.default_sweep(config) if sweep is None else sweep)
     if not sweep:
         raise ValueError("the DWA sweep is empty")
+    layouts = env.layouts(seed, num_layouts, env_params, start=TUNE_START)
+    return _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk)
+
+
+def _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk):
+    """The body of :func:`tune_dwa` on given (tuning) layouts."""
+    num_layouts = int(layouts.start_pos_ned.shape[0])
     n = len(sweep)
     singles = [dwa.make_params(config, **s) for s in sweep]  # validates every setting
-    layouts = env.layouts(seed, num_layouts, env_params, start=TUNE_START)
     key = jax.random.PRNGKey(seed)
 
     t0 = time.perf_counter()
@@ -454,6 +463,250 @@ def evaluate(
             f"(compile {t_compile:.1f} s)"
         )
     return Evaluation(report, results, solvable, layouts, config)
+
+
+# ---- robustness sweeps (issue 12) ------------------------------------------------------
+#: Ceilings of a sweep (not fair baselines): the same controllers with the TRUE pose under
+#: the same disturbances (outcomes, layouts and error sequences unchanged).
+CEILING_METHODS = ("ppo-truth", "dwa-tuned-truth")
+SWEEP_METHODS = tuple(m for m in METHODS if m != "oracle") + CEILING_METHODS
+LABELS.update({"ppo-truth": "PPO, true pose", "dwa-tuned-truth": "DWA (tuned), true pose"})
+#: Estimators an evaluation sweep can fit (every method decides from the same estimate).
+ESTIMATORS = ("kalman", "passthrough")
+SWEEP_KEYS = ("success", "collision", "out_of_area", "timeout", "success_on_solvable")
+
+
+def parse_sweep(text: str) -> tuple[str, list[float]]:
+    """``"NAME=v1,v2,..."`` -> ``(NAME, [v1, v2, ...])``, NAME a disturbance parameter or a
+    :data:`jaxrov.disturbance.SWEEP_ALIASES` name; every value is checked (``ValueError``)."""
+    name, sep, values = text.partition("=")
+    name = name.strip()
+    if not sep or not name or not values.strip():
+        raise ValueError(f"--sweep {text!r}: expected NAME=v1,v2,... (e.g. current_max_mps=0,0.2)")
+    try:
+        vals = [float(v) for v in values.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--sweep {text!r}: the values must be numbers") from None
+    if name in ("obstacles", "n_obstacles", "obstacle_count"):
+        raise ValueError(f"--sweep {name}: use --obstacles 5,10,... for the obstacle count")
+    for v in vals:  # each value through the disturbance model's own checks
+        D.sweep_value(D.DisturbanceParams(), name, v)
+    if len(set(vals)) != len(vals):
+        raise ValueError(f"--sweep {text!r}: repeated values")
+    return name, vals
+
+
+def sweep_conditions(
+    base: D.DisturbanceParams, obstacles: Sequence[int], sweeps: Sequence[tuple[str, list]]
+) -> list[tuple[dict, D.DisturbanceParams]]:
+    """The cartesian product ``obstacles x sweep axes``: ``[(labels, params), ...]`` with
+    ``labels = {"obstacles": K, name: value, ...}``; every condition starts from ``base``."""
+    names = [n for n, _ in sweeps]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--sweep: an axis is given twice ({names})")
+    out = []
+    for combo in itertools.product(list(obstacles), *[v for _, v in sweeps]):
+        k, values = int(combo[0]), combo[1:]
+        p = D.replace(base, obstacle_count=(k, k))
+        labels = {"obstacles": k}
+        for name, v in zip(names, values, strict=True):
+            p = D.sweep_value(p, name, v)
+            labels[name] = float(v)
+        out.append((labels, p))
+    return out
+
+
+def _concat(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *trees)
+
+
+def _slice_result(res: dict, i: int, n: int) -> dict:
+    return {k: v[i * n : (i + 1) * n] for k, v in res.items()}
+
+
+def _condition_summary(res: dict, solvable: np.ndarray) -> dict:
+    s = summarise(res, solvable)
+    out = {k: s[k] for k in SWEEP_KEYS}
+    out["ci95"] = {k: s["ci95"][k] for k in SWEEP_KEYS}
+    out["counts"] = s["counts"]
+    return out
+
+
+def evaluate_sweep(
+    methods: Sequence[str],
+    episodes: int = 1000,
+    seed: int = 0,
+    obstacles: Sequence[int] | None = None,
+    sweeps: Sequence[tuple[str, list]] = (),
+    policy=None,
+    config: CorridorConfig | None = None,
+    estimator: str = "kalman",
+    tune_layouts: int = 256,
+    tuned: dict | None = None,
+    oracle_resolution_m: float = oracle.DEFAULT_RESOLUTION_M,
+    log=print,
+) -> dict:
+    """A robustness sweep: every method on layouts ``0 .. episodes - 1`` of ``seed`` under
+    each condition of ``obstacles x sweeps`` (:func:`sweep_conditions`).
+
+    One world for all: ``config.n_obstacles`` becomes the pad ``max(obstacles)``; the base
+    disturbances are the config's knobs (:func:`jaxrov.disturbance.from_config`); every method
+    decides from the same ``estimator`` estimate (``kalman``: :class:`EstimatorParams`
+    defaults; ``passthrough``: the raw fix), on identical layouts and identical error
+    sequences (drawn from the layout keys and the rollout key, never from the method). All
+    conditions run as one batch through one compiled rollout per method. ``dwa-tuned`` is
+    tuned once, on tuning layouts spread evenly over the conditions. The ceilings
+    (:data:`CEILING_METHODS`) decide from the true pose. Returns the JSON report
+    (``episodes``, ``seed``, ``conditions``, ...)."""
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise ValueError(f"episodes must be in 1..{MAX_EPISODES}, got {episodes}")
+    unknown = [m for m in methods if m not in SWEEP_METHODS + ("oracle",)]
+    if unknown:
+        raise ValueError(
+            f"unknown sweep method(s) {unknown}; choose from {', '.join(SWEEP_METHODS)}"
+        )
+    if any(m.startswith("ppo") for m in methods) and policy is None:
+        raise ValueError("methods ppo / ppo-truth need a policy")
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    if config is None:
+        config = policy.config if policy is not None else CorridorConfig()
+    if policy is not None and policy.observation_size != config.observation_size:
+        raise ValueError(
+            f"the policy takes {policy.observation_size} observations, the "
+            f"evaluation world makes {config.observation_size}"
+        )
+    obstacles = [config.n_obstacles] if not obstacles else [int(k) for k in obstacles]
+    if min(obstacles) < 0:
+        raise ValueError(f"obstacle counts must be >= 0, got {obstacles}")
+    base = D.from_config(config)
+    pad = dataclasses.replace(
+        config,
+        n_obstacles=max(obstacles),
+        position_noise_std_m=0.0,
+        heading_noise_std_rad=0.0,
+        current_max_mps=0.0,
+    )
+    conds = sweep_conditions(base, obstacles, sweeps)
+    env = CorridorEnv(pad, pool_size=0)
+    est = E.EstimatorParams() if estimator == "kalman" else None
+    all_params = [env.with_disturbance(env.default_params, p, est) for _, p in conds]
+    params0 = all_params[0]
+    n_c = len(conds)
+    log(f"sweep: {n_c} condition(s) x {episodes} layouts, estimator {estimator}")
+
+    t0 = time.perf_counter()
+    layouts = [env.layouts(seed, episodes, p) for p in all_params]
+    solvable, cache = [], {}
+    for lay in layouts:
+        h = hash(
+            np.asarray(lay.obstacles_ned).tobytes() + np.asarray(lay.obstacle_radii_m).tobytes()
+        )
+        if h not in cache:
+            cache[h] = oracle.solvable_layouts(pad, lay, oracle_resolution_m)
+        solvable.append(cache[h])
+    log(f"layouts and oracle: {time.perf_counter() - t0:.1f} s")
+    batch = _concat(layouts)
+    key = jax.random.PRNGKey(seed)
+
+    report = {
+        "episodes": int(episodes),
+        "seed": int(seed),
+        "estimator": estimator,
+        "obstacles": obstacles,
+        "sweeps": {name: list(v) for name, v in sweeps},
+        "base_disturbance": D.as_dict(base),
+        "methods": list(methods),
+        "conditions": [],
+        "timing": {},
+    }
+    tuned_p = None
+    if any(m.startswith("dwa-tuned") for m in methods):
+        if tuned is not None:
+            tuned_p = params_from_description(pad, tuned)
+            report["tuning"] = {"cached": True, "params": tuned_p.describe()}
+        else:
+            per = max(1, tune_layouts // n_c)
+            tl = _concat([env.layouts(seed, per, p, start=TUNE_START) for p in all_params])
+            log(
+                f"dwa-tuned: sweeping {len(dwa.default_sweep(pad))} settings on {per} x {n_c} "
+                "tuning layouts ..."
+            )
+            tuned_p, rep = _tune_on_layouts(pad, params0, tl, dwa.default_sweep(pad), seed, 64)
+            rep["tuning_indices"] = [TUNE_START, TUNE_START + per]
+            rep["tuning_layouts"] = per * n_c
+            report["tuning"] = {**rep, "params": tuned_p.describe()}
+            log(f"dwa-tuned: best {rep['best']} ({rep['seconds']:.1f} s)")
+
+    results = {}
+    for m in methods:
+        if m == "oracle":
+            continue
+        t0 = time.perf_counter()
+        if m in ("ppo", "ppo-truth"):
+            p = params0.replace(observe_truth=(m == "ppo-truth"))
+            res, t_c, t_r = run_policy(ppo_policy(policy.jax_logits_fn()), env, p, batch, key)
+        elif m == "random":
+            res, t_c, t_r = run_random(params0, batch, key)
+        elif m == "dwa":
+            res, t_c, t_r = run_dwa(dwa.paper_params(pad), params0, batch, key)
+        else:
+            res, t_c, t_r = rollout.compile_and_run(
+                _dwa_truth_rollout if m == "dwa-tuned-truth" else _dwa_rollout,
+                tuned_p,
+                params0,
+                batch,
+                key,
+                record_paths=False,
+            )
+        results[m] = res
+        report["timing"][m] = {"compile_s": t_c, "run_s": t_r}
+        log(f"{m}: {n_c * episodes} episodes in {t_r:.1f} s (compile {t_c:.1f} s)")
+    for i, (labels, _) in enumerate(conds):
+        c = {**labels, "solvable": float(np.mean(solvable[i])), "methods": {}}
+        for m, res in results.items():
+            c["methods"][m] = _condition_summary(_slice_result(res, i, episodes), solvable[i])
+        report["conditions"].append(c)
+    return report
+
+
+def _dwa_truth_rollout(dwa_params, env_params, layouts, key, record_paths):
+    c = env_params.config
+    return rollout.rollout(
+        dwa.dwa_policy(dwa_params, c, truth=True),
+        CorridorEnv(c, pool_size=0),
+        env_params,
+        layouts,
+        key,
+        record_paths,
+    )
+
+
+def sweep_table(report: dict) -> str:
+    """The sweep as a markdown table: success % [95 % interval] per condition and method."""
+    methods = [m for m in report["methods"] if m != "oracle"]
+    axes = ["obstacles", *report["sweeps"]]
+    head = "| " + " | ".join(axes) + " | solvable % | " + " | ".join(LABELS[m] for m in methods)
+    lines = [
+        f"Success % [95 % Wilson] over {report['episodes']} layouts per condition (seed "
+        f"{report['seed']}, estimator {report['estimator']}); in brackets after the slash: "
+        "success % on solvable layouts.",
+        "",
+        head + " |",
+        "|" + "---|" * (len(axes) + 1 + len(methods)),
+    ]
+    for c in report["conditions"]:
+        cells = [str(c[a]) for a in axes] + [f"{100 * c['solvable']:.1f}"]
+        for m in methods:
+            s = c["methods"][m]
+            lo, hi = s["ci95"]["success"]
+            sol = s["success_on_solvable"]
+            cells.append(
+                f"{100 * s['success']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+                + ("" if sol is None else f" / {100 * sol:.1f}")
+            )
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 # ---- presentation ---------------------------------------------------------------------

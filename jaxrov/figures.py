@@ -310,9 +310,24 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0, help="layout seed (default 0)")
     ap.add_argument(
         "--obstacles",
-        type=int,
         default=None,
-        help="obstacles per layout (default: the policy's/paper's 10)",
+        help="obstacles per layout (default: the policy's/paper's 10); a list 5,10,15,20 "
+        "makes it an axis of a robustness sweep",
+    )
+    ap.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="NAME=v1,v2,...",
+        help="a robustness sweep axis over a disturbance parameter (repeatable; conditions are "
+        "the cartesian product with --obstacles): a jaxrov.disturbance.DisturbanceParams field "
+        "or one of " + ", ".join(sorted(jeval.D.SWEEP_ALIASES)),
+    )
+    ap.add_argument(
+        "--estimator",
+        choices=jeval.ESTIMATORS,
+        default="kalman",
+        help="sweeps only: the state estimate every method decides from (default kalman)",
     )
     ap.add_argument("--json", help="write the report as JSON to this path")
     ap.add_argument("--plots", help="write outcomes.png and trajectories.png to this folder")
@@ -330,14 +345,38 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     args = ap.parse_args(argv)
     errors = []
+    args.obstacle_list, args.sweep_axes = None, []
+    if args.obstacles is not None:
+        try:
+            args.obstacle_list = [int(v) for v in args.obstacles.split(",") if v.strip()]
+            if not args.obstacle_list:
+                raise ValueError
+        except ValueError:
+            errors.append(
+                f"--obstacles: expected an int or a list like 5,10,15, got {args.obstacles!r}"
+            )
+            args.obstacle_list = [0]
+        if len(set(args.obstacle_list)) != len(args.obstacle_list):
+            errors.append(f"--obstacles {args.obstacles}: repeated values")
+    for text in args.sweep:
+        try:
+            args.sweep_axes.append(jeval.parse_sweep(text))
+        except ValueError as e:
+            errors.append(str(e))
+    args.is_sweep = bool(args.sweep) or (
+        args.obstacle_list is not None and len(args.obstacle_list) > 1
+    )
+    args.obstacles = args.obstacle_list[0] if args.obstacle_list and not args.is_sweep else None
+    allowed = jeval.SWEEP_METHODS + ("oracle",) if args.is_sweep else jeval.METHODS
     if args.compare and args.methods:
         errors.append("give either --compare METHOD or --methods LIST, not both")
     if args.methods:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-        bad = [m for m in methods if m not in jeval.METHODS]
+        bad = [m for m in methods if m not in allowed]
         if bad or not methods:
             errors.append(
-                f"--methods: unknown {bad or 'empty list'}; choose from {', '.join(jeval.METHODS)}"
+                f"--methods: unknown {bad or 'empty list'}; choose from {', '.join(allowed)}"
+                + ("" if args.is_sweep else f" ({', '.join(jeval.CEILING_METHODS)}: sweeps only)")
             )
         methods = list(dict.fromkeys(methods))
     else:
@@ -347,8 +386,8 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         errors.append(f"--episodes must be in 1..{jeval.MAX_EPISODES}, got {args.episodes}")
     if args.seed < 0:
         errors.append(f"--seed must be >= 0, got {args.seed}")
-    if args.obstacles is not None and args.obstacles < 0:
-        errors.append(f"--obstacles must be >= 0, got {args.obstacles}")
+    if args.obstacle_list is not None and min(args.obstacle_list) < 0:
+        errors.append(f"--obstacles must be >= 0, got {args.obstacle_list}")
     if args.tune_layouts < 1:
         errors.append(f"--tune-layouts must be >= 1, got {args.tune_layouts}")
     if not (math.isfinite(args.oracle_resolution) and 0.01 <= args.oracle_resolution <= 1.0):
@@ -371,7 +410,7 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
 
     # Everything a user can get wrong is checked here, before any compilation.
     policy = None
-    if "ppo" in args.method_list:
+    if any(m.startswith("ppo") for m in args.method_list):
         try:
             path = find_policy(args.policy, args.runs_dir)
             policy = NumpyPolicy.load(path)
@@ -383,6 +422,8 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
             raise SystemExit(f"error: {e}") from None
         print(f"ppo: {path}")
     config = policy.config if policy is not None else CorridorConfig()
+    if args.is_sweep:
+        return sweep_main(args, policy, config)
     if args.obstacles is not None:
         try:
             config = dataclasses.replace(config, n_obstacles=args.obstacles)
@@ -420,6 +461,136 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
         for p in write_plots(ev, args.plots):
             print(f"plot written to {p}")
     return ev.report
+
+
+# ---- robustness sweeps (issue 12) ---------------------------------------------------------
+def sweep_main(args, policy, config: CorridorConfig) -> dict:
+    """The sweep branch of :func:`eval_main` (``--sweep`` or an ``--obstacles`` list)."""
+    pad = dataclasses.replace(config, n_obstacles=max(args.obstacle_list or [config.n_obstacles]))
+    pad = dataclasses.replace(
+        pad, position_noise_std_m=0.0, heading_noise_std_rad=0.0, current_max_mps=0.0
+    )
+    tuned = None
+    if any(m.startswith("dwa-tuned") for m in args.method_list) and args.tuned:
+        if os.path.isfile(args.tuned):
+            try:
+                tuned = jeval.load_tuned(args.tuned, pad)
+            except (OSError, ValueError) as e:
+                raise SystemExit(f"error: --tuned {args.tuned}: {e}") from None
+            print(f"dwa-tuned: cached setting from {args.tuned}")
+    try:
+        report = jeval.evaluate_sweep(
+            args.method_list,
+            episodes=args.episodes,
+            seed=args.seed,
+            obstacles=args.obstacle_list,
+            sweeps=args.sweep_axes,
+            policy=policy,
+            config=config,
+            estimator=args.estimator,
+            tune_layouts=args.tune_layouts,
+            tuned=tuned,
+            oracle_resolution_m=args.oracle_resolution,
+        )
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    print()
+    print(jeval.sweep_table(report))
+    if args.tuned and tuned is None and "params" in report.get("tuning", {}):
+        jeval.save_tuned(args.tuned, pad, report["tuning"])
+        print(f"\ntuned DWA setting written to {args.tuned}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+        print(f"report written to {args.json}")
+    if args.plots:
+        for p in write_sweep_plots(report, args.plots):
+            print(f"plot written to {p}")
+    return report
+
+
+SWEEP_COLOURS = {
+    "ppo": "tab:blue",
+    "dwa": "tab:red",
+    "dwa-tuned": "tab:purple",
+    "random": "tab:gray",
+    "ppo-truth": "lightsteelblue",
+    "dwa-tuned-truth": "thistle",
+}
+
+
+def write_sweep_plots(report: dict, out_dir: str, name: str = "robustness.png") -> list[str]:
+    """Success (95 % Wilson intervals) against each sweep axis, methods side by side.
+
+    One panel per axis (``obstacles`` and each ``--sweep``); at each value of the axis the
+    episodes of every condition with that value are pooled (the other axes marginalised),
+    and the interval is the Wilson interval of the pooled counts."""
+    from matplotlib.figure import Figure
+
+    os.makedirs(out_dir, exist_ok=True)
+    methods = [m for m in report["methods"] if m != "oracle"]
+    axes_names = ["obstacles", *report["sweeps"]]
+    axes_names = [a for a in axes_names if len({c[a] for c in report["conditions"]}) > 1] or [
+        "obstacles"
+    ]
+    fig = Figure(figsize=(1.0 + 4.2 * len(axes_names), 4.0))
+    axs = fig.subplots(1, len(axes_names), squeeze=False)[0]
+    width = 0.8 / max(1, len(methods))
+    for ax, a in zip(axs, axes_names, strict=True):
+        values = sorted({c[a] for c in report["conditions"]})
+        x = np.arange(len(values))
+        for j, m in enumerate(methods):
+            k = np.array(
+                [
+                    sum(
+                        c["methods"][m]["counts"]["success"]
+                        for c in report["conditions"]
+                        if c[a] == v
+                    )
+                    for v in values
+                ]
+            )
+            n = np.array(
+                [
+                    sum(
+                        sum(c["methods"][m]["counts"].values())
+                        for c in report["conditions"]
+                        if c[a] == v
+                    )
+                    for v in values
+                ]
+            )
+            p = 100 * k / n
+            ci = (
+                np.array(
+                    [jeval.wilson_interval(int(kk), int(nn)) for kk, nn in zip(k, n, strict=True)]
+                )
+                * 100
+            )
+            ax.bar(
+                x + (j - (len(methods) - 1) / 2) * width,
+                p,
+                width,
+                yerr=np.stack([p - ci[:, 0], ci[:, 1] - p]),
+                capsize=3,
+                color=SWEEP_COLOURS.get(m, None),
+                label=jeval.LABELS.get(m, m),
+            )
+        ax.set_xticks(x, [f"{v:g}" for v in values])
+        ax.set_xlabel(a)
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("success % (95 % Wilson)")
+        ax.grid(axis="y", alpha=0.3)
+    axs[-1].legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
+    fig.suptitle(
+        f"Success over {report['episodes']} layouts per condition, estimator "
+        f"{report['estimator']} (other axes pooled)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    path = os.path.join(out_dir, name)
+    fig.savefig(path, dpi=120)
+    return [path]
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -329,3 +329,86 @@ def test_cli_errors_come_before_any_compilation(tmp_path, monkeypatch):
     ev.save_tuned(str(cache), CFG, {"params": dwa.paper_params(CFG).describe()})
     with pytest.raises(SystemExit, match="tuned for another task .n_obstacles 10 vs 15"):
         figures.eval_main(["--methods", "dwa-tuned", "--tuned", str(cache), "--obstacles", "15"])
+
+
+# ---- robustness sweeps (issue 12) -------------------------------------------------------
+def test_sweep_cli_json_schema_plots_and_common_random_numbers(tmp_path, policy_file, capsys):
+    out, plots, tuned = tmp_path / "sweep.json", tmp_path / "plots", tmp_path / "tuned.json"
+    ev.save_tuned(str(tuned), CFG, {"params": dwa.make_params(CFG, beta=4.0).describe()})
+    argv = ["--methods", "ppo,dwa-tuned,dwa-tuned-truth,dwa,random", "--policy", str(policy_file)]
+    argv += ["--seed", "7", "--episodes", "12", "--obstacles", "5,10", "--tuned", str(tuned)]
+    argv += ["--sweep", "position_noise_std_m=0,1.0", "--sweep", "current_max_mps=0,0.3"]
+    argv += ["--estimator", "passthrough", "--json", str(out), "--plots", str(plots)]
+    figures.eval_main(argv)
+    text = capsys.readouterr().out
+    assert "| obstacles | position_noise_std_m | current_max_mps | solvable % |" in text
+    rep = json.loads(out.read_text())
+    assert (rep["episodes"], rep["seed"]) == (12, 7)
+    conds = rep["conditions"]
+    assert len(conds) == 2 * 2 * 2
+    assert [(c["obstacles"], c["position_noise_std_m"], c["current_max_mps"]) for c in conds][
+        :3
+    ] == [
+        (5, 0.0, 0.0),
+        (5, 0.0, 0.3),
+        (5, 1.0, 0.0),
+    ]
+    for c in conds:
+        assert 0.0 <= c["solvable"] <= 1.0
+        assert set(c["methods"]) == {"ppo", "dwa-tuned", "dwa-tuned-truth", "dwa", "random"}
+        for s in c["methods"].values():
+            assert set(ev.SWEEP_KEYS) <= set(s) and set(ev.SWEEP_KEYS) <= set(s["ci95"])
+            assert sum(s[o] for o in ev.OUTCOMES) == pytest.approx(1.0)
+    assert (plots / "robustness.png").stat().st_size > 10_000
+    # The noiseless condition with K obstacles is today's K-obstacle evaluation exactly
+    # (same layouts, the estimate is the truth), and the estimate-fed DWA equals the
+    # truth-fed one there; under 1 m noise they part.
+    for k in (5, 10):
+        today = ev.evaluate(["dwa"], episodes=12, seed=7, obstacles=k, log=lambda *a: None)
+        c0 = next(c for c in conds if c["obstacles"] == k and c["position_noise_std_m"] == 0.0)
+        if c0["current_max_mps"] == 0.0:
+            assert c0["methods"]["dwa"]["counts"] == today.report["methods"]["dwa"]["counts"]
+            assert c0["solvable"] == today.report["solvable"]
+    calm = [c for c in conds if c["position_noise_std_m"] == 0.0]
+    for c in calm:
+        assert c["methods"]["dwa-tuned"]["counts"] == c["methods"]["dwa-tuned-truth"]["counts"]
+
+
+def test_sweep_conditions_and_parsing():
+    assert ev.parse_sweep("current_max_mps=0,0.2") == ("current_max_mps", [0.0, 0.2])
+    for bad, msg in [
+        ("current_max_mps", "NAME=v1"),
+        ("warp=1,2", "unknown disturbance"),
+        ("fix_noise_std_m=-1", ">= 0"),
+        ("outlier_prob=2", "probability"),
+        ("obstacles=5,10", "--obstacles"),
+        ("speed_factor=a", "numbers"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            ev.parse_sweep(bad)
+    from jaxrov import disturbance as D
+
+    conds = ev.sweep_conditions(D.make_params(), [5, 20], [("current_max_mps", [0.0, 0.2])])
+    assert [c[0] for c in conds] == [
+        {"obstacles": 5, "current_max_mps": 0.0},
+        {"obstacles": 5, "current_max_mps": 0.2},
+        {"obstacles": 20, "current_max_mps": 0.0},
+        {"obstacles": 20, "current_max_mps": 0.2},
+    ]
+    assert list(conds[3][1].current_speed_mps) == [0.0, pytest.approx(0.2)]
+    assert list(conds[3][1].obstacle_count) == [20, 20]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--methods", "dwa", "--obstacles", "5,x"], "--obstacles"),
+        (["--methods", "dwa", "--sweep", "warp=1"], "unknown disturbance"),
+        (["--methods", "dwa-tuned-truth"], "sweeps only"),
+    ],
+)
+def test_sweep_cli_rejects_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        figures.eval_main(argv)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
