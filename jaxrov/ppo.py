@@ -122,6 +122,9 @@ class PPOConfig:
     pool_size: int = 16384  # auto-reset pool of pre-sampled layouts (see jaxrov.env)
     eval_layouts: int = 1000
     eval_seed: int = 10_000  # held-out layouts: EVAL_STREAM, and distinct from `seed`
+    # the training world: "none" (the config's world) | "robust" (issue 12: the randomised
+    # harbour of disturbance.robust_params() with the Kalman estimate; see train.py)
+    disturbance: str = "none"
 
     @property
     def batch_size(self) -> int:
@@ -171,6 +174,8 @@ class PPOConfig:
         hs = self.hidden_sizes
         if not hs or not all(isinstance(h, int) and h > 0 for h in hs):
             errors.append(f"hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
+        if self.disturbance not in ("none", "robust"):
+            errors.append(f"disturbance must be 'none' or 'robust', got {self.disturbance!r}")
         if self.parallel not in ("envs", "networks"):
             errors.append(f"parallel must be 'envs' or 'networks', got {self.parallel!r}")
         elif self.parallel == "networks" and num_devices > 1 and num_devices % 2:
@@ -221,6 +226,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         # over two devices (two CPU cores) rather than the 65 environments, which don't split.
         "parallel": "networks",
     },
+    # Issue 12: one policy over the randomised harbour (ranges: disturbance.robust_params(),
+    # reasons in the README's "Robustness" section), observing the Kalman estimate. More
+    # steps than the default: the distribution is wider (5-20 obstacles, noisy fixes).
+    "robust": dict(disturbance="robust", total_steps=12_000_000),
 }
 
 

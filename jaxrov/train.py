@@ -204,6 +204,34 @@ def make_env_config(env_overrides: dict) -> task.CorridorConfig:
     return dataclasses.replace(task.CorridorConfig(), **env_overrides)
 
 
+def make_env(config: PPOConfig, env_cfg: task.CorridorConfig):
+    """``(env, env_params)`` of the training world: ``env_cfg`` as it is, or with
+    ``config.disturbance == "robust"`` the randomised harbour (issue 12): the config's knobs
+    must be off, the obstacle arrays are padded to the range's top (the saved policy keeps
+    ``env_cfg``), every episode draws its conditions from ``disturbance.robust_params()`` and
+    the observation is built from the Kalman estimate (``estimator.EstimatorParams()``)."""
+    if config.disturbance == "none":
+        env = env_mod.CorridorEnv(env_cfg, pool_size=config.pool_size)
+        return env, env.default_params
+    from jaxrov import disturbance, estimator
+
+    dist = disturbance.robust_params()
+    k_max = int(dist.obstacle_count[1])
+    # 64 placement candidates (not 32): at 20 obstacles one layout in ~16 000 finds no spot
+    # for its last obstacle with 32, and the pool refuses broken layouts.
+    padded = dataclasses.replace(
+        env_cfg,
+        n_obstacles=max(k_max, env_cfg.n_obstacles),
+        candidates_per_obstacle=max(64, env_cfg.candidates_per_obstacle),
+    )
+    env = env_mod.CorridorEnv(padded, pool_size=0)
+    params = env.with_disturbance(env.default_params, dist, estimator.EstimatorParams())
+    if config.pool_size == 0:
+        return env, params
+    key = jax.random.fold_in(jax.random.PRNGKey(env.pool_seed), env_mod.POOL_STREAM)
+    return env, env.with_reset_pool(params, key, config.pool_size)
+
+
 def cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: Sequence):
     """``(env, env_params, trainer)`` for a run; runs that differ only in
     :data:`RUN_ONLY_FIELDS` share one (the last four are kept)."""
@@ -216,8 +244,7 @@ def cached_trainer(config: PPOConfig, env_cfg: task.CorridorConfig, devices: Seq
     if key not in _TRAINERS:
         if len(_TRAINERS) >= 4:  # bound the memory held by compiled programs
             _TRAINERS.pop(next(iter(_TRAINERS)))
-        env = env_mod.CorridorEnv(env_cfg, pool_size=config.pool_size)
-        env_params = env.default_params
+        env, env_params = make_env(config, env_cfg)
         _TRAINERS[key] = (env, env_params, make_train(config, env, env_params, list(devices)))
     return _TRAINERS[key]
 

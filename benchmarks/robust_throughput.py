@@ -1,0 +1,109 @@
+"""Env-steps per second of the randomised harbour (issue 12) against today's nominal world,
+measured interleaved in one process (so machine load hits both alike).
+
+Three worlds, each ``--num-envs`` environments under ``jax.vmap(env.step)`` for ``--steps``
+steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset, as
+``benchmarks/env_throughput.py`` does (one XLA:CPU device here):
+
+* ``nominal``: ``CorridorEnv()`` defaults (``EnvParams.disturbance`` None: today's step);
+* ``zero``: the same world through the disturbed step (every disturbance zero, traced);
+* ``robust``: ``disturbance.robust_params()`` (5-20 obstacles padded to 20) with the Kalman
+  estimate, what ``--preset robust`` trains on.
+
+Rounds alternate the worlds; the figure per world is the best round, the ratio is
+robust / nominal of the best rounds (and the median of per-round ratios).
+
+    python benchmarks/robust_throughput.py --num-envs 2048 --steps 200 --rounds 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--num-envs", type=int, default=2048)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--pool-size", type=int, default=16384)
+    args = p.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrov import disturbance as D
+    from jaxrov import estimator as E
+    from jaxrov.env import CorridorEnv
+    from jaxrov.task import CorridorConfig
+
+    nominal = CorridorEnv(pool_size=args.pool_size)
+    worlds = {"nominal": (nominal, nominal.default_params)}
+    worlds["zero"] = (nominal, nominal.with_disturbance(nominal.default_params))
+    padded = CorridorEnv(CorridorConfig(n_obstacles=20), pool_size=args.pool_size)
+    worlds["robust"] = (
+        padded,
+        padded.with_disturbance(padded.default_params, D.robust_params(), E.EstimatorParams()),
+    )
+    n, t = args.num_envs, args.steps
+
+    def make(env):
+        vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+        def run(key, state, params):
+            def body(carry, k):
+                state, checksum = carry
+                k_a, k_s = jax.random.split(k)
+                a = jax.random.randint(k_a, (n,), 0, 7)
+                obs, state, r, term, trunc, _ = vstep(jax.random.split(k_s, n), state, a, params)
+                return (state, checksum + obs.sum() + r.sum()), None
+
+            (state, c), _ = jax.lax.scan(body, (state, jnp.float32(0)), jax.random.split(key, t))
+            return state, c
+
+        return run
+
+    compiled, states = {}, {}
+    for name, (env, params) in worlds.items():
+        _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+            jax.random.split(jax.random.PRNGKey(0), n), params
+        )
+        t0 = time.perf_counter()
+        compiled[name] = jax.jit(make(env)).lower(jax.random.PRNGKey(1), state, params).compile()
+        print(f"{name}: compiled in {time.perf_counter() - t0:.1f} s")
+        states[name] = state
+    best = {k: np.inf for k in worlds}
+    ratios = []
+    for r in range(args.rounds):
+        times = {}
+        for name, (_, params) in worlds.items():
+            t0 = time.perf_counter()
+            states[name], c = compiled[name](jax.random.PRNGKey(r), states[name], params)
+            jax.block_until_ready(c)
+            times[name] = time.perf_counter() - t0
+            best[name] = min(best[name], times[name])
+            if not np.isfinite(float(c)):
+                raise RuntimeError(f"{name}: non-finite observation or reward")
+        ratios.append(times["nominal"] / times["robust"])
+        print(
+            f"round {r + 1}: "
+            + ", ".join(f"{k} {n * t / v / 1e6:.2f}M/s" for k, v in times.items())
+            + f"; robust/nominal {ratios[-1]:.0%}"
+        )
+    print(
+        "best: "
+        + ", ".join(f"{k} {n * t / v / 1e6:.2f}M env-steps/s" for k, v in best.items())
+        + f"; robust/nominal {best['nominal'] / best['robust']:.0%} (best rounds), "
+        f"{np.median(ratios):.0%} (median of rounds); zero/nominal "
+        f"{best['nominal'] / best['zero']:.0%}"
+    )
+    print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), one XLA:CPU device")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
