@@ -44,11 +44,11 @@ def main(argv=None) -> int:
     nominal = CorridorEnv(pool_size=args.pool_size)
     worlds = {"nominal": (nominal, nominal.default_params)}
     worlds["zero"] = (nominal, nominal.with_disturbance(nominal.default_params))
-    padded = CorridorEnv(CorridorConfig(n_obstacles=20), pool_size=args.pool_size)
-    worlds["robust"] = (
-        padded,
-        padded.with_disturbance(padded.default_params, D.robust_params(), E.EstimatorParams()),
-    )
+    # As train.make_env builds it: padded to 20, 64 placement candidates.
+    padded = CorridorEnv(CorridorConfig(n_obstacles=20, candidates_per_obstacle=64), pool_size=0)
+    robust = padded.with_disturbance(padded.default_params, D.robust_params(), E.EstimatorParams())
+    pool_key = jax.random.PRNGKey(0)
+    worlds["robust"] = (padded, padded.with_reset_pool(robust, pool_key, args.pool_size))
     n, t = args.num_envs, args.steps
 
     def make(env):

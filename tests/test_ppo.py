@@ -489,3 +489,21 @@ def test_sharded_training_on_two_host_devices():
         print("OK")
     """)
     _run_on_host_devices(code, 2)
+
+
+def test_robust_preset_trains_on_the_randomised_harbour():
+    """--preset robust (issue 12): the env is padded to 20 obstacles, its params carry the
+    robust ranges and the Kalman estimator, and the pool's episodes their disturbances."""
+    from jaxrov import disturbance as D
+    from jaxrov import train as train_mod
+    from jaxrov.task import CorridorConfig
+
+    config = ppo.make_config("robust", pool_size=32)
+    assert config.disturbance == "robust"
+    env, params = train_mod.make_env(config, CorridorConfig())
+    assert env.config.n_obstacles == 20 and params.estimator is not None
+    assert D.as_dict(params.disturbance) == D.as_dict(D.robust_params())
+    k = np.asarray(params.reset_pool.layouts.disturbance.n_obstacles)
+    assert k.shape == (32,) and k.min() >= 5 and k.max() <= 20
+    with pytest.raises(ValueError, match="disturbance must be"):
+        ppo.make_config(disturbance="storm").validate()
