@@ -140,6 +140,9 @@ class PPOConfig:
     pool_size: int = 16384  # auto-reset pool of pre-sampled layouts (see jaxrov.env)
     eval_layouts: int = 1000
     eval_seed: int = 10_000  # held-out layouts: EVAL_STREAM, and distinct from `seed`
+    # the training world: "none" (the config's world) | "robust" (issue 12: the randomised
+    # harbour of disturbance.robust_params() with the Kalman estimate; see train.py)
+    disturbance: str = "none"
 
     @property
     def batch_size(self) -> int:
@@ -203,6 +206,8 @@ class PPOConfig:
                 f"member_shards {ms} does not divide the {num_devices} device(s) (each "
                 "group of seeds gets the same number of devices)"
             )
+        if self.disturbance not in ("none", "robust"):
+            errors.append(f"disturbance must be 'none' or 'robust', got {self.disturbance!r}")
         if self.parallel not in ("envs", "networks"):
             errors.append(f"parallel must be 'envs' or 'networks', got {self.parallel!r}")
         elif self.parallel == "networks" and per_group > 1 and per_group % 2:
@@ -254,6 +259,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         # over two devices (two CPU cores) rather than the 65 environments, which don't split.
         "parallel": "networks",
     },
+    # Issue 12: one policy over the randomised harbour (ranges: disturbance.robust_params(),
+    # reasons in the README's "Robustness" section), observing the Kalman estimate. More
+    # steps than the default: the distribution is wider (5-20 obstacles, noisy fixes).
+    "robust": dict(disturbance="robust", total_steps=12_000_000),
 }
 
 
