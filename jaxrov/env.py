@@ -349,6 +349,20 @@ def _is_tracer(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def _judge(c: CorridorConfig, state: EnvState, pos):
+    """The task's verdict on the TRUE move ``state.pos_ned -> pos``:
+    ``(outcome, progress, reward, milestones_done, step_count, terminated, truncated)``;
+    the step limit truncates (outcome TIMEOUT) an episode nothing else ended."""
+    outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
+    p = task.progress(c, pos).astype(jnp.float32)
+    r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome)
+    steps = state.step_count + 1
+    terminated = outcome != task.RUNNING
+    truncated = (~terminated) & (steps >= c.max_steps)
+    outcome = jnp.where(truncated, task.TIMEOUT, outcome).astype(jnp.int32)
+    return outcome, p, r, milestones, steps, terminated, truncated
+
+
 class CorridorEnv(gymnax_env.Environment):
     """The paper's corridor crossing as a gymnax 1.x environment. See the module docstring."""
 
@@ -568,13 +582,7 @@ class CorridorEnv(gymnax_env.Environment):
         )
         current = state.current_ned_mps if c.current_max_mps > 0.0 else None
         pos, heading = task.move(c, state.pos_ned, state.heading_rad, dtheta, current, noise)
-        outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
-        p = task.progress(c, pos).astype(jnp.float32)
-        r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome)
-        steps = state.step_count + 1
-        terminated = outcome != task.RUNNING
-        truncated = (~terminated) & (steps >= c.max_steps)
-        outcome = jnp.where(truncated, task.TIMEOUT, outcome).astype(jnp.int32)
+        outcome, p, r, milestones, steps, terminated, truncated = _judge(c, state, pos)
         new_state = state.replace(
             pos_ned=pos.astype(jnp.float32),
             heading_rad=heading.astype(jnp.float32),
@@ -622,13 +630,7 @@ class CorridorEnv(gymnax_env.Environment):
             c.step_length_m,
             c.decision_period_s,
         )
-        outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
-        p = task.progress(c, pos).astype(jnp.float32)
-        r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome)
-        steps = state.step_count + 1
-        terminated = outcome != task.RUNNING
-        truncated = (~terminated) & (steps >= c.max_steps)
-        outcome = jnp.where(truncated, task.TIMEOUT, outcome).astype(jnp.int32)
+        outcome, p, r, milestones, steps, terminated, truncated = _judge(c, state, pos)
         fix_pos, fix_h, valid, fix_state = D.fix_from_draws(
             u[: D.N_FIX_DRAWS], e, state.fix, pos, heading
         )

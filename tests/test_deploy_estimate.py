@@ -369,10 +369,10 @@ def test_usbl_dropouts_hold_then_resume(straight, est):
 
 @pytest.fixture(scope="module")
 def demo_policy(request, tmp_path_factory):
-    """The imitation demo policy of tests/test_deploy_loop.py (same cache key)."""
-    import test_deploy_loop
+    """The imitation demo policy (tests/demo_support.py, the deploy tests' cached fit)."""
+    import demo_support
 
-    return test_deploy_loop.demo_policy.__wrapped__(request, tmp_path_factory)
+    return demo_support.demo_policy(request, tmp_path_factory)
 
 
 def test_moderate_rough_harbour_demo_policy_reaches_the_gate(demo_policy, tmp_path):

@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+import demo_support
 import numpy as np
 import pytest
 
@@ -18,8 +19,8 @@ from jaxrov.deploy.report import main as report_main
 from jaxrov.deploy.report import summarise
 from jaxrov.deploy.safety import ExitCode
 from jaxrov.deploy.sim import simulated_run
-from jaxrov.export import NumpyPolicy, save_policy
-from jaxrov.imitation import fit_imitation_policy, save_constant_policy
+from jaxrov.export import NumpyPolicy
+from jaxrov.imitation import save_constant_policy
 from jaxrov.task import CorridorConfig
 
 SCALE = 10.0  # every timer 10x faster than real time (mission time = 10 x wall time)
@@ -43,31 +44,8 @@ def mission(**kw):
 
 @pytest.fixture(scope="module")
 def demo_policy(request, tmp_path_factory):
-    """A small imitation policy fitted in NumPy (~3 s, see jaxrov.imitation), cached
-    in pytest's cache under a hash of every module that produces it."""
-    import hashlib
-
-    import jaxrov.export
-    import jaxrov.grid
-    import jaxrov.imitation
-    import jaxrov.task
-
-    kw = dict(seed=0, samples=12000, epochs=8, dagger_rounds=2)
-    h = hashlib.sha256(repr(kw).encode())
-    # every module that shapes the fitted file: the fitter, the rules, geometry, the format
-    for mod in (jaxrov.imitation, jaxrov.task, jaxrov.grid, jaxrov.export):
-        with open(mod.__file__, "rb") as f:
-            h.update(f.read())
-    try:
-        cache = request.config.cache.mkdir("jaxrov-deploy")
-    except Exception:  # noqa: BLE001 - no cache (e.g. -p no:cacheprovider)
-        cache = tmp_path_factory.mktemp("policy")
-    path = cache / f"imitation-{h.hexdigest()[:16]}.npz"
-    if not path.exists():
-        config = CorridorConfig()
-        layers, mean, var, _ = fit_imitation_policy(config, **kw)
-        save_policy(path, layers, mean, var, config, info={"kind": "imitation-demo"})
-    return NumpyPolicy.load(path)
+    """A small imitation policy fitted in NumPy (tests/demo_support.py)."""
+    return demo_support.demo_policy(request, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

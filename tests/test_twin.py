@@ -9,9 +9,9 @@ import time
 import urllib.error
 import urllib.request
 
+import demo_support
 import numpy as np
 import pytest
-import twin_support
 
 from jaxrov.deploy.log import clean as _clean
 from jaxrov.deploy.log import read_log
@@ -27,7 +27,7 @@ from jaxrov.numpy_env import NumpyCorridorEnv
 
 @pytest.fixture(scope="module")
 def demo_policy(request, tmp_path_factory):
-    return twin_support.demo_policy(request, tmp_path_factory)
+    return demo_support.demo_policy(request, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def start_record(m, policy):
 
 # ---- prediction ---------------------------------------------------------------------------
 def test_prediction_matches_shadow_run_and_numpy_env(demo_policy):
-    m = twin_support.mission()
+    m = demo_support.mission()
     config = check_policy_compatible(m, demo_policy)
     for pos, heading in (((1.0, 6.0), 0.0), ((4.0, 3.5), 0.4), ((8.5, 8.0), -0.6)):
         pred = predict_path(
@@ -72,7 +72,7 @@ def test_prediction_matches_shadow_run_and_numpy_env(demo_policy):
 
 
 def test_prediction_horizon_and_straight_line(straight_policy):
-    m = twin_support.mission(obstacles=[])
+    m = demo_support.mission(obstacles=[])
     config = check_policy_compatible(m, straight_policy)
     pred = predict_path(straight_policy, config, m.obstacles, m.radii, (1.0, 3.0), 0.0, 5)
     assert pred["outcome"] == "running" and len(pred["path_ned"]) == 6
@@ -109,7 +109,7 @@ def test_divergence_hand_cases_and_brute_force():
 
 # ---- the model ----------------------------------------------------------------------------
 def test_model_alarm_on_synthetic_records(straight_policy):
-    m = twin_support.mission(obstacles=[])
+    m = demo_support.mission(obstacles=[])
     start, config = start_record(m, straight_policy)
     model = TwinModel(straight_policy, divergence_m=0.5)
     model.feed(start)
@@ -193,7 +193,7 @@ def test_model_tolerates_missing_unknown_and_future_fields(straight_policy):
     assert st["twin"]["path_ned"] is None and "configuration" in st["twin"]["error"]
     assert st["link"]["heartbeat_age_s"] is None and st["safety"]["state"] == "ended"
     # tomorrow's records: link health, safety state and the shield's mask
-    m = twin_support.mission()
+    m = demo_support.mission()
     start, _ = start_record(m, straight_policy)
     model.feed(start)
     model.feed(
@@ -248,7 +248,7 @@ def test_model_tolerates_missing_unknown_and_future_fields(straight_policy):
 def test_model_on_simulated_missions_alarm_only_with_a_current(demo_policy, tmp_path):
     """The loop's own records: with no current the vehicle stays within 0.5 m of the twin;
     a 0.35 m/s cross current pushes it off by more (about current x decision period)."""
-    m = twin_support.mission()
+    m = demo_support.mission()
     maxima = {}
     for name, current in (("calm", (0.0, 0.0)), ("current", (0.0, -0.35))):
         start, heading = (1.0, 6.0, 1.0), 0.0
@@ -285,7 +285,7 @@ def test_parse_host_port_and_loopback():
 def test_publish_from_another_thread_reaches_a_page(straight_policy):
     from websockets.sync.client import connect
 
-    m = twin_support.mission()
+    m = demo_support.mission()
     start, _ = start_record(m, straight_policy)
     with TwinServer(port=0, policy=straight_policy, rate_hz=20) as server:
         with connect(ws_url(server)) as ws:
@@ -383,7 +383,7 @@ def test_slow_client_is_coalesced_then_dropped_without_holding_others():
 
 
 def test_replay_source_plays_seeks_and_clamps(straight_policy):
-    m = twin_support.mission(obstacles=[])
+    m = demo_support.mission(obstacles=[])
     start, _ = start_record(m, straight_policy)
     recs = (
         [start]

@@ -12,8 +12,8 @@ import subprocess
 import sys
 import threading
 
+import demo_support
 import pytest
-import twin_support
 
 CHROMIUM = os.environ.get("JAXROV_CHROMIUM", "/usr/bin/chromium")
 FLAGS = [
@@ -35,7 +35,7 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def policy_path(request, tmp_path_factory):
-    return twin_support.demo_policy_path(request, tmp_path_factory)
+    return demo_support.demo_policy_path(request, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +83,7 @@ def live_mission(policy_path, tmp_path_factory):
     """``deploy.run --sim --twin`` on the small mission with a 0.35 m/s westward current."""
     tmp = tmp_path_factory.mktemp("live")
     mission = tmp / "mission.json"
-    mission.write_text(json.dumps(twin_support.MISSION))
+    mission.write_text(json.dumps(demo_support.MISSION))
     log = tmp / "mission.jsonl"
     cmd = [sys.executable, "-m", "jaxrov.deploy.run", "--sim", "--time-scale", "4"]
     cmd += ["--policy", policy_path, "--mission", str(mission), "--log", str(log)]
@@ -193,7 +193,7 @@ def test_replay_plays_the_saved_log(live_mission, policy_path, browser):
 
 def test_stop_button_stops_the_mission_through_the_safety_path(policy_path, browser, tmp_path):
     mission = tmp_path / "mission.json"
-    mission.write_text(json.dumps(twin_support.MISSION))
+    mission.write_text(json.dumps(demo_support.MISSION))
     cmd = [sys.executable, "-m", "jaxrov.deploy.run", "--sim", "--time-scale", "4"]
     cmd += ["--policy", policy_path, "--mission", str(mission), "--log", str(tmp_path / "m.jsonl")]
     cmd += ["--twin", "127.0.0.1:0", "--twin-stop"]
@@ -234,7 +234,7 @@ def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(policy_path, b
     from jaxrov.export import NumpyPolicy
 
     policy = NumpyPolicy.load(policy_path)
-    m = twin_support.mission()
+    m = demo_support.mission()
     config = check_policy_compatible(m, policy)
     recs = [
         _clean({"kind": "start", "t": 0.0, "mission": m.to_dict(),

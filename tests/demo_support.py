@@ -1,5 +1,6 @@
-"""Shared by tests/test_twin*.py: the demo policy (the same cached fit as
-tests/test_deploy_loop.py's ``demo_policy``) and a small mission."""
+"""Shared by the deployment and twin tests: the demo policy (an imitation fit in NumPy,
+cached in pytest's cache under a hash of every module that produces it) and a small mission
+for the twin."""
 
 import hashlib
 import json
@@ -27,8 +28,9 @@ def mission(**kw):
 
 
 def demo_policy_path(request, tmp_path_factory) -> str:
-    """The imitation demo policy file, cached under the same key as test_deploy_loop's
-    ``demo_policy`` fixture (fitted once, ~3 s)."""
+    """The imitation demo policy file (jaxrov.imitation, ~3 s), cached in pytest's cache
+    under a hash of the fit's settings and of every module that shapes the file: the
+    fitter, the rules, the geometry, the format."""
     import jaxrov.export
     import jaxrov.grid
     import jaxrov.imitation
