@@ -199,7 +199,10 @@ def test_a_vehicle_that_requires_signing_is_named_as_such(tmp_path, good_policy,
     """Issue 11.7: the vehicle signs and rejects our unsigned commands."""
     from jaxrov.deploy.sim import simulated_run
 
-    mission = mission_from_dict(SMALL, "m.json")
+    # set-up windows of 1 s / 0.5 s of wall time at time scale 10 (the 0.1 s of SMALL's
+    # timeouts missed the heartbeat on a loaded machine: exit 4 instead of the exit 5 tested)
+    slow = {**SMALL, "timeouts": {**SMALL["timeouts"], "heartbeat_wait_s": 10, "command_s": 5}}
+    mission = mission_from_dict(slow, "m.json")
     policy = NumpyPolicy.load(good_policy)
     result, sim, _ = simulated_run(mission, policy, time_scale=10.0, vehicle_signing_key=bytes(32))
     assert result.exit_code == ExitCode.SETUP_REFUSED
