@@ -87,6 +87,16 @@ def test_reset_options_reach_identical_layouts_and_seed_is_reproducible():
         CorridorGymEnv(n_obstacle=3)
 
 
+def _fresh_interpreter_json(code: str) -> dict:
+    """Run ``code`` in a new Python (this checkout on the path) and parse its last line."""
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 def test_registered_ids_without_importing_jax_in_a_fresh_interpreter():
     code = (
         "import json, sys, gymnasium as gym\n"
@@ -101,12 +111,7 @@ def test_registered_ids_without_importing_jax_in_a_fresh_interpreter():
         "out['jax'] = 'jax' in sys.modules\n"
         "print(json.dumps(out))\n"
     )
-    env = dict(os.environ, PYTHONPATH=ROOT)
-    res = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
-    )
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = _fresh_interpreter_json(code)
     assert out == {"default": 10, "5": 5, "15": 15, "20": 20, "jax": False}
 
 
@@ -121,12 +126,7 @@ def test_import_jaxrov_first_registers_once_gymnasium_loads_and_stays_light():
         "out['made'] = gym.make('jaxrov/Corridor-v0').unwrapped.config.n_obstacles\n"
         "print(json.dumps(out))\n"
     )
-    env = dict(os.environ, PYTHONPATH=ROOT)
-    res = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
-    )
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = _fresh_interpreter_json(code)
     assert out == {"light": True, "registered": True, "lazy": True, "made": 10}
 
 
