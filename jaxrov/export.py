@@ -10,7 +10,11 @@ observation the policy was trained on and to check it matches a mission:
   (``spec``), the network description (``activation``, ``hidden_sizes``) and free-form
   ``info`` (run, steps, ...), and ``shield`` (optional): the safety shield's settings
   (:meth:`jaxrov.shield.ShieldConfig.as_dict`) the policy was trained with, which
-  :meth:`NumpyPolicy.shielded_act` applies.
+  :meth:`NumpyPolicy.shielded_act` applies; ``estimator`` (optional): the state
+  estimator's parameters the policy was trained to observe through
+  (:func:`jaxrov.deploy.estimate.params_to_dict`; the vehicle runs the same filter with
+  them, ``deploy.run --estimator auto``), and ``disturbance`` (optional): the randomised
+  world it was trained over (:func:`jaxrov.disturbance.as_dict`, a record for the reader).
 * ``obs_mean``, ``obs_var`` ``(D,)`` float32 and ``obs_clip``: running observation
   statistics; the network sees ``clip((obs - mean) / sqrt(var + eps), -clip, clip)``.
 * ``actor_w{i}`` ``(in, out)``, ``actor_b{i}`` ``(out,)``: the actor MLP, tanh between
@@ -59,10 +63,15 @@ def save_policy(
     obs_clip: float = 10.0,
     info: dict | None = None,
     shield: dict | None = None,
+    estimator: dict | None = None,
+    disturbance: dict | None = None,
 ) -> str:
     """Write ``policy.npz``. ``layers`` are ``(kernel (in, out), bias (out,))`` pairs from
     the observation to the logits; ``shield``: the shield settings the policy was trained
-    with (:meth:`~jaxrov.shield.ShieldConfig.as_dict`; checked here). Returns the path."""
+    with (:meth:`~jaxrov.shield.ShieldConfig.as_dict`; checked here); ``estimator``: the
+    state estimator's parameters its observation was built through (checked here as the
+    vehicle will read them); ``disturbance``: the randomised world it was trained over (a
+    JSON object, recorded as given). Returns the path."""
     layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
     d = config.observation_size
     if layers[0][0].shape[0] != d:
@@ -83,6 +92,16 @@ def save_policy(
     }
     if shield is not None:
         meta["shield"] = shield_mod.ShieldConfig.from_dict(shield).as_dict()
+    if estimator is not None:
+        from jaxrov.deploy import estimate as estimate_mod
+
+        # Refuse what the vehicle would refuse, now rather than at the quay.
+        estimate_mod.params_from_dict(estimator, "estimator")
+        meta[estimate_mod.META_KEY] = dict(estimator)
+    if disturbance is not None:
+        if not isinstance(disturbance, dict):
+            raise ValueError(f"disturbance must be a JSON object, got {disturbance!r:.80}")
+        meta["disturbance"] = json.loads(json.dumps(disturbance))
     arrays = {
         "format_version": np.int64(FORMAT_VERSION),
         "meta_json": np.array(json.dumps(meta)),

@@ -586,6 +586,7 @@ def _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupt
                 obs_clip=config.obs_clip,
                 info=info,
                 shield=_shield_meta(trainer.env),
+                **_world_meta(config, trainer.env_params),
             )
         )
     if k_seeds > 1:
@@ -613,6 +614,22 @@ def _finish(config, trainer, env_cfg, ts, rows, run_dir, done_updates, interrupt
         "env_steps": done_updates * config.batch_size,
         "curves": summary,
         "greedy_eval": evals,
+    }
+
+
+def _world_meta(config: PPOConfig, env_params) -> dict:
+    """The randomised world a policy was trained in, for ``policy.npz``: the estimator's
+    parameters (the vehicle runs the same filter with them) and the disturbance ranges;
+    nothing for the config's own world (its observation is the raw pose: passthrough)."""
+    if config.disturbance == "none" or env_params.estimator is None:
+        return {}
+    from jaxrov import disturbance
+    from jaxrov.deploy import estimate
+
+    host = jax.device_get((env_params.estimator, env_params.disturbance))
+    return {
+        "estimator": estimate.params_to_dict(host[0]),
+        "disturbance": disturbance.as_dict(host[1]),
     }
 
 
@@ -711,6 +728,7 @@ def _finish_sweep(config, trainer, env_cfg, ts, rows, run_dir, done_updates, int
             os.path.join(run_dir, rel), actor_layers(jax.device_get(params["actor"])),
             np.asarray(stats.mean), np.asarray(stats.var), env_cfg, obs_clip=config.obs_clip,
             info=info, shield=_shield_meta(trainer.env),
+            **_world_meta(config, trainer.env_params),
         )  # fmt: skip
         mine = [r for r in rows if r["member"] == m]
         member_rows.append({

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import types
 
 import jax
 import jax.numpy as jnp
@@ -507,3 +508,37 @@ def test_robust_preset_trains_on_the_randomised_harbour():
     assert k.shape == (32,) and k.min() >= 5 and k.max() <= 20
     with pytest.raises(ValueError, match="disturbance must be"):
         ppo.make_config(disturbance="storm").validate()
+
+
+def test_robust_policy_records_its_estimator_and_world(tmp_path):
+    """A policy trained in the randomised harbour carries the estimator's parameters (the
+    vehicle's ``--estimator auto`` runs the same filter from them) and the disturbance
+    ranges; a policy of the config's own world carries neither (passthrough on the vehicle)."""
+    from jaxrov import disturbance as D
+    from jaxrov import estimator as E
+    from jaxrov import export
+    from jaxrov import train as train_mod
+    from jaxrov.deploy import estimate
+    from jaxrov.task import CorridorConfig
+
+    config = ppo.make_config("robust", pool_size=32)
+    _, params = train_mod.make_env(config, CorridorConfig())
+    world = train_mod._world_meta(config, params)
+    assert world["disturbance"] == D.as_dict(D.robust_params())
+    assert train_mod._world_meta(ppo.make_config(), params) == {}
+    rng = np.random.default_rng(0)
+    d = CorridorConfig().observation_size
+    layers = [(rng.normal(size=(d, 8)), np.zeros(8)), (rng.normal(size=(8, 7)), np.zeros(7))]
+    path = export.save_policy(
+        tmp_path / "p.npz", layers, np.zeros(d), np.ones(d), CorridorConfig(), **world
+    )
+    meta = export.NumpyPolicy.load(path).meta
+    mission = types.SimpleNamespace(estimator=None, decision_period_s=1.0)
+    got, source, _ = estimate.resolve(meta, mission)
+    assert source == "policy meta" and tuple(got._asdict()) == E.EstimatorParams()._fields
+    assert all(float(a) == float(b) for a, b in zip(got, E.EstimatorParams(), strict=True))
+    assert meta["disturbance"]["obstacle_count"] == [5, 20]
+    bad = dict(world["estimator"], fix_std_m=-1.0)
+    with pytest.raises(ValueError, match="fix_std_m"):
+        export.save_policy(tmp_path / "q.npz", layers, np.zeros(d), np.ones(d),
+                           CorridorConfig(), estimator=bad)  # fmt: skip
