@@ -323,17 +323,51 @@ def scale_uniform(u, lo, hi):
 def uniforms(key_or_rng, n: int, shape=()):
     """``shape + (n,)`` float32 uniforms in [0, 1) from a JAX key or a ``np.random.Generator``.
 
-    On JAX each 32-bit word of ``jax.random.bits`` gives two 16-bit uniforms (``k / 2**16``):
-    threefry is the dearest part of a disturbed env-step on CPU and this halves it. The cost:
-    probabilities resolve to 2**-16 and Box-Muller normals are cut at 4.7 sigma (a 3e-6 tail),
-    both far below anything a harbour test can tell apart. NumPy draws full float32."""
+    On JAX: two words of ``jax.random.bits`` seed :func:`expand_words`, and each 32-bit word
+    gives two 16-bit uniforms (``k / 2**16``): threefry is the dearest part of a disturbed
+    env-step on CPU, and this draws one threefry block pair instead of one per word. The
+    cost: probabilities resolve to 2**-16 and Box-Muller normals are cut at 4.7 sigma (a 3e-6
+    tail), both far below anything a harbour test can tell apart. NumPy draws full float32."""
     if isinstance(key_or_rng, np.random.Generator):
         return key_or_rng.random(tuple(shape) + (n,), dtype=np.float32)
     import jax
     import jax.numpy as jnp
 
-    words = jax.random.bits(key_or_rng, tuple(shape) + ((n + 1) // 2,), jnp.uint32)
-    return uniforms_from_bits(words)[..., :n]
+    seed = jax.random.bits(key_or_rng, tuple(shape) + (2,), jnp.uint32)
+    return uniforms_from_bits(expand_words(seed, (n + 1) // 2))[..., :n]
+
+
+#: The Weyl increment of :func:`expand_words` (2**32 / golden ratio, odd).
+_WEYL = 0x9E3779B9
+
+
+def _fmix32(h):
+    """MurmurHash3's 32-bit finaliser: a bijection of uint32 with full avalanche."""
+    xp = namespace(h)
+    h = h ^ (h >> 16)
+    h = h * xp.asarray(0x85EBCA6B, dtype=np.uint32)
+    h = h ^ (h >> 13)
+    h = h * xp.asarray(0xC2B2AE35, dtype=np.uint32)
+    return h ^ (h >> 16)
+
+
+def expand_words(seed, n: int):
+    """``(..., 2)`` uint32 seed words -> ``(..., n)`` uint32 words
+    ``fmix32(s0 ^ fmix32(s1 + i * 0x9E3779B9))``, ``i = 1..n`` (MurmurHash3's finaliser over
+    a Weyl sequence, the construction of SplitMix-style generators).
+
+    Why: JAX's partitionable threefry spends one 20-round block per output word, so the 8
+    words of a disturbed env-step cost 8 blocks (measured: most of the randomised world's
+    overhead on CPU); a seed pair costs one, the expansion ~10 integer ops a word. The words
+    are a hash of 64 random bits, not independent threefry draws: ample for simulated sensor
+    noise (tests/test_disturbance.py checks moments and correlations), not for cryptography.
+    Written for NumPy and JAX (uint32 arithmetic wraps in both)."""
+    xp = namespace(seed)
+    seed = xp.asarray(seed, dtype=np.uint32)
+    i = xp.arange(1, n + 1, dtype=np.uint32) * xp.asarray(_WEYL, dtype=np.uint32)
+    with np.errstate(over="ignore"):
+        inner = _fmix32(seed[..., 1, None] + i)
+        return _fmix32(seed[..., 0, None] ^ inner)
 
 
 def uniforms_from_bits(words):
@@ -584,5 +618,6 @@ __all__ = [
     "sweep_value",
     "uniforms",
     "uniforms_from_bits",
+    "expand_words",
     "validate",
 ]

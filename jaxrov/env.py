@@ -706,16 +706,18 @@ class CorridorEnv(gymnax_env.Environment):
 
     def _step_disturbed_reset(self, key, state: EnvState, action, params: EnvParams):
         """:meth:`step` in a disturbed world: ONE draw of raw bits per step (word 0 picks the
-        pool entry, as the undisturbed step's single draw does; the rest are the step's
-        uniforms), and the reset branch is a gather that draws nothing."""
+        pool entry, as the undisturbed step's single draw does; the other two seed the
+        step's uniforms), and the reset branch is a gather that draws nothing."""
         self._check_action(action, params.config)
         pool = params.reset_pool
         if pool is None:
             k_step, k_reset = jax.random.split(key)
             u = D.uniforms(k_step, N_STEP_DRAWS)
         else:
-            words = jax.random.bits(key, (1 + (N_STEP_DRAWS + 1) // 2,), jnp.uint32)
-            u = D.uniforms_from_bits(words[1:])
+            # Word 0 is bits(key, ()), the undisturbed step's pool index; words 1-2 seed
+            # the step's uniforms (D.expand_words: one threefry pair, not one per word).
+            words = jax.random.bits(key, (3,), jnp.uint32)
+            u = D.uniforms_from_bits(D.expand_words(words[1:], (N_STEP_DRAWS + 1) // 2))
         obs_st, state_st, reward, terminated, info = self._step_disturbed(u, state, action, params)
         truncated = info["truncated"]
         done = terminated | truncated

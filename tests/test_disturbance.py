@@ -147,6 +147,36 @@ def test_uniforms_from_bits():
     assert abs(u.mean() - 0.5) < 0.005 and abs(u.var() - 1 / 12) < 0.002
 
 
+def test_expand_words_is_murmur_over_a_weyl_sequence_and_looks_random():
+    """The per-step words: known values (a hand-computed fmix32), NumPy = JAX bit for bit,
+    and over 20 000 seeds the 16-bit uniforms they give have uniform moments, no correlation
+    between positions in a step nor between neighbouring seeds, and every value in a byte
+    histogram within chance."""
+
+    def fmix(h):  # MurmurHash3 fmix32 in Python integers
+        h ^= h >> 16
+        h = (h * 0x85EBCA6B) & 0xFFFFFFFF
+        h ^= h >> 13
+        h = (h * 0xC2B2AE35) & 0xFFFFFFFF
+        return h ^ (h >> 16)
+
+    seed = np.asarray([[0x12345678, 0x9ABCDEF0]], np.uint32)
+    want = [fmix(0x12345678 ^ fmix((0x9ABCDEF0 + i * 0x9E3779B9) & 0xFFFFFFFF)) for i in (1, 2, 3)]
+    assert D.expand_words(seed, 3).tolist() == [want]
+    seeds = np.asarray(jax.random.bits(jax.random.PRNGKey(3), (20_000, 2), jnp.uint32))
+    got = D.expand_words(seeds, 8)
+    np.testing.assert_array_equal(np.asarray(D.expand_words(jnp.asarray(seeds), 8)), got)
+    u = D.uniforms_from_bits(got).astype(np.float64)  # (20000, 16)
+    assert abs(u.mean() - 0.5) < 0.003 and abs(u.var() - 1 / 12) < 0.001
+    c = np.corrcoef(u.T)
+    assert np.max(np.abs(c - np.eye(16))) < 0.04  # 4 sigma at n = 20 000 is 0.028
+    lag = [np.corrcoef(u[:-1, j], u[1:, j])[0, 1] for j in range(16)]
+    assert max(abs(x) for x in lag) < 0.04
+    hist = np.bincount((got & 0xFF).ravel(), minlength=256)
+    expected = got.size / 256
+    assert np.sum((hist - expected) ** 2 / expected) < 256 + 6 * np.sqrt(2 * 256)  # chi2
+
+
 # ---- statistics match the parameters ----------------------------------------------------
 def _run_fixes(params, b=2000, t=60, seed=0, pos=None):
     rng = np.random.default_rng(seed)
@@ -367,8 +397,8 @@ def test_jax_key_properties_phase_2_relies_on():
     """Two properties of JAX's (partitionable) threefry that let the wired env keep today's
     draws exactly: padding the obstacle scan from K to k_pad keys leaves the first K keys
     (so the first K slots of a padded layout are today's K-obstacle layout), and word 0 of
-    ``bits(key, (9,))`` is ``bits(key, ())`` (today's reset-pool index), so one draw can
-    serve the pool index and the 16 disturbance uniforms. A JAX upgrade that breaks either
+    ``bits(key, (3,))`` is ``bits(key, ())`` (today's reset-pool index), so one draw can
+    serve the pool index and seed the 16 disturbance uniforms. A JAX upgrade that breaks either
     fails here first."""
     key = jax.random.PRNGKey(11)
     np.testing.assert_array_equal(
@@ -376,5 +406,5 @@ def test_jax_key_properties_phase_2_relies_on():
         np.asarray(jax.random.key_data(jax.random.split(key, 20)[:10])),
     )
     one = jax.random.bits(key, (), jnp.uint32)
-    nine = jax.random.bits(key, (1 + 8,), jnp.uint32)
-    assert int(one) == int(nine[0])
+    three = jax.random.bits(key, (3,), jnp.uint32)
+    assert int(one) == int(three[0])
