@@ -23,6 +23,24 @@ import numpy as np
 #: Returned by the ray kernels when a ray hits nothing (before any clipping).
 NO_HIT = np.inf
 
+_CONSTANTS_0D: dict = {}
+
+
+def _c(value, like):
+    """The Python float ``value`` as a read-only 0-d array of ``like``'s float dtype: the
+    operand NumPy (and JAX) would convert it to in an operation with ``like``, made once.
+    A NumPy ufunc on a small array takes about twice as long with a Python float operand as
+    with a 0-d array. Anything else (no float dtype) gets ``value`` back unchanged."""
+    dt = getattr(like, "dtype", None)
+    out = _CONSTANTS_0D.get((value, dt))
+    if out is None:
+        if dt is None or np.dtype(dt).kind != "f":
+            return value
+        out = np.asarray(value, dtype=dt)
+        out.setflags(write=False)
+        _CONSTANTS_0D[(value, dt)] = out
+    return out
+
 
 def _fast_min(a, axis=None, initial=None, keepdims=False):
     if initial is None:
@@ -51,21 +69,99 @@ def _fast_any(a, axis=None, keepdims=False):
 def _fast_clip(a, a_min, a_max):
     if a_min is None or a_max is None:
         return np.clip(a, a_min, a_max)
-    return np.minimum(np.maximum(a, a_min), a_max)
+    return _fast_minimum(_fast_maximum(a, a_min), a_max)
+
+
+# NumPy scalar types and the Python operand types that take their dtype in an operation
+# with them (NEP 50: Python scalars are "weak").
+_WEAK_PARTNERS = {
+    np.float32: (float, int),
+    np.float64: (float, int),
+    np.int32: (int,),
+    np.int64: (int,),
+}
+
+
+def _scalar_pair(x, y):
+    """``(x, y)`` as two NumPy scalars of the type NumPy's ufuncs would compute in, when
+    that is cheap to know (a NumPy scalar with another of its type or a weak Python
+    scalar); else ``None``."""
+    tx, ty = type(x), type(y)
+    if tx is ty:
+        if tx in _WEAK_PARTNERS:
+            return x, y
+        if tx is float:
+            return np.float64(x), np.float64(y)
+        if tx is int and -(2**62) < x < 2**62 and -(2**62) < y < 2**62:
+            return np.int_(x), np.int_(y)
+        return None
+    partners = _WEAK_PARTNERS.get(tx)
+    if partners is not None and ty in partners:
+        return x, tx(y)
+    partners = _WEAK_PARTNERS.get(ty)
+    if partners is not None and tx in partners:
+        return ty(x), y
+    return None
+
+
+def _fast_maximum(x, y):
+    # Scalars: one comparison (ties and NaN go to np.maximum, for its signed-zero and NaN
+    # rules).
+    pair = _scalar_pair(x, y)
+    if pair is not None:
+        x, y = pair
+        if x > y:
+            return x
+        if x < y:
+            return y
+    return np.maximum(x, y)
+
+
+def _fast_minimum(x, y):
+    pair = _scalar_pair(x, y)
+    if pair is not None:
+        x, y = pair
+        if x < y:
+            return x
+        if x > y:
+            return y
+    return np.minimum(x, y)
+
+
+def _fast_where(condition, x, y):
+    # A NumPy/Python bool choosing between scalars: pick one, in the dtype np.where gives.
+    # Otherwise np.where, with a NumPy scalar instead of a 0-d array for a 0-d result (what
+    # ufuncs return; arithmetic on it afterwards is several times cheaper). Same values.
+    tc = type(condition)
+    if tc is np.bool_ or tc is bool:
+        pair = _scalar_pair(x, y)
+        if pair is not None:
+            return pair[0] if condition else pair[1]
+    out = np.where(condition, x, y)
+    return out[()] if out.ndim == 0 else out
 
 
 def _fast_stack(arrays, axis=0):
     # axis=-1 on NumPy arrays / scalars of one shape: fill one new array (what np.stack
     # returns, without its expand_dims + concatenate); anything else goes to np.stack.
-    if axis != -1 or not all(isinstance(a, np.ndarray | np.generic) for a in arrays):
+    if axis != -1:
         return np.stack(arrays, axis=axis)
-    shape = arrays[0].shape
+    first = arrays[0]
+    t = type(first)
+    if t in _SCALAR_TYPES and all(type(a) is t for a in arrays):
+        return np.array(arrays)  # NumPy scalars of one type: their dtype, shape (n,)
+    if not all(isinstance(a, np.ndarray | np.generic) for a in arrays):
+        return np.stack(arrays, axis=axis)
+    shape = first.shape
     if any(a.shape != shape for a in arrays):
         return np.stack(arrays, axis=axis)  # NumPy's own error message
     out = np.empty(shape + (len(arrays),), np.result_type(*arrays))
     for i, a in enumerate(arrays):
         out[..., i] = a
     return out
+
+
+_SCALAR_TYPES = frozenset({np.float32, np.float64, np.int32, np.int64, np.bool_})
 
 
 def _fast_roll(a, shift, axis=None):
@@ -86,9 +182,10 @@ def _make_fast_numpy():
     wrappers (argument normalisation, ``__array_function__`` dispatch) cost several times
     the arithmetic on the tiny arrays of one vehicle: ``min``/``max``/``sum``/``all``/``any``
     call the ufunc reductions that ``np.min`` etc. end in, ``clip`` is ``minimum(maximum)``,
-    ``stack(axis=-1)``, ``roll(axis=0)`` and ``reshape`` are concatenations / views. Each
-    returns exactly what the NumPy function returns (same values, dtype and shape; the
-    parity tests check it); unusual arguments fall through to NumPy."""
+    ``stack(axis=-1)``, ``roll(axis=0)`` and ``reshape`` are concatenations / views, and
+    ``where`` gives a NumPy scalar where NumPy gives a 0-d array. Each returns exactly what
+    the NumPy function returns (same values, dtype and shape; the parity tests check it);
+    unusual arguments fall through to NumPy."""
     import types
 
     mod = types.ModuleType("jaxrov.grid.fast_numpy", _make_fast_numpy.__doc__)
@@ -96,6 +193,7 @@ def _make_fast_numpy():
     mod.min, mod.max, mod.sum = _fast_min, _fast_max, _fast_sum
     mod.all, mod.any, mod.clip = _fast_all, _fast_any, _fast_clip
     mod.stack, mod.roll, mod.reshape = _fast_stack, _fast_roll, _fast_reshape
+    mod.where, mod.maximum, mod.minimum = _fast_where, _fast_maximum, _fast_minimum
     return mod
 
 
@@ -140,14 +238,34 @@ def namespace(*arrays):
 
 
 _CONSTANTS: dict = {}
+# The same results keyed by the identity of immutable inputs (tuples, read-only arrays such
+# as a CorridorConfig's): one dict lookup instead of hashing their bytes on every call.
+# Each entry keeps its inputs alive, so an id in a key cannot be reused by another object.
+_CONSTANTS_BY_ID: dict = {}
+
+
+def _immutable(a) -> bool:
+    """Whether ``a`` cannot change while referenced: a tuple of numbers, or a read-only
+    array that owns its data (or views one that is read-only)."""
+    if type(a) is tuple:
+        return all(type(x) in (float, int) or (type(x) is tuple and _immutable(x)) for x in a)
+    if type(a) is not np.ndarray or a.flags.writeable:
+        return False
+    base = a.base
+    return base is None or (type(base) is np.ndarray and not base.flags.writeable)
 
 
 def _cached_constant(name, fn, *arrays):
     """``fn(*arrays)`` for NumPy constant inputs (a polygon's corners, ray angles), computed
     once per distinct value and kept: these depend only on the configuration, and
-    recomputing them was most of a single NumPy step. Keyed by the bytes, not the object,
+    recomputing them was most of a single NumPy step. Immutable inputs (tuples, read-only
+    arrays: a config's) are looked up by identity first; otherwise the key is the bytes,
     so an equal array built elsewhere hits the same entry. The result must not be
     modified (arrays come back read-only)."""
+    id_key = (name, *map(id, arrays))
+    hit = _CONSTANTS_BY_ID.get(id_key)
+    if hit is not None:
+        return hit[1]
     key = [name]
     for a in arrays:
         if type(a) is tuple:
@@ -158,14 +276,17 @@ def _cached_constant(name, fn, *arrays):
     key = tuple(key)
     out = _CONSTANTS.get(key)
     if out is None:
-        arrays = tuple(np.asarray(a) for a in arrays)
         if len(_CONSTANTS) > 256:  # a program that builds many configs: start over
             _CONSTANTS.clear()
-        out = fn(*arrays)
+        out = fn(*(np.asarray(a) for a in arrays))
         for a in out if isinstance(out, tuple) else (out,):
             if isinstance(a, np.ndarray):
                 a.setflags(write=False)
         _CONSTANTS[key] = out
+    if all(_immutable(a) for a in arrays):
+        if len(_CONSTANTS_BY_ID) > 256:
+            _CONSTANTS_BY_ID.clear()
+        _CONSTANTS_BY_ID[id_key] = (arrays, out)  # holds the inputs: their ids stay theirs
     return out
 
 
@@ -188,13 +309,19 @@ def rotated_unit_vectors(heading_rad, offsets_rad):
     batch pays one ``cos``/``sin`` per vehicle instead of one per ray.
     """
     xp = kernel_namespace(heading_rad, offsets_rad)
+    return xp.stack(_rotated_xy(xp, heading_rad, offsets_rad), axis=-1)
+
+
+def _rotated_xy(xp, heading_rad, offsets_rad):
+    """:func:`rotated_unit_vectors` as its two components ``(..., K)`` each (the kernels
+    below work on components: no stacking only to index it again)."""
     if kernel_namespace(offsets_rad) is fast_numpy:
         ca, sa = _cached_constant("cos_sin", _offset_cos_sin, offsets_rad)
     else:  # traced offsets: same maths, computed in the graph
         ca, sa = xp.cos(offsets_rad), xp.sin(offsets_rad)
     ch = xp.cos(heading_rad)[..., None]
     sh = xp.sin(heading_rad)[..., None]
-    return xp.stack([ch * ca - sh * sa, sh * ca + ch * sa], axis=-1)
+    return ch * ca - sh * sa, sh * ca + ch * sa
 
 
 def wrap_angle(angle_rad):
@@ -217,22 +344,44 @@ def ray_circle_hit(origin, direction, centres, radii):
       A tangent ray counts as a hit.
     """
     xp = kernel_namespace(origin, direction, centres, radii)
+    return _ray_circle_hit_xy(
+        xp,
+        origin[..., 0],
+        origin[..., 1],
+        direction[..., 0],
+        direction[..., 1],
+        centres[..., 0],
+        centres[..., 1],
+        radii,
+    )
+
+
+def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii):
+    """:func:`ray_circle_hit` on components: origin ``ox, oy`` ``(...)``, directions
+    ``ux, uy`` ``(..., R)``, centres ``cx, cy`` ``(..., N)``, ``radii`` ``(..., N)``."""
     # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
-    wx = origin[..., 0, None] - centres[..., 0]  # (..., N): from centre to origin
-    wy = origin[..., 1, None] - centres[..., 1]
-    ux = direction[..., 0][..., :, None]  # (..., R, 1)
-    uy = direction[..., 1][..., :, None]
-    b = ux * wx[..., None, :] + uy * wy[..., None, :]  # (..., R, N): w . u
+    wx = ox[..., None] - cx  # (..., N): from centre to origin
+    wy = oy[..., None] - cy
+    col_x, col_y = ux[..., :, None], uy[..., :, None]  # (..., R, 1)
+    row_x, row_y = _row(wx), _row(wy)  # (..., 1, N)
+    b = col_x * row_x + col_y * row_y  # (..., R, N): w . u
     c = wx * wx + wy * wy - radii * radii  # (..., N): |w|^2 - r^2
-    disc = b * b - c[..., None, :]
+    disc = b * b - _row(c)
+    zero = _c(0.0, disc)
     # Nearest root of t^2 + 2 b t + c = 0; clamp keeps the untaken branch finite.
-    t_near = -b - xp.sqrt(xp.maximum(disc, 0.0))
-    t = xp.where((disc >= 0.0) & (t_near >= 0.0), t_near, NO_HIT)
+    t_near = -b - xp.sqrt(xp.maximum(disc, zero))
+    t = xp.where((disc >= zero) & (t_near >= zero), t_near, _c(NO_HIT, t_near))
     # An origin inside (or on) a circle is at distance 0 along every ray; every other entry
     # is >= 0, so this equals taking 0 for that circle inside the min (one (..., N) test
     # instead of an (..., R, N) select).
-    inside = xp.any(c <= 0.0, axis=-1)
-    return xp.where(inside[..., None], 0.0, xp.min(t, axis=-1, initial=NO_HIT))  # N = 0: inf
+    inside = xp.any(c <= zero, axis=-1)
+    return xp.where(inside[..., None], zero, xp.min(t, axis=-1, initial=NO_HIT))  # N = 0: inf
+
+
+def _row(a):
+    """``a`` ``(..., N)`` as ``(..., 1, N)`` for broadcasting against ``(..., R, 1)``; a 1-D
+    ``a`` broadcasts as it is (no view to make)."""
+    return a if a.ndim == 1 else a[..., None, :]
 
 
 def segment_circle_hit(start, end, centres, radii):
@@ -243,12 +392,13 @@ def segment_circle_hit(start, end, centres, radii):
     ``radii`` ``(..., N)``. Returns ``(...)`` bool.
     """
     xp = kernel_namespace(start, end, centres, radii)
-    delta = end - start
-    length = xp.sqrt(xp.sum(delta * delta, axis=-1))
+    sx, sy = start[..., 0], start[..., 1]
+    dx, dy = end[..., 0] - sx, end[..., 1] - sy
+    length = xp.sqrt(dx * dx + dy * dy)
     safe = xp.maximum(length, 1e-12)
-    direction = (delta / safe[..., None])[..., None, :]
-    t = ray_circle_hit(start, direction, centres, radii)[..., 0]
-    return t <= length
+    ux, uy = (dx / safe)[..., None], (dy / safe)[..., None]  # (..., 1): one ray
+    t = _ray_circle_hit_xy(xp, sx, sy, ux, uy, centres[..., 0], centres[..., 1], radii)
+    return t[..., 0] <= length
 
 
 def circle_clearance(points, centres, radii):
@@ -305,6 +455,12 @@ def _convex_halfplanes(vertices):
     return n.astype(np.float32), off.astype(np.float32)
 
 
+def _convex_halfplanes_xy(vertices):
+    """:func:`_convex_halfplanes` as ``(n_north, n_east, offsets)``, each ``(V,)``."""
+    n, off = _convex_halfplanes(vertices)
+    return np.ascontiguousarray(n[:, 0]), np.ascontiguousarray(n[:, 1]), off
+
+
 def ray_convex_exit_distance(origin, direction, vertices):
     """Distance along each ray from a point inside a convex polygon to its boundary.
 
@@ -319,18 +475,25 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
     """
     xp = kernel_namespace(origin, direction)
-    n, off = _cached_constant("halfplanes", _convex_halfplanes, vertices)
+    return _ray_convex_exit_xy(
+        xp, origin[..., 0], origin[..., 1], direction[..., 0], direction[..., 1], vertices
+    )
+
+
+def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices):
+    """:func:`ray_convex_exit_distance` on components: origin ``ox, oy`` ``(...)``,
+    directions ``ux, uy`` ``(..., R)``."""
+    n0, n1, off = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
-    n0, n1 = n[:, 0], n[:, 1]
-    d = off - (origin[..., 0, None] * n0 + origin[..., 1, None] * n1)
-    toward = direction[..., 0][..., :, None] * n0 + direction[..., 1][..., :, None] * n1
+    d = off - (ox[..., None] * n0 + oy[..., None] * n1)
+    toward = ux[..., :, None] * n0 + uy[..., :, None] * n1
     # Inside as the outcome check decides it (point_in_convex_polygon, with its tolerance):
     # a point on a side within rounding must not read as outside here while the episode
     # goes on. There d_i may be a hair below 0: the ray towards that side reads 0.
     d = xp.maximum(d, 0.0)
     moving_out = toward > 1e-12
     t = xp.where(moving_out, d[..., None, :] / xp.where(moving_out, toward, 1.0), NO_HIT)
-    inside = point_in_convex_polygon(origin, vertices)
+    inside = _inside_convex_xy(xp, ox, oy, vertices)
     return xp.where(inside[..., None], xp.min(t, axis=-1), 0.0)
 
 
@@ -354,10 +517,32 @@ def point_in_convex_polygon(points, vertices):
     Works for either corner orientation. Returns ``(...)`` bool.
     """
     xp = kernel_namespace(points, vertices)
+    return _inside_convex_xy(xp, points[..., 0], points[..., 1], vertices)
+
+
+def _oriented_sides(vertices):
+    """Corners ``vx, vy`` ``(V,)`` and side vectors ``e = roll(v, -1) - v`` times the
+    orientation's sign ``sx, sy`` ``(V,)``, in the corners' dtype (an exact product: the
+    sign is +-1)."""
+    xp = kernel_namespace(vertices)
     e = xp.roll(vertices, -1, axis=0) - vertices
-    rel = points[..., None, :] - vertices  # (..., V, 2)
-    side = _cross(e, rel) * xp.sign(signed_area(vertices))  # >= 0 inside
+    sign = xp.sign(_shoelace(vertices))
+    return vertices[:, 0], vertices[:, 1], sign * e[:, 0], sign * e[:, 1]
+
+
+def _inside_convex_xy(xp, px, py, vertices):
+    """:func:`point_in_convex_polygon` on components ``px, py`` ``(...)``."""
+    if kernel_namespace(vertices) is fast_numpy:  # a constant polygon: its sides once
+        vx, vy, sx, sy = _cached_constant("oriented_sides", _oriented_sides_np, vertices)
+    else:
+        vx, vy, sx, sy = _oriented_sides(vertices)
+    # cross(e, p - v) * sign(area), >= 0 inside (the sign folded into e: exact, +-1).
+    side = sx * (py[..., None] - vy) - sy * (px[..., None] - vx)
     return xp.all(side >= -1e-9, axis=-1)
+
+
+def _oriented_sides_np(vertices):
+    return tuple(np.ascontiguousarray(a) for a in _oriented_sides(vertices))
 
 
 def line_distance(points, a, b):
@@ -378,10 +563,18 @@ def _inward_signs(entry_a, entry_b, exit_a, exit_b):
 
 def _progress_sides(entry_a, entry_b, exit_a, exit_b):
     """:func:`_inward_signs`, then each side's vector ``b - a`` and length, as
-    :func:`line_distance` computes them."""
+    :func:`line_distance` computes them, and the sides' first corners; as NumPy scalars
+    ``(sign_in, sign_out, e_in_x, e_in_y, len_in, e_out_x, e_out_y, len_out, a_in_x, a_in_y,
+    a_out_x, a_out_y)``."""
     e_in, e_out = entry_b - entry_a, exit_b - exit_a
     len_in, len_out = np.sqrt(np.sum(e_in * e_in)), np.sqrt(np.sum(e_out * e_out))
-    return (*_inward_signs(entry_a, entry_b, exit_a, exit_b), e_in, len_in, e_out, len_out)
+    inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
+    return (inward_in, inward_out, e_in[0], e_in[1], len_in, e_out[0], e_out[1], len_out)+ (
+        entry_a[0],
+        entry_a[1],
+        exit_a[0],
+        exit_a[1],
+    )
 
 
 def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
@@ -397,11 +590,13 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
     if kernel_namespace(entry_a, entry_b, exit_a, exit_b) is fast_numpy:  # constant sides
         # The sides' directions and lengths too: line_distance's own arithmetic on them,
         # done once (the same float32 values it would compute on every call).
-        inward_in, inward_out, e_in, len_in, e_out, len_out = _cached_constant(
-            "progress_sides", _progress_sides, entry_a, entry_b, exit_a, exit_b
+        (s_in, s_out, ei_x, ei_y, len_in, eo_x, eo_y, len_out, ai_x, ai_y, ao_x, ao_y) = (
+            _cached_constant("progress_sides", _progress_sides, entry_a, entry_b, exit_a, exit_b)
         )
-        d_in = inward_in * (_cross(e_in, points - entry_a) / len_in)
-        d_out = inward_out * (_cross(e_out, points - exit_a) / len_out)
+        px, py = points[..., 0], points[..., 1]
+        # _cross(e, points - a) / |e|, componentwise (the same float operations)
+        d_in = s_in * ((ei_x * (py - ai_y) - ei_y * (px - ai_x)) / len_in)
+        d_out = s_out * ((eo_x * (py - ao_y) - eo_y * (px - ao_x)) / len_out)
     else:
         inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
         d_in = inward_in * line_distance(points, entry_a, entry_b)
@@ -412,14 +607,16 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
 def segments_intersect(p0, p1, a, b):
     """Whether segments ``p0 -> p1`` (``(..., 2)``) and ``a -> b`` (``(2,)``) intersect."""
     xp = kernel_namespace(p0, p1, a, b)
-    d = p1 - p0
-    e = b - a
-    denom = _cross(d, e)
+    # Componentwise: d = p1 - p0, e = b - a, ap = a - p0 and their cross products.
+    p0x, p0y, ax, ay = p0[..., 0], p0[..., 1], a[..., 0], a[..., 1]
+    dx, dy = p1[..., 0] - p0x, p1[..., 1] - p0y
+    ex, ey = b[..., 0] - ax, b[..., 1] - ay
+    denom = dx * ey - dy * ex
     parallel = xp.abs(denom) < 1e-12
     safe = xp.where(parallel, 1.0, denom)
-    ap = a - p0
-    t = _cross(ap, e) / safe
-    s = _cross(ap, d) / safe
+    apx, apy = ax - p0x, ay - p0y
+    t = (apx * ey - apy * ex) / safe
+    s = (apx * dy - apy * dx) / safe
     return (~parallel) & (t >= 0.0) & (t <= 1.0) & (s >= 0.0) & (s <= 1.0)
 
 
@@ -443,7 +640,9 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
       ``(..., J, K)`` (or ``(..., S, J, K)``) in {0, 1}, the dtype of ``position``.
     """
     xp = kernel_namespace(position, heading_rad, centres, directions_rad, distances_m)
-    t = ray_circle_hit(position, rotated_unit_vectors(heading_rad, directions_rad), centres, radii)
+    ux, uy = _rotated_xy(xp, heading_rad, directions_rad)
+    px, py, cx, cy = position[..., 0], position[..., 1], centres[..., 0], centres[..., 1]
+    t = _ray_circle_hit_xy(xp, px, py, ux, uy, cx, cy, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
     return (t <= distances_m[..., None]).astype(position.dtype)
 

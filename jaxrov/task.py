@@ -271,6 +271,20 @@ class CorridorConfig:
             * np.asarray(self.grid_distances_m, np.float32)[None, :]
         )
 
+    @functools.cached_property
+    def _side_corners(self) -> tuple:
+        """Entry side ``a, b`` and exit side ``c, d`` as four read-only ``(2,)`` arrays,
+        the same objects on every call (grid caches what it derives from them by identity)."""
+        return tuple(_frozen(self.workspace[i].copy()) for i in range(4))
+
+    @functools.cached_property
+    def _milestone_arrays(self) -> tuple:
+        """``milestones`` and ``milestone_bonus`` as read-only float32 ``(M,)`` arrays."""
+        return (
+            _frozen(np.asarray(self.milestones, np.float32)),
+            _frozen(np.asarray(self.milestone_bonus, np.float32)),
+        )
+
     @property
     def step_length_m(self) -> float:
         return self.speed_mps * self.decision_period_s
@@ -326,6 +340,12 @@ class CorridorConfig:
                 "[d_goal/d_max, |heading_err|/pi, grid(speed, distance, direction), rays/ray_max]"
             ),
         }
+
+
+def _col(a):
+    """``a`` ``(...)`` as ``(..., 1)`` for broadcasting against ``(..., M)``; a 0-d ``a``
+    (one vehicle) broadcasts as it is, without making a 1-element array first."""
+    return a if a.ndim == 0 else a[..., None]
 
 
 # ---- observation (section "Observation Space") ------------------------------------------
@@ -425,9 +445,7 @@ def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii
 
 def progress(config: CorridorConfig, pos_ned):
     """Normalised corridor progress ``p in [0, 1]``."""
-    a, b = config.entry_side
-    c, d = config.exit_side
-    return grid.corridor_progress(pos_ned, a, b, c, d)
+    return grid.corridor_progress(pos_ned, *config._side_corners)
 
 
 def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
@@ -440,13 +458,12 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     Returns ``(reward (...), milestones_done')``.
     """
     xp = namespace(p_prev, p_new, milestones_done)
-    m = xp.asarray(np.asarray(config.milestones, np.float32))
-    bonus = xp.asarray(np.asarray(config.milestone_bonus, np.float32))
+    m, bonus = config._milestone_arrays
     advanced = p_new > p_prev
     # Paid when crossed (p_prev < m <= p_new), once: a start beyond a milestone does not
     # pay it on the first forward step.
-    crossed = (xp.asarray(p_prev)[..., None] < m) & (p_new[..., None] >= m)
-    newly = advanced[..., None] & crossed & ~milestones_done
+    crossed = (_col(xp.asarray(p_prev)) < m) & (_col(p_new) >= m)
+    newly = _col(advanced) & crossed & ~milestones_done
     r_prog = xp.where(
         advanced, config.b_prog * p_new + xp.sum(xp.where(newly, bonus, 0.0), axis=-1), 0.0
     )
