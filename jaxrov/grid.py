@@ -319,9 +319,16 @@ def _rotated_xy(xp, heading_rad, offsets_rad):
         ca, sa = _cached_constant("cos_sin", _offset_cos_sin, offsets_rad)
     else:  # traced offsets: same maths, computed in the graph
         ca, sa = xp.cos(offsets_rad), xp.sin(offsets_rad)
-    ch = xp.cos(heading_rad)[..., None]
-    sh = xp.sin(heading_rad)[..., None]
+    ch = _col(xp, xp.cos(heading_rad))
+    sh = _col(xp, xp.sin(heading_rad))
     return ch * ca - sh * sa, sh * ca + ch * sa
+
+
+def _col(xp, a):
+    """``a`` ``(...)`` as ``(..., 1)``, to broadcast against ``(..., K)``; a 0-d ``a`` (one
+    vehicle) as a 0-d array, which NumPy combines with an array about twice as fast as a
+    1-element array or a NumPy scalar."""
+    return xp.asarray(a) if a.ndim == 0 else a[..., None]
 
 
 def wrap_angle(angle_rad):
@@ -360,8 +367,8 @@ def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii):
     """:func:`ray_circle_hit` on components: origin ``ox, oy`` ``(...)``, directions
     ``ux, uy`` ``(..., R)``, centres ``cx, cy`` ``(..., N)``, ``radii`` ``(..., N)``."""
     # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
-    wx = ox[..., None] - cx  # (..., N): from centre to origin
-    wy = oy[..., None] - cy
+    wx = _col(xp, ox) - cx  # (..., N): from centre to origin
+    wy = _col(xp, oy) - cy
     col_x, col_y = ux[..., :, None], uy[..., :, None]  # (..., R, 1)
     row_x, row_y = _row(wx), _row(wy)  # (..., 1, N)
     b = col_x * row_x + col_y * row_y  # (..., R, N): w . u
@@ -375,7 +382,7 @@ def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii):
     # is >= 0, so this equals taking 0 for that circle inside the min (one (..., N) test
     # instead of an (..., R, N) select).
     inside = xp.any(c <= zero, axis=-1)
-    return xp.where(inside[..., None], zero, xp.min(t, axis=-1, initial=NO_HIT))  # N = 0: inf
+    return xp.where(_col(xp, inside), zero, xp.min(t, axis=-1, initial=NO_HIT))  # N = 0: inf
 
 
 def _row(a):
@@ -485,16 +492,19 @@ def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices):
     directions ``ux, uy`` ``(..., R)``."""
     n0, n1, off = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
-    d = off - (ox[..., None] * n0 + oy[..., None] * n1)
+    d = off - (_col(xp, ox) * n0 + _col(xp, oy) * n1)
     toward = ux[..., :, None] * n0 + uy[..., :, None] * n1
     # Inside as the outcome check decides it (point_in_convex_polygon, with its tolerance):
     # a point on a side within rounding must not read as outside here while the episode
     # goes on. There d_i may be a hair below 0: the ray towards that side reads 0.
-    d = xp.maximum(d, 0.0)
-    moving_out = toward > 1e-12
-    t = xp.where(moving_out, d[..., None, :] / xp.where(moving_out, toward, 1.0), NO_HIT)
+    zero = _c(0.0, d)
+    d = xp.maximum(d, zero)
+    moving_out = toward > _c(1e-12, toward)
+    t = xp.where(
+        moving_out, _row(d) / xp.where(moving_out, toward, _c(1.0, toward)), _c(NO_HIT, d)
+    )
     inside = _inside_convex_xy(xp, ox, oy, vertices)
-    return xp.where(inside[..., None], xp.min(t, axis=-1), 0.0)
+    return xp.where(_col(xp, inside), xp.min(t, axis=-1), zero)
 
 
 def signed_area(vertices):
@@ -537,8 +547,8 @@ def _inside_convex_xy(xp, px, py, vertices):
     else:
         vx, vy, sx, sy = _oriented_sides(vertices)
     # cross(e, p - v) * sign(area), >= 0 inside (the sign folded into e: exact, +-1).
-    side = sx * (py[..., None] - vy) - sy * (px[..., None] - vx)
-    return xp.all(side >= -1e-9, axis=-1)
+    side = sx * (_col(xp, py) - vy) - sy * (_col(xp, px) - vx)
+    return xp.all(side >= _c(-1e-9, side), axis=-1)
 
 
 def _oriented_sides_np(vertices):
