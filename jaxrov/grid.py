@@ -651,6 +651,11 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
     """
     xp = kernel_namespace(position, heading_rad, centres, directions_rad, distances_m)
     ux, uy = _rotated_xy(xp, heading_rad, directions_rad)
+    return _occupancy_grid_xy(xp, position, ux, uy, centres, radii, distances_m)
+
+
+def _occupancy_grid_xy(xp, position, ux, uy, centres, radii, distances_m):
+    """:func:`occupancy_grid` along given unit vectors ``ux, uy`` ``(..., K)``."""
     px, py, cx, cy = position[..., 0], position[..., 1], centres[..., 0], centres[..., 1]
     t = _ray_circle_hit_xy(xp, px, py, ux, uy, cx, cy, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])

@@ -278,6 +278,11 @@ class CorridorConfig:
         return tuple(_frozen(self.workspace[i].copy()) for i in range(4))
 
     @functools.cached_property
+    def _observation_directions(self) -> tuple:
+        """The grid directions then the boundary-ray angles, as one tuple (radians)."""
+        return self.grid_directions_rad + self.ray_angles_rad
+
+    @functools.cached_property
     def _milestone_arrays(self) -> tuple:
         """``milestones`` and ``milestone_bonus`` as read-only float32 ``(M,)`` arrays."""
         return (
@@ -352,9 +357,10 @@ def _col(a):
 def goal_cues(config: CorridorConfig, pos_ned, heading_rad):
     """o1 = (distance to goal / d_max, |heading error to goal| / pi); ``(..., 2)``."""
     xp = namespace(pos_ned, heading_rad)
-    to_goal = config.goal - pos_ned
-    dist = xp.sqrt(xp.sum(to_goal * to_goal, axis=-1))
-    err = grid.wrap_angle(xp.arctan2(to_goal[..., 1], to_goal[..., 0]) - heading_rad)
+    gx, gy = config.goal
+    tx, ty = gx - pos_ned[..., 0], gy - pos_ned[..., 1]  # to the goal, componentwise
+    dist = xp.sqrt(tx * tx + ty * ty)
+    err = grid.wrap_angle(xp.arctan2(ty, tx) - heading_rad)
     return xp.stack([dist / config.d_max, xp.abs(err) / np.pi], axis=-1)
 
 
@@ -362,13 +368,21 @@ def occupancy(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii
     """o2: the occupancy grid ``(..., S, J, K)`` over obstacles inflated by the safety
     radius; ``S`` is the optional velocity dimension (``grid_speed_scales``)."""
     xp = namespace(pos_ned, heading_rad, obstacles_ned)
-    return grid.occupancy_grid(
+    ux, uy = grid._rotated_xy(xp, heading_rad, config.grid_directions_rad)
+    return _occupancy_xy(config, xp, pos_ned, ux, uy, obstacles_ned, radii_m)
+
+
+def _occupancy_xy(config, xp, pos_ned, ux, uy, obstacles_ned, radii_m):
+    """:func:`occupancy` along the grid directions' unit vectors ``ux, uy`` ``(..., K)``
+    (what :func:`grid.occupancy_grid` computes from the heading)."""
+    return grid._occupancy_grid_xy(
+        xp,
         pos_ned,
-        heading_rad,
+        ux,
+        uy,
         obstacles_ned,
-        radii_m + config.safety_radius_m,
-        config.grid_directions_rad,
-        xp.asarray(config.grid_distance_table),
+        radii_m + grid._c(config.safety_radius_m, radii_m),
+        config.grid_distance_table,
     )
 
 
@@ -376,9 +390,14 @@ def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
     """o3: q rays, distance to the workspace boundary / ray_max, clipped to [0, 1]
     (0 once the vehicle is outside the workspace)."""
     xp = namespace(pos_ned, heading_rad)
-    u = grid.rotated_unit_vectors(heading_rad, config.ray_angles_rad)
-    d = grid.ray_convex_exit_distance(pos_ned, u, config.workspace)
-    return xp.clip(d / config.ray_max_m, 0.0, 1.0)
+    ux, uy = grid._rotated_xy(xp, heading_rad, config.ray_angles_rad)
+    return _boundary_rays_xy(config, xp, pos_ned, ux, uy)
+
+
+def _boundary_rays_xy(config, xp, pos_ned, ux, uy):
+    """:func:`boundary_rays` along the rays' unit vectors ``ux, uy`` ``(..., q)``."""
+    d = grid._ray_convex_exit_xy(xp, pos_ned[..., 0], pos_ned[..., 1], ux, uy, config.workspace)
+    return xp.clip(d / grid._c(config.ray_max_m, d), grid._c(0.0, d), grid._c(1.0, d))
 
 
 def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
@@ -389,18 +408,25 @@ def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m
     """
     xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m)
     pos_ned = xp.asarray(pos_ned, dtype=np.float32)
-    heading_rad = xp.asarray(heading_rad, dtype=np.float32)
+    heading_rad = xp.asarray(heading_rad, dtype=np.float32)[()]  # one vehicle: a scalar
     o1 = goal_cues(config, pos_ned, heading_rad)
-    o2 = occupancy(
+    # The grid directions and the boundary rays rotated by the heading in one go (the same
+    # values as rotating each set on its own), then split.
+    ux, uy = grid._rotated_xy(xp, heading_rad, config._observation_directions)
+    k = len(config.grid_directions_rad)
+    o2 = _occupancy_xy(
         config,
+        xp,
         pos_ned,
-        heading_rad,
+        ux[..., :k],
+        uy[..., :k],
         xp.asarray(obstacles_ned, dtype=np.float32),
         xp.asarray(radii_m, dtype=np.float32),
     )
-    o3 = boundary_rays(config, pos_ned, heading_rad)
+    o3 = _boundary_rays_xy(config, xp, pos_ned, ux[..., k:], uy[..., k:])
     lead = o1.shape[:-1]
-    return xp.concatenate([o1, xp.reshape(o2, lead + (-1,)), o3], axis=-1).astype(np.float32)
+    out = xp.concatenate([o1, xp.reshape(o2, lead + (-1,)), o3], axis=-1)
+    return out if out.dtype == np.float32 else out.astype(np.float32)
 
 
 # ---- dynamics, outcome, reward (sections "Action Space", "Reward Shaping") --------------
