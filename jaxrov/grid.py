@@ -42,7 +42,11 @@ def _c(value, like):
     return out
 
 
-def _fast_min(a, axis=None, initial=None, keepdims=False):
+def _fast_min(a, axis=None, initial=None, keepdims=False, where=None):
+    if where is not None:
+        if initial is None:  # NumPy's own error (a minimum needs an initial with where)
+            return np.min(a, axis=axis, keepdims=keepdims, where=where)
+        return np.minimum.reduce(a, axis=axis, initial=initial, keepdims=keepdims, where=where)
     if initial is None:
         return np.minimum.reduce(a, axis=axis, keepdims=keepdims)
     return np.minimum.reduce(a, axis=axis, initial=initial, keepdims=keepdims)
@@ -246,13 +250,11 @@ _CONSTANTS_BY_ID: dict = {}
 
 def _immutable(a) -> bool:
     """Whether ``a`` cannot change while referenced: a tuple of numbers, or a read-only
-    array that owns its data (or views one that is read-only)."""
+    array that owns its data. (Not a view: a view made afresh on every call would fill the
+    identity cache with entries that never hit.)"""
     if type(a) is tuple:
         return all(type(x) in (float, int) or (type(x) is tuple and _immutable(x)) for x in a)
-    if type(a) is not np.ndarray or a.flags.writeable:
-        return False
-    base = a.base
-    return base is None or (type(base) is np.ndarray and not base.flags.writeable)
+    return type(a) is np.ndarray and not a.flags.writeable and a.base is None
 
 
 def _cached_constant(name, fn, *arrays):
@@ -363,26 +365,31 @@ def ray_circle_hit(origin, direction, centres, radii):
     )
 
 
-def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii):
+def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii, one_ray=False):
     """:func:`ray_circle_hit` on components: origin ``ox, oy`` ``(...)``, directions
-    ``ux, uy`` ``(..., R)``, centres ``cx, cy`` ``(..., N)``, ``radii`` ``(..., N)``."""
+    ``ux, uy`` ``(..., R)``, centres ``cx, cy`` ``(..., N)``, ``radii`` ``(..., N)``.
+    ``one_ray``: ``ux, uy`` are ``(...)``, one ray per origin, and so is the result (the
+    same values as ``R = 1``, without the ray axis)."""
     # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
     wx = _col(xp, ox) - cx  # (..., N): from centre to origin
     wy = _col(xp, oy) - cy
-    col_x, col_y = ux[..., :, None], uy[..., :, None]  # (..., R, 1)
-    row_x, row_y = _row(wx), _row(wy)  # (..., 1, N)
-    b = col_x * row_x + col_y * row_y  # (..., R, N): w . u
+    if one_ray:
+        b = _col(xp, ux) * wx + _col(xp, uy) * wy  # (..., N): w . u
+    else:
+        col_x, col_y = ux[..., :, None], uy[..., :, None]  # (..., R, 1)
+        b = col_x * _row(wx) + col_y * _row(wy)  # (..., R, N)
     c = wx * wx + wy * wy - radii * radii  # (..., N): |w|^2 - r^2
-    disc = b * b - _row(c)
+    disc = b * b - (c if one_ray else _row(c))
     zero = _c(0.0, disc)
     # Nearest root of t^2 + 2 b t + c = 0; clamp keeps the untaken branch finite.
     t_near = -b - xp.sqrt(xp.maximum(disc, zero))
-    t = xp.where((disc >= zero) & (t_near >= zero), t_near, _c(NO_HIT, t_near))
+    hits = (disc >= zero) & (t_near >= zero)
     # An origin inside (or on) a circle is at distance 0 along every ray; every other entry
     # is >= 0, so this equals taking 0 for that circle inside the min (one (..., N) test
     # instead of an (..., R, N) select).
     inside = xp.any(c <= zero, axis=-1)
-    return xp.where(_col(xp, inside), zero, xp.min(t, axis=-1, initial=NO_HIT))  # N = 0: inf
+    nearest = xp.min(t_near, axis=-1, initial=NO_HIT, where=hits)  # none (or N = 0): inf
+    return xp.where(inside if one_ray else _col(xp, inside), zero, nearest)
 
 
 def _row(a):
@@ -403,9 +410,9 @@ def segment_circle_hit(start, end, centres, radii):
     dx, dy = end[..., 0] - sx, end[..., 1] - sy
     length = xp.sqrt(dx * dx + dy * dy)
     safe = xp.maximum(length, 1e-12)
-    ux, uy = (dx / safe)[..., None], (dy / safe)[..., None]  # (..., 1): one ray
-    t = _ray_circle_hit_xy(xp, sx, sy, ux, uy, centres[..., 0], centres[..., 1], radii)
-    return t[..., 0] <= length
+    cx, cy = centres[..., 0], centres[..., 1]
+    t = _ray_circle_hit_xy(xp, sx, sy, dx / safe, dy / safe, cx, cy, radii, one_ray=True)
+    return t <= length
 
 
 def circle_clearance(points, centres, radii):
@@ -500,11 +507,10 @@ def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices):
     zero = _c(0.0, d)
     d = xp.maximum(d, zero)
     moving_out = toward > _c(1e-12, toward)
-    t = xp.where(
-        moving_out, _row(d) / xp.where(moving_out, toward, _c(1.0, toward)), _c(NO_HIT, d)
-    )
+    t = _row(d) / xp.where(moving_out, toward, _c(1.0, toward))
+    exit_t = xp.min(t, axis=-1, initial=NO_HIT, where=moving_out)  # over the sides ahead
     inside = _inside_convex_xy(xp, ox, oy, vertices)
-    return xp.where(_col(xp, inside), xp.min(t, axis=-1), zero)
+    return xp.where(_col(xp, inside), exit_t, zero)
 
 
 def signed_area(vertices):
@@ -579,7 +585,7 @@ def _progress_sides(entry_a, entry_b, exit_a, exit_b):
     e_in, e_out = entry_b - entry_a, exit_b - exit_a
     len_in, len_out = np.sqrt(np.sum(e_in * e_in)), np.sqrt(np.sum(e_out * e_out))
     inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
-    return (inward_in, inward_out, e_in[0], e_in[1], len_in, e_out[0], e_out[1], len_out)+ (
+    return (inward_in, inward_out, e_in[0], e_in[1], len_in, e_out[0], e_out[1], len_out) + (
         entry_a[0],
         entry_a[1],
         exit_a[0],

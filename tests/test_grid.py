@@ -575,3 +575,126 @@ def test_inward_normal_points_into_the_polygon_for_either_orientation():
         mid = 0.5 * (q[0] + q[1])
         assert grid.point_in_convex_polygon(mid + 0.1 * n, q)
         assert not grid.point_in_convex_polygon(mid - 0.1 * n, q)
+
+
+def test_fast_numpy_scalar_paths_match_numpy_exactly():
+    """fast_numpy's where/maximum/minimum pick between NumPy or Python scalars without a
+    ufunc call: the same value, bits (signed zeros, NaN) and type as NumPy's own result
+    (np.where's 0-d result as the scalar NumPy's ufuncs would return)."""
+    import itertools
+
+    from jaxrov.grid import fast_numpy as fnp
+
+    scalars = [
+        np.float32(1.5),
+        np.float32(-0.0),
+        np.float32(0.0),
+        np.float32(np.nan),
+        np.float32(np.inf),
+        np.float64(2.5),
+        np.float64(-0.0),
+        np.int32(3),
+        np.int64(-4),
+        1.5,
+        0.0,
+        -0.0,
+        float("nan"),
+        2,
+        0,
+        True,
+        np.bool_(False),
+    ]
+
+    def same(got, want):
+        assert type(got) is type(want), (got, want)
+        assert np.asarray(got).tobytes() == np.asarray(want).tobytes(), (got, want)
+
+    for x, y in itertools.product(scalars, scalars):
+        same(fnp.maximum(x, y), np.maximum(x, y))
+        same(fnp.minimum(x, y), np.minimum(x, y))
+        for cond in (True, False, np.bool_(True), np.bool_(False)):
+            same(fnp.where(cond, x, y), np.where(cond, x, y)[()])
+    a = np.array([1.0, -2.0, np.nan], np.float32)
+    same(fnp.where(a > 0, a, np.float32(0)), np.where(a > 0, a, np.float32(0)))
+    same(fnp.maximum(a, 0.0), np.maximum(a, 0.0))
+    x = np.random.default_rng(1).normal(size=(3, 5)).astype(np.float32)
+    for axis in (None, -1, 0):
+        want = np.min(x, axis=axis, initial=np.inf, where=x > 0)
+        same(fnp.min(x, axis=axis, initial=np.inf, where=x > 0), want)
+    with pytest.raises(ValueError):
+        fnp.min(x, where=x > 0)  # NumPy's own rule: a masked minimum needs an initial
+    same(fnp.clip(np.float32(3.0), 0.0, 1.0), np.clip(np.float32(3.0), 0.0, 1.0))
+    same(fnp.clip(a, 0.0, 1.0), np.clip(a, 0.0, 1.0))
+    same(
+        fnp.stack([np.float32(1), np.float32(2)], axis=-1),
+        np.stack([np.float32(1), np.float32(2)], -1),
+    )
+
+
+def test_dtype_constants_are_what_numpy_converts_a_python_float_to():
+    for like in (np.zeros(3, np.float32), np.float64(1.0), jnp.zeros(2, jnp.float32)):
+        c = grid._c(1e-9, like)
+        assert c.shape == () and c.dtype == like.dtype and not c.flags.writeable
+        assert (np.asarray(like) * 0 + c).dtype == (np.asarray(like) * 0 + 1e-9).dtype
+        assert c == np.asarray(like, like.dtype).dtype.type(1e-9)
+    assert grid._c(0.5, np.zeros(2, np.int32)) == 0.5 and type(grid._c(0.5, 3)) is float
+
+
+def test_cached_constants_by_identity_only_for_immutable_inputs():
+    """Read-only arrays and tuples are looked up by identity; a writeable array by its
+    bytes, so changing it in place gives a fresh result, never a stale one."""
+    calls = []
+
+    def fn(a):
+        calls.append(1)
+        return np.asarray(a, np.float64) * 2
+
+    frozen = np.array([1.0, 2.0])
+    frozen.setflags(write=False)
+    first = grid._cached_constant("test_identity", fn, frozen)
+    assert grid._cached_constant("test_identity", fn, frozen) is first and len(calls) == 1
+    assert ("test_identity", id(frozen)) in grid._CONSTANTS_BY_ID
+    mutable = np.array([5.0, 6.0])
+    np.testing.assert_array_equal(grid._cached_constant("test_identity", fn, mutable), [10, 12])
+    mutable[0] = 7.0
+    np.testing.assert_array_equal(grid._cached_constant("test_identity", fn, mutable), [14, 12])
+    assert ("test_identity", id(mutable)) not in grid._CONSTANTS_BY_ID
+    view = frozen[:1]  # a view (made afresh by each caller): looked up by its bytes
+    assert not grid._immutable(view) and grid._immutable(((0.0, 1.0), (2.0, 3.0)))
+    assert not grid._immutable((np.zeros(2),))
+    with pytest.raises(ValueError):
+        first[0] = 0.0  # results are read-only
+
+
+def test_one_vehicle_kernels_equal_the_batched_ones_bit_for_bit():
+    """The single-vehicle NumPy path (NumPy scalars, 0-d operands, one-ray swept test) gives
+    exactly the batched path's values, row by row, and matches jax.numpy's batch."""
+    rng = np.random.default_rng(11)
+    b = 48
+    pos = rng.uniform(-2, 12, size=(b, 2)).astype(np.float32)
+    new = (pos + rng.uniform(-1.5, 1.5, size=(b, 2))).astype(np.float32)
+    head = rng.uniform(-4, 4, size=b).astype(np.float32)
+    centres = rng.uniform(0, 10, size=(b, 6, 2)).astype(np.float32)
+    radii = rng.uniform(0.3, 2.0, size=(b, 6)).astype(np.float32)
+    quad = np.array([[0, 0], [-1, 11], [10, 12], [9, -1]], np.float32)
+    quad.setflags(write=False)
+    offsets = (0.0, 0.4, -0.9, 2.0)
+    dist = np.arange(1, 6, dtype=np.float32)
+    fns = {
+        "occupancy": lambda p, q, h, c, r: grid.occupancy_grid(p, h, c, r, offsets, dist),
+        "segment": lambda p, q, h, c, r: grid.segment_circle_hit(p, q, c, r),
+        "exit": lambda p, q, h, c, r: grid.ray_convex_exit_distance(
+            p, grid.rotated_unit_vectors(h, offsets), quad
+        ),
+        "inside": lambda p, q, h, c, r: grid.point_in_convex_polygon(q, quad),
+        "gate": lambda p, q, h, c, r: grid.segments_intersect(p, q, quad[2], quad[3]),
+        "progress": lambda p, q, h, c, r: grid.corridor_progress(q, *quad),
+    }
+    for name, f in fns.items():
+        batched = np.asarray(f(pos, new, head, centres, radii))
+        on_jax = np.asarray(f(*(jnp.asarray(x) for x in (pos, new, head, centres, radii))))
+        np.testing.assert_allclose(on_jax, batched, rtol=1e-5, atol=1e-5, err_msg=name)
+        for i in range(b):
+            one = f(pos[i], new[i], head[i], centres[i], radii[i])
+            assert np.asarray(one).dtype == batched.dtype, name
+            assert np.asarray(one).tobytes() == batched[i].tobytes(), (name, i)
