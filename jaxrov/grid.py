@@ -330,7 +330,7 @@ def _col(xp, a):
     """``a`` ``(...)`` as ``(..., 1)``, to broadcast against ``(..., K)``; a 0-d ``a`` (one
     vehicle) as a 0-d array, which NumPy combines with an array about twice as fast as a
     1-element array or a NumPy scalar."""
-    return xp.asarray(a) if a.ndim == 0 else a[..., None]
+    return xp.asarray(a) if getattr(a, "ndim", 0) == 0 else a[..., None]
 
 
 def wrap_angle(angle_rad):

@@ -350,7 +350,7 @@ class CorridorConfig:
 def _col(a):
     """``a`` ``(...)`` as ``(..., 1)`` for broadcasting against ``(..., M)``; a 0-d ``a``
     (one vehicle) broadcasts as it is, without making a 1-element array first."""
-    return a if a.ndim == 0 else a[..., None]
+    return a if getattr(a, "ndim", 0) == 0 else a[..., None]
 
 
 # ---- observation (section "Observation Space") ------------------------------------------
@@ -445,7 +445,8 @@ def move(
     if heading_noise_rad is not None:
         heading = heading + heading_noise_rad
     heading = grid.wrap_angle(heading)
-    pos = pos_ned + config.step_length_m * grid.unit_vectors(heading)
+    u = grid.unit_vectors(heading)
+    pos = pos_ned + grid._c(config.step_length_m, u) * u
     if current_ned_mps is not None:
         pos = pos + config.decision_period_s * current_ned_mps
     return pos, heading
@@ -488,10 +489,12 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     advanced = p_new > p_prev
     # Paid when crossed (p_prev < m <= p_new), once: a start beyond a milestone does not
     # pay it on the first forward step.
-    crossed = (_col(xp.asarray(p_prev)) < m) & (_col(p_new) >= m)
+    crossed = (_col(xp.asarray(p_prev)) < m) & (_col(xp.asarray(p_new)) >= m)
     newly = _col(advanced) & crossed & ~milestones_done
     r_prog = xp.where(
-        advanced, config.b_prog * p_new + xp.sum(xp.where(newly, bonus, 0.0), axis=-1), 0.0
+        advanced,
+        config.b_prog * p_new + xp.sum(xp.where(newly, bonus, grid._c(0.0, bonus)), axis=-1),
+        0.0,
     )
     r = xp.where(
         outcome == SUCCESS,
