@@ -42,7 +42,16 @@ def _c(value, like):
     return out
 
 
+def _one_axis(a, axis, keepdims):
+    # A 1-D array reduced whole: the ufunc reduction without its axis argument (cheaper).
+    return not keepdims and type(a) is np.ndarray and a.ndim == 1 and axis in (-1, 0, None)
+
+
 def _fast_min(a, axis=None, initial=None, keepdims=False, where=None):
+    if _one_axis(a, axis, keepdims) and initial is not None:
+        if where is None:
+            return np.minimum.reduce(a, initial=initial)
+        return np.minimum.reduce(a, initial=initial, where=where)
     if where is not None:
         if initial is None:  # NumPy's own error (a minimum needs an initial with where)
             return np.min(a, axis=axis, keepdims=keepdims, where=where)
@@ -63,10 +72,14 @@ def _fast_sum(a, axis=None, dtype=None, keepdims=False):
 
 
 def _fast_all(a, axis=None, keepdims=False):
+    if _one_axis(a, axis, keepdims):
+        return np.logical_and.reduce(a)
     return np.logical_and.reduce(a, axis=axis, keepdims=keepdims)
 
 
 def _fast_any(a, axis=None, keepdims=False):
+    if _one_axis(a, axis, keepdims):
+        return np.logical_or.reduce(a)
     return np.logical_or.reduce(a, axis=axis, keepdims=keepdims)
 
 
@@ -91,6 +104,12 @@ def _scalar_pair(x, y):
     that is cheap to know (a NumPy scalar with another of its type or a weak Python
     scalar); else ``None``."""
     tx, ty = type(x), type(y)
+    if tx is np.ndarray and x.ndim == 0:  # a 0-d array: its scalar (the same dtype)
+        x = x[()]
+        tx = type(x)
+    if ty is np.ndarray and y.ndim == 0:
+        y = y[()]
+        ty = type(y)
     if tx is ty:
         if tx in _WEAK_PARTNERS:
             return x, y

@@ -609,6 +609,7 @@ def test_fast_numpy_scalar_paths_match_numpy_exactly():
         assert type(got) is type(want), (got, want)
         assert np.asarray(got).tobytes() == np.asarray(want).tobytes(), (got, want)
 
+    scalars += [np.asarray(np.float32(-0.0)), np.asarray(np.float64(3.0)), np.asarray(np.int64(2))]
     for x, y in itertools.product(scalars, scalars):
         same(fnp.maximum(x, y), np.maximum(x, y))
         same(fnp.minimum(x, y), np.minimum(x, y))
@@ -623,6 +624,15 @@ def test_fast_numpy_scalar_paths_match_numpy_exactly():
         same(fnp.min(x, axis=axis, initial=np.inf, where=x > 0), want)
     with pytest.raises(ValueError):
         fnp.min(x, where=x > 0)  # NumPy's own rule: a masked minimum needs an initial
+    v, empty = x[0], np.zeros(0, np.float32)
+    for axis in (None, 0, -1):  # 1-D reductions (their own fast path)
+        same(fnp.min(v, axis=axis, initial=np.inf), np.min(v, axis=axis, initial=np.inf))
+        same(fnp.min(empty, axis=axis, initial=np.inf), np.min(empty, axis=axis, initial=np.inf))
+        want = np.min(v, axis=axis, initial=np.inf, where=v > 0)
+        same(fnp.min(v, axis=axis, initial=np.inf, where=v > 0), want)
+        same(fnp.all(v > -1, axis=axis), np.all(v > -1, axis=axis))
+        same(fnp.any(v > 5, axis=axis), np.any(v > 5, axis=axis))
+        same(fnp.any(empty > 0, axis=axis), np.any(empty > 0, axis=axis))
     same(fnp.clip(np.float32(3.0), 0.0, 1.0), np.clip(np.float32(3.0), 0.0, 1.0))
     same(fnp.clip(a, 0.0, 1.0), np.clip(a, 0.0, 1.0))
     same(
