@@ -525,8 +525,11 @@ def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices):
     # goes on. There d_i may be a hair below 0: the ray towards that side reads 0.
     zero = _c(0.0, d)
     d = xp.maximum(d, zero)
-    moving_out = toward > _c(1e-12, toward)
-    t = _row(d) / xp.where(moving_out, toward, _c(1.0, toward))
+    eps = _c(1e-12, toward)
+    moving_out = toward > eps
+    # Only the sides ahead count (the masked minimum): the others may divide by anything
+    # positive (no division by 0 or a negative, no warning), so a maximum, not a select.
+    t = _row(d) / xp.maximum(toward, eps)
     exit_t = xp.min(t, axis=-1, initial=NO_HIT, where=moving_out)  # over the sides ahead
     inside = _inside_convex_xy(xp, ox, oy, vertices)
     return xp.where(_col(xp, inside), exit_t, zero)
