@@ -35,8 +35,7 @@ from jaxrov import ppo, train
 def measure(preset: str, updates: int, repeats: int, devices, shield=None, **overrides) -> dict:
     cfg = ppo.make_config(preset, updates_per_chunk=updates, **overrides)
     t0 = time.perf_counter()
-    env = train._make_env(env_mod.CorridorEnv().config, cfg.pool_size, shield)
-    params = env.default_params
+    env, params = train.make_env(cfg, env_mod.CorridorEnv().config, shield)
     jax.block_until_ready(params.reset_pool.obs)
     t_env = time.perf_counter() - t0
     trainer = ppo.make_train(cfg, env, params, devices)
@@ -47,12 +46,13 @@ def measure(preset: str, updates: int, repeats: int, devices, shield=None, **ove
     t0 = time.perf_counter()
     compiled = trainer.run_chunk.lower(ts, updates).compile()
     t_compile = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ts, m = compiled(ts)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     steps = updates * cfg.batch_size * cfg.num_seeds
     best = min(times)
     return {
@@ -70,6 +70,9 @@ def measure(preset: str, updates: int, repeats: int, devices, shield=None, **ove
         "steps_per_s_best": steps / best,
         "steps_per_s_median": steps / float(np.median(times)),
         "s_per_update": best / updates,
+        # CPU seconds of this process (all its threads) per update: on a shared machine
+        # far less sensitive to the other processes' load than the wall clock
+        "cpu_s_per_update": min(cpu) / updates,
     }
 
 
@@ -160,11 +163,17 @@ def shield_main(args) -> None:
             for k, c in cfgs.items()}  # fmt: skip
     base = rows.get("none")
     for k, r in rows.items():
-        rel = f"  {r['s_per_update'] / base['s_per_update']:.2f}x unshielded" if base else ""
+        rel = ""
+        if base:
+            rel = (
+                f"  {r['s_per_update'] / base['s_per_update']:.2f}x unshielded (CPU time "
+                f"{r['cpu_s_per_update'] / base['cpu_s_per_update']:.2f}x)"
+            )
         print(
             f"shield {k:>4}: {r['num_envs']} envs x {r['num_steps']} steps: "
-            f"{r['s_per_update'] * 1e3:.1f} ms/update, {r['steps_per_s_best']:,.0f} env-steps/s "
-            f"best; compile {r['compile_s']:.1f} s{rel}"
+            f"{r['s_per_update'] * 1e3:.1f} ms/update (CPU {r['cpu_s_per_update'] * 1e3:.1f} "
+            f"ms), {r['steps_per_s_best']:,.0f} env-steps/s best; compile "
+            f"{r['compile_s']:.1f} s{rel}"
         )
     print(f"load average after: {os.getloadavg() if hasattr(os, 'getloadavg') else None}")
 

@@ -457,11 +457,7 @@ def masked_policy_terms(logits, old_logits, mask):
     the masked helpers of :mod:`jaxrov.shield`, which are environment-agnostic."""
     from jaxrov import shield
 
-    logp_all = shield.masked_log_softmax(logits, mask)
-    old_logp_all = shield.masked_log_softmax(old_logits, mask)
-    ent = shield.masked_entropy(logits, mask)
-    kl = shield.masked_kl(old_logits, logits, mask)
-    return logp_all, old_logp_all, ent, kl
+    return shield.masked_policy_terms(logits, old_logits, mask)
 
 
 def compute_ppo_loss(

@@ -285,60 +285,38 @@ def _evaluate(
         p, h = task.move(config, p_prev, h_prev, turn)
         starts.append(xp.broadcast_to(p_prev, p.shape))
         ends.append(p)
-    centres = None
-    if hold:
-        # ... then, from every leaf, the backups: m straight legs, and the holding-pattern
-        # discs begun at the leaf and after each leg (_backup_value).
-        origins = p[..., None, :]
-        if m:
-            legs, _ = task.move(config, np.zeros(2, f32), h[..., None], np.zeros(m, f32))
-            s_ends = p[..., None, :] + xp.cumsum(legs, axis=-2)  # (..., m, 2)
-            starts.append(xp.concatenate([origins, s_ends[..., :-1, :]], axis=-2))
-            ends.append(s_ends)
-            origins = xp.concatenate([origins, s_ends], axis=-2)  # (..., m + 1, 2)
-        local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
-        ch, sh = xp.cos(h)[..., None, None], xp.sin(h)[..., None, None]  # (..., 1, 1)
-        cn = origins[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., m + 1, 2)
-        ce = origins[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
-        centres = xp.stack([cn, ce], axis=-1)  # (..., m + 1, 2, 2)
 
-    # 2. The geometry, once.
+    # 2. The tree's geometry, once, on the flattened segments.
     def flat(x):
         return xp.reshape(x, lead + (-1, 2))
 
     seg_start = xp.concatenate([flat(x) for x in starts], axis=-2)
     seg_end = xp.concatenate([flat(x) for x in ends], axis=-2)
-    n_seg = seg_start.shape[-2]
     gate = _walls(config)["gate"]
     through = grid.segments_intersect(seg_start, seg_end, gate[0], gate[1])
-    if centres is not None:  # a disc's centre is a zero-length segment: one kernel call
-        seg_start = xp.concatenate([seg_start, flat(centres)], axis=-2)
-        seg_end = xp.concatenate([seg_end, flat(centres)], axis=-2)
-    obs_clear = grid.segment_circle_clearance(seg_start, seg_end, obs, rad)  # (..., S [+ C])
-    walls = wall_clearance(config, seg_end)
-    step = xp.minimum(obs_clear[..., :n_seg], xp.where(through, np.inf, walls[..., :n_seg]))
+    obs_clear = grid.segment_circle_clearance(seg_start, seg_end, obs, rad)  # (..., S)
+    step = xp.minimum(obs_clear, xp.where(through, np.inf, wall_clearance(config, seg_end)))
 
     # 3. Back to the tree's shapes.
-    pieces, off = [], 0
+    levels, off = [], 0
     for x in ends:
         n = int(np.prod(x.shape[len(lead) : -1]))
         shape = x.shape[:-1]
-        pieces.append(
+        levels.append(
             (
                 xp.reshape(step[..., off : off + n], shape),
                 xp.reshape(through[..., off : off + n], shape),
             )
         )
         off += n
-    levels = pieces[: k + 1]
     leaf = levels[-1][0]
     if hold:
-        disc = xp.minimum(obs_clear[..., n_seg:], walls[..., n_seg:]) - disc_radius
-        loops = xp.max(xp.reshape(disc, centres.shape[:-1]), axis=-1)  # (..., m + 1)
-        legs = pieces[k + 1] if m else None
-        backup = _backup_value(xp, legs, loops)
         # The leaf must also be able to fly a backup, so that the set of states the shield
         # allows is closed under its own choices (module docstring).
+        o_lead = obs.shape[:-3]  # obs is (..., 1, N, 2): one singleton per tree level
+        o = xp.reshape(obs, o_lead + (1,) * (k + 1) + obs.shape[-2:])
+        r = xp.reshape(rad, o_lead + (1,) * (k + 1) + rad.shape[-1:])
+        backup = _backup_clearance(config, m, p, h, o, r)
         leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, backup))
     return _Tree(levels, leaf, xp), ends[0]
 
@@ -376,31 +354,45 @@ def _hold_discs(config: CorridorConfig):
     return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6))
 
 
-def _backup_value(xp, legs, loops):
-    """Clearance ``(...)`` of the best backup manoeuvre from each leaf: ``j`` straight legs
-    (``0 <= j <= m``), then a holding pattern. ``legs`` is ``(clearance, crosses gate)`` of
-    the ``m`` straight legs ``(..., m)`` (None for m = 0); ``loops`` ``(..., m + 1)`` the
-    better holding pattern's clearance begun after ``j`` legs. The family is closed under
-    taking its first step (what is left of ``j`` straight legs and a loop is ``j - 1`` legs
-    and a loop; what is left of a loop is the same loop), which is what makes the shield's
-    safe set invariant. Straight legs that cross the gate need no loop after them.
+def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
+    """Clearance ``(...)`` of the best backup manoeuvre from each leaf ``pos`` ``(..., 2)``,
+    ``heading`` ``(...)``: ``j`` straight steps (``0 <= j <= m``), then a holding pattern
+    (either turn; its circumscribed disc must clear the obstacles and the walls). ``obs``
+    ``(..., N, 2)``, ``rad`` ``(..., N)`` inflated radii.
+
+    Every manoeuvre lies along the leaf's ray, so one projection of the obstacles into the
+    ray's frame serves all (:func:`jaxrov.grid.along_ray_clearance`): the first ``j`` straight
+    steps are the one segment of length ``j`` steps, and the discs are points in that frame.
+    The family is closed under taking its first step (what is left of ``j`` straight steps and
+    a loop is ``j - 1`` steps and the same loop; what is left of a loop is the same loop),
+    which is what makes the shield's safe set invariant. Straight steps that cross the gate
+    end the manoeuvre (success): no loop after them, and the walls past the gate do not count
+    (later steps only lower the smaller values of the max below, so they need no masking).
     """
-    if legs is None:
-        return loops[..., 0]
-    clear, through_gate = legs
-    gate_by = xp.cumsum(through_gate.astype(np.int32), axis=-1) > 0  # gate crossed by leg i
-    leg = xp.where(gate_by & ~through_gate, np.inf, clear)  # legs after the gate do not count
-    prefix = xp.minimum.accumulate(leg, axis=-1) if xp is np else _cummin(leg)
-    inf = xp.full(prefix[..., :1].shape, np.inf, dtype=prefix.dtype)
-    prefix = xp.concatenate([inf, prefix], axis=-1)  # clearance of the first j legs
-    done = xp.concatenate([xp.zeros_like(gate_by[..., :1]), gate_by], axis=-1)
+    xp = namespace(pos, heading, obs, rad)
+    L = np.float32(config.step_length_m)
+    lengths = np.arange(m + 1, dtype=np.float32) * L  # the first j straight steps, j = 0..m
+    local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
+    seg_obs, disc_obs = grid.along_ray_clearance(pos, heading, obs, rad, lengths, local)
+    u = grid.unit_vectors(heading)[..., None, :]  # (..., 1, 2)
+    points = pos[..., None, :] + lengths[:, None] * u  # (..., m + 1, 2): ends of the steps
+    ch, sh = u[..., 0:1], u[..., 1:2]  # (..., 1, 1)
+    cn = points[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., m + 1, 2)
+    ce = points[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
+    disc_walls = wall_clearance(config, xp.stack([cn, ce], axis=-1))  # (..., m + 1, 2)
+    loops = xp.max(xp.minimum(disc_obs, disc_walls), axis=-1) - disc_radius  # (..., m + 1)
+    if m == 0:
+        return xp.minimum(seg_obs[..., 0], loops[..., 0])
+    gate = _walls(config)["gate"]
+    through = grid.segments_intersect(points[..., :-1, :], points[..., 1:, :], gate[0], gate[1])
+    walls = xp.where(through, np.inf, wall_clearance(config, points[..., 1:, :]))  # (..., m)
+    # Prefix minima over steps 1..j, and "the gate was crossed by step < j", for j = 0..m:
+    # one masked reduction each over a constant triangle (no scan).
+    tri = np.tril(np.ones((m + 1, m), bool), -1)  # tri[j, i]: step i (0-based) is among the first j
+    w_prefix = xp.min(xp.where(tri, walls[..., None, :], np.inf), axis=-1)  # (..., m + 1)
+    done = xp.any(tri & through[..., None, :], axis=-1)
+    prefix = xp.minimum(seg_obs, w_prefix)
     return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
-
-
-def _cummin(x):
-    import jax
-
-    return jax.lax.cummin(x, axis=x.ndim - 1)
 
 
 class _Tree:
@@ -618,6 +610,21 @@ def masked_kl(logits_p, logits_q, mask):
     logq = masked_log_softmax(logits_q, mask)
     keep = _effective_mask(mask)
     return xp.sum(xp.where(keep, xp.exp(logp) * (logp - logq), 0.0), axis=-1)
+
+
+def masked_policy_terms(logits, old_logits, mask):
+    """Everything a masked policy-gradient loss needs from two log-softmaxes:
+    ``(log pi_new (..., A), log pi_old (..., A), entropy of new (...), KL(old || new) (...))``
+    of the masked categoricals sharing ``mask`` (the same values as :func:`masked_log_softmax`,
+    :func:`masked_entropy` and :func:`masked_kl`, which compute three more log-softmaxes
+    between them; the trainer calls this once per minibatch and network)."""
+    xp = namespace(logits, old_logits, mask)
+    keep = _effective_mask(mask)
+    logp = masked_log_softmax(logits, mask)
+    old = masked_log_softmax(old_logits, mask)
+    ent = -xp.sum(xp.where(keep, xp.exp(logp) * logp, 0.0), axis=-1)
+    kl = xp.sum(xp.where(keep, xp.exp(old) * (old - logp), 0.0), axis=-1)
+    return logp, old, ent, kl
 
 
 def masked_sample(key, logits, mask):
