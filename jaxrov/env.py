@@ -743,11 +743,23 @@ class CorridorEnv(gymnax_env.Environment):
             )
 
 
+@struct.dataclass
+class ShieldedEnvState(EnvState):
+    """:class:`EnvState` plus ``obs_pos_ned`` (2,): the position the observation was built
+    from. Only :class:`ShieldedCorridorEnv` in the config-knob world with position noise
+    (``CorridorConfig.position_noise_std_m > 0``, no ``EnvParams.disturbance``) uses it: there
+    the observation's noisy position is drawn inside the step and kept nowhere else, and the
+    shield must plan from what the method saw."""
+
+    obs_pos_ned: chex.Array | None = None
+
+
 class ShieldedCorridorEnv(CorridorEnv):
     """:class:`CorridorEnv` that also offers ``action_mask(state, params)``: the safety
-    shield's allowed actions (:func:`jaxrov.shield.action_mask`, never empty) from the
-    true state. A trainer that finds the method masks its policy (``jaxrov.ppo``); the
-    dynamics, observations and rewards are :class:`CorridorEnv`'s, unchanged."""
+    shield's allowed actions (:func:`jaxrov.shield.action_mask`, never empty) from what the
+    vehicle sees (:meth:`shield_view`). A trainer that finds the method masks its policy
+    (``jaxrov.ppo``); the dynamics, observations and rewards are :class:`CorridorEnv`'s,
+    unchanged (same draws from the same keys)."""
 
     def __init__(
         self,
@@ -759,23 +771,125 @@ class ShieldedCorridorEnv(CorridorEnv):
         from jaxrov import shield as shield_mod
 
         super().__init__(config, pool_size, pool_seed)
+        # The unshielded dynamics, called directly where this class adds the observation's
+        # position to the state (so that CorridorEnv.step's auto-reset merges plain states).
+        self._plain_env = CorridorEnv(self.config, pool_size=0, pool_seed=pool_seed)
         self.shield = shield if shield is not None else shield_mod.ShieldConfig()
         if not isinstance(self.shield, shield_mod.ShieldConfig):
             raise ValueError(f"shield must be a ShieldConfig, got {type(self.shield).__name__}")
 
-    def action_mask(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """``(A,)`` bool: the actions the shield allows from ``state``."""
+    # ---- what the shield plans from ---------------------------------------------------
+    def shield_view(self, state: EnvState, params: EnvParams):
+        """``(pos_ned (2,), heading_rad (), pos_std_m ())``: the pose the method's observation
+        is built from and its 1-sigma position uncertainty per axis.
+
+        * randomised world (``params.disturbance``): the state estimator's estimate
+          (:func:`jaxrov.estimator.estimate`) and its sigma; the truth, sigma 0, with
+          ``observe_truth``;
+        * config-knob position noise: the noisy position the observation was drawn with
+          (:class:`ShieldedEnvState`), the true heading (the observation's), sigma
+          ``position_noise_std_m`` (each step's error is an independent draw);
+        * noiseless: the true pose, sigma 0 (the estimate is exact).
+        """
+        if params.disturbance is not None:
+            if params.observe_truth:
+                return state.pos_ned, state.heading_rad, jnp.float32(0.0)
+            est_p = E.passthrough_params() if params.estimator is None else params.estimator
+            pos, heading, pos_std, _ = E.estimate(state.estimate, est_p)
+            return pos, heading, pos_std
+        if self._knob_noise(params):
+            sigma = jnp.float32(params.config.position_noise_std_m)
+            return state.obs_pos_ned, state.heading_rad, sigma
+        return state.pos_ned, state.heading_rad, jnp.float32(0.0)
+
+    def shield_margin(self, pos_std_m, margin_m=None):
+        """The margin for a view's sigma: :func:`jaxrov.shield.margin_for`."""
         from jaxrov import shield as shield_mod
 
+        return shield_mod.margin_for(self.shield, pos_std_m, margin_m=margin_m)
+
+    def action_mask(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """``(A,)`` bool: the actions the shield allows from :meth:`shield_view`, with the
+        margin grown by the view's uncertainty."""
+        from jaxrov import shield as shield_mod
+
+        pos, heading, pos_std = self.shield_view(state, params)
         allowed, _ = shield_mod.action_mask(
             params.config,
             self.shield,
-            state.pos_ned,
-            state.heading_rad,
+            pos,
+            heading,
             state.obstacles_ned,
             state.obstacle_radii_m,
+            self.shield_margin(pos_std),
         )
         return allowed
+
+    # ---- config-knob position noise: keep the observation's position --------------------
+    @staticmethod
+    def _knob_noise(params: EnvParams) -> bool:
+        return params.disturbance is None and params.config.position_noise_std_m > 0.0
+
+    @staticmethod
+    def _plain(state: EnvState) -> EnvState:
+        if not isinstance(state, ShieldedEnvState):
+            return state
+        return EnvState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(EnvState)})
+
+    @staticmethod
+    def _with_obs_pos(state: EnvState, obs_pos) -> ShieldedEnvState:
+        return ShieldedEnvState(
+            **{f.name: getattr(state, f.name) for f in dataclasses.fields(EnvState)},
+            obs_pos_ned=jnp.asarray(obs_pos, jnp.float32),
+        )
+
+    def _obs_noise(self, key, config: CorridorConfig):
+        """The draw :meth:`CorridorEnv._noisy_observe` makes from ``key``."""
+        return config.position_noise_std_m * jax.random.normal(key, (2,))
+
+    def _step_obs_key(self, key, config: CorridorConfig):
+        """The observation-noise key :meth:`CorridorEnv.step_env` derives from its key."""
+        return jax.random.split(key)[1] if config.heading_noise_std_rad > 0.0 else key
+
+    def reset_env(self, key, params: EnvParams):
+        obs, state = self._plain_env.reset_env(key, params)
+        if not self._knob_noise(params):
+            return obs, state
+        k_noise = jax.random.split(key)[1]  # CorridorEnv.reset_env's split
+        return obs, self._with_obs_pos(
+            state, state.pos_ned + self._obs_noise(k_noise, params.config)
+        )
+
+    def reset_to_layout(self, layout: Layout, params: EnvParams):
+        obs, state = super().reset_to_layout(layout, params)
+        if not self._knob_noise(params):
+            return obs, state
+        return obs, self._with_obs_pos(state, state.pos_ned)  # the first observation is exact
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        if not (self._knob_noise(params) and isinstance(state, ShieldedEnvState)):
+            return super().step_env(key, state, action, params)
+        obs, st, r, term, info = self._plain_env.step_env(key, self._plain(state), action, params)
+        noise = self._obs_noise(self._step_obs_key(key, params.config), params.config)
+        return obs, self._with_obs_pos(st, st.pos_ned + noise), r, term, info
+
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        params = self.default_params if params is None else params
+        if not self._knob_noise(params):
+            return super().step(key, state, action, params)
+        c = params.config
+        # CorridorEnv.step on the plain state (its auto-reset merges plain states), then the
+        # observation's position from the same keys: the step's, or the reset's where the
+        # episode ended (the pool's reset and the fresh reset split k_reset alike).
+        plain = self._plain(state)
+        obs, st, r, term, trunc, info = self._plain_env.step(key, plain, action, params)
+        k_step, k_reset = jax.random.split(key)
+        noise = jnp.where(
+            term | trunc,
+            self._obs_noise(jax.random.split(k_reset)[1], c),
+            self._obs_noise(self._step_obs_key(k_step, c), c),
+        )
+        return obs, self._with_obs_pos(st, st.pos_ned + noise), r, term, trunc, info
 
 
 def _layouts_from_keys(keys, config: CorridorConfig, disturbance=None) -> Layout:

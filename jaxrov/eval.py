@@ -35,6 +35,7 @@ the vehicle's safety disc to the obstacles at the decision points (metres; 0 = t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -49,7 +50,7 @@ import numpy as np
 from jaxrov import disturbance as D
 from jaxrov import dwa, oracle, rollout, shield, task
 from jaxrov import estimator as E
-from jaxrov.env import CorridorEnv, EnvParams, Layout
+from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
 from jaxrov.task import CorridorConfig
 
 BASE_METHODS = ("ppo", "dwa", "dwa-tuned", "random", "oracle")
@@ -121,37 +122,50 @@ def shielded_policy(
     config: CorridorConfig,
     shield_cfg: shield.ShieldConfig,
     margin_m: float | None = None,
+    view=None,
 ) -> Policy:
     """``policy`` with the safety shield between its choice and the environment.
 
-    The shield sees the state estimate: the true position, plus an independent
-    ``N(0, position_noise_std_m**2)`` draw when the config has position noise (the same
-    error the observation gets, drawn from ``fold_in(key, 1)`` so the method's own key is
-    unchanged). Returns ``(action, counts)``: ``intervened`` (the method's choice was
-    replaced) and ``no_safe_action`` (the least-unsafe fallback was flown; the vehicle
-    would stop and hold), summed per episode by :func:`jaxrov.rollout.rollout`."""
-    sigma = float(config.position_noise_std_m)
+    The shield plans from what the vehicle sees: ``view(state) -> (pos_ned, heading_rad,
+    pos_std_m)`` (:meth:`jaxrov.env.ShieldedCorridorEnv.shield_view`, bound to the params:
+    the state estimate in the randomised world, the observation's noisy position under the
+    config's position noise, else the true pose), with the margin ``margin_m`` (default the
+    shield's) grown by ``uncertainty_gain * pos_std_m`` (:func:`jaxrov.shield.margin_for`).
+    ``view`` None: the true pose, sigma 0 (a noiseless world). Returns ``(action,
+    counts)``: ``intervened`` (the method's choice was replaced) and ``no_safe_action`` (the
+    least-unsafe fallback was flown; the vehicle would stop and hold), summed per episode by
+    :func:`jaxrov.rollout.rollout`."""
 
     def shielded(key, obs, state):
         proposed = policy(key, obs, state)
-        pos = state.pos_ned
-        if sigma > 0.0:  # static
-            pos = pos + sigma * jax.random.normal(jax.random.fold_in(key, 1), (2,))
+        if view is None:
+            pos, heading, pos_std = state.pos_ned, state.heading_rad, None
+        else:
+            pos, heading, pos_std = view(state)
         action, intervened, any_safe = shield.filter_action(
             config,
             shield_cfg,
             proposed,
             pos,
-            state.heading_rad,
+            heading,
             state.obstacles_ned,
             state.obstacle_radii_m,
-            margin_m,
+            shield.margin_for(shield_cfg, pos_std, margin_m=margin_m),
         )
         return action, {"intervened": intervened, "no_safe_action": ~any_safe}
 
     shielded.uses_obs = getattr(policy, "uses_obs", True)
     shielded.count_names = ("intervened", "no_safe_action")
     return shielded
+
+
+def shield_env(config: CorridorConfig, shield_cfg: shield.ShieldConfig, params: EnvParams):
+    """``(env, view)`` for ``METHOD+shield`` runs: a :class:`ShieldedCorridorEnv` (the same
+    dynamics and draws as :class:`CorridorEnv`; under the config's position noise its state
+    also keeps the observation's position) and its :meth:`~ShieldedCorridorEnv.shield_view`
+    bound to ``params``."""
+    env = ShieldedCorridorEnv(config, pool_size=0, shield=shield_cfg)
+    return env, functools.partial(env.shield_view, params=params)
 
 
 def run_chunked(run, layouts: Layout, key, chunk: int = EVAL_CHUNK) -> tuple[dict, float, float]:
@@ -559,10 +573,12 @@ def evaluate(
                 tuned_params = p
             extra["params"] = p.describe()
             pol = dwa.dwa_policy(p, config) if shielded else None
+        run_env = env
         if shielded:
-            pol = shielded_policy(pol, config, shield_cfg, shield_margin_m)
+            run_env, view = shield_env(config, shield_cfg, env_params)
+            pol = shielded_policy(pol, config, shield_cfg, shield_margin_m, view)
         if pol is not None:
-            fn = _policy_rollout_fn(pol, env, env_params, record_paths)
+            fn = _policy_rollout_fn(pol, run_env, env_params, record_paths)
             run = lambda lay, k: rollout.compile_and_run(fn, lay, k)  # noqa: E731, B023
         elif base == "random":
             run = lambda lay, k: run_random(env_params, lay, k, record_paths)  # noqa: E731
@@ -649,7 +665,7 @@ def _concat(trees):
 
 
 def _slice_result(res: dict, i: int, n: int) -> dict:
-    return {k: v[i * n : (i + 1) * n] for k, v in res.items()}
+    return jax.tree_util.tree_map(lambda v: v[i * n : (i + 1) * n], res)
 
 
 def _condition_summary(res: dict, solvable: np.ndarray) -> dict:
@@ -673,6 +689,8 @@ def evaluate_sweep(
     tuned: dict | None = None,
     oracle_resolution_m: float = oracle.DEFAULT_RESOLUTION_M,
     log=print,
+    shield_cfg: shield.ShieldConfig | None = None,
+    shield_margin_m: float | None = None,
 ) -> dict:
     """A robustness sweep: every method on layouts ``0 .. episodes - 1`` of ``seed`` under
     each condition of ``obstacles x sweeps`` (:func:`sweep_conditions`).
@@ -684,8 +702,11 @@ def evaluate_sweep(
     sequences (drawn from the layout keys and the rollout key, never from the method). All
     conditions run as one batch through one compiled rollout per method. ``dwa-tuned`` is
     tuned once, on tuning layouts spread evenly over the conditions. The ceilings
-    (:data:`CEILING_METHODS`) decide from the true pose. Returns the JSON report
-    (``episodes``, ``seed``, ``conditions``, ...)."""
+    (:data:`CEILING_METHODS`) decide from the true pose. ``METHOD+shield`` runs METHOD through
+    :func:`shielded_policy` planning from the same estimate, its margin grown by the
+    estimate's sigma (``shield_cfg``, default :class:`~jaxrov.shield.ShieldConfig`;
+    ``shield_margin_m`` the base margin); its summaries add :func:`shield_summary`. Returns
+    the JSON report (``episodes``, ``seed``, ``conditions``, ...)."""
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(f"episodes must be in 1..{MAX_EPISODES}, got {episodes}")
     unknown = [m for m in methods if m not in SWEEP_METHODS + ("oracle",)]
@@ -766,12 +787,24 @@ def evaluate_sweep(
             report["tuning"] = {**rep, "params": tuned_p.describe()}
             log(f"dwa-tuned: best {rep['best']} ({rep['seconds']:.1f} s)")
 
+    shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
     results = {}
     for m in methods:
         if m == "oracle":
             continue
         t0 = time.perf_counter()
-        if m in ("ppo", "ppo-truth"):
+        if m.endswith(SHIELD_SUFFIX):  # the method from the estimate, through the shield
+            base = m.removesuffix(SHIELD_SUFFIX)
+            if base == "ppo":
+                pol = ppo_policy(policy.jax_logits_fn())
+            elif base == "random":
+                pol = random_policy(pad)
+            else:
+                pol = dwa.dwa_policy(dwa.paper_params(pad) if base == "dwa" else tuned_p, pad)
+            senv, view = shield_env(pad, shield_cfg, params0)
+            pol = shielded_policy(pol, pad, shield_cfg, shield_margin_m, view)
+            res, t_c, t_r = run_policy(pol, senv, params0, batch, key)
+        elif m in ("ppo", "ppo-truth"):
             p = params0.replace(observe_truth=(m == "ppo-truth"))
             res, t_c, t_r = run_policy(ppo_policy(policy.jax_logits_fn()), env, p, batch, key)
         elif m == "random":
@@ -793,7 +826,13 @@ def evaluate_sweep(
     for i, (labels, _) in enumerate(conds):
         c = {**labels, "solvable": float(np.mean(solvable[i])), "methods": {}}
         for m, res in results.items():
-            c["methods"][m] = _condition_summary(_slice_result(res, i, episodes), solvable[i])
+            part = _slice_result(res, i, episodes)
+            c["methods"][m] = _condition_summary(part, solvable[i])
+            if m.endswith(SHIELD_SUFFIX):
+                margin = shield_cfg.margin_m if shield_margin_m is None else float(shield_margin_m)
+                sh = shield_summary(part, shield_cfg, margin)
+                c["methods"][m]["ci95"].update(sh.pop("ci95"))
+                c["methods"][m].update(sh)
         report["conditions"].append(c)
     return report
 

@@ -561,6 +561,8 @@ def sweep_main(args, policy, config: CorridorConfig) -> dict:
             tune_layouts=args.tune_layouts,
             tuned=tuned,
             oracle_resolution_m=args.oracle_resolution,
+            shield_cfg=args.shield_cfg,  # shield (issue 13): METHOD+shield in a sweep
+            shield_margin_m=args.shield_margin,
         )
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None

@@ -88,6 +88,13 @@ class ShieldConfig:
     * ``margin_m``: clearance, metres, demanded beyond the safety radius from every obstacle
       and inside the walls; a call's ``margin_m`` argument overrides it (for instance with a
       traced value grown from a state estimator's uncertainty).
+    * ``uncertainty_gain`` ``kappa``: where the shield plans from a state *estimate*, its margin
+      grows with the estimate's 1-sigma position uncertainty (per axis):
+      ``margin_m + kappa * pos_std_m`` (:func:`margin_for`; on the vehicle also plus the
+      distance flown during the decision's latency). The environment's and the evaluation's
+      shield (``ShieldedCorridorEnv.shield_view``) and the vehicle's
+      (:mod:`jaxrov.deploy.shielding`) apply the same rule. With an exact estimate
+      (``pos_std_m`` 0, the noiseless world) it has no effect.
     * ``hold_pattern``: the end of the look-ahead must also be able to fly a backup
       manoeuvre, ``0..hold_straight_steps`` straight steps and then a closed holding
       pattern (the sharpest turn repeated, a 45-degree octagon of 1 m sides here). Without
@@ -105,6 +112,7 @@ class ShieldConfig:
     margin_m: float = 0.05
     hold_pattern: bool = True
     hold_straight_steps: int = 6
+    uncertainty_gain: float = 1.5
 
     def __post_init__(self):
         k = self.lookahead_steps
@@ -127,6 +135,12 @@ class ShieldConfig:
         if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 0 <= m <= 20:
             raise ValueError(f"hold_straight_steps must be an int in 0..20, got {m!r}")
         object.__setattr__(self, "hold_straight_steps", int(m))
+        g = self.uncertainty_gain
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.floating, np.integer)):
+            raise ValueError(f"uncertainty_gain must be a number >= 0, got {g!r}")
+        if not (math.isfinite(float(g)) and 0.0 <= float(g) <= 10.0):
+            raise ValueError(f"uncertainty_gain must be in [0, 10] (sigmas), got {g!r}")
+        object.__setattr__(self, "uncertainty_gain", float(g))
 
     def as_dict(self) -> dict:
         """Plain settings for a policy file or a log (``ShieldConfig(**d)`` rebuilds it)."""
@@ -135,16 +149,35 @@ class ShieldConfig:
             "margin_m": self.margin_m,
             "hold_pattern": self.hold_pattern,
             "hold_straight_steps": self.hold_straight_steps,
+            "uncertainty_gain": self.uncertainty_gain,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> ShieldConfig:
-        """Rebuild from :meth:`as_dict`; unknown keys are an error (a newer file format)."""
+        """Rebuild from :meth:`as_dict`; unknown keys are an error (a newer file format);
+        missing ones take the defaults (an older file: no ``uncertainty_gain``)."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown shield setting(s) {unknown}; known: {sorted(known)}")
         return cls(**d)
+
+
+def margin_for(shield_cfg: ShieldConfig, pos_std_m=None, latency_m=None, margin_m=None):
+    """The margin a shield planning from a state estimate demands, metres:
+    ``base + kappa * pos_std_m + latency_m``, ``base`` = ``margin_m`` (default
+    ``shield_cfg.margin_m``), ``kappa`` = ``shield_cfg.uncertainty_gain``, ``pos_std_m`` the
+    estimate's 1-sigma position uncertainty per axis, ``latency_m`` the distance the vehicle
+    moves between the estimate's time and the command taking effect (the vehicle's; 0 in
+    simulation, where a decision takes no time). Any of them may be arrays (traced or NumPy,
+    broadcasting); None counts as 0. Pass the result as ``margin_m`` to the shield."""
+    base = shield_cfg.margin_m if margin_m is None else margin_m
+    out = base
+    if pos_std_m is not None:
+        out = out + shield_cfg.uncertainty_gain * pos_std_m
+    if latency_m is not None:
+        out = out + latency_m
+    return out
 
 
 # ---- geometry of one step --------------------------------------------------------------
@@ -431,17 +464,28 @@ def _margin(shield_cfg: ShieldConfig, margin_m, xp):
 
 
 def _least_unsafe(values, m):
-    """Index ``(...)`` of the least-unsafe action: the one safe for the most steps (j-step
-    clearance > margin for the largest j), then, among those, the largest clearance at the
-    first horizon it fails (first index on ties). The clearances shrink with j, so counting
-    the horizons that pass gives how many steps an action stays safe."""
+    """Index ``(...)`` of the least-unsafe action when none clears the margin ``m``.
+
+    * When some action's full k-step clearance (look-ahead and backup) is still positive,
+      the one with the largest: its whole certificate holds at a smaller margin, which is
+      what a margin grown from an estimate's uncertainty gives way to (measured: README);
+      the guarantee then holds for an estimate error below that clearance.
+    * Otherwise the one safe for the most steps (j-step clearance > margin for the largest
+      j), then, among those, the largest clearance at the first horizon it fails. The
+      clearances shrink with j, so counting the horizons that pass gives how many steps an
+      action stays safe.
+
+    First index on ties."""
     xp = namespace(values[0], m)
     horizon = sum((v > m).astype(np.int32) for v in values)  # (..., A) in 0..k+1
     stacked = xp.stack(values, axis=-1)  # (..., A, k+1)
     k = len(values) - 1
     at_fail = xp.take_along_axis(stacked, xp.minimum(horizon, k)[..., None], axis=-1)[..., 0]
     longest = horizon == xp.max(horizon, axis=-1, keepdims=True)
-    return xp.argmax(xp.where(longest, at_fail, -np.inf), axis=-1).astype(np.int32)
+    by_horizon = xp.argmax(xp.where(longest, at_fail, -np.inf), axis=-1)
+    full = values[-1]
+    certified = xp.max(full, axis=-1) > 0.0
+    return xp.where(certified, xp.argmax(full, axis=-1), by_horizon).astype(np.int32)
 
 
 def clearance(

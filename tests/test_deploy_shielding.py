@@ -111,3 +111,38 @@ def test_run_flies_a_straight_policy_around_an_obstacle_with_the_shield(tmp_path
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_margin_grows_with_the_estimate_sigma_and_its_age():
+    """One rule (shield.margin_for): base + kappa * sigma + speed * latency, where latency is
+    the estimate's age plus the decision's compute time; a proposal safe from an exact
+    estimate is overridden once the estimate is uncertain (or old) enough."""
+    import dataclasses
+
+    sh = shield.ShieldConfig()
+    obs, rad = np.array([[6.0, 6.0]], np.float32), np.array([1.0], np.float32)
+    # a start whose straight step is safe, but by less than 0.4 m
+    g = np.stack(np.meshgrid(np.arange(1.0, 5.0, 0.05), np.arange(3.0, 9.0, 0.05)), -1)
+    pos = g.reshape(-1, 2).astype(np.float32)
+    v = shield.clearance(C, sh, pos, np.zeros(len(pos), np.float32), obs[None], rad[None])
+    ok = (v[:, STRAIGHT] > sh.margin_m + 0.05) & (v[:, STRAIGHT] < sh.margin_m + 0.4)
+    assert ok.any()
+    x, y = (float(c) for c in pos[np.argmax(ok)])
+    f, records = _filter(obs, rad, speed_mps=0.5)
+    exact = _decision([x, y], 0.0, STRAIGHT)
+    assert f(exact) == STRAIGHT and not records[-1]["intervened"]
+    assert records[-1]["margin_m"] == pytest.approx(sh.margin_m, abs=1e-3)  # compute time only
+    for d in (
+        dataclasses.replace(exact, pos_std_m=0.3),  # kappa * sigma = 0.45 m
+        dataclasses.replace(exact, estimate_age_s=1.0),  # 0.5 m/s for 1 s
+    ):
+        got = f(d)
+        rec = records[-1]
+        assert got != STRAIGHT and (rec["intervened"] or not rec["any_safe"])
+        want = sh.margin_m + sh.uncertainty_gain * d.pos_std_m + 0.5 * rec["latency_s"]
+        assert rec["margin_m"] == pytest.approx(want, rel=1e-5)
+        assert rec["latency_s"] >= d.estimate_age_s and rec["pos_std_m"] == d.pos_std_m
+    bad = dataclasses.replace(exact, pos_std_m=float("nan"))
+    assert f(bad) is None  # not a number: stop and hold
+    with pytest.raises(ValueError, match="speed_mps"):
+        ShieldFilter(C, sh, obs, rad, speed_mps=-1.0)

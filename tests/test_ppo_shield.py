@@ -153,3 +153,89 @@ def test_policy_file_shield_meta_round_trip_and_bad_values(tmp_path):
     assert export.NumpyPolicy.load(path).shield == sh
     with pytest.raises(ValueError, match="unknown shield setting"):
         export.save_policy(tmp_path / "r.npz", layers, np.zeros(d), np.ones(d), c, shield={"k": 1})
+
+
+def test_shielded_env_plans_from_what_the_observation_was_built_from():
+    """Config-knob position noise: the state keeps the observation's noisy position (rebuilt
+    observations equal the env's, through steps and auto-resets, with and without a pool),
+    the dynamics are CorridorEnv's draw for draw, and the mask plans from that position with
+    the margin grown by kappa * sigma. Noiseless: plain EnvState, the true pose."""
+    import dataclasses
+
+    from jaxrov import task
+
+    sh = shield.ShieldConfig(lookahead_steps=0, uncertainty_gain=2.0)
+    cfg = dataclasses.replace(
+        env_mod.CorridorConfig(), position_noise_std_m=0.5, heading_noise_std_rad=0.05
+    )
+    for pool in (32, 0):
+        env = env_mod.ShieldedCorridorEnv(cfg, pool_size=pool, shield=sh)
+        plain = env_mod.CorridorEnv(cfg, pool_size=pool)
+        params = env.default_params
+        obs, st = env.reset(jax.random.PRNGKey(1), params)
+        obs_p, st_p = plain.reset(jax.random.PRNGKey(1), params)
+        step, pstep = jax.jit(env.step), jax.jit(plain.step)
+        ends = 0
+        for i in range(40):
+            np.testing.assert_array_equal(np.asarray(obs), np.asarray(obs_p))
+            rebuilt = task.observe(
+                cfg, st.obs_pos_ned, st.heading_rad, st.obstacles_ned, st.obstacle_radii_m
+            )
+            np.testing.assert_allclose(np.asarray(rebuilt), np.asarray(obs), atol=1e-5)
+            k, a = jax.random.PRNGKey(100 + i), jnp.int32(i % 7)
+            obs, st, _, term, trunc, _ = step(k, st, a, params)
+            obs_p, st_p, *_ = pstep(k, st_p, a, params)
+            ends += int(term | trunc)
+        assert ends > 0  # the auto-reset was exercised
+        pos, heading, std = env.shield_view(st, params)
+        np.testing.assert_array_equal(np.asarray(pos), np.asarray(st.obs_pos_ned))
+        assert float(std) == 0.5
+        want, _ = shield.action_mask(
+            cfg, sh, pos, heading, st.obstacles_ned, st.obstacle_radii_m, 0.05 + 2.0 * 0.5
+        )
+        np.testing.assert_array_equal(np.asarray(env.action_mask(st, params)), np.asarray(want))
+    # The evaluation's path (reset_to_layout, step_env) keeps it too.
+    env = env_mod.ShieldedCorridorEnv(cfg, pool_size=0, shield=sh)
+    params = env.default_params
+    lay = jax.tree_util.tree_map(lambda x: x[0], env.layouts(0, 1, params))
+    obs, st = env.reset_to_layout(lay, params)
+    for i in range(5):
+        obs, st, *_ = env.step_env(jax.random.PRNGKey(i), st, jnp.int32(3), params)
+    rebuilt = task.observe(
+        cfg, st.obs_pos_ned, st.heading_rad, st.obstacles_ned, st.obstacle_radii_m
+    )
+    np.testing.assert_allclose(np.asarray(rebuilt), np.asarray(obs), atol=1e-5)
+    # Noiseless: nothing added to the state, the view is the truth with sigma 0.
+    env = env_mod.ShieldedCorridorEnv(env_mod.CorridorConfig(), pool_size=0, shield=sh)
+    _, st = env.reset(jax.random.PRNGKey(0), env.default_params)
+    assert type(st) is env_mod.EnvState
+    pos, _, std = env.shield_view(st, env.default_params)
+    np.testing.assert_array_equal(np.asarray(pos), np.asarray(st.pos_ned))
+    assert float(std) == 0.0
+
+
+def test_shielded_env_plans_from_the_estimate_in_the_randomised_world():
+    from jaxrov import disturbance as D
+    from jaxrov import estimator as E
+
+    cfg = env_mod.CorridorConfig()
+    sh = shield.ShieldConfig(lookahead_steps=0)
+    env = env_mod.ShieldedCorridorEnv(cfg, pool_size=0, shield=sh)
+    dist = D.sweep_value(D.from_config(cfg), "position_noise_std_m", 0.5)
+    params = env.with_disturbance(env.default_params, dist, E.EstimatorParams())
+    layouts = env.layouts(0, 6, params)
+    _, state = jax.vmap(env.reset_to_layout, (0, None))(layouts, params)
+    step = jax.jit(jax.vmap(env.step_env, (0, 0, 0, None)))
+    for i in range(3):
+        _, state, *_ = step(
+            jax.random.split(jax.random.PRNGKey(i), 6), state, jnp.full(6, 3), params
+        )
+    pos, heading, std, _ = E.estimate(state.estimate, params.estimator)
+    assert float(jnp.min(std)) > 0.0
+    assert float(jnp.max(jnp.abs(pos - state.pos_ned))) > 0.0  # the estimate is not the truth
+    want, _ = shield.action_mask(
+        cfg, sh, pos, heading, state.obstacles_ned, state.obstacle_radii_m,
+        sh.margin_m + sh.uncertainty_gain * std,
+    )  # fmt: skip
+    got = jax.vmap(env.action_mask, (0, None))(state, params)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))

@@ -110,6 +110,11 @@ class Decision:
     compute_us: float
     pos_ned: np.ndarray | None = None
     heading_rad: float | None = None
+    #: the estimate's 1-sigma position uncertainty per axis, metres (0: passthrough)
+    pos_std_m: float = 0.0
+    #: seconds from the estimate's time to the decision (passthrough: the fix's age; the
+    #: filter's estimate is propagated to the decision: 0)
+    estimate_age_s: float = 0.0
 
 
 def decide(
@@ -323,6 +328,7 @@ class MissionRunner:
             # the implausible-jump rejection is in front of the filter (only accepted fixes
             # reach it); the geofence and obstacle rules run on the estimate + 1 sigma
             self.est.fix(t, raw, heading, stamp)
+            self._fix_t = t  # arrival time of the newest accepted fix (the shield's latency)
             pos, _, std, _ = self.est.current(t)
             self.safety.check_position(pos, std)
         if self.opt.log_telemetry:
@@ -733,6 +739,11 @@ class MissionRunner:
         d = decide(self.policy, self.config, self.obstacles, self.radii, pos, heading)
         action, filtered = d.action, None
         if self.action_filter is not None:
+            # the shield's margin grows with the estimate's sigma and its age (issue 13)
+            age = 0.0
+            if est.passthrough and getattr(self, "_fix_t", None) is not None:
+                age = max(0.0, float(t) - self._fix_t)
+            d = dataclasses.replace(d, pos_std_m=float(pos_std), estimate_age_s=age)
             action = self.action_filter(d)
             filtered = (
                 "kept"

@@ -14,11 +14,20 @@ filter returns
   the filter says why on stderr. The simulation's least-unsafe fallback is never flown
   on the vehicle.
 
+**The margin** is the one rule of :func:`jaxrov.shield.margin_for`, as in training and
+evaluation: ``base + kappa * pos_std_m + speed * latency``, ``base`` the shield's margin
+(or ``--shield-margin``), ``kappa`` its ``uncertainty_gain``, ``pos_std_m`` the decision's
+estimate sigma (:mod:`jaxrov.deploy.estimate`; 0 in passthrough), and ``latency`` the
+seconds between the estimate and the command: the estimate's age (passthrough: since the
+fix arrived; the filter's estimate is propagated to the decision) plus the decision's own
+compute time (observation + policy, then this filter's), flown at the mission's speed.
+
 Every decision writes one ``shield`` record to the mission log (``policy_action``,
 ``action`` (the shield's; null = stop and hold), ``intervened``, ``any_safe``,
 ``shield_mask`` (the safe actions, (A,) bool; computed only when the proposal was unsafe,
-null otherwise, to keep a safe decision at the proposal's subtree), ``margin_m``,
-``compute_us``); :mod:`jaxrov.deploy.report` counts and plots them.
+null otherwise, to keep a safe decision at the proposal's subtree), ``margin_m`` (the
+margin used), ``base_margin_m``, ``pos_std_m``, ``latency_s``, ``compute_us``);
+:mod:`jaxrov.deploy.report` counts and plots them.
 """
 
 from __future__ import annotations
@@ -40,9 +49,9 @@ class ShieldFilter:
 
     ``config``: the task rules the mission flies (``check_policy_compatible``);
     ``obstacles_ned`` (N, 2), ``radii_m`` (N,) the mission's (virtual) obstacles, true
-    radii. ``margin_m`` overrides the shield's margin (grow it with the position
-    estimate's uncertainty). ``log``/``clock``: where the ``shield`` records go (set them
-    later with :meth:`bind`)."""
+    radii. ``margin_m`` overrides the shield's base margin; ``speed_mps`` the mission's
+    speed (the latency term of the margin; 0 leaves it out). ``log``/``clock``: where the
+    ``shield`` records go (set them later with :meth:`bind`)."""
 
     def __init__(
         self,
@@ -54,6 +63,7 @@ class ShieldFilter:
         log=None,
         clock=None,
         stderr=None,
+        speed_mps: float = 0.0,
     ):
         if not isinstance(shield_cfg, shield.ShieldConfig):
             raise ValueError(f"shield_cfg must be a ShieldConfig, got {type(shield_cfg).__name__}")
@@ -62,7 +72,11 @@ class ShieldFilter:
         self.config, self.shield_cfg = config, shield_cfg
         self.obstacles = np.asarray(obstacles_ned, np.float32).reshape(-1, 2)
         self.radii = np.asarray(radii_m, np.float32).reshape(-1)
+        if not (np.isfinite(speed_mps) and speed_mps >= 0.0):
+            raise ValueError(f"speed_mps must be finite and >= 0, got {speed_mps!r}")
         self.margin_m = margin_m
+        self.speed_mps = float(speed_mps)
+        self.last_margin = self.margin
         self.log, self.clock = log, clock
         self.stderr = stderr
         self.decisions = self.interventions = self.no_safe = 0
@@ -73,7 +87,23 @@ class ShieldFilter:
 
     @property
     def margin(self) -> float:
+        """The base margin, metres (before the estimate's sigma and the latency)."""
         return self.shield_cfg.margin_m if self.margin_m is None else float(self.margin_m)
+
+    def margin_for(self, decision, elapsed_s: float = 0.0) -> tuple[float, float]:
+        """``(margin_m, latency_s)`` for ``decision``: :func:`jaxrov.shield.margin_for` with
+        the decision's sigma and ``latency_s = estimate age + its compute time +
+        elapsed_s`` (this filter's own time so far) at the mission's speed."""
+        std = float(getattr(decision, "pos_std_m", 0.0) or 0.0)
+        latency = (
+            float(getattr(decision, "estimate_age_s", 0.0) or 0.0)
+            + float(decision.compute_us) * 1e-6
+            + float(elapsed_s)
+        )
+        if not (np.isfinite(std) and std >= 0.0 and np.isfinite(latency) and latency >= 0.0):
+            return float("nan"), latency
+        m = shield.margin_for(self.shield_cfg, std, self.speed_mps * latency, self.margin)
+        return float(m), latency
 
     def _say(self, text: str) -> None:
         print(text, file=self.stderr or sys.stderr, flush=True)
@@ -85,20 +115,26 @@ class ShieldFilter:
             self._say("shield: the decision has no pose estimate: stop and hold")
             self._write(decision, None, False, False, None, t0)
             return None
+        margin, self.last_latency = self.margin_for(decision, time.perf_counter() - t0)
+        self.last_margin = margin
+        if not np.isfinite(margin):
+            self._say("shield: the estimate's sigma or age is not a finite number: stop and hold")
+            self._write(decision, None, False, False, None, t0)
+            return None
         pos = np.asarray(decision.pos_ned, np.float32)[:2]
         args = (self.config, self.shield_cfg)
         geo = (pos, np.float32(decision.heading_rad), self.obstacles, self.radii)
         action, intervened, any_safe = shield.filter_action(
-            *args, np.int64(decision.action), *geo, self.margin_m
+            *args, np.int64(decision.action), *geo, margin
         )
         mask = None
         if intervened or not any_safe:
-            mask = shield.safe_mask(*args, *geo, self.margin_m)
+            mask = shield.safe_mask(*args, *geo, margin)
         if not any_safe:
             self.no_safe += 1
             self._say(
                 f"shield: no safe action from ({pos[0]:.2f}, {pos[1]:.2f}) m NED, heading "
-                f"{np.degrees(decision.heading_rad):.0f} deg (margin {self.margin:.2f} m): "
+                f"{np.degrees(decision.heading_rad):.0f} deg (margin {margin:.2f} m): "
                 "stop and hold"
             )
             self._write(decision, None, bool(intervened), False, mask, t0)
@@ -121,7 +157,10 @@ class ShieldFilter:
             intervened=bool(intervened),
             any_safe=bool(any_safe),
             shield_mask=None if mask is None else np.asarray(mask, bool).tolist(),
-            margin_m=self.margin,
+            margin_m=self.last_margin,
+            base_margin_m=self.margin,
+            pos_std_m=float(getattr(d, "pos_std_m", 0.0) or 0.0),
+            latency_s=getattr(self, "last_latency", None),
             compute_us=(time.perf_counter() - t0) * 1e6,
         )
 
@@ -132,4 +171,6 @@ def make_filter(policy, config, mission, margin_m=None, shield_cfg=None) -> Shie
     cfg = shield_cfg
     if cfg is None:
         cfg = getattr(policy, "shield", None) or VEHICLE_DEFAULT
-    return ShieldFilter(config, cfg, mission.obstacles, mission.radii, margin_m)
+    return ShieldFilter(
+        config, cfg, mission.obstacles, mission.radii, margin_m, speed_mps=mission.speed_mps
+    )
