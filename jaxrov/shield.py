@@ -112,7 +112,7 @@ class ShieldConfig:
     margin_m: float = 0.05
     hold_pattern: bool = True
     hold_straight_steps: int = 6
-    uncertainty_gain: float = 1.5
+    uncertainty_gain: float = 1.75
 
     def __post_init__(self):
         k = self.lookahead_steps

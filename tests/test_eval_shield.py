@@ -64,3 +64,22 @@ def test_cli_shield_options(capsys):
             figures.parse_eval_args(["--methods", "dwa+shield", *bad])
     with pytest.raises(ValueError, match="needs a policy"):
         jeval.evaluate(["ppo+shield"], episodes=2)
+
+
+def test_sweep_runs_shielded_methods_from_the_estimate():
+    """METHOD+shield in a robustness sweep: the shield plans from the Kalman estimate (its
+    margin grown by kappa * sigma), and the condition reports its interventions."""
+    rep = jeval.evaluate_sweep(
+        ["random", "random+shield"],
+        episodes=6,
+        sweeps=[("position_noise_std_m", [0.5])],
+        shield_cfg=shield.ShieldConfig(lookahead_steps=0),
+        log=lambda *_: None,
+    )
+    s = rep["conditions"][0]["methods"]["random+shield"]
+    plain = rep["conditions"][0]["methods"]["random"]
+    assert s["intervention_count"] > 0 and s["decisions"] > 0
+    assert s["counts"]["collision"] + s["counts"]["out_of_area"] < (
+        plain["counts"]["collision"] + plain["counts"]["out_of_area"]
+    )
+    json.dumps(rep)

@@ -529,3 +529,32 @@ def test_task_rules_agree_with_the_shield_at_zero_margin():
         )
         n_checked += int(away.sum())
     assert n_checked > 200
+
+
+def test_margin_rule_and_the_certified_fallback():
+    """margin_for: base + kappa * sigma + latency (arrays broadcast; None counts 0). When no
+    action clears a margin grown from uncertainty, the fallback is the action with the
+    largest full clearance (its certificate holds at a smaller margin)."""
+    sh = shield.ShieldConfig(lookahead_steps=0, uncertainty_gain=2.0)
+    assert shield.margin_for(sh) == sh.margin_m
+    np.testing.assert_allclose(
+        shield.margin_for(sh, np.array([0.0, 0.5]), 0.1, margin_m=0.2), [0.3, 1.3]
+    )
+    assert shield.ShieldConfig.from_dict({"lookahead_steps": 0}).uncertainty_gain == 1.75
+    for bad in (-1.0, float("nan"), True, 11.0):
+        with pytest.raises(ValueError, match="uncertainty_gain"):
+            shield.ShieldConfig(uncertainty_gain=bad)
+    rng = np.random.default_rng(5)
+    seen = 0
+    for _ in range(20):
+        p, h, o, r = _random_state(rng)
+        v = shield.clearance(CFG, sh, p, h, o, r)
+        if not 0.0 < v.max():
+            continue
+        big = float(v.max()) + 0.01  # nothing is safe at this margin
+        a, intervened, any_safe = shield.filter_action(CFG, sh, 0, p, h, o, r, big)
+        allowed, any2 = shield.action_mask(CFG, sh, p, h, o, r, big)
+        assert not any_safe and not any2
+        assert int(a) == int(np.argmax(v)) and allowed.sum() == 1 and allowed[np.argmax(v)]
+        seen += 1
+    assert seen > 0
