@@ -547,7 +547,7 @@ def inward_normal(a, b, vertices) -> np.ndarray:
     return n if np.dot(centre - a, n) > 0 else -n
 
 
-def along_ray_clearance(origin, heading_rad, centres, radii, lengths_m, offsets_m):
+def along_ray_clearance(origin, heading_rad, centres, radii, lengths_m, points_m):
     """Clearances from circles along one straight ray, sharing one projection of the centres.
 
     The ray starts at ``origin`` ``(..., 2)`` NED metres along ``heading_rad`` ``(...)``
@@ -556,9 +556,9 @@ def along_ray_clearance(origin, heading_rad, centres, radii, lengths_m, offsets_
     * ``segments`` ``(..., J)``: ``min_i(dist(segment, c_i) - r_i)`` of the segments
       ``origin -> origin + lengths_m[j] * u`` (``lengths_m`` ``(J,)`` constants >= 0; as
       :func:`segment_circle_clearance`, a zero length is the point ``origin``);
-    * ``points`` ``(..., J, D)``: ``min_i(|p - c_i| - r_i)`` of the points
-      ``p = origin + (lengths_m[j] + f_d) u + s_d v`` for ``offsets_m`` ``(D, 2)`` constants
-      ``(f_d, s_d)`` (forward, starboard) metres.
+    * ``points`` ``(..., P)``: ``min_i(|p - c_i| - r_i)`` of the points
+      ``p = origin + f_p u + s_p v`` for ``points_m`` ``(P, 2)`` constants ``(f_p, s_p)``
+      (forward, starboard) metres in the ray's frame.
 
     ``centres`` ``(..., N, 2)``, ``radii`` ``(..., N)``; ``inf`` when there are no circles.
     In the ray's frame a centre is ``(t, q)`` (along, across): a segment of length ``l`` is at
@@ -567,21 +567,19 @@ def along_ray_clearance(origin, heading_rad, centres, radii, lengths_m, offsets_
     shield's backup manoeuvres) cost two products per centre and then one root each.
     """
     xp = namespace(origin, heading_rad, centres, radii)
-    lengths = np.asarray(lengths_m, np.float32)
-    off = np.asarray(offsets_m, np.float32)
-    a = lengths[:, None] + off[:, 0]  # (J, D) along-ray coordinates of the points
-    b = off[:, 1]  # (D,) across
+    lengths = np.asarray(lengths_m, np.float32).reshape(-1)
+    pts_m = np.asarray(points_m, np.float32).reshape(-1, 2)
     ch, sh = xp.cos(heading_rad)[..., None], xp.sin(heading_rad)[..., None]  # (..., 1)
     wx = centres[..., 0] - origin[..., 0, None]  # (..., N)
     wy = centres[..., 1] - origin[..., 1, None]
     t = (wx * ch + wy * sh)[..., None, :]  # (..., 1, N) along the ray
     q = (wy * ch - wx * sh)[..., None, :]  # across it, positive to starboard
     r = radii[..., None, :]
-    e = t - xp.clip(t, 0.0, lengths[:, None])  # (..., J, N)
     # Reduced over the circles, the last axis (measured: under vmap in JAX this beats a
     # Python loop over the circles by 1.6x on CPU; in NumPy it is one operation each).
+    e = t - xp.clip(t, 0.0, lengths[:, None])  # (..., J, N)
     seg = xp.min(xp.sqrt(q * q + e * e) - r, axis=-1, initial=NO_HIT)
-    dt = t[..., None, :] - a[:, :, None]  # (..., J, D, N)
-    dq = q[..., None, :] - b[:, None]
-    pts = xp.min(xp.sqrt(dt * dt + dq * dq) - r[..., None, :], axis=-1, initial=NO_HIT)
+    dt = t - pts_m[:, 0, None]  # (..., P, N)
+    dq = q - pts_m[:, 1, None]
+    pts = xp.min(xp.sqrt(dt * dt + dq * dq) - r, axis=-1, initial=NO_HIT)
     return seg, pts

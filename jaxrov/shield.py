@@ -406,7 +406,14 @@ def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
     L = np.float32(config.step_length_m)
     lengths = np.arange(m + 1, dtype=np.float32) * L  # the first j straight steps, j = 0..m
     local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
-    seg_obs, disc_obs = grid.along_ray_clearance(pos, heading, obs, rad, lengths, local)
+    # The discs begun after j steps, in the ray's frame: (m + 1, 2 sides, 2) flattened.
+    frame = np.stack([lengths[:, None] + local[:, 0], np.broadcast_to(local[:, 1], (m + 1, 2))])
+    frame = np.moveaxis(frame, 0, -1).reshape(-1, 2)
+    # The first j steps for j >= 1 (j = 0 is the leaf, which the tree's last step covers).
+    seg_obs, disc_obs = grid.along_ray_clearance(pos, heading, obs, rad, lengths[1:], frame)
+    inf = xp.full(seg_obs.shape[:-1] + (1,), np.inf, dtype=seg_obs.dtype)
+    seg_obs = xp.concatenate([inf, seg_obs], axis=-1)  # (..., m + 1)
+    disc_obs = xp.reshape(disc_obs, disc_obs.shape[:-1] + (m + 1, 2))
     u = grid.unit_vectors(heading)[..., None, :]  # (..., 1, 2)
     points = pos[..., None, :] + lengths[:, None] * u  # (..., m + 1, 2): ends of the steps
     ch, sh = u[..., 0:1], u[..., 1:2]  # (..., 1, 1)
