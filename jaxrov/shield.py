@@ -306,6 +306,8 @@ def _evaluate(
     k, m = shield_cfg.lookahead_steps, shield_cfg.hold_straight_steps
     hold = shield_cfg.hold_pattern
 
+    if xp is np:  # one vehicle on the vehicle: fewest array operations (_evaluate_numpy)
+        return _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action)
     # 1. Lay out the segments: the tree, one more action axis per level ...
     starts, ends = [], []
     for level in range(k + 1):
@@ -403,8 +405,6 @@ def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
     (later steps only lower the smaller values of the max below, so they need no masking).
     """
     xp = namespace(pos, heading, obs, rad)
-    if xp is np:
-        return _backup_clearance_numpy(config, m, pos, heading, obs, rad)
     L = np.float32(config.step_length_m)
     lengths = np.arange(m + 1, dtype=np.float32) * L  # the first j straight steps, j = 0..m
     local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
@@ -443,41 +443,104 @@ def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
     return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
 
 
-def _backup_clearance_numpy(config: CorridorConfig, m: int, pos, heading, obs, rad):
-    """:func:`_backup_clearance` for one vehicle in NumPy, where the number of array
-    operations, not their size, is the cost: every straight step and every disc (a
-    zero-length segment) goes through one :func:`jaxrov.grid.segment_circle_clearance` and
-    one :func:`wall_clearance` call, the prefix minima through ``minimum.accumulate``
-    (measured: about 1.4x faster per decision than the ray-frame form on one core; the same
-    values, ``tests/test_shield.py`` checks both against brute force and each other)."""
-    f32 = np.float32
-    local, disc_radius = _hold_discs(config)
-    lengths = np.arange(m + 1, dtype=f32) * f32(config.step_length_m)
-    u = grid.unit_vectors(heading)[..., None, :]
-    points = pos[..., None, :] + lengths[:, None] * u  # (..., m + 1, 2)
-    ch, sh = u[..., 0], u[..., 1]
-    rot = np.stack([ch * local[:, 0] - sh * local[:, 1], sh * local[:, 0] + ch * local[:, 1]], -1)
-    centres = points[..., :, None, :] + rot[..., None, :, :]  # (..., m + 1, 2, 2)
-    lead = centres.shape[:-3]
-    c = np.reshape(centres, lead + (2 * (m + 1), 2))
-    starts = np.concatenate([points[..., :-1, :], c], axis=-2)
-    ends = np.concatenate([points[..., 1:, :], c], axis=-2)
-    o = obs[..., None, :, :]  # one more axis for the segments
-    clear = grid.segment_circle_clearance(starts, ends, o, rad[..., None, :])
-    walls = wall_clearance(config, ends)
-    disc = np.minimum(clear[..., m:], walls[..., m:]) - disc_radius
-    loops = np.max(np.reshape(disc, lead + (m + 1, 2)), axis=-1)  # (..., m + 1)
-    if m == 0:
-        return loops[..., 0]
+def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action):
+    """:func:`_evaluate` in NumPy: every segment (the tree's steps, the backups' straight
+    steps) and every holding-pattern disc (a zero-length segment) is laid out first and the
+    geometry runs once on the flattened lot, because on one vehicle in NumPy the number of
+    array operations, not their size, is the cost (measured: about 1.3x faster per decision
+    than the ray-frame form JAX uses; ``tests/test_shield.py`` checks both against brute
+    force and against each other)."""
+    xp, f32 = np, np.float32
+    # 1. Lay out the segments: the tree, one more action axis per level ...
+    starts, ends = [], []
+    for level in range(k + 1):
+        p_prev, h_prev = p[..., None, :], h[..., None]
+        turn = (
+            angles[first_action : first_action + 1]
+            if level == 0 and first_action is not None
+            else angles
+        )
+        p, h = task.move(config, p_prev, h_prev, turn)
+        starts.append(xp.broadcast_to(p_prev, p.shape))
+        ends.append(p)
+    centres = None
+    if hold:
+        # ... then, from every leaf, the backups: m straight legs, and the holding-pattern
+        # discs begun at the leaf and after each leg (_backup_value).
+        origins = p[..., None, :]
+        if m:
+            legs, _ = task.move(config, np.zeros(2, f32), h[..., None], np.zeros(m, f32))
+            s_ends = p[..., None, :] + xp.cumsum(legs, axis=-2)  # (..., m, 2)
+            starts.append(xp.concatenate([origins, s_ends[..., :-1, :]], axis=-2))
+            ends.append(s_ends)
+            origins = xp.concatenate([origins, s_ends], axis=-2)  # (..., m + 1, 2)
+        local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
+        ch, sh = xp.cos(h)[..., None, None], xp.sin(h)[..., None, None]  # (..., 1, 1)
+        cn = origins[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., m + 1, 2)
+        ce = origins[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
+        centres = xp.stack([cn, ce], axis=-1)  # (..., m + 1, 2, 2)
+
+    # 2. The geometry, once.
+    def flat(x):
+        return xp.reshape(x, lead + (-1, 2))
+
+    seg_start = xp.concatenate([flat(x) for x in starts], axis=-2)
+    seg_end = xp.concatenate([flat(x) for x in ends], axis=-2)
+    n_seg = seg_start.shape[-2]
     gate = _walls(config)["gate"]
-    through = grid.segments_intersect(points[..., :-1, :], points[..., 1:, :], gate[0], gate[1])
-    gate_by = np.cumsum(through, axis=-1) > 0  # the gate crossed by step i or before
-    leg = np.where(gate_by & ~through, np.inf, np.minimum(clear[..., :m], np.where(
-        through, np.inf, walls[..., :m])))  # fmt: skip
-    prefix = np.concatenate([np.full(leg.shape[:-1] + (1,), np.inf, f32),
-                             np.minimum.accumulate(leg, axis=-1)], axis=-1)  # fmt: skip
-    done = np.concatenate([np.zeros(gate_by.shape[:-1] + (1,), bool), gate_by], axis=-1)
-    return np.max(np.minimum(prefix, np.where(done, np.inf, loops)), axis=-1)
+    through = grid.segments_intersect(seg_start, seg_end, gate[0], gate[1])
+    if centres is not None:  # a disc's centre is a zero-length segment: one kernel call
+        seg_start = xp.concatenate([seg_start, flat(centres)], axis=-2)
+        seg_end = xp.concatenate([seg_end, flat(centres)], axis=-2)
+    obs_clear = grid.segment_circle_clearance(seg_start, seg_end, obs, rad)  # (..., S [+ C])
+    walls = wall_clearance(config, seg_end)
+    step = xp.minimum(obs_clear[..., :n_seg], xp.where(through, np.inf, walls[..., :n_seg]))
+
+    # 3. Back to the tree's shapes.
+    pieces, off = [], 0
+    for x in ends:
+        n = int(np.prod(x.shape[len(lead) : -1]))
+        shape = x.shape[:-1]
+        pieces.append(
+            (
+                xp.reshape(step[..., off : off + n], shape),
+                xp.reshape(through[..., off : off + n], shape),
+            )
+        )
+        off += n
+    levels = pieces[: k + 1]
+    leaf = levels[-1][0]
+    if hold:
+        disc = xp.minimum(obs_clear[..., n_seg:], walls[..., n_seg:]) - disc_radius
+        loops = xp.max(xp.reshape(disc, centres.shape[:-1]), axis=-1)  # (..., m + 1)
+        legs = pieces[k + 1] if m else None
+        backup = _backup_value_numpy(legs, loops)
+        # The leaf must also be able to fly a backup, so that the set of states the shield
+        # allows is closed under its own choices (module docstring).
+        leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, backup))
+    return _Tree(levels, leaf, xp), ends[0]
+
+
+def _backup_value_numpy(legs, loops):
+    """Clearance ``(...)`` of the best backup manoeuvre from each leaf: ``j`` straight legs
+    (``0 <= j <= m``), then a holding pattern. ``legs`` is ``(clearance, crosses gate)`` of
+    the ``m`` straight legs ``(..., m)`` (None for m = 0); ``loops`` ``(..., m + 1)`` the
+    better holding pattern's clearance begun after ``j`` legs. The family is closed under
+    taking its first step (what is left of ``j`` straight legs and a loop is ``j - 1`` legs
+    and a loop; what is left of a loop is the same loop), which is what makes the shield's
+    safe set invariant. Straight legs that cross the gate need no loop after them.
+    """
+    xp = np
+    if legs is None:
+        return loops[..., 0]
+    clear, through_gate = legs
+    gate_by = xp.cumsum(through_gate.astype(np.int32), axis=-1) > 0  # gate crossed by leg i
+    leg = xp.where(gate_by & ~through_gate, np.inf, clear)  # legs after the gate do not count
+    prefix = np.minimum.accumulate(leg, axis=-1)
+    inf = xp.full(prefix[..., :1].shape, np.inf, dtype=prefix.dtype)
+    prefix = xp.concatenate([inf, prefix], axis=-1)  # clearance of the first j legs
+    done = xp.concatenate([xp.zeros_like(gate_by[..., :1]), gate_by], axis=-1)
+    return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
 
 
 class _Tree:
