@@ -88,6 +88,13 @@ class ShieldConfig:
     * ``margin_m``: clearance, metres, demanded beyond the safety radius from every obstacle
       and inside the walls; a call's ``margin_m`` argument overrides it (for instance with a
       traced value grown from a state estimator's uncertainty).
+    * ``uncertainty_gain`` ``kappa``: where the shield plans from a state *estimate*, its margin
+      grows with the estimate's 1-sigma position uncertainty (per axis):
+      ``margin_m + kappa * pos_std_m`` (:func:`margin_for`; on the vehicle also plus the
+      distance flown during the decision's latency). The environment's and the evaluation's
+      shield (``ShieldedCorridorEnv.shield_view``) and the vehicle's
+      (:mod:`jaxrov.deploy.shielding`) apply the same rule. With an exact estimate
+      (``pos_std_m`` 0, the noiseless world) it has no effect.
     * ``hold_pattern``: the end of the look-ahead must also be able to fly a backup
       manoeuvre, ``0..hold_straight_steps`` straight steps and then a closed holding
       pattern (the sharpest turn repeated, a 45-degree octagon of 1 m sides here). Without
@@ -105,6 +112,7 @@ class ShieldConfig:
     margin_m: float = 0.05
     hold_pattern: bool = True
     hold_straight_steps: int = 6
+    uncertainty_gain: float = 1.75
 
     def __post_init__(self):
         k = self.lookahead_steps
@@ -127,6 +135,12 @@ class ShieldConfig:
         if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 0 <= m <= 20:
             raise ValueError(f"hold_straight_steps must be an int in 0..20, got {m!r}")
         object.__setattr__(self, "hold_straight_steps", int(m))
+        g = self.uncertainty_gain
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.floating, np.integer)):
+            raise ValueError(f"uncertainty_gain must be a number >= 0, got {g!r}")
+        if not (math.isfinite(float(g)) and 0.0 <= float(g) <= 10.0):
+            raise ValueError(f"uncertainty_gain must be in [0, 10] (sigmas), got {g!r}")
+        object.__setattr__(self, "uncertainty_gain", float(g))
 
     def as_dict(self) -> dict:
         """Plain settings for a policy file or a log (``ShieldConfig(**d)`` rebuilds it)."""
@@ -135,16 +149,35 @@ class ShieldConfig:
             "margin_m": self.margin_m,
             "hold_pattern": self.hold_pattern,
             "hold_straight_steps": self.hold_straight_steps,
+            "uncertainty_gain": self.uncertainty_gain,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> ShieldConfig:
-        """Rebuild from :meth:`as_dict`; unknown keys are an error (a newer file format)."""
+        """Rebuild from :meth:`as_dict`; unknown keys are an error (a newer file format);
+        missing ones take the defaults (an older file: no ``uncertainty_gain``)."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown shield setting(s) {unknown}; known: {sorted(known)}")
         return cls(**d)
+
+
+def margin_for(shield_cfg: ShieldConfig, pos_std_m=None, latency_m=None, margin_m=None):
+    """The margin a shield planning from a state estimate demands, metres:
+    ``base + kappa * pos_std_m + latency_m``, ``base`` = ``margin_m`` (default
+    ``shield_cfg.margin_m``), ``kappa`` = ``shield_cfg.uncertainty_gain``, ``pos_std_m`` the
+    estimate's 1-sigma position uncertainty per axis, ``latency_m`` the distance the vehicle
+    moves between the estimate's time and the command taking effect (the vehicle's; 0 in
+    simulation, where a decision takes no time). Any of them may be arrays (traced or NumPy,
+    broadcasting); None counts as 0. Pass the result as ``margin_m`` to the shield."""
+    base = shield_cfg.margin_m if margin_m is None else margin_m
+    out = base
+    if pos_std_m is not None:
+        out = out + shield_cfg.uncertainty_gain * pos_std_m
+    if latency_m is not None:
+        out = out + latency_m
+    return out
 
 
 # ---- geometry of one step --------------------------------------------------------------
@@ -273,6 +306,151 @@ def _evaluate(
     k, m = shield_cfg.lookahead_steps, shield_cfg.hold_straight_steps
     hold = shield_cfg.hold_pattern
 
+    if xp is np:  # one vehicle on the vehicle: fewest array operations (_evaluate_numpy)
+        return _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action)
+    # 1. Lay out the segments: the tree, one more action axis per level ...
+    starts, ends = [], []
+    for level in range(k + 1):
+        p_prev, h_prev = p[..., None, :], h[..., None]
+        turn = (
+            angles[first_action : first_action + 1]
+            if level == 0 and first_action is not None
+            else angles
+        )
+        p, h = task.move(config, p_prev, h_prev, turn)
+        starts.append(xp.broadcast_to(p_prev, p.shape))
+        ends.append(p)
+
+    # 2. The tree's geometry, once, on the flattened segments.
+    def flat(x):
+        return xp.reshape(x, lead + (-1, 2))
+
+    seg_start = xp.concatenate([flat(x) for x in starts], axis=-2)
+    seg_end = xp.concatenate([flat(x) for x in ends], axis=-2)
+    gate = _walls(config)["gate"]
+    through = grid.segments_intersect(seg_start, seg_end, gate[0], gate[1])
+    obs_clear = grid.segment_circle_clearance(seg_start, seg_end, obs, rad)  # (..., S)
+    step = xp.minimum(obs_clear, xp.where(through, np.inf, wall_clearance(config, seg_end)))
+
+    # 3. Back to the tree's shapes.
+    levels, off = [], 0
+    for x in ends:
+        n = int(np.prod(x.shape[len(lead) : -1]))
+        shape = x.shape[:-1]
+        levels.append(
+            (
+                xp.reshape(step[..., off : off + n], shape),
+                xp.reshape(through[..., off : off + n], shape),
+            )
+        )
+        off += n
+    leaf = levels[-1][0]
+    if hold:
+        # The leaf must also be able to fly a backup, so that the set of states the shield
+        # allows is closed under its own choices (module docstring).
+        o_lead = obs.shape[:-3]  # obs is (..., 1, N, 2): one singleton per tree level
+        o = xp.reshape(obs, o_lead + (1,) * (k + 1) + obs.shape[-2:])
+        r = xp.reshape(rad, o_lead + (1,) * (k + 1) + rad.shape[-1:])
+        backup = _backup_clearance(config, m, p, h, o, r)
+        leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, backup))
+    return _Tree(levels, leaf, xp), ends[0]
+
+
+@functools.lru_cache(maxsize=64)
+def _hold_discs(config: CorridorConfig):
+    """The two holding patterns of a config, in the vehicle's frame (NumPy constants).
+
+    A holding pattern repeats the sharpest left (or right) action ``n = 360 deg / |angle|``
+    times: a closed regular polygon of side ``step_length_m``, flown forever by a vehicle
+    that can fly it once. Its corners are found by flying it with :func:`jaxrov.task.move`
+    from the origin at heading 0; returned: the polygon's centre ``(2, 2)`` (left, right) in
+    (forward, starboard) metres and its circumradius, metres (every leg is a chord of that
+    circle, so a clear disc means a clear pattern).
+    """
+    centres, radii = [], []
+    for angle in (min(config.action_angles_rad), max(config.action_angles_rad)):
+        n = 2.0 * math.pi / abs(angle) if angle != 0.0 else math.inf
+        if not (math.isfinite(n) and abs(n - round(n)) < 1e-6 and round(n) >= 3):
+            raise ValueError(
+                f"hold_pattern needs the sharpest turn to divide 360 degrees (a closed "
+                f"polygon), got {math.degrees(angle):.4g} deg; use ShieldConfig("
+                "hold_pattern=False) with these action angles"
+            )
+        p, h, corners = np.zeros(2), 0.0, []
+        for _ in range(round(n)):
+            p, h = task.move(config, p, h, angle)
+            corners.append(p)
+        corners = np.asarray(corners, np.float64)
+        if np.linalg.norm(corners[-1]) > 1e-6 * config.step_length_m * n:
+            raise ValueError("hold pattern does not close: action angles or step length odd")
+        c = corners.mean(axis=0)
+        centres.append(c)
+        radii.append(float(np.max(np.linalg.norm(corners - c, axis=-1))))
+    return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6))
+
+
+def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
+    """Clearance ``(...)`` of the best backup manoeuvre from each leaf ``pos`` ``(..., 2)``,
+    ``heading`` ``(...)``: ``j`` straight steps (``0 <= j <= m``), then a holding pattern
+    (either turn; its circumscribed disc must clear the obstacles and the walls). ``obs``
+    ``(..., N, 2)``, ``rad`` ``(..., N)`` inflated radii.
+
+    Every manoeuvre lies along the leaf's ray, so one projection of the obstacles into the
+    ray's frame serves all (:func:`jaxrov.grid.along_ray_clearance`): the first ``j`` straight
+    steps are the one segment of length ``j`` steps, and the discs are points in that frame.
+    The family is closed under taking its first step (what is left of ``j`` straight steps and
+    a loop is ``j - 1`` steps and the same loop; what is left of a loop is the same loop),
+    which is what makes the shield's safe set invariant. Straight steps that cross the gate
+    end the manoeuvre (success): no loop after them, and the walls past the gate do not count
+    (later steps only lower the smaller values of the max below, so they need no masking).
+    """
+    xp = namespace(pos, heading, obs, rad)
+    L = np.float32(config.step_length_m)
+    lengths = np.arange(m + 1, dtype=np.float32) * L  # the first j straight steps, j = 0..m
+    local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
+    # The discs begun after j steps, in the ray's frame: (m + 1, 2 sides, 2) flattened.
+    frame = np.stack([lengths[:, None] + local[:, 0], np.broadcast_to(local[:, 1], (m + 1, 2))])
+    frame = np.moveaxis(frame, 0, -1).reshape(-1, 2)
+    # The first j steps for j >= 1 (j = 0 is the leaf, which the tree's last step covers).
+    seg_obs, disc_obs = grid.along_ray_clearance(pos, heading, obs, rad, lengths[1:], frame)
+    inf = xp.full(seg_obs.shape[:-1] + (1,), np.inf, dtype=seg_obs.dtype)
+    seg_obs = xp.concatenate([inf, seg_obs], axis=-1)  # (..., m + 1)
+    disc_obs = xp.reshape(disc_obs, disc_obs.shape[:-1] + (m + 1, 2))
+    u = grid.unit_vectors(heading)[..., None, :]  # (..., 1, 2)
+    points = pos[..., None, :] + lengths[:, None] * u  # (..., m + 1, 2): ends of the steps
+    ch, sh = u[..., 0], u[..., 1]  # (..., 1)
+    rot = xp.stack([ch * local[:, 0] - sh * local[:, 1], sh * local[:, 0] + ch * local[:, 1]], -1)
+    centres = points[..., :, None, :] + rot[..., None, :, :]  # (..., m + 1, 2 sides, 2)
+    # One wall call for the discs' centres and the steps' ends (NumPy: fewer operations).
+    lead = centres.shape[:-3]
+    walls_all = wall_clearance(
+        config,
+        xp.concatenate([xp.reshape(centres, lead + (2 * (m + 1), 2)), points[..., 1:, :]], -2),
+    )
+    disc_walls = xp.reshape(walls_all[..., : 2 * (m + 1)], lead + (m + 1, 2))
+    loops = xp.max(xp.minimum(disc_obs, disc_walls), axis=-1) - disc_radius  # (..., m + 1)
+    if m == 0:
+        return xp.minimum(seg_obs[..., 0], loops[..., 0])
+    gate = _walls(config)["gate"]
+    through = grid.segments_intersect(points[..., :-1, :], points[..., 1:, :], gate[0], gate[1])
+    walls = xp.where(through, np.inf, walls_all[..., 2 * (m + 1) :])  # (..., m) at the ends
+    # Prefix minima over steps 1..j, and "the gate was crossed by step < j", for j = 0..m:
+    # one masked reduction each over a constant triangle (no scan).
+    tri = np.tril(np.ones((m + 1, m), bool), -1)  # tri[j, i]: step i (0-based) is among the first j
+    w_prefix = xp.min(xp.where(tri, walls[..., None, :], np.inf), axis=-1)  # (..., m + 1)
+    done = xp.any(tri & through[..., None, :], axis=-1)
+    prefix = xp.minimum(seg_obs, w_prefix)
+    return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
+
+
+def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action):
+    """:func:`_evaluate` in NumPy: every segment (the tree's steps, the backups' straight
+    steps) and every holding-pattern disc (a zero-length segment) is laid out first and the
+    geometry runs once on the flattened lot, because on one vehicle in NumPy the number of
+    array operations, not their size, is the cost (measured: about 1.3x faster per decision
+    than the ray-frame form JAX uses; ``tests/test_shield.py`` checks both against brute
+    force and against each other)."""
+    xp, f32 = np, np.float32
     # 1. Lay out the segments: the tree, one more action axis per level ...
     starts, ends = [], []
     for level in range(k + 1):
@@ -336,47 +514,14 @@ def _evaluate(
         disc = xp.minimum(obs_clear[..., n_seg:], walls[..., n_seg:]) - disc_radius
         loops = xp.max(xp.reshape(disc, centres.shape[:-1]), axis=-1)  # (..., m + 1)
         legs = pieces[k + 1] if m else None
-        backup = _backup_value(xp, legs, loops)
+        backup = _backup_value_numpy(legs, loops)
         # The leaf must also be able to fly a backup, so that the set of states the shield
         # allows is closed under its own choices (module docstring).
         leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, backup))
     return _Tree(levels, leaf, xp), ends[0]
 
 
-@functools.lru_cache(maxsize=64)
-def _hold_discs(config: CorridorConfig):
-    """The two holding patterns of a config, in the vehicle's frame (NumPy constants).
-
-    A holding pattern repeats the sharpest left (or right) action ``n = 360 deg / |angle|``
-    times: a closed regular polygon of side ``step_length_m``, flown forever by a vehicle
-    that can fly it once. Its corners are found by flying it with :func:`jaxrov.task.move`
-    from the origin at heading 0; returned: the polygon's centre ``(2, 2)`` (left, right) in
-    (forward, starboard) metres and its circumradius, metres (every leg is a chord of that
-    circle, so a clear disc means a clear pattern).
-    """
-    centres, radii = [], []
-    for angle in (min(config.action_angles_rad), max(config.action_angles_rad)):
-        n = 2.0 * math.pi / abs(angle) if angle != 0.0 else math.inf
-        if not (math.isfinite(n) and abs(n - round(n)) < 1e-6 and round(n) >= 3):
-            raise ValueError(
-                f"hold_pattern needs the sharpest turn to divide 360 degrees (a closed "
-                f"polygon), got {math.degrees(angle):.4g} deg; use ShieldConfig("
-                "hold_pattern=False) with these action angles"
-            )
-        p, h, corners = np.zeros(2), 0.0, []
-        for _ in range(round(n)):
-            p, h = task.move(config, p, h, angle)
-            corners.append(p)
-        corners = np.asarray(corners, np.float64)
-        if np.linalg.norm(corners[-1]) > 1e-6 * config.step_length_m * n:
-            raise ValueError("hold pattern does not close: action angles or step length odd")
-        c = corners.mean(axis=0)
-        centres.append(c)
-        radii.append(float(np.max(np.linalg.norm(corners - c, axis=-1))))
-    return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6))
-
-
-def _backup_value(xp, legs, loops):
+def _backup_value_numpy(legs, loops):
     """Clearance ``(...)`` of the best backup manoeuvre from each leaf: ``j`` straight legs
     (``0 <= j <= m``), then a holding pattern. ``legs`` is ``(clearance, crosses gate)`` of
     the ``m`` straight legs ``(..., m)`` (None for m = 0); ``loops`` ``(..., m + 1)`` the
@@ -385,22 +530,17 @@ def _backup_value(xp, legs, loops):
     and a loop; what is left of a loop is the same loop), which is what makes the shield's
     safe set invariant. Straight legs that cross the gate need no loop after them.
     """
+    xp = np
     if legs is None:
         return loops[..., 0]
     clear, through_gate = legs
     gate_by = xp.cumsum(through_gate.astype(np.int32), axis=-1) > 0  # gate crossed by leg i
     leg = xp.where(gate_by & ~through_gate, np.inf, clear)  # legs after the gate do not count
-    prefix = xp.minimum.accumulate(leg, axis=-1) if xp is np else _cummin(leg)
+    prefix = np.minimum.accumulate(leg, axis=-1)
     inf = xp.full(prefix[..., :1].shape, np.inf, dtype=prefix.dtype)
     prefix = xp.concatenate([inf, prefix], axis=-1)  # clearance of the first j legs
     done = xp.concatenate([xp.zeros_like(gate_by[..., :1]), gate_by], axis=-1)
     return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
-
-
-def _cummin(x):
-    import jax
-
-    return jax.lax.cummin(x, axis=x.ndim - 1)
 
 
 class _Tree:
@@ -439,17 +579,28 @@ def _margin(shield_cfg: ShieldConfig, margin_m, xp):
 
 
 def _least_unsafe(values, m):
-    """Index ``(...)`` of the least-unsafe action: the one safe for the most steps (j-step
-    clearance > margin for the largest j), then, among those, the largest clearance at the
-    first horizon it fails (first index on ties). The clearances shrink with j, so counting
-    the horizons that pass gives how many steps an action stays safe."""
+    """Index ``(...)`` of the least-unsafe action when none clears the margin ``m``.
+
+    * When some action's full k-step clearance (look-ahead and backup) is still positive,
+      the one with the largest: its whole certificate holds at a smaller margin, which is
+      what a margin grown from an estimate's uncertainty gives way to (measured: README);
+      the guarantee then holds for an estimate error below that clearance.
+    * Otherwise the one safe for the most steps (j-step clearance > margin for the largest
+      j), then, among those, the largest clearance at the first horizon it fails. The
+      clearances shrink with j, so counting the horizons that pass gives how many steps an
+      action stays safe.
+
+    First index on ties."""
     xp = namespace(values[0], m)
     horizon = sum((v > m).astype(np.int32) for v in values)  # (..., A) in 0..k+1
     stacked = xp.stack(values, axis=-1)  # (..., A, k+1)
     k = len(values) - 1
     at_fail = xp.take_along_axis(stacked, xp.minimum(horizon, k)[..., None], axis=-1)[..., 0]
     longest = horizon == xp.max(horizon, axis=-1, keepdims=True)
-    return xp.argmax(xp.where(longest, at_fail, -np.inf), axis=-1).astype(np.int32)
+    by_horizon = xp.argmax(xp.where(longest, at_fail, -np.inf), axis=-1)
+    full = values[-1]
+    certified = xp.max(full, axis=-1) > 0.0
+    return xp.where(certified, xp.argmax(full, axis=-1), by_horizon).astype(np.int32)
 
 
 def clearance(
@@ -618,6 +769,21 @@ def masked_kl(logits_p, logits_q, mask):
     logq = masked_log_softmax(logits_q, mask)
     keep = _effective_mask(mask)
     return xp.sum(xp.where(keep, xp.exp(logp) * (logp - logq), 0.0), axis=-1)
+
+
+def masked_policy_terms(logits, old_logits, mask):
+    """Everything a masked policy-gradient loss needs from two log-softmaxes:
+    ``(log pi_new (..., A), log pi_old (..., A), entropy of new (...), KL(old || new) (...))``
+    of the masked categoricals sharing ``mask`` (the same values as :func:`masked_log_softmax`,
+    :func:`masked_entropy` and :func:`masked_kl`, which compute three more log-softmaxes
+    between them; the trainer calls this once per minibatch and network)."""
+    xp = namespace(logits, old_logits, mask)
+    keep = _effective_mask(mask)
+    logp = masked_log_softmax(logits, mask)
+    old = masked_log_softmax(old_logits, mask)
+    ent = -xp.sum(xp.where(keep, xp.exp(logp) * logp, 0.0), axis=-1)
+    kl = xp.sum(xp.where(keep, xp.exp(old) * (old - logp), 0.0), axis=-1)
+    return logp, old, ent, kl
 
 
 def masked_sample(key, logits, mask):
