@@ -201,10 +201,13 @@ def jaxrov_paper_timer(updates: int = 20):
     import jax
 
     from jaxrov import devices, ppo
-    from jaxrov import env as env_mod
 
     cfg = ppo.make_config("paper", updates_per_chunk=updates)
     n = min(devices.use_cpu_devices(devices.auto_cpu_devices(cfg)), len(jax.devices()))
+    # Only now: importing the env imports gymnax, whose import runs a JAX computation and so
+    # fixes the device count (it pinned this comparison to one device).
+    from jaxrov import env as env_mod
+
     env = env_mod.CorridorEnv(pool_size=cfg.pool_size)
     trainer = ppo.make_train(cfg, env, env.default_params, jax.devices()[:n])
     state = {"ts": trainer.init(jax.random.PRNGKey(0))}

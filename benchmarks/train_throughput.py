@@ -28,14 +28,17 @@ import jax
 import numpy as np
 
 from jaxrov import devices as jdevices
-from jaxrov import env as env_mod
 from jaxrov import ppo, train
+from jaxrov.task import CorridorConfig
+
+# jaxrov.env is not imported here: it imports gymnax, whose import runs a JAX computation and
+# so fixes the device count before --cpu-devices could set it (train.make_env imports it late).
 
 
 def measure(preset: str, updates: int, repeats: int, devices, shield=None, **overrides) -> dict:
     cfg = ppo.make_config(preset, updates_per_chunk=updates, **overrides)
     t0 = time.perf_counter()
-    env, params = train.make_env(cfg, env_mod.CorridorEnv().config, shield)
+    env, params = train.make_env(cfg, CorridorConfig(), shield)
     jax.block_until_ready(params.reset_pool.obs)
     t_env = time.perf_counter() - t0
     trainer = ppo.make_train(cfg, env, params, devices)
