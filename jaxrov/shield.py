@@ -309,17 +309,7 @@ def _evaluate(
     if xp is np:  # one vehicle on the vehicle: fewest array operations (_evaluate_numpy)
         return _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action)
     # 1. Lay out the segments: the tree, one more action axis per level ...
-    starts, ends = [], []
-    for level in range(k + 1):
-        p_prev, h_prev = p[..., None, :], h[..., None]
-        turn = (
-            angles[first_action : first_action + 1]
-            if level == 0 and first_action is not None
-            else angles
-        )
-        p, h = task.move(config, p_prev, h_prev, turn)
-        starts.append(xp.broadcast_to(p_prev, p.shape))
-        ends.append(p)
+    starts, ends, p, h = _tree_segments(config, p, h, angles, k, first_action, xp)
 
     # 2. The tree's geometry, once, on the flattened segments.
     def flat(x):
@@ -443,15 +433,9 @@ def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
     return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
 
 
-def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action):
-    """:func:`_evaluate` in NumPy: every segment (the tree's steps, the backups' straight
-    steps) and every holding-pattern disc (a zero-length segment) is laid out first and the
-    geometry runs once on the flattened lot, because on one vehicle in NumPy the number of
-    array operations, not their size, is the cost (measured: about 1.3x faster per decision
-    than the ray-frame form JAX uses; ``tests/test_shield.py`` checks both against brute
-    force and against each other)."""
-    xp, f32 = np, np.float32
-    # 1. Lay out the segments: the tree, one more action axis per level ...
+def _tree_segments(config, p, h, angles, k, first_action, xp):
+    """The look-ahead tree's steps, level by level (one more action axis per level; level 0
+    only ``first_action`` when given): ``(starts, ends, leaf positions, leaf headings)``."""
     starts, ends = [], []
     for level in range(k + 1):
         p_prev, h_prev = p[..., None, :], h[..., None]
@@ -463,6 +447,19 @@ def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_acti
         p, h = task.move(config, p_prev, h_prev, turn)
         starts.append(xp.broadcast_to(p_prev, p.shape))
         ends.append(p)
+    return starts, ends, p, h
+
+
+def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action):
+    """:func:`_evaluate` in NumPy: every segment (the tree's steps, the backups' straight
+    steps) and every holding-pattern disc (a zero-length segment) is laid out first and the
+    geometry runs once on the flattened lot, because on one vehicle in NumPy the number of
+    array operations, not their size, is the cost (measured: about 1.3x faster per decision
+    than the ray-frame form JAX uses; ``tests/test_shield.py`` checks both against brute
+    force and against each other)."""
+    xp, f32 = np, np.float32
+    # 1. Lay out the segments: the tree, one more action axis per level ...
+    starts, ends, p, h = _tree_segments(config, p, h, angles, k, first_action, xp)
     centres = None
     if hold:
         # ... then, from every leaf, the backups: m straight legs, and the holding-pattern
