@@ -603,6 +603,7 @@ __all__ = [
     "drift",
     "drift_from_draws",
     "episode_from_draws",
+    "expand_words",
     "fix_from_draws",
     "from_config",
     "init_fix_state",
@@ -618,6 +619,5 @@ __all__ = [
     "sweep_value",
     "uniforms",
     "uniforms_from_bits",
-    "expand_words",
     "validate",
 ]
