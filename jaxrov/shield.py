@@ -323,17 +323,7 @@ def _evaluate(
     step = xp.minimum(obs_clear, xp.where(through, np.inf, wall_clearance(config, seg_end)))
 
     # 3. Back to the tree's shapes.
-    levels, off = [], 0
-    for x in ends:
-        n = int(np.prod(x.shape[len(lead) : -1]))
-        shape = x.shape[:-1]
-        levels.append(
-            (
-                xp.reshape(step[..., off : off + n], shape),
-                xp.reshape(through[..., off : off + n], shape),
-            )
-        )
-        off += n
+    levels = _split_levels(step, through, ends, lead, xp)
     leaf = levels[-1][0]
     if hold:
         # The leaf must also be able to fly a backup, so that the set of states the shield
@@ -450,6 +440,24 @@ def _tree_segments(config, p, h, angles, k, first_action, xp):
     return starts, ends, p, h
 
 
+def _split_levels(step, through, ends, lead, xp):
+    """Flattened per-segment ``step`` clearances and gate crossings ``(..., S)`` cut back
+    into one ``(clearance, crosses gate)`` pair per entry of ``ends``, each of that entry's
+    shape (less its last axis)."""
+    pieces, off = [], 0
+    for x in ends:
+        n = int(np.prod(x.shape[len(lead) : -1]))
+        shape = x.shape[:-1]
+        pieces.append(
+            (
+                xp.reshape(step[..., off : off + n], shape),
+                xp.reshape(through[..., off : off + n], shape),
+            )
+        )
+        off += n
+    return pieces
+
+
 def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action):
     """:func:`_evaluate` in NumPy: every segment (the tree's steps, the backups' straight
     steps) and every holding-pattern disc (a zero-length segment) is laid out first and the
@@ -494,17 +502,7 @@ def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_acti
     step = xp.minimum(obs_clear[..., :n_seg], xp.where(through, np.inf, walls[..., :n_seg]))
 
     # 3. Back to the tree's shapes.
-    pieces, off = [], 0
-    for x in ends:
-        n = int(np.prod(x.shape[len(lead) : -1]))
-        shape = x.shape[:-1]
-        pieces.append(
-            (
-                xp.reshape(step[..., off : off + n], shape),
-                xp.reshape(through[..., off : off + n], shape),
-            )
-        )
-        off += n
+    pieces = _split_levels(step, through, ends, lead, xp)
     levels = pieces[: k + 1]
     leaf = levels[-1][0]
     if hold:
