@@ -6,8 +6,9 @@ epochs x minibatches), for the default and the paper preset; compilation timed a
     python benchmarks/train_throughput.py --preset default --shield none,0,1   # shield cost
 
 ``--shield`` lists look-aheads ``k`` to time with the safety shield's action mask in the
-rollout and the masked loss (``none``: unshielded; one after the other in one process,
-so the ratios share the machine's load, though not the same instants: rerun to see the noise).
+rollout and the masked loss (``none``: unshielded). All variants are compiled first and then
+timed in turn, ``--repeats`` rounds, so each round's ratio compares calls made seconds apart;
+the median of those per-round ratios is the reported cost.
 
 The figure is env steps (transitions collected and learned from) per second of wall clock,
 after compilation, with everything the update does; environment construction (the reset
@@ -35,7 +36,8 @@ from jaxrov.task import CorridorConfig
 # so fixes the device count before --cpu-devices could set it (train.make_env imports it late).
 
 
-def measure(preset: str, updates: int, repeats: int, devices, shield=None, **overrides) -> dict:
+def prepare(preset: str, updates: int, devices, shield=None, **overrides) -> dict:
+    """Build, initialise and compile one trainer: what :func:`time_chunk` then calls."""
     cfg = ppo.make_config(preset, updates_per_chunk=updates, **overrides)
     t0 = time.perf_counter()
     env, params = train.make_env(cfg, CorridorConfig(), shield)
@@ -49,16 +51,13 @@ def measure(preset: str, updates: int, repeats: int, devices, shield=None, **ove
     t0 = time.perf_counter()
     compiled = trainer.run_chunk.lower(ts, updates).compile()
     t_compile = time.perf_counter() - t0
-    times, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        ts, m = compiled(ts)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    steps = updates * cfg.batch_size * cfg.num_seeds
-    best = min(times)
     return {
+        "compiled": compiled,
+        "ts": ts,
+        "times": [],
+        "cpu": [],
+        "updates": updates,
+        "steps": updates * cfg.batch_size * cfg.num_seeds,
         "preset": preset,
         "num_envs": cfg.num_envs,
         "num_steps": cfg.num_steps,
@@ -70,13 +69,40 @@ def measure(preset: str, updates: int, repeats: int, devices, shield=None, **ove
         "env_pool_s": t_env,
         "init_s": t_init,
         "compile_s": t_compile,
-        "steps_per_s_best": steps / best,
-        "steps_per_s_median": steps / float(np.median(times)),
-        "s_per_update": best / updates,
+    }
+
+
+def time_chunk(run: dict) -> None:
+    """One timed call of a prepared trainer (``updates`` PPO updates), appended to its
+    wall-clock and CPU-time lists."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    run["ts"], m = run["compiled"](run["ts"])
+    jax.block_until_ready(m)
+    run["times"].append(time.perf_counter() - t0)
+    run["cpu"].append(time.process_time() - c0)
+
+
+def summary(run: dict) -> dict:
+    """The figures of a prepared and timed trainer."""
+    times, n = run["times"], run["updates"]
+    out = {k: v for k, v in run.items() if k not in ("compiled", "ts", "times", "cpu")}
+    out.update(
+        steps_per_s_best=run["steps"] / min(times),
+        steps_per_s_median=run["steps"] / float(np.median(times)),
+        s_per_update=min(times) / n,
+        s_per_update_median=float(np.median(times)) / n,
         # CPU seconds of this process (all its threads) per update: on a shared machine
         # far less sensitive to the other processes' load than the wall clock
-        "cpu_s_per_update": min(cpu) / updates,
-    }
+        cpu_s_per_update=min(run["cpu"]) / n,
+    )
+    return out
+
+
+def measure(preset: str, updates: int, repeats: int, devices, shield=None, **overrides) -> dict:
+    run = prepare(preset, updates, devices, shield, **overrides)
+    for _ in range(repeats):
+        time_chunk(run)
+    return summary(run)
 
 
 def main(argv=None):
@@ -162,19 +188,28 @@ def shield_main(args) -> None:
     print(f"devices: {jax.devices()[:1]}  cpus: {os.cpu_count()}  load average: {load}")
     kinds = [s.strip() for s in args.shield.split(",") if s.strip()]
     cfgs = {k: None if k == "none" else ShieldConfig(lookahead_steps=int(k)) for k in kinds}
-    rows = {k: measure(preset, n, args.repeats, jax.devices()[:1], c, **over)
-            for k, c in cfgs.items()}  # fmt: skip
-    base = rows.get("none")
+    # All variants compiled first, then timed in turn, round after round: each round's
+    # ratios compare calls made seconds apart, under the same load.
+    runs = {k: prepare(preset, n, jax.devices()[:1], c, **over) for k, c in cfgs.items()}
+    for _ in range(args.repeats):
+        for run in runs.values():
+            time_chunk(run)
+    rows = {k: summary(r) for k, r in runs.items()}
+    base = runs.get("none")
     for k, r in rows.items():
         rel = ""
-        if base:
+        if base is not None:
+            ratios = np.asarray(runs[k]["times"]) / np.asarray(base["times"])
             rel = (
-                f"  {r['s_per_update'] / base['s_per_update']:.2f}x unshielded (CPU time "
-                f"{r['cpu_s_per_update'] / base['cpu_s_per_update']:.2f}x)"
+                f"  {np.median(ratios):.2f}x unshielded (median of {len(ratios)} interleaved "
+                f"rounds; range {ratios.min():.2f}-{ratios.max():.2f}x; best-of "
+                f"{r['s_per_update'] / rows['none']['s_per_update']:.2f}x; CPU time "
+                f"{r['cpu_s_per_update'] / rows['none']['cpu_s_per_update']:.2f}x)"
             )
         print(
             f"shield {k:>4}: {r['num_envs']} envs x {r['num_steps']} steps: "
-            f"{r['s_per_update'] * 1e3:.1f} ms/update (CPU {r['cpu_s_per_update'] * 1e3:.1f} "
+            f"{r['s_per_update'] * 1e3:.1f} ms/update best, "
+            f"{r['s_per_update_median'] * 1e3:.1f} median (CPU {r['cpu_s_per_update'] * 1e3:.1f} "
             f"ms), {r['steps_per_s_best']:,.0f} env-steps/s best; compile "
             f"{r['compile_s']:.1f} s{rel}"
         )
