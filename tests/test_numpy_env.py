@@ -80,3 +80,21 @@ def test_a_head_on_obstacle_is_a_collision_and_the_limit_truncates():
     short.reset(_layout(start=(1.0, 10.0), n=10))
     res = [short.step(0) for _ in range(3)]  # a hard turn: circles, stays inside for 3 steps
     assert [x[3] for x in res] == [False, False, True] and res[-1][4]["outcome"] == task.TIMEOUT
+
+
+def test_the_hand_written_timing_baseline_agrees_with_the_shared_rules():
+    """benchmarks/numpy_straightforward.py times the shared simulator against a lean
+    hand-written one; the comparison is only fair while both do the same work, so the
+    benchmark's own step-by-step check must hold (observation, reward, outcome)."""
+    import importlib.util
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "numpy_straightforward.py")
+    spec = importlib.util.spec_from_file_location("numpy_straightforward", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(3)
+    layouts = [sample_layout(rng, CFG) for _ in range(8)]
+    actions = rng.integers(0, CFG.num_actions, size=600).tolist()
+    share, n = mod.compare(CFG, layouts, actions)
+    assert n == 600 and share == 1.0
