@@ -1,4 +1,4 @@
-"""The evaluation protocol: every method on the same seeded layouts, one jitted scan each.
+"""The evaluation protocol: every method on the same seeded layouts, in jitted scans.
 
 ``python -m jaxrov.eval --compare dwa`` (its CLI is :func:`jaxrov.figures.eval_main`)
 reproduces the paper's table (section "Comparison with the Reference Algorithm (DWA)":
@@ -933,8 +933,8 @@ def markdown_table(report: dict) -> str:
     lines.append("")
     lines.append(
         "Path length, steps and clearance: means over successful episodes; clearance "
-        "of the safety disc at the decision points. Run time: one jitted scan over "
-        f"all {n} layouts, compilation excluded."
+        "of the safety disc at the decision points. Run time: the jitted rollouts over "
+        f"all {n} layouts (in chunks of --chunk layouts), compilation excluded."
     )
     return "\n".join(lines)
 
