@@ -188,10 +188,12 @@ def run_chunked(run, layouts: Layout, key, chunk: int = EVAL_CHUNK) -> tuple[dic
     return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts), t_compile, t_run
 
 
-def shield_summary(result: dict, shield_cfg: shield.ShieldConfig, margin_m) -> dict:
+def shield_summary(result: dict, shield_cfg: shield.ShieldConfig, margin_m=None) -> dict:
     """The shield's share of the decisions: ``intervention_rate`` (the method's choice
     was overridden), ``no_safe_action_rate`` (no action was safe: the least-unsafe one was
-    flown), over all decisions of all episodes, with 95 % Wilson intervals."""
+    flown), over all decisions of all episodes, with 95 % Wilson intervals. ``margin_m``:
+    the base margin the run used (None: the shield's own)."""
+    margin_m = shield_cfg.margin_m if margin_m is None else float(margin_m)
     decisions = int(np.sum(result["steps"]))
     out = {"shield": shield_cfg.as_dict(), "shield_margin_m": margin_m, "decisions": decisions}
     for name, key in (("intervention_rate", "intervened"), ("no_safe_action_rate",
@@ -203,6 +205,14 @@ def shield_summary(result: dict, shield_cfg: shield.ShieldConfig, margin_m) -> d
     out["episodes_with_intervention"] = float(np.mean(result["counts"]["intervened"] > 0))
     out["episodes_without_safe_action"] = float(np.mean(result["counts"]["no_safe_action"] > 0))
     return out
+
+
+def _add_shield_summary(summary: dict, result: dict, shield_cfg, margin_m) -> None:
+    """Merge :func:`shield_summary` into a method's ``summary`` (its intervals into
+    ``summary["ci95"]``)."""
+    sh = shield_summary(result, shield_cfg, margin_m)
+    summary["ci95"].update(sh.pop("ci95"))
+    summary.update(sh)
 
 
 # ---- running the methods -------------------------------------------------------------
@@ -588,10 +598,7 @@ def evaluate(
         results[m] = res
         summary = summarise(res, solvable)
         if shielded:
-            margin = shield_cfg.margin_m if shield_margin_m is None else float(shield_margin_m)
-            sh = shield_summary(res, shield_cfg, margin)
-            summary["ci95"].update(sh.pop("ci95"))
-            summary.update(sh)
+            _add_shield_summary(summary, res, shield_cfg, shield_margin_m)
         summary.update(extra)
         summary["seconds"] = t_run
         summary["compile_seconds"] = t_compile
@@ -829,10 +836,7 @@ def evaluate_sweep(
             part = _slice_result(res, i, episodes)
             c["methods"][m] = _condition_summary(part, solvable[i])
             if m.endswith(SHIELD_SUFFIX):
-                margin = shield_cfg.margin_m if shield_margin_m is None else float(shield_margin_m)
-                sh = shield_summary(part, shield_cfg, margin)
-                c["methods"][m]["ci95"].update(sh.pop("ci95"))
-                c["methods"][m].update(sh)
+                _add_shield_summary(c["methods"][m], part, shield_cfg, shield_margin_m)
         report["conditions"].append(c)
     return report
 

@@ -265,6 +265,7 @@ class MissionRunner:
         self._sent_kind = None
         self._gate_t: float | None = None
         self._prev_fix: np.ndarray | None = None
+        self._fix_t: float | None = None  # arrival time of the newest accepted fix
 
     # ---- inputs ----------------------------------------------------------------------
     def request_stop(self, signum: int) -> None:
@@ -741,7 +742,7 @@ class MissionRunner:
         if self.action_filter is not None:
             # the shield's margin grows with the estimate's sigma and its age (issue 13)
             age = 0.0
-            if est.passthrough and getattr(self, "_fix_t", None) is not None:
+            if est.passthrough and self._fix_t is not None:
                 age = max(0.0, float(t) - self._fix_t)
             d = dataclasses.replace(d, pos_std_m=float(pos_std), estimate_age_s=age)
             action = self.action_filter(d)

@@ -77,6 +77,7 @@ class ShieldFilter:
         self.margin_m = margin_m
         self.speed_mps = float(speed_mps)
         self.last_margin = self.margin
+        self.last_latency = None  # seconds, of the latest decision (None before the first)
         self.log, self.clock = log, clock
         self.stderr = stderr
         self.decisions = self.interventions = self.no_safe = 0
@@ -160,7 +161,7 @@ class ShieldFilter:
             margin_m=self.last_margin,
             base_margin_m=self.margin,
             pos_std_m=float(getattr(d, "pos_std_m", 0.0) or 0.0),
-            latency_s=getattr(self, "last_latency", None),
+            latency_s=self.last_latency,
             compute_us=(time.perf_counter() - t0) * 1e6,
         )
 
