@@ -782,27 +782,32 @@ class ShieldedCorridorEnv(CorridorEnv):
 
     # ---- what the shield plans from ---------------------------------------------------
     def shield_view(self, state: EnvState, params: EnvParams):
-        """``(pos_ned (2,), heading_rad (), pos_std_m ())``: the pose the method's observation
-        is built from and its 1-sigma position uncertainty per axis.
+        """``(pos_ned (2,), heading_rad (), pos_std_m (), drift_ned_mps (2,) or None)``: the
+        pose the method's observation is built from, its 1-sigma position uncertainty per
+        axis, and the drift the shield's kinematics add to every step.
 
         * randomised world (``params.disturbance``): the state estimator's estimate
-          (:func:`jaxrov.estimator.estimate`) and its sigma; the truth, sigma 0, with
+          (:func:`jaxrov.estimator.estimate`), its sigma and its drift estimate (what the
+          vehicle's shield is given); the truth, sigma 0 and the true current, with
           ``observe_truth``;
         * config-knob position noise: the noisy position the observation was drawn with
           (:class:`ShieldedEnvState`), the true heading (the observation's), sigma
           ``position_noise_std_m`` (each step's error is an independent draw);
         * noiseless: the true pose, sigma 0 (the estimate is exact).
+
+        The config-knob world has no estimator: its shield models calm water (drift None),
+        as it always has.
         """
         if params.disturbance is not None:
             if params.observe_truth:
-                return state.pos_ned, state.heading_rad, jnp.float32(0.0)
+                return state.pos_ned, state.heading_rad, jnp.float32(0.0), state.current_ned_mps
             est_p = E.passthrough_params() if params.estimator is None else params.estimator
             pos, heading, pos_std, _ = E.estimate(state.estimate, est_p)
-            return pos, heading, pos_std
+            return pos, heading, pos_std, state.estimate.drift_ned_mps
         if self._knob_noise(params):
             sigma = jnp.float32(params.config.position_noise_std_m)
-            return state.obs_pos_ned, state.heading_rad, sigma
-        return state.pos_ned, state.heading_rad, jnp.float32(0.0)
+            return state.obs_pos_ned, state.heading_rad, sigma, None
+        return state.pos_ned, state.heading_rad, jnp.float32(0.0), None
 
     def shield_margin(self, pos_std_m, margin_m=None):
         """The margin for a view's sigma: :func:`jaxrov.shield.margin_for`."""
@@ -815,7 +820,7 @@ class ShieldedCorridorEnv(CorridorEnv):
         margin grown by the view's uncertainty."""
         from jaxrov import shield as shield_mod
 
-        pos, heading, pos_std = self.shield_view(state, params)
+        pos, heading, pos_std, drift = self.shield_view(state, params)
         allowed, _ = shield_mod.action_mask(
             params.config,
             self.shield,
@@ -824,6 +829,7 @@ class ShieldedCorridorEnv(CorridorEnv):
             state.obstacles_ned,
             state.obstacle_radii_m,
             self.shield_margin(pos_std),
+            drift,
         )
         return allowed
 

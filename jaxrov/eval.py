@@ -127,11 +127,12 @@ def shielded_policy(
     """``policy`` with the safety shield between its choice and the environment.
 
     The shield plans from what the vehicle sees: ``view(state) -> (pos_ned, heading_rad,
-    pos_std_m)`` (:meth:`jaxrov.env.ShieldedCorridorEnv.shield_view`, bound to the params:
-    the state estimate in the randomised world, the observation's noisy position under the
-    config's position noise, else the true pose), with the margin ``margin_m`` (default the
-    shield's) grown by ``uncertainty_gain * pos_std_m`` (:func:`jaxrov.shield.margin_for`).
-    ``view`` None: the true pose, sigma 0 (a noiseless world). Returns ``(action,
+    pos_std_m, drift_ned_mps)`` (:meth:`jaxrov.env.ShieldedCorridorEnv.shield_view`, bound to
+    the params: the state estimate and its drift estimate in the randomised world, the
+    observation's noisy position under the config's position noise, else the true pose), with
+    the margin ``margin_m`` (default the shield's) grown by ``uncertainty_gain * pos_std_m``
+    (:func:`jaxrov.shield.margin_for`). ``view`` None: the true pose, sigma 0, calm water (a
+    noiseless world). Returns ``(action,
     counts)``: ``intervened`` (the method's choice was replaced) and ``no_safe_action`` (the
     least-unsafe fallback was flown; the vehicle would stop and hold), summed per episode by
     :func:`jaxrov.rollout.rollout`."""
@@ -139,9 +140,9 @@ def shielded_policy(
     def shielded(key, obs, state):
         proposed = policy(key, obs, state)
         if view is None:
-            pos, heading, pos_std = state.pos_ned, state.heading_rad, None
+            pos, heading, pos_std, drift = state.pos_ned, state.heading_rad, None, None
         else:
-            pos, heading, pos_std = view(state)
+            pos, heading, pos_std, drift = view(state)
         action, intervened, any_safe = shield.filter_action(
             config,
             shield_cfg,
@@ -151,6 +152,7 @@ def shielded_policy(
             state.obstacles_ned,
             state.obstacle_radii_m,
             shield.margin_for(shield_cfg, pos_std, margin_m=margin_m),
+            drift,
         )
         return action, {"intervened": intervened, "no_safe_action": ~any_safe}
 

@@ -282,9 +282,12 @@ def _evaluate(
     obstacles_ned,
     radii_m,
     first_action: int | None = None,
+    drift_ned_mps=None,
 ):
     """The look-ahead tree (:class:`_Tree`) and the first step's end points ``(..., A, 2)``.
     ``first_action`` (a Python int) builds only that action's subtree: ``(..., 1)``.
+    ``drift_ned_mps`` ``(..., 2)`` (or None): the drift velocity the shield's kinematics add to
+    every step (:func:`_drift`).
 
     Every segment (the tree's steps, the backups' straight legs) and every holding-pattern
     disc is laid out first; the geometry then runs once on the flattened lot, because on one
@@ -295,8 +298,9 @@ def _evaluate(
     if not isinstance(shield_cfg, ShieldConfig):
         raise ValueError(f"shield_cfg must be a ShieldConfig, got {type(shield_cfg).__name__}")
     _check_shapes(pos_ned, heading_rad, obstacles_ned, radii_m)
-    xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m)
+    xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m, drift_ned_mps)
     f32 = np.float32
+    drift = _drift(drift_ned_mps, np.shape(pos_ned), xp)
     p = xp.asarray(pos_ned, dtype=f32)
     h = xp.asarray(heading_rad, dtype=f32)
     obs = xp.asarray(obstacles_ned, dtype=f32)[..., None, :, :]  # (..., 1, N, 2)
@@ -306,8 +310,12 @@ def _evaluate(
     k, m = shield_cfg.lookahead_steps, shield_cfg.hold_straight_steps
     hold = shield_cfg.hold_pattern
 
-    if xp is np:  # one vehicle on the vehicle: fewest array operations (_evaluate_numpy)
-        return _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action)
+    if xp is np or drift is not None:
+        # One vehicle on the vehicle: fewest array operations; and the drifting kinematics,
+        # whose backups no longer lie along the heading's ray (_evaluate_segments).
+        return _evaluate_segments(
+            config, p, h, obs, rad, lead, angles, k, m, hold, first_action, drift, xp
+        )
     # 1. Lay out the segments: the tree, one more action axis per level ...
     starts, ends, p, h = _tree_segments(config, p, h, angles, k, first_action, xp)
 
@@ -369,6 +377,30 @@ def _hold_discs(config: CorridorConfig):
     return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6))
 
 
+@functools.lru_cache(maxsize=64)
+def _hold_steps(config: CorridorConfig) -> int:
+    """Steps of the longer holding pattern (8 for 45-degree turns): how long a drifting
+    loop drifts (:func:`_evaluate_segments`). :func:`_hold_discs` checks that it closes."""
+    turns = (min(config.action_angles_rad), max(config.action_angles_rad))
+    return max(round(2.0 * math.pi / abs(a)) for a in turns if a != 0.0)
+
+
+def _drift(drift_ned_mps, pos_shape, xp):
+    """The drift velocity as float32 ``pos_shape`` (``(..., 2)`` NED m/s), or None. Shapes are
+    checked for JAX and NumPy alike; NumPy values must be finite (what the vehicle's filter
+    gives it; a traced drift is the caller's estimator's, trusted like a traced margin)."""
+    if drift_ned_mps is None:
+        return None
+    if np.shape(drift_ned_mps) != tuple(pos_shape):
+        raise ValueError(
+            f"shield input: drift_ned_mps must have pos_ned's shape {tuple(pos_shape)} "
+            f"(NED m/s), got {np.shape(drift_ned_mps)}"
+        )
+    if namespace(drift_ned_mps) is np and not np.all(np.isfinite(drift_ned_mps)):
+        raise ValueError(f"drift_ned_mps must be finite (NED m/s), got {drift_ned_mps!r}")
+    return xp.asarray(drift_ned_mps, dtype=np.float32)
+
+
 def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
     """Clearance ``(...)`` of the best backup manoeuvre from each leaf ``pos`` ``(..., 2)``,
     ``heading`` ``(...)``: ``j`` straight steps (``0 <= j <= m``), then a holding pattern
@@ -423,10 +455,13 @@ def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
     return xp.max(xp.minimum(prefix, xp.where(done, np.inf, loops)), axis=-1)
 
 
-def _tree_segments(config, p, h, angles, k, first_action, xp):
+def _tree_segments(config, p, h, angles, k, first_action, xp, drift=None):
     """The look-ahead tree's steps, level by level (one more action axis per level; level 0
-    only ``first_action`` when given): ``(starts, ends, leaf positions, leaf headings)``."""
+    only ``first_action`` when given): ``(starts, ends, leaf positions, leaf headings)``.
+    ``drift`` ``(..., 2)``: every step also drifts by ``decision_period_s * drift``
+    (:func:`jaxrov.task.move`'s current)."""
     starts, ends = [], []
+    lead = p.shape[:-1]
     for level in range(k + 1):
         p_prev, h_prev = p[..., None, :], h[..., None]
         turn = (
@@ -434,7 +469,8 @@ def _tree_segments(config, p, h, angles, k, first_action, xp):
             if level == 0 and first_action is not None
             else angles
         )
-        p, h = task.move(config, p_prev, h_prev, turn)
+        cur = None if drift is None else xp.reshape(drift, lead + (1,) * (level + 1) + (2,))
+        p, h = task.move(config, p_prev, h_prev, turn, cur)
         starts.append(xp.broadcast_to(p_prev, p.shape))
         ends.append(p)
     return starts, ends, p, h
@@ -458,23 +494,33 @@ def _split_levels(step, through, ends, lead, xp):
     return pieces
 
 
-def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_action):
-    """:func:`_evaluate` in NumPy: every segment (the tree's steps, the backups' straight
-    steps) and every holding-pattern disc (a zero-length segment) is laid out first and the
-    geometry runs once on the flattened lot, because on one vehicle in NumPy the number of
-    array operations, not their size, is the cost (measured: about 1.3x faster per decision
-    than the ray-frame form JAX uses; ``tests/test_shield.py`` checks both against brute
-    force and against each other)."""
-    xp, f32 = np, np.float32
+def _evaluate_segments(config, p, h, obs, rad, lead, angles, k, m, hold, first_action, drift, xp):
+    """:func:`_evaluate` on laid-out segments: every segment (the tree's steps, the backups'
+    straight steps) and every holding-pattern disc (a zero-length segment) is laid out first
+    and the geometry runs once on the flattened lot. In NumPy, where on one vehicle the
+    number of array operations, not their size, is the cost, this is about 1.3x faster per
+    decision than the ray-frame form JAX uses without drift (measured;
+    ``tests/test_shield.py`` checks both against brute force and against each other).
+
+    With a ``drift`` ``(..., 2)`` (m/s) every step also drifts by ``D = decision_period_s *
+    drift``: the tree's steps and the backups' straight legs exactly (:func:`jaxrov.task.move`
+    with the drift as its current), and each holding pattern by a disc that covers the whole
+    drifting loop of ``n`` steps (corner ``i`` is the calm corner shifted by ``i D``, so the
+    disc centred ``n D / 2`` further, its radius grown by ``n |D| / 2``, holds every corner and
+    so every leg). A drifting loop does not close, so the certificate then covers the
+    look-ahead and one loop, not forever (module docstring)."""
+    f32 = np.float32
     # 1. Lay out the segments: the tree, one more action axis per level ...
-    starts, ends, p, h = _tree_segments(config, p, h, angles, k, first_action, xp)
+    starts, ends, p, h = _tree_segments(config, p, h, angles, k, first_action, xp, drift)
     centres = None
     if hold:
         # ... then, from every leaf, the backups: m straight legs, and the holding-pattern
         # discs begun at the leaf and after each leg (_backup_value).
         origins = p[..., None, :]
+        leaf_lead = lead + (1,) * (k + 1)  # the drift against a leaf's (..., A, ..., A) axes
         if m:
-            legs, _ = task.move(config, np.zeros(2, f32), h[..., None], np.zeros(m, f32))
+            cur = None if drift is None else xp.reshape(drift, leaf_lead + (1, 2))
+            legs, _ = task.move(config, np.zeros(2, f32), h[..., None], np.zeros(m, f32), cur)
             s_ends = p[..., None, :] + xp.cumsum(legs, axis=-2)  # (..., m, 2)
             starts.append(xp.concatenate([origins, s_ends[..., :-1, :]], axis=-2))
             ends.append(s_ends)
@@ -483,6 +529,11 @@ def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_acti
         ch, sh = xp.cos(h)[..., None, None], xp.sin(h)[..., None, None]  # (..., 1, 1)
         cn = origins[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., m + 1, 2)
         ce = origins[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
+        if drift is not None:
+            half = f32(0.5 * _hold_steps(config) * config.decision_period_s)
+            shift = xp.reshape(drift, leaf_lead + (1, 1, 2)) * half  # n D / 2
+            cn, ce = cn + shift[..., 0], ce + shift[..., 1]
+            disc_radius = disc_radius + xp.sqrt(xp.sum(shift * shift, axis=-1))
         centres = xp.stack([cn, ce], axis=-1)  # (..., m + 1, 2, 2)
 
     # 2. The geometry, once.
@@ -506,17 +557,18 @@ def _evaluate_numpy(config, p, h, obs, rad, lead, angles, k, m, hold, first_acti
     levels = pieces[: k + 1]
     leaf = levels[-1][0]
     if hold:
-        disc = xp.minimum(obs_clear[..., n_seg:], walls[..., n_seg:]) - disc_radius
-        loops = xp.max(xp.reshape(disc, centres.shape[:-1]), axis=-1)  # (..., m + 1)
+        disc = xp.minimum(obs_clear[..., n_seg:], walls[..., n_seg:])
+        disc = xp.reshape(disc, centres.shape[:-1]) - disc_radius
+        loops = xp.max(disc, axis=-1)  # (..., m + 1)
         legs = pieces[k + 1] if m else None
-        backup = _backup_value_numpy(legs, loops)
+        backup = _backup_value_segments(legs, loops, xp)
         # The leaf must also be able to fly a backup, so that the set of states the shield
         # allows is closed under its own choices (module docstring).
         leaf = xp.minimum(leaf, xp.where(levels[-1][1], np.inf, backup))
     return _Tree(levels, leaf, xp), ends[0]
 
 
-def _backup_value_numpy(legs, loops):
+def _backup_value_segments(legs, loops, xp):
     """Clearance ``(...)`` of the best backup manoeuvre from each leaf: ``j`` straight legs
     (``0 <= j <= m``), then a holding pattern. ``legs`` is ``(clearance, crosses gate)`` of
     the ``m`` straight legs ``(..., m)`` (None for m = 0); ``loops`` ``(..., m + 1)`` the
@@ -525,13 +577,17 @@ def _backup_value_numpy(legs, loops):
     and a loop; what is left of a loop is the same loop), which is what makes the shield's
     safe set invariant. Straight legs that cross the gate need no loop after them.
     """
-    xp = np
     if legs is None:
         return loops[..., 0]
     clear, through_gate = legs
     gate_by = xp.cumsum(through_gate.astype(np.int32), axis=-1) > 0  # gate crossed by leg i
     leg = xp.where(gate_by & ~through_gate, np.inf, clear)  # legs after the gate do not count
-    prefix = np.minimum.accumulate(leg, axis=-1)
+    if xp is np:
+        prefix = np.minimum.accumulate(leg, axis=-1)
+    else:
+        import jax
+
+        prefix = jax.lax.cummin(leg, axis=leg.ndim - 1)
     inf = xp.full(prefix[..., :1].shape, np.inf, dtype=prefix.dtype)
     prefix = xp.concatenate([inf, prefix], axis=-1)  # clearance of the first j legs
     done = xp.concatenate([xp.zeros_like(gate_by[..., :1]), gate_by], axis=-1)
@@ -605,6 +661,7 @@ def clearance(
     heading_rad,
     obstacles_ned,
     radii_m,
+    drift_ned_mps=None,
 ):
     """The k-step clearance of every action, metres: ``(..., A)`` float32.
 
@@ -615,9 +672,13 @@ def clearance(
 
     ``pos_ned`` ``(..., 2)`` estimated position, NED metres; ``heading_rad`` ``(...)``;
     ``obstacles_ned`` ``(..., N, 2)``; ``radii_m`` ``(..., N)`` true radii (the safety radius
-    is added here).
+    is added here). ``drift_ned_mps`` ``(..., 2)`` (every public function takes it): the
+    estimated drift velocity (a current; the state estimator's), which the shield's
+    kinematics then add to every step; None: calm water.
     """
-    tree, _ = _evaluate(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
+    tree, _ = _evaluate(
+        config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m, None, drift_ned_mps
+    )
     return tree.value(tree.k)
 
 
@@ -629,10 +690,13 @@ def safe_mask(
     obstacles_ned,
     radii_m,
     margin_m=None,
+    drift_ned_mps=None,
 ):
     """Which actions are safe: ``(..., A)`` bool, k-step clearance > ``margin_m`` (default
     ``shield_cfg.margin_m``; may be a traced ``()`` or ``(...)`` array). May be all False."""
-    value = clearance(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
+    value = clearance(
+        config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m, drift_ned_mps
+    )
     return value > _margin(shield_cfg, margin_m, namespace(value, margin_m))
 
 
@@ -644,12 +708,15 @@ def action_mask(
     obstacles_ned,
     radii_m,
     margin_m=None,
+    drift_ned_mps=None,
 ):
     """The actions a masked policy may choose, never empty: the safe ones, or, where none
     is safe, only the least-unsafe one (the fallback of :func:`filter_action`). Returns
     ``(allowed (..., A) bool, any_safe (...) bool)``; pass ``allowed`` to
     :func:`mask_logits` and the ``masked_*`` helpers."""
-    tree, _ = _evaluate(config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m)
+    tree, _ = _evaluate(
+        config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m, None, drift_ned_mps
+    )
     xp = namespace(tree.value(tree.k), margin_m)
     m = _margin(shield_cfg, margin_m, xp)
     safe = tree.value(tree.k) > m
@@ -667,6 +734,7 @@ def filter_action(
     obstacles_ned,
     radii_m,
     margin_m=None,
+    drift_ned_mps=None,
 ):
     """Shield one proposed action (or a batch). Returns ``(action, intervened, any_safe)``.
 
@@ -688,13 +756,14 @@ def filter_action(
         a = np.asarray(action)
         if not np.issubdtype(a.dtype, np.integer) or np.any((a < 0) | (a >= n)):
             raise ValueError(f"action must be integer indices in 0..{n - 1}, got {action!r}")
-        if a.ndim == 0 and namespace(pos_ned, heading_rad, obstacles_ned, radii_m) is np:
+        geo = (pos_ned, heading_rad, obstacles_ned, radii_m, drift_ned_mps)
+        if a.ndim == 0 and namespace(*geo) is np:
             # One vehicle in NumPy (the vehicle loop): the proposal's own subtree first, a
             # seventh of the work; when it is safe there is nothing to choose.
-            sub, _ = _evaluate(*args, first_action=int(a))
+            sub, _ = _evaluate(*args, first_action=int(a), drift_ned_mps=drift_ned_mps)
             if bool(np.all(sub.value(sub.k) > _margin(shield_cfg, margin_m, np))):
                 return np.int32(a), np.False_, np.True_
-    tree, end = _evaluate(*args)
+    tree, end = _evaluate(*args, drift_ned_mps=drift_ned_mps)
     xp = namespace(tree.value(tree.k), action, margin_m)
     m = _margin(shield_cfg, margin_m, xp)
     safe = tree.value(tree.k) > m

@@ -15,10 +15,11 @@ from jaxrov import disturbance, estimator, task
 from jaxrov.deploy import estimate as dest
 from jaxrov.deploy import link as deploy_link
 from jaxrov.deploy.loop import read_log
-from jaxrov.deploy.mission import MissionError, mission_from_dict
+from jaxrov.deploy.mission import MissionError, check_policy_compatible, mission_from_dict
 from jaxrov.deploy.report import main as report_main
 from jaxrov.deploy.report import read_truth, summarise
 from jaxrov.deploy.safety import ExitCode, SafetyLimits, SafetyMonitor
+from jaxrov.deploy.shielding import make_filter
 from jaxrov.deploy.sim import SimParams, SimulatedSub, simulated_run
 from jaxrov.export import NumpyPolicy
 from jaxrov.imitation import save_constant_policy
@@ -131,6 +132,10 @@ def test_vehicle_estimator_is_jaxrov_estimator_once_per_decision():
     pos1, _, std1, _ = ve.current(15.0)
     assert pos1[0] - pos[0] == pytest.approx(0.5 + float(ref.drift_ned_mps[0]), abs=1e-4)
     assert std1 > std
+    # the drift the shield is given is the filter's (a copy); passthrough has none
+    np.testing.assert_array_equal(ve.drift(), np.asarray(ref.drift_ned_mps, np.float64))
+    assert ve.drift() is not ve.drift()
+    assert dest.VehicleEstimator(None, 2.0).drift() is None
 
 
 def test_restart_after_max_rejects_and_no_fix_steps():
@@ -397,7 +402,11 @@ def test_moderate_rough_harbour_demo_policy_reaches_the_gate(demo_policy, tmp_pa
     )
     p = SimParams(start_ned=(1.0, 6.0, 1.0), harbour=h, seed=0)
     log = tmp_path / "m.jsonl"
-    r, sim, runner = simulated_run(m, demo_policy, time_scale=SCALE, params=p, log_path=log)
+    config = check_policy_compatible(m, demo_policy)
+    shield_filter = make_filter(demo_policy, config, m)  # deploy.run's default: shield on
+    r, sim, runner = simulated_run(
+        m, demo_policy, time_scale=SCALE, params=p, log_path=log, action_filter=shield_filter
+    )
     track = np.array([t[1:3] for t in sim.track])
     true_gap = np.min(np.linalg.norm(track - m.obstacles[0], axis=1)) - m.radii[0]
     assert true_gap > 0.0  # never touched the obstacle, whatever the exit
@@ -408,6 +417,10 @@ def test_moderate_rough_harbour_demo_policy_reaches_the_gate(demo_policy, tmp_pa
     recs = read_log(log)
     dec = [x for x in recs if x["kind"] == "decision"]
     assert {x["fix_gate"] for x in dec} <= {"accepted", "rejected", "restart", "no-fix"}
+    # the shield planned with the filter's drift estimate (the 0.1 m/s current)
+    drifts = [x["drift_ned_mps"] for x in recs if x["kind"] == "shield"]
+    assert drifts and all(d is not None and len(d) == 2 for d in drifts)
+    assert max(math.hypot(*d) for d in drifts) > 0.02
 
 
 # ---- flags --------------------------------------------------------------------------

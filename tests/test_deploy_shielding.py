@@ -109,10 +109,6 @@ def test_run_flies_a_straight_policy_around_an_obstacle_with_the_shield(tmp_path
     assert (tmp_path / "on.png").stat().st_size > 0
 
 
-if __name__ == "__main__":
-    sys.exit(pytest.main([__file__, "-q"]))
-
-
 def test_margin_grows_with_the_estimate_sigma_and_its_age():
     """One rule (shield.margin_for): base + kappa * sigma + speed * latency, where latency is
     the estimate's age plus the decision's compute time; a proposal safe from an exact
@@ -146,3 +142,34 @@ def test_margin_grows_with_the_estimate_sigma_and_its_age():
     assert f(bad) is None  # not a number: stop and hold
     with pytest.raises(ValueError, match="speed_mps"):
         ShieldFilter(C, sh, obs, rad, speed_mps=-1.0)
+
+
+def test_filter_plans_with_the_estimates_drift_and_holds_on_a_bad_one(capsys):
+    import dataclasses
+
+    mid = np.asarray(C.workspace, np.float64).mean(axis=0)
+    obs = (mid + np.array([2.6, 1.3])).astype(np.float32)[None]
+    radii = np.array([0.6], np.float32)
+    geo = (mid.astype(np.float32), np.float32(0.0), obs, radii)
+    # A current setting the vehicle onto the obstacle: the calm-water answer and the
+    # drifting one differ, and the filter flies the drifting one.
+    drift = np.array([0.0, 0.3])
+    calm = shield.safe_mask(C, shield.ShieldConfig(), *geo)
+    drifting = shield.safe_mask(C, shield.ShieldConfig(), *geo, None, drift.astype(np.float32))
+    assert not np.array_equal(calm, drifting)
+    f, recs = _filter(obs, radii)
+    for a in range(C.num_actions):
+        d = dataclasses.replace(_decision(mid, 0.0, a), drift_ned_mps=drift)
+        want, _, any_safe = shield.filter_action(
+            C, shield.ShieldConfig(), np.int64(a), *geo, None, drift.astype(np.float32)
+        )
+        assert f(d) == (int(want) if any_safe else None)
+        assert recs[-1]["drift_ned_mps"] == [0.0, 0.3]
+    d = dataclasses.replace(_decision(mid, 0.0, STRAIGHT), drift_ned_mps=np.array([np.nan, 0]))
+    assert f(d) is None
+    assert "drift is not a finite" in capsys.readouterr().err
+    assert recs[-1]["action"] is None
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))

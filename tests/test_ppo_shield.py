@@ -187,9 +187,9 @@ def test_shielded_env_plans_from_what_the_observation_was_built_from():
             obs_p, st_p, *_ = pstep(k, st_p, a, params)
             ends += int(term | trunc)
         assert ends > 0  # the auto-reset was exercised
-        pos, heading, std = env.shield_view(st, params)
+        pos, heading, std, drift = env.shield_view(st, params)
         np.testing.assert_array_equal(np.asarray(pos), np.asarray(st.obs_pos_ned))
-        assert float(std) == 0.5
+        assert float(std) == 0.5 and drift is None  # no estimator here: a calm-water shield
         want, _ = shield.action_mask(
             cfg, sh, pos, heading, st.obstacles_ned, st.obstacle_radii_m, 0.05 + 2.0 * 0.5
         )
@@ -209,9 +209,9 @@ def test_shielded_env_plans_from_what_the_observation_was_built_from():
     env = env_mod.ShieldedCorridorEnv(env_mod.CorridorConfig(), pool_size=0, shield=sh)
     _, st = env.reset(jax.random.PRNGKey(0), env.default_params)
     assert type(st) is env_mod.EnvState
-    pos, _, std = env.shield_view(st, env.default_params)
+    pos, _, std, drift = env.shield_view(st, env.default_params)
     np.testing.assert_array_equal(np.asarray(pos), np.asarray(st.pos_ned))
-    assert float(std) == 0.0
+    assert float(std) == 0.0 and drift is None
 
 
 def test_shielded_env_plans_from_the_estimate_in_the_randomised_world():
@@ -222,6 +222,7 @@ def test_shielded_env_plans_from_the_estimate_in_the_randomised_world():
     sh = shield.ShieldConfig(lookahead_steps=0)
     env = env_mod.ShieldedCorridorEnv(cfg, pool_size=0, shield=sh)
     dist = D.sweep_value(D.from_config(cfg), "position_noise_std_m", 0.5)
+    dist = D.sweep_value(dist, "current_max_mps", 0.2)
     params = env.with_disturbance(env.default_params, dist, E.EstimatorParams())
     layouts = env.layouts(0, 6, params)
     _, state = jax.vmap(env.reset_to_layout, (0, None))(layouts, params)
@@ -233,9 +234,16 @@ def test_shielded_env_plans_from_the_estimate_in_the_randomised_world():
     pos, heading, std, _ = E.estimate(state.estimate, params.estimator)
     assert float(jnp.min(std)) > 0.0
     assert float(jnp.max(jnp.abs(pos - state.pos_ned))) > 0.0  # the estimate is not the truth
+    drift = state.estimate.drift_ned_mps  # the filter's estimate of the current
+    assert float(jnp.min(jnp.linalg.norm(drift, axis=-1))) > 0.0
     want, _ = shield.action_mask(
         cfg, sh, pos, heading, state.obstacles_ned, state.obstacle_radii_m,
-        sh.margin_m + sh.uncertainty_gain * std,
+        sh.margin_m + sh.uncertainty_gain * std, drift,
     )  # fmt: skip
     got = jax.vmap(env.action_mask, (0, None))(state, params)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    calm, _ = shield.action_mask(
+        cfg, sh, pos, heading, state.obstacles_ned, state.obstacle_radii_m,
+        sh.margin_m + sh.uncertainty_gain * std,
+    )  # fmt: skip
+    assert not np.array_equal(np.asarray(calm), np.asarray(want))  # the drift matters

@@ -77,13 +77,17 @@ def _step_bf(a, b, obs, rad_inf, config):
     return (c if through else min(c, _walls_bf(b, config))), through
 
 
-def _move_bf(p, h, dtheta, config):
+def _move_bf(p, h, dtheta, config, drift=(0.0, 0.0)):
     h = h + dtheta
-    return p + config.step_length_m * np.array([np.cos(h), np.sin(h)]), h
+    step = config.step_length_m * np.array([np.cos(h), np.sin(h)])
+    return p + step + config.decision_period_s * np.asarray(drift, np.float64), h
 
 
-def _loop_bf(p, h, obs, rad_inf, config):
+def _loop_bf(p, h, obs, rad_inf, config, drift=(0.0, 0.0)):
+    """The better holding pattern's disc: the calm loop's circumscribed disc, moved by half
+    the loop's drift and grown by it (a drifting loop's corner i is shifted by i D)."""
     best = -np.inf
+    half = 4.0 * config.decision_period_s * np.asarray(drift, np.float64)  # 8 steps / 2
     for turn in (-np.pi / 4, np.pi / 4):
         q, hh, corners = p, h, []
         for _ in range(8):
@@ -92,6 +96,7 @@ def _loop_bf(p, h, obs, rad_inf, config):
         corners = np.array(corners)
         c = corners.mean(0)
         r = np.max(np.linalg.norm(corners - c, axis=-1))
+        c, r = c + half, r + np.linalg.norm(half)
         disc = (
             min(
                 min(np.linalg.norm(c - o) - ri for o, ri in zip(obs, rad_inf, strict=True)),
@@ -103,12 +108,12 @@ def _loop_bf(p, h, obs, rad_inf, config):
     return best
 
 
-def _backup_bf(p, h, obs, rad_inf, config, m_max):
+def _backup_bf(p, h, obs, rad_inf, config, m_max, drift=(0.0, 0.0)):
     best = -np.inf
     for m in range(m_max + 1):
         q, worst, done = p, np.inf, False
         for _ in range(m):
-            q2, _ = _move_bf(q, h, 0.0, config)
+            q2, _ = _move_bf(q, h, 0.0, config, drift)
             c, through = _step_bf(q, q2, obs, rad_inf, config)
             worst = min(worst, c)
             q = q2
@@ -116,13 +121,14 @@ def _backup_bf(p, h, obs, rad_inf, config, m_max):
                 done = True
                 break
         if not done:
-            worst = min(worst, _loop_bf(q, h, obs, rad_inf, config))
+            worst = min(worst, _loop_bf(q, h, obs, rad_inf, config, drift))
         best = max(best, worst)
     return best
 
 
-def brute_force_clearance(config, sh, pos, heading, obs, rad):
-    """k-step clearance per first action by enumerating all A**(k+1) action sequences."""
+def brute_force_clearance(config, sh, pos, heading, obs, rad, drift=(0.0, 0.0)):
+    """k-step clearance per first action by enumerating all A**(k+1) action sequences,
+    every step drifting by ``decision_period_s * drift``."""
     angles = np.asarray(config.action_angles_rad, np.float64)
     rad_inf = np.asarray(rad, np.float64) + config.safety_radius_m
     obs = np.asarray(obs, np.float64)
@@ -130,7 +136,7 @@ def brute_force_clearance(config, sh, pos, heading, obs, rad):
     for seq in itertools.product(range(len(angles)), repeat=sh.lookahead_steps + 1):
         p, h, worst, done = np.asarray(pos, np.float64), float(heading), np.inf, False
         for a in seq:
-            p2, h = _move_bf(p, h, angles[a], config)
+            p2, h = _move_bf(p, h, angles[a], config, drift)
             c, through = _step_bf(p, p2, obs, rad_inf, config)
             worst = min(worst, c)
             p = p2
@@ -138,7 +144,8 @@ def brute_force_clearance(config, sh, pos, heading, obs, rad):
                 done = True
                 break
         if not done and sh.hold_pattern:
-            worst = min(worst, _backup_bf(p, h, obs, rad_inf, config, sh.hold_straight_steps))
+            m = sh.hold_straight_steps
+            worst = min(worst, _backup_bf(p, h, obs, rad_inf, config, m, drift))
         out[seq[0]] = max(out[seq[0]], worst)
     return out
 
@@ -170,6 +177,93 @@ def test_lookahead_matches_brute_force_enumeration(sh):
         n_safe += int(mask.sum())
         n_unsafe += int((~mask).sum())
     assert n_safe > 0 and n_unsafe > 0  # the states exercise both answers
+
+
+def _drift(rng, n=None, top=0.3):
+    """Random drift velocities up to ``top`` m/s, float32 ``(2,)`` (or ``(n, 2)``)."""
+    speed, ang = rng.uniform(0.05, top, n), rng.uniform(-np.pi, np.pi, n)
+    return np.stack([speed * np.cos(ang), speed * np.sin(ang)], -1).astype(np.float32)
+
+
+@pytest.mark.parametrize(
+    "sh",
+    [
+        shield.ShieldConfig(lookahead_steps=1, hold_pattern=False),
+        shield.ShieldConfig(lookahead_steps=0, hold_straight_steps=3),
+        shield.ShieldConfig(lookahead_steps=1, hold_straight_steps=2),
+    ],
+    ids=lambda s: f"k{s.lookahead_steps}-hold{int(s.hold_pattern)}-m{s.hold_straight_steps}",
+)
+def test_drifting_lookahead_matches_brute_force_enumeration(sh):
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        p, h, o, r = _random_state(rng)
+        d = _drift(rng)
+        want = brute_force_clearance(CFG, sh, p, h, o, r, d)
+        got = shield.clearance(CFG, sh, p, h, o, r, d)
+        fin = np.isfinite(want)
+        np.testing.assert_array_equal(np.isfinite(got), fin)
+        np.testing.assert_allclose(got[fin], want[fin], atol=2e-4)
+        calm = shield.clearance(CFG, sh, p, h, o, r)
+        assert not np.allclose(got, calm)  # the drift changes the answer
+
+
+def test_drifting_loop_disc_covers_the_drifting_loop():
+    """The disc the shield tests for a drifting holding pattern holds every corner of the
+    loop flown with the drift (so every leg: a disc is convex)."""
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        d = _drift(rng, top=0.5).astype(np.float64)
+        p, h = rng.uniform(0, 20, 2), rng.uniform(-np.pi, np.pi)
+        half = 4.0 * CFG.decision_period_s * d
+        for turn in (-np.pi / 4, np.pi / 4):
+            q, hh, calm, drifting = p, h, [], [p]
+            for _ in range(8):
+                q, hh = _move_bf(q, hh, turn, CFG)
+                calm.append(q)
+            c = np.mean(calm[1:], axis=0)
+            r = np.max(np.linalg.norm(np.array(calm[1:]) - c, axis=-1))
+            q, hh = p, h
+            for _ in range(8):
+                q, hh = _move_bf(q, hh, turn, CFG, d)
+                drifting.append(q)
+            dist = np.linalg.norm(np.array(drifting) - (c + half), axis=-1)
+            assert np.all(dist <= r + np.linalg.norm(half) + 1e-9)
+
+
+def test_drift_zero_is_calm_water_and_bad_drift_is_refused():
+    p, h, o, r = _states(16)
+    zero = np.zeros_like(p)
+    np.testing.assert_array_equal(
+        shield.clearance(CFG, SH, p, h, o, r, zero), shield.clearance(CFG, SH, p, h, o, r)
+    )
+    with pytest.raises(ValueError, match="drift_ned_mps must have pos_ned's shape"):
+        shield.safe_mask(CFG, SH, p, h, o, r, None, zero[:, :1])
+    with pytest.raises(ValueError, match="drift_ned_mps must be finite"):
+        shield.filter_action(CFG, SH, 3, p[0], h[0], o[0], r[0], None, np.array([np.nan, 0.0]))
+
+
+def test_drifting_shield_numpy_jax_parity_and_the_true_drifting_step_stays_clear():
+    """With the drift known exactly (the estimate exact), every safe action's step, flown
+    in the true world with that current, neither collides nor leaves the area; JAX (the
+    segment form it uses with a drift) agrees with NumPy."""
+    sh = shield.ShieldConfig(lookahead_steps=1, hold_straight_steps=2)
+    p, h, o, r = _states(64, seed=5)
+    d = _drift(np.random.default_rng(5), 64)
+    v_np = shield.clearance(CFG, sh, p, h, o, r, d)
+    v_jx = np.asarray(
+        jax.jit(lambda *a: shield.clearance(CFG, sh, *a))(*map(jnp.asarray, (p, h, o, r, d)))
+    )
+    fin = np.isfinite(v_np)
+    np.testing.assert_array_equal(np.isfinite(v_jx), fin)
+    np.testing.assert_allclose(v_jx[fin], v_np[fin], atol=1e-5)
+    safe, n_safe = v_np > sh.margin_m, 0
+    for i, a in zip(*np.nonzero(safe), strict=True):
+        p2, _ = task.move(CFG, p[i], h[i], CFG.action_angles_rad[a], d[i])
+        out = task.classify(CFG, p[i], np.asarray(p2, np.float32), o[i], r[i])
+        assert int(out) not in (COLLISION, OUT_OF_AREA)
+        n_safe += 1
+    assert n_safe > 50 and (~safe).sum() > 10
 
 
 def test_gate_crossing_is_safe_and_beside_the_gate_is_not():

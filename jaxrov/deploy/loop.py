@@ -115,6 +115,8 @@ class Decision:
     #: seconds from the estimate's time to the decision (passthrough: the fix's age; the
     #: filter's estimate is propagated to the decision: 0)
     estimate_age_s: float = 0.0
+    #: the filter's drift-velocity estimate (2,) NED m/s, for the shield (None: passthrough)
+    drift_ned_mps: np.ndarray | None = None
 
 
 def decide(
@@ -744,7 +746,9 @@ class MissionRunner:
             age = 0.0
             if est.passthrough and self._fix_t is not None:
                 age = max(0.0, float(t) - self._fix_t)
-            d = dataclasses.replace(d, pos_std_m=float(pos_std), estimate_age_s=age)
+            d = dataclasses.replace(
+                d, pos_std_m=float(pos_std), estimate_age_s=age, drift_ned_mps=est.drift()
+            )
             action = self.action_filter(d)
             filtered = (
                 "kept"

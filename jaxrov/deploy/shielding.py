@@ -22,11 +22,18 @@ seconds between the estimate and the command: the estimate's age (passthrough: s
 fix arrived; the filter's estimate is propagated to the decision) plus the decision's own
 compute time (observation + policy, then this filter's), flown at the mission's speed.
 
+**The drift.** With a state estimator the decision carries its drift-velocity estimate
+(``drift_ned_mps``, the current as the filter sees it), and the shield's kinematics add it
+to every step (:func:`jaxrov.shield.clearance`), as in the randomised simulation; in
+passthrough there is none and the shield plans in calm water. A drift that is not a finite
+pair of numbers stops and holds, like a bad sigma.
+
 Every decision writes one ``shield`` record to the mission log (``policy_action``,
 ``action`` (the shield's; null = stop and hold), ``intervened``, ``any_safe``,
 ``shield_mask`` (the safe actions, (A,) bool; computed only when the proposal was unsafe,
 null otherwise, to keep a safe decision at the proposal's subtree), ``margin_m`` (the
-margin used), ``base_margin_m``, ``pos_std_m``, ``latency_s``, ``compute_us``);
+margin used), ``base_margin_m``, ``pos_std_m``, ``drift_ned_mps`` (null in calm water),
+``latency_s``, ``compute_us``);
 :mod:`jaxrov.deploy.report` counts and plots them.
 """
 
@@ -122,15 +129,23 @@ class ShieldFilter:
             self._say("shield: the estimate's sigma or age is not a finite number: stop and hold")
             self._write(decision, None, False, False, None, t0)
             return None
+        drift = getattr(decision, "drift_ned_mps", None)
+        if drift is not None:
+            drift = np.asarray(drift, np.float64).reshape(-1)
+            if drift.shape != (2,) or not np.all(np.isfinite(drift)):
+                self._say("shield: the estimate's drift is not a finite NED pair: stop and hold")
+                self._write(decision, None, False, False, None, t0)
+                return None
+            drift = drift.astype(np.float32)
         pos = np.asarray(decision.pos_ned, np.float32)[:2]
         args = (self.config, self.shield_cfg)
         geo = (pos, np.float32(decision.heading_rad), self.obstacles, self.radii)
         action, intervened, any_safe = shield.filter_action(
-            *args, np.int64(decision.action), *geo, margin
+            *args, np.int64(decision.action), *geo, margin, drift
         )
         mask = None
         if intervened or not any_safe:
-            mask = shield.safe_mask(*args, *geo, margin)
+            mask = shield.safe_mask(*args, *geo, margin, drift)
         if not any_safe:
             self.no_safe += 1
             self._say(
@@ -161,9 +176,17 @@ class ShieldFilter:
             margin_m=self.last_margin,
             base_margin_m=self.margin,
             pos_std_m=float(getattr(d, "pos_std_m", 0.0) or 0.0),
+            drift_ned_mps=_drift_record(getattr(d, "drift_ned_mps", None)),
             latency_s=self.last_latency,
             compute_us=(time.perf_counter() - t0) * 1e6,
         )
+
+
+def _drift_record(drift):
+    """A decision's drift for the log: a list of two floats, or None."""
+    if drift is None:
+        return None
+    return [float(v) for v in np.asarray(drift, np.float64).reshape(-1)]
 
 
 def make_filter(policy, config, mission, margin_m=None, shield_cfg=None) -> ShieldFilter:

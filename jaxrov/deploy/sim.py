@@ -800,6 +800,8 @@ def simulated_run(
         action_filter=action_filter,
         estimator=estimator,
     )
+    if hasattr(action_filter, "bind"):  # a ShieldFilter logs to the mission log (as run does)
+        action_filter.bind(log, runner.clock)
     worker = None
     if during is not None:
         worker = threading.Thread(target=during, args=(sim, runner), daemon=True)
