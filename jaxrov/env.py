@@ -798,12 +798,17 @@ class ShieldedCorridorEnv(CorridorEnv):
         The config-knob world has no estimator: its shield models calm water (drift None),
         as it always has.
         """
+        from jaxrov import shield as shield_mod
+
         if params.disturbance is not None:
             if params.observe_truth:
                 return state.pos_ned, state.heading_rad, jnp.float32(0.0), state.current_ned_mps
             est_p = E.passthrough_params() if params.estimator is None else params.estimator
             pos, heading, pos_std, _ = E.estimate(state.estimate, est_p)
-            return pos, heading, pos_std, state.estimate.drift_ned_mps
+            drift = shield_mod.drift_for(
+                state.estimate.drift_ned_mps, jnp.sqrt(state.estimate.p_vv)
+            )
+            return pos, heading, pos_std, drift
         if self._knob_noise(params):
             sigma = jnp.float32(params.config.position_noise_std_m)
             return state.obs_pos_ned, state.heading_rad, sigma, None

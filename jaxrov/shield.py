@@ -180,6 +180,22 @@ def margin_for(shield_cfg: ShieldConfig, pos_std_m=None, latency_m=None, margin_
     return out
 
 
+def drift_for(drift_ned_mps, drift_std_mps, gain: float = 2.0):
+    """The drift a shield planning from an estimate models, NED m/s ``(..., 2)``: the
+    estimate shrunk towards calm water by ``gain`` of its 1-sigma uncertainty per axis,
+    ``d * max(0, 1 - gain * sigma / |d|)`` (a soft threshold). A drift the filter cannot tell
+    from zero is planned as zero, so fix noise does not become a phantom current; a current it
+    has locked on to is modelled almost whole. NumPy or traced arrays; None gives None."""
+    if drift_ned_mps is None:
+        return None
+    xp = namespace(drift_ned_mps, drift_std_mps)
+    d = xp.asarray(drift_ned_mps, dtype=np.float32)
+    speed = xp.sqrt(xp.sum(d * d, axis=-1, keepdims=True))
+    std = xp.asarray(drift_std_mps, dtype=np.float32)[..., None]
+    scale = xp.maximum(1.0 - gain * std / xp.maximum(speed, 1e-9), 0.0)
+    return (d * scale).astype(np.float32)
+
+
 # ---- geometry of one step --------------------------------------------------------------
 @functools.lru_cache(maxsize=64)
 def _walls(config: CorridorConfig):
@@ -504,11 +520,13 @@ def _evaluate_segments(config, p, h, obs, rad, lead, angles, k, m, hold, first_a
 
     With a ``drift`` ``(..., 2)`` (m/s) every step also drifts by ``D = decision_period_s *
     drift``: the tree's steps and the backups' straight legs exactly (:func:`jaxrov.task.move`
-    with the drift as its current), and each holding pattern by a disc that covers the whole
-    drifting loop of ``n`` steps (corner ``i`` is the calm corner shifted by ``i D``, so the
-    disc centred ``n D / 2`` further, its radius grown by ``n |D| / 2``, holds every corner and
-    so every leg). A drifting loop does not close, so the certificate then covers the
-    look-ahead and one loop, not forever (module docstring)."""
+    with the drift as its current), and each holding pattern through the capsule its calm
+    disc sweeps over the ``n`` steps of one loop (corner ``i`` is the calm corner shifted by
+    ``i D``, within the disc's radius of the centre moved ``i D``; so every corner, and every
+    leg, lies within that radius of the segment from the centre to the centre moved ``n D``).
+    Obstacles are tested against that segment, the walls (affine: their least distance is at
+    an end) at its two ends. A drifting loop does not close, so the certificate then covers
+    the look-ahead and one loop, not forever (module docstring)."""
     f32 = np.float32
     # 1. Lay out the segments: the tree, one more action axis per level ...
     starts, ends, p, h = _tree_segments(config, p, h, angles, k, first_action, xp, drift)
@@ -529,12 +547,11 @@ def _evaluate_segments(config, p, h, obs, rad, lead, angles, k, m, hold, first_a
         ch, sh = xp.cos(h)[..., None, None], xp.sin(h)[..., None, None]  # (..., 1, 1)
         cn = origins[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., m + 1, 2)
         ce = origins[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
-        if drift is not None:
-            half = f32(0.5 * _hold_steps(config) * config.decision_period_s)
-            shift = xp.reshape(drift, leaf_lead + (1, 1, 2)) * half  # n D / 2
-            cn, ce = cn + shift[..., 0], ce + shift[..., 1]
-            disc_radius = disc_radius + xp.sqrt(xp.sum(shift * shift, axis=-1))
         centres = xp.stack([cn, ce], axis=-1)  # (..., m + 1, 2, 2)
+        swept = centres  # where the loop's disc has drifted by its end
+        if drift is not None:
+            loop_s = f32(_hold_steps(config) * config.decision_period_s)
+            swept = centres + xp.reshape(drift, leaf_lead + (1, 1, 2)) * loop_s  # + n D
 
     # 2. The geometry, once.
     def flat(x):
@@ -547,9 +564,12 @@ def _evaluate_segments(config, p, h, obs, rad, lead, angles, k, m, hold, first_a
     through = grid.segments_intersect(seg_start, seg_end, gate[0], gate[1])
     if centres is not None:  # a disc's centre is a zero-length segment: one kernel call
         seg_start = xp.concatenate([seg_start, flat(centres)], axis=-2)
-        seg_end = xp.concatenate([seg_end, flat(centres)], axis=-2)
+        seg_end = xp.concatenate([seg_end, flat(swept)], axis=-2)
     obs_clear = grid.segment_circle_clearance(seg_start, seg_end, obs, rad)  # (..., S [+ C])
     walls = wall_clearance(config, seg_end)
+    if drift is not None and centres is not None:  # a drifting loop: walls at both ends
+        loop_walls = wall_clearance(config, flat(centres))
+        walls = xp.concatenate([walls[..., :n_seg], xp.minimum(walls[..., n_seg:], loop_walls)], -1)
     step = xp.minimum(obs_clear[..., :n_seg], xp.where(through, np.inf, walls[..., :n_seg]))
 
     # 3. Back to the tree's shapes.

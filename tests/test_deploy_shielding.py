@@ -148,27 +148,32 @@ def test_filter_plans_with_the_estimates_drift_and_holds_on_a_bad_one(capsys):
     import dataclasses
 
     mid = np.asarray(C.workspace, np.float64).mean(axis=0)
-    obs = (mid + np.array([2.6, 1.3])).astype(np.float32)[None]
+    obs = (mid + np.array([2.0, 1.0])).astype(np.float32)[None]
     radii = np.array([0.6], np.float32)
     geo = (mid.astype(np.float32), np.float32(0.0), obs, radii)
     # A current setting the vehicle onto the obstacle: the calm-water answer and the
     # drifting one differ, and the filter flies the drifting one.
-    drift = np.array([0.0, 0.3])
+    drift, std = np.array([0.0, 0.3]), 0.05  # planned as 0.3 - 2 sigma = 0.2 m/s east
+    planned = shield.drift_for(drift.astype(np.float32), np.float32(std))
+    np.testing.assert_allclose(planned, [0.0, 0.2], atol=1e-6)
     calm = shield.safe_mask(C, shield.ShieldConfig(), *geo)
-    drifting = shield.safe_mask(C, shield.ShieldConfig(), *geo, None, drift.astype(np.float32))
+    drifting = shield.safe_mask(C, shield.ShieldConfig(), *geo, None, planned)
     assert not np.array_equal(calm, drifting)
     f, recs = _filter(obs, radii)
     for a in range(C.num_actions):
-        d = dataclasses.replace(_decision(mid, 0.0, a), drift_ned_mps=drift)
+        d = dataclasses.replace(_decision(mid, 0.0, a), drift_ned_mps=drift, drift_std_mps=std)
         want, _, any_safe = shield.filter_action(
-            C, shield.ShieldConfig(), np.int64(a), *geo, None, drift.astype(np.float32)
+            C, shield.ShieldConfig(), np.int64(a), *geo, None, planned
         )
         assert f(d) == (int(want) if any_safe else None)
-        assert recs[-1]["drift_ned_mps"] == [0.0, 0.3]
-    d = dataclasses.replace(_decision(mid, 0.0, STRAIGHT), drift_ned_mps=np.array([np.nan, 0]))
-    assert f(d) is None
-    assert "drift is not a finite" in capsys.readouterr().err
-    assert recs[-1]["action"] is None
+        assert recs[-1]["drift_ned_mps"] == pytest.approx([0.0, 0.2], abs=1e-6)
+    for bad, word in (
+        ({"drift_ned_mps": np.array([np.nan, 0])}, "drift is not a finite"),
+        ({"drift_ned_mps": drift, "drift_std_mps": -1.0}, "drift's sigma is not"),
+    ):
+        assert f(dataclasses.replace(_decision(mid, 0.0, STRAIGHT), **bad)) is None
+        assert word in capsys.readouterr().err
+        assert recs[-1]["action"] is None and recs[-1]["drift_ned_mps"] is None
 
 
 if __name__ == "__main__":

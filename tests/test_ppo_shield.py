@@ -222,20 +222,21 @@ def test_shielded_env_plans_from_the_estimate_in_the_randomised_world():
     sh = shield.ShieldConfig(lookahead_steps=0)
     env = env_mod.ShieldedCorridorEnv(cfg, pool_size=0, shield=sh)
     dist = D.sweep_value(D.from_config(cfg), "position_noise_std_m", 0.5)
-    dist = D.sweep_value(dist, "current_max_mps", 0.2)
+    dist = D.sweep_value(dist, "current_max_mps", 0.3)
     params = env.with_disturbance(env.default_params, dist, E.EstimatorParams())
     layouts = env.layouts(0, 6, params)
     _, state = jax.vmap(env.reset_to_layout, (0, None))(layouts, params)
     step = jax.jit(jax.vmap(env.step_env, (0, 0, 0, None)))
-    for i in range(3):
+    for i in range(8):  # long enough for the filter to lock on to some of the currents
         _, state, *_ = step(
             jax.random.split(jax.random.PRNGKey(i), 6), state, jnp.full(6, 3), params
         )
     pos, heading, std, _ = E.estimate(state.estimate, params.estimator)
     assert float(jnp.min(std)) > 0.0
     assert float(jnp.max(jnp.abs(pos - state.pos_ned))) > 0.0  # the estimate is not the truth
-    drift = state.estimate.drift_ned_mps  # the filter's estimate of the current
-    assert float(jnp.min(jnp.linalg.norm(drift, axis=-1))) > 0.0
+    # the filter's estimate of the current, shrunk by its uncertainty (shield.drift_for)
+    drift = shield.drift_for(state.estimate.drift_ned_mps, jnp.sqrt(state.estimate.p_vv))
+    assert float(jnp.max(jnp.linalg.norm(drift, axis=-1))) > 0.05
     want, _ = shield.action_mask(
         cfg, sh, pos, heading, state.obstacles_ned, state.obstacle_radii_m,
         sh.margin_m + sh.uncertainty_gain * std, drift,

@@ -84,10 +84,10 @@ def _move_bf(p, h, dtheta, config, drift=(0.0, 0.0)):
 
 
 def _loop_bf(p, h, obs, rad_inf, config, drift=(0.0, 0.0)):
-    """The better holding pattern's disc: the calm loop's circumscribed disc, moved by half
-    the loop's drift and grown by it (a drifting loop's corner i is shifted by i D)."""
+    """The better holding pattern's disc: the calm loop's circumscribed disc, swept over the
+    loop's drift (a drifting loop's corner i is shifted by i D): a capsule."""
     best = -np.inf
-    half = 4.0 * config.decision_period_s * np.asarray(drift, np.float64)  # 8 steps / 2
+    sweep = 8.0 * config.decision_period_s * np.asarray(drift, np.float64)  # 8 steps
     for turn in (-np.pi / 4, np.pi / 4):
         q, hh, corners = p, h, []
         for _ in range(8):
@@ -96,11 +96,11 @@ def _loop_bf(p, h, obs, rad_inf, config, drift=(0.0, 0.0)):
         corners = np.array(corners)
         c = corners.mean(0)
         r = np.max(np.linalg.norm(corners - c, axis=-1))
-        c, r = c + half, r + np.linalg.norm(half)
         disc = (
             min(
-                min(np.linalg.norm(c - o) - ri for o, ri in zip(obs, rad_inf, strict=True)),
+                _seg_clear(c, c + sweep, obs, rad_inf + r) + r,
                 _walls_bf(c, config),
+                _walls_bf(c + sweep, config),
             )
             - r
         )
@@ -208,27 +208,29 @@ def test_drifting_lookahead_matches_brute_force_enumeration(sh):
         assert not np.allclose(got, calm)  # the drift changes the answer
 
 
-def test_drifting_loop_disc_covers_the_drifting_loop():
-    """The disc the shield tests for a drifting holding pattern holds every corner of the
-    loop flown with the drift (so every leg: a disc is convex)."""
+def test_drifting_loop_capsule_covers_the_drifting_loop():
+    """The capsule the shield tests for a drifting holding pattern (the calm loop's disc swept
+    over the loop's drift) holds every corner of the loop flown with the drift (so every leg:
+    a capsule is convex)."""
     rng = np.random.default_rng(4)
     for _ in range(50):
         d = _drift(rng, top=0.5).astype(np.float64)
         p, h = rng.uniform(0, 20, 2), rng.uniform(-np.pi, np.pi)
-        half = 4.0 * CFG.decision_period_s * d
+        sweep = 8.0 * CFG.decision_period_s * d
         for turn in (-np.pi / 4, np.pi / 4):
-            q, hh, calm, drifting = p, h, [], [p]
+            q, hh, calm = p, h, []
             for _ in range(8):
                 q, hh = _move_bf(q, hh, turn, CFG)
                 calm.append(q)
-            c = np.mean(calm[1:], axis=0)
-            r = np.max(np.linalg.norm(np.array(calm[1:]) - c, axis=-1))
-            q, hh = p, h
+            c = np.mean(calm, axis=0)
+            r = np.max(np.linalg.norm(np.array(calm) - c, axis=-1))
+            q, hh, drifting = p, h, [p]
             for _ in range(8):
                 q, hh = _move_bf(q, hh, turn, CFG, d)
                 drifting.append(q)
-            dist = np.linalg.norm(np.array(drifting) - (c + half), axis=-1)
-            assert np.all(dist <= r + np.linalg.norm(half) + 1e-9)
+            s = np.clip((np.array(drifting) - c) @ sweep / (sweep @ sweep), 0.0, 1.0)
+            dist = np.linalg.norm(np.array(drifting) - (c + s[:, None] * sweep), axis=-1)
+            assert np.all(dist <= r + 1e-9)
 
 
 def test_drift_zero_is_calm_water_and_bad_drift_is_refused():
@@ -652,3 +654,13 @@ def test_margin_rule_and_the_certified_fallback():
         assert int(a) == int(np.argmax(v)) and allowed.sum() == 1 and allowed[np.argmax(v)]
         seen += 1
     assert seen > 0
+
+
+def test_drift_for_shrinks_an_uncertain_drift_to_calm_water():
+    d = np.array([[0.3, 0.4], [0.03, 0.04], [0.0, 0.0]], np.float32)  # 0.5, 0.05, 0 m/s
+    got = shield.drift_for(d, np.float32(0.1), gain=2.0)
+    np.testing.assert_allclose(got[0], d[0] * (1 - 0.2 / 0.5), rtol=1e-6)  # locked on: kept
+    np.testing.assert_array_equal(got[1:], 0.0)  # within 2 sigma of zero: calm water
+    assert shield.drift_for(None, 0.1) is None
+    got_jx = jax.jit(shield.drift_for)(jnp.asarray(d), jnp.asarray([0.1, 0.1, 0.1]))
+    np.testing.assert_allclose(np.asarray(got_jx), got, atol=1e-7)

@@ -319,13 +319,15 @@ class VehicleEstimator:
         pos, h, std, hstd = estimator.estimate(self._predicted(t), self.params)
         return np.asarray(pos, np.float64), float(h), float(std), float(hstd)
 
-    def drift(self) -> np.ndarray | None:
-        """The filter's drift-velocity estimate ``(2,)`` NED m/s (the current, speed
-        mismatch), which the safety shield adds to its kinematics; None for passthrough (no
-        filter, no estimate: the shield then plans in calm water)."""
+    def drift(self) -> tuple[np.ndarray, float] | None:
+        """``(drift (2,) NED m/s, its 1-sigma per axis)``: the filter's drift-velocity
+        estimate (the current, speed mismatch), which the safety shield adds to its
+        kinematics (:func:`jaxrov.shield.drift_for`); None for passthrough (no filter, no
+        estimate: the shield then plans in calm water)."""
         if self.passthrough or self.state is None:
             return None
-        return np.asarray(self.state.drift_ned_mps, np.float64).copy()
+        d = np.asarray(self.state.drift_ned_mps, np.float64).copy()
+        return d, float(np.sqrt(self.state.p_vv))
 
 
 __all__ = [

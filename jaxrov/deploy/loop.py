@@ -115,8 +115,10 @@ class Decision:
     #: seconds from the estimate's time to the decision (passthrough: the fix's age; the
     #: filter's estimate is propagated to the decision: 0)
     estimate_age_s: float = 0.0
-    #: the filter's drift-velocity estimate (2,) NED m/s, for the shield (None: passthrough)
+    #: the filter's drift-velocity estimate (2,) NED m/s and its 1-sigma per axis, for the
+    #: shield (None: passthrough)
     drift_ned_mps: np.ndarray | None = None
+    drift_std_mps: float = 0.0
 
 
 def decide(
@@ -746,8 +748,13 @@ class MissionRunner:
             age = 0.0
             if est.passthrough and self._fix_t is not None:
                 age = max(0.0, float(t) - self._fix_t)
+            drift, drift_std = est.drift() or (None, 0.0)
             d = dataclasses.replace(
-                d, pos_std_m=float(pos_std), estimate_age_s=age, drift_ned_mps=est.drift()
+                d,
+                pos_std_m=float(pos_std),
+                estimate_age_s=age,
+                drift_ned_mps=drift,
+                drift_std_mps=drift_std,
             )
             action = self.action_filter(d)
             filtered = (

@@ -23,16 +23,18 @@ fix arrived; the filter's estimate is propagated to the decision) plus the decis
 compute time (observation + policy, then this filter's), flown at the mission's speed.
 
 **The drift.** With a state estimator the decision carries its drift-velocity estimate
-(``drift_ned_mps``, the current as the filter sees it), and the shield's kinematics add it
-to every step (:func:`jaxrov.shield.clearance`), as in the randomised simulation; in
-passthrough there is none and the shield plans in calm water. A drift that is not a finite
-pair of numbers stops and holds, like a bad sigma.
+(``drift_ned_mps``, the current as the filter sees it, and its sigma ``drift_std_mps``); the
+shield's kinematics add it to every step, shrunk by its uncertainty
+(:func:`jaxrov.shield.drift_for`, as in the randomised simulation); in passthrough there is
+none and the shield plans in calm water. A drift that is not a finite pair of numbers, or a
+sigma that is not a finite number >= 0, stops and holds, like a bad position sigma.
 
 Every decision writes one ``shield`` record to the mission log (``policy_action``,
 ``action`` (the shield's; null = stop and hold), ``intervened``, ``any_safe``,
 ``shield_mask`` (the safe actions, (A,) bool; computed only when the proposal was unsafe,
 null otherwise, to keep a safe decision at the proposal's subtree), ``margin_m`` (the
-margin used), ``base_margin_m``, ``pos_std_m``, ``drift_ned_mps`` (null in calm water),
+margin used), ``base_margin_m``, ``pos_std_m``, ``drift_ned_mps`` (the drift planned with,
+after the shrinking; null in calm water),
 ``latency_s``, ``compute_us``);
 :mod:`jaxrov.deploy.report` counts and plots them.
 """
@@ -85,6 +87,7 @@ class ShieldFilter:
         self.speed_mps = float(speed_mps)
         self.last_margin = self.margin
         self.last_latency = None  # seconds, of the latest decision (None before the first)
+        self.last_drift = None  # NED m/s, the drift the latest decision was planned with
         self.log, self.clock = log, clock
         self.stderr = stderr
         self.decisions = self.interventions = self.no_safe = 0
@@ -119,6 +122,7 @@ class ShieldFilter:
     def __call__(self, decision) -> int | None:
         t0 = time.perf_counter()
         self.decisions += 1
+        self.last_drift = None
         if decision.pos_ned is None or decision.heading_rad is None:
             self._say("shield: the decision has no pose estimate: stop and hold")
             self._write(decision, None, False, False, None, t0)
@@ -132,11 +136,17 @@ class ShieldFilter:
         drift = getattr(decision, "drift_ned_mps", None)
         if drift is not None:
             drift = np.asarray(drift, np.float64).reshape(-1)
+            drift_std = float(getattr(decision, "drift_std_mps", 0.0) or 0.0)
             if drift.shape != (2,) or not np.all(np.isfinite(drift)):
                 self._say("shield: the estimate's drift is not a finite NED pair: stop and hold")
                 self._write(decision, None, False, False, None, t0)
                 return None
-            drift = drift.astype(np.float32)
+            if not (np.isfinite(drift_std) and drift_std >= 0.0):
+                self._say("shield: the drift's sigma is not a finite number >= 0: stop and hold")
+                self._write(decision, None, False, False, None, t0)
+                return None
+            drift = shield.drift_for(drift.astype(np.float32), np.float32(drift_std))
+        self.last_drift = drift
         pos = np.asarray(decision.pos_ned, np.float32)[:2]
         args = (self.config, self.shield_cfg)
         geo = (pos, np.float32(decision.heading_rad), self.obstacles, self.radii)
@@ -176,7 +186,7 @@ class ShieldFilter:
             margin_m=self.last_margin,
             base_margin_m=self.margin,
             pos_std_m=float(getattr(d, "pos_std_m", 0.0) or 0.0),
-            drift_ned_mps=_drift_record(getattr(d, "drift_ned_mps", None)),
+            drift_ned_mps=_drift_record(self.last_drift),
             latency_s=self.last_latency,
             compute_us=(time.perf_counter() - t0) * 1e6,
         )
