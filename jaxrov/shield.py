@@ -39,10 +39,19 @@ backup -- fewer straight steps, or the same closed loop) certifies some action a
 with an exact state estimate and the shield's kinematics, a shielded vehicle that starts
 with a safe action never collides and never leaves the area, whatever it proposes.
 
+**A current.** Given a drift velocity (``drift_ned_mps``, the state estimator's estimate,
+shrunk towards zero by its uncertainty: :func:`drift_for`), every step of the model drifts
+with it: the tree's steps and the backups' straight legs exactly, each holding pattern through
+the capsule its disc sweeps over one drifting loop. A drifting loop does not close, so the
+safe set is no longer invariant: the certificate covers the look-ahead and one loop. With the
+true current the vehicle stays clear far more often than with a calm-water model, not always
+(measured: README, "Robustness").
+
 **What it does not cover.** The model is the noiseless kinematics from the *estimated*
-state: heading noise, drift currents and position error are covered only by the margin
-(``margin_m`` is a per-call, possibly traced, value so it can grow with a state estimator's
-uncertainty). The episode's step limit is not modelled (a holding pattern can time out).
+state: heading noise and position error (and a drift the estimator has not yet seen) are
+covered only by the margin (``margin_m`` is a per-call, possibly traced, value so it can grow
+with a state estimator's uncertainty). The episode's step limit is not modelled (a holding
+pattern can time out).
 When no action is safe (only possible from a state the shield did not lead to, or under
 estimation error), the simulation takes the least-unsafe action -- the one clear for the
 most steps, then the largest clearance; the vehicle must stop and hold (``any_safe`` False).
