@@ -1,13 +1,15 @@
 """Per-decision cost of the safety shield in NumPy on one core (the vehicle's budget).
 
-    python benchmarks/shield_latency.py [--decisions 2000] [--ks 0,1,2,3]
+    python benchmarks/shield_latency.py [--decisions 2000] [--ks 0,1,2,3] [--drift 0.2]
 
 One :func:`jaxrov.shield.filter_action` call per decision, as the vehicle loop makes it (one
 vehicle, NumPy float32, 10 obstacles), from states along shielded random-proposal episodes of
 the NumPy simulator (so proposals are unsafe about a quarter of the time, the slow path).
 Pinned to one CPU core with BLAS threads off. Reports the median and 99th percentile of the
 wall time and the mean CPU time per decision, for each k with the default backup and with it
-off, plus the load average (the figure is noisy on a shared machine).
+off, plus the load average (the figure is noisy on a shared machine). ``--drift V`` also times
+each setting with a drift velocity of V m/s in a random direction per decision (the shield in
+a current, as the vehicle's filter feeds it), right after the calm-water timing.
 """
 
 from __future__ import annotations
@@ -46,16 +48,20 @@ def states(config: CorridorConfig, n: int, seed: int = 0):
     return out
 
 
-def time_config(config, sh, samples):
+def time_config(config, sh, samples, drifts=None):
+    drifts = [None] * len(samples) if drifts is None else drifts
     wall = np.empty(len(samples))
     cpu0 = time.process_time()
-    for i, (p, h, o, r, a) in enumerate(samples):
+    for i, ((p, h, o, r, a), d) in enumerate(zip(samples, drifts, strict=False)):
         t = time.perf_counter()
-        shield.filter_action(config, sh, a, p, h, o, r)
+        shield.filter_action(config, sh, a, p, h, o, r, None, d)
         wall[i] = time.perf_counter() - t
     cpu = (time.process_time() - cpu0) / len(samples)
     kept = np.array(
-        [bool(shield.safe_mask(config, sh, p, h, o, r)[a]) for p, h, o, r, a in samples]
+        [
+            bool(shield.safe_mask(config, sh, p, h, o, r, None, d)[a])
+            for (p, h, o, r, a), d in zip(samples, drifts, strict=False)
+        ]
     )
     return {
         "median": np.median(wall),
@@ -71,31 +77,38 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--decisions", type=int, default=2000)
     ap.add_argument("--ks", default="0,1,2,3")
+    ap.add_argument("--drift", type=float, default=0.0, help="also time with a V m/s drift")
     args = ap.parse_args(argv)
+    if not (np.isfinite(args.drift) and 0.0 <= args.drift <= 2.0):
+        ap.error("--drift must be in [0, 2] m/s")
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     config = CorridorConfig()
     samples = states(config, args.decisions)
+    ang = np.random.default_rng(1).uniform(-np.pi, np.pi, len(samples))
+    drifts = list((args.drift * np.stack([np.cos(ang), np.sin(ang)], -1)).astype(np.float32))
     default = shield.ShieldConfig()
     print(f"load average before: {open('/proc/loadavg').read().split()[:3]}")
     print(f"{args.decisions} decisions, one core, NumPy; default {default.as_dict()}")
     print(
-        "| k | backup | median (ms) | proposal safe: median | proposal unsafe: median "
+        "| k | backup | drift | median (ms) | proposal safe: median | proposal unsafe: median "
         "(share) | p99 (ms) | CPU mean (ms) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for k in [int(x) for x in args.ks.split(",")]:
         for hold in (True, False):
             sh = shield.ShieldConfig(lookahead_steps=k, hold_pattern=hold)
             n = args.decisions if k < 3 or not hold else max(200, args.decisions // 10)
-            time_config(config, sh, samples[:50])  # warm caches
-            t = time_config(config, sh, samples[:n])
             label = f"{sh.hold_straight_steps} straight + loop" if hold else "off"
-            print(
-                f"| {k} | {label} | {t['median'] * 1e3:.3f} | {t['median_safe'] * 1e3:.3f} | "
-                f"{t['median_unsafe'] * 1e3:.3f} ({t['unsafe_share']:.0%}) | "
-                f"{t['p99'] * 1e3:.3f} | {t['cpu'] * 1e3:.3f} |"
-            )
+            for d in [None] + ([drifts[:n]] if args.drift > 0 else []):
+                time_config(config, sh, samples[:50], None if d is None else d[:50])  # warm
+                t = time_config(config, sh, samples[:n], d)
+                print(
+                    f"| {k} | {label} | {0.0 if d is None else args.drift:g} m/s | "
+                    f"{t['median'] * 1e3:.3f} | {t['median_safe'] * 1e3:.3f} | "
+                    f"{t['median_unsafe'] * 1e3:.3f} ({t['unsafe_share']:.0%}) | "
+                    f"{t['p99'] * 1e3:.3f} | {t['cpu'] * 1e3:.3f} |"
+                )
     print(f"load average after: {open('/proc/loadavg').read().split()[:3]}")
 
 

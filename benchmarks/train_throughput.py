@@ -178,7 +178,6 @@ def main(argv=None):
 
 def shield_main(args) -> None:
     """Cost per update of the shield's action mask, one preset, on one device."""
-    from jaxrov.shield import ShieldConfig
 
     preset = "default" if args.preset == "both" else args.preset
     n = args.updates or (10 if preset == "default" else 20)
@@ -187,7 +186,7 @@ def shield_main(args) -> None:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"devices: {jax.devices()[:1]}  cpus: {os.cpu_count()}  load average: {load}")
     kinds = [s.strip() for s in args.shield.split(",") if s.strip()]
-    cfgs = {k: None if k == "none" else ShieldConfig(lookahead_steps=int(k)) for k in kinds}
+    cfgs = {k: None if k == "none" else train.training_shield(int(k)) for k in kinds}
     # All variants compiled first, then timed in turn, round after round: each round's
     # ratios compare calls made seconds apart, under the same load.
     runs = {k: prepare(preset, n, jax.devices()[:1], c, **over) for k, c in cfgs.items()}

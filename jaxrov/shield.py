@@ -112,15 +112,19 @@ class ShieldConfig:
 
     The defaults are the measured choice (README, "Safety shield"): with the backup, zero
     collisions and zero decisions without a safe action for random and DWA proposals on 1000
-    held-out layouts at every k tried (0..2); k = 1 with 6 straight steps gives DWA 97.7 %
+    held-out layouts at every k tried (0..2); k = 1 with 6 straight steps gave DWA 97.7 %
     success (93.4 % at k = 0, 98.7 % at k = 2) at about the 0.5 ms NumPy budget; each further
-    step of look-ahead costs about 7x.
+    step of look-ahead costs about 7x. 12 straight steps instead of 6 (the backup may pass a
+    gap before it loops) give DWA 98.0 % (93.9 % at k = 0) and a policy trained at 10
+    obstacles, flown at 20, 68.6 % instead of 62.9 % (unshielded 66.4 %), for 5-12 % more
+    NumPy time per decision (k = 0: 0.23 ms median); training keeps 6
+    (:data:`jaxrov.train.TRAIN_SHIELD_HOLD_STEPS`: the JAX mask's cost doubles with 12).
     """
 
     lookahead_steps: int = 1
     margin_m: float = 0.05
     hold_pattern: bool = True
-    hold_straight_steps: int = 6
+    hold_straight_steps: int = 12
     uncertainty_gain: float = 1.75
 
     def __post_init__(self):

@@ -1042,6 +1042,21 @@ def build_parser() -> argparse.ArgumentParser:
 #: The shield's look-ahead while training (``--shield-lookahead``): see the README's
 #: "Safety shield" section for the measured cost per update of k = 0 vs 1.
 TRAIN_SHIELD_LOOKAHEAD = 0
+#: The training mask's backup: up to 6 straight steps before the holding pattern, where the
+#: evaluation's and the vehicle's shield allow 12 (``ShieldConfig``'s default). 12 doubles the
+#: JAX mask's cost per state (6.5 -> 12.4 us, one XLA:CPU device), and with it the shield's
+#: cost per update; 6 is a certified mask too (it allows a subset of 12's actions), and it is
+#: what ``policy.npz`` records and the vehicle then applies for a shield-trained policy.
+TRAIN_SHIELD_HOLD_STEPS = 6
+
+
+def training_shield(lookahead_steps: int = TRAIN_SHIELD_LOOKAHEAD, margin_m=None) -> ShieldConfig:
+    """The shield ``--shield`` trains with: look-ahead ``lookahead_steps``, margin ``margin_m``
+    (default the shield's), :data:`TRAIN_SHIELD_HOLD_STEPS` straight steps in the backup."""
+    m = ShieldConfig().margin_m if margin_m is None else margin_m
+    return ShieldConfig(
+        lookahead_steps=lookahead_steps, margin_m=m, hold_straight_steps=TRAIN_SHIELD_HOLD_STEPS
+    )
 
 
 def shield_from_args(args) -> ShieldConfig | None:
@@ -1052,9 +1067,8 @@ def shield_from_args(args) -> ShieldConfig | None:
             raise ValueError("--shield-lookahead/--shield-margin need --shield")
         return None
     k = TRAIN_SHIELD_LOOKAHEAD if args.shield_lookahead is None else args.shield_lookahead
-    m = ShieldConfig().margin_m if args.shield_margin is None else args.shield_margin
     try:
-        return ShieldConfig(lookahead_steps=k, margin_m=m)
+        return training_shield(k, args.shield_margin)
     except ValueError as e:
         raise ValueError(f"--shield: {e}") from None
 

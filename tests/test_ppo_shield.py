@@ -125,7 +125,10 @@ def test_cli_shield_flags_are_checked():
     p = train.build_parser()
     assert train.shield_from_args(p.parse_args([])) is None
     got = train.shield_from_args(p.parse_args(["--shield", "--shield-lookahead", "1"]))
-    assert got == shield.ShieldConfig(lookahead_steps=1)
+    assert got == shield.ShieldConfig(
+        lookahead_steps=1, hold_straight_steps=train.TRAIN_SHIELD_HOLD_STEPS
+    )
+    assert got.hold_straight_steps < shield.ShieldConfig().hold_straight_steps  # cheaper mask
     assert train.shield_from_args(p.parse_args(["--shield"])).lookahead_steps == (
         train.TRAIN_SHIELD_LOOKAHEAD
     )
