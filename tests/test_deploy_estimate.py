@@ -424,6 +424,8 @@ def test_moderate_rough_harbour_demo_policy_reaches_the_gate(demo_policy, tmp_pa
     drifts = [x["drift_ned_mps"] for x in recs if x["kind"] == "shield"]
     assert drifts and all(d is not None and len(d) == 2 for d in drifts)
     assert max(math.hypot(*d) for d in drifts) < 0.3
+    top = summarise(recs)["shield"]["max_drift_mps"]
+    assert top == pytest.approx(max(math.hypot(*d) for d in drifts))
 
 
 # ---- flags --------------------------------------------------------------------------

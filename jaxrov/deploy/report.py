@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -177,18 +178,22 @@ def summarise(records: list[dict], truth: dict | None = None) -> dict:
 
 
 def shield_summary(records: list[dict]) -> dict:
-    """``{"shield": {decisions, interventions, no_safe_action, max_compute_us}}`` from the
-    ``shield`` records, or ``{"shield": "off"}`` when the mission flew without it."""
+    """``{"shield": {decisions, interventions, no_safe_action, max_compute_us,
+    max_drift_mps}}`` from the ``shield`` records, or ``{"shield": "off"}`` when the mission
+    flew without it. ``max_drift_mps``: the largest drift speed the shield planned with (the
+    filter's current estimate, shrunk); None when it planned in calm water throughout."""
     sh = [r for r in records if r["kind"] == "shield"]
     if not sh:
         return {"shield": "off (no shield records)"}
     us = [r["compute_us"] for r in sh if r.get("compute_us") is not None]
+    drift = [math.hypot(*r["drift_ned_mps"][:2]) for r in sh if r.get("drift_ned_mps")]
     return {
         "shield": {
             "decisions": len(sh),
             "interventions": sum(1 for r in sh if r.get("intervened")),
             "no_safe_action": sum(1 for r in sh if not r.get("any_safe")),
             "max_compute_us": float(max(us)) if us else None,
+            "max_drift_mps": float(max(drift)) if drift else None,
         }
     }
 
