@@ -132,10 +132,9 @@ def shielded_policy(
     observation's noisy position under the config's position noise, else the true pose), with
     the margin ``margin_m`` (default the shield's) grown by ``uncertainty_gain * pos_std_m``
     (:func:`jaxrov.shield.margin_for`). ``view`` None: the true pose, sigma 0, calm water (a
-    noiseless world). Returns ``(action,
-    counts)``: ``intervened`` (the method's choice was replaced) and ``no_safe_action`` (the
-    least-unsafe fallback was flown; the vehicle would stop and hold), summed per episode by
-    :func:`jaxrov.rollout.rollout`."""
+    noiseless world). Returns ``(action, counts)``: ``intervened`` (the method's choice was
+    replaced) and ``no_safe_action`` (the least-unsafe fallback was flown; the vehicle would
+    stop and hold), summed per episode by :func:`jaxrov.rollout.rollout`."""
 
     def shielded(key, obs, state):
         proposed = policy(key, obs, state)

@@ -537,9 +537,11 @@ def _evaluate_segments(config, p, h, obs, rad, lead, angles, k, m, hold, first_a
     disc sweeps over the ``n`` steps of one loop (corner ``i`` is the calm corner shifted by
     ``i D``, within the disc's radius of the centre moved ``i D``; so every corner, and every
     leg, lies within that radius of the segment from the centre to the centre moved ``n D``).
-    Obstacles are tested against that segment, the walls (affine: their least distance is at
-    an end) at its two ends. A drifting loop does not close, so the certificate then covers
-    the look-ahead and one loop, not forever (module docstring)."""
+    Obstacles are tested against that segment, the walls at its two ends: exact for the
+    sides' lines (the distance to a line is affine along the segment), an approximation where
+    the capsule passes a gate post (:func:`wall_clearance` measures to the post there, whose
+    nearest point on the segment may lie between the ends). A drifting loop does not close, so
+    the certificate then covers the look-ahead and one loop, not forever (module docstring)."""
     f32 = np.float32
     # 1. Lay out the segments: the tree, one more action axis per level ...
     starts, ends, p, h = _tree_segments(config, p, h, angles, k, first_action, xp, drift)

@@ -34,8 +34,7 @@ Every decision writes one ``shield`` record to the mission log (``policy_action`
 ``shield_mask`` (the safe actions, (A,) bool; computed only when the proposal was unsafe,
 null otherwise, to keep a safe decision at the proposal's subtree), ``margin_m`` (the
 margin used), ``base_margin_m``, ``pos_std_m``, ``drift_ned_mps`` (the drift planned with,
-after the shrinking; null in calm water),
-``latency_s``, ``compute_us``);
+after the shrinking; null in calm water), ``latency_s``, ``compute_us``);
 :mod:`jaxrov.deploy.report` counts and plots them.
 """
 
