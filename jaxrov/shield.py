@@ -117,8 +117,8 @@ class ShieldConfig:
     step of look-ahead costs about 7x. 12 straight steps instead of 6 (the backup may pass a
     gap before it loops) give DWA 98.0 % (93.9 % at k = 0) and a policy trained at 10
     obstacles, flown at 20, 68.6 % instead of 62.9 % (unshielded 66.4 %), for 5-12 % more
-    NumPy time per decision (k = 0: 0.23 ms median); training keeps 6
-    (:data:`jaxrov.train.TRAIN_SHIELD_HOLD_STEPS`: the JAX mask's cost doubles with 12).
+    NumPy time per decision (k = 0: 0.23 ms median); training uses 4
+    (:data:`jaxrov.train.TRAIN_SHIELD_HOLD_STEPS`: the JAX mask's cost grows with them).
     """
 
     lookahead_steps: int = 1

@@ -1042,12 +1042,14 @@ def build_parser() -> argparse.ArgumentParser:
 #: The shield's look-ahead while training (``--shield-lookahead``): see the README's
 #: "Safety shield" section for the measured cost per update of k = 0 vs 1.
 TRAIN_SHIELD_LOOKAHEAD = 0
-#: The training mask's backup: up to 6 straight steps before the holding pattern, where the
-#: evaluation's and the vehicle's shield allow 12 (``ShieldConfig``'s default). 12 doubles the
-#: JAX mask's cost per state (6.5 -> 12.4 us, one XLA:CPU device), and with it the shield's
-#: cost per update; 6 is a certified mask too (it allows a subset of 12's actions), and it is
-#: what ``policy.npz`` records and the vehicle then applies for a shield-trained policy.
-TRAIN_SHIELD_HOLD_STEPS = 6
+#: The training mask's backup: up to 4 straight steps before the holding pattern, where the
+#: evaluation's and the vehicle's shield allow 12 (``ShieldConfig``'s default). The JAX mask's
+#: cost grows with them (6.5 us per state at 6, 12.4 at 12, one XLA:CPU device), and so does
+#: the shield's cost per update: 1.33-1.35x at 6, 1.14-1.16x at 4 (2 048 envs, interleaved,
+#: README). 4 is a certified mask too (it allows a subset of 12's actions), it is what
+#: ``policy.npz`` records and the vehicle then applies for a shield-trained policy, and a
+#: policy trained with it does as well through the evaluation shield (README).
+TRAIN_SHIELD_HOLD_STEPS = 4
 
 
 def training_shield(lookahead_steps: int = TRAIN_SHIELD_LOOKAHEAD, margin_m=None) -> ShieldConfig:
