@@ -770,8 +770,17 @@ def filter_action(
     radii_m,
     margin_m=None,
     drift_ned_mps=None,
+    return_mask: bool = False,
+    subtree_first: bool = True,
 ):
-    """Shield one proposed action (or a batch). Returns ``(action, intervened, any_safe)``.
+    """Shield one proposed action (or a batch). Returns ``(action, intervened, any_safe)``,
+    and with ``return_mask`` also the safe actions ``(..., A)`` bool that were computed on
+    the way (None when only the proposal's subtree was: one NumPy vehicle with a safe
+    proposal), so a caller that logs the mask does not build the tree twice.
+    ``subtree_first`` (one NumPy vehicle): try the proposal's own subtree first, a seventh
+    of the work, and build the whole tree only when it is unsafe -- the cheapest median; off,
+    every decision builds the whole tree once -- the same time whatever the proposal, which
+    is what a control loop with a deadline wants (measured: README).
 
     * the proposed ``action`` ``(...)`` int when it is safe (``intervened`` False);
     * otherwise the safe action whose heading change is nearest the proposed one; ties
@@ -792,12 +801,13 @@ def filter_action(
         if not np.issubdtype(a.dtype, np.integer) or np.any((a < 0) | (a >= n)):
             raise ValueError(f"action must be integer indices in 0..{n - 1}, got {action!r}")
         geo = (pos_ned, heading_rad, obstacles_ned, radii_m, drift_ned_mps)
-        if a.ndim == 0 and namespace(*geo) is np:
+        if subtree_first and a.ndim == 0 and namespace(*geo) is np:
             # One vehicle in NumPy (the vehicle loop): the proposal's own subtree first, a
             # seventh of the work; when it is safe there is nothing to choose.
             sub, _ = _evaluate(*args, first_action=int(a), drift_ned_mps=drift_ned_mps)
             if bool(np.all(sub.value(sub.k) > _margin(shield_cfg, margin_m, np))):
-                return np.int32(a), np.False_, np.True_
+                out = (np.int32(a), np.False_, np.True_)
+                return (*out, None) if return_mask else out
     tree, end = _evaluate(*args, drift_ned_mps=drift_ned_mps)
     xp = namespace(tree.value(tree.k), action, margin_m)
     m = _margin(shield_cfg, margin_m, xp)
@@ -818,6 +828,8 @@ def filter_action(
     fallback = _least_unsafe(tree.values(), m)
     chosen = xp.where(proposed_safe, a, xp.where(any_safe, replacement, fallback))
     chosen = chosen.astype(np.int32)
+    if return_mask:
+        return chosen, chosen != a, any_safe, safe
     return chosen, chosen != a, any_safe
 
 

@@ -664,3 +664,31 @@ def test_drift_for_shrinks_an_uncertain_drift_to_calm_water():
     assert shield.drift_for(None, 0.1) is None
     got_jx = jax.jit(shield.drift_for)(jnp.asarray(d), jnp.asarray([0.1, 0.1, 0.1]))
     np.testing.assert_allclose(np.asarray(got_jx), got, atol=1e-7)
+
+
+def test_filter_action_returns_the_mask_it_computed():
+    p, h, o, r = _states(24, seed=9)
+    seen_unsafe = seen_safe = 0
+    for i in range(24):
+        mask = shield.safe_mask(CFG, SH, p[i], h[i], o[i], r[i])
+        for a in (0, 3, 6):
+            a_, intervened, any_safe, got = shield.filter_action(
+                CFG, SH, a, p[i], h[i], o[i], r[i], return_mask=True
+            )
+            assert (a_, intervened, any_safe) == shield.filter_action(
+                CFG, SH, a, p[i], h[i], o[i], r[i]
+            )
+            if mask[a]:  # one NumPy vehicle, safe proposal: only its subtree was built
+                assert got is None
+                seen_safe += 1
+            else:
+                np.testing.assert_array_equal(got, mask)
+                seen_unsafe += 1
+            whole = shield.filter_action(
+                CFG, SH, a, p[i], h[i], o[i], r[i], return_mask=True, subtree_first=False
+            )
+            assert whole[:3] == (a_, intervened, any_safe)
+            np.testing.assert_array_equal(whole[3], mask)  # the whole tree: always a mask
+    batch = shield.filter_action(CFG, SH, np.full(24, 3), p, h, o, r, return_mask=True)
+    np.testing.assert_array_equal(batch[3], shield.safe_mask(CFG, SH, p, h, o, r))
+    assert seen_safe and seen_unsafe

@@ -31,8 +31,8 @@ sigma that is not a finite number >= 0, stops and holds, like a bad position sig
 
 Every decision writes one ``shield`` record to the mission log (``policy_action``,
 ``action`` (the shield's; null = stop and hold), ``intervened``, ``any_safe``,
-``shield_mask`` (the safe actions, (A,) bool; computed only when the proposal was unsafe,
-null otherwise, to keep a safe decision at the proposal's subtree), ``margin_m`` (the
+``shield_mask`` (the safe actions, (A,) bool; logged only when the proposal was unsafe,
+null otherwise, to keep the log small), ``margin_m`` (the
 margin used), ``base_margin_m``, ``pos_std_m``, ``drift_ned_mps`` (the drift planned with,
 after the shrinking; null in calm water), ``latency_s``, ``compute_us``);
 :mod:`jaxrov.deploy.report` counts and plots them.
@@ -47,8 +47,9 @@ import numpy as np
 
 from jaxrov import shield
 
-#: The vehicle's shield for a policy that recorded none: k = 0 + backup (NumPy p50 0.25 ms
-#: for a safe proposal, 1.0 ms for an intervention at load ~17; k = 1: 0.49 ms / 40 ms).
+#: The vehicle's shield for a policy that recorded none: k = 0 + backup, 12 straight steps
+#: (the whole tree every decision: p50 0.37 ms for a safe proposal, an intervention or none
+#: safe alike, p99 0.58-0.66 ms, load ~1; k = 1: 0.77 ms).
 VEHICLE_DEFAULT = shield.ShieldConfig(lookahead_steps=0)
 
 
@@ -149,12 +150,19 @@ class ShieldFilter:
         pos = np.asarray(decision.pos_ned, np.float32)[:2]
         args = (self.config, self.shield_cfg)
         geo = (pos, np.float32(decision.heading_rad), self.obstacles, self.radii)
-        action, intervened, any_safe = shield.filter_action(
-            *args, np.int64(decision.action), *geo, margin, drift
+        # The whole tree every time: the same latency for a safe proposal and an unsafe one
+        # (a subtree first is cheaper when safe, but an intervention then builds both).
+        action, intervened, any_safe, mask = shield.filter_action(
+            *args,
+            np.int64(decision.action),
+            *geo,
+            margin,
+            drift,
+            return_mask=True,
+            subtree_first=False,
         )
-        mask = None
-        if intervened or not any_safe:
-            mask = shield.safe_mask(*args, *geo, margin, drift)
+        if not (intervened or not any_safe):
+            mask = None  # logged only when the proposal was unsafe (module docstring)
         if not any_safe:
             self.no_safe += 1
             self._say(
