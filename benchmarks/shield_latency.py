@@ -54,7 +54,7 @@ def time_config(config, sh, samples, drifts=None):
     drifts = [None] * len(samples) if drifts is None else drifts
     wall = np.empty(len(samples))
     cpu0 = time.process_time()
-    for i, ((p, h, o, r, a), d) in enumerate(zip(samples, drifts, strict=False)):
+    for i, ((p, h, o, r, a), d) in enumerate(zip(samples, drifts, strict=True)):
         t = time.perf_counter()
         shield.filter_action(config, sh, a, p, h, o, r, None, d)
         wall[i] = time.perf_counter() - t
@@ -62,7 +62,7 @@ def time_config(config, sh, samples, drifts=None):
     kept = np.array(
         [
             bool(shield.safe_mask(config, sh, p, h, o, r, None, d)[a])
-            for (p, h, o, r, a), d in zip(samples, drifts, strict=False)
+            for (p, h, o, r, a), d in zip(samples, drifts, strict=True)
         ]
     )
     return {

@@ -381,10 +381,11 @@ def _hold_discs(config: CorridorConfig):
     times: a closed regular polygon of side ``step_length_m``, flown forever by a vehicle
     that can fly it once. Its corners are found by flying it with :func:`jaxrov.task.move`
     from the origin at heading 0; returned: the polygon's centre ``(2, 2)`` (left, right) in
-    (forward, starboard) metres and its circumradius, metres (every leg is a chord of that
-    circle, so a clear disc means a clear pattern).
+    (forward, starboard) metres, its circumradius, metres (every leg is a chord of that
+    circle, so a clear disc means a clear pattern), and the longer pattern's number of steps
+    (8 for 45-degree turns: how long a drifting loop drifts, :func:`_evaluate_segments`).
     """
-    centres, radii = [], []
+    centres, radii, steps = [], [], []
     for angle in (min(config.action_angles_rad), max(config.action_angles_rad)):
         n = 2.0 * math.pi / abs(angle) if angle != 0.0 else math.inf
         if not (math.isfinite(n) and abs(n - round(n)) < 1e-6 and round(n) >= 3):
@@ -403,15 +404,8 @@ def _hold_discs(config: CorridorConfig):
         c = corners.mean(axis=0)
         centres.append(c)
         radii.append(float(np.max(np.linalg.norm(corners - c, axis=-1))))
-    return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6))
-
-
-@functools.lru_cache(maxsize=64)
-def _hold_steps(config: CorridorConfig) -> int:
-    """Steps of the longer holding pattern (8 for 45-degree turns): how long a drifting
-    loop drifts (:func:`_evaluate_segments`). :func:`_hold_discs` checks that it closes."""
-    turns = (min(config.action_angles_rad), max(config.action_angles_rad))
-    return max(round(2.0 * math.pi / abs(a)) for a in turns if a != 0.0)
+        steps.append(round(n))
+    return np.asarray(centres, np.float32), np.float32(max(radii) * (1.0 + 1e-6)), max(steps)
 
 
 def _drift(drift_ned_mps, pos_shape, xp):
@@ -448,7 +442,7 @@ def _backup_clearance(config: CorridorConfig, m: int, pos, heading, obs, rad):
     xp = namespace(pos, heading, obs, rad)
     L = np.float32(config.step_length_m)
     lengths = np.arange(m + 1, dtype=np.float32) * L  # the first j straight steps, j = 0..m
-    local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
+    local, disc_radius, _ = _hold_discs(config)  # (2, 2) (forward, starboard), ()
     # The discs begun after j steps, in the ray's frame: (m + 1, 2 sides, 2) flattened.
     frame = np.stack([lengths[:, None] + local[:, 0], np.broadcast_to(local[:, 1], (m + 1, 2))])
     frame = np.moveaxis(frame, 0, -1).reshape(-1, 2)
@@ -558,14 +552,14 @@ def _evaluate_segments(config, p, h, obs, rad, lead, angles, k, m, hold, first_a
             starts.append(xp.concatenate([origins, s_ends[..., :-1, :]], axis=-2))
             ends.append(s_ends)
             origins = xp.concatenate([origins, s_ends], axis=-2)  # (..., m + 1, 2)
-        local, disc_radius = _hold_discs(config)  # (2, 2) (forward, starboard), ()
+        local, disc_radius, loop_steps = _hold_discs(config)  # (2, 2) (fwd, stbd), (), n
         ch, sh = xp.cos(h)[..., None, None], xp.sin(h)[..., None, None]  # (..., 1, 1)
         cn = origins[..., 0, None] + ch * local[:, 0] - sh * local[:, 1]  # (..., m + 1, 2)
         ce = origins[..., 1, None] + sh * local[:, 0] + ch * local[:, 1]
         centres = xp.stack([cn, ce], axis=-1)  # (..., m + 1, 2, 2)
         swept = centres  # where the loop's disc has drifted by its end
         if drift is not None:
-            loop_s = f32(_hold_steps(config) * config.decision_period_s)
+            loop_s = f32(loop_steps * config.decision_period_s)
             swept = centres + xp.reshape(drift, leaf_lead + (1, 1, 2)) * loop_s  # + n D
 
     # 2. The geometry, once.

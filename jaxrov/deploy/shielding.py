@@ -193,17 +193,10 @@ class ShieldFilter:
             margin_m=self.last_margin,
             base_margin_m=self.margin,
             pos_std_m=float(getattr(d, "pos_std_m", 0.0) or 0.0),
-            drift_ned_mps=_drift_record(self.last_drift),
+            drift_ned_mps=self.last_drift,  # the log writes arrays as lists
             latency_s=self.last_latency,
             compute_us=(time.perf_counter() - t0) * 1e6,
         )
-
-
-def _drift_record(drift):
-    """A decision's drift for the log: a list of two floats, or None."""
-    if drift is None:
-        return None
-    return [float(v) for v in np.asarray(drift, np.float64).reshape(-1)]
 
 
 def make_filter(policy, config, mission, margin_m=None, shield_cfg=None) -> ShieldFilter:
