@@ -65,6 +65,10 @@ def parse_host_port(spec: str, default_host: str = "127.0.0.1") -> tuple[str, in
     return host, p
 
 
+#: Trail points (and position fixes) per websocket message, at most (:meth:`TwinServer._message`).
+MAX_POINTS_PER_MESSAGE = 5000
+
+
 class ReplaySource:
     """Plays a finished mission log into a :class:`TwinModel` at ``speed`` x mission time.
 
@@ -463,13 +467,17 @@ class TwinServer:
     def _message(self, client: _Client | None) -> str:
         """``{"type": "full" | "delta", "epoch", "state", "trail": [[n, e]...] new points,
         "fixes": [[n, e, accepted]...] new fixes, "static": mission geometry (full only)}``.
-        ``full`` (static + whole trail) when the client is new or the model was rebuilt."""
+        ``full`` (static + trail from its start) when the client is new or the model was
+        rebuilt. At most :data:`MAX_POINTS_PER_MESSAGE` trail points and as many fixes go in one
+        message; the rest follow in the next ones (after a burst of records, one message
+        holding them all outgrew a websocket client's 1 MiB frame limit)."""
         m = self.model
         full = (
             client is None or client.epoch != m.epoch or client.static_version != m.static_version
         )
         n_trail, n_fixes = (0, 0) if full else (client.n_trail, client.n_fixes)
-        trail, fixes = m.trail[n_trail:], m.fixes[n_fixes:]
+        cap = MAX_POINTS_PER_MESSAGE
+        trail, fixes = m.trail[n_trail : n_trail + cap], m.fixes[n_fixes : n_fixes + cap]
         head = {"type": "full" if full else "delta", "epoch": m.epoch}
         if full:
             head["static"] = m.static
