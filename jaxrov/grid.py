@@ -68,6 +68,8 @@ def _fast_max(a, axis=None, initial=None, keepdims=False):
 
 
 def _fast_sum(a, axis=None, dtype=None, keepdims=False):
+    if dtype is None and _one_axis(a, axis, keepdims):
+        return np.add.reduce(a)
     return np.add.reduce(a, axis=axis, dtype=dtype, keepdims=keepdims)
 
 
@@ -99,6 +101,10 @@ _WEAK_PARTNERS = {
 }
 
 
+# NumPy's default integers for small Python ints, made once (np.int_(x) costs a ufunc call).
+_SMALL_INTS = {i: np.int_(i) for i in range(-16, 17)}
+
+
 def _scalar_pair(x, y):
     """``(x, y)`` as two NumPy scalars of the type NumPy's ufuncs would compute in, when
     that is cheap to know (a NumPy scalar with another of its type or a weak Python
@@ -115,8 +121,12 @@ def _scalar_pair(x, y):
             return x, y
         if tx is float:
             return np.float64(x), np.float64(y)
-        if tx is int and -(2**62) < x < 2**62 and -(2**62) < y < 2**62:
-            return np.int_(x), np.int_(y)
+        if tx is int:
+            ix, iy = _SMALL_INTS.get(x), _SMALL_INTS.get(y)  # outcome codes, mostly
+            if ix is not None and iy is not None:
+                return ix, iy
+            if -(2**62) < x < 2**62 and -(2**62) < y < 2**62:
+                return np.int_(x), np.int_(y)
         return None
     partners = _WEAK_PARTNERS.get(tx)
     if partners is not None and ty in partners:
@@ -129,7 +139,9 @@ def _scalar_pair(x, y):
 
 def _fast_maximum(x, y):
     # Scalars: one comparison (ties and NaN go to np.maximum, for its signed-zero and NaN
-    # rules).
+    # rules). An array operand goes straight to the ufunc (no scalar checks).
+    if type(x) is np.ndarray and x.ndim:
+        return np.maximum(x, y)
     pair = _scalar_pair(x, y)
     if pair is not None:
         x, y = pair
@@ -141,6 +153,8 @@ def _fast_maximum(x, y):
 
 
 def _fast_minimum(x, y):
+    if type(x) is np.ndarray and x.ndim:
+        return np.minimum(x, y)
     pair = _scalar_pair(x, y)
     if pair is not None:
         x, y = pair
@@ -352,6 +366,15 @@ def _col(xp, a):
     return xp.asarray(a) if getattr(a, "ndim", 0) == 0 else a[..., None]
 
 
+def _xy(points):
+    """The components ``points[..., 0], points[..., 1]`` of points ``(..., 2)``; of one point
+    ``(2,)``, its two elements as scalars (the same values: NumPy arithmetic on its scalars is
+    about twice as fast as on the 0-d arrays ``[..., 0]`` gives)."""
+    if points.ndim == 1:
+        return points[0], points[1]
+    return points[..., 0], points[..., 1]
+
+
 def wrap_angle(angle_rad):
     """Wrap angles to ``[-pi, pi)``."""
     return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
@@ -374,8 +397,7 @@ def ray_circle_hit(origin, direction, centres, radii):
     xp = kernel_namespace(origin, direction, centres, radii)
     return _ray_circle_hit_xy(
         xp,
-        origin[..., 0],
-        origin[..., 1],
+        *_xy(origin),
         direction[..., 0],
         direction[..., 1],
         centres[..., 0],
@@ -384,31 +406,24 @@ def ray_circle_hit(origin, direction, centres, radii):
     )
 
 
-def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii, one_ray=False):
+def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii):
     """:func:`ray_circle_hit` on components: origin ``ox, oy`` ``(...)``, directions
-    ``ux, uy`` ``(..., R)``, centres ``cx, cy`` ``(..., N)``, ``radii`` ``(..., N)``.
-    ``one_ray``: ``ux, uy`` are ``(...)``, one ray per origin, and so is the result (the
-    same values as ``R = 1``, without the ray axis)."""
+    ``ux, uy`` ``(..., R)``, centres ``cx, cy`` ``(..., N)``, ``radii`` ``(..., N)``."""
     # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
     wx = _col(xp, ox) - cx  # (..., N): from centre to origin
     wy = _col(xp, oy) - cy
-    if one_ray:
-        b = _col(xp, ux) * wx + _col(xp, uy) * wy  # (..., N): w . u
-    else:
-        col_x, col_y = ux[..., :, None], uy[..., :, None]  # (..., R, 1)
-        b = col_x * _row(wx) + col_y * _row(wy)  # (..., R, N)
+    col_x, col_y = ux[..., :, None], uy[..., :, None]  # (..., R, 1)
+    b = col_x * _row(wx) + col_y * _row(wy)  # (..., R, N): w . u
     c = wx * wx + wy * wy - radii * radii  # (..., N): |w|^2 - r^2
-    disc = b * b - (c if one_ray else _row(c))
+    disc = b * b - _row(c)
     zero = _c(0.0, disc)
-    # Nearest root of t^2 + 2 b t + c = 0; clamp keeps the untaken branch finite.
-    t_near = -b - xp.sqrt(xp.maximum(disc, zero))
-    hits = (disc >= zero) & (t_near >= zero)
-    # An origin inside (or on) a circle is at distance 0 along every ray; every other entry
-    # is >= 0, so this equals taking 0 for that circle inside the min (one (..., N) test
-    # instead of an (..., R, N) select).
-    inside = xp.any(c <= zero, axis=-1)
-    nearest = xp.min(t_near, axis=-1, initial=NO_HIT, where=hits)  # none (or N = 0): inf
-    return xp.where(inside if one_ray else _col(xp, inside), zero, nearest)
+    # Roots t^2 + 2 b t + c = 0 (the clamp keeps a missed circle's finite). A circle is met
+    # ahead when its far root is >= 0, at its near root, or at 0 when the origin is inside
+    # or on it (near root <= 0 <= far root): one clamp, no separate inside test.
+    root = xp.sqrt(xp.maximum(disc, zero))
+    hits = (disc >= zero) & (root >= b)  # far root -b + root >= 0
+    t = xp.maximum(-b - root, zero)
+    return xp.min(t, axis=-1, initial=NO_HIT, where=hits)  # none (or N = 0): inf
 
 
 def _row(a):
@@ -421,17 +436,23 @@ def segment_circle_hit(start, end, centres, radii):
     """Whether the straight segment ``start -> end`` touches any circle.
 
     This is the swept-path test (no tunnelling through thin obstacles between two
-    positions). Shapes: ``start``, ``end`` ``(..., 2)``; ``centres`` ``(..., N, 2)``;
-    ``radii`` ``(..., N)``. Returns ``(...)`` bool.
+    positions): the segment's closest point to each centre, clamped to its ends, lies within
+    the radius (a tangent segment touches; a zero-length segment is its point). The test of
+    :func:`segment_circle_clearance` ``<= 0``, without its square roots. Shapes: ``start``,
+    ``end`` ``(..., 2)``; ``centres`` ``(..., N, 2)``; ``radii`` ``(..., N)``. Returns
+    ``(...)`` bool.
     """
     xp = kernel_namespace(start, end, centres, radii)
-    sx, sy = start[..., 0], start[..., 1]
-    dx, dy = end[..., 0] - sx, end[..., 1] - sy
-    length = xp.sqrt(dx * dx + dy * dy)
-    safe = xp.maximum(length, 1e-12)
-    cx, cy = centres[..., 0], centres[..., 1]
-    t = _ray_circle_hit_xy(xp, sx, sy, dx / safe, dy / safe, cx, cy, radii, one_ray=True)
-    return t <= length
+    (sx, sy), (ex, ey) = _xy(start), _xy(end)
+    dx, dy = ex - sx, ey - sy
+    inv_len2 = 1.0 / xp.maximum(dx * dx + dy * dy, _c(1e-12, dx))
+    dx, dy = _col(xp, dx), _col(xp, dy)
+    wx = centres[..., 0] - _col(xp, sx)  # (..., N): from the start to each centre
+    wy = centres[..., 1] - _col(xp, sy)
+    # Parameter of the closest point along the segment, clamped to its ends.
+    s = xp.clip((wx * dx + wy * dy) * _col(xp, inv_len2), _c(0.0, wx), _c(1.0, wx))
+    ex, ey = wx - s * dx, wy - s * dy
+    return xp.any(ex * ex + ey * ey <= radii * radii, axis=-1)
 
 
 def circle_clearance(points, centres, radii):
@@ -508,14 +529,14 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
     """
     xp = kernel_namespace(origin, direction)
-    return _ray_convex_exit_xy(
-        xp, origin[..., 0], origin[..., 1], direction[..., 0], direction[..., 1], vertices
-    )
+    return _ray_convex_exit_xy(xp, *_xy(origin), direction[..., 0], direction[..., 1], vertices)
 
 
-def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices):
+def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices, inside=None):
     """:func:`ray_convex_exit_distance` on components: origin ``ox, oy`` ``(...)``,
-    directions ``ux, uy`` ``(..., R)``."""
+    directions ``ux, uy`` ``(..., R)``. ``inside`` ``(...)``: what
+    :func:`point_in_convex_polygon` says of the origin, when the caller has it already (the
+    outcome check of the step that led there); ``None`` computes it."""
     n0, n1, off = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
     # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
     d = off - (_col(xp, ox) * n0 + _col(xp, oy) * n1)
@@ -531,7 +552,10 @@ def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices):
     # positive (no division by 0 or a negative, no warning), so a maximum, not a select.
     t = _row(d) / xp.maximum(toward, eps)
     exit_t = xp.min(t, axis=-1, initial=NO_HIT, where=moving_out)  # over the sides ahead
-    inside = _inside_convex_xy(xp, ox, oy, vertices)
+    if inside is True:  # known inside (a Python flag): nothing to select
+        return exit_t
+    if inside is None:
+        inside = _inside_convex_xy(xp, ox, oy, vertices)
     return xp.where(_col(xp, inside), exit_t, zero)
 
 
@@ -555,7 +579,7 @@ def point_in_convex_polygon(points, vertices):
     Works for either corner orientation. Returns ``(...)`` bool.
     """
     xp = kernel_namespace(points, vertices)
-    return _inside_convex_xy(xp, points[..., 0], points[..., 1], vertices)
+    return _inside_convex_xy(xp, *_xy(points), vertices)
 
 
 def _oriented_sides(vertices):
@@ -631,7 +655,7 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
         (s_in, s_out, ei_x, ei_y, len_in, eo_x, eo_y, len_out, ai_x, ai_y, ao_x, ao_y) = (
             _cached_constant("progress_sides", _progress_sides, entry_a, entry_b, exit_a, exit_b)
         )
-        px, py = points[..., 0], points[..., 1]
+        px, py = _xy(points)
         # _cross(e, points - a) / |e|, componentwise (the same float operations)
         d_in = s_in * ((ei_x * (py - ai_y) - ei_y * (px - ai_x)) / len_in)
         d_out = s_out * ((eo_x * (py - ao_y) - eo_y * (px - ao_x)) / len_out)
@@ -639,16 +663,16 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
         inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
         d_in = inward_in * line_distance(points, entry_a, entry_b)
         d_out = inward_out * line_distance(points, exit_a, exit_b)
-    return xp.clip(d_in / xp.maximum(d_in + d_out, 1e-12), 0.0, 1.0)
+    return xp.clip(d_in / xp.maximum(d_in + d_out, _c(1e-12, d_in)), _c(0.0, d_in), _c(1.0, d_in))
 
 
 def segments_intersect(p0, p1, a, b):
     """Whether segments ``p0 -> p1`` (``(..., 2)``) and ``a -> b`` (``(2,)``) intersect."""
     xp = kernel_namespace(p0, p1, a, b)
     # Componentwise: d = p1 - p0, e = b - a, ap = a - p0 and their cross products.
-    p0x, p0y, ax, ay = p0[..., 0], p0[..., 1], a[..., 0], a[..., 1]
-    dx, dy = p1[..., 0] - p0x, p1[..., 1] - p0y
-    ex, ey = b[..., 0] - ax, b[..., 1] - ay
+    (p0x, p0y), (p1x, p1y), (ax, ay), (bx, by) = _xy(p0), _xy(p1), _xy(a), _xy(b)
+    dx, dy = p1x - p0x, p1y - p0y
+    ex, ey = bx - ax, by - ay
     denom = dx * ey - dy * ex
     parallel = xp.abs(denom) < 1e-12
     safe = xp.where(parallel, 1.0, denom)
@@ -684,7 +708,7 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
 
 def _occupancy_grid_xy(xp, position, ux, uy, centres, radii, distances_m):
     """:func:`occupancy_grid` along given unit vectors ``ux, uy`` ``(..., K)``."""
-    px, py, cx, cy = position[..., 0], position[..., 1], centres[..., 0], centres[..., 1]
+    (px, py), cx, cy = _xy(position), centres[..., 0], centres[..., 1]
     t = _ray_circle_hit_xy(xp, px, py, ux, uy, cx, cy, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
     return (t <= distances_m[..., None]).astype(position.dtype)

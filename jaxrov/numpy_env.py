@@ -156,9 +156,9 @@ def _layout_dict(layout: Any, config: CorridorConfig) -> dict:
                 f"layout {name} has shape {out[name].shape}, expected {shape} for a config "
                 f"with n_obstacles={n}"
             )
-        if not np.all(np.isfinite(out[name])):
+        if not np.isfinite(out[name]).all():  # the method: a third of np.all's cost
             raise ValueError(f"layout {name} must be finite, got {out[name].tolist()}")
-    if np.any(out["obstacle_radii_m"] < 0):
+    if out["obstacle_radii_m"].size and out["obstacle_radii_m"].min() < 0:
         raise ValueError(
             f"layout obstacle radii must be >= 0, got {out['obstacle_radii_m'].tolist()}"
         )
@@ -224,12 +224,18 @@ class NumpyCorridorEnv:
             self.config, self.pos_ned, self.heading_rad, self.obstacles_ned, self.obstacle_radii_m
         )
 
-    def _noisy_observe(self) -> np.ndarray:
+    def _noisy_observe(self, inside=None) -> np.ndarray:
+        """The observation from the (noisy) position fix; ``inside``: whether the true
+        position is inside the workspace, when the step's outcome says so (a noiseless
+        fix then needs no second inside test)."""
         c = self.config
         pos = self.pos_ned
         if c.position_noise_std_m > 0.0:
             pos = (pos + c.position_noise_std_m * self.rng.standard_normal(2)).astype(np.float32)
-        return task.observe(c, pos, self.heading_rad, self.obstacles_ned, self.obstacle_radii_m)
+            inside = None  # the fix, not the true position, is observed
+        return task.observe(
+            c, pos, self.heading_rad, self.obstacles_ned, self.obstacle_radii_m, inside
+        )
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Take action ``action`` (an int in ``0 .. num_actions - 1``)."""
@@ -268,7 +274,8 @@ class NumpyCorridorEnv:
         if truncated:
             outcome = task.TIMEOUT
         self.done = terminated or truncated
-        obs = self._noisy_observe()
+        # A running step ended inside the workspace (classify's own test).
+        obs = self._noisy_observe(True if outcome == task.RUNNING else None)
         info = {
             "outcome": outcome,
             "outcome_name": task.OUTCOME_NAMES[outcome],

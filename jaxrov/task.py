@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from jaxrov import grid
+from jaxrov.grid import _c
 from jaxrov.grid import kernel_namespace as namespace  # numpy's fast twin for NumPy
 
 # Outcome codes reported in ``info["outcome"]`` (0 while an episode is running).
@@ -358,7 +359,8 @@ def goal_cues(config: CorridorConfig, pos_ned, heading_rad):
     """o1 = (distance to goal / d_max, |heading error to goal| / pi); ``(..., 2)``."""
     xp = namespace(pos_ned, heading_rad)
     gx, gy = config.goal
-    tx, ty = gx - pos_ned[..., 0], gy - pos_ned[..., 1]  # to the goal, componentwise
+    px, py = grid._xy(pos_ned)
+    tx, ty = gx - px, gy - py  # to the goal, componentwise
     dist = xp.sqrt(tx * tx + ty * ty)
     err = grid.wrap_angle(xp.arctan2(ty, tx) - heading_rad)
     return xp.stack([dist / config.d_max, xp.abs(err) / np.pi], axis=-1)
@@ -394,17 +396,23 @@ def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
     return _boundary_rays_xy(config, xp, pos_ned, ux, uy)
 
 
-def _boundary_rays_xy(config, xp, pos_ned, ux, uy):
-    """:func:`boundary_rays` along the rays' unit vectors ``ux, uy`` ``(..., q)``."""
-    d = grid._ray_convex_exit_xy(xp, pos_ned[..., 0], pos_ned[..., 1], ux, uy, config.workspace)
-    return xp.clip(d / grid._c(config.ray_max_m, d), grid._c(0.0, d), grid._c(1.0, d))
+def _boundary_rays_xy(config, xp, pos_ned, ux, uy, inside=None):
+    """:func:`boundary_rays` along the rays' unit vectors ``ux, uy`` ``(..., q)``; ``inside``
+    as :func:`observe` takes it."""
+    d = grid._ray_convex_exit_xy(xp, *grid._xy(pos_ned), ux, uy, config.workspace, inside)
+    # The exit distance is >= 0 (0 outside), so only the upper end needs clipping.
+    return xp.minimum(d / grid._c(config.ray_max_m, d), grid._c(1.0, d))
 
 
-def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
+def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m, inside=None):
     """The full observation ``o = [o1, o2, o3]`` as float32 ``(..., observation_size)``.
 
     ``pos_ned`` ``(..., 2)``, ``heading_rad`` ``(...)``, ``obstacles_ned`` ``(..., N, 2)``,
-    ``radii_m`` ``(..., N)`` (true radii: the safety radius is added here).
+    ``radii_m`` ``(..., N)`` (true radii: the safety radius is added here). ``inside``
+    ``(...)`` bool, optional: whether ``pos_ned`` is inside the workspace as
+    :func:`classify` decides it (``grid.point_in_convex_polygon``), for a caller that knows
+    it already (a step whose outcome is ``RUNNING`` ended inside); the boundary rays read 0
+    outside. ``None`` (the default) computes it.
     """
     xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m)
     pos_ned = xp.asarray(pos_ned, dtype=np.float32)
@@ -423,7 +431,7 @@ def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m
         xp.asarray(obstacles_ned, dtype=np.float32),
         xp.asarray(radii_m, dtype=np.float32),
     )
-    o3 = _boundary_rays_xy(config, xp, pos_ned, ux[..., k:], uy[..., k:])
+    o3 = _boundary_rays_xy(config, xp, pos_ned, ux[..., k:], uy[..., k:], inside)
     lead = o1.shape[:-1]
     out = xp.concatenate([o1, xp.reshape(o2, lead + (-1,)), o3], axis=-1)
     return out if out.dtype == np.float32 else out.astype(np.float32)
@@ -486,19 +494,17 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     """
     xp = namespace(p_prev, p_new, milestones_done)
     m, bonus = config._milestone_arrays
-    advanced = p_new > p_prev
-    # Paid when crossed (p_prev < m <= p_new), once: a start beyond a milestone does not
-    # pay it on the first forward step.
-    crossed = (_col(xp.asarray(p_prev)) < m) & (_col(xp.asarray(p_new)) >= m)
-    newly = _col(advanced) & crossed & ~milestones_done
+    # Paid when crossed (p_prev < m <= p_new, so p advanced), once: a start beyond a
+    # milestone does not pay it on the first forward step.
+    newly = (_col(p_prev) < m) & (_col(p_new) >= m) & ~milestones_done
     r_prog = xp.where(
-        advanced,
-        config.b_prog * p_new + xp.sum(xp.where(newly, bonus, grid._c(0.0, bonus)), axis=-1),
-        0.0,
+        p_new > p_prev, config.b_prog * p_new + xp.sum(newly * bonus, axis=-1), _c(0.0, p_new)
     )
     r = xp.where(
         outcome == SUCCESS,
-        config.b_succ,
-        xp.where((outcome == COLLISION) | (outcome == OUT_OF_AREA), config.b_fail, r_prog),
+        _c(config.b_succ, r_prog),
+        xp.where(
+            (outcome == COLLISION) | (outcome == OUT_OF_AREA), _c(config.b_fail, r_prog), r_prog
+        ),
     )
-    return r.astype(np.float32), milestones_done | newly
+    return (r if r.dtype == np.float32 else r.astype(np.float32)), milestones_done | newly
