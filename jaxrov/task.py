@@ -350,7 +350,9 @@ class CorridorConfig:
 
 def _col(a):
     """``a`` ``(...)`` as ``(..., 1)`` for broadcasting against ``(..., M)``; a 0-d ``a``
-    (one vehicle) broadcasts as it is, without making a 1-element array first."""
+    (one vehicle) as a 0-d array (NumPy combines one with an array faster than a scalar)."""
+    if type(a) in grid._SCALAR_TYPES:
+        return np.asarray(a)
     return a if getattr(a, "ndim", 0) == 0 else a[..., None]
 
 
@@ -468,7 +470,7 @@ def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii
     workspace (the vehicle's centre outside the quadrilateral)."""
     xp = namespace(prev_pos_ned, pos_ned, obstacles_ned)
     hit = grid.segment_circle_hit(
-        prev_pos_ned, pos_ned, obstacles_ned, radii_m + config.safety_radius_m
+        prev_pos_ned, pos_ned, obstacles_ned, radii_m + _c(config.safety_radius_m, radii_m)
     )
     gate = config.gate
     through_gate = grid.segments_intersect(prev_pos_ned, pos_ned, gate[0], gate[1])
