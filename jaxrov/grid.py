@@ -24,6 +24,8 @@ import numpy as np
 NO_HIT = np.inf
 
 _CONSTANTS_0D: dict = {}
+_CONSTANTS_F32: dict = {}  # the float32 ones again, by value (one lookup, no tuple)
+_FLOAT32 = np.dtype(np.float32)
 
 
 def _c(value, like):
@@ -32,6 +34,10 @@ def _c(value, like):
     A NumPy ufunc on a small array takes about twice as long with a Python float operand as
     with a 0-d array. Anything else (no float dtype) gets ``value`` back unchanged."""
     dt = getattr(like, "dtype", None)
+    if dt is _FLOAT32:  # the common case, keyed by the value alone
+        out = _CONSTANTS_F32.get(value)
+        if out is not None:
+            return out
     out = _CONSTANTS_0D.get((value, dt))
     if out is None:
         if dt is None or np.dtype(dt).kind != "f":
@@ -39,6 +45,8 @@ def _c(value, like):
         out = np.asarray(value, dtype=dt)
         out.setflags(write=False)
         _CONSTANTS_0D[(value, dt)] = out
+        if dt is _FLOAT32:
+            _CONSTANTS_F32[value] = out
     return out
 
 
@@ -297,7 +305,7 @@ def _cached_constant(name, fn, *arrays):
     arrays: a config's) are looked up by identity first; otherwise the key is the bytes,
     so an equal array built elsewhere hits the same entry. The result must not be
     modified (arrays come back read-only)."""
-    id_key = (name, *map(id, arrays))
+    id_key = (name, id(arrays[0])) if len(arrays) == 1 else (name, *map(id, arrays))
     hit = _CONSTANTS_BY_ID.get(id_key)
     if hit is not None:
         return hit[1]
@@ -499,20 +507,41 @@ def ray_polygon_distance(origin, direction, vertices):
 
 
 def _convex_halfplanes(vertices):
-    """Outward unit normals ``n`` ``(V, 2)`` and offsets ``n_i . a_i`` ``(V,)`` (float32) of
-    a convex polygon's sides, computed in float64."""
+    """Outward unit normals ``n`` ``(V, 2)`` and offsets ``n_i . a_i`` ``(V,)`` of a convex
+    polygon's sides, computed in float64 and returned in the corners' float dtype (float32 at
+    least: a config's workspace gives float32, a float64 geofence float64)."""
+    dt = np.result_type(np.asarray(vertices).dtype, np.float32)
     v = np.asarray(vertices, dtype=np.float64)
     e = np.roll(v, -1, axis=0) - v
     sign = np.sign(float(signed_area(v)))
     n = sign * np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
     off = np.sum(n * v, axis=-1)  # n_i . a_i
-    return n.astype(np.float32), off.astype(np.float32)
+    return n.astype(dt), off.astype(dt)
 
 
 def _convex_halfplanes_xy(vertices):
     """:func:`_convex_halfplanes` as ``(n_north, n_east, offsets)``, each ``(V,)``."""
     n, off = _convex_halfplanes(vertices)
     return np.ascontiguousarray(n[:, 0]), np.ascontiguousarray(n[:, 1]), off
+
+
+def _side_distances(xp, px, py, vertices):
+    """``d_i = n_i . a_i - n_i . p`` ``(..., V)``: how far the point ``px, py`` ``(...)`` lies
+    inside each side of a convex polygon (outward unit normal ``n_i``, corner ``a_i``);
+    all ``>= 0`` inside. The sides of a NumPy polygon (the workspace) are computed once."""
+    if kernel_namespace(vertices) is fast_numpy:
+        n0, n1, off = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
+    else:  # traced corners: the same sides, in the graph
+        e = xp.roll(vertices, -1, axis=0) - vertices
+        sign = xp.sign(_shoelace(vertices))
+        length = xp.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
+        n0, n1 = sign * e[:, 1] / length, -sign * e[:, 0] / length
+        off = n0 * vertices[:, 0] + n1 * vertices[:, 1]
+    return off - (_col(xp, px) * n0 + _col(xp, py) * n1)
+
+
+#: How far outside a side (metres) a point still counts as on it (rounding, not slack).
+_INSIDE_TOLERANCE_M = 1e-9
 
 
 def ray_convex_exit_distance(origin, direction, vertices):
@@ -537,15 +566,14 @@ def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices, inside=None):
     directions ``ux, uy`` ``(..., R)``. ``inside`` ``(...)``: what
     :func:`point_in_convex_polygon` says of the origin, when the caller has it already (the
     outcome check of the step that led there); ``None`` computes it."""
-    n0, n1, off = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
-    # d_i = n_i . a_i - n_i . p  (>= 0 inside), shape (..., V)
-    d = off - (_col(xp, ox) * n0 + _col(xp, oy) * n1)
+    n0, n1, _ = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
+    d_side = _side_distances(xp, ox, oy, vertices)  # (..., V), >= 0 inside
     toward = ux[..., :, None] * n0 + uy[..., :, None] * n1
-    # Inside as the outcome check decides it (point_in_convex_polygon, with its tolerance):
-    # a point on a side within rounding must not read as outside here while the episode
-    # goes on. There d_i may be a hair below 0: the ray towards that side reads 0.
-    zero = _c(0.0, d)
-    d = xp.maximum(d, zero)
+    # Inside as the outcome check decides it (point_in_convex_polygon: the same distances
+    # and tolerance), so a point on a side within rounding does not read as outside here
+    # while the episode goes on. There d_i may be a hair below 0: that side's rays read 0.
+    zero = _c(0.0, d_side)
+    d = xp.maximum(d_side, zero)
     eps = _c(1e-12, toward)
     moving_out = toward > eps
     # Only the sides ahead count (the masked minimum): the others may divide by anything
@@ -555,7 +583,7 @@ def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices, inside=None):
     if inside is True:  # known inside (a Python flag): nothing to select
         return exit_t
     if inside is None:
-        inside = _inside_convex_xy(xp, ox, oy, vertices)
+        inside = xp.min(d_side, axis=-1) >= -_INSIDE_TOLERANCE_M
     return xp.where(_col(xp, inside), exit_t, zero)
 
 
@@ -582,29 +610,11 @@ def point_in_convex_polygon(points, vertices):
     return _inside_convex_xy(xp, *_xy(points), vertices)
 
 
-def _oriented_sides(vertices):
-    """Corners ``vx, vy`` ``(V,)`` and side vectors ``e = roll(v, -1) - v`` times the
-    orientation's sign ``sx, sy`` ``(V,)``, in the corners' dtype (an exact product: the
-    sign is +-1)."""
-    xp = kernel_namespace(vertices)
-    e = xp.roll(vertices, -1, axis=0) - vertices
-    sign = xp.sign(_shoelace(vertices))
-    return vertices[:, 0], vertices[:, 1], sign * e[:, 0], sign * e[:, 1]
-
-
 def _inside_convex_xy(xp, px, py, vertices):
-    """:func:`point_in_convex_polygon` on components ``px, py`` ``(...)``."""
-    if kernel_namespace(vertices) is fast_numpy:  # a constant polygon: its sides once
-        vx, vy, sx, sy = _cached_constant("oriented_sides", _oriented_sides_np, vertices)
-    else:
-        vx, vy, sx, sy = _oriented_sides(vertices)
-    # cross(e, p - v) * sign(area), >= 0 inside (the sign folded into e: exact, +-1).
-    side = sx * (_col(xp, py) - vy) - sy * (_col(xp, px) - vx)
-    return xp.all(side >= _c(-1e-9, side), axis=-1)
-
-
-def _oriented_sides_np(vertices):
-    return tuple(np.ascontiguousarray(a) for a in _oriented_sides(vertices))
+    """:func:`point_in_convex_polygon` on components ``px, py`` ``(...)``: inside every
+    side, up to rounding."""
+    # The nearest side decides (one reduction, then one comparison).
+    return xp.min(_side_distances(xp, px, py, vertices), axis=-1) >= -_INSIDE_TOLERANCE_M
 
 
 def line_distance(points, a, b):
@@ -674,12 +684,14 @@ def segments_intersect(p0, p1, a, b):
     dx, dy = p1x - p0x, p1y - p0y
     ex, ey = bx - ax, by - ay
     denom = dx * ey - dy * ex
-    parallel = xp.abs(denom) < 1e-12
-    safe = xp.where(parallel, 1.0, denom)
+    # Not parallel (built-in abs and no inversion: on one segment's scalars a NumPy ufunc
+    # costs several times the comparison).
+    crossing = abs(denom) >= 1e-12
+    safe = xp.where(crossing, denom, _c(1.0, denom))
     apx, apy = ax - p0x, ay - p0y
     t = (apx * ey - apy * ex) / safe
     s = (apx * dy - apy * dx) / safe
-    return (~parallel) & (t >= 0.0) & (t <= 1.0) & (s >= 0.0) & (s <= 1.0)
+    return crossing & (t >= 0.0) & (t <= 1.0) & (s >= 0.0) & (s <= 1.0)
 
 
 def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distances_m):
