@@ -525,18 +525,22 @@ def _convex_halfplanes_xy(vertices):
     return np.ascontiguousarray(n[:, 0]), np.ascontiguousarray(n[:, 1]), off
 
 
-def _side_distances(xp, px, py, vertices):
-    """``d_i = n_i . a_i - n_i . p`` ``(..., V)``: how far the point ``px, py`` ``(...)`` lies
-    inside each side of a convex polygon (outward unit normal ``n_i``, corner ``a_i``);
-    all ``>= 0`` inside. The sides of a NumPy polygon (the workspace) are computed once."""
+def _halfplanes(xp, vertices):
+    """A convex polygon's sides as ``(n_north, n_east, offsets)`` ``(V,)`` each (outward unit
+    normals ``n_i`` and ``n_i . a_i``); a NumPy polygon's (the workspace) computed once."""
     if kernel_namespace(vertices) is fast_numpy:
-        n0, n1, off = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
-    else:  # traced corners: the same sides, in the graph
-        e = xp.roll(vertices, -1, axis=0) - vertices
-        sign = xp.sign(_shoelace(vertices))
-        length = xp.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
-        n0, n1 = sign * e[:, 1] / length, -sign * e[:, 0] / length
-        off = n0 * vertices[:, 0] + n1 * vertices[:, 1]
+        return _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
+    # traced corners: the same sides, in the graph
+    e = xp.roll(vertices, -1, axis=0) - vertices
+    sign = xp.sign(_shoelace(vertices))
+    length = xp.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
+    n0, n1 = sign * e[:, 1] / length, -sign * e[:, 0] / length
+    return n0, n1, n0 * vertices[:, 0] + n1 * vertices[:, 1]
+
+
+def _side_distances(xp, px, py, n0, n1, off):
+    """``d_i = n_i . a_i - n_i . p`` ``(..., V)`` of the sides :func:`_halfplanes` gives: how
+    far the point ``px, py`` ``(...)`` lies inside each side; all ``>= 0`` inside."""
     return off - (_col(xp, px) * n0 + _col(xp, py) * n1)
 
 
@@ -566,8 +570,8 @@ def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices, inside=None):
     directions ``ux, uy`` ``(..., R)``. ``inside`` ``(...)``: what
     :func:`point_in_convex_polygon` says of the origin, when the caller has it already (the
     outcome check of the step that led there); ``None`` computes it."""
-    n0, n1, _ = _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
-    d_side = _side_distances(xp, ox, oy, vertices)  # (..., V), >= 0 inside
+    n0, n1, off = _halfplanes(xp, vertices)
+    d_side = _side_distances(xp, ox, oy, n0, n1, off)  # (..., V), >= 0 inside
     toward = ux[..., :, None] * n0 + uy[..., :, None] * n1
     # Inside as the outcome check decides it (point_in_convex_polygon: the same distances
     # and tolerance), so a point on a side within rounding does not read as outside here
@@ -614,7 +618,8 @@ def _inside_convex_xy(xp, px, py, vertices):
     """:func:`point_in_convex_polygon` on components ``px, py`` ``(...)``: inside every
     side, up to rounding."""
     # The nearest side decides (one reduction, then one comparison).
-    return xp.min(_side_distances(xp, px, py, vertices), axis=-1) >= -_INSIDE_TOLERANCE_M
+    d = _side_distances(xp, px, py, *_halfplanes(xp, vertices))
+    return xp.min(d, axis=-1) >= -_INSIDE_TOLERANCE_M
 
 
 def line_distance(points, a, b):

@@ -133,14 +133,14 @@ def seeded_layout(config: CorridorConfig, seed: int, index: int) -> dict:
 def _layout_dict(layout: Any, config: CorridorConfig) -> dict:
     """A layout given as a dict or as an object with the Layout attributes (for instance
     one element of :meth:`jaxrov.env.CorridorEnv.layouts`) -> validated NumPy dict."""
+    get = layout.get if isinstance(layout, dict) else lambda k, d: getattr(layout, k, d)
     out = {}
     for name in _LAYOUT_FIELDS:
-        if isinstance(layout, dict):
-            value = layout.get(name, np.zeros(2) if name == "current_ned_mps" else None)
-        else:
-            value = getattr(layout, name, np.zeros(2) if name == "current_ned_mps" else None)
+        value = get(name, None)
         if value is None:
-            raise ValueError(f"layout is missing {name!r}; expected fields {_LAYOUT_FIELDS}")
+            if name != "current_ned_mps":
+                raise ValueError(f"layout is missing {name!r}; expected fields {_LAYOUT_FIELDS}")
+            value = np.zeros(2, np.float32)  # optional: still water
         out[name] = np.asarray(value, dtype=np.float32)
     n = config.n_obstacles
     shapes = {
@@ -156,9 +156,12 @@ def _layout_dict(layout: Any, config: CorridorConfig) -> dict:
                 f"layout {name} has shape {out[name].shape}, expected {shape} for a config "
                 f"with n_obstacles={n}"
             )
-        if not np.isfinite(out[name]).all():  # the method: a third of np.all's cost
-            raise ValueError(f"layout {name} must be finite, got {out[name].tolist()}")
-    if out["obstacle_radii_m"].size and out["obstacle_radii_m"].min() < 0:
+    # One finiteness test over every field (a reset's share of a step is large); the
+    # offending field is looked for only when it fails.
+    if not np.isfinite(np.concatenate([a.ravel() for a in out.values()])).all():
+        name = next(k for k, a in out.items() if not np.isfinite(a).all())
+        raise ValueError(f"layout {name} must be finite, got {out[name].tolist()}")
+    if n and out["obstacle_radii_m"].min() < 0:
         raise ValueError(
             f"layout obstacle radii must be >= 0, got {out['obstacle_radii_m'].tolist()}"
         )

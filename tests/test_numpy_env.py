@@ -98,3 +98,24 @@ def test_the_hand_written_timing_baseline_agrees_with_the_shared_rules():
     actions = rng.integers(0, CFG.num_actions, size=600).tolist()
     share, n = mod.compare(CFG, layouts, actions)
     assert n == 600 and share == 1.0
+
+
+def test_reset_refuses_a_bad_layout_by_name_and_keeps_the_episode_it_had():
+    env = NumpyCorridorEnv(CFG)
+    env.reset(_layout())
+    before = env.pos_ned.copy()
+    bad = [
+        ({"start_pos_ned": None}, "missing 'start_pos_ned'"),
+        ({"obstacles_ned": np.zeros((3, 2), np.float32)}, "obstacles_ned has shape"),
+        ({"start_heading_rad": np.float32(np.nan)}, "start_heading_rad must be finite"),
+        ({"current_ned_mps": np.float32([0.1, np.inf])}, "current_ned_mps must be finite"),
+        ({"obstacle_radii_m": np.full(CFG.n_obstacles, -1.0, np.float32)}, "radii must be >= 0"),
+    ]
+    for change, message in bad:
+        lay = {**_layout(), **change}
+        lay = {k: v for k, v in lay.items() if v is not None}
+        with pytest.raises(ValueError, match=message):
+            env.reset(lay)
+        np.testing.assert_array_equal(env.pos_ned, before)
+    env.reset(_layout())  # no current given: still water
+    assert env.current_ned_mps.tolist() == [0.0, 0.0]
