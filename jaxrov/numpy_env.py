@@ -190,7 +190,10 @@ class NumpyCorridorEnv:
             raise ValueError(f"config must be a CorridorConfig, got {type(self.config).__name__}")
         self.rng = np.random.default_rng(seed)
         self._angles = np.asarray(self.config.action_angles_rad, np.float32)
+        self._angle_list = list(self._angles)  # float32 scalars, indexed without NumPy
         self._num_actions = self.config.num_actions
+        self._heading_noise = self.config.heading_noise_std_rad > 0.0
+        self._drift = self.config.current_max_mps > 0.0
         self.pos_ned = None
         self.done = True
 
@@ -242,9 +245,9 @@ class NumpyCorridorEnv:
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Take action ``action`` (an int in ``0 .. num_actions - 1``)."""
-        if self.pos_ned is None:
-            raise RuntimeError("call reset() before step()")
-        if self.done:
+        if self.done:  # also before the first reset
+            if self.pos_ned is None:
+                raise RuntimeError("call reset() before step()")
             raise RuntimeError("the episode is over (terminated or truncated); call reset()")
         if type(action) is not int:  # the common case (a Python int) skips the checks below
             a = np.asarray(action)
@@ -256,20 +259,24 @@ class NumpyCorridorEnv:
         c = self.config
         noise = (
             np.float32(c.heading_noise_std_rad * self.rng.standard_normal())
-            if c.heading_noise_std_rad > 0.0
+            if self._heading_noise
             else None
         )
-        current = self.current_ned_mps if c.current_max_mps > 0.0 else None
+        current = self.current_ned_mps if self._drift else None
         prev = self.pos_ned
-        pos, heading = task.move(c, prev, self.heading_rad, self._angles[action], current, noise)
-        pos = np.asarray(pos, np.float32)
-        outcome = int(task.classify(c, prev, pos, self.obstacles_ned, self.obstacle_radii_m))
-        p = np.float32(task.progress(c, pos))
-        r, self.milestones_done = task.reward(
-            c, self.progress, p, self.milestones_done, np.int32(outcome)
+        pos, heading = task.move(
+            c, prev, self.heading_rad, self._angle_list[action], current, noise
         )
+        if pos.dtype != np.float32:
+            pos = pos.astype(np.float32)
+        code = task.classify(c, prev, pos, self.obstacles_ned, self.obstacle_radii_m)
+        outcome = int(code)
+        p = task.progress(c, pos)
+        if type(p) is not np.float32:
+            p = np.float32(p)
+        r, self.milestones_done = task.reward(c, self.progress, p, self.milestones_done, code)
         r = float(r)
-        self.pos_ned, self.heading_rad, self.progress = pos, np.float32(heading), p
+        self.pos_ned, self.heading_rad, self.progress = pos, heading, p
         self.step_count += 1
         self.episode_return += r
         terminated = outcome != task.RUNNING
