@@ -333,9 +333,13 @@ def _cached_constant(name, fn, *arrays):
     return out
 
 
-def _offset_cos_sin(offsets_rad):
+def _offset_rows(offsets_rad):
+    """``(K, 2)`` rows ``(cos a, sin a)`` and ``(-sin a, cos a)`` of constant offsets
+    ``a``: a heading's rotation of the unit vectors is ``cos h * first + sin h * second``
+    (the same float32 operations as rotating the components one by one)."""
     off = np.asarray(offsets_rad, dtype=np.float64)
-    return np.cos(off).astype(np.float32), np.sin(off).astype(np.float32)
+    ca, sa = np.cos(off).astype(np.float32), np.sin(off).astype(np.float32)
+    return np.stack([ca, sa], axis=-1), np.stack([-sa, ca], axis=-1)
 
 
 def unit_vectors(angle_rad):
@@ -352,19 +356,41 @@ def rotated_unit_vectors(heading_rad, offsets_rad):
     batch pays one ``cos``/``sin`` per vehicle instead of one per ray.
     """
     xp = kernel_namespace(heading_rad, offsets_rad)
-    return xp.stack(_rotated_xy(xp, heading_rad, offsets_rad), axis=-1)
+    return _rotated(xp, heading_rad, offsets_rad)
 
 
-def _rotated_xy(xp, heading_rad, offsets_rad):
-    """:func:`rotated_unit_vectors` as its two components ``(..., K)`` each (the kernels
-    below work on components: no stacking only to index it again)."""
+def _rotated(xp, heading_rad, offsets_rad):
+    """:func:`rotated_unit_vectors`: the offsets' rows turned by the heading, three
+    operations on the ``(..., K, 2)`` directions (the kernels below take them whole)."""
+    ch, sh = xp.cos(heading_rad), xp.sin(heading_rad)
+    if xp is fast_numpy and kernel_namespace(offsets_rad) is fast_numpy:
+        cs, sc = _cached_constant("offset_rows", _offset_rows, offsets_rad)
+        if getattr(ch, "ndim", 0):
+            return ch[..., None, None] * cs + sh[..., None, None] * sc
+        return xp.asarray(ch) * cs + xp.asarray(sh) * sc  # one vehicle: 0-d arrays
+    # JAX: the components (XLA fuses them; its contraction of a - b differs from a + (-b)
+    # in the last bit, and the nominal world is pinned bit for bit), then stacked.
     if kernel_namespace(offsets_rad) is fast_numpy:
-        ca, sa = _cached_constant("cos_sin", _offset_cos_sin, offsets_rad)
+        cs, _ = _cached_constant("offset_rows", _offset_rows, offsets_rad)
+        ca, sa = cs[:, 0], cs[:, 1]
     else:  # traced offsets: same maths, computed in the graph
         ca, sa = xp.cos(offsets_rad), xp.sin(offsets_rad)
-    ch = _col(xp, xp.cos(heading_rad))
-    sh = _col(xp, xp.sin(heading_rad))
-    return ch * ca - sh * sa, sh * ca + ch * sa
+    ch, sh = ch[..., None], sh[..., None]
+    return xp.stack([ch * ca - sh * sa, sh * ca + ch * sa], axis=-1)
+
+
+def _dot2(xp, u, w):
+    """Dot products ``(..., R, N)`` of 2-vectors: the rows of ``u`` ``(..., R, 2)`` with the
+    columns of ``w`` ``(..., 2, N)``.
+
+    The same sum of two products on both backends, computed the way each is fastest at:
+    NumPy one ``matmul`` (on one vehicle's small arrays three broadcast operations cost
+    about three times as much); JAX the products and their sum elementwise, which XLA fuses
+    (a batched 2-term contraction is slower there). The last bit may differ between them (a
+    fused multiply-add), as NumPy and XLA results already may."""
+    if xp is fast_numpy:
+        return u @ w
+    return u[..., :, 0:1] * w[..., 0:1, :] + u[..., :, 1:2] * w[..., 1:2, :]
 
 
 def _col(xp, a):
@@ -403,25 +429,15 @@ def ray_circle_hit(origin, direction, centres, radii):
       A tangent ray counts as a hit.
     """
     xp = kernel_namespace(origin, direction, centres, radii)
-    return _ray_circle_hit_xy(
-        xp,
-        *_xy(origin),
-        direction[..., 0],
-        direction[..., 1],
-        centres[..., 0],
-        centres[..., 1],
-        radii,
-    )
+    return _ray_circle_hit_u(xp, origin, direction, centres, radii)
 
 
-def _ray_circle_hit_xy(xp, ox, oy, ux, uy, cx, cy, radii):
-    """:func:`ray_circle_hit` on components: origin ``ox, oy`` ``(...)``, directions
-    ``ux, uy`` ``(..., R)``, centres ``cx, cy`` ``(..., N)``, ``radii`` ``(..., N)``."""
-    # Components split by hand: elementwise code that XLA fuses, no tiny contractions.
-    wx = _col(xp, ox) - cx  # (..., N): from centre to origin
-    wy = _col(xp, oy) - cy
-    col_x, col_y = ux[..., :, None], uy[..., :, None]  # (..., R, 1)
-    b = col_x * _row(wx) + col_y * _row(wy)  # (..., R, N): w . u
+def _ray_circle_hit_u(xp, origin, u, centres, radii):
+    """:func:`ray_circle_hit` with its arguments as they are: origin ``(..., 2)``,
+    directions ``u`` ``(..., R, 2)``, centres ``(..., N, 2)``, radii ``(..., N)``."""
+    w = origin[..., :, None] - centres.swapaxes(-1, -2)  # (..., 2, N): centre -> origin
+    wx, wy = w[..., 0, :], w[..., 1, :]
+    b = _dot2(xp, u, w)  # (..., R, N): w . u
     c = wx * wx + wy * wy - radii * radii  # (..., N): |w|^2 - r^2
     disc = b * b - _row(c)
     zero = _c(0.0, disc)
@@ -519,29 +535,31 @@ def _convex_halfplanes(vertices):
     return n.astype(dt), off.astype(dt)
 
 
-def _convex_halfplanes_xy(vertices):
-    """:func:`_convex_halfplanes` as ``(n_north, n_east, offsets)``, each ``(V,)``."""
+def _convex_halfplanes_rows(vertices):
+    """:func:`_convex_halfplanes` as ``(normals (2, V), offsets (V,))``: one row of north
+    and one of east components (each contiguous)."""
     n, off = _convex_halfplanes(vertices)
-    return np.ascontiguousarray(n[:, 0]), np.ascontiguousarray(n[:, 1]), off
+    return np.ascontiguousarray(n.T), off
 
 
 def _halfplanes(xp, vertices):
-    """A convex polygon's sides as ``(n_north, n_east, offsets)`` ``(V,)`` each (outward unit
-    normals ``n_i`` and ``n_i . a_i``); a NumPy polygon's (the workspace) computed once."""
+    """A convex polygon's sides as ``(normals, offsets)``: outward unit normals ``n_i`` as
+    rows of north and east components ``(2, V)``, and ``n_i . a_i`` ``(V,)``; a NumPy
+    polygon's (the workspace) computed once."""
     if kernel_namespace(vertices) is fast_numpy:
-        return _cached_constant("halfplanes", _convex_halfplanes_xy, vertices)
+        return _cached_constant("halfplanes", _convex_halfplanes_rows, vertices)
     # traced corners: the same sides, in the graph
     e = xp.roll(vertices, -1, axis=0) - vertices
     sign = xp.sign(_shoelace(vertices))
     length = xp.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
     n0, n1 = sign * e[:, 1] / length, -sign * e[:, 0] / length
-    return n0, n1, n0 * vertices[:, 0] + n1 * vertices[:, 1]
+    return xp.stack([n0, n1]), n0 * vertices[:, 0] + n1 * vertices[:, 1]
 
 
-def _side_distances(xp, px, py, n0, n1, off):
+def _side_distances(xp, px, py, normals, off):
     """``d_i = n_i . a_i - n_i . p`` ``(..., V)`` of the sides :func:`_halfplanes` gives: how
     far the point ``px, py`` ``(...)`` lies inside each side; all ``>= 0`` inside."""
-    return off - (_col(xp, px) * n0 + _col(xp, py) * n1)
+    return off - (_col(xp, px) * normals[0] + _col(xp, py) * normals[1])
 
 
 #: How far outside a side (metres) a point still counts as on it (rounding, not slack).
@@ -562,17 +580,17 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
     """
     xp = kernel_namespace(origin, direction)
-    return _ray_convex_exit_xy(xp, *_xy(origin), direction[..., 0], direction[..., 1], vertices)
+    return _ray_convex_exit_u(xp, origin, direction, vertices)
 
 
-def _ray_convex_exit_xy(xp, ox, oy, ux, uy, vertices, inside=None):
-    """:func:`ray_convex_exit_distance` on components: origin ``ox, oy`` ``(...)``,
-    directions ``ux, uy`` ``(..., R)``. ``inside`` ``(...)``: what
-    :func:`point_in_convex_polygon` says of the origin, when the caller has it already (the
-    outcome check of the step that led there); ``None`` computes it."""
-    n0, n1, off = _halfplanes(xp, vertices)
-    d_side = _side_distances(xp, ox, oy, n0, n1, off)  # (..., V), >= 0 inside
-    toward = ux[..., :, None] * n0 + uy[..., :, None] * n1
+def _ray_convex_exit_u(xp, origin, u, vertices, inside=None):
+    """:func:`ray_convex_exit_distance` with its arguments as they are (directions ``u``
+    ``(..., R, 2)``). ``inside`` ``(...)``: what :func:`point_in_convex_polygon` says of the
+    origin, when the caller has it already (the outcome check of the step that led there);
+    ``None`` computes it."""
+    normals, off = _halfplanes(xp, vertices)
+    d_side = _side_distances(xp, *_xy(origin), normals, off)  # (..., V), >= 0 inside
+    toward = _dot2(xp, u, normals)  # (..., R, V): n_i . u
     # Inside as the outcome check decides it (point_in_convex_polygon: the same distances
     # and tolerance), so a point on a side within rounding does not read as outside here
     # while the episode goes on. There d_i may be a hair below 0: that side's rays read 0.
@@ -719,14 +737,13 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
       ``(..., J, K)`` (or ``(..., S, J, K)``) in {0, 1}, the dtype of ``position``.
     """
     xp = kernel_namespace(position, heading_rad, centres, directions_rad, distances_m)
-    ux, uy = _rotated_xy(xp, heading_rad, directions_rad)
-    return _occupancy_grid_xy(xp, position, ux, uy, centres, radii, distances_m)
+    u = _rotated(xp, heading_rad, directions_rad)
+    return _occupancy_grid_u(xp, position, u, centres, radii, distances_m)
 
 
-def _occupancy_grid_xy(xp, position, ux, uy, centres, radii, distances_m):
-    """:func:`occupancy_grid` along given unit vectors ``ux, uy`` ``(..., K)``."""
-    (px, py), cx, cy = _xy(position), centres[..., 0], centres[..., 1]
-    t = _ray_circle_hit_xy(xp, px, py, ux, uy, cx, cy, radii)
+def _occupancy_grid_u(xp, position, u, centres, radii, distances_m):
+    """:func:`occupancy_grid` along given unit vectors ``u`` ``(..., K, 2)``."""
+    t = _ray_circle_hit_u(xp, position, u, centres, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
     return (t <= distances_m[..., None]).astype(position.dtype)
 

@@ -372,18 +372,17 @@ def occupancy(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii
     """o2: the occupancy grid ``(..., S, J, K)`` over obstacles inflated by the safety
     radius; ``S`` is the optional velocity dimension (``grid_speed_scales``)."""
     xp = namespace(pos_ned, heading_rad, obstacles_ned)
-    ux, uy = grid._rotated_xy(xp, heading_rad, config.grid_directions_rad)
-    return _occupancy_xy(config, xp, pos_ned, ux, uy, obstacles_ned, radii_m)
+    u = grid._rotated(xp, heading_rad, config.grid_directions_rad)
+    return _occupancy_u(config, xp, pos_ned, u, obstacles_ned, radii_m)
 
 
-def _occupancy_xy(config, xp, pos_ned, ux, uy, obstacles_ned, radii_m):
-    """:func:`occupancy` along the grid directions' unit vectors ``ux, uy`` ``(..., K)``
+def _occupancy_u(config, xp, pos_ned, u, obstacles_ned, radii_m):
+    """:func:`occupancy` along the grid directions' unit vectors ``u`` ``(..., K, 2)``
     (what :func:`grid.occupancy_grid` computes from the heading)."""
-    return grid._occupancy_grid_xy(
+    return grid._occupancy_grid_u(
         xp,
         pos_ned,
-        ux,
-        uy,
+        u,
         obstacles_ned,
         radii_m + grid._c(config.safety_radius_m, radii_m),
         config.grid_distance_table,
@@ -394,14 +393,14 @@ def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
     """o3: q rays, distance to the workspace boundary / ray_max, clipped to [0, 1]
     (0 once the vehicle is outside the workspace)."""
     xp = namespace(pos_ned, heading_rad)
-    ux, uy = grid._rotated_xy(xp, heading_rad, config.ray_angles_rad)
-    return _boundary_rays_xy(config, xp, pos_ned, ux, uy)
+    u = grid._rotated(xp, heading_rad, config.ray_angles_rad)
+    return _boundary_rays_u(config, xp, pos_ned, u)
 
 
-def _boundary_rays_xy(config, xp, pos_ned, ux, uy, inside=None):
-    """:func:`boundary_rays` along the rays' unit vectors ``ux, uy`` ``(..., q)``; ``inside``
+def _boundary_rays_u(config, xp, pos_ned, u, inside=None):
+    """:func:`boundary_rays` along the rays' unit vectors ``u`` ``(..., q, 2)``; ``inside``
     as :func:`observe` takes it."""
-    d = grid._ray_convex_exit_xy(xp, *grid._xy(pos_ned), ux, uy, config.workspace, inside)
+    d = grid._ray_convex_exit_u(xp, pos_ned, u, config.workspace, inside)
     # The exit distance is >= 0 (0 outside), so only the upper end needs clipping.
     return xp.minimum(d / grid._c(config.ray_max_m, d), grid._c(1.0, d))
 
@@ -422,18 +421,17 @@ def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m
     o1 = goal_cues(config, pos_ned, heading_rad)
     # The grid directions and the boundary rays rotated by the heading in one go (the same
     # values as rotating each set on its own), then split.
-    ux, uy = grid._rotated_xy(xp, heading_rad, config._observation_directions)
+    u = grid._rotated(xp, heading_rad, config._observation_directions)
     k = len(config.grid_directions_rad)
-    o2 = _occupancy_xy(
+    o2 = _occupancy_u(
         config,
         xp,
         pos_ned,
-        ux[..., :k],
-        uy[..., :k],
+        u[..., :k, :],
         xp.asarray(obstacles_ned, dtype=np.float32),
         xp.asarray(radii_m, dtype=np.float32),
     )
-    o3 = _boundary_rays_xy(config, xp, pos_ned, ux[..., k:], uy[..., k:], inside)
+    o3 = _boundary_rays_u(config, xp, pos_ned, u[..., k:, :], inside)
     lead = o1.shape[:-1]
     out = xp.concatenate([o1, xp.reshape(o2, lead + (-1,)), o3], axis=-1)
     return out if out.dtype == np.float32 else out.astype(np.float32)
