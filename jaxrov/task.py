@@ -496,7 +496,7 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     m, bonus = config._milestone_arrays
     # Paid when crossed (p_prev < m <= p_new, so p advanced), once: a start beyond a
     # milestone does not pay it on the first forward step.
-    newly = (_col(p_prev) < m) & (_col(p_new) >= m) & ~milestones_done
+    newly = ((_col(p_prev) < m) & (_col(p_new) >= m)) > milestones_done  # crossed, not paid
     r_prog = xp.where(
         p_new > p_prev, config.b_prog * p_new + xp.sum(newly * bonus, axis=-1), _c(0.0, p_new)
     )
