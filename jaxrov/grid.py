@@ -193,8 +193,12 @@ def _fast_stack(arrays, axis=0):
         return np.stack(arrays, axis=axis)
     first = arrays[0]
     t = type(first)
-    if t in _SCALAR_TYPES and all(type(a) is t for a in arrays):
-        return np.array(arrays)  # NumPy scalars of one type: their dtype, shape (n,)
+    if t in _SCALAR_TYPES:
+        for a in arrays:  # a loop, not all(<generator>): for two scalars it costs a third
+            if type(a) is not t:
+                break
+        else:
+            return np.array(arrays)  # NumPy scalars of one type: their dtype, shape (n,)
     if not all(isinstance(a, np.ndarray | np.generic) for a in arrays):
         return np.stack(arrays, axis=axis)
     shape = first.shape

@@ -247,6 +247,11 @@ class CorridorConfig:
         return _frozen(self.exit_side.mean(axis=0))
 
     @functools.cached_property
+    def _goal_xy(self) -> tuple:
+        """The goal's north and east as float32 scalars (unpacked once, not per call)."""
+        return tuple(self.goal)
+
+    @functools.cached_property
     def gate(self) -> np.ndarray:
         """``(2, 2)`` gate end points on the exit side, NED metres."""
         a, b = self.exit_side
@@ -360,7 +365,7 @@ def _col(a):
 def goal_cues(config: CorridorConfig, pos_ned, heading_rad):
     """o1 = (distance to goal / d_max, |heading error to goal| / pi); ``(..., 2)``."""
     xp = namespace(pos_ned, heading_rad)
-    gx, gy = config.goal
+    gx, gy = config._goal_xy
     px, py = grid._xy(pos_ned)
     tx, ty = gx - px, gy - py  # to the goal, componentwise
     dist = xp.sqrt(tx * tx + ty * ty)
