@@ -52,7 +52,7 @@ def _c(value, like):
 
 def _one_axis(a, axis, keepdims):
     # A 1-D array reduced whole: the ufunc reduction without its axis argument (cheaper).
-    return not keepdims and type(a) is np.ndarray and a.ndim == 1 and axis in (-1, 0, None)
+    return type(a) is np.ndarray and a.ndim == 1 and not keepdims and axis in (-1, 0, None)
 
 
 def _fast_min(a, axis=None, initial=None, keepdims=False, where=None):
@@ -179,6 +179,9 @@ def _fast_where(condition, x, y):
     # ufuncs return; arithmetic on it afterwards is several times cheaper). Same values.
     tc = type(condition)
     if tc is np.bool_ or tc is bool:
+        tx = type(x)
+        if tx is type(y) and tx in _WEAK_PARTNERS:  # two NumPy scalars of one type
+            return x if condition else y
         pair = _scalar_pair(x, y)
         if pair is not None:
             return pair[0] if condition else pair[1]
@@ -471,7 +474,11 @@ def segment_circle_hit(start, end, centres, radii):
     ``(...)`` bool.
     """
     xp = kernel_namespace(start, end, centres, radii)
-    (sx, sy), (ex, ey) = _xy(start), _xy(end)
+    return _segment_circle_hit_xy(xp, *_xy(start), *_xy(end), centres, radii)
+
+
+def _segment_circle_hit_xy(xp, sx, sy, ex, ey, centres, radii):
+    """:func:`segment_circle_hit` from the end points' components ``(...)``."""
     dx, dy = ex - sx, ey - sy
     inv_len2 = 1.0 / xp.maximum(dx * dx + dy * dy, _c(1e-12, dx))
     dx, dy = _col(xp, dx), _col(xp, dy)
@@ -706,8 +713,12 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
 def segments_intersect(p0, p1, a, b):
     """Whether segments ``p0 -> p1`` (``(..., 2)``) and ``a -> b`` (``(2,)``) intersect."""
     xp = kernel_namespace(p0, p1, a, b)
+    return _segments_intersect_xy(xp, *_xy(p0), *_xy(p1), *_xy(a), *_xy(b))
+
+
+def _segments_intersect_xy(xp, p0x, p0y, p1x, p1y, ax, ay, bx, by):
+    """:func:`segments_intersect` from the end points' components ``(...)``."""
     # Componentwise: d = p1 - p0, e = b - a, ap = a - p0 and their cross products.
-    (p0x, p0y), (p1x, p1y), (ax, ay), (bx, by) = _xy(p0), _xy(p1), _xy(a), _xy(b)
     dx, dy = p1x - p0x, p1y - p0y
     ex, ey = bx - ax, by - ay
     denom = dx * ey - dy * ex

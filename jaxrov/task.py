@@ -263,6 +263,11 @@ class CorridorConfig:
         )
 
     @functools.cached_property
+    def _gate_xy(self) -> tuple:
+        """The gate's end points as four float32 scalars ``(ax, ay, bx, by)``."""
+        return tuple(self.gate.ravel())
+
+    @functools.cached_property
     def d_max(self) -> float:
         """Normaliser of the goal distance: the largest distance between two corners."""
         w = self.workspace
@@ -472,12 +477,13 @@ def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii
     precedence, then success (the segment crosses the exit gate), then leaving the
     workspace (the vehicle's centre outside the quadrilateral)."""
     xp = namespace(prev_pos_ned, pos_ned, obstacles_ned)
-    hit = grid.segment_circle_hit(
-        prev_pos_ned, pos_ned, obstacles_ned, radii_m + _c(config.safety_radius_m, radii_m)
-    )
-    gate = config.gate
-    through_gate = grid.segments_intersect(prev_pos_ned, pos_ned, gate[0], gate[1])
-    inside = grid.point_in_convex_polygon(pos_ned, config.workspace)
+    # The three tests of grid.segment_circle_hit, grid.segments_intersect and
+    # grid.point_in_convex_polygon, on the end points' components taken once.
+    (sx, sy), (ex, ey) = grid._xy(prev_pos_ned), grid._xy(pos_ned)
+    radii = radii_m + _c(config.safety_radius_m, radii_m)
+    hit = grid._segment_circle_hit_xy(xp, sx, sy, ex, ey, obstacles_ned, radii)
+    through_gate = grid._segments_intersect_xy(xp, sx, sy, ex, ey, *config._gate_xy)
+    inside = grid._inside_convex_xy(xp, ex, ey, config.workspace)
     return xp.where(
         hit, COLLISION, xp.where(through_gate, SUCCESS, xp.where(inside, RUNNING, OUT_OF_AREA))
     )
