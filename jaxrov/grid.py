@@ -56,10 +56,14 @@ def _one_axis(a, axis, keepdims):
 
 
 def _fast_min(a, axis=None, initial=None, keepdims=False, where=None):
-    if _one_axis(a, axis, keepdims) and initial is not None:
-        if where is None:
+    if _one_axis(a, axis, keepdims):
+        if initial is None:
+            if where is None:
+                return np.minimum.reduce(a)
+        elif where is None:
             return np.minimum.reduce(a, initial=initial)
-        return np.minimum.reduce(a, initial=initial, where=where)
+        else:
+            return np.minimum.reduce(a, initial=initial, where=where)
     if where is not None:
         if initial is None:  # NumPy's own error (a minimum needs an initial with where)
             return np.min(a, axis=axis, keepdims=keepdims, where=where)
@@ -180,8 +184,13 @@ def _fast_where(condition, x, y):
     tc = type(condition)
     if tc is np.bool_ or tc is bool:
         tx = type(x)
-        if tx is type(y) and tx in _WEAK_PARTNERS:  # two NumPy scalars of one type
-            return x if condition else y
+        if tx is type(y):
+            if tx in _WEAK_PARTNERS:  # two NumPy scalars of one type
+                return x if condition else y
+            if tx is int:  # small Python ints (outcome codes): NumPy's default integer
+                out = _SMALL_INTS.get(x if condition else y)
+                if out is not None and x in _SMALL_INTS and y in _SMALL_INTS:
+                    return out
         pair = _scalar_pair(x, y)
         if pair is not None:
             return pair[0] if condition else pair[1]
