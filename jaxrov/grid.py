@@ -5,7 +5,9 @@ local NED metres (x north, y east). No rewards, no episodes. The same source run
 ``numpy`` arrays (the deployment loop on the companion computer, which must not import
 JAX) and on ``jax.numpy`` arrays (the batched environment, the DWA planner), because each
 kernel picks its array namespace from its inputs (:func:`kernel_namespace`) and uses only
-operations that both namespaces share. Parity between the two is a test
+operations that both namespaces share. The one primitive with a body per backend is
+:func:`_dot2` (dot products of 2-vectors: a NumPy ``matmul``, elementwise products for XLA to
+fuse), for speed, not for different maths. Parity between the two is a test
 (``tests/test_grid.py``), not a hope.
 
 All kernels broadcast over leading dimensions, so one call handles one vehicle or a
