@@ -186,13 +186,8 @@ def _fast_where(condition, x, y):
     tc = type(condition)
     if tc is np.bool_ or tc is bool:
         tx = type(x)
-        if tx is type(y):
-            if tx in _WEAK_PARTNERS:  # two NumPy scalars of one type
-                return x if condition else y
-            if tx is int:  # small Python ints (outcome codes): NumPy's default integer
-                out = _SMALL_INTS.get(x if condition else y)
-                if out is not None and x in _SMALL_INTS and y in _SMALL_INTS:
-                    return out
+        if tx is type(y) and tx in _WEAK_PARTNERS:  # two NumPy scalars of one type
+            return x if condition else y
         pair = _scalar_pair(x, y)
         if pair is not None:
             return pair[0] if condition else pair[1]
@@ -490,15 +485,21 @@ def segment_circle_hit(start, end, centres, radii):
 
 def _segment_circle_hit_xy(xp, sx, sy, ex, ey, centres, radii):
     """:func:`segment_circle_hit` from the end points' components ``(...)``."""
+    ox, oy = _segment_offsets_xy(xp, sx, sy, ex, ey, centres)
+    return xp.any(ox * ox + oy * oy <= radii * radii, axis=-1)
+
+
+def _segment_offsets_xy(xp, sx, sy, ex, ey, centres):
+    """From each centre's closest point on the segment ``(sx, sy) -> (ex, ey)`` (components
+    ``(...)``) to the centre: ``(ox, oy)`` ``(..., N)``; a zero-length segment is its point."""
     dx, dy = ex - sx, ey - sy
-    inv_len2 = 1.0 / xp.maximum(dx * dx + dy * dy, _c(1e-12, dx))
+    len2 = _col(xp, xp.maximum(dx * dx + dy * dy, _c(1e-12, dx)))
     dx, dy = _col(xp, dx), _col(xp, dy)
     wx = centres[..., 0] - _col(xp, sx)  # (..., N): from the start to each centre
     wy = centres[..., 1] - _col(xp, sy)
     # Parameter of the closest point along the segment, clamped to its ends.
-    s = xp.clip((wx * dx + wy * dy) * _col(xp, inv_len2), _c(0.0, wx), _c(1.0, wx))
-    ex, ey = wx - s * dx, wy - s * dy
-    return xp.any(ex * ex + ey * ey <= radii * radii, axis=-1)
+    s = xp.clip((wx * dx + wy * dy) / len2, _c(0.0, wx), _c(1.0, wx))
+    return wx - s * dx, wy - s * dy
 
 
 def circle_clearance(points, centres, radii):
@@ -851,16 +852,9 @@ def segment_circle_clearance(start, end, centres, radii):
     ``start``, ``end`` ``(..., 2)``; ``centres`` ``(..., N, 2)``; ``radii`` ``(..., N)``.
     Returns ``(...)``; ``inf`` when there are no circles. A zero-length segment is a point.
     """
-    xp = namespace(start, end, centres, radii)
-    dx = (end[..., 0] - start[..., 0])[..., None]  # (..., 1)
-    dy = (end[..., 1] - start[..., 1])[..., None]
-    wx = centres[..., 0] - start[..., 0, None]  # (..., N): from start to centre
-    wy = centres[..., 1] - start[..., 1, None]
-    len2 = dx * dx + dy * dy
-    # Parameter of the closest point on the segment, clamped to its ends.
-    s = xp.clip((wx * dx + wy * dy) / xp.maximum(len2, 1e-12), 0.0, 1.0)
-    ex, ey = wx - s * dx, wy - s * dy
-    return xp.min(xp.sqrt(ex * ex + ey * ey) - radii, axis=-1, initial=NO_HIT)
+    xp = kernel_namespace(start, end, centres, radii)
+    ox, oy = _segment_offsets_xy(xp, *_xy(start), *_xy(end), centres)
+    return xp.min(xp.sqrt(ox * ox + oy * oy) - radii, axis=-1, initial=NO_HIT)
 
 
 def inward_normal(a, b, vertices) -> np.ndarray:

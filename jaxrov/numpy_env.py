@@ -189,8 +189,8 @@ class NumpyCorridorEnv:
         if not isinstance(self.config, CorridorConfig):
             raise ValueError(f"config must be a CorridorConfig, got {type(self.config).__name__}")
         self.rng = np.random.default_rng(seed)
-        self._angles = np.asarray(self.config.action_angles_rad, np.float32)
-        self._angle_list = list(self._angles)  # float32 scalars, indexed without NumPy
+        # float32 scalars, indexed without NumPy
+        self._angle_list = list(np.asarray(self.config.action_angles_rad, np.float32))
         self._num_actions = self.config.num_actions
         self._heading_noise = self.config.heading_noise_std_rad > 0.0
         self._drift = self.config.current_max_mps > 0.0

@@ -358,14 +358,6 @@ class CorridorConfig:
         }
 
 
-def _col(a):
-    """``a`` ``(...)`` as ``(..., 1)`` for broadcasting against ``(..., M)``; a 0-d ``a``
-    (one vehicle) as a 0-d array (NumPy combines one with an array faster than a scalar)."""
-    if type(a) in grid._SCALAR_TYPES:
-        return np.asarray(a)
-    return a if getattr(a, "ndim", 0) == 0 else a[..., None]
-
-
 # ---- observation (section "Observation Space") ------------------------------------------
 def goal_cues(config: CorridorConfig, pos_ned, heading_rad):
     """o1 = (distance to goal / d_max, |heading error to goal| / pi); ``(..., 2)``."""
@@ -507,7 +499,8 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     m, bonus = config._milestone_arrays
     # Paid when crossed (p_prev < m <= p_new, so p advanced), once: a start beyond a
     # milestone does not pay it on the first forward step.
-    newly = ((_col(p_prev) < m) & (_col(p_new) >= m)) > milestones_done  # crossed, not paid
+    crossed = (grid._col(xp, p_prev) < m) & (grid._col(xp, p_new) >= m)
+    newly = crossed > milestones_done  # crossed, not paid before
     r_prog = xp.where(
         p_new > p_prev, config.b_prog * p_new + xp.sum(newly * bonus, axis=-1), _c(0.0, p_new)
     )
