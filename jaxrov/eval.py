@@ -309,17 +309,11 @@ def summarise(result: dict, solvable: np.ndarray | None = None) -> dict:
         k = int(np.sum(ok & solvable))
         s["success_on_solvable"] = k / m if m else None
         s["ci95"]["success_on_solvable"] = list(wilson_interval(k, m)) if m else None
-        bad = int(np.sum(ok & ~solvable))
-        if bad:
-            # The oracle says no collision-free path exists, yet an episode got through: the
-            # oracle (grid too coarse?) or the rules are wrong, and the table would mislead.
-            raise RuntimeError(
-                f"{bad} episode(s) succeeded on layouts the oracle marks unsolvable (first: "
-                f"layout {int(np.flatnonzero(ok & ~solvable)[0])}): the oracle grid is too "
-                "coarse for this task (use a finer --oracle-resolution) or a rule differs "
-                "between the oracle and the environment"
-            )
-        s["success_on_unsolvable"] = bad
+        # Episodes that crossed a layout the oracle marks blocked: the oracle misses passages
+        # narrower than its cells (at 20 obstacles a policy passed 1 mm from an inflated
+        # circle through a gap that 0.025 m cells still close). Counted here and left out of
+        # success_on_solvable, which stays the share over the layouts the oracle certifies.
+        s["success_on_unsolvable"] = int(np.sum(ok & ~solvable))
     return s
 
 
@@ -838,6 +832,13 @@ def evaluate_sweep(
             c["methods"][m] = _condition_summary(part, solvable[i])
             if m.endswith(SHIELD_SUFFIX):
                 _add_shield_summary(c["methods"][m], part, shield_cfg, shield_margin_m)
+            crossed = int(np.sum((np.asarray(part["outcome"]) == task.SUCCESS) & ~solvable[i]))
+            if crossed:
+                log(
+                    f"{m} at {labels}: {crossed} crossing(s) "
+                    "of layouts the oracle marks blocked (a passage narrower than its cells; "
+                    "--oracle-resolution refines it)"
+                )
         report["conditions"].append(c)
     return report
 

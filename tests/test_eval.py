@@ -412,3 +412,21 @@ def test_sweep_cli_rejects_bad_arguments(argv, message, capsys):
         figures.eval_main(argv)
     assert e.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_crossings_of_layouts_the_oracle_blocks_are_counted_not_fatal():
+    """The oracle can miss a passage narrower than its cells (a policy threaded one at 20
+    obstacles): such a success is reported as ``success_on_unsolvable`` and kept out of
+    ``success_on_solvable``, the share over the layouts the oracle certifies."""
+    outcome = np.array([task.SUCCESS, task.SUCCESS, task.COLLISION, task.SUCCESS])
+    result = {
+        "outcome": outcome,
+        "path_length_m": np.ones(4, np.float32),
+        "steps": np.full(4, 20),
+        "min_clearance_m": np.ones(4, np.float32),
+    }
+    solvable = np.array([True, True, True, False])
+    s = ev.summarise(result, solvable)
+    assert s["success"] == 0.75 and s["success_on_unsolvable"] == 1
+    assert s["success_on_solvable"] == pytest.approx(2 / 3)
+    assert ev.summarise(result, np.ones(4, bool))["success_on_unsolvable"] == 0
