@@ -588,6 +588,11 @@ SWEEP_COLOURS = {
     "random": "tab:gray",
     "ppo-truth": "lightsteelblue",
     "dwa-tuned-truth": "thistle",
+    # shielded methods: their own colours (the colour cycle would repeat PPO's blue)
+    "ppo+shield": "tab:cyan",
+    "dwa+shield": "salmon",
+    "dwa-tuned+shield": "mediumorchid",
+    "random+shield": "silver",
 }
 
 
