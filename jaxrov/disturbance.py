@@ -57,7 +57,7 @@ PARKED_NED = (1.0e4, 1.0e4)
 
 #: Number of uniforms each random formula consumes (its last axis). The environment may draw
 #: ``N_FIX_DRAWS + N_DRIFT_DRAWS`` in one call and slice.
-N_EPISODE_DRAWS = 14
+N_EPISODE_DRAWS = 15
 N_FIX_DRAWS = 11
 N_DRIFT_DRAWS = 4
 
@@ -108,6 +108,11 @@ class DisturbanceParams(NamedTuple):
       current_wander_std_mps: () stationary sigma per axis of the AR(1) variation around it.
       current_tau_s: () its time constant, seconds.
       speed_factor: (2,) range of the per-episode ratio travelled / commanded step.
+    Calm episodes:
+      calm_prob: () probability that an episode is calm: still water and an exact fix (every
+        fix error, heading error, the current and the speed mismatch off; the obstacle count
+        and radii are drawn as in any episode). 0 (the default): every episode draws all of
+        the ranges above. See :func:`training_params` for why training mixes them in.
     """
 
     obstacle_count: np.ndarray = _i32((10, 10))
@@ -125,13 +130,17 @@ class DisturbanceParams(NamedTuple):
     current_wander_std_mps: np.ndarray = _s32(0.0)
     current_tau_s: np.ndarray = _s32(120.0)
     speed_factor: np.ndarray = _f32(1.0)
+    calm_prob: np.ndarray = _s32(0.0)
 
 
-RANGE_FIELDS = tuple(
-    f
-    for f in DisturbanceParams._fields
-    if f not in ("bias_tau_s", "dropout_max_steps", "current_wander_std_mps", "current_tau_s")
+SCALAR_FIELDS = (
+    "bias_tau_s",
+    "dropout_max_steps",
+    "current_wander_std_mps",
+    "current_tau_s",
+    "calm_prob",
 )
+RANGE_FIELDS = tuple(f for f in DisturbanceParams._fields if f not in SCALAR_FIELDS)
 INT_FIELDS = ("obstacle_count", "dropout_max_steps")
 
 #: Sweep names that keep the meaning of today's ``CorridorConfig`` knobs:
@@ -183,10 +192,10 @@ def validate(params: DisturbanceParams) -> DisturbanceParams:
         need(np.all(np.isfinite(r)), f"{name} must be finite, got {r.tolist()}")
         need(r[..., 0] <= r[..., 1], f"{name} must satisfy lo <= hi, got {r.tolist()}")
         need(r[..., 0] >= 0, f"{name} must be >= 0, got {r.tolist()}")
-    for name in ("bias_tau_s", "current_tau_s", "current_wander_std_mps", "dropout_max_steps"):
+    for name in SCALAR_FIELDS:
         v = np.asarray(getattr(params, name))
         need(np.isfinite(v) & (v >= 0), f"{name} must be finite and >= 0, got {v.tolist()}")
-    for name in ("outlier_prob", "dropout_prob"):
+    for name in ("outlier_prob", "dropout_prob", "calm_prob"):
         r = np.asarray(getattr(params, name))
         need(r <= 1.0, f"{name} is a probability: must lie in [0, 1], got {r.tolist()}")
     need(
@@ -271,6 +280,27 @@ def robust_params() -> DisturbanceParams:
         current_tau_s=120.0,
         speed_factor=(0.8, 1.2),
     )
+
+
+#: Share of calm episodes in the robust preset's training distribution (:func:`training_params`).
+TRAINING_CALM_PROB = 0.3
+
+
+def training_params() -> DisturbanceParams:
+    """What ``python -m jaxrov.ppo --preset robust`` trains over: :func:`robust_params`, with
+    :data:`TRAINING_CALM_PROB` of the episodes calm (``calm_prob``: still water, an exact
+    fix; obstacle count and radii as in every episode).
+
+    Why: trained only over the rough ranges, the policy loses the precise flying that dense
+    clutter needs even when the conditions are calm (20 obstacles, calm, 1 000 layouts:
+    60.6 % against 82.0 % for a policy trained calm), and the evaluation's nominal world is
+    such a calm day (a harbour has them, and a well-calibrated USBL at short range comes
+    close). With 30 % of the episodes calm the same 20 M steps gave 70.6 % there and 98.7 %
+    nominal (98.0 % without), the rough conditions within their intervals; 50 % calm gave
+    more in clutter (73.7 %) and lost more under noise (README, "Robustness").
+    :func:`robust_params` itself stays the rough harbour (``calm_prob`` 0), which the
+    simulated vehicle's ``--sim-harbour rough`` flies."""
+    return replace(robust_params(), calm_prob=TRAINING_CALM_PROB)
 
 
 def sweep_value(params: DisturbanceParams, name: str, value: float) -> DisturbanceParams:
@@ -444,26 +474,35 @@ def episode_from_draws(u, params: DisturbanceParams, dt_s: float) -> EpisodeDist
     mean = speed[..., None] * grid.unit_vectors(direction)
     wander = xp.asarray(p.current_wander_std_mps)
     c0n, c0e = _normal_pair(u[..., 12], u[..., 13])
+    # A calm episode (probability calm_prob, uniform 14) zeroes every error and the current
+    # and runs at the commanded speed; a select, not a product, so calm_prob = 0 leaves the
+    # draws above bit for bit.
+    rough = u[..., 14] >= xp.asarray(p.calm_prob)
     f32 = lambda x: xp.asarray(x, dtype=np.float32)  # noqa: E731
+
+    def off(x, calm=0.0):  # x, or ``calm`` in a calm episode
+        x = xp.asarray(x)
+        return f32(xp.where(xp.reshape(rough, rough.shape + (1,) * (x.ndim - rough.ndim)), x, calm))
+
     jump = xp.asarray(p.outlier_jump_m)
     return EpisodeDisturbance(
         n_obstacles=xp.asarray(n_obs, dtype=np.int32),
-        fix_noise_std_m=f32(pick(p.fix_noise_std_m, 1)),
-        bias_std_m=f32(bias_std),
+        fix_noise_std_m=off(pick(p.fix_noise_std_m, 1)),
+        bias_std_m=off(bias_std),
         bias_phi=f32(_ar1_phi(dt_s, xp.asarray(p.bias_tau_s)) + 0.0 * bias_std),
-        outlier_prob=f32(pick(p.outlier_prob, 3)),
+        outlier_prob=off(pick(p.outlier_prob, 3)),
         outlier_jump_lo_m=f32(jump[..., 0] + 0.0 * u[..., 3]),
         outlier_jump_hi_m=f32(jump[..., 1] + 0.0 * u[..., 3]),
-        dropout_prob=f32(pick(p.dropout_prob, 4)),
+        dropout_prob=off(pick(p.dropout_prob, 4)),
         dropout_max_steps=xp.asarray(xp.asarray(p.dropout_max_steps) + 0 * n_obs, np.int32),
-        heading_fix_noise_std_rad=f32(pick(p.heading_fix_noise_std_rad, 5)),
-        heading_exec_noise_std_rad=f32(pick(p.heading_exec_noise_std_rad, 6)),
-        current_mean_ned_mps=f32(mean),
-        current_wander_std_mps=f32(wander + 0.0 * speed),
+        heading_fix_noise_std_rad=off(pick(p.heading_fix_noise_std_rad, 5)),
+        heading_exec_noise_std_rad=off(pick(p.heading_exec_noise_std_rad, 6)),
+        current_mean_ned_mps=off(mean),
+        current_wander_std_mps=off(wander + 0.0 * speed),
         current_phi=f32(_ar1_phi(dt_s, xp.asarray(p.current_tau_s)) + 0.0 * speed),
-        speed_factor=f32(pick(p.speed_factor, 9)),
-        bias0_ned=f32(bias_std[..., None] * xp.stack([b0n, b0e], axis=-1)),
-        current0_ned_mps=f32(mean + wander[..., None] * xp.stack([c0n, c0e], axis=-1)),
+        speed_factor=off(pick(p.speed_factor, 9), 1.0),
+        bias0_ned=off(bias_std[..., None] * xp.stack([b0n, b0e], axis=-1)),
+        current0_ned_mps=off(mean + wander[..., None] * xp.stack([c0n, c0e], axis=-1)),
     )
 
 
@@ -617,6 +656,7 @@ __all__ = [
     "stack",
     "step_fix",
     "sweep_value",
+    "training_params",
     "uniforms",
     "uniforms_from_bits",
     "validate",

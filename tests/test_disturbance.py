@@ -47,7 +47,7 @@ def test_numpy_jax_parity_from_the_same_draws():
     """Episode, fixes and true motion over 30 decisions of 64 episodes: the NumPy and JAX
     evaluations of the one formula agree given the same uniforms."""
     rng = np.random.default_rng(1)
-    params = D.robust_params()
+    params = D.training_params()  # the rough ranges and calm episodes
     b = 64
     u_ep = rng.random((b, D.N_EPISODE_DRAWS), dtype=np.float32)
     ep_np = D.episode_from_draws(u_ep, params, DT)
@@ -368,6 +368,51 @@ def test_compiles_once_across_params_and_vmaps_over_a_sweep():
     assert fix.shape == (3, 20, 2) and n_obs.shape == (3,)
     for i, o in enumerate(outs[2:]):
         np.testing.assert_allclose(np.asarray(fix[i]), np.asarray(o[1]), rtol=1e-6, atol=1e-6)
+
+
+def test_calm_episodes_are_noiseless_and_leave_rough_ones_bit_for_bit():
+    """``calm_prob``: that share of the episodes draws no error, no current and the commanded
+    speed (its obstacle count still drawn); the other episodes are exactly those of
+    ``calm_prob = 0`` from the same uniforms (NumPy and JAX)."""
+    config = CorridorConfig()
+    rough_p, mixed_p = D.robust_params(), D.training_params()
+    calm_prob = np.float32(D.TRAINING_CALM_PROB)
+    assert rough_p.calm_prob == 0.0 and mixed_p.calm_prob == calm_prob
+    b = 20000
+    u = np.random.default_rng(7).random((b, D.N_EPISODE_DRAWS), dtype=np.float32)
+    for to in (np.asarray, jnp.asarray):
+        rough, mixed = (D.episode_from_draws(to(u), p, DT) for p in (rough_p, mixed_p))
+        calm = u[:, 14] < calm_prob
+        assert abs(calm.mean() - calm_prob) < 0.015
+        for name, r, m in zip(D.EpisodeDisturbance._fields, rough, mixed, strict=True):
+            r, m = np.asarray(r), np.asarray(m)
+            np.testing.assert_array_equal(m[~calm], r[~calm], err_msg=name)
+            if name in ("n_obstacles", "bias_phi", "current_phi", "dropout_max_steps") or (
+                name.startswith("outlier_jump")
+            ):
+                np.testing.assert_array_equal(m[calm], r[calm], err_msg=name)
+            else:
+                np.testing.assert_array_equal(m[calm], 1.0 if name == "speed_factor" else 0.0)
+        assert np.asarray(rough.fix_noise_std_m)[calm].max() > 0.9  # rough had drawn noise
+    # A calm episode's fix is the truth and its motion task.move, bit for bit.
+    ep = D.episode_from_draws(u[calm][:256], mixed_p, DT)
+    rng = np.random.default_rng(8)
+    pos = rng.uniform(0, 20, (256, 2)).astype(np.float32)
+    head = rng.uniform(-math.pi, math.pi, 256).astype(np.float32)
+    turn = rng.choice(np.asarray(config.action_angles_rad, np.float32), 256)
+    fix, fix_h, valid, _ = D.step_fix(rng, ep, D.init_fix_state(ep), pos, head)
+    np.testing.assert_array_equal(fix, pos)
+    np.testing.assert_array_equal(fix_h, head)
+    assert valid.all()
+    p, h, cur = D.drift(rng, ep, ep.current0_ned_mps, pos, head, turn, config.step_length_m, DT)
+    ref_p, ref_h = task.move(config, pos, head, turn)
+    np.testing.assert_array_equal(p, ref_p)
+    np.testing.assert_array_equal(h, ref_h)
+    np.testing.assert_array_equal(cur, 0.0)
+    with pytest.raises(ValueError, match="calm_prob is a probability"):
+        D.make_params(calm_prob=1.5)
+    with pytest.raises(ValueError, match="calm_prob is a scalar"):
+        D.make_params(calm_prob=(0.1, 0.2))
 
 
 def test_sweep_names_and_validation():
