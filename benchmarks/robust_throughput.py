@@ -7,7 +7,7 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 
 * ``nominal``: ``CorridorEnv()`` defaults (``EnvParams.disturbance`` None: today's step);
 * ``zero``: the same world through the disturbed step (every disturbance zero, traced);
-* ``robust``: ``disturbance.robust_params()`` (5-20 obstacles padded to 20) with the Kalman
+* ``robust``: ``disturbance.training_params()`` (5-20 obstacles padded to 20) with the Kalman
   estimate, what ``--preset robust`` trains on.
 
 Rounds alternate the worlds; the figure per world is the best round, the ratio is
@@ -46,7 +46,9 @@ def main(argv=None) -> int:
     worlds["zero"] = (nominal, nominal.with_disturbance(nominal.default_params))
     # As train.make_env builds it: padded to 20, 64 placement candidates.
     padded = CorridorEnv(CorridorConfig(n_obstacles=20, candidates_per_obstacle=64), pool_size=0)
-    robust = padded.with_disturbance(padded.default_params, D.robust_params(), E.EstimatorParams())
+    robust = padded.with_disturbance(
+        padded.default_params, D.training_params(), E.EstimatorParams()
+    )
     pool_key = jax.random.PRNGKey(0)
     worlds["robust"] = (padded, padded.with_reset_pool(robust, pool_key, args.pool_size))
     n, t = args.num_envs, args.steps

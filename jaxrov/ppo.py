@@ -141,7 +141,7 @@ class PPOConfig:
     eval_layouts: int = 1000
     eval_seed: int = 10_000  # held-out layouts: EVAL_STREAM, and distinct from `seed`
     # the training world: "none" (the config's world) | "robust" (issue 12: the randomised
-    # harbour of disturbance.robust_params() with the Kalman estimate; see train.py)
+    # harbour of disturbance.training_params() with the Kalman estimate; see train.py)
     disturbance: str = "none"
 
     @property
@@ -259,8 +259,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         # over two devices (two CPU cores) rather than the 65 environments, which don't split.
         "parallel": "networks",
     },
-    # Issue 12: one policy over the randomised harbour (ranges: disturbance.robust_params(),
-    # reasons in the README's "Robustness" section), observing the Kalman estimate. More
+    # Issue 12: one policy over the randomised harbour (disturbance.training_params(): the
+    # ranges of robust_params(), 30 % of the episodes calm; reasons in the README's
+    # "Robustness" section), observing the Kalman estimate. More
     # steps than the default: the distribution is wider (5-20 obstacles, noisy fixes). 20 M
     # rather than 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (README); ~6 min here.
     "robust": dict(disturbance="robust", total_steps=20_000_000),

@@ -503,9 +503,15 @@ def test_robust_preset_trains_on_the_randomised_harbour():
     assert config.disturbance == "robust"
     env, params = train_mod.make_env(config, CorridorConfig())
     assert env.config.n_obstacles == 20 and params.estimator is not None
-    assert D.as_dict(params.disturbance) == D.as_dict(D.robust_params())
+    assert D.as_dict(params.disturbance) == D.as_dict(D.training_params())
     k = np.asarray(params.reset_pool.layouts.disturbance.n_obstacles)
     assert k.shape == (32,) and k.min() >= 5 and k.max() <= 20
+    # Some episodes calm (an exact fix, still water, the commanded speed), most rough.
+    ep = params.reset_pool.layouts.disturbance
+    calm = np.asarray(ep.fix_noise_std_m) == 0
+    assert 0 < calm.sum() < 16
+    np.testing.assert_array_equal(np.asarray(ep.speed_factor)[calm], 1.0)
+    np.testing.assert_array_equal(np.asarray(ep.current_mean_ned_mps)[calm], 0.0)
     with pytest.raises(ValueError, match="disturbance must be"):
         ppo.make_config(disturbance="storm").validate()
 
@@ -524,7 +530,7 @@ def test_robust_policy_records_its_estimator_and_world(tmp_path):
     config = ppo.make_config("robust", pool_size=32)
     _, params = train_mod.make_env(config, CorridorConfig())
     world = train_mod._world_meta(config, params)
-    assert world["disturbance"] == D.as_dict(D.robust_params())
+    assert world["disturbance"] == D.as_dict(D.training_params())
     assert train_mod._world_meta(ppo.make_config(), params) == {}
     rng = np.random.default_rng(0)
     d = CorridorConfig().observation_size
