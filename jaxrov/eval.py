@@ -835,9 +835,9 @@ def evaluate_sweep(
             crossed = int(np.sum((np.asarray(part["outcome"]) == task.SUCCESS) & ~solvable[i]))
             if crossed:
                 log(
-                    f"{m} at {labels}: {crossed} crossing(s) "
-                    "of layouts the oracle marks blocked (a passage narrower than its cells; "
-                    "--oracle-resolution refines it)"
+                    f"{m} at {labels}: {crossed} crossing(s) of layouts the oracle marks "
+                    "blocked (a passage narrower than its cells), counted as "
+                    "success_on_unsolvable"
                 )
         report["conditions"].append(c)
     return report

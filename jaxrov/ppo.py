@@ -261,9 +261,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # Issue 12: one policy over the randomised harbour (disturbance.training_params(): the
     # ranges of robust_params(), 30 % of the episodes calm; reasons in the README's
-    # "Robustness" section), observing the Kalman estimate. More
-    # steps than the default: the distribution is wider (5-20 obstacles, noisy fixes). 20 M
-    # rather than 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (README); ~6 min here.
+    # "Robustness" section), observing the Kalman estimate. More steps than the default: the
+    # distribution is wider (5-20 obstacles, noisy fixes). 20 M rather than 12 M: better in 19
+    # of the sweep's 24 conditions, worse in 4 (README); 4-6 min here.
     "robust": dict(disturbance="robust", total_steps=20_000_000),
 }
 
