@@ -670,12 +670,13 @@ def _slice_result(res: dict, i: int, n: int) -> dict:
     return jax.tree_util.tree_map(lambda v: v[i * n : (i + 1) * n], res)
 
 
-def _condition_summary(res: dict, solvable: np.ndarray) -> dict:
+def _condition_summary(res: dict, solvable: np.ndarray) -> tuple[dict, int]:
+    """A sweep condition's summary of one method, and its ``success_on_unsolvable``."""
     s = summarise(res, solvable)
     out = {k: s[k] for k in SWEEP_KEYS}
     out["ci95"] = {k: s["ci95"][k] for k in SWEEP_KEYS}
     out["counts"] = s["counts"]
-    return out
+    return out, s["success_on_unsolvable"]
 
 
 def evaluate_sweep(
@@ -829,10 +830,9 @@ def evaluate_sweep(
         c = {**labels, "solvable": float(np.mean(solvable[i])), "methods": {}}
         for m, res in results.items():
             part = _slice_result(res, i, episodes)
-            c["methods"][m] = _condition_summary(part, solvable[i])
+            c["methods"][m], crossed = _condition_summary(part, solvable[i])
             if m.endswith(SHIELD_SUFFIX):
                 _add_shield_summary(c["methods"][m], part, shield_cfg, shield_margin_m)
-            crossed = int(np.sum((np.asarray(part["outcome"]) == task.SUCCESS) & ~solvable[i]))
             if crossed:
                 log(
                     f"{m} at {labels}: {crossed} crossing(s) of layouts the oracle marks "

@@ -589,6 +589,12 @@ def _side_distances(xp, px, py, normals, off):
 _INSIDE_TOLERANCE_M = 1e-9
 
 
+def _inside_from_distances(xp, d):
+    """Inside the polygon, from :func:`_side_distances` ``(..., V)``: the nearest side
+    decides (one reduction, then one comparison), up to rounding."""
+    return xp.min(d, axis=-1) >= -_INSIDE_TOLERANCE_M
+
+
 def ray_convex_exit_distance(origin, direction, vertices):
     """Distance along each ray from a point inside a convex polygon to its boundary.
 
@@ -628,7 +634,7 @@ def _ray_convex_exit_u(xp, origin, u, vertices, inside=None):
     if inside is True:  # known inside (a Python flag): nothing to select
         return exit_t
     if inside is None:
-        inside = xp.min(d_side, axis=-1) >= -_INSIDE_TOLERANCE_M
+        inside = _inside_from_distances(xp, d_side)
     return xp.where(_col(xp, inside), exit_t, zero)
 
 
@@ -658,9 +664,7 @@ def point_in_convex_polygon(points, vertices):
 def _inside_convex_xy(xp, px, py, vertices):
     """:func:`point_in_convex_polygon` on components ``px, py`` ``(...)``: inside every
     side, up to rounding."""
-    # The nearest side decides (one reduction, then one comparison).
-    d = _side_distances(xp, px, py, *_halfplanes(xp, vertices))
-    return xp.min(d, axis=-1) >= -_INSIDE_TOLERANCE_M
+    return _inside_from_distances(xp, _side_distances(xp, px, py, *_halfplanes(xp, vertices)))
 
 
 def line_distance(points, a, b):
