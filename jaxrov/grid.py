@@ -88,14 +88,16 @@ def _fast_sum(a, axis=None, dtype=None, keepdims=False):
 
 
 def _fast_all(a, axis=None, keepdims=False):
+    # A 1-D array: count its non-zero elements (a plain C loop, several times cheaper than a
+    # ufunc reduction on a few elements; NaN counts as true, as in the reduction).
     if _one_axis(a, axis, keepdims):
-        return np.logical_and.reduce(a)
+        return np.True_ if np.count_nonzero(a) == a.size else np.False_
     return np.logical_and.reduce(a, axis=axis, keepdims=keepdims)
 
 
 def _fast_any(a, axis=None, keepdims=False):
     if _one_axis(a, axis, keepdims):
-        return np.logical_or.reduce(a)
+        return np.True_ if np.count_nonzero(a) else np.False_
     return np.logical_or.reduce(a, axis=axis, keepdims=keepdims)
 
 
@@ -186,6 +188,10 @@ def _fast_where(condition, x, y):
     tc = type(condition)
     if tc is np.bool_ or tc is bool:
         tx = type(x)
+        if tx is int and type(y) is int:  # outcome codes: NumPy's default integer
+            out = _SMALL_INTS.get(x if condition else y)
+            if out is not None:
+                return out
         if tx is type(y) and tx in _WEAK_PARTNERS:  # two NumPy scalars of one type
             return x if condition else y
         pair = _scalar_pair(x, y)
@@ -590,9 +596,10 @@ _INSIDE_TOLERANCE_M = 1e-9
 
 
 def _inside_from_distances(xp, d):
-    """Inside the polygon, from :func:`_side_distances` ``(..., V)``: the nearest side
-    decides (one reduction, then one comparison), up to rounding."""
-    return xp.min(d, axis=-1) >= -_INSIDE_TOLERANCE_M
+    """Inside the polygon, from :func:`_side_distances` ``(..., V)``: inside every side, up to
+    rounding (the nearest side decides; for NumPy a count of the sides passed is cheaper than
+    their minimum)."""
+    return xp.all(d >= _c(-_INSIDE_TOLERANCE_M, d), axis=-1)
 
 
 def ray_convex_exit_distance(origin, direction, vertices):
