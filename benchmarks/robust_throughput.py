@@ -8,7 +8,9 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 * ``nominal``: ``CorridorEnv()`` defaults (``EnvParams.disturbance`` None: today's step);
 * ``zero``: the same world through the disturbed step (every disturbance zero, traced);
 * ``robust``: ``disturbance.training_params()`` (5-20 obstacles padded to 20) with the Kalman
-  estimate, what ``--preset robust`` trains on.
+  estimate, on the paper's grid: the cost of the randomised world itself;
+* ``preset``: the same with the grid of ``--preset robust`` (``ppo.PRESET_ENV``: 17 directions,
+  not 7), what that preset trains on.
 
 Rounds alternate the worlds; the figure per world is the best round, the ratio is
 robust / nominal of the best rounds (and the median of per-round ratios).
@@ -19,6 +21,7 @@ robust / nominal of the best rounds (and the median of per-round ratios).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -38,6 +41,7 @@ def main(argv=None) -> int:
 
     from jaxrov import disturbance as D
     from jaxrov import estimator as E
+    from jaxrov import ppo
     from jaxrov.env import CorridorEnv
     from jaxrov.task import CorridorConfig
 
@@ -51,6 +55,13 @@ def main(argv=None) -> int:
     )
     pool_key = jax.random.PRNGKey(0)
     worlds["robust"] = (padded, padded.with_reset_pool(robust, pool_key, args.pool_size))
+    wide = CorridorEnv(
+        dataclasses.replace(padded.config, **ppo.PRESET_ENV["robust"]), pool_size=0
+    )
+    wide_params = wide.with_disturbance(
+        wide.default_params, D.training_params(), E.EstimatorParams()
+    )
+    worlds["preset"] = (wide, wide.with_reset_pool(wide_params, pool_key, args.pool_size))
     n, t = args.num_envs, args.steps
 
     def make(env):
@@ -101,7 +112,8 @@ def main(argv=None) -> int:
         + ", ".join(f"{k} {n * t / v / 1e6:.2f}M env-steps/s" for k, v in best.items())
         + f"; robust/nominal {best['nominal'] / best['robust']:.0%} (best rounds), "
         f"{np.median(ratios):.0%} (median of rounds); zero/nominal "
-        f"{best['nominal'] / best['zero']:.0%}"
+        f"{best['nominal'] / best['zero']:.0%}; preset/nominal "
+        f"{best['nominal'] / best['preset']:.0%}"
     )
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), one XLA:CPU device")
     return 0

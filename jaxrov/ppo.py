@@ -66,7 +66,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from jaxrov import export
+from jaxrov import export, task
 from jaxrov.devices import DeviceLayout, shard_run
 from jaxrov.networks import (
     MLP,
@@ -266,6 +266,25 @@ PRESETS: dict[str, dict[str, Any]] = {
     # of the sweep's 24 conditions, worse in 4 (README); 4-6 min here.
     "robust": dict(disturbance="robust", total_steps=20_000_000),
 }
+
+
+#: The environment (:class:`jaxrov.task.CorridorConfig` fields) a preset trains in; ``--env
+#: KEY=VALUE`` overrides each field. It is recorded in the run's config.json and policy.npz,
+#: from which the evaluation and the vehicle build the same observation. The robust preset's
+#: grid looks in more directions than the paper's (reason at the constant).
+PRESET_ENV: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {},
+    "robust": {"grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD},
+}
+
+
+def preset_env(preset: str = "default", overrides: dict | None = None) -> dict:
+    """The environment overrides of a run of ``preset``: :data:`PRESET_ENV` with
+    ``overrides`` (``--env``) on top; an unknown preset is a ``ValueError``."""
+    if preset not in PRESET_ENV:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESET_ENV)}")
+    return {**PRESET_ENV[preset], **(overrides or {})}
 
 
 def make_config(preset: str = "default", **overrides: Any) -> PPOConfig:

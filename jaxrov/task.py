@@ -33,6 +33,12 @@ PAPER_ACTION_ANGLES_RAD = tuple(
     math.radians(d) for d in (-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0)
 )
 
+#: The occupancy grid's directions in the robust preset (``python -m jaxrov.ppo --preset
+#: robust``), radians: -60 to +60 deg in 7.5 deg steps (17), where the paper's grid looks along
+#: its 7 actions (-45 to +45 deg in 15). Measured over the 24-condition robustness sweep
+#: (README, "Robustness"): more directions, finer or wider, gain 2-3 points on average there.
+ROBUST_GRID_DIRECTIONS_RAD = tuple(math.radians(7.5 * i) for i in range(-8, 9))
+
 
 def _frozen(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)

@@ -54,6 +54,7 @@ from jaxrov.ppo import (
     TrainState,
     make_config,
     make_train,
+    preset_env,
     seed_slice,
 )
 from jaxrov.shield import ShieldConfig
@@ -1116,6 +1117,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             shield = ShieldConfig.from_dict(saved_shield) if saved_shield else None
         else:
             config = make_config(args.preset, **given)
+            env_overrides = preset_env(args.preset, env_overrides)
             if sweep:
                 config = sweep_mod.sweep_config(config, sweep)
             shield = shield_from_args(args)

@@ -516,6 +516,33 @@ def test_robust_preset_trains_on_the_randomised_harbour():
         ppo.make_config(disturbance="storm").validate()
 
 
+def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
+    """--preset robust trains in PRESET_ENV's environment (the grid's 17 directions, which
+    the run's config.json and policy.npz then record); --env overrides a field of it; the
+    other presets keep the paper's grid."""
+    from jaxrov import train as train_mod
+    from jaxrov.task import PAPER_ACTION_ANGLES_RAD, ROBUST_GRID_DIRECTIONS_RAD
+
+    seen = []
+    monkeypatch.setattr(train_mod, "train", lambda config, env, **kw: seen.append(env))
+    out = str(tmp_path / "r")
+    train_mod.main(["--preset", "robust", "--out", out])
+    train_mod.main(["--preset", "robust", "--out", out, "--env", "grid_directions_rad=(0.0,)"])
+    train_mod.main(["--out", out, "--env", "n_obstacles=5"])
+    assert seen == [
+        {"grid_directions_rad": ROBUST_GRID_DIRECTIONS_RAD},
+        {"grid_directions_rad": (0.0,)},
+        {"n_obstacles": 5},
+    ]
+    robust = train_mod.make_env_config(seen[0])
+    assert robust.grid_shape == (1, 10, 17) and robust.observation_size == 184
+    # The paper's directions are among them (every other one of the middle nine).
+    assert robust.grid_directions_rad[4:13:2] == pytest.approx(PAPER_ACTION_ANGLES_RAD[1:6])
+    assert train_mod.make_env_config(seen[2]).grid_directions_rad == PAPER_ACTION_ANGLES_RAD
+    with pytest.raises(ValueError, match="unknown preset"):
+        ppo.preset_env("storm")
+
+
 def test_robust_policy_records_its_estimator_and_world(tmp_path):
     """A policy trained in the randomised harbour carries the estimator's parameters (the
     vehicle's ``--estimator auto`` runs the same filter from them) and the disturbance
