@@ -55,9 +55,7 @@ def main(argv=None) -> int:
     )
     pool_key = jax.random.PRNGKey(0)
     worlds["robust"] = (padded, padded.with_reset_pool(robust, pool_key, args.pool_size))
-    wide = CorridorEnv(
-        dataclasses.replace(padded.config, **ppo.PRESET_ENV["robust"]), pool_size=0
-    )
+    wide = CorridorEnv(dataclasses.replace(padded.config, **ppo.PRESET_ENV["robust"]), pool_size=0)
     wide_params = wide.with_disturbance(
         wide.default_params, D.training_params(), E.EstimatorParams()
     )
