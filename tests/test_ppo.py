@@ -517,9 +517,9 @@ def test_robust_preset_trains_on_the_randomised_harbour():
 
 
 def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
-    """--preset robust trains in PRESET_ENV's environment (the grid's 17 directions, which
-    the run's config.json and policy.npz then record); --env overrides a field of it; the
-    other presets keep the paper's grid."""
+    """--preset robust trains in PRESET_ENV's environment (the grid's 17 directions; train()
+    records its env overrides in config.json and the config in policy.npz); --env overrides
+    a field of it; the other presets keep the paper's grid."""
     from jaxrov import train as train_mod
     from jaxrov.task import PAPER_ACTION_ANGLES_RAD, ROBUST_GRID_DIRECTIONS_RAD
 
@@ -539,6 +539,7 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     # The paper's directions are among them (every other one of the middle nine).
     assert robust.grid_directions_rad[4:13:2] == pytest.approx(PAPER_ACTION_ANGLES_RAD[1:6])
     assert train_mod.make_env_config(seen[2]).grid_directions_rad == PAPER_ACTION_ANGLES_RAD
+    assert set(ppo.PRESET_ENV) == set(ppo.PRESETS)
     with pytest.raises(ValueError, match="unknown preset"):
         ppo.preset_env("storm")
 
