@@ -21,7 +21,6 @@ robust / nominal of the best rounds (and the median of per-round ratios).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import time
 
@@ -39,27 +38,17 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from jaxrov import disturbance as D
-    from jaxrov import estimator as E
-    from jaxrov import ppo
+    from jaxrov import ppo, train
     from jaxrov.env import CorridorEnv
-    from jaxrov.task import CorridorConfig
 
     nominal = CorridorEnv(pool_size=args.pool_size)
     worlds = {"nominal": (nominal, nominal.default_params)}
     worlds["zero"] = (nominal, nominal.with_disturbance(nominal.default_params))
-    # As train.make_env builds it: padded to 20, 64 placement candidates.
-    padded = CorridorEnv(CorridorConfig(n_obstacles=20, candidates_per_obstacle=64), pool_size=0)
-    robust = padded.with_disturbance(
-        padded.default_params, D.training_params(), E.EstimatorParams()
-    )
-    pool_key = jax.random.PRNGKey(0)
-    worlds["robust"] = (padded, padded.with_reset_pool(robust, pool_key, args.pool_size))
-    wide = CorridorEnv(dataclasses.replace(padded.config, **ppo.PRESET_ENV["robust"]), pool_size=0)
-    wide_params = wide.with_disturbance(
-        wide.default_params, D.training_params(), E.EstimatorParams()
-    )
-    worlds["preset"] = (wide, wide.with_reset_pool(wide_params, pool_key, args.pool_size))
+    # The training worlds themselves (train.make_env: padded to 20, 64 placement candidates,
+    # the Kalman estimate, the reset pool), on the paper's grid and on the preset's.
+    config = ppo.make_config("robust", pool_size=args.pool_size)
+    worlds["robust"] = train.make_env(config, train.make_env_config({}))
+    worlds["preset"] = train.make_env(config, train.make_env_config(ppo.preset_env("robust")))
     n, t = args.num_envs, args.steps
 
     def make(env):
