@@ -53,7 +53,9 @@ from jaxrov import estimator as E
 from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
 from jaxrov.task import CorridorConfig
 
-BASE_METHODS = ("ppo", "dwa", "dwa-tuned", "random", "oracle")
+BASE_METHODS = ("ppo", "dwa", "dwa-tuned", "random", "oracle", "oracle-kinematic")
+#: The oracles: shares of the layouts, not controllers (no rollout, no outcome table row).
+ORACLES = ("oracle", "oracle-kinematic")
 #: ``METHOD+shield``: the method's action through the safety shield (:mod:`jaxrov.shield`).
 SHIELD_SUFFIX = "+shield"
 SHIELDED = tuple(m + SHIELD_SUFFIX for m in ("ppo", "dwa", "dwa-tuned", "random"))
@@ -67,6 +69,7 @@ LABELS = {
     "dwa-tuned": "DWA (tuned)",
     "random": "Random",
     "oracle": "Oracle",
+    "oracle-kinematic": "Oracle (the vehicle's moves)",
 }
 LABELS.update({m: LABELS[m.removesuffix(SHIELD_SUFFIX)] + " + shield" for m in SHIELDED})
 #: Layouts per compiled rollout call in :func:`evaluate`: bounds memory for any --episodes.
@@ -279,8 +282,12 @@ def run_random(
     )
 
 
-def summarise(result: dict, solvable: np.ndarray | None = None) -> dict:
-    """Outcome shares with Wilson intervals, and statistics of the successful episodes."""
+def summarise(
+    result: dict, solvable: np.ndarray | None = None, kinematic: np.ndarray | None = None
+) -> dict:
+    """Outcome shares with Wilson intervals, and statistics of the successful episodes;
+    with ``kinematic`` (:func:`jaxrov.oracle.kinematic_solvable`'s mask) also the success
+    over the layouts the vehicle's own moves can cross (``success_on_kinematic``)."""
     outcome = np.asarray(result["outcome"])
     n = int(outcome.size)
     codes = {
@@ -314,7 +321,21 @@ def summarise(result: dict, solvable: np.ndarray | None = None) -> dict:
         # circle through a gap that 0.025 m cells still close). Counted here and left out of
         # success_on_solvable, which stays the share over the layouts the oracle certifies.
         s["success_on_unsolvable"] = int(np.sum(ok & ~solvable))
+    if kinematic is not None:
+        m, k = int(np.sum(kinematic)), int(np.sum(ok & kinematic))
+        s["success_on_kinematic"] = k / m if m else None
+        s["ci95"]["success_on_kinematic"] = list(wilson_interval(k, m)) if m else None
     return s
+
+
+def _oracle_summary(mask: np.ndarray, resolution_m: float, seconds: float) -> dict:
+    k, n = int(np.sum(mask)), int(mask.size)
+    return {
+        "solvable": k / n,
+        "ci95": {"solvable": list(wilson_interval(k, n))},
+        "resolution_m": resolution_m,
+        "seconds": seconds,
+    }
 
 
 # ---- tuned DWA ---------------------------------------------------------------------------
@@ -473,6 +494,7 @@ def evaluate(
     shield_cfg: shield.ShieldConfig | None = None,
     shield_margin_m: float | None = None,
     chunk: int = EVAL_CHUNK,
+    kinematic_resolution_m: float = oracle.KINEMATIC_RESOLUTION_M,
 ) -> Evaluation:
     """Run ``methods`` on layouts ``0 .. episodes - 1`` of ``seed``.
 
@@ -480,7 +502,10 @@ def evaluate(
     configuration is then the evaluation world, with ``obstacles`` overriding the
     density). ``tuned``: a cached setting (a ``DWAParams.describe()`` dict, as
     :func:`load_tuned` returns) to skip the sweep.
-    The oracle always runs (it is cheap) so success over solvable layouts is reported.
+    The oracle always runs (it is cheap) so success over solvable layouts is reported;
+    ``oracle-kinematic`` (:func:`jaxrov.oracle.kinematic_solvable`, the vehicle's own moves
+    in still water, ~0.05 s a layout at 20 obstacles) adds ``kinematic_solvable`` and each
+    method's ``success_on_kinematic``.
     ``METHOD+shield`` runs METHOD through :func:`shielded_policy` with ``shield_cfg``
     (default :class:`~jaxrov.shield.ShieldConfig`, the vehicle's) and ``shield_margin_m``
     (default the config's margin); its summary adds :func:`shield_summary`. Rollouts run
@@ -537,17 +562,25 @@ def evaluate(
         f"(grid {oracle_resolution_m} m, {t_oracle:.2f} s)"
     )
 
+    kinematic = None
+    if "oracle-kinematic" in methods:
+        t0 = time.perf_counter()
+        kinematic = oracle.kinematic_solvable_layouts(config, layouts, kinematic_resolution_m)
+        t_kin = time.perf_counter() - t0
+        report["kinematic_solvable"] = float(np.mean(kinematic))
+        log(
+            f"oracle-kinematic: {np.mean(kinematic):.1%} of {episodes} layouts crossable by "
+            f"the vehicle's moves ({kinematic_resolution_m} m cells, {t_kin:.1f} s)"
+        )
+
     results = {}
     tuned_params = None  # dwa-tuned and dwa-tuned+shield share one tuning
     for m in methods:
         if m == "oracle":
-            k = int(np.sum(solvable))
-            report["methods"]["oracle"] = {
-                "solvable": float(np.mean(solvable)),
-                "ci95": {"solvable": list(wilson_interval(k, episodes))},
-                "resolution_m": oracle_resolution_m,
-                "seconds": t_oracle,
-            }
+            report["methods"]["oracle"] = _oracle_summary(solvable, oracle_resolution_m, t_oracle)
+            continue
+        if m == "oracle-kinematic":
+            report["methods"][m] = _oracle_summary(kinematic, kinematic_resolution_m, t_kin)
             continue
         extra = {}
         base, shielded = m.removesuffix(SHIELD_SUFFIX), m.endswith(SHIELD_SUFFIX)
@@ -591,7 +624,7 @@ def evaluate(
             run = lambda lay, k: run_dwa(p, env_params, lay, k, record_paths)  # noqa: E731, B023
         res, t_compile, t_run = run_chunked(run, layouts, key, chunk)
         results[m] = res
-        summary = summarise(res, solvable)
+        summary = summarise(res, solvable, kinematic)
         if shielded:
             _add_shield_summary(summary, res, shield_cfg, shield_margin_m)
         summary.update(extra)
@@ -615,7 +648,7 @@ def _policy_rollout_fn(pol, env, env_params, record_paths):
 #: Ceilings of a sweep (not fair baselines): the same controllers with the TRUE pose under
 #: the same disturbances (outcomes, layouts and error sequences unchanged).
 CEILING_METHODS = ("ppo-truth", "dwa-tuned-truth")
-SWEEP_METHODS = tuple(m for m in METHODS if m != "oracle") + CEILING_METHODS
+SWEEP_METHODS = tuple(m for m in METHODS if m not in ORACLES) + CEILING_METHODS
 LABELS.update({"ppo-truth": "PPO, true pose", "dwa-tuned-truth": "DWA (tuned), true pose"})
 #: Estimators an evaluation sweep can fit (every method decides from the same estimate).
 ESTIMATORS = ("kalman", "passthrough")
@@ -670,11 +703,14 @@ def _slice_result(res: dict, i: int, n: int) -> dict:
     return jax.tree_util.tree_map(lambda v: v[i * n : (i + 1) * n], res)
 
 
-def _condition_summary(res: dict, solvable: np.ndarray) -> tuple[dict, int]:
+def _condition_summary(
+    res: dict, solvable: np.ndarray, kinematic: np.ndarray | None = None
+) -> tuple[dict, int]:
     """A sweep condition's summary of one method, and its ``success_on_unsolvable``."""
-    s = summarise(res, solvable)
-    out = {k: s[k] for k in SWEEP_KEYS}
-    out["ci95"] = {k: s["ci95"][k] for k in SWEEP_KEYS}
+    s = summarise(res, solvable, kinematic)
+    keys = SWEEP_KEYS + (("success_on_kinematic",) if kinematic is not None else ())
+    out = {k: s[k] for k in keys}
+    out["ci95"] = {k: s["ci95"][k] for k in keys}
     out["counts"] = s["counts"]
     return out, s["success_on_unsolvable"]
 
@@ -694,6 +730,7 @@ def evaluate_sweep(
     log=print,
     shield_cfg: shield.ShieldConfig | None = None,
     shield_margin_m: float | None = None,
+    kinematic_resolution_m: float = oracle.KINEMATIC_RESOLUTION_M,
 ) -> dict:
     """A robustness sweep: every method on layouts ``0 .. episodes - 1`` of ``seed`` under
     each condition of ``obstacles x sweeps`` (:func:`sweep_conditions`).
@@ -709,13 +746,16 @@ def evaluate_sweep(
     :func:`shielded_policy` planning from the same estimate, its margin grown by the
     estimate's sigma (``shield_cfg``, default :class:`~jaxrov.shield.ShieldConfig`;
     ``shield_margin_m`` the base margin); its summaries add :func:`shield_summary`. Returns
-    the JSON report (``episodes``, ``seed``, ``conditions``, ...)."""
+    the JSON report (``episodes``, ``seed``, ``conditions``, ...). With ``oracle-kinematic``
+    each condition adds ``kinematic_solvable`` (crossable by the vehicle's own moves in
+    still water from the true start: the ceiling of a calm condition, a reference under
+    currents) and each method ``success_on_kinematic``."""
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(f"episodes must be in 1..{MAX_EPISODES}, got {episodes}")
-    unknown = [m for m in methods if m not in SWEEP_METHODS + ("oracle",)]
+    unknown = [m for m in methods if m not in SWEEP_METHODS + ORACLES]
     if unknown:
         raise ValueError(
-            f"unknown sweep method(s) {unknown}; choose from {', '.join(SWEEP_METHODS)}"
+            f"unknown sweep method(s) {unknown}; choose from {', '.join(SWEEP_METHODS + ORACLES)}"
         )
     if any(m.startswith("ppo") for m in methods) and policy is None:
         raise ValueError("methods ppo / ppo-truth need a policy")
@@ -749,15 +789,28 @@ def evaluate_sweep(
 
     t0 = time.perf_counter()
     layouts = [env.layouts(seed, episodes, p) for p in all_params]
-    solvable, cache = [], {}
+    with_kin = "oracle-kinematic" in methods
+    solvable, kinematic, cache = [], [], {}
     for lay in layouts:
         h = hash(
-            np.asarray(lay.obstacles_ned).tobytes() + np.asarray(lay.obstacle_radii_m).tobytes()
+            np.asarray(lay.obstacles_ned).tobytes()
+            + np.asarray(lay.obstacle_radii_m).tobytes()
+            + np.asarray(lay.start_pos_ned).tobytes()
+            + np.asarray(lay.start_heading_rad).tobytes()
         )
-        if h not in cache:
-            cache[h] = oracle.solvable_layouts(pad, lay, oracle_resolution_m)
-        solvable.append(cache[h])
-    log(f"layouts and oracle: {time.perf_counter() - t0:.1f} s")
+        if h not in cache:  # conditions that differ only in disturbances share the layouts
+            cache[h] = (
+                oracle.solvable_layouts(pad, lay, oracle_resolution_m),
+                oracle.kinematic_solvable_layouts(pad, lay, kinematic_resolution_m)
+                if with_kin
+                else None,
+            )
+        solvable.append(cache[h][0])
+        kinematic.append(cache[h][1])
+    log(
+        f"layouts and oracle{' (and the kinematic oracle)' if with_kin else ''}: "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
     batch = _concat(layouts)
     key = jax.random.PRNGKey(seed)
 
@@ -793,7 +846,7 @@ def evaluate_sweep(
     shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
     results = {}
     for m in methods:
-        if m == "oracle":
+        if m in ORACLES:
             continue
         t0 = time.perf_counter()
         if m.endswith(SHIELD_SUFFIX):  # the method from the estimate, through the shield
@@ -828,9 +881,11 @@ def evaluate_sweep(
         log(f"{m}: {n_c * episodes} episodes in {t_r:.1f} s (compile {t_c:.1f} s)")
     for i, (labels, _) in enumerate(conds):
         c = {**labels, "solvable": float(np.mean(solvable[i])), "methods": {}}
+        if with_kin:
+            c["kinematic_solvable"] = float(np.mean(kinematic[i]))
         for m, res in results.items():
             part = _slice_result(res, i, episodes)
-            c["methods"][m], crossed = _condition_summary(part, solvable[i])
+            c["methods"][m], crossed = _condition_summary(part, solvable[i], kinematic[i])
             if m.endswith(SHIELD_SUFFIX):
                 _add_shield_summary(c["methods"][m], part, shield_cfg, shield_margin_m)
             if crossed:
@@ -857,19 +912,23 @@ def _dwa_truth_rollout(dwa_params, env_params, layouts, key, record_paths):
 
 def sweep_table(report: dict) -> str:
     """The sweep as a markdown table: success % [95 % interval] per condition and method."""
-    methods = [m for m in report["methods"] if m != "oracle"]
+    methods = [m for m in report["methods"] if m not in ORACLES]
     axes = ["obstacles", *report["sweeps"]]
-    head = "| " + " | ".join(axes) + " | solvable % | " + " | ".join(LABELS[m] for m in methods)
+    kin = "kinematic_solvable" in report["conditions"][0] if report["conditions"] else False
+    shares = ["solvable %"] + (["crossable % (vehicle's moves)"] if kin else [])
+    head = "| " + " | ".join(axes + shares + [LABELS[m] for m in methods])
     lines = [
         f"Success % [95 % Wilson] over {report['episodes']} layouts per condition (seed "
-        f"{report['seed']}, estimator {report['estimator']}); in brackets after the slash: "
+        f"{report['seed']}, estimator {report['estimator']}); after the slash: "
         "success % on solvable layouts.",
         "",
         head + " |",
-        "|" + "---|" * (len(axes) + 1 + len(methods)),
+        "|" + "---|" * (len(axes) + len(shares) + len(methods)),
     ]
     for c in report["conditions"]:
         cells = [str(c[a]) for a in axes] + [f"{100 * c['solvable']:.1f}"]
+        if kin:
+            cells.append(f"{100 * c['kinematic_solvable']:.1f}")
         for m in methods:
             s = c["methods"][m]
             lo, hi = s["ci95"]["success"]
@@ -900,7 +959,7 @@ def markdown_table(report: dict) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for m, s in report["methods"].items():
-        if m == "oracle":
+        if m in ORACLES:
             continue
         paper = " / ".join(str(v) for v in PAPER_TABLE[m]) if m in PAPER_TABLE else "-"
         solv = _pct(s, "success_on_solvable") if s.get("success_on_solvable") is not None else "-"
@@ -910,15 +969,21 @@ def markdown_table(report: dict) -> str:
         )
     lines += [
         "",
-        f"Solvable layouts (oracle): {100 * report['solvable']:.1f} %",
+        f"Solvable layouts (oracle): {100 * report['solvable']:.1f} %"
+        + (
+            f"; crossable by the vehicle's moves (oracle-kinematic): "
+            f"{100 * report['kinematic_solvable']:.1f} %"
+            if "kinematic_solvable" in report
+            else ""
+        ),
         "",
         "| Method | Path length (m) | Steps | Min. clearance (m) | Run time (s) |",
         "|---|---|---|---|---|",
     ]
     f = lambda v, fmt: "-" if v is None else format(v, fmt)  # noqa: E731
     for m, s in report["methods"].items():
-        if m == "oracle":
-            lines.append(f"| Oracle | - | - | - | {s['seconds']:.2f} |")
+        if m in ORACLES:
+            lines.append(f"| {LABELS[m]} | - | - | - | {s['seconds']:.2f} |")
             continue
         lines.append(
             f"| {LABELS[m]} | {f(s['success_path_length_m'], '.2f')} | "

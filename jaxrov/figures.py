@@ -49,7 +49,7 @@ def write_plots(ev: jeval.Evaluation, out_dir: str, num_layouts: int = 4) -> lis
 
     os.makedirs(out_dir, exist_ok=True)
     written = []
-    methods = [m for m in ev.report["methods"] if m != "oracle"]
+    methods = [m for m in ev.report["methods"] if m not in jeval.ORACLES]
     colours = {
         "success": "tab:green",
         "collision": "tab:red",
@@ -343,6 +343,13 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         default=oracle.DEFAULT_RESOLUTION_M,
         help="oracle grid cell, metres (default 0.1)",
     )
+    ap.add_argument(
+        "--kinematic-resolution",
+        type=float,
+        default=oracle.KINEMATIC_RESOLUTION_M,
+        help="oracle-kinematic's visited-state cell, metres (default 0.1; finer misses fewer "
+        "plans and takes longer)",
+    )
     add_shield_args(ap)  # shield (issue 13)
     args = ap.parse_args(argv)
     errors = []
@@ -368,7 +375,7 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         args.obstacle_list is not None and len(args.obstacle_list) > 1
     )
     args.obstacles = args.obstacle_list[0] if args.obstacle_list and not args.is_sweep else None
-    allowed = jeval.SWEEP_METHODS + ("oracle",) if args.is_sweep else jeval.METHODS
+    allowed = jeval.SWEEP_METHODS + jeval.ORACLES if args.is_sweep else jeval.METHODS
     if args.compare and args.methods:
         errors.append("give either --compare METHOD or --methods LIST, not both")
     if args.methods:
@@ -393,6 +400,10 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         errors.append(f"--tune-layouts must be >= 1, got {args.tune_layouts}")
     if not (math.isfinite(args.oracle_resolution) and 0.01 <= args.oracle_resolution <= 1.0):
         errors.append(f"--oracle-resolution must be in [0.01, 1] m, got {args.oracle_resolution}")
+    if not (math.isfinite(args.kinematic_resolution) and 0.01 <= args.kinematic_resolution <= 1.0):
+        errors.append(
+            f"--kinematic-resolution must be in [0.01, 1] m, got {args.kinematic_resolution}"
+        )
     for name in ("json", "plots"):
         v = getattr(args, name)
         if v is not None:
@@ -517,6 +528,7 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
         shield_cfg=args.shield_cfg,
         shield_margin_m=args.shield_margin,
         chunk=args.chunk,
+        kinematic_resolution_m=args.kinematic_resolution,
     )
     print()
     print(jeval.markdown_table(ev.report))
@@ -563,6 +575,7 @@ def sweep_main(args, policy, config: CorridorConfig) -> dict:
             oracle_resolution_m=args.oracle_resolution,
             shield_cfg=args.shield_cfg,  # shield (issue 13): METHOD+shield in a sweep
             shield_margin_m=args.shield_margin,
+            kinematic_resolution_m=args.kinematic_resolution,
         )
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
@@ -605,7 +618,7 @@ def write_sweep_plots(report: dict, out_dir: str, name: str = "robustness.png") 
     from matplotlib.figure import Figure
 
     os.makedirs(out_dir, exist_ok=True)
-    methods = [m for m in report["methods"] if m != "oracle"]
+    methods = [m for m in report["methods"] if m not in jeval.ORACLES]
     axes_names = ["obstacles", *report["sweeps"]]
     axes_names = [a for a in axes_names if len({c[a] for c in report["conditions"]}) > 1] or [
         "obstacles"

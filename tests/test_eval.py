@@ -49,7 +49,7 @@ def evaluation(policy_file):
     from jaxrov.export import NumpyPolicy
 
     return ev.evaluate(
-        ["ppo", "dwa", "random", "oracle"],
+        ["ppo", "dwa", "random", "oracle", "oracle-kinematic"],
         episodes=N,
         seed=7,
         policy=NumpyPolicy.load(policy_file),
@@ -151,6 +151,24 @@ def test_success_statistics_and_oracle_consistency(evaluation):
     for m in ("ppo", "dwa", "random"):
         assert evaluation.report["methods"][m]["success_on_unsolvable"] == 0
     assert evaluation.report["methods"]["oracle"]["solvable"] == evaluation.report["solvable"]
+
+
+def test_kinematic_oracle_in_the_evaluation(evaluation):
+    """oracle-kinematic: the share of layouts the vehicle's own moves cross, and every
+    method's success over them. Every layout a method crossed here (calm water, the true
+    pose) is one the kinematic oracle crosses: that success was such a plan (the search keeps
+    one state per cell and heading, so this holds on these 24 layouts, not as a theorem)."""
+    rep = evaluation.report
+    kin_share = rep["methods"]["oracle-kinematic"]["solvable"]
+    assert kin_share == rep["kinematic_solvable"]
+    lo, hi = rep["methods"]["oracle-kinematic"]["ci95"]["solvable"]
+    assert lo <= kin_share <= hi
+    n_kin = round(kin_share * N)
+    for m in ("ppo", "dwa", "random"):
+        s = rep["methods"][m]
+        n_ok = s["counts"]["success"]
+        assert s["success_on_kinematic"] == pytest.approx(n_ok / n_kin)
+    assert "crossable by the vehicle's moves" in ev.markdown_table(rep)
 
 
 def test_ppo_rollout_is_greedy_on_the_exported_weights(evaluation, policy_file):
@@ -335,13 +353,14 @@ def test_cli_errors_come_before_any_compilation(tmp_path, monkeypatch):
 def test_sweep_cli_json_schema_plots_and_common_random_numbers(tmp_path, policy_file, capsys):
     out, plots, tuned = tmp_path / "sweep.json", tmp_path / "plots", tmp_path / "tuned.json"
     ev.save_tuned(str(tuned), CFG, {"params": dwa.make_params(CFG, beta=4.0).describe()})
-    argv = ["--methods", "ppo,dwa-tuned,dwa-tuned-truth,dwa,random", "--policy", str(policy_file)]
+    argv = ["--methods", "ppo,dwa-tuned,dwa-tuned-truth,dwa,random,oracle-kinematic"]
+    argv += ["--policy", str(policy_file)]
     argv += ["--seed", "7", "--episodes", "12", "--obstacles", "5,10", "--tuned", str(tuned)]
     argv += ["--sweep", "position_noise_std_m=0,1.0", "--sweep", "current_max_mps=0,0.3"]
     argv += ["--estimator", "passthrough", "--json", str(out), "--plots", str(plots)]
     figures.eval_main(argv)
     text = capsys.readouterr().out
-    assert "| obstacles | position_noise_std_m | current_max_mps | solvable % |" in text
+    assert "| obstacles | position_noise_std_m | current_max_mps | solvable % | crossable" in text
     rep = json.loads(out.read_text())
     assert (rep["episodes"], rep["seed"]) == (12, 7)
     conds = rep["conditions"]
@@ -354,10 +373,11 @@ def test_sweep_cli_json_schema_plots_and_common_random_numbers(tmp_path, policy_
         (5, 1.0, 0.0),
     ]
     for c in conds:
-        assert 0.0 <= c["solvable"] <= 1.0
+        assert 0.0 <= c["solvable"] <= 1.0 and 0.0 <= c["kinematic_solvable"] <= 1.0
         assert set(c["methods"]) == {"ppo", "dwa-tuned", "dwa-tuned-truth", "dwa", "random"}
         for s in c["methods"].values():
-            assert set(ev.SWEEP_KEYS) <= set(s) and set(ev.SWEEP_KEYS) <= set(s["ci95"])
+            keys = set(ev.SWEEP_KEYS) | {"success_on_kinematic"}
+            assert keys <= set(s) and keys <= set(s["ci95"])
             assert sum(s[o] for o in ev.OUTCOMES) == pytest.approx(1.0)
     assert (plots / "robustness.png").stat().st_size > 10_000
     # The noiseless condition with K obstacles is today's K-obstacle evaluation exactly

@@ -69,3 +69,71 @@ def test_free_space_matches_brute_force_distances():
 def test_bad_resolution_is_an_error():
     with pytest.raises(ValueError, match="resolution_m"):
         oracle.solvable(CFG, START, np.zeros((1, 0, 2)), np.zeros((1, 0)), resolution_m=0.0)
+
+
+# ---- the kinematic oracle: the vehicle's own moves ------------------------------------------
+def _fly(config, start, heading, obstacles, radii, plan):
+    """Fly ``plan`` through the NumPy simulator from that layout; its last info."""
+    import dataclasses
+
+    from jaxrov.numpy_env import NumpyCorridorEnv
+
+    env = NumpyCorridorEnv(dataclasses.replace(config, n_obstacles=len(radii)))
+    env.reset({"start_pos_ned": start, "start_heading_rad": heading,
+               "obstacles_ned": obstacles, "obstacle_radii_m": radii})  # fmt: skip
+    for a in plan:
+        _, _, terminated, truncated, info = env.step(int(a))
+        if terminated or truncated:
+            break
+    return info, terminated or truncated
+
+
+def test_kinematic_plans_fly_to_the_gate_in_the_simulator():
+    """Every plan is a real action sequence: flown through the NumPy simulator (the same
+    rules, one vehicle at a time) it ends at the gate on its last action; and a layout the
+    vehicle can cross is one the geometric oracle calls solvable."""
+    from jaxrov.env import CorridorEnv
+
+    config = CorridorConfig(n_obstacles=20, candidates_per_obstacle=64)
+    env = CorridorEnv(config, pool_size=0)
+    lay = env.layouts(3, 6, env.default_params)
+    geometric = oracle.solvable_layouts(config, lay)
+    found = 0
+    for i in range(6):
+        args = (np.asarray(lay.start_pos_ned[i]), np.float32(lay.start_heading_rad[i]),
+                np.asarray(lay.obstacles_ned[i]), np.asarray(lay.obstacle_radii_m[i]))  # fmt: skip
+        plan = oracle.kinematic_plan(config, *args)
+        if plan is None:
+            continue
+        found += 1
+        assert geometric[i]
+        info, over = _fly(config, *args, plan)
+        assert over and info["outcome_name"] == "success" and info["episode_length"] == len(plan)
+    assert found >= 4  # dense, but most of these layouts are crossable
+
+
+def test_kinematic_oracle_on_walls_and_the_step_limit():
+    none = (np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
+    plan = oracle.kinematic_plan(CFG, START[0], 0.0, *none)
+    assert plan is not None and len(plan) == 24  # 1 m -> 25 m north, straight
+    assert set(plan.tolist()) == {3}  # hold the heading
+    # 23 decisions are too few for 24 m, though the geometry is open.
+    short = CorridorConfig(max_steps=23)
+    # A "no" expands every kept state: coarse cells keep these exhaustive searches quick.
+    assert oracle.kinematic_plan(short, START[0], 0.0, *none, resolution_m=0.5) is None
+    assert oracle.solvable(short, START, none[0][None], none[1][None]).tolist() == [True]
+    c, r = _wall()
+    assert oracle.kinematic_plan(CFG, START[0], 0.0, c[0], r[0], resolution_m=0.5) is None
+    c, r = _wall(gap_centre_m=4.0, gap_m=1.0)  # the gap 6 m east of the start
+    plan = oracle.kinematic_plan(CFG, START[0], 0.0, c[0], r[0])
+    assert plan is not None
+    info, _ = _fly(CFG, START[0], np.float32(0.0), c[0], r[0], plan)
+    assert info["outcome_name"] == "success"
+    got = oracle.kinematic_solvable(CFG, np.repeat(START, 2, 0), np.zeros(2),
+                                    np.concatenate([c, c]), np.concatenate([r, r]))  # fmt: skip
+    assert got.tolist() == [True, True]
+
+
+def test_kinematic_bad_resolution_is_an_error():
+    with pytest.raises(ValueError, match="resolution_m"):
+        oracle.kinematic_plan(CFG, START[0], 0.0, np.zeros((0, 2)), np.zeros(0), -1.0)
