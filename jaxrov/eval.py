@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrov import disturbance as D
-from jaxrov import dwa, oracle, rollout, shield, task
+from jaxrov import dwa, grid, oracle, planner, rollout, shield, task
 from jaxrov import estimator as E
 from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
 from jaxrov.task import CorridorConfig
@@ -59,7 +59,9 @@ ORACLES = ("oracle", "oracle-kinematic")
 #: ``METHOD+shield``: the method's action through the safety shield (:mod:`jaxrov.shield`).
 SHIELD_SUFFIX = "+shield"
 SHIELDED = tuple(m + SHIELD_SUFFIX for m in ("ppo", "dwa", "dwa-tuned", "random"))
-METHODS = BASE_METHODS + SHIELDED
+#: PPO through :class:`jaxrov.planner.ViabilityFilter`, flown in the NumPy simulator.
+PLANNED = ("ppo+plan",)
+METHODS = BASE_METHODS + SHIELDED + PLANNED
 OUTCOMES = ("success", "collision", "out_of_area", "timeout")
 #: The paper's table (100 episodes, 10 obstacles), percent: success, collisions, out of area.
 PAPER_TABLE = {"dwa": (8, 76, 16), "ppo": (55, 17, 28)}
@@ -72,6 +74,7 @@ LABELS = {
     "oracle-kinematic": "Oracle (the vehicle's moves)",
 }
 LABELS.update({m: LABELS[m.removesuffix(SHIELD_SUFFIX)] + " + shield" for m in SHIELDED})
+LABELS["ppo+plan"] = "PPO + viability filter"
 #: Layouts per compiled rollout call in :func:`evaluate`: bounds memory for any --episodes.
 EVAL_CHUNK = 10_000
 #: Tuning layouts are indices TUNE_START.. of the evaluation seed: never evaluated on.
@@ -190,6 +193,63 @@ def run_chunked(run, layouts: Layout, key, chunk: int = EVAL_CHUNK) -> tuple[dic
         parts.append(jax.tree_util.tree_map(lambda x: x[:keep], res))  # noqa: B023
         t_compile, t_run = t_compile + tc, t_run + tr
     return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts), t_compile, t_run
+
+
+def run_planned(policy, config: CorridorConfig, layouts: Layout, margin_m=None) -> tuple:
+    """``ppo+plan``: the greedy policy through :class:`jaxrov.planner.ViabilityFilter`, one
+    episode per layout in the NumPy simulator (:class:`jaxrov.numpy_env.NumpyCorridorEnv`,
+    the same rules; it has no randomised harbour, so this is for the config's world, where
+    the filter plans from the true pose). Returns ``(results, filter)``: the fields of
+    :func:`summarise` and the filter with its counters."""
+    from jaxrov.numpy_env import NumpyCorridorEnv
+
+    env = NumpyCorridorEnv(config)
+    filt = planner.ViabilityFilter(
+        config, planner.FILTER_MARGIN_M if margin_m is None else margin_m
+    )
+    fields = ("start_pos_ned", "start_heading_rad", "obstacles_ned", "obstacle_radii_m")
+    lay = {k: np.asarray(getattr(layouts, k)) for k in fields}
+    n = lay["start_pos_ned"].shape[0]
+    out = {k: np.zeros(n, t) for k, t in (("outcome", np.int32), ("steps", np.int32),
+           ("return", np.float32), ("path_length_m", np.float32),
+           ("min_clearance_m", np.float32))}  # fmt: skip
+    for i in range(n):
+        obs = env.reset({k: v[i] for k, v in lay.items()})
+        filt.reset()
+        inflated = env.obstacle_radii_m + np.float32(config.safety_radius_m)
+
+        def clearance(pos):  # of the safety disc at each position, as the rollouts take it
+            if config.n_obstacles == 0:
+                return np.inf
+            return float(grid.circle_clearance(pos, env.obstacles_ned, inflated))  # noqa: B023
+
+        clear, length, done = clearance(env.pos_ned), 0.0, False
+        while not done:
+            a, _ = filt(env.pos_ned, env.heading_rad, env.obstacles_ned, env.obstacle_radii_m,
+                        int(policy.act(obs)), config.max_steps - env.step_count)  # fmt: skip
+            prev = env.pos_ned
+            obs, _, terminated, truncated, info = env.step(a)
+            length += float(np.hypot(*(env.pos_ned - prev)))
+            clear = min(clear, clearance(env.pos_ned))
+            done = terminated or truncated
+        out["outcome"][i], out["steps"][i] = info["outcome"], info["episode_length"]
+        out["return"][i] = info["episode_return"]
+        out["path_length_m"][i], out["min_clearance_m"][i] = length, clear
+    return out, filt
+
+
+def plan_summary(filt: planner.ViabilityFilter) -> dict:
+    """The filter's share of the decisions: ``override_rate`` (the policy's action had no
+    plan after it and a plan's first action was flown instead), ``uncertified_rate`` (no
+    plan from the vehicle's pose either: the policy's action was flown), with 95 % Wilson
+    intervals, and the searches per decision."""
+    d = filt.decisions
+    out = {"decisions": d, "searches_per_decision": filt.searches / d if d else None,
+           "margin_m": filt.margin_m, "ci95": {}}  # fmt: skip
+    for name, k in (("override_rate", filt.overrides), ("uncertified_rate", filt.uncertified)):
+        out[name] = k / d if d else None
+        out["ci95"][name] = list(wilson_interval(k, d)) if d else None
+    return out
 
 
 def shield_summary(result: dict, shield_cfg: shield.ShieldConfig, margin_m=None) -> dict:
@@ -519,7 +579,7 @@ def evaluate(
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
-    if any(m.removesuffix(SHIELD_SUFFIX) == "ppo" for m in methods) and policy is None:
+    if any(m.startswith("ppo") for m in methods) and policy is None:
         raise ValueError("method ppo needs a policy")
     if not (isinstance(chunk, int) and chunk >= 1):
         raise ValueError(f"chunk must be a positive int, got {chunk!r}")
@@ -581,6 +641,19 @@ def evaluate(
             continue
         if m == "oracle-kinematic":
             report["methods"][m] = _oracle_summary(kinematic, kinematic_resolution_m, t_kin)
+            continue
+        if m in PLANNED:
+            t0 = time.perf_counter()
+            res, filt = run_planned(policy, config, layouts)
+            t_run = time.perf_counter() - t0
+            results[m] = res
+            summary = summarise(res, solvable, kinematic)
+            plan = plan_summary(filt)
+            summary["ci95"].update(plan.pop("ci95"))
+            summary.update(plan, seconds=t_run, compile_seconds=0.0)
+            summary["policy_info"] = policy.meta.get("info", {})
+            report["methods"][m] = summary
+            log(f"{m}: success {summary['success']:.1%}, {t_run:.1f} s for {episodes} layouts")
             continue
         extra = {}
         base, shielded = m.removesuffix(SHIELD_SUFFIX), m.endswith(SHIELD_SUFFIX)
@@ -648,7 +721,7 @@ def _policy_rollout_fn(pol, env, env_params, record_paths):
 #: Ceilings of a sweep (not fair baselines): the same controllers with the TRUE pose under
 #: the same disturbances (outcomes, layouts and error sequences unchanged).
 CEILING_METHODS = ("ppo-truth", "dwa-tuned-truth")
-SWEEP_METHODS = tuple(m for m in METHODS if m not in ORACLES) + CEILING_METHODS
+SWEEP_METHODS = tuple(m for m in METHODS if m not in ORACLES + PLANNED) + CEILING_METHODS
 LABELS.update({"ppo-truth": "PPO, true pose", "dwa-tuned-truth": "DWA (tuned), true pose"})
 #: Estimators an evaluation sweep can fit (every method decides from the same estimate).
 ESTIMATORS = ("kalman", "passthrough")
@@ -990,6 +1063,15 @@ def markdown_table(report: dict) -> str:
             f"{f(s['success_steps'], '.1f')} | {f(s['success_min_clearance_m'], '.2f')} | "
             f"{s['seconds']:.2f} |"
         )
+    planned = {m: s for m, s in report["methods"].items() if "override_rate" in s}
+    if planned:
+        lines += ["", "| Method | Overrides % of decisions | No plan % of decisions | Searches "
+                  "per decision | Margin |", "|---|---|---|---|---|"]  # fmt: skip
+        for m, s in planned.items():
+            lines.append(
+                f"| {LABELS[m]} | {_pct(s, 'override_rate')} | {_pct(s, 'uncertified_rate')} "
+                f"| {s['searches_per_decision']:.2f} | {s['margin_m']} m |"
+            )
     shielded = {m: s for m, s in report["methods"].items() if "intervention_rate" in s}
     if shielded:
         lines += ["", "| Method | Interventions % of decisions | No safe action % | Shield |",

@@ -19,16 +19,10 @@ What "solvable" means, precisely:
   cell may be missed, so a "blocked" verdict means "no passage wider than about ``h``".
 * **Gate cells**: free cells within one cell of the exit side, level with the gate.
 
-:func:`kinematic_plan` and :func:`kinematic_solvable` are the tighter, kinematic question:
-can *this vehicle*, flying its own action set (the heading changes of ``action_angles_rad``,
-one ``step_length_m`` per decision) in still water from the true pose, reach the gate within
-``max_steps`` decisions? A breadth-first search over the vehicle's moves, every move judged
-by :func:`jaxrov.task.move` and :func:`jaxrov.task.classify` (the environment's own rules),
-so every plan it returns is a real, flyable action sequence. To stay finite it keeps one
-state per (position cell of ``resolution_m``, heading bin): a later state in a visited
-cell and bin is dropped, so it can miss a path that only a dropped state would have found.
-"Crossable" is therefore certain, "not crossable" is up to the cells; a finer
-``resolution_m`` misses less (the README measures 0.1 against 0.05 m).
+:func:`kinematic_solvable` asks the tighter, kinematic question: can *this vehicle*, flying
+its own moves from the true start in still water, reach the gate within ``max_steps``
+decisions? It is :func:`jaxrov.planner.kinematic_plan` per layout (a search over the
+environment's own rules; a plan it finds is certain, "no plan" is up to its cells).
 
 NumPy (plus SciPy, a dependency of JAX) only; the geometry is :mod:`jaxrov.grid`'s.
 """
@@ -38,14 +32,11 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from jaxrov import grid, task
+from jaxrov import grid, planner
 from jaxrov.task import CorridorConfig
 
 DEFAULT_RESOLUTION_M = 0.1
-#: Cell size of :func:`kinematic_plan`'s visited set, metres.
-KINEMATIC_RESOLUTION_M = 0.1
-#: States :func:`kinematic_plan` expands per round.
-KINEMATIC_BATCH = 256
+KINEMATIC_RESOLUTION_M = planner.RESOLUTION_M
 
 
 def cell_centres(config: CorridorConfig, resolution_m: float):
@@ -144,102 +135,7 @@ def solvable_layouts(config: CorridorConfig, layouts, resolution_m: float = DEFA
     )
 
 
-# ---- kinematic: the vehicle's own moves ----------------------------------------------------
-def _heading_bin_rad(config: CorridorConfig) -> float:
-    """Heading bin of the visited set: the smallest non-zero heading change (15 deg for the
-    paper's actions, which are all multiples of it, so every reachable heading of a
-    calm-water flight is a bin centre: the bins merge no two headings)."""
-    turns = [abs(a) for a in config.action_angles_rad if abs(a) > 1e-9]
-    return min(turns) if turns else 2.0 * np.pi
-
-
-def kinematic_plan(
-    config: CorridorConfig,
-    start_pos_ned,
-    start_heading_rad,
-    obstacles_ned,
-    radii_m,
-    resolution_m: float = KINEMATIC_RESOLUTION_M,
-    batch: int = KINEMATIC_BATCH,
-):
-    """An action sequence that flies one layout to the gate, or ``None`` if none was found.
-
-    ``start_pos_ned`` (2,), ``start_heading_rad`` (), ``obstacles_ned`` (N, 2), ``radii_m``
-    (N,) (true radii). A best-first search: each round expands the ``batch`` open states of
-    least ``f = decisions so far + distance to the gate / step length`` by every action at
-    once (one :func:`jaxrov.task.move` and one :func:`jaxrov.task.classify` call per round),
-    so a crossable layout is usually settled in a few rounds and a blocked one only after
-    every kept state is expanded. ``config.max_steps`` bounds the decisions. A state is kept
-    the first time its (cell, heading bin) is reached (see the module docstring), so the plan
-    is short but not always the shortest.
-    """
-    if not (np.isfinite(resolution_m) and resolution_m > 0):
-        raise ValueError(f"resolution_m must be finite and > 0, got {resolution_m}")
-    if not (isinstance(batch, int) and batch >= 1):
-        raise ValueError(f"batch must be a positive int, got {batch!r}")
-    obstacles = np.asarray(obstacles_ned, np.float32).reshape(-1, 2)
-    radii = np.asarray(radii_m, np.float32).reshape(-1)
-    angles = np.asarray(config.action_angles_rad, np.float32)
-    n_act = angles.size
-    bin_rad = _heading_bin_rad(config)
-    n_bins = int(np.ceil(2.0 * np.pi / bin_rad - 1e-6))
-    ws = config.workspace.astype(np.float64)
-    lo = ws.min(0)
-    shape = np.ceil((ws.max(0) - lo) / resolution_m).astype(np.int64) + 1
-    visited = np.zeros(int(shape[0] * shape[1] * n_bins), bool)
-    gate = config.gate
-    step = np.float32(config.step_length_m)
-
-    h0 = np.float32(start_heading_rad)
-    # The open states: position, heading, decisions so far, f, and their node's id; the
-    # nodes' parents and actions (in blocks, one per round) give the plan back.
-    pos = np.asarray(start_pos_ned, np.float32).reshape(1, 2)
-    heading, depth, f = np.asarray([h0], np.float32), np.zeros(1, np.int64), np.zeros(1)
-    node = np.zeros(1, np.int64)
-    parent, action = [np.array([-1])], [np.array([-1])]
-    n_nodes = 1
-    while pos.shape[0]:
-        take = np.argpartition(f, batch - 1)[:batch] if pos.shape[0] > batch else None
-        rest = np.ones(pos.shape[0], bool)
-        rest[slice(None) if take is None else take] = False
-        src = np.repeat(np.flatnonzero(~rest), n_act)  # each child's open state
-        act = np.tile(np.arange(n_act), src.size // n_act)
-        prev = pos[src]
-        new_pos, new_heading = task.move(config, prev, heading[src], angles[act])
-        new_pos = new_pos.astype(np.float32)
-        outcome = task.classify(config, prev, new_pos, obstacles, radii)
-        done = np.flatnonzero(outcome == task.SUCCESS)
-        if done.size:
-            plan, k = [int(act[done[0]])], int(node[src[done[0]]])
-            all_parents, all_actions = np.concatenate(parent), np.concatenate(action)
-            while k > 0:
-                plan.append(int(all_actions[k]))
-                k = int(all_parents[k])
-            return np.asarray(plan[::-1], np.int64)
-        # Inside and clear, with decisions left to take: the search goes on from there.
-        run = np.flatnonzero((outcome == task.RUNNING) & (depth[src] + 1 < config.max_steps))
-        cell = np.floor((new_pos[run] - lo) / resolution_m).astype(np.int64)
-        cell = np.clip(cell, 0, shape - 1)
-        b = np.rint(grid.wrap_angle(new_heading[run] - h0) / bin_rad).astype(np.int64)
-        key = (cell[:, 0] * shape[1] + cell[:, 1]) * n_bins + b % n_bins
-        fresh = ~visited[key]
-        _, first = np.unique(np.where(fresh, key, -1), return_index=True)
-        keep = first[fresh[first]]  # the first child in each unvisited (cell, bin)
-        visited[key[keep]] = True
-        kept = run[keep]
-        parent.append(node[src[kept]])
-        action.append(act[kept])
-        d = depth[src[kept]] + 1
-        to_gate = grid.point_segment_distance(new_pos[kept], gate) / step
-        pos = np.concatenate([pos[rest], new_pos[kept]])
-        heading = np.concatenate([heading[rest], new_heading[kept].astype(np.float32)])
-        depth = np.concatenate([depth[rest], d])
-        f = np.concatenate([f[rest], d + to_gate])
-        node = np.concatenate([node[rest], n_nodes + np.arange(kept.size)])
-        n_nodes += kept.size
-    return None
-
-
+# ---- kinematic: the vehicle's own moves (jaxrov.planner) --------------------------------
 def kinematic_solvable(
     config: CorridorConfig,
     start_pos_ned,
@@ -248,15 +144,17 @@ def kinematic_solvable(
     radii_m,
     resolution_m: float = KINEMATIC_RESOLUTION_M,
 ) -> np.ndarray:
-    """:func:`kinematic_plan` found a plan, per layout: ``(B,)`` bool for starts (B, 2),
-    headings (B,), obstacles (B, N, 2) and true radii (B, N)."""
+    """Whether :func:`jaxrov.planner.kinematic_plan` finds a plan, per layout: ``(B,)`` bool
+    for starts (B, 2), headings (B,), obstacles (B, N, 2) and true radii (B, N)."""
     start = np.asarray(start_pos_ned, np.float32)
     heading = np.asarray(start_heading_rad, np.float32)
     obstacles = np.asarray(obstacles_ned, np.float32)
     radii = np.asarray(radii_m, np.float32)
     return np.asarray(
         [
-            kinematic_plan(config, start[i], heading[i], obstacles[i], radii[i], resolution_m)
+            planner.kinematic_plan(
+                config, start[i], heading[i], obstacles[i], radii[i], resolution_m=resolution_m
+            )
             is not None
             for i in range(start.shape[0])
         ],

@@ -425,6 +425,7 @@ def test_sweep_conditions_and_parsing():
         (["--methods", "dwa", "--obstacles", "5,x"], "--obstacles"),
         (["--methods", "dwa", "--sweep", "warp=1"], "unknown disturbance"),
         (["--methods", "dwa-tuned-truth"], "sweeps only"),
+        (["--methods", "oracle-kinematic", "--kinematic-resolution", "0"], "--kinematic-res"),
     ],
 )
 def test_sweep_cli_rejects_bad_arguments(argv, message, capsys):
@@ -450,3 +451,26 @@ def test_crossings_of_layouts_the_oracle_blocks_are_counted_not_fatal():
     assert s["success"] == 0.75 and s["success_on_unsolvable"] == 1
     assert s["success_on_solvable"] == pytest.approx(2 / 3)
     assert ev.summarise(result, np.ones(4, bool))["success_on_unsolvable"] == 0
+
+
+def test_ppo_through_the_viability_filter(policy_file):
+    """ppo+plan: the random-weights policy through the viability filter, in the NumPy
+    simulator on the evaluation's layouts: no collision and no exit on a layout the vehicle
+    can cross (the filter's guarantee with the true pose), where the bare policy mostly
+    fails; the report carries the filter's counters and its table."""
+    from jaxrov.export import NumpyPolicy
+
+    rep = ev.evaluate(
+        ["ppo", "ppo+plan", "oracle-kinematic"],
+        episodes=6,
+        seed=7,
+        policy=NumpyPolicy.load(policy_file),
+        log=lambda *a: None,
+    ).report
+    s = rep["methods"]["ppo+plan"]
+    assert rep["kinematic_solvable"] == 1.0  # these six layouts are crossable
+    assert s["success"] == 1.0 and s["success_on_kinematic"] == 1.0
+    assert rep["methods"]["ppo"]["success"] < 0.5
+    assert 0 < s["override_rate"] < 1 and s["uncertified_rate"] == 0.0
+    assert s["decisions"] >= s["counts"]["success"] and s["searches_per_decision"] > 0
+    assert "| PPO + viability filter |" in ev.markdown_table(rep)
