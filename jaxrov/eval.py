@@ -26,7 +26,12 @@ The protocol, step by step:
    seed, disjoint from the evaluation layouts ``0 .. episodes - 1``, and keeps the best
    success rate (fewest collisions on ties).
 5. **Oracle.** :mod:`jaxrov.oracle` marks the layouts where a collision-free path to the
-   gate exists; each method's success is also reported over those layouts.
+   gate exists; each method's success is also reported over those layouts. The kinematic
+   oracle (``oracle-kinematic``) marks those the vehicle's own moves cross
+   (:func:`jaxrov.oracle.kinematic_solvable`), and ``success_on_kinematic`` is over those.
+6. **ppo+plan** is the exception to the jitted scans: the policy through
+   :class:`jaxrov.planner.ViabilityFilter` runs one episode at a time in the NumPy
+   simulator (:func:`run_planned`), on the same layouts.
 
 Metrics for successful episodes: path length (metres), steps, and the minimum clearance of
 the vehicle's safety disc to the obstacles at the decision points (metres; 0 = touching).
@@ -1087,7 +1092,8 @@ def markdown_table(report: dict) -> str:
     lines.append(
         "Path length, steps and clearance: means over successful episodes; clearance "
         "of the safety disc at the decision points. Run time: the jitted rollouts over "
-        f"all {n} layouts (in chunks of --chunk layouts), compilation excluded."
+        f"all {n} layouts (in chunks of --chunk layouts), compilation excluded"
+        + ("; PPO + viability filter: its NumPy loop." if planned else ".")
     )
     return "\n".join(lines)
 

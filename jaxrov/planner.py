@@ -156,10 +156,10 @@ class ViabilityFilter:
     is that plan's next action is accepted without a search, and when a proposal has no plan
     after it, that plan's next action is flown (it is still a plan from here: the invariant
     behind the module's guarantee). Only the first decision, or one after an uncertified
-    decision, searches from the vehicle's pose. ``margin_m``, ``resolution_m``: see :func:`kinematic_plan`.
-    Counters ``decisions``, ``searches``, ``overrides`` and ``uncertified`` (no plan from the
-    vehicle's pose either: the proposal is flown, there is nothing better to fly) add up over
-    episodes.
+    decision, searches from the vehicle's pose. ``margin_m``, ``resolution_m``: see
+    :func:`kinematic_plan`. Counters ``decisions``, ``searches``, ``overrides`` and
+    ``uncertified`` (no plan from the vehicle's pose either: the proposal is flown, there is
+    nothing better to fly) add up over episodes.
     """
 
     def __init__(
