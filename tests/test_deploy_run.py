@@ -22,6 +22,10 @@ SMALL = {
     "timeouts": {"heartbeat_wait_s": 1, "command_s": 1, "hold_max_s": 5, "max_duration_s": 30},
     "sim": {"start_ned": [1, 6], "start_heading_deg": 0},
 }
+# For runs against the simulated vehicle at time scale 10: set-up windows of 1 s / 0.5 s of wall
+# time. SMALL's 1 s heartbeat wait is 0.1 s of wall time there, one simulated heartbeat period:
+# on a loaded machine it races the first heartbeat and ends in exit 4 instead of the exit tested.
+SIM_TIMEOUTS = {**SMALL["timeouts"], "heartbeat_wait_s": 10, "command_s": 5}
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +176,8 @@ def test_quiet_still_says_why_on_stderr(tmp_path, good_policy, capsys):
     """Issue 11.8: exit 7 (start outside the workspace) with --quiet: nothing on stdout, the
     reason on stderr."""
     m = tmp_path / "m.json"
-    m.write_text(json.dumps({**SMALL, "sim": {"start_ned": [-5, 6], "start_heading_deg": 0}}))
+    outside = {"start_ned": [-5, 6], "start_heading_deg": 0}
+    m.write_text(json.dumps({**SMALL, "timeouts": SIM_TIMEOUTS, "sim": outside}))
     log = tmp_path / "l.jsonl"
     rc = run.main(
         ["--sim", "--quiet", "--time-scale", "10", "--policy", good_policy, "--mission", str(m)]
@@ -199,10 +204,7 @@ def test_a_vehicle_that_requires_signing_is_named_as_such(tmp_path, good_policy,
     """Issue 11.7: the vehicle signs and rejects our unsigned commands."""
     from jaxrov.deploy.sim import simulated_run
 
-    # set-up windows of 1 s / 0.5 s of wall time at time scale 10 (the 0.1 s of SMALL's
-    # timeouts missed the heartbeat on a loaded machine: exit 4 instead of the exit 5 tested)
-    slow = {**SMALL, "timeouts": {**SMALL["timeouts"], "heartbeat_wait_s": 10, "command_s": 5}}
-    mission = mission_from_dict(slow, "m.json")
+    mission = mission_from_dict({**SMALL, "timeouts": SIM_TIMEOUTS}, "m.json")
     policy = NumpyPolicy.load(good_policy)
     result, sim, _ = simulated_run(mission, policy, time_scale=10.0, vehicle_signing_key=bytes(32))
     assert result.exit_code == ExitCode.SETUP_REFUSED
