@@ -142,3 +142,63 @@ def test_the_viability_filter_leaves_a_viable_proposal_alone():
     )
     assert (filt.overrides, filt.uncertified, filt.decisions) == (0, 0, 24)
     assert filt.searches == 1
+
+
+# ---- from an estimate: a drift, a recheck of the kept plan, a time budget ---------------------
+EAST = np.array([0.0, 0.1], np.float32)  # a 0.1 m/s current towards the east
+
+
+def test_plans_made_for_a_current_hold_in_that_current():
+    """A plan through a 1 m gap made for still water misses the gap in a cross current
+    (0.2 m a decision towards the east); planned with the current, it holds. ``plan_holds``
+    agrees with the simulator on the calm plan, and a plan cut short does not hold."""
+    c, r = _wall(gap_centre_m=4.0, gap_m=1.0)
+    calm = planner.kinematic_plan(CFG, START[0], 0.0, c[0], r[0])
+    assert planner.plan_holds(CFG, START[0], 0.0, c[0], r[0], calm)
+    assert not planner.plan_holds(CFG, START[0], 0.0, c[0], r[0], calm[:-1])
+    assert not planner.plan_holds(CFG, START[0], 0.0, c[0], r[0], calm, current_ned_mps=EAST)
+    drifting = planner.kinematic_plan(CFG, START[0], 0.0, c[0], r[0], current_ned_mps=EAST)
+    assert drifting is not None and drifting.tolist() != calm.tolist()
+    assert planner.plan_holds(CFG, START[0], 0.0, c[0], r[0], drifting, current_ned_mps=EAST)
+
+
+def test_a_search_out_of_time_finds_no_plan():
+    none = (np.zeros((0, 2), np.float32), np.zeros(0, np.float32))
+    assert planner.kinematic_plan(CFG, START[0], 0.0, *none, time_budget_s=1e-9) is None
+    filt = planner.ViabilityFilter(CFG, time_budget_s=1e-9)
+    assert filt(START[0], 0.0, *none, 3, CFG.max_steps) == (3, False)
+    assert filt.search_timeouts == filt.searches == 2 and filt.uncertified == 1
+    with pytest.raises(ValueError, match="time_budget_s"):
+        planner.ViabilityFilter(CFG, time_budget_s=0.0)
+
+
+def test_a_kept_plan_that_no_longer_holds_from_the_next_estimate_is_dropped():
+    """The filter lets a proposal through on a plan from where it leads; the next estimate
+    is 2 m further east than that step (a position fix correcting the estimate), where the
+    kept plan would hit the wall: it is dropped and the filter plans from the new pose, so
+    what it flies still reaches the gate from there."""
+    c, r = _wall(gap_centre_m=4.0, gap_m=1.0)
+    filt = planner.ViabilityFilter(CFG)
+    action, overridden = filt(START[0], 0.0, c[0], r[0], 3, CFG.max_steps)
+    assert (action, overridden, filt.invalidated) == (3, False, 0)
+    moved = START[0] + np.array([CFG.step_length_m, 2.0], np.float32)
+    action, _ = filt(moved, 0.0, c[0], r[0], 3, CFG.max_steps - 1)
+    assert filt.invalidated == 1 and filt.uncertified == 0
+    rest = filt._plan[filt._next :]
+    p1, h1 = planner.task.move(CFG, moved[None], np.float32([0.0]),
+                               np.float32([CFG.action_angles_rad[action]]))  # fmt: skip
+    assert planner.plan_holds(CFG, p1[0], h1[0], c[0], r[0], rest)
+
+
+def test_a_margin_wider_than_the_gap_leaves_the_proposal_uncertified():
+    """A call's own margin (grown with the estimate's sigma): 1 m more clearance on every
+    obstacle closes the 1 m gap, so nothing is certified and the proposal is flown."""
+    c, r = _wall(gap_centre_m=4.0, gap_m=1.0)
+    filt = planner.ViabilityFilter(CFG)
+    args = (START[0], 0.0, c[0], r[0], 3, CFG.max_steps)
+    assert filt(*args, margin_m=1.0) == (3, False) and filt.uncertified == 1
+    assert filt(*args) == (3, False) and filt.uncertified == 1  # the filter's own: a plan
+    with pytest.raises(ValueError, match="margin_m"):
+        filt(*args, margin_m=-0.1)
+    with pytest.raises(ValueError, match="current_ned_mps"):
+        filt(*args, current_ned_mps=[0.0, np.nan])
