@@ -10,6 +10,9 @@ greedy evaluation at the end of a run):
   A policy with a ``count_names`` attribute returns ``(action, {name: () bool/int})``
   instead; the rollout sums each count over the episode's decisions (``out["counts"]``),
   e.g. a safety shield's interventions.
+* :func:`rollout_host`: the same episodes with a host-side stage (NumPy, stateful) between
+  the policy's choice and the step, one decision per compiled call (a planner that searches
+  in Python, :func:`jaxrov.eval.run_planned`).
 * :func:`compile_and_run`: compile a rollout function ahead of time (cached by function,
   static values and argument shapes) and run it, timing compilation and run apart.
 * :func:`evaluate_greedy`: greedy (argmax) episodes of a logits function on the held-out
@@ -55,15 +58,38 @@ def rollout(
     ``start_pos_ned`` (B, 2), ``start_heading_rad`` (B,), and with ``record_paths``
     ``paths_ned`` (B, T + 1, 2).
     """
+    if uses_obs is None:
+        uses_obs = getattr(policy, "uses_obs", True)
+    count_names = tuple(getattr(policy, "count_names", ()))
+    init, advance, finish = _episodes(env, env_params, layouts, uses_obs, count_names)
+    b = layouts.start_pos_ned.shape[0]
+    act = jax.vmap(policy)
+
+    def body(carry, k):
+        obs, state = carry[:2]
+        k_pol, k_env = jax.random.split(k)
+        a, c = act(jax.random.split(k_pol, b), obs, state), None
+        if count_names:  # the policy's per-decision counts, summed over live decisions
+            a, c = a
+        carry, pos = advance(carry, k_env, a, c)
+        return carry, (pos if record_paths else None)
+
+    keys = jax.random.split(key, env_params.config.max_steps)
+    carry, path = jax.lax.scan(body, init, keys)
+    return finish(carry, path if record_paths else None)
+
+
+def _episodes(env, env_params, layouts, uses_obs: bool, count_names: tuple):
+    """``(init, advance, finish)`` of :func:`rollout` (trace-time functions): the carry at
+    the layouts' start; ``advance(carry, k_env, actions (B,), counts or None) -> (carry,
+    positions (B, 2))``, one decision for every episode (finished ones frozen); and
+    ``finish(carry, path (T, B, 2) or None) -> results``."""
     config = env_params.config
     b = layouts.start_pos_ned.shape[0]
     obs, state = jax.vmap(env.reset_to_layout, (0, None))(layouts, env_params)
-    if uses_obs is None:
-        uses_obs = getattr(policy, "uses_obs", True)
     if not uses_obs:
         obs = None
     inflated = state.obstacle_radii_m + config.safety_radius_m
-    count_names = tuple(getattr(policy, "count_names", ()))
 
     def clearance(pos):
         if config.n_obstacles == 0:
@@ -71,14 +97,10 @@ def rollout(
         return grid.circle_clearance(pos, state.obstacles_ned, inflated)
 
     step = jax.vmap(env.step_env, (0, 0, 0, None))
-    act = jax.vmap(policy)
 
-    def body(carry, k):
+    def advance(carry, k_env, a, c):
         obs, state, done, outcome, steps, ret, length, min_clear, counts = carry
-        k_pol, k_env = jax.random.split(k)
-        a = act(jax.random.split(k_pol, b), obs, state)
-        if count_names:  # the policy's per-decision counts, summed over live decisions
-            a, c = a
+        if c is not None:
             counts = {n: counts[n] + jnp.where(~done, c[n], 0).astype(jnp.int32) for n in counts}
         obs2, state2, r, term, info = step(jax.random.split(k_env, b), state, a, env_params)
         done2 = term | info["truncated"]
@@ -97,7 +119,26 @@ def rollout(
         )
         obs = jnp.where(live[:, None], obs2, obs) if uses_obs else None
         carry = (obs, state, done | done2, outcome, steps, ret, length, min_clear, counts)
-        return carry, (state.pos_ned if record_paths else None)
+        return carry, state.pos_ned
+
+    def finish(carry, path):
+        _, _, _, outcome, steps, ret, length, min_clear, counts = carry
+        out = {
+            "outcome": outcome,
+            "steps": steps,
+            "return": ret,
+            "path_length_m": length,
+            "min_clearance_m": min_clear,
+            "start_pos_ned": layouts.start_pos_ned,
+            "start_heading_rad": layouts.start_heading_rad,
+        }
+        if count_names:
+            out["counts"] = counts
+        if path is not None:
+            out["paths_ned"] = jnp.concatenate(
+                [layouts.start_pos_ned[:, None], jnp.swapaxes(path, 0, 1)], axis=1
+            )
+        return out
 
     zeros_i = jnp.zeros((b,), jnp.int32)
     init = (
@@ -111,24 +152,45 @@ def rollout(
         clearance(state.pos_ned),
         {n: zeros_i for n in count_names},
     )
-    keys = jax.random.split(key, config.max_steps)
-    (_, _, _, outcome, steps, ret, length, min_clear, counts), path = jax.lax.scan(body, init, keys)
-    out = {
-        "outcome": outcome,
-        "steps": steps,
-        "return": ret,
-        "path_length_m": length,
-        "min_clearance_m": min_clear,
-        "start_pos_ned": layouts.start_pos_ned,
-        "start_heading_rad": layouts.start_heading_rad,
-    }
-    if count_names:
-        out["counts"] = counts
-    if record_paths:
-        out["paths_ned"] = jnp.concatenate(
-            [layouts.start_pos_ned[:, None], jnp.swapaxes(path, 0, 1)], axis=1
-        )
-    return out
+    return init, advance, finish
+
+
+def rollout_host(policy: Policy, stage, env, env_params, layouts, key, view=None) -> dict:
+    """:func:`rollout` with a host-side ``stage`` (NumPy, Python, with state of its own)
+    between the policy's choice and the step: each decision is one compiled call for the
+    proposals, ``stage`` on the host, one compiled call for the step.
+
+    ``stage(proposals (B,) int, live (B,) bool, steps (B,) int (decisions taken), view)
+    -> actions (B,) int``; ``view``: ``view(state) -> tuple of arrays`` for one vehicle
+    (vmapped; e.g. :meth:`jaxrov.env.ShieldedCorridorEnv.shield_view`), handed to ``stage``
+    as NumPy ``(B, ...)`` arrays (``()`` when None). The keys are :func:`rollout`'s, so a
+    stage that returns the proposals gives :func:`rollout`'s results (a test). The loop ends
+    once every episode is done. Returns :func:`rollout`'s fields (no paths, no counts)."""
+    init, advance, finish = _episodes(env, env_params, layouts, True, ())
+    b = layouts.start_pos_ned.shape[0]
+    act = jax.vmap(policy)
+    see = jax.vmap(view) if view is not None else (lambda state: ())
+
+    @jax.jit
+    def propose(carry, k):
+        obs, state = carry[:2]
+        k_pol, k_env = jax.random.split(k)
+        return act(jax.random.split(k_pol, b), obs, state), see(state), k_env
+
+    @jax.jit
+    def decide(carry, k_env, a):
+        return advance(carry, k_env, a, None)[0]
+
+    carry = init
+    for k in jax.random.split(key, env_params.config.max_steps):
+        done = np.asarray(carry[2])
+        if done.all():
+            break
+        a, v, k_env = propose(carry, k)
+        steps = np.asarray(carry[1].step_count)
+        a = stage(np.asarray(a), ~done, steps, jax.device_get(v))
+        carry = decide(carry, k_env, jnp.asarray(a, jnp.int32))
+    return jax.device_get(finish(carry, None))
 
 
 # Compiled rollouts, so that e.g. the paper DWA, the tuned DWA and repeated evaluations in
