@@ -30,8 +30,9 @@ The protocol, step by step:
    oracle (``oracle-kinematic``) marks those the vehicle's own moves cross
    (:func:`jaxrov.oracle.kinematic_solvable`), and ``success_on_kinematic`` is over those.
 6. **ppo+plan** is the exception to the jitted scans: the policy through
-   :class:`jaxrov.planner.ViabilityFilter` runs one episode at a time in the NumPy
-   simulator (:func:`run_planned`), on the same layouts.
+   :class:`jaxrov.planner.ViabilityFilter` (NumPy, a search in Python) steps the same
+   batched environment one decision per compiled call (:func:`run_planned`), on the same
+   layouts with the same draws.
 
 Metrics for successful episodes: path length (metres), steps, and the minimum clearance of
 the vehicle's safety disc to the obstacles at the decision points (metres; 0 = touching).
@@ -53,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrov import disturbance as D
-from jaxrov import dwa, grid, oracle, planner, rollout, shield, task
+from jaxrov import dwa, oracle, planner, rollout, shield, task
 from jaxrov import estimator as E
 from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
 from jaxrov.task import CorridorConfig
@@ -65,7 +66,7 @@ ORACLES = ("oracle", "oracle-kinematic")
 SHIELD_SUFFIX = "+shield"
 SHIELDED = tuple(m + SHIELD_SUFFIX for m in ("ppo", "dwa", "dwa-tuned", "random"))
 #: PPO through :class:`jaxrov.planner.ViabilityFilter`, flown in the NumPy simulator.
-PLANNED = ("ppo+plan",)
+PLANNED = ("ppo+plan", "ppo+plan+shield")
 METHODS = BASE_METHODS + SHIELDED + PLANNED
 OUTCOMES = ("success", "collision", "out_of_area", "timeout")
 #: The paper's table (100 episodes, 10 obstacles), percent: success, collisions, out of area.
@@ -80,6 +81,7 @@ LABELS = {
 }
 LABELS.update({m: LABELS[m.removesuffix(SHIELD_SUFFIX)] + " + shield" for m in SHIELDED})
 LABELS["ppo+plan"] = "PPO + viability filter"
+LABELS["ppo+plan+shield"] = "PPO + viability filter + shield"
 #: Layouts per compiled rollout call in :func:`evaluate`: bounds memory for any --episodes.
 EVAL_CHUNK = 10_000
 #: Tuning layouts are indices TUNE_START.. of the evaluation seed: never evaluated on.
@@ -200,60 +202,94 @@ def run_chunked(run, layouts: Layout, key, chunk: int = EVAL_CHUNK) -> tuple[dic
     return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts), t_compile, t_run
 
 
-def run_planned(policy, config: CorridorConfig, layouts: Layout, margin_m=None) -> tuple:
+#: ``ppo+plan``'s margin grows by this many of the estimate's 1-sigma position uncertainty
+#: (per axis) over :data:`jaxrov.planner.FILTER_MARGIN_M` (the vehicle's rule).
+PLAN_UNCERTAINTY_GAIN = planner.UNCERTAINTY_GAIN
+
+
+def run_planned(
+    policy,
+    config: CorridorConfig,
+    env_params: EnvParams,
+    layouts: Layout,
+    key,
+    margin_m: float | None = None,
+    uncertainty_gain: float = PLAN_UNCERTAINTY_GAIN,
+    shield_cfg: shield.ShieldConfig | None = None,
+    shield_margin_m: float | None = None,
+) -> tuple:
     """``ppo+plan``: the greedy policy through :class:`jaxrov.planner.ViabilityFilter`, one
-    episode per layout in the NumPy simulator (:class:`jaxrov.numpy_env.NumpyCorridorEnv`,
-    the same rules; it has no randomised harbour, so this is for the config's world, where
-    the filter plans from the true pose). Returns ``(results, filter)``: the fields of
-    :func:`summarise` and the filter with its counters."""
-    from jaxrov.numpy_env import NumpyCorridorEnv
+    filter per layout, in the JAX environment (:func:`jaxrov.rollout.rollout_host`: the
+    rollout's keys, so the same disturbances as every other method). The filter plans from
+    what the shield sees (:meth:`jaxrov.env.ShieldedCorridorEnv.shield_view`: the state
+    estimate, its sigma and drift estimate in the randomised world, the true pose in a
+    noiseless one), with the margin ``margin_m`` (default
+    :data:`~jaxrov.planner.FILTER_MARGIN_M`) plus ``uncertainty_gain`` times the sigma.
+    With ``shield_cfg`` (``ppo+plan+shield``, the vehicle's ``deploy.run --plan``) the
+    filter's actions then go through the NumPy shield, from the same view, with the margin of
+    :func:`shielded_policy` (``shield_margin_m`` grown by its gain times the sigma); the
+    results add its per-episode ``counts`` (``intervened``, ``no_safe_action``).
+    Returns ``(results, filters)``: the fields of :func:`summarise` and the filters with
+    their counters (:func:`plan_summary`)."""
+    if not (np.isfinite(uncertainty_gain) and uncertainty_gain >= 0):
+        raise ValueError(f"uncertainty_gain must be finite and >= 0, got {uncertainty_gain}")
+    base = planner.FILTER_MARGIN_M if margin_m is None else float(margin_m)
+    n = int(layouts.start_pos_ned.shape[0])
+    filters = [planner.ViabilityFilter(config, base) for _ in range(n)]
+    env, view = shield_env(config, shield.ShieldConfig(), env_params)
 
-    env = NumpyCorridorEnv(config)
-    filt = planner.ViabilityFilter(
-        config, planner.FILTER_MARGIN_M if margin_m is None else margin_m
-    )
-    fields = ("start_pos_ned", "start_heading_rad", "obstacles_ned", "obstacle_radii_m")
-    lay = {k: np.asarray(getattr(layouts, k)) for k in fields}
-    n = lay["start_pos_ned"].shape[0]
-    out = {k: np.zeros(n, t) for k, t in (("outcome", np.int32), ("steps", np.int32),
-           ("return", np.float32), ("path_length_m", np.float32),
-           ("min_clearance_m", np.float32))}  # fmt: skip
-    for i in range(n):
-        obs = env.reset({k: v[i] for k, v in lay.items()})
-        filt.reset()
-        inflated = env.obstacle_radii_m + np.float32(config.safety_radius_m)
+    def see(state):
+        return (*view(state), state.obstacles_ned, state.obstacle_radii_m)
 
-        def clearance(pos):  # of the safety disc at each position, as the rollouts take it
-            if config.n_obstacles == 0:
-                return np.inf
-            return float(grid.circle_clearance(pos, env.obstacles_ned, inflated))  # noqa: B023
+    counts = {"intervened": np.zeros(n, np.int32), "no_safe_action": np.zeros(n, np.int32)}
 
-        clear, length, done = clearance(env.pos_ned), 0.0, False
-        while not done:
-            a, _ = filt(env.pos_ned, env.heading_rad, env.obstacles_ned, env.obstacle_radii_m,
-                        int(policy.act(obs)), config.max_steps - env.step_count)  # fmt: skip
-            prev = env.pos_ned
-            obs, _, terminated, truncated, info = env.step(a)
-            length += float(np.hypot(*(env.pos_ned - prev)))
-            clear = min(clear, clearance(env.pos_ned))
-            done = terminated or truncated
-        out["outcome"][i], out["steps"][i] = info["outcome"], info["episode_length"]
-        out["return"][i] = info["episode_return"]
-        out["path_length_m"][i], out["min_clearance_m"][i] = length, clear
-    return out, filt
+    def stage(proposals, live, steps, v):
+        pos, heading, std, drift, obstacles, radii = v
+        out = np.array(proposals)
+        idx = np.flatnonzero(live)
+        for i in idx:
+            out[i], _ = filters[i](
+                pos[i], heading[i], obstacles[i], radii[i], int(proposals[i]),
+                config.max_steps - int(steps[i]), margin_m=base + uncertainty_gain * float(std[i]),
+                current_ned_mps=None if drift is None else drift[i],
+            )  # fmt: skip
+        if shield_cfg is not None and idx.size:  # the live vehicles' shields, in one batch
+            out[idx], intervened, any_safe = shield.filter_action(
+                config, shield_cfg, out[idx].astype(np.int64), pos[idx], heading[idx],
+                obstacles[idx], radii[idx],
+                shield.margin_for(shield_cfg, std[idx], margin_m=shield_margin_m),
+                None if drift is None else drift[idx],
+            )  # fmt: skip
+            counts["intervened"][idx] += intervened
+            counts["no_safe_action"][idx] += ~any_safe
+        return out
+
+    pol = ppo_policy(policy.jax_logits_fn())
+    res = rollout.rollout_host(pol, stage, env, env_params, layouts, key, see)
+    if shield_cfg is not None:
+        res["counts"] = counts
+    return res, filters
 
 
-def plan_summary(filt: planner.ViabilityFilter) -> dict:
-    """The filter's share of the decisions: ``override_rate`` (the policy's action had no
+def plan_summary(
+    filters: Sequence[planner.ViabilityFilter], uncertainty_gain: float = PLAN_UNCERTAINTY_GAIN
+) -> dict:
+    """The filters' share of the decisions: ``override_rate`` (the policy's action had no
     plan after it and a plan's first action was flown instead), ``uncertified_rate`` (no
     plan from the vehicle's pose either: the policy's action was flown), with 95 % Wilson
-    intervals, and the searches per decision."""
-    d = filt.decisions
-    out = {"decisions": d, "searches_per_decision": filt.searches / d if d else None,
-           "margin_m": filt.margin_m, "ci95": {}}  # fmt: skip
-    for name, k in (("override_rate", filt.overrides), ("uncertified_rate", filt.uncertified)):
+    intervals; the searches per decision; ``invalidated_rate`` (a kept plan no longer held
+    from the next estimate); the margin's ``margin_m`` and ``uncertainty_gain``."""
+    total = {k: sum(getattr(f, k) for f in filters) for k in
+             ("decisions", "searches", "overrides", "uncertified", "invalidated")}  # fmt: skip
+    d = total["decisions"]
+    out = {"decisions": d, "searches_per_decision": total["searches"] / d if d else None,
+           "margin_m": filters[0].margin_m if filters else None,
+           "uncertainty_gain": float(uncertainty_gain), "ci95": {}}  # fmt: skip
+    for name, k in (("override_rate", total["overrides"]),
+                    ("uncertified_rate", total["uncertified"])):  # fmt: skip
         out[name] = k / d if d else None
         out["ci95"][name] = list(wilson_interval(k, d)) if d else None
+    out["invalidated_rate"] = total["invalidated"] / d if d else None
     return out
 
 
@@ -560,6 +596,7 @@ def evaluate(
     shield_margin_m: float | None = None,
     chunk: int = EVAL_CHUNK,
     kinematic_resolution_m: float = oracle.KINEMATIC_RESOLUTION_M,
+    plan_uncertainty_gain: float = PLAN_UNCERTAINTY_GAIN,
 ) -> Evaluation:
     """Run ``methods`` on layouts ``0 .. episodes - 1`` of ``seed``.
 
@@ -649,11 +686,16 @@ def evaluate(
             continue
         if m in PLANNED:
             t0 = time.perf_counter()
-            res, filt = run_planned(policy, config, layouts)
+            sh = shield_cfg if m.endswith(SHIELD_SUFFIX) else None
+            res, filters = run_planned(policy, config, env_params, layouts, key,
+                                       uncertainty_gain=plan_uncertainty_gain, shield_cfg=sh,
+                                       shield_margin_m=shield_margin_m)  # fmt: skip
             t_run = time.perf_counter() - t0
             results[m] = res
             summary = summarise(res, solvable, kinematic)
-            plan = plan_summary(filt)
+            if sh is not None:
+                _add_shield_summary(summary, res, shield_cfg, shield_margin_m)
+            plan = plan_summary(filters, plan_uncertainty_gain)
             summary["ci95"].update(plan.pop("ci95"))
             summary.update(plan, seconds=t_run, compile_seconds=0.0)
             summary["policy_info"] = policy.meta.get("info", {})
@@ -726,7 +768,7 @@ def _policy_rollout_fn(pol, env, env_params, record_paths):
 #: Ceilings of a sweep (not fair baselines): the same controllers with the TRUE pose under
 #: the same disturbances (outcomes, layouts and error sequences unchanged).
 CEILING_METHODS = ("ppo-truth", "dwa-tuned-truth")
-SWEEP_METHODS = tuple(m for m in METHODS if m not in ORACLES + PLANNED) + CEILING_METHODS
+SWEEP_METHODS = tuple(m for m in METHODS if m not in ORACLES) + CEILING_METHODS
 LABELS.update({"ppo-truth": "PPO, true pose", "dwa-tuned-truth": "DWA (tuned), true pose"})
 #: Estimators an evaluation sweep can fit (every method decides from the same estimate).
 ESTIMATORS = ("kalman", "passthrough")
@@ -809,6 +851,7 @@ def evaluate_sweep(
     shield_cfg: shield.ShieldConfig | None = None,
     shield_margin_m: float | None = None,
     kinematic_resolution_m: float = oracle.KINEMATIC_RESOLUTION_M,
+    plan_uncertainty_gain: float = PLAN_UNCERTAINTY_GAIN,
 ) -> dict:
     """A robustness sweep: every method on layouts ``0 .. episodes - 1`` of ``seed`` under
     each condition of ``obstacles x sweeps`` (:func:`sweep_conditions`).
@@ -823,7 +866,10 @@ def evaluate_sweep(
     (:data:`CEILING_METHODS`) decide from the true pose. ``METHOD+shield`` runs METHOD through
     :func:`shielded_policy` planning from the same estimate, its margin grown by the
     estimate's sigma (``shield_cfg``, default :class:`~jaxrov.shield.ShieldConfig`;
-    ``shield_margin_m`` the base margin); its summaries add :func:`shield_summary`. Returns
+    ``shield_margin_m`` the base margin); its summaries add :func:`shield_summary`.
+    ``ppo+plan`` (:func:`run_planned`, ``plan_uncertainty_gain``) plans from the same
+    estimate and drift estimate; its summaries add :func:`plan_summary` (a search in Python:
+    far slower than the rest). Returns
     the JSON report (``episodes``, ``seed``, ``conditions``, ...). With ``oracle-kinematic``
     each condition adds ``kinematic_solvable`` (crossable by the vehicle's own moves in
     still water from the true start: the ceiling of a calm condition, a reference under
@@ -922,12 +968,20 @@ def evaluate_sweep(
             log(f"dwa-tuned: best {rep['best']} ({rep['seconds']:.1f} s)")
 
     shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
-    results = {}
+    results, planned = {}, {}
     for m in methods:
         if m in ORACLES:
             continue
         t0 = time.perf_counter()
-        if m.endswith(SHIELD_SUFFIX):  # the method from the estimate, through the shield
+        if m in PLANNED:  # one filter per episode, from the same estimate as the others
+            res, filters = run_planned(
+                policy, pad, params0, batch, key, uncertainty_gain=plan_uncertainty_gain,
+                shield_cfg=shield_cfg if m.endswith(SHIELD_SUFFIX) else None,
+                shield_margin_m=shield_margin_m,
+            )  # fmt: skip
+            t_c, t_r = 0.0, time.perf_counter() - t0
+            planned[m] = filters
+        elif m.endswith(SHIELD_SUFFIX):  # the method from the estimate, through the shield
             base = m.removesuffix(SHIELD_SUFFIX)
             if base == "ppo":
                 pol = ppo_policy(policy.jax_logits_fn())
@@ -966,6 +1020,11 @@ def evaluate_sweep(
             c["methods"][m], crossed = _condition_summary(part, solvable[i], kinematic[i])
             if m.endswith(SHIELD_SUFFIX):
                 _add_shield_summary(c["methods"][m], part, shield_cfg, shield_margin_m)
+            if m in planned:
+                part_f = planned[m][i * episodes : (i + 1) * episodes]
+                plan = plan_summary(part_f, plan_uncertainty_gain)
+                c["methods"][m]["ci95"].update(plan.pop("ci95"))
+                c["methods"][m].update(plan)
             if crossed:
                 log(
                     f"{m} at {labels}: {crossed} crossing(s) of layouts the oracle marks "
@@ -1075,7 +1134,8 @@ def markdown_table(report: dict) -> str:
         for m, s in planned.items():
             lines.append(
                 f"| {LABELS[m]} | {_pct(s, 'override_rate')} | {_pct(s, 'uncertified_rate')} "
-                f"| {s['searches_per_decision']:.2f} | {s['margin_m']} m |"
+                f"| {s['searches_per_decision']:.2f} | {s['margin_m']} m + "
+                f"{s.get('uncertainty_gain', 0.0):g} sigma |"
             )
     shielded = {m: s for m, s in report["methods"].items() if "intervention_rate" in s}
     if shielded:
@@ -1093,7 +1153,7 @@ def markdown_table(report: dict) -> str:
         "Path length, steps and clearance: means over successful episodes; clearance "
         "of the safety disc at the decision points. Run time: the jitted rollouts over "
         f"all {n} layouts (in chunks of --chunk layouts), compilation excluded"
-        + ("; PPO + viability filter: its NumPy loop." if planned else ".")
+        + ("; PPO + viability filter: its host loop (a search in NumPy)." if planned else ".")
     )
     return "\n".join(lines)
 

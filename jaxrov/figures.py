@@ -350,6 +350,13 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="oracle-kinematic's visited-state cell, metres (default 0.1; finer misses fewer "
         "plans and takes longer)",
     )
+    ap.add_argument(
+        "--plan-uncertainty-gain",
+        type=float,
+        default=jeval.PLAN_UNCERTAINTY_GAIN,
+        help="ppo+plan: the viability filter's margin grows by this many of the estimate's "
+        f"1-sigma position uncertainty (default {jeval.PLAN_UNCERTAINTY_GAIN:g}; in [0, 10])",
+    )
     add_shield_args(ap)  # shield (issue 13)
     args = ap.parse_args(argv)
     errors = []
@@ -404,6 +411,9 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         errors.append(
             f"--kinematic-resolution must be in [0.01, 1] m, got {args.kinematic_resolution}"
         )
+    g = args.plan_uncertainty_gain
+    if not (math.isfinite(g) and 0.0 <= g <= 10.0):
+        errors.append(f"--plan-uncertainty-gain must be in [0, 10] (sigmas), got {g}")
     for name in ("json", "plots"):
         v = getattr(args, name)
         if v is not None:
@@ -529,6 +539,7 @@ def eval_main(argv: Sequence[str] | None = None) -> dict:
         shield_margin_m=args.shield_margin,
         chunk=args.chunk,
         kinematic_resolution_m=args.kinematic_resolution,
+        plan_uncertainty_gain=args.plan_uncertainty_gain,
     )
     print()
     print(jeval.markdown_table(ev.report))
@@ -576,6 +587,7 @@ def sweep_main(args, policy, config: CorridorConfig) -> dict:
             shield_cfg=args.shield_cfg,  # shield (issue 13): METHOD+shield in a sweep
             shield_margin_m=args.shield_margin,
             kinematic_resolution_m=args.kinematic_resolution,
+            plan_uncertainty_gain=args.plan_uncertainty_gain,
         )
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
@@ -606,6 +618,8 @@ SWEEP_COLOURS = {
     "dwa+shield": "salmon",
     "dwa-tuned+shield": "mediumorchid",
     "random+shield": "silver",
+    "ppo+plan": "tab:green",
+    "ppo+plan+shield": "darkgreen",
 }
 
 

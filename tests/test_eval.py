@@ -454,8 +454,8 @@ def test_crossings_of_layouts_the_oracle_blocks_are_counted_not_fatal():
 
 
 def test_ppo_through_the_viability_filter(policy_file):
-    """ppo+plan: the random-weights policy through the viability filter, in the NumPy
-    simulator on the evaluation's layouts: no collision and no exit on a layout the vehicle
+    """ppo+plan: the random-weights policy through the viability filter, stepping the
+    evaluation's environment on its layouts: no collision and no exit on a layout the vehicle
     can cross (the filter's guarantee with the true pose), where the bare policy mostly
     fails; the report carries the filter's counters and its table."""
     from jaxrov.export import NumpyPolicy
@@ -474,3 +474,27 @@ def test_ppo_through_the_viability_filter(policy_file):
     assert 0 < s["override_rate"] < 1 and s["uncertified_rate"] == 0.0
     assert s["decisions"] >= s["counts"]["success"] and s["searches_per_decision"] > 0
     assert "| PPO + viability filter |" in ev.markdown_table(rep)
+
+
+def test_ppo_plan_in_a_sweep_plans_from_the_estimate(policy_file):
+    """ppo+plan and ppo+plan+shield in a robustness sweep: from the Kalman estimate under
+    noisy fixes and a current, on the layouts and draws of the other methods. Kept plans
+    are dropped when the next estimate moves them into trouble; the shielded one reports the
+    shield's interventions too; both fail less often than the bare policy."""
+    from jaxrov.export import NumpyPolicy
+
+    rep = ev.evaluate_sweep(
+        ["ppo", "ppo+plan", "ppo+plan+shield"],
+        episodes=4,
+        seed=7,
+        sweeps=[("position_noise_std_m", [0.5]), ("current_max_mps", [0.2])],
+        policy=NumpyPolicy.load(policy_file),
+        log=lambda *a: None,
+    )
+    c = rep["conditions"][0]["methods"]
+    plan, both = c["ppo+plan"], c["ppo+plan+shield"]
+    assert plan["invalidated_rate"] > 0 and plan["decisions"] > 0
+    assert plan["uncertainty_gain"] == ev.PLAN_UNCERTAINTY_GAIN
+    assert "intervention_rate" in both and "intervention_rate" not in plan
+    assert plan["success"] > c["ppo"]["success"] and both["success"] > c["ppo"]["success"]
+    json.dumps(rep)
