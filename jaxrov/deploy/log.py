@@ -24,6 +24,8 @@ object ``{"kind": ..., "t": mission seconds, **fields}``; non-finite floats are 
 * ``status``: once per mission second: pose, raw_fix, command, safety, last_exit_reason,
   decisions, link;
 * ``gate``: pos_ned;
+* ``shield`` / ``plan``: the safety shield's and the viability filter's view of each
+  decision (:mod:`jaxrov.deploy.shielding`, :mod:`jaxrov.deploy.planning`);
 * ``shadow``: the digital twin's rollout (see :func:`jaxrov.deploy.loop.shadow_run`);
 * ``end``: exit_code, exit_name, reason, decisions, gate_reached, bad_messages,
   signature_rejects, link_errors, safety_events, link, guarded_commands, estimator_gate

@@ -14,6 +14,8 @@ the gate and the virtual obstacles (true and inflated by the safety radius), in 
 * both outcomes, decision counts and path lengths;
 * ``shield``: the safety shield's decisions, interventions and stops without a safe action
   (``shield`` records; marked on the figure);
+* ``plan`` (``deploy.run --plan``): the viability filter's decisions, overrides, uncertified
+  decisions, kept plans dropped and searches out of time (``plan`` records);
 * the state estimate against the raw fix (:mod:`jaxrov.deploy.estimate`): ``estimator``
   (mode, source, filter gate counts, mean 1-sigma), and the deviation from the shadow of the
   raw fix and of the estimate at each decision (``raw_fix_step_deviation_m``,
@@ -117,6 +119,7 @@ def summarise(records: list[dict], truth: dict | None = None) -> dict:
         "vehicle_path_m": _path_length(tel),
     }
     out.update(shield_summary(records))  # shield (issue 13)
+    out.update(plan_summary(records))  # the viability filter (--plan)
     est_dec = [d for d in dec if d.get("estimate") is not None]
     est_pos = np.array([d["estimate"]["pos_ned"] for d in est_dec], np.float64).reshape(-1, 2)
     raw_pos = np.array([d["pos_ned"][:2] for d in est_dec], np.float64).reshape(-1, 2)
@@ -194,6 +197,26 @@ def shield_summary(records: list[dict]) -> dict:
             "no_safe_action": sum(1 for r in sh if not r.get("any_safe")),
             "max_compute_us": float(max(us)) if us else None,
             "max_drift_mps": float(max(drift)) if drift else None,
+        }
+    }
+
+
+def plan_summary(records: list[dict]) -> dict:
+    """``{"plan": {decisions, overrides, uncertified, invalidated, search_timeouts,
+    max_compute_us}}`` from the ``plan`` records (:mod:`jaxrov.deploy.planning`), or nothing
+    when the mission flew without ``--plan``."""
+    pl = [r for r in records if r["kind"] == "plan"]
+    if not pl:
+        return {}
+    us = [r["compute_us"] for r in pl if r.get("compute_us") is not None]
+    return {
+        "plan": {
+            "decisions": len(pl),
+            "overrides": sum(1 for r in pl if r.get("overridden")),
+            "uncertified": sum(1 for r in pl if not r.get("certified")),
+            "invalidated": sum(1 for r in pl if r.get("invalidated")),
+            "search_timeouts": sum(int(r.get("search_timeouts") or 0) for r in pl),
+            "max_compute_us": float(max(us)) if us else None,
         }
     }
 

@@ -181,6 +181,20 @@ def build_parser() -> argparse.ArgumentParser:
         "position error)",
     )
     # --- end shield ---
+    ap.add_argument(
+        "--plan",
+        action="store_true",
+        help="fly the policy through the viability filter before the shield: its action when "
+        "a way to the gate starts where it leads, else a plan's (off by default; NumPy, "
+        "~0.05 s a decision at 20 obstacles)",
+    )
+    ap.add_argument(
+        "--plan-budget-ms",
+        type=float,
+        default=None,
+        help="--plan: give up each search after this many milliseconds (default "
+        "200; 1..1000): no plan found, the policy's action goes to the shield",
+    )
     return ap
 
 
@@ -193,6 +207,11 @@ def prepare(args) -> tuple:
             "--time-scale other than 1 would scale every safety timeout: it is only "
             "allowed with --sim or a loopback (127.0.0.1) simulated vehicle"
         )
+    if args.plan_budget_ms is not None:
+        if not args.plan:
+            raise InputError("--plan-budget-ms needs --plan")
+        if not (math.isfinite(args.plan_budget_ms) and 1.0 <= args.plan_budget_ms <= 1000.0):
+            raise InputError(f"--plan-budget-ms must be in 1..1000, got {args.plan_budget_ms}")
     if args.sim_require_signing and not args.signing_key:
         raise InputError("--sim-require-signing needs --signing-key")
     if args.twin_stop and args.twin is None:  # --- twin (issue 15) ---
@@ -355,6 +374,17 @@ def main(argv=None, subscribers=()) -> int:
     else:
         print("WARNING: --no-shield: the safety shield is OFF", file=sys.stderr, flush=True)
     # --- end shield ---
+    action_filter = shield_filter
+    if args.plan:  # the viability filter before the shield
+        from jaxrov.deploy.planning import DEFAULT_BUDGET_S, PlanThenShield, make_stage
+
+        budget = DEFAULT_BUDGET_S if args.plan_budget_ms is None else args.plan_budget_ms / 1e3
+        stage = make_stage(config, mission, budget)
+        action_filter = PlanThenShield(stage, shield_filter)
+        say(
+            f"viability filter on: up to {stage.max_decisions} decisions, "
+            f"{budget * 1e3:.0f} ms a search"
+        )
     runner = MissionRunner(
         vehicle_link,
         policy,
@@ -364,11 +394,11 @@ def main(argv=None, subscribers=()) -> int:
         clock=Clock(args.time_scale),
         log=log,
         printer=say,
-        action_filter=shield_filter,  # shield (issue 13)
+        action_filter=action_filter,  # shield (issue 13), after the viability filter (--plan)
         estimator=est,
     )
-    if shield_filter is not None:  # shield (issue 13)
-        shield_filter.bind(log, runner.clock)
+    if action_filter is not None:  # shield (issue 13) and --plan: their log records
+        action_filter.bind(log, runner.clock)
     if twin is not None and args.twin_stop:  # --- twin (issue 15): STOP = Ctrl-C's path ---
 
         def twin_stop():
