@@ -280,8 +280,8 @@ def test_cli_refuses_bad_inputs_before_contacting_the_vehicle(tmp_path, straight
 
 
 def test_cli_sim_runs_without_jax_and_sigterm_stops_it(tmp_path):
-    """``run --sim`` in a fresh interpreter: it flies, never imports JAX, and SIGTERM sends a
-    stop before exiting 143."""
+    """``run --sim`` in a fresh interpreter: it flies (through the viability filter and the
+    shield), never imports JAX, and SIGTERM sends a stop before exiting 143."""
     pol = tmp_path / "p.npz"
     save_constant_policy(pol)
     log = tmp_path / "m.jsonl"
@@ -296,7 +296,8 @@ def test_cli_sim_runs_without_jax_and_sigterm_stops_it(tmp_path):
         "            os.kill(os.getpid(), signal.SIGTERM); return\n"
         "        time.sleep(0.02)\n"
         "threading.Thread(target=kill, daemon=True).start()\n"
-        f"rc = run.main(['--sim', '--policy', {str(pol)!r}, '--time-scale', '10', '--quiet',\n"
+        f"rc = run.main(['--sim', '--plan', '--policy', {str(pol)!r}, '--time-scale', '10',\n"
+        "               '--quiet',\n"
         f"               '--log', {str(log)!r}])\n"
         "import jaxrov.deploy.report, jaxrov.imitation\n"
         "print('RC', rc, 'JAX', any(m == 'jax' or m.startswith('jax.') for m in sys.modules))\n"
