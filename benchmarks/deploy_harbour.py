@@ -5,7 +5,10 @@
 N seeded runs of ``deploy.run --sim`` (in-process: :func:`jaxrov.deploy.sim.simulated_run`,
 the bundled example mission unless ``--mission``) per arm; arm ``off`` is passthrough (the
 estimate is the accepted fix), ``default`` the :mod:`jaxrov.estimator` defaults stepping once
-per decision, ``default@P`` the same stepping every P seconds. The same seeds, hence the same
+per decision, ``default@P`` the same stepping every P seconds; ``+shield`` adds the vehicle's
+shield (:func:`jaxrov.deploy.shielding.make_filter`, as ``deploy.run`` by default) and
+``+plan`` the viability filter before it (``deploy.run --plan``), e.g. ``default+plan+shield``.
+Without ``+shield`` no action filter runs (the loop alone). The same seeds, hence the same
 harbour episodes (noise level, current, speed factor...), in every arm. Per arm: exit codes,
 gate reached, and at every decision |estimate - truth| and |raw fix - truth| (the truth is
 the simulator's, at the fix's vehicle time stamp; the loop never sees it), and the true
@@ -44,7 +47,30 @@ def truth_at(sim, stamps):
     return tr[i - 1, 1:] * (1 - w) + tr[i, 1:] * w
 
 
+def action_filter(arm, mission, policy):
+    """The arm's action filter: ``+shield`` and/or ``+plan`` after the estimator's name."""
+    from jaxrov.deploy.mission import check_policy_compatible
+
+    parts = arm.split("+")
+    unknown = set(parts[1:]) - {"shield", "plan"}
+    if unknown:
+        raise SystemExit(f"error: arm {arm!r}: unknown filter(s) {sorted(unknown)}")
+    config = check_policy_compatible(mission, policy)
+    shield_filter = None
+    if "shield" in parts[1:]:
+        from jaxrov.deploy.shielding import make_filter
+
+        shield_filter = make_filter(policy, config, mission)
+    if "plan" in parts[1:]:
+        from jaxrov.deploy.planning import PlanThenShield, make_stage
+
+        return PlanThenShield(make_stage(config, mission), shield_filter)
+    return shield_filter
+
+
 def one_run(mission, policy, harbour, seed, arm, time_scale):
+    filt = action_filter(arm, mission, policy)
+    arm_est = arm.split("+")[0]
     start, heading = sim_start(mission)
     params = SimParams(
         start_ned=(start[0], start[1], mission.depth_m or 0.0),
@@ -52,12 +78,12 @@ def one_run(mission, policy, harbour, seed, arm, time_scale):
         harbour=harbour,
         seed=seed,
     )
-    if arm == "off":
+    if arm_est == "off":
         est = "off"
     else:
         period = mission.decision_period_s
-        if "@" in arm:
-            period = float(arm.split("@")[1])
+        if "@" in arm_est:
+            period = float(arm_est.split("@")[1])
         est = VehicleEstimator(VehicleEstimator.for_mission({}, mission, "default").params, period)
     recs = []
     t0 = time.monotonic()
@@ -70,8 +96,11 @@ def one_run(mission, policy, harbour, seed, arm, time_scale):
         subscribers=[recs.append],
         estimator=est,
         join_timeout_s=5.0,
+        action_filter=filt,
     )
     dec = [r for r in recs if r["kind"] == "decision" and r.get("fix_stamp_s") is not None]
+    plans = [r for r in recs if r["kind"] == "plan"]
+    shields = [r for r in recs if r["kind"] == "shield"]
     out = {
         "seed": seed,
         "arm": arm,
@@ -83,6 +112,9 @@ def one_run(mission, policy, harbour, seed, arm, time_scale):
         "wall_s": time.monotonic() - t0,
         "fix_noise_std_m": float(sim.episode.fix_noise_std_m),
         "current_mps": float(np.hypot(*np.asarray(sim.episode.current_mean_ned_mps))),
+        "plan_overrides": sum(bool(r["overridden"]) for r in plans),
+        "shield_interventions": sum(bool(r["intervened"]) for r in shields),
+        "shield_stops": sum(not r["any_safe"] for r in shields),
     }
     if dec:
         stamps = np.array([r["fix_stamp_s"] for r in dec])
@@ -106,7 +138,11 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--harbour", choices=("rough", "moderate"), default="rough")
-    ap.add_argument("--arms", default="off,default", help="comma list: off, default, default@P")
+    ap.add_argument(
+        "--arms",
+        default="off,default",
+        help="comma list: off, default, default@P, each optionally +shield and/or +plan",
+    )
     ap.add_argument("--time-scale", type=float, default=5.0)
     ap.add_argument(
         "--obstacle-stop-m",
@@ -170,8 +206,11 @@ def main(argv=None) -> int:
         f"\nharbour {a.harbour}, {a.runs} seeds, time scale {a.time_scale}, obstacle_stop_m "
         f"{mission.obstacle_stop_m}, load {os.getloadavg()}"
     )
-    print("| arm | gate reached | exits | mean abs(estimate - truth) | mean abs(raw fix - truth) |")
-    print("|---|---|---|---|---|")
+    print(
+        "| arm | gate reached | exits | mean abs(estimate - truth) | mean abs(raw fix - truth) "
+        "| true smallest gap | plan overrides | shield interventions / stops |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for arm in arms:
         rs = [r for r in runs if r["arm"] == arm]
         exits = {}
@@ -181,9 +220,12 @@ def main(argv=None) -> int:
         raw = np.concatenate([r.get("raw_err_m", []) for r in rs])
         ex = ", ".join(f"{k}: {v}" for k, v in sorted(exits.items()))
         gate = sum(r["gate"] for r in rs)
+        gap = min((r.get("true_min_gap_m", math.inf) for r in rs), default=math.inf)
         print(
             f"| {arm} | {gate}/{len(rs)} | {ex} | {est.mean():.3f} m (n {len(est)}) | "
-            f"{raw.mean():.3f} m |"
+            f"{raw.mean():.3f} m | {gap:.2f} m | {sum(r['plan_overrides'] for r in rs)} | "
+            f"{sum(r['shield_interventions'] for r in rs)} / "
+            f"{sum(r['shield_stops'] for r in rs)} |"
         )
     if a.json:
         with open(a.json, "w") as f:
