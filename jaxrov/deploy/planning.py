@@ -81,10 +81,13 @@ class PlanStage:
     def _say(self, text: str) -> None:
         print(text, file=self.stderr or sys.stderr, flush=True)
 
+    def _counters(self) -> tuple:
+        f = self.filter
+        return f.searches, f.invalidated, f.search_timeouts, f.overrides, f.uncertified
+
     def __call__(self, decision) -> int:
         t0 = time.perf_counter()
-        f = self.filter
-        before = (f.searches, f.invalidated, f.search_timeouts, f.overrides, f.uncertified)
+        before = self._counters()
         self.decisions += 1
         steps_left = max(1, self.max_decisions - (self.decisions - 1))
         proposal = int(decision.action)
@@ -126,14 +129,8 @@ class PlanStage:
     def _write(self, d, action, drift, margin, steps_left, before, t0) -> None:
         if self.log is None:
             return
-        f = self.filter
         searches, invalidated, timeouts, overrides, uncertified = (
-            now - then
-            for now, then in zip(
-                (f.searches, f.invalidated, f.search_timeouts, f.overrides, f.uncertified),
-                before,
-                strict=True,
-            )
+            now - then for now, then in zip(self._counters(), before, strict=True)
         )
         self.log.write(
             "plan",
