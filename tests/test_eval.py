@@ -426,6 +426,8 @@ def test_sweep_conditions_and_parsing():
         (["--methods", "dwa", "--sweep", "warp=1"], "unknown disturbance"),
         (["--methods", "dwa-tuned-truth"], "sweeps only"),
         (["--methods", "oracle-kinematic", "--kinematic-resolution", "0"], "--kinematic-res"),
+        (["--methods", "dwa", "--plan-uncertainty-gain", "-1"], "--plan-uncertainty-gain"),
+        (["--methods", "dwa", "--plan-uncertainty-gain", "nan"], "--plan-uncertainty-gain"),
     ],
 )
 def test_sweep_cli_rejects_bad_arguments(argv, message, capsys):
