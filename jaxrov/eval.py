@@ -611,7 +611,9 @@ def evaluate(
     ``METHOD+shield`` runs METHOD through :func:`shielded_policy` with ``shield_cfg``
     (default :class:`~jaxrov.shield.ShieldConfig`, the vehicle's) and ``shield_margin_m``
     (default the config's margin); its summary adds :func:`shield_summary`. Rollouts run
-    ``chunk`` layouts per compiled call (:func:`run_chunked`).
+    ``chunk`` layouts per compiled call (:func:`run_chunked`). ``ppo+plan`` and
+    ``ppo+plan+shield`` run :func:`run_planned` (``plan_uncertainty_gain``) on all layouts at
+    once; their summaries add :func:`plan_summary`.
     """
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(
@@ -869,8 +871,8 @@ def evaluate_sweep(
     ``shield_margin_m`` the base margin); its summaries add :func:`shield_summary`.
     ``ppo+plan`` (:func:`run_planned`, ``plan_uncertainty_gain``) plans from the same
     estimate and drift estimate; its summaries add :func:`plan_summary` (a search in Python:
-    far slower than the rest). Returns
-    the JSON report (``episodes``, ``seed``, ``conditions``, ...). With ``oracle-kinematic``
+    far slower than the rest). Returns the JSON report (``episodes``, ``seed``,
+    ``conditions``, ...). With ``oracle-kinematic``
     each condition adds ``kinematic_solvable`` (crossable by the vehicle's own moves in
     still water from the true start: the ceiling of a calm condition, a reference under
     currents) and each method ``success_on_kinematic``."""
