@@ -19,11 +19,12 @@ shield's latency margin (the decision's ``compute_us`` grows by the stage's time
 **The margin** is :data:`jaxrov.planner.FILTER_MARGIN_M` plus
 :data:`jaxrov.planner.UNCERTAINTY_GAIN` times the estimate's 1-sigma position uncertainty,
 the rule of the evaluation's ``ppo+plan``; the drift is the shield's
-(:func:`jaxrov.shield.drift_for` of the estimator's drift estimate; calm water in
-passthrough). **The decisions left** are the trained episode's limit or the mission's
-``max_duration_s`` over its decision period, whichever is fewer, less those taken. **Each
-search** gives up after ``time_budget_s`` (``--plan-budget-ms``; a decision makes at most
-two), so a blocked layout costs a bounded delay, not a missed decision.
+(:func:`jaxrov.deploy.shielding.planning_drift`: :func:`jaxrov.shield.drift_for` of the
+estimator's drift estimate; calm water in passthrough). **The decisions left** are the
+trained episode's limit or the mission's ``max_duration_s`` over its decision period,
+whichever is fewer, less those taken. **Each search** gives up after ``time_budget_s``
+(``--plan-budget-ms``; a decision makes at most two), so a blocked layout costs a bounded
+delay, not a missed decision.
 
 Every decision writes one ``plan`` record (``policy_action``, ``action`` (the stage's),
 ``overridden``, ``certified``, ``searches``, ``invalidated`` (a kept plan no longer held
@@ -40,7 +41,8 @@ import time
 
 import numpy as np
 
-from jaxrov import planner, shield
+from jaxrov import planner
+from jaxrov.deploy.shielding import planning_drift
 
 #: Each search's time budget on the vehicle, seconds (``--plan-budget-ms``): a crossable
 #: layout is settled in ~0.05 s at 20 obstacles on a laptop core (README).
@@ -92,22 +94,12 @@ class PlanStage:
         steps_left = max(1, self.max_decisions - (self.decisions - 1))
         proposal = int(decision.action)
         std = float(getattr(decision, "pos_std_m", 0.0) or 0.0)
-        drift = getattr(decision, "drift_ned_mps", None)
-        drift_std = float(getattr(decision, "drift_std_mps", 0.0) or 0.0)
         margin = planner.FILTER_MARGIN_M + planner.UNCERTAINTY_GAIN * std
-        why = None
+        drift, why = planning_drift(decision)
         if decision.pos_ned is None or decision.heading_rad is None:
             why = "the decision has no pose estimate"
         elif not (math.isfinite(margin) and std >= 0.0):
             why = "the estimate's sigma is not a finite number >= 0"
-        elif drift is not None:
-            drift = np.asarray(drift, np.float64).reshape(-1)
-            if drift.shape != (2,) or not np.all(np.isfinite(drift)):
-                why = "the estimate's drift is not a finite NED pair"
-            elif not (math.isfinite(drift_std) and drift_std >= 0.0):
-                why = "the drift's sigma is not a finite number >= 0"
-            else:
-                drift = shield.drift_for(drift.astype(np.float32), np.float32(drift_std))
         if why is not None:  # nothing to plan from: the shield decides (it stops and holds)
             self._say(f"plan: {why}: the policy's action goes to the shield unplanned")
             self.filter.reset()

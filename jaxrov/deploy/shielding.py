@@ -53,6 +53,23 @@ from jaxrov import shield
 VEHICLE_DEFAULT = shield.ShieldConfig(lookahead_steps=0)
 
 
+def planning_drift(decision) -> tuple:
+    """``(drift, why)``: the decision's drift estimate as the shield and the viability filter
+    plan with it (:func:`jaxrov.shield.drift_for`, shrunk by its sigma; None in passthrough),
+    or ``(None, reason)`` when the drift is not a finite NED pair or its sigma not a finite
+    number >= 0 (the caller stops and holds, or plans nothing)."""
+    drift = getattr(decision, "drift_ned_mps", None)
+    if drift is None:
+        return None, None
+    drift = np.asarray(drift, np.float64).reshape(-1)
+    drift_std = float(getattr(decision, "drift_std_mps", 0.0) or 0.0)
+    if drift.shape != (2,) or not np.all(np.isfinite(drift)):
+        return None, "the estimate's drift is not a finite NED pair"
+    if not (np.isfinite(drift_std) and drift_std >= 0.0):
+        return None, "the drift's sigma is not a finite number >= 0"
+    return shield.drift_for(drift.astype(np.float32), np.float32(drift_std)), None
+
+
 class ShieldFilter:
     """``action_filter(decision) -> action index | None`` (see the module docstring).
 
@@ -133,19 +150,11 @@ class ShieldFilter:
             self._say("shield: the estimate's sigma or age is not a finite number: stop and hold")
             self._write(decision, None, False, False, None, t0)
             return None
-        drift = getattr(decision, "drift_ned_mps", None)
-        if drift is not None:
-            drift = np.asarray(drift, np.float64).reshape(-1)
-            drift_std = float(getattr(decision, "drift_std_mps", 0.0) or 0.0)
-            if drift.shape != (2,) or not np.all(np.isfinite(drift)):
-                self._say("shield: the estimate's drift is not a finite NED pair: stop and hold")
-                self._write(decision, None, False, False, None, t0)
-                return None
-            if not (np.isfinite(drift_std) and drift_std >= 0.0):
-                self._say("shield: the drift's sigma is not a finite number >= 0: stop and hold")
-                self._write(decision, None, False, False, None, t0)
-                return None
-            drift = shield.drift_for(drift.astype(np.float32), np.float32(drift_std))
+        drift, why = planning_drift(decision)
+        if why is not None:
+            self._say(f"shield: {why}: stop and hold")
+            self._write(decision, None, False, False, None, t0)
+            return None
         self.last_drift = drift
         pos = np.asarray(decision.pos_ned, np.float32)[:2]
         args = (self.config, self.shield_cfg)
