@@ -88,6 +88,9 @@ class Layout:
     ``n_obstacles`` active slots come first, the others are parked, radius 0), ``fix`` the
     positioning system's state after the first fix, ``first_fix_ned`` (2,) and
     ``first_fix_heading_rad`` () that first fix (the estimator starts from it).
+
+    ``field``: the layout's cost-to-go field ``(H, W)`` (:func:`jaxrov.task.path_field`)
+    when ``config.path_field_resolution_m`` > 0, else None.
     """
 
     start_pos_ned: chex.Array
@@ -99,6 +102,7 @@ class Layout:
     fix: D.FixState | None = None
     first_fix_ned: chex.Array | None = None
     first_fix_heading_rad: chex.Array | None = None
+    field: chex.Array | None = None
 
 
 @struct.dataclass
@@ -122,7 +126,8 @@ class EnvState:
     conditions, ``fix`` the positioning system's state (:class:`jaxrov.disturbance.FixState`),
     ``estimate`` the state estimator's (:class:`jaxrov.estimator.EstimatorState`): the
     observation, and every baseline, use ``estimate.pos_ned`` / ``estimate.heading_rad``
-    (:func:`estimated_pose`).
+    (:func:`estimated_pose`). ``field``: the layout's cost-to-go field when the config
+    observes it (None otherwise).
     """
 
     pos_ned: chex.Array
@@ -137,6 +142,7 @@ class EnvState:
     disturbance: D.EpisodeDisturbance | None = None
     fix: D.FixState | None = None
     estimate: E.EstimatorState | None = None
+    field: chex.Array | None = None
 
 
 @struct.dataclass
@@ -278,9 +284,13 @@ def sample_layout(
         (centres, radii, _), _ = jax.lax.scan(place, init, jax.random.split(k_obs, n))
     else:
         centres, radii = init[0], init[1]
+    field = None
     if disturbance is not None:
         active = D.obstacle_mask(episode.n_obstacles, n)
         centres, radii = D.mask_obstacles(centres, radii, active)
+    if config.path_field_resolution_m > 0:
+        field = task.path_field(config, centres, radii)
+    if disturbance is not None:
         start32, heading32 = start.astype(jnp.float32), heading.astype(jnp.float32)
         u_fix = D.uniforms(jax.random.fold_in(k_dist, 1), D.N_FIX_DRAWS)
         fix_pos, fix_h, _, fix_state = D.fix_from_draws(
@@ -296,6 +306,7 @@ def sample_layout(
             fix=fix_state,
             first_fix_ned=fix_pos,
             first_fix_heading_rad=fix_h,
+            field=field,
         )
     speed = config.current_max_mps * jax.random.uniform(k_cur, ())
     cur_dir = jax.random.uniform(k_cur_dir, (), minval=-jnp.pi, maxval=jnp.pi)
@@ -306,6 +317,7 @@ def sample_layout(
         centres,
         radii,
         current.astype(jnp.float32),
+        field=field,
     )
 
 
@@ -330,6 +342,7 @@ def _initial_state(
         milestones_done=jnp.zeros((len(config.milestones),), bool),
         step_count=jnp.int32(0),
         episode_return=jnp.float32(0.0),
+        field=layout.field,
         **extra,
     )
 
@@ -342,6 +355,7 @@ def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool 
         layout.first_fix_heading_rad if disturbed else layout.start_heading_rad,
         layout.obstacles_ned,
         layout.obstacle_radii_m,
+        field=layout.field,
     )
 
 
@@ -405,13 +419,17 @@ class CorridorEnv(gymnax_env.Environment):
         return spaces.Discrete((params.config if params is not None else self.config).num_actions)
 
     def observation_space(self, params: EnvParams | None = None) -> spaces.Box:
-        """``[d_goal / d_max, |heading error| / pi, grid cells, rays / ray_max]``, float32.
-        Everything lies in [0, 1] except the goal distance, which is >= 0 and may exceed 1
-        far from the goal (it is not clipped)."""
+        """``[d_goal / d_max, |heading error| / pi, grid cells, rays / ray_max]`` (then the
+        path cues in [-1, 1], when the config observes them), float32. Everything else lies
+        in [0, 1] except the goal distance, which is >= 0 and may exceed 1 far from the goal
+        (it is not clipped)."""
         c = params.config if params is not None else self.config
+        low = np.zeros(c.observation_size, np.float32)
+        if c.path_field_resolution_m > 0:
+            low[-c.num_actions :] = -1.0  # the path cues (task.path_cues) lie in [-1, 1]
         high = np.ones(c.observation_size, np.float32)
         high[0] = np.inf
-        return spaces.Box(0.0, jnp.asarray(high), (c.observation_size,), jnp.float32)
+        return spaces.Box(jnp.asarray(low), jnp.asarray(high), (c.observation_size,), jnp.float32)
 
     @property
     def default_params(self) -> EnvParams:
@@ -517,8 +535,15 @@ class CorridorEnv(gymnax_env.Environment):
                 "the layout and the params disagree on disturbances: make the layouts with "
                 "these params (env.layouts(seed, n, params))"
             )
-        state = _initial_state(layout, params.config, params.estimator)
-        return _observe_layout(layout, params.config, params.observe_truth), state
+        c = params.config
+        if c.path_field_resolution_m > 0 and layout.field is None:  # a hand-made layout
+            layout = layout.replace(
+                field=task.path_field(c, layout.obstacles_ned, layout.obstacle_radii_m)
+            )
+        elif c.path_field_resolution_m <= 0 and layout.field is not None:
+            layout = layout.replace(field=None)  # made for a config that observes it
+        state = _initial_state(layout, c, params.estimator)
+        return _observe_layout(layout, c, params.observe_truth), state
 
     def reset(
         self, key: chex.PRNGKey, params: EnvParams | None = None
@@ -547,14 +572,21 @@ class CorridorEnv(gymnax_env.Environment):
         pos, heading = (
             (state.pos_ned, state.heading_rad) if params.observe_truth else estimated_pose(state)
         )
-        return task.observe(c, pos, heading, state.obstacles_ned, state.obstacle_radii_m)
+        return task.observe(
+            c, pos, heading, state.obstacles_ned, state.obstacle_radii_m, field=state.field
+        )
 
     def _noisy_observe(self, key, state: EnvState, config: CorridorConfig) -> jax.Array:
         pos = state.pos_ned
         if config.position_noise_std_m > 0.0:  # static: noise off compiles it out
             pos = pos + config.position_noise_std_m * jax.random.normal(key, (2,))
         return task.observe(
-            config, pos, state.heading_rad, state.obstacles_ned, state.obstacle_radii_m
+            config,
+            pos,
+            state.heading_rad,
+            state.obstacles_ned,
+            state.obstacle_radii_m,
+            field=state.field,
         )
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
@@ -649,7 +681,9 @@ class CorridorEnv(gymnax_env.Environment):
         )
         if params.observe_truth:
             est_pos, est_h = pos, heading
-        obs = task.observe(c, est_pos, est_h, state.obstacles_ned, state.obstacle_radii_m)
+        obs = task.observe(
+            c, est_pos, est_h, state.obstacles_ned, state.obstacle_radii_m, field=state.field
+        )
         info = {
             "terminated": terminated,
             "truncated": truncated,

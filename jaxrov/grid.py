@@ -20,6 +20,8 @@ above), so a unit step along heading psi moves ``(cos psi, sin psi)`` in (north,
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: Returned by the ray kernels when a ray hits nothing (before any clipping).
@@ -914,3 +916,120 @@ def along_ray_clearance(origin, heading_rad, centres, radii, lengths_m, points_m
     dq = q - pts_m[:, 1, None]
     pts = xp.min(xp.sqrt(dt * dt + dq * dq) - r, axis=-1, initial=NO_HIT)
     return seg, pts
+
+
+# ---- cost-to-go field: geodesic distance to the gate around the obstacles ----------------
+#: Cost-to-go of a cell the vehicle cannot be in (inside an inflated obstacle, outside the
+#: workspace, or cut off from the gate), metres: more than any geodesic distance in a site
+#: of tens of metres.
+FIELD_BLOCKED_M = 100.0
+
+
+def _field_cells(workspace, resolution_m):
+    """Cell centres ``(H, W, 2)`` of the cost-to-go grid over the workspace's bounding box
+    (NumPy float32, read-only) and its first cell ``(2,)``: cell ``(i, j)`` is at
+    ``lo + resolution_m * (i, j)``."""
+    ws = np.asarray(workspace, np.float64)
+    lo, hi = ws.min(axis=0), ws.max(axis=0)
+    n = np.floor((hi - lo) / resolution_m + 1e-9).astype(int) + 1
+    gx = lo[0] + resolution_m * np.arange(n[0])
+    gy = lo[1] + resolution_m * np.arange(n[1])
+    cells = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).astype(np.float32)
+    lo = lo.astype(np.float32)
+    cells.setflags(write=False)
+    lo.setflags(write=False)
+    return cells, lo
+
+
+def field_shape(workspace, resolution_m) -> tuple[int, int]:
+    """``(H, W)`` of :func:`path_field`'s grid."""
+    return _field_cells(workspace, resolution_m)[0].shape[:2]
+
+
+def _field_seed(workspace, gate, resolution_m):
+    """The grid's cells inside the workspace ``(H, W)`` bool and their distances to the gate
+    segment ``(H, W)`` float32 (NumPy constants of the configuration)."""
+    cells, _ = _field_cells(workspace, resolution_m)
+    normals, off = _convex_halfplanes_rows(np.asarray(workspace, np.float32))
+    d_side = off - (cells[..., 0:1] * normals[0] + cells[..., 1:2] * normals[1])
+    inside = np.all(d_side >= -_INSIDE_TOLERANCE_M, axis=-1)
+    d_gate = point_segment_distance(cells, np.asarray(gate, np.float32)).astype(np.float32)
+    return inside, d_gate
+
+
+def path_field(workspace, gate, centres, radii, resolution_m, max_iterations):
+    """Geodesic distance (metres) from each cell of a grid over the workspace to the exit
+    gate, around the circles ``centres`` ``(N, 2)``, ``radii`` ``(N,)`` (already inflated
+    by any safety radius): ``(H, W)`` float32 (:func:`field_shape`).
+
+    A cell is free when its centre lies inside the workspace and outside every circle.
+    Free cells within one cell of the gate segment start at their distance to it; the rest
+    is relaxed over the 8 neighbours (steps of ``resolution_m`` and ``sqrt(2)`` times it,
+    so an octile distance, within 8 % of the Euclidean) until nothing changes or
+    ``max_iterations`` rounds (static) have run; each round carries the distance one cell
+    further. Cells not free, or not reached, hold :data:`FIELD_BLOCKED_M`. NumPy or
+    jax.numpy, picked from the obstacles (the same rounds, so the same values)."""
+    xp = kernel_namespace(centres, radii)
+    cells_np, _ = _field_cells(workspace, resolution_m)
+    inside, d_gate = _cached_constant(
+        f"field_seed_{resolution_m!r}",
+        lambda ws, g: _field_seed(ws, g, resolution_m),
+        np.asarray(workspace, np.float32),
+        np.asarray(gate, np.float32),
+    )
+    cells = xp.asarray(cells_np)
+    dx = cells[..., 0:1] - centres[:, 0]  # (H, W, N)
+    dy = cells[..., 1:2] - centres[:, 1]
+    free = xp.asarray(inside) & xp.all(dx * dx + dy * dy > radii * radii, axis=-1)
+    blocked = xp.asarray(np.float32(FIELD_BLOCKED_M))
+    d = xp.where(free & xp.asarray(d_gate <= resolution_m), xp.asarray(d_gate), blocked)
+    step, diag = np.float32(resolution_m), np.float32(resolution_m * math.sqrt(2.0))
+    h, w = d.shape
+
+    def relax(d):
+        p = xp.pad(d, 1, constant_values=FIELD_BLOCKED_M)
+        best = d
+        for i, j, cost in (
+            (0, 1, step), (2, 1, step), (1, 0, step), (1, 2, step),
+            (0, 0, diag), (0, 2, diag), (2, 0, diag), (2, 2, diag),
+        ):  # fmt: skip
+            best = xp.minimum(best, p[i : i + h, j : j + w] + cost)
+        return xp.where(free, best, blocked)
+
+    if xp is fast_numpy:
+        for _ in range(max_iterations):
+            new = relax(d)
+            if np.array_equal(new, d):
+                break
+            d = new
+        return d
+    import jax
+
+    def more(carry):
+        d, prev, k = carry
+        return (k < max_iterations) & xp.any(d != prev)
+
+    def body(carry):
+        d, _, k = carry
+        return relax(d), d, k + 1
+
+    return jax.lax.while_loop(more, body, (relax(d), d, 1))[0]
+
+
+def path_field_at(field, points, workspace, resolution_m):
+    """Bilinear value of a :func:`path_field` ``(H, W)`` at points ``(..., 2)``: ``(...)``.
+    Points off the grid read its nearest edge."""
+    xp = kernel_namespace(field, points)
+    _, lo = _field_cells(workspace, resolution_m)
+    h, w = field.shape[-2], field.shape[-1]
+    f = (points - xp.asarray(lo)) / np.float32(resolution_m)
+    fx = xp.clip(f[..., 0], np.float32(0.0), np.float32(h - 1))
+    fy = xp.clip(f[..., 1], np.float32(0.0), np.float32(w - 1))
+    i0 = xp.minimum(xp.floor(fx), np.float32(h - 2))
+    j0 = xp.minimum(xp.floor(fy), np.float32(w - 2))
+    ax, ay = fx - i0, fy - j0
+    i0, j0 = i0.astype(np.int32), j0.astype(np.int32)
+    v00, v01 = field[i0, j0], field[i0, j0 + 1]
+    v10, v11 = field[i0 + 1, j0], field[i0 + 1, j0 + 1]
+    one = np.float32(1.0)
+    return (one - ax) * ((one - ay) * v00 + ay * v01) + ax * ((one - ay) * v10 + ay * v11)

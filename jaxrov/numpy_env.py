@@ -217,6 +217,12 @@ class NumpyCorridorEnv:
         self.obstacles_ned = lay["obstacles_ned"]
         self.obstacle_radii_m = lay["obstacle_radii_m"]
         self.current_ned_mps = lay["current_ned_mps"]
+        # The layout's cost-to-go field, once per episode (when the config observes it).
+        self.field = (
+            task.path_field(c, self.obstacles_ned, self.obstacle_radii_m)
+            if c.path_field_resolution_m > 0
+            else None
+        )
         self.progress = np.float32(task.progress(c, self.pos_ned))
         self.milestones_done = np.zeros((len(c.milestones),), bool)
         self.step_count = 0
@@ -227,7 +233,12 @@ class NumpyCorridorEnv:
     def observe(self) -> np.ndarray:
         """The noiseless observation of the current state, ``(observation_size,)``."""
         return task.observe(
-            self.config, self.pos_ned, self.heading_rad, self.obstacles_ned, self.obstacle_radii_m
+            self.config,
+            self.pos_ned,
+            self.heading_rad,
+            self.obstacles_ned,
+            self.obstacle_radii_m,
+            field=self.field,
         )
 
     def _noisy_observe(self, inside=None) -> np.ndarray:
@@ -240,7 +251,7 @@ class NumpyCorridorEnv:
             pos = (pos + c.position_noise_std_m * self.rng.standard_normal(2)).astype(np.float32)
             inside = None  # the fix, not the true position, is observed
         return task.observe(
-            c, pos, self.heading_rad, self.obstacles_ned, self.obstacle_radii_m, inside
+            c, pos, self.heading_rad, self.obstacles_ned, self.obstacle_radii_m, inside, self.field
         )
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:

@@ -352,7 +352,8 @@ def plot_layout(
 def split_observation(config: CorridorConfig, obs) -> dict:
     """Split an observation vector ``(observation_size,)`` into its parts (task.observe's
     layout): ``o1`` ``(2,)`` goal cues, ``o2`` ``(S, J, K)`` occupancy grid, ``o3`` ``(q,)``
-    normalised ray lengths."""
+    normalised ray lengths; with ``config.path_field_resolution_m`` > 0 also ``o4``
+    ``(A,)`` the path cues (:func:`jaxrov.task.path_cues`)."""
     config = _check_config(config)
     o = np.asarray(obs, dtype=np.float64)
     if o.shape != (config.observation_size,):
@@ -361,7 +362,15 @@ def split_observation(config: CorridorConfig, obs) -> dict:
             f"config, got {o.shape}"
         )
     n_grid = int(np.prod(config.grid_shape))
-    return {"o1": o[:2], "o2": o[2 : 2 + n_grid].reshape(config.grid_shape), "o3": o[2 + n_grid :]}
+    end = 2 + n_grid + len(config.ray_angles_rad)
+    out = {
+        "o1": o[:2],
+        "o2": o[2 : 2 + n_grid].reshape(config.grid_shape),
+        "o3": o[2 + n_grid : end],
+    }
+    if config.path_field_resolution_m > 0:
+        out["o4"] = o[end:]
+    return out
 
 
 def plot_observation(

@@ -79,6 +79,12 @@ class CorridorConfig:
       early failure about -9 to -10 (the paper's worst, -8.7).
     * Robustness knobs (off by default): observation position noise (USBL-like), heading
       noise on each executed turn, and a per-episode drift current.
+    * ``path_field_resolution_m`` (0: off, the paper's observation): when > 0, the
+      observation ends with one more input per action, the cost-to-go that action gains in
+      one step (:func:`path_cues`): the layout's geodesic distance to the gate around the
+      inflated obstacles (:func:`path_field`), on a grid of this resolution. The map is the
+      mission's virtual obstacles, which the vehicle knows; the cue tells the policy which
+      way round the clutter leads to the gate, where the local grid sees only 10 m.
     """
 
     workspace_ned: tuple = ((0.0, 0.0), (0.0, 20.0), (25.0, 20.0), (25.0, 0.0))
@@ -108,6 +114,7 @@ class CorridorConfig:
     heading_noise_std_rad: float = 0.0
     current_max_mps: float = 0.0
     candidates_per_obstacle: int = 32
+    path_field_resolution_m: float = 0.0
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -179,6 +186,13 @@ class CorridorConfig:
         need(all(0.0 < m < 1.0 for m in self.milestones), "milestones must lie in (0, 1)")
         need(self.b_fail <= 0.0, f"b_fail must be <= 0 (a penalty), got {self.b_fail}")
         need(self.candidates_per_obstacle >= 1, "candidates_per_obstacle must be >= 1")
+        r = self.path_field_resolution_m
+        need(
+            isinstance(r, float | int)
+            and not isinstance(r, bool)
+            and (r == 0.0 or 0.1 <= r <= 2.0),
+            f"path_field_resolution_m must be 0 (off) or in [0.1, 2.0] m, got {r!r}",
+        )
         exit_len = float(np.linalg.norm(ws[3] - ws[2]))
         need(
             self.gate_width_m <= exit_len + 1e-9,
@@ -326,7 +340,15 @@ class CorridorConfig:
 
     @property
     def observation_size(self) -> int:
-        return 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad)
+        cues = self.num_actions if self.path_field_resolution_m > 0 else 0
+        return 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad) + cues
+
+    @property
+    def path_field_iterations(self) -> int:
+        """The most relaxation rounds of the cost-to-go field: twice the grid's rows plus
+        columns, room for a detour of twice the site's perimeter."""
+        h, w = grid.field_shape(self.workspace, self.path_field_resolution_m)
+        return 2 * (h + w)
 
     def entry_inward_normal(self) -> np.ndarray:
         return self._entry_inward_normal.copy()
@@ -348,7 +370,7 @@ class CorridorConfig:
 
     def observation_spec(self) -> dict:
         """What a policy file records about the observation and action spaces."""
-        return {
+        spec = {
             "observation_size": self.observation_size,
             "num_actions": self.num_actions,
             "action_angles_rad": list(self.action_angles_rad),
@@ -362,6 +384,10 @@ class CorridorConfig:
                 "[d_goal/d_max, |heading_err|/pi, grid(speed, distance, direction), rays/ray_max]"
             ),
         }
+        if self.path_field_resolution_m > 0:  # absent otherwise: older policy files agree
+            spec["path_field_resolution_m"] = self.path_field_resolution_m
+            spec["layout"] = spec["layout"][:-1] + ", path_cues(action)]"
+        return spec
 
 
 # ---- observation (section "Observation Space") ------------------------------------------
@@ -413,15 +439,69 @@ def _boundary_rays_u(config, xp, pos_ned, u, inside=None):
     return xp.minimum(d / grid._c(config.ray_max_m, d), grid._c(1.0, d))
 
 
-def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m, inside=None):
-    """The full observation ``o = [o1, o2, o3]`` as float32 ``(..., observation_size)``.
+def path_field(config: CorridorConfig, obstacles_ned, radii_m):
+    """The layout's cost-to-go field ``(H, W)`` (:func:`grid.path_field` on the grid of
+    ``config.path_field_resolution_m``): the geodesic distance to the gate around the
+    obstacles inflated by the safety radius. Computed once per layout (an env's reset, a
+    mission's start). NumPy or jax.numpy, picked from the obstacles."""
+    if not config.path_field_resolution_m > 0:
+        raise ValueError("path_field needs config.path_field_resolution_m > 0")
+    return grid.path_field(
+        config.workspace,
+        config.gate,
+        obstacles_ned,
+        radii_m + grid._c(config.safety_radius_m, radii_m),
+        config.path_field_resolution_m,
+        config.path_field_iterations,
+    )
+
+
+def layout_field(config: CorridorConfig, obstacles_ned, radii_m) -> np.ndarray:
+    """:func:`path_field` of a NumPy layout, remembered for the last few layouts (by value):
+    what a NumPy caller that observes one mission decision by decision (the vehicle, the
+    twin) computes once."""
+    o = np.ascontiguousarray(obstacles_ned, np.float32)
+    r = np.ascontiguousarray(radii_m, np.float32)
+    return _layout_field(config, o.shape, o.tobytes(), r.tobytes())
+
+
+@functools.lru_cache(maxsize=8)
+def _layout_field(config, shape, obstacles, radii):
+    o = np.frombuffer(obstacles, np.float32).reshape(shape)
+    field = path_field(config, o, np.frombuffer(radii, np.float32))
+    field.setflags(write=False)
+    return field
+
+
+def path_cues(config: CorridorConfig, pos_ned, heading_rad, field):
+    """For each action, the cost-to-go it gains in one step (the move of :func:`move`
+    without drift), in steps: ``(field(pos) - field(pos + step u_a)) / step``, clipped to
+    [-1, 1]; ``(..., A)``. 1: the action goes straight down the geodesic to the gate; -1:
+    it goes back, or into a blocked cell. ``field`` the layout's :func:`path_field`."""
+    xp = namespace(pos_ned, heading_rad, field)
+    u = grid._rotated(xp, heading_rad, config.action_angles_rad)  # (A, 2)
+    step = config.step_length_m
+    here = grid.path_field_at(field, pos_ned, config.workspace, config.path_field_resolution_m)
+    ahead = grid.path_field_at(
+        field, pos_ned + step * u, config.workspace, config.path_field_resolution_m
+    )
+    return xp.clip((here - ahead) / step, -1.0, 1.0)
+
+
+def observe(
+    config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m, inside=None, field=None
+):
+    """The full observation ``o = [o1, o2, o3]`` (and ``o4``, the path cues, when
+    ``config.path_field_resolution_m`` > 0) as float32 ``(..., observation_size)``.
 
     ``pos_ned`` ``(..., 2)``, ``heading_rad`` ``(...)``, ``obstacles_ned`` ``(..., N, 2)``,
     ``radii_m`` ``(..., N)`` (true radii: the safety radius is added here). ``inside``
     ``(...)`` bool, optional: whether ``pos_ned`` is inside the workspace as
     :func:`classify` decides it (``grid.point_in_convex_polygon``), for a caller that knows
     it already (a step whose outcome is ``RUNNING`` ended inside); the boundary rays read 0
-    outside. ``None`` (the default) computes it.
+    outside. ``None`` (the default) computes it. ``field``: the layout's
+    :func:`path_field`, for the path cues of one vehicle (NumPy callers may omit it:
+    :func:`layout_field` computes and remembers it; JAX callers must pass it).
     """
     xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m)
     pos_ned = xp.asarray(pos_ned, dtype=np.float32)
@@ -441,7 +521,22 @@ def observe(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m
     )
     o3 = _boundary_rays_u(config, xp, pos_ned, u[..., k:, :], inside)
     lead = o1.shape[:-1]
-    out = xp.concatenate([o1, xp.reshape(o2, lead + (-1,)), o3], axis=-1)
+    parts = [o1, xp.reshape(o2, lead + (-1,)), o3]
+    if config.path_field_resolution_m > 0:
+        if pos_ned.ndim != 1:
+            raise ValueError(
+                "the path cues are observed one vehicle at a time (vmap over vehicles): got "
+                f"positions of shape {pos_ned.shape}"
+            )
+        if field is None:
+            if xp is not grid.fast_numpy:  # a field per step would be a silent slowdown
+                raise ValueError(
+                    "this config observes the cost-to-go field: pass the layout's "
+                    "field= (task.path_field, once per layout)"
+                )
+            field = layout_field(config, obstacles_ned, radii_m)
+        parts.append(path_cues(config, pos_ned, heading_rad, field).astype(np.float32))
+    out = xp.concatenate(parts, axis=-1)
     return out if out.dtype == np.float32 else out.astype(np.float32)
 
 

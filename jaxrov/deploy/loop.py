@@ -247,6 +247,10 @@ class MissionRunner:
         self.safety.check_on_accept = False
         self.est = estimator or VehicleEstimator(None, mission.decision_period_s, "passthrough")
         self.obstacles, self.radii = mission.obstacles, mission.radii
+        if config.path_field_resolution_m > 0:
+            # The policy observes the mission's cost-to-go field: computed (and remembered)
+            # before the flight, not inside the first decision's deadline.
+            task.layout_field(config, self.obstacles, self.radii)
         self.acks: dict = {}
         self.raw_fix: np.ndarray | None = None  # last LOCAL_POSITION_NED (n, e, d), as received
         self.att: tuple | None = None  # (stamp_s, yaw) of the last ATTITUDE

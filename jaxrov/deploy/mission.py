@@ -427,6 +427,7 @@ _SPEC_KEYS = (
     "ray_angles_rad",
     "ray_max_m",
     "safety_radius_m",
+    "path_field_resolution_m",
     "layout",
 )
 

@@ -452,7 +452,8 @@ class TwinModel:
             if o is not None:
                 n_grid = int(np.prod(cfg.grid_shape))
                 grid = (o[2 : 2 + n_grid] > 0.5).astype(int).reshape(cfg.grid_shape).tolist()
-                rays = o[2 + n_grid :].tolist()
+                # the boundary rays only (a policy with path cues observes more after them)
+                rays = o[2 + n_grid : 2 + n_grid + len(cfg.ray_angles_rad)].tolist()
         self.decision = _clean(
             {
                 "t": t,

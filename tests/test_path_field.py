@@ -1,0 +1,224 @@
+"""The cost-to-go field and its path cues (``CorridorConfig.path_field_resolution_m``): the
+geodesic distance to the gate around the inflated obstacles, NumPy/JAX parity of the field,
+the cues and whole trajectories, and the observation's new inputs wherever it is built."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrov import grid, task
+from jaxrov.env import CorridorEnv
+from jaxrov.numpy_env import NumpyCorridorEnv
+from jaxrov.task import CorridorConfig
+
+CFG = CorridorConfig(n_obstacles=12, path_field_resolution_m=0.5)
+ENV = CorridorEnv(CFG, pool_size=64)
+RES = CFG.path_field_resolution_m
+
+
+@pytest.fixture(scope="module")
+def params():
+    return ENV.default_params
+
+
+def _wall_with_a_gap():
+    """Obstacles across the corridor at north 12 m, from east 0 to 17 m: the way to the gate
+    (east 6-14 m on the far side) goes round the east end."""
+    centres = np.array([[12.0, e] for e in np.arange(0.5, 17.0, 1.5)], np.float32)
+    return centres, np.full(len(centres), 0.6, np.float32)
+
+
+def test_field_is_a_geodesic_distance_to_the_gate():
+    centres, radii = _wall_with_a_gap()
+    config = CorridorConfig(n_obstacles=len(centres), path_field_resolution_m=RES)
+    field = task.path_field(config, centres, radii)
+    cells, _ = grid._field_cells(config.workspace, RES)
+    assert field.shape == grid.field_shape(config.workspace, RES) == (51, 41)
+    blocked = field >= grid.FIELD_BLOCKED_M
+    # Inside an inflated obstacle: blocked; on the gate: (nearly) zero.
+    d = np.linalg.norm(cells[:, :, None] - centres, axis=-1) - (radii + config.safety_radius_m)
+    assert blocked[(d < 0).any(-1)].all()
+    near_gate = grid.point_segment_distance(cells, config.gate) < 1e-6
+    assert np.all(field[near_gate & ~blocked] < 1e-6) and (near_gate & ~blocked).any()
+    # Never shorter than the straight line, and the wall forces a detour from behind it.
+    free = ~blocked
+    straight = grid.point_segment_distance(cells, config.gate)
+    assert np.all(field[free] >= straight[free] - 1e-4)
+    behind = (cells[..., 0] < 10.0) & (cells[..., 1] < 5.0) & free
+    assert np.all(field[behind] > straight[behind] + 5.0)
+    # Bilinear reads agree with the cells they fall on.
+    i, j = 10, 30
+    assert grid.path_field_at(field, cells[i, j], config.workspace, RES) == pytest.approx(
+        field[i, j]
+    )
+
+
+def test_cues_point_down_the_geodesic():
+    centres, radii = _wall_with_a_gap()
+    config = CorridorConfig(n_obstacles=len(centres), path_field_resolution_m=RES)
+    field = task.path_field(config, centres, radii)
+    angles = np.asarray(config.action_angles_rad)
+    # Behind the wall at its west end, facing north (the gate): the way round is east.
+    cues = task.path_cues(config, np.float32([8.0, 4.0]), np.float32(0.0), field)
+    assert cues.shape == (config.num_actions,) and np.all(np.abs(cues) <= 1.0)
+    assert angles[np.argmax(cues)] > 0  # a turn to starboard (east) gains the most
+    # Open water facing the gate: straight on is (nearly) a full step down the field.
+    open_cues = task.path_cues(config, np.float32([18.0, 10.0]), np.float32(0.0), field)
+    assert open_cues[np.argmin(np.abs(angles))] > 0.95
+    # Facing away from the gate every action loses ground.
+    back = task.path_cues(config, np.float32([18.0, 10.0]), np.float32(np.pi), field)
+    assert np.all(back < 0)
+
+
+def test_numpy_and_jax_fields_and_observations_agree(params):
+    lay = jax.tree_util.tree_map(np.asarray, params.reset_pool.layouts)
+    fields = np.asarray(
+        jax.jit(jax.vmap(lambda o, r: task.path_field(CFG, o, r)))(
+            lay.obstacles_ned[:16], lay.obstacle_radii_m[:16]
+        )
+    )
+    rng = np.random.default_rng(0)
+    for i in range(16):
+        f_np = task.path_field(CFG, lay.obstacles_ned[i], lay.obstacle_radii_m[i])
+        np.testing.assert_allclose(fields[i], f_np, atol=1e-4)
+        np.testing.assert_allclose(lay.field[i], f_np, atol=1e-4)  # the pool's own
+        pos = rng.uniform([1, 1], [24, 19]).astype(np.float32)
+        h = np.float32(rng.uniform(-np.pi, np.pi))
+        o_np = task.observe(CFG, pos, h, lay.obstacles_ned[i], lay.obstacle_radii_m[i])
+        o_jax = task.observe(
+            CFG,
+            jnp.asarray(pos),
+            jnp.asarray(h),
+            jnp.asarray(lay.obstacles_ned[i]),
+            jnp.asarray(lay.obstacle_radii_m[i]),
+            field=jnp.asarray(lay.field[i]),
+        )
+        assert o_np.shape == (CFG.observation_size,) == (84 + CFG.num_actions,)
+        np.testing.assert_allclose(o_np, np.asarray(o_jax), atol=1e-5)
+
+
+def test_jax_observe_needs_the_field_and_the_config_is_validated():
+    with pytest.raises(ValueError, match="field="):
+        task.observe(CFG, jnp.zeros(2), jnp.float32(0), jnp.zeros((12, 2)), jnp.ones(12))
+    with pytest.raises(ValueError, match="one vehicle at a time"):
+        task.observe(CFG, np.zeros((3, 2)), np.zeros(3), np.zeros((3, 12, 2)), np.ones((3, 12)))
+    for bad in (-0.5, 0.05, 3.0, float("nan"), True):
+        with pytest.raises(ValueError, match="path_field_resolution_m"):
+            CorridorConfig(path_field_resolution_m=bad)
+    with pytest.raises(ValueError, match="path_field_resolution_m > 0"):
+        task.path_field(CorridorConfig(), np.zeros((10, 2), np.float32), np.ones(10, np.float32))
+    assert CorridorConfig().observation_size == 84  # off by default: the paper's vector
+    assert "path_field_resolution_m" not in CorridorConfig().observation_spec()
+    assert CFG.observation_spec()["path_field_resolution_m"] == RES
+
+
+@jax.jit
+def _scripted(layouts, actions, params):
+    def episode(layout, acts):
+        obs0, state = ENV.reset_to_layout(layout, params)
+
+        def body(carry, a):
+            state, done = carry
+            obs, st, r, term, info = ENV.step_env(jax.random.PRNGKey(0), state, a, params)
+            rec = {"obs": obs, "reward": r, "outcome": info["outcome"], "done": done}
+            return (st, done | term | info["truncated"]), rec
+
+        _, rec = jax.lax.scan(body, (state, jnp.bool_(False)), acts)
+        return obs0, rec
+
+    return jax.vmap(episode)(layouts, actions)
+
+
+def test_numpy_jax_trajectory_parity_with_the_cues(params):
+    n, t_max = 12, 40
+    layouts = ENV.layouts(0, n)
+    rng = np.random.default_rng(1)
+    actions = rng.choice(CFG.num_actions, size=(n, t_max)).astype(np.int32)
+    obs0_j, rec = jax.tree_util.tree_map(np.asarray, _scripted(layouts, actions, params))
+    space = ENV.observation_space(params)
+    env = NumpyCorridorEnv(CFG)
+    for i in range(n):
+        obs0 = env.reset(jax.tree_util.tree_map(lambda x, i=i: x[i], layouts))
+        np.testing.assert_allclose(obs0, obs0_j[i], atol=1e-5)
+        assert space.contains(jnp.asarray(obs0))
+        for t in range(t_max):
+            obs, r, term, trunc, info = env.step(int(actions[i, t]))
+            np.testing.assert_allclose(obs, rec["obs"][i, t], atol=1e-5)
+            assert info["outcome"] == rec["outcome"][i, t]
+            if term or trunc:
+                break
+    # A hand-made layout (no field) gets one at reset, the same as the sampler's.
+    lay0 = jax.tree_util.tree_map(lambda x: x[0], layouts)
+    obs_a, st_a = ENV.reset_to_layout(lay0.replace(field=None), params)
+    np.testing.assert_allclose(np.asarray(st_a.field), np.asarray(lay0.field), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(obs_a), obs0_j[0], atol=1e-5)
+
+
+def test_the_vehicle_decision_builds_the_same_observation(params):
+    from jaxrov.deploy import loop
+
+    class Argmax:
+        def probs(self, obs):
+            p = np.zeros(CFG.num_actions)
+            p[int(np.argmax(obs[-CFG.num_actions :]))] = 1.0  # follow the best cue
+            return p
+
+    lay = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), params.reset_pool.layouts)
+    d = loop.decide(Argmax(), CFG, lay.obstacles_ned, lay.obstacle_radii_m, lay.start_pos_ned, 0.3)
+    expect = task.observe(
+        CFG,
+        lay.start_pos_ned,
+        np.float32(0.3),
+        lay.obstacles_ned,
+        lay.obstacle_radii_m,
+        field=task.path_field(CFG, lay.obstacles_ned, lay.obstacle_radii_m),
+    )
+    np.testing.assert_array_equal(d.obs, expect)
+    assert d.action == int(np.argmax(expect[-CFG.num_actions :]))
+
+
+def test_gymnasium_env_with_the_cues_passes_the_checker():
+    pytest.importorskip("gymnasium")
+    from gymnasium.utils.env_checker import check_env
+
+    from jaxrov.gymnasium_env import CorridorGymEnv
+
+    env = CorridorGymEnv(path_field_resolution_m=RES, max_steps=30)
+    assert env.observation_space.shape == (84 + 7,)
+    assert env.observation_space.low[-7:].tolist() == [-1.0] * 7
+    check_env(env)
+    obs, _ = env.reset(seed=3)
+    for _ in range(30):
+        obs, _, term, trunc, _ = env.step(int(np.argmax(obs[-7:])))  # follow the cues
+        assert env.observation_space.contains(obs)
+        if term or trunc:
+            break
+
+
+def test_a_policy_with_the_cues_passes_the_mission_check_and_the_twin_reads_its_rays(tmp_path):
+    import demo_support
+
+    from jaxrov.deploy.log import clean
+    from jaxrov.deploy.mission import check_policy_compatible
+    from jaxrov.deploy.twin.model import TwinModel
+    from jaxrov.export import NumpyPolicy
+    from jaxrov.imitation import save_constant_policy
+
+    policy = NumpyPolicy.load(save_constant_policy(tmp_path / "p.npz", CFG))
+    m = demo_support.mission()
+    config = check_policy_compatible(m, policy)
+    assert config.path_field_resolution_m == RES and config.observation_size == 91
+    model = TwinModel(policy, divergence_m=0.5)
+    start = {
+        "kind": "start",
+        "t": 0.0,
+        "mission": m.to_dict(),
+        "config": dataclasses.asdict(config),
+    }
+    model.feed(clean(start))
+    decision = {"kind": "decision", "t": 2.0, "pos_ned": [1.0, 6.0, 1.0], "heading_rad": 0.0}
+    model.feed({**decision, "index": 1, "action": 3})
+    assert len(model.state()["decision"]["rays"]) == 12  # the rays, not the cues after them
