@@ -9,8 +9,10 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 * ``zero``: the same world through the disturbed step (every disturbance zero, traced);
 * ``robust``: ``disturbance.training_params()`` (5-20 obstacles padded to 20) with the Kalman
   estimate, on the paper's grid: the cost of the randomised world itself;
-* ``preset``: the same with the grid of ``--preset robust`` (``ppo.PRESET_ENV``: 17 directions,
-  not 7), what that preset trains on.
+* ``preset``: the same with the observation of ``--preset robust`` (``ppo.PRESET_ENV``: 17
+  grid directions, not 7, and the path cues of the layout's cost-to-go field), what that
+  preset trains on;
+* ``preset_no_cues``: the preset's world without the path cues (what they cost).
 
 Rounds alternate the worlds; the figure per world is the best round, the ratio is
 robust / nominal of the best rounds (and the median of per-round ratios).
@@ -49,6 +51,9 @@ def main(argv=None) -> int:
     config = ppo.make_config("robust", pool_size=args.pool_size)
     worlds["robust"] = train.make_env(config, train.make_env_config({}))
     worlds["preset"] = train.make_env(config, train.make_env_config(ppo.preset_env("robust")))
+    # The preset's world without its path cues: what the cues cost, interleaved.
+    no_cues = ppo.preset_env("robust", {"path_field_resolution_m": 0.0})
+    worlds["preset_no_cues"] = train.make_env(config, train.make_env_config(no_cues))
     n, t = args.num_envs, args.steps
 
     def make(env):
@@ -77,7 +82,7 @@ def main(argv=None) -> int:
         print(f"{name}: compiled in {time.perf_counter() - t0:.1f} s")
         states[name] = state
     best = {k: np.inf for k in worlds}
-    ratios = []
+    ratios, cue_ratios = [], []
     for r in range(args.rounds):
         times = {}
         for name, (_, params) in worlds.items():
@@ -89,6 +94,7 @@ def main(argv=None) -> int:
             if not np.isfinite(float(c)):
                 raise RuntimeError(f"{name}: non-finite observation or reward")
         ratios.append(times["nominal"] / times["robust"])
+        cue_ratios.append(times["preset_no_cues"] / times["preset"])
         print(
             f"round {r + 1}: "
             + ", ".join(f"{k} {n * t / v / 1e6:.2f}M/s" for k, v in times.items())
@@ -100,7 +106,9 @@ def main(argv=None) -> int:
         + f"; robust/nominal {best['nominal'] / best['robust']:.0%} (best rounds), "
         f"{np.median(ratios):.0%} (median of rounds); zero/nominal "
         f"{best['nominal'] / best['zero']:.0%}; preset/nominal "
-        f"{best['nominal'] / best['preset']:.0%}"
+        f"{best['nominal'] / best['preset']:.0%}; preset/preset_no_cues "
+        f"{best['preset_no_cues'] / best['preset']:.0%} (best rounds), "
+        f"{np.median(cue_ratios):.0%} (median of rounds)"
     )
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), one XLA:CPU device")
     return 0

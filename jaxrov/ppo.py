@@ -268,14 +268,26 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The cost-to-go grid's resolution in the robust preset, metres: half the vehicle's 1 m
+#: step, so a gap between inflated obstacles reads open or closed to within half a step; a
+#: layout's field then costs ~5 ms in NumPy (once per mission). The only value trained.
+ROBUST_PATH_FIELD_RESOLUTION_M = 0.5
+
 #: The environment (:class:`jaxrov.task.CorridorConfig` fields) a preset trains in; ``--env
 #: KEY=VALUE`` overrides each field. It is recorded in the run's config.json and policy.npz,
 #: from which the evaluation and the vehicle build the same observation. The robust preset's
-#: grid looks in more directions than the paper's (reason at the constant).
+#: grid looks in more directions than the paper's (reason at the constant), and it observes
+#: the path cues of a 0.5 m cost-to-go field (``path_field_resolution_m``): trained so, the
+#: preset's policy crosses 97.6 % of the solvable 15-obstacle layouts and 86.8 % at 20
+#: (92.6 and 73.3 % without), and 95.8 % at sigma 0.5 m + 0.2 m/s (93.9 %) (README,
+#: "Robustness"), at no cost in training speed.
 PRESET_ENV: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {},
-    "robust": {"grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD},
+    "robust": {
+        "grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD,
+        "path_field_resolution_m": ROBUST_PATH_FIELD_RESOLUTION_M,
+    },
 }
 
 

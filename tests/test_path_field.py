@@ -222,3 +222,19 @@ def test_a_policy_with_the_cues_passes_the_mission_check_and_the_twin_reads_its_
     decision = {"kind": "decision", "t": 2.0, "pos_ned": [1.0, 6.0, 1.0], "heading_rad": 0.0}
     model.feed({**decision, "index": 1, "action": 3})
     assert len(model.state()["decision"]["rays"]) == 12  # the rays, not the cues after them
+
+
+def test_a_short_training_with_the_cues_writes_a_policy_that_observes_them(tmp_path):
+    from jaxrov import ppo, train
+    from jaxrov.export import NumpyPolicy
+
+    cfg = ppo.make_config(
+        num_envs=32, num_steps=8, total_steps=32 * 8 * 2, hidden_sizes=(16,), pool_size=64,
+        updates_per_chunk=1, eval_layouts=16, checkpoint_every=0,
+    )  # fmt: skip
+    env = {"n_obstacles": 6, "path_field_resolution_m": RES}
+    res = train.train(cfg, env, out=str(tmp_path / "run"), log=lambda _: None)
+    policy = NumpyPolicy.load(tmp_path / "run" / "policy.npz")
+    assert policy.config.path_field_resolution_m == RES
+    assert policy.observation_size == 91 and policy.spec["path_field_resolution_m"] == RES
+    assert res["greedy_eval"][0]["episodes"] == 16

@@ -517,9 +517,10 @@ def test_robust_preset_trains_on_the_randomised_harbour():
 
 
 def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
-    """--preset robust trains in PRESET_ENV's environment (the grid's 17 directions; train()
-    records its env overrides in config.json and the config in policy.npz); --env overrides
-    a field of it; the other presets keep the paper's grid."""
+    """--preset robust trains in PRESET_ENV's environment (the grid's 17 directions and the
+    path cues; train() records its env overrides in config.json and the config in
+    policy.npz); --env overrides a field of it; the other presets keep the paper's
+    observation."""
     from jaxrov import train as train_mod
     from jaxrov.task import PAPER_ACTION_ANGLES_RAD, ROBUST_GRID_DIRECTIONS_RAD
 
@@ -529,16 +530,19 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     train_mod.main(["--preset", "robust", "--out", out])
     train_mod.main(["--preset", "robust", "--out", out, "--env", "grid_directions_rad=(0.0,)"])
     train_mod.main(["--out", out, "--env", "n_obstacles=5"])
+    field = {"path_field_resolution_m": ppo.ROBUST_PATH_FIELD_RESOLUTION_M}
     assert seen == [
-        {"grid_directions_rad": ROBUST_GRID_DIRECTIONS_RAD},
-        {"grid_directions_rad": (0.0,)},
+        {"grid_directions_rad": ROBUST_GRID_DIRECTIONS_RAD, **field},
+        {"grid_directions_rad": (0.0,), **field},
         {"n_obstacles": 5},
     ]
     robust = train_mod.make_env_config(seen[0])
-    assert robust.grid_shape == (1, 10, 17) and robust.observation_size == 184
+    assert robust.grid_shape == (1, 10, 17) and robust.observation_size == 184 + 7
     # The paper's directions are among them (every other one of the middle nine).
     assert robust.grid_directions_rad[4:13:2] == pytest.approx(PAPER_ACTION_ANGLES_RAD[1:6])
-    assert train_mod.make_env_config(seen[2]).grid_directions_rad == PAPER_ACTION_ANGLES_RAD
+    paper = train_mod.make_env_config(seen[2])
+    assert paper.grid_directions_rad == PAPER_ACTION_ANGLES_RAD
+    assert paper.path_field_resolution_m == 0 and paper.observation_size == 84
     assert set(ppo.PRESET_ENV) == set(ppo.PRESETS)
     with pytest.raises(ValueError, match="unknown preset"):
         ppo.preset_env("storm")
