@@ -127,7 +127,9 @@ class EnvState:
     ``estimate`` the state estimator's (:class:`jaxrov.estimator.EstimatorState`): the
     observation, and every baseline, use ``estimate.pos_ned`` / ``estimate.heading_rad``
     (:func:`estimated_pose`). ``field``: the layout's cost-to-go field when the config
-    observes it (None otherwise).
+    observes it (None otherwise), valid while ``field_index`` is -1; an episode that the
+    pool's auto-reset started reads its field from the pool's table at row ``field_index``
+    (``field`` then still holds an earlier episode's: see :func:`field_source`).
     """
 
     pos_ned: chex.Array
@@ -143,6 +145,7 @@ class EnvState:
     fix: D.FixState | None = None
     estimate: E.EstimatorState | None = None
     field: chex.Array | None = None
+    field_index: chex.Array | None = None
 
 
 @struct.dataclass
@@ -343,6 +346,7 @@ def _initial_state(
         step_count=jnp.int32(0),
         episode_return=jnp.float32(0.0),
         field=layout.field,
+        field_index=None if layout.field is None else jnp.int32(-1),
         **extra,
     )
 
@@ -357,6 +361,29 @@ def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool 
         layout.obstacle_radii_m,
         field=layout.field,
     )
+
+
+def field_source(state: EnvState, params: EnvParams):
+    """What the observation reads an episode's cost-to-go field from: None (the config does
+    not observe it), ``state.field``, or, with a reset pool, a :class:`grid.PooledField`
+    (the pool's row ``state.field_index`` for an episode the auto-reset drew from it)."""
+    if state.field is None:
+        return None
+    pool = params.reset_pool
+    if pool is None or pool.layouts.field is None:
+        return state.field
+    return grid.PooledField(state.field, pool.layouts.field, state.field_index)
+
+
+def _pool_episode(pool: ResetPool, idx, state: EnvState, config, estimator=None) -> EnvState:
+    """The initial state of pool entry ``idx``, without gathering its field: the episode
+    reads it from the pool (``field_index``); the field leaf keeps ``state``'s, so the
+    auto-reset's select leaves it alone."""
+    layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts.replace(field=None))
+    state_re = _initial_state(layout, config, estimator)
+    if state.field is None:
+        return state_re
+    return state_re.replace(field=state.field, field_index=idx.astype(jnp.int32))
 
 
 def _is_tracer(x) -> bool:
@@ -573,10 +600,17 @@ class CorridorEnv(gymnax_env.Environment):
             (state.pos_ned, state.heading_rad) if params.observe_truth else estimated_pose(state)
         )
         return task.observe(
-            c, pos, heading, state.obstacles_ned, state.obstacle_radii_m, field=state.field
+            c,
+            pos,
+            heading,
+            state.obstacles_ned,
+            state.obstacle_radii_m,
+            field=field_source(state, params),
         )
 
-    def _noisy_observe(self, key, state: EnvState, config: CorridorConfig) -> jax.Array:
+    def _noisy_observe(self, key, state: EnvState, config: CorridorConfig, field=None):
+        """The observation of ``state`` with the config's knob noise; ``field`` the
+        episode's :func:`field_source` (None: ``state.field``)."""
         pos = state.pos_ned
         if config.position_noise_std_m > 0.0:  # static: noise off compiles it out
             pos = pos + config.position_noise_std_m * jax.random.normal(key, (2,))
@@ -586,7 +620,7 @@ class CorridorEnv(gymnax_env.Environment):
             state.heading_rad,
             state.obstacles_ned,
             state.obstacle_radii_m,
-            field=state.field,
+            field=state.field if field is None else field,
         )
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
@@ -623,7 +657,7 @@ class CorridorEnv(gymnax_env.Environment):
             step_count=steps,
             episode_return=state.episode_return + r,
         )
-        obs = self._noisy_observe(k_obs, new_state, c)
+        obs = self._noisy_observe(k_obs, new_state, c, field_source(new_state, params))
         info = {
             "terminated": terminated,
             "truncated": truncated,
@@ -682,7 +716,12 @@ class CorridorEnv(gymnax_env.Environment):
         if params.observe_truth:
             est_pos, est_h = pos, heading
         obs = task.observe(
-            c, est_pos, est_h, state.obstacles_ned, state.obstacle_radii_m, field=state.field
+            c,
+            est_pos,
+            est_h,
+            state.obstacles_ned,
+            state.obstacle_radii_m,
+            field=field_source(state, params),
         )
         info = {
             "terminated": terminated,
@@ -725,10 +764,9 @@ class CorridorEnv(gymnax_env.Environment):
             # One draw of raw bits (randint draws twice to remove a modulo bias that is at
             # most pool_size / 2**32 here, and none for a power-of-two pool).
             idx = jax.random.bits(k_idx, (), jnp.uint32) % jnp.uint32(pool.obs.shape[0])
-            layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts)
-            state_re = _initial_state(layout, c)
+            state_re = _pool_episode(pool, idx, state_st, c)
             obs_re = (
-                self._noisy_observe(k_noise, state_re, c)
+                self._noisy_observe(k_noise, state_re, c, field_source(state_re, params))
                 if c.position_noise_std_m > 0.0
                 else pool.obs[idx]
             )
@@ -759,8 +797,7 @@ class CorridorEnv(gymnax_env.Environment):
             obs_re, state_re = self.reset_env(k_reset, params)
         else:
             idx = words[0] % jnp.uint32(pool.obs.shape[0])
-            layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts)
-            state_re = _initial_state(layout, params.config, params.estimator)
+            state_re = _pool_episode(pool, idx, state_st, params.config, params.estimator)
             obs_re = pool.obs[idx]
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
         obs = jnp.where(done, obs_re, obs_st)

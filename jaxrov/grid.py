@@ -21,6 +21,7 @@ above), so a unit step along heading psi moves ``(cos psi, sin psi)`` in (north,
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -1016,10 +1017,34 @@ def path_field(workspace, gate, centres, radii, resolution_m, max_iterations):
     return jax.lax.while_loop(more, body, (relax(d), d, 1))[0]
 
 
+class PooledField(NamedTuple):
+    """A field read from a table by index: ``table[index]`` when ``index >= 0``, else
+    ``own``. ``own`` ``(H, W)``, ``table`` ``(P, H, W)``, ``index`` ``()`` int32. What a JAX
+    env whose auto-reset draws layouts from a pool carries instead of the field itself:
+    reading the few cells a step needs from the pool's table costs far less than gathering
+    and selecting a whole field per environment at every step."""
+
+    own: object
+    table: object
+    index: object
+
+    @property
+    def shape(self):
+        return self.own.shape
+
+
+def _field_cells_at(field, xp, i, j):
+    """``field[i, j]`` of a field ``(H, W)`` or a :class:`PooledField`."""
+    if type(field) is PooledField:
+        pooled = field.table[xp.maximum(field.index, 0), i, j]
+        return xp.where(field.index >= 0, pooled, field.own[i, j])
+    return field[i, j]
+
+
 def path_field_at(field, points, workspace, resolution_m):
-    """Bilinear value of a :func:`path_field` ``(H, W)`` at points ``(..., 2)``: ``(...)``.
-    Points off the grid read its nearest edge."""
-    xp = kernel_namespace(field, points)
+    """Bilinear value of a :func:`path_field` ``(H, W)`` (or a :class:`PooledField`) at
+    points ``(..., 2)``: ``(...)``. Points off the grid read its nearest edge."""
+    xp = kernel_namespace(field.own if type(field) is PooledField else field, points)
     _, lo = _field_cells(workspace, resolution_m)
     h, w = field.shape[-2], field.shape[-1]
     f = (points - xp.asarray(lo)) / np.float32(resolution_m)
@@ -1029,7 +1054,7 @@ def path_field_at(field, points, workspace, resolution_m):
     j0 = xp.minimum(xp.floor(fy), np.float32(w - 2))
     ax, ay = fx - i0, fy - j0
     i0, j0 = i0.astype(np.int32), j0.astype(np.int32)
-    v00, v01 = field[i0, j0], field[i0, j0 + 1]
-    v10, v11 = field[i0 + 1, j0], field[i0 + 1, j0 + 1]
+    v00, v01 = _field_cells_at(field, xp, i0, j0), _field_cells_at(field, xp, i0, j0 + 1)
+    v10, v11 = _field_cells_at(field, xp, i0 + 1, j0), _field_cells_at(field, xp, i0 + 1, j0 + 1)
     one = np.float32(1.0)
     return (one - ax) * ((one - ay) * v00 + ay * v01) + ax * ((one - ay) * v10 + ay * v11)

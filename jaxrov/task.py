@@ -477,8 +477,9 @@ def path_cues(config: CorridorConfig, pos_ned, heading_rad, field):
     """For each action, the cost-to-go it gains in one step (the move of :func:`move`
     without drift), in steps: ``(field(pos) - field(pos + step u_a)) / step``, clipped to
     [-1, 1]; ``(..., A)``. 1: the action goes straight down the geodesic to the gate; -1:
-    it goes back, or into a blocked cell. ``field`` the layout's :func:`path_field`."""
-    xp = namespace(pos_ned, heading_rad, field)
+    it goes back, or into a blocked cell. ``field`` the layout's :func:`path_field` (or a
+    :class:`grid.PooledField` that reads it from a table)."""
+    xp = namespace(pos_ned, heading_rad)
     u = grid._rotated(xp, heading_rad, config.action_angles_rad)  # (A, 2)
     step = config.step_length_m
     here = grid.path_field_at(field, pos_ned, config.workspace, config.path_field_resolution_m)

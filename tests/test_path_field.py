@@ -238,3 +238,44 @@ def test_a_short_training_with_the_cues_writes_a_policy_that_observes_them(tmp_p
     assert policy.config.path_field_resolution_m == RES
     assert policy.observation_size == 91 and policy.spec["path_field_resolution_m"] == RES
     assert res["greedy_eval"][0]["episodes"] == 16
+
+
+@jax.jit
+def _pool_rollout(key, params):
+    """16 envs, 120 auto-resetting steps from the pool under random actions: per step the
+    observation and what it must have been built from."""
+    n = 16
+    k0, k1 = jax.random.split(key)
+    _, state = jax.vmap(ENV.reset, (0, None))(jax.random.split(k0, n), params)
+    step = jax.vmap(ENV.step, (0, 0, 0, None))
+
+    def body(state, k):
+        k_a, k_s = jax.random.split(k)
+        a = jax.random.randint(k_a, (n,), 0, CFG.num_actions)
+        obs, state, *_ = step(jax.random.split(k_s, n), state, a, params)
+        rec = (obs, state.pos_ned, state.heading_rad, state.obstacles_ned,
+               state.obstacle_radii_m, state.field_index)  # fmt: skip
+        return state, rec
+
+    first = (state.obstacles_ned, state.obstacle_radii_m)
+    return first, jax.lax.scan(body, state, jax.random.split(k1, 120))[1]
+
+
+def test_episodes_from_the_pool_read_their_own_field(params):
+    """The auto-reset does not copy a field into each new episode's state: it reads the
+    pool's row (field_index). Every observation must still be the one of its own layout."""
+    first, rec = jax.tree_util.tree_map(np.asarray, _pool_rollout(jax.random.PRNGKey(4), params))
+    obs, pos, heading, obstacles, radii, index = rec
+    pool = jax.tree_util.tree_map(np.asarray, params.reset_pool.layouts)
+    own = [task.path_field(CFG, first[0][e], first[1][e]) for e in range(16)]
+    assert (index >= 0).any() and (index == -1).any()  # both kinds of episode were seen
+    for t in range(0, 120, 3):
+        for e in range(16):
+            i = index[t, e]
+            field = own[e] if i < 0 else pool.field[i]
+            if i >= 0:  # the state's layout is that pool entry's
+                np.testing.assert_array_equal(obstacles[t, e], pool.obstacles_ned[i])
+            expect = task.observe(
+                CFG, pos[t, e], heading[t, e], obstacles[t, e], radii[t, e], field=field
+            )
+            np.testing.assert_allclose(obs[t, e], expect, atol=1e-5)
