@@ -958,7 +958,30 @@ def _field_seed(workspace, gate, resolution_m):
     return inside, d_gate
 
 
-def path_field(workspace, gate, centres, radii, resolution_m, max_iterations):
+def _field_wall_distance(workspace, gate, resolution_m):
+    """Each cell's distance to the workspace's walls ``(H, W)`` float32 (a NumPy constant of
+    the configuration): the entry and lateral sides and the exit side outside the gate (what
+    the vehicle must not cross), not the gate."""
+    cells, _ = _field_cells(workspace, resolution_m)
+    ws = np.asarray(workspace, np.float32)
+    g = np.asarray(gate, np.float32)
+    near2 = np.argmin(np.linalg.norm(g - ws[2], axis=-1))  # the gate end nearer corner 2
+    pieces = (ws[0:2], ws[1:3], np.stack([ws[2], g[near2]]), np.stack([g[1 - near2], ws[3]]))
+    pieces += (np.stack([ws[3], ws[0]]),)
+    d = np.min([point_segment_distance(cells, seg) for seg in pieces], axis=0)
+    return d.astype(np.float32)
+
+
+def path_field(
+    workspace,
+    gate,
+    centres,
+    radii,
+    resolution_m,
+    max_iterations,
+    clearance_m: float = 0.0,
+    clearance_gain: float = 0.0,
+):
     """Geodesic distance (metres) from each cell of a grid over the workspace to the exit
     gate, around the circles ``centres`` ``(N, 2)``, ``radii`` ``(N,)`` (already inflated
     by any safety radius): ``(H, W)`` float32 (:func:`field_shape`).
@@ -969,7 +992,13 @@ def path_field(workspace, gate, centres, radii, resolution_m, max_iterations):
     so an octile distance, within 8 % of the Euclidean) until nothing changes or
     ``max_iterations`` rounds (static) have run; each round carries the distance one cell
     further. Cells not free, or not reached, hold :data:`FIELD_BLOCKED_M`. NumPy or
-    jax.numpy, picked from the obstacles (the same rounds, so the same values)."""
+    jax.numpy, picked from the obstacles (the same rounds, so the same values).
+
+    ``clearance_m`` > 0 (static) weighs the distance by clearance, a costmap: a cell whose
+    centre is ``c`` metres from the nearest circle or wall (:func:`_field_wall_distance`)
+    costs ``1 + clearance_gain * max(0, 1 - c / clearance_m)`` per metre, a move the mean of
+    its two cells', so the field goes round through wide gaps unless a narrow one saves
+    more than its cost. 0 (the default): the plain distance, unchanged."""
     xp = kernel_namespace(centres, radii)
     cells_np, _ = _field_cells(workspace, resolution_m)
     inside, d_gate = _cached_constant(
@@ -986,14 +1015,31 @@ def path_field(workspace, gate, centres, radii, resolution_m, max_iterations):
     d = xp.where(free & xp.asarray(d_gate <= resolution_m), xp.asarray(d_gate), blocked)
     step, diag = np.float32(resolution_m), np.float32(resolution_m * math.sqrt(2.0))
     h, w = d.shape
+    moves = (
+        (0, 1, step), (2, 1, step), (1, 0, step), (1, 2, step),
+        (0, 0, diag), (0, 2, diag), (2, 0, diag), (2, 2, diag),
+    )  # fmt: skip
+    if clearance_m > 0:
+        walls = _cached_constant(
+            f"field_walls_{resolution_m!r}",
+            lambda ws, g: _field_wall_distance(ws, g, resolution_m),
+            np.asarray(workspace, np.float32),
+            np.asarray(gate, np.float32),
+        )
+        to_circle = xp.min(xp.sqrt(dx * dx + dy * dy) - radii, axis=-1)
+        clear = xp.minimum(to_circle, xp.asarray(walls))
+        weight = 1.0 + np.float32(clearance_gain) * xp.clip(
+            1.0 - clear / np.float32(clearance_m), 0.0, 1.0
+        )
+        wp = xp.pad(weight, 1, mode="edge")
+        moves = tuple(
+            (i, j, cost * 0.5 * (weight + wp[i : i + h, j : j + w])) for i, j, cost in moves
+        )
 
     def relax(d):
         p = xp.pad(d, 1, constant_values=FIELD_BLOCKED_M)
         best = d
-        for i, j, cost in (
-            (0, 1, step), (2, 1, step), (1, 0, step), (1, 2, step),
-            (0, 0, diag), (0, 2, diag), (2, 0, diag), (2, 2, diag),
-        ):  # fmt: skip
+        for i, j, cost in moves:
             best = xp.minimum(best, p[i : i + h, j : j + w] + cost)
         return xp.where(free, best, blocked)
 

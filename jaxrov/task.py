@@ -38,6 +38,10 @@ PAPER_ACTION_ANGLES_RAD = tuple(
 #: its 7 actions (-45 to +45 deg in 15). Measured over the 24-condition robustness sweep
 #: (README, "Robustness"): more directions, finer or wider, gain 2-3 points on average there.
 ROBUST_GRID_DIRECTIONS_RAD = tuple(math.radians(7.5 * i) for i in range(-8, 9))
+#: The costmap's weight at contact (``CorridorConfig.path_field_clearance_m``): a metre
+#: touching an obstacle or a wall costs ``1 + gain``, so a narrow gap is taken only when
+#: going round costs more than about three times its length.
+PATH_FIELD_CLEARANCE_GAIN = 3.0
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -85,6 +89,10 @@ class CorridorConfig:
       inflated obstacles (:func:`path_field`), on a grid of this resolution. The map is the
       mission's virtual obstacles, which the vehicle knows; the cue tells the policy which
       way round the clutter leads to the gate, where the local grid sees only 10 m.
+    * ``path_field_clearance_m`` (0: off): when > 0, the field is a costmap, each metre
+      within this distance of an obstacle or a wall costing up to
+      ``1 + PATH_FIELD_CLEARANCE_GAIN`` (:func:`grid.path_field`), so the cues lead through
+      wide gaps and away from the walls unless a narrow way saves more than it costs.
     """
 
     workspace_ned: tuple = ((0.0, 0.0), (0.0, 20.0), (25.0, 20.0), (25.0, 0.0))
@@ -115,6 +123,7 @@ class CorridorConfig:
     current_max_mps: float = 0.0
     candidates_per_obstacle: int = 32
     path_field_resolution_m: float = 0.0
+    path_field_clearance_m: float = 0.0
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -192,6 +201,15 @@ class CorridorConfig:
             and not isinstance(r, bool)
             and (r == 0.0 or 0.1 <= r <= 2.0),
             f"path_field_resolution_m must be 0 (off) or in [0.1, 2.0] m, got {r!r}",
+        )
+        m = self.path_field_clearance_m
+        need(
+            isinstance(m, float | int) and not isinstance(m, bool) and 0.0 <= m <= 5.0,
+            f"path_field_clearance_m must be 0 (off) or in (0, 5] m, got {m!r}",
+        )
+        need(
+            not m or r > 0,
+            "path_field_clearance_m weighs the cost-to-go field: set path_field_resolution_m > 0",
         )
         exit_len = float(np.linalg.norm(ws[3] - ws[2]))
         need(
@@ -387,6 +405,8 @@ class CorridorConfig:
         if self.path_field_resolution_m > 0:  # absent otherwise: older policy files agree
             spec["path_field_resolution_m"] = self.path_field_resolution_m
             spec["layout"] = spec["layout"][:-1] + ", path_cues(action)]"
+        if self.path_field_clearance_m > 0:
+            spec["path_field_clearance_m"] = self.path_field_clearance_m
         return spec
 
 
@@ -453,6 +473,8 @@ def path_field(config: CorridorConfig, obstacles_ned, radii_m):
         radii_m + grid._c(config.safety_radius_m, radii_m),
         config.path_field_resolution_m,
         config.path_field_iterations,
+        config.path_field_clearance_m,
+        PATH_FIELD_CLEARANCE_GAIN,
     )
 
 
@@ -478,7 +500,9 @@ def path_cues(config: CorridorConfig, pos_ned, heading_rad, field):
     without drift), in steps: ``(field(pos) - field(pos + step u_a)) / step``, clipped to
     [-1, 1]; ``(..., A)``. 1: the action goes straight down the geodesic to the gate; -1:
     it goes back, or into a blocked cell. ``field`` the layout's :func:`path_field` (or a
-    :class:`grid.PooledField` that reads it from a table)."""
+    :class:`grid.PooledField` that reads it from a table). On a costmap
+    (``config.path_field_clearance_m`` > 0) a metre costs up to ``1 + gain``, so the gain is
+    divided by that bound instead of the step: 1 is still the most a step can gain."""
     xp = namespace(pos_ned, heading_rad)
     u = grid._rotated(xp, heading_rad, config.action_angles_rad)  # (A, 2)
     step = config.step_length_m
@@ -486,7 +510,8 @@ def path_cues(config: CorridorConfig, pos_ned, heading_rad, field):
     ahead = grid.path_field_at(
         field, pos_ned + step * u, config.workspace, config.path_field_resolution_m
     )
-    return xp.clip((here - ahead) / step, -1.0, 1.0)
+    scale = step * (1.0 + PATH_FIELD_CLEARANCE_GAIN if config.path_field_clearance_m > 0 else 1.0)
+    return xp.clip((here - ahead) / scale, -1.0, 1.0)
 
 
 def observe(

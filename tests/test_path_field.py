@@ -3,6 +3,7 @@ geodesic distance to the gate around the inflated obstacles, NumPy/JAX parity of
 the cues and whole trajectories, and the observation's new inputs wherever it is built."""
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -279,3 +280,43 @@ def test_episodes_from_the_pool_read_their_own_field(params):
                 CFG, pos[t, e], heading[t, e], obstacles[t, e], radii[t, e], field=field
             )
             np.testing.assert_allclose(obs[t, e], expect, atol=1e-5)
+
+
+def _narrow_and_wide():
+    """A wall across the corridor at north 12 m with two ways through: a gap 0.3 m wide
+    between inflated circles at east 5 m (straight ahead of a start there) and one 3.1 m
+    wide at east 9.2 m, a few metres to starboard (inflated radius 1.25 m)."""
+    east = [1.1, 3.6, 6.4, 12.0, 14.5, 17.0, 19.5]
+    centres = np.array([[12.0, e] for e in east], np.float32)
+    radii = np.full(len(east), 0.75, np.float32)
+    return centres, radii
+
+
+def test_the_clearance_costmap_prefers_the_wide_gap():
+    centres, radii = _narrow_and_wide()
+    plain = CorridorConfig(n_obstacles=len(centres), path_field_resolution_m=RES)
+    costed = dataclasses.replace(plain, path_field_clearance_m=1.0)
+    f_plain = task.path_field(plain, centres, radii)
+    f_cost = task.path_field(costed, centres, radii)
+    start, north = np.float32([9.0, 5.0]), np.float32(0.0)
+    angles = np.asarray(plain.action_angles_rad)
+    # The plain field goes straight through the narrow gap; the costmap turns to the wide one.
+    assert abs(angles[np.argmax(task.path_cues(plain, start, north, f_plain))]) < 0.3
+    assert angles[np.argmax(task.path_cues(costed, start, north, f_cost))] >= math.radians(30)
+    # Far from everything the costmap is the plain distance; near a wall it costs more.
+    cells, _ = grid._field_cells(plain.workspace, RES)
+    open_water = (cells[..., 0] > 16.0) & (np.abs(cells[..., 1] - 10.0) < 3.0)
+    np.testing.assert_allclose(f_cost[open_water], f_plain[open_water], atol=1e-4)
+    assert np.all(f_cost >= f_plain - 1e-4)
+    # One source: NumPy and JAX agree, and the cues stay in [-1, 1].
+    f_jax = jax.jit(lambda o, r: task.path_field(costed, o, r))(jnp.asarray(centres), radii)
+    np.testing.assert_allclose(np.asarray(f_jax), f_cost, atol=1e-4)
+    cues = task.path_cues(costed, np.float32([5.0, 0.4]), np.float32(1.0), f_cost)
+    assert np.all(np.abs(cues) <= 1.0)
+    assert costed.observation_spec()["path_field_clearance_m"] == 1.0
+    assert "path_field_clearance_m" not in plain.observation_spec()
+    for bad in (-1.0, 6.0, True, "1"):
+        with pytest.raises(ValueError, match="path_field_clearance_m"):
+            dataclasses.replace(plain, path_field_clearance_m=bad)
+    with pytest.raises(ValueError, match="set path_field_resolution_m > 0"):
+        CorridorConfig(path_field_clearance_m=1.0)

@@ -428,6 +428,7 @@ _SPEC_KEYS = (
     "ray_max_m",
     "safety_radius_m",
     "path_field_resolution_m",
+    "path_field_clearance_m",
     "layout",
 )
 
