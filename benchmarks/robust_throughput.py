@@ -7,7 +7,7 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 
 * ``nominal``: ``CorridorEnv()`` defaults (``EnvParams.disturbance`` None: today's step);
 * ``zero``: the same world through the disturbed step (every disturbance zero, traced);
-* ``robust``: ``disturbance.training_params()`` (5-20 obstacles padded to 20) with the Kalman
+* ``robust``: ``disturbance.training_params()`` (8-24 obstacles padded to 24) with the Kalman
   estimate, on the paper's grid: the cost of the randomised world itself;
 * ``preset``: the same with the observation of ``--preset robust`` (``ppo.PRESET_ENV``: 17
   grid directions, not 7, and the path cues of the layout's cost-to-go field), what that
@@ -46,13 +46,15 @@ def main(argv=None) -> int:
     nominal = CorridorEnv(pool_size=args.pool_size)
     worlds = {"nominal": (nominal, nominal.default_params)}
     worlds["zero"] = (nominal, nominal.with_disturbance(nominal.default_params))
-    # The training worlds themselves (train.make_env: padded to 20, 64 placement candidates,
+    # The training worlds themselves (train.make_env: padded to 24, 96 placement candidates,
     # the Kalman estimate, the reset pool), on the paper's grid and on the preset's.
     config = ppo.make_config("robust", pool_size=args.pool_size)
     worlds["robust"] = train.make_env(config, train.make_env_config({}))
     worlds["preset"] = train.make_env(config, train.make_env_config(ppo.preset_env("robust")))
     # The preset's world without its path cues: what the cues cost, interleaved.
-    no_cues = ppo.preset_env("robust", {"path_field_resolution_m": 0.0})
+    no_cues = ppo.preset_env(
+        "robust", {"path_field_resolution_m": 0.0, "path_field_clearance_m": 0.0}
+    )
     worlds["preset_no_cues"] = train.make_env(config, train.make_env_config(no_cues))
     n, t = args.num_envs, args.steps
 

@@ -260,10 +260,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "parallel": "networks",
     },
     # Issue 12: one policy over the randomised harbour (disturbance.training_params(): the
-    # ranges of robust_params(), 30 % of the episodes calm; reasons in the README's
-    # "Robustness" section), observing the Kalman estimate. More steps than the default: the
-    # distribution is wider (5-20 obstacles, noisy fixes). 20 M rather than 12 M: better in 19
-    # of the sweep's 24 conditions, worse in 4 (README); 4-6 min here.
+    # ranges of robust_params(), 8-24 obstacles, 30 % of the episodes calm; reasons in the
+    # README's "Robustness" section), observing the Kalman estimate. More steps than the
+    # default: the distribution is wider (8-24 obstacles, noisy fixes). 20 M rather than
+    # 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (README); 4-12 min here.
     "robust": dict(disturbance="robust", total_steps=20_000_000),
 }
 
@@ -272,6 +272,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: step, so a gap between inflated obstacles reads open or closed to within half a step; a
 #: layout's field then costs ~5 ms in NumPy (once per mission). The only value trained.
 ROBUST_PATH_FIELD_RESOLUTION_M = 0.5
+#: The cost-to-go field's clearance in the robust preset, metres (``path_field_clearance_m``):
+#: a metre within 1 m of an inflated obstacle or a wall costs up to 4, so the cues lead
+#: through the wide gaps and off the lateral walls, where the plain field's cues led through
+#: the narrowest open gap (README, "Robustness").
+ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
 
 #: The environment (:class:`jaxrov.task.CorridorConfig` fields) a preset trains in; ``--env
 #: KEY=VALUE`` overrides each field. It is recorded in the run's config.json and policy.npz,
@@ -287,6 +292,7 @@ PRESET_ENV: dict[str, dict[str, Any]] = {
     "robust": {
         "grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD,
         "path_field_resolution_m": ROBUST_PATH_FIELD_RESOLUTION_M,
+        "path_field_clearance_m": ROBUST_PATH_FIELD_CLEARANCE_M,
     },
 }
 

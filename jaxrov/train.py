@@ -238,9 +238,9 @@ def make_env(config: PPOConfig, env_cfg: task.CorridorConfig, shield: ShieldConf
     """``(env, env_params)`` of the training world: ``env_cfg`` as it is, or with
     ``config.disturbance == "robust"`` the randomised harbour (issue 12): the config's knobs
     must be off, the obstacle arrays are padded to the range's top (the saved policy keeps
-    ``env_cfg``), every episode draws its conditions from ``disturbance.training_params()`` (the
-    rough harbour of ``robust_params()``, 30 % of the episodes calm) and the observation is
-    built from the Kalman estimate (``estimator.EstimatorParams()``).
+    ``env_cfg``), every episode draws its conditions from ``disturbance.training_params()``
+    (the rough harbour of ``robust_params()`` with 8-24 obstacles, 30 % of the episodes calm)
+    and the observation is built from the Kalman estimate (``estimator.EstimatorParams()``).
     ``shield``: the env also offers the safety shield's ``action_mask``, which PPO masks with
     (:class:`jaxrov.env.ShieldedCorridorEnv`)."""
     # Imported here, not at the top: gymnax's import runs a JAX computation, which starts
@@ -260,12 +260,13 @@ def make_env(config: PPOConfig, env_cfg: task.CorridorConfig, shield: ShieldConf
 
     dist = disturbance.training_params()
     k_max = int(dist.obstacle_count[1])
-    # 64 placement candidates (not 32): at 20 obstacles one layout in ~16 000 finds no spot
-    # for its last obstacle with 32, and the pool refuses broken layouts.
+    # 96 placement candidates (not 32): at 20 obstacles one layout in ~16 000 finds no spot
+    # for its last obstacle with 32, at 24 three in 65 536 with 64 (none with 96), and the
+    # pool refuses broken layouts.
     padded = dataclasses.replace(
         env_cfg,
         n_obstacles=max(k_max, env_cfg.n_obstacles),
-        candidates_per_obstacle=max(64, env_cfg.candidates_per_obstacle),
+        candidates_per_obstacle=max(96, env_cfg.candidates_per_obstacle),
     )
     env = new_env(padded, 0)
     params = env.with_disturbance(env.default_params, dist, estimator.EstimatorParams())

@@ -493,7 +493,7 @@ def test_sharded_training_on_two_host_devices():
 
 
 def test_robust_preset_trains_on_the_randomised_harbour():
-    """--preset robust (issue 12): the env is padded to 20 obstacles, its params carry the
+    """--preset robust (issue 12): the env is padded to 24 obstacles, its params carry the
     robust ranges and the Kalman estimator, and the pool's episodes their disturbances."""
     from jaxrov import disturbance as D
     from jaxrov import train as train_mod
@@ -502,10 +502,10 @@ def test_robust_preset_trains_on_the_randomised_harbour():
     config = ppo.make_config("robust", pool_size=32)
     assert config.disturbance == "robust"
     env, params = train_mod.make_env(config, CorridorConfig())
-    assert env.config.n_obstacles == 20 and params.estimator is not None
+    assert env.config.n_obstacles == 24 and params.estimator is not None
     assert D.as_dict(params.disturbance) == D.as_dict(D.training_params())
     k = np.asarray(params.reset_pool.layouts.disturbance.n_obstacles)
-    assert k.shape == (32,) and k.min() >= 5 and k.max() <= 20
+    assert k.shape == (32,) and k.min() >= 8 and k.max() <= 24
     # Some episodes calm (an exact fix, still water, the commanded speed), most rough.
     ep = params.reset_pool.layouts.disturbance
     calm = np.asarray(ep.fix_noise_std_m) == 0
@@ -518,9 +518,9 @@ def test_robust_preset_trains_on_the_randomised_harbour():
 
 def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     """--preset robust trains in PRESET_ENV's environment (the grid's 17 directions and the
-    path cues; train() records its env overrides in config.json and the config in
-    policy.npz); --env overrides a field of it; the other presets keep the paper's
-    observation."""
+    path cues of a clearance costmap; train() records its env overrides in config.json and
+    the config in policy.npz); --env overrides a field of it; the other presets keep the
+    paper's observation."""
     from jaxrov import train as train_mod
     from jaxrov.task import PAPER_ACTION_ANGLES_RAD, ROBUST_GRID_DIRECTIONS_RAD
 
@@ -530,7 +530,10 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     train_mod.main(["--preset", "robust", "--out", out])
     train_mod.main(["--preset", "robust", "--out", out, "--env", "grid_directions_rad=(0.0,)"])
     train_mod.main(["--out", out, "--env", "n_obstacles=5"])
-    field = {"path_field_resolution_m": ppo.ROBUST_PATH_FIELD_RESOLUTION_M}
+    field = {
+        "path_field_resolution_m": ppo.ROBUST_PATH_FIELD_RESOLUTION_M,
+        "path_field_clearance_m": ppo.ROBUST_PATH_FIELD_CLEARANCE_M,
+    }
     assert seen == [
         {"grid_directions_rad": ROBUST_GRID_DIRECTIONS_RAD, **field},
         {"grid_directions_rad": (0.0,), **field},
@@ -538,11 +541,13 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     ]
     robust = train_mod.make_env_config(seen[0])
     assert robust.grid_shape == (1, 10, 17) and robust.observation_size == 184 + 7
+    assert robust.path_field_clearance_m == 1.0
     # The paper's directions are among them (every other one of the middle nine).
     assert robust.grid_directions_rad[4:13:2] == pytest.approx(PAPER_ACTION_ANGLES_RAD[1:6])
     paper = train_mod.make_env_config(seen[2])
     assert paper.grid_directions_rad == PAPER_ACTION_ANGLES_RAD
     assert paper.path_field_resolution_m == 0 and paper.observation_size == 84
+    assert paper.path_field_clearance_m == 0
     assert set(ppo.PRESET_ENV) == set(ppo.PRESETS)
     with pytest.raises(ValueError, match="unknown preset"):
         ppo.preset_env("storm")
@@ -575,7 +580,7 @@ def test_robust_policy_records_its_estimator_and_world(tmp_path):
     got, source, _ = estimate.resolve(meta, mission)
     assert source == "policy meta" and tuple(got._asdict()) == E.EstimatorParams()._fields
     assert all(float(a) == float(b) for a, b in zip(got, E.EstimatorParams(), strict=True))
-    assert meta["disturbance"]["obstacle_count"] == [5, 20]
+    assert meta["disturbance"]["obstacle_count"] == list(D.TRAINING_OBSTACLE_COUNT)
     bad = dict(world["estimator"], fix_std_m=-1.0)
     with pytest.raises(ValueError, match="fix_std_m"):
         export.save_policy(tmp_path / "q.npz", layers, np.zeros(d), np.ones(d),
