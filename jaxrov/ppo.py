@@ -282,9 +282,10 @@ ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
 #: KEY=VALUE`` overrides each field. It is recorded in the run's config.json and policy.npz,
 #: from which the evaluation and the vehicle build the same observation. The robust preset's
 #: grid looks in more directions than the paper's (reason at the constant), and it observes
-#: the path cues of a 0.5 m cost-to-go field (``path_field_resolution_m``): trained so, the
-#: preset's policy crosses 97.6 % of the solvable 15-obstacle layouts and 86.8 % at 20
-#: (92.6 and 73.3 % without), and 95.8 % at sigma 0.5 m + 0.2 m/s (93.9 %) (README,
+#: the path cues of a 0.5 m cost-to-go field (``path_field_resolution_m``) weighed by
+#: clearance (``path_field_clearance_m``): trained so, over 8-24 obstacles, the preset's
+#: policy crosses 99.6 % of the solvable 15-obstacle layouts and 94.7 % at 20 (92.6 and
+#: 73.3 % without the cues), and 98.2 % at sigma 0.5 m + 0.2 m/s (93.9 %) (README,
 #: "Robustness"), at no cost in training speed.
 PRESET_ENV: dict[str, dict[str, Any]] = {
     "default": {},

@@ -375,7 +375,11 @@ def test_calm_episodes_are_noiseless_and_leave_rough_ones_bit_for_bit():
     speed (its obstacle count still drawn); the other episodes are exactly those of
     ``calm_prob = 0`` from the same uniforms (NumPy and JAX)."""
     config = CorridorConfig()
-    rough_p, mixed_p = D.robust_params(), D.training_params()
+    mixed_p = D.training_params()
+    # The training distribution is the rough harbour with calm episodes and its own counts.
+    rough_p = D.replace(D.robust_params(), obstacle_count=mixed_p.obstacle_count)
+    assert D.as_dict(D.replace(mixed_p, calm_prob=0.0)) == D.as_dict(rough_p)
+    assert list(mixed_p.obstacle_count) == list(D.TRAINING_OBSTACLE_COUNT)
     calm_prob = np.float32(D.TRAINING_CALM_PROB)
     assert rough_p.calm_prob == 0.0 and mixed_p.calm_prob == calm_prob
     b = 20000
