@@ -286,7 +286,7 @@ ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
 #: clearance (``path_field_clearance_m``): trained so, over 8-24 obstacles, the preset's
 #: policy crosses 99.6 % of the solvable 15-obstacle layouts and 94.7 % at 20 (92.6 and
 #: 73.3 % without the cues), and 98.2 % at sigma 0.5 m + 0.2 m/s (93.9 %) (README,
-#: "Robustness"), at no cost in training speed.
+#: "Robustness"); the cues cost nothing in training speed, the 24 obstacle slots ~5 %.
 PRESET_ENV: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {},

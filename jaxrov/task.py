@@ -501,8 +501,8 @@ def path_cues(config: CorridorConfig, pos_ned, heading_rad, field):
     [-1, 1]; ``(..., A)``. 1: the action goes straight down the geodesic to the gate; -1:
     it goes back, or into a blocked cell. ``field`` the layout's :func:`path_field` (or a
     :class:`grid.PooledField` that reads it from a table). On a costmap
-    (``config.path_field_clearance_m`` > 0) a metre costs up to ``1 + gain``, so the gain is
-    divided by that bound instead of the step: 1 is still the most a step can gain."""
+    (``config.path_field_clearance_m`` > 0) a metre costs up to ``1 + gain``, so the drop
+    is divided by ``step * (1 + gain)`` instead: 1 is still the most a step can gain."""
     xp = namespace(pos_ned, heading_rad)
     u = grid._rotated(xp, heading_rad, config.action_angles_rad)  # (A, 2)
     step = config.step_length_m
