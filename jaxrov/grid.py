@@ -966,10 +966,9 @@ def _field_wall_distance(workspace, gate, resolution_m):
     ws = np.asarray(workspace, np.float32)
     g = np.asarray(gate, np.float32)
     near2 = np.argmin(np.linalg.norm(g - ws[2], axis=-1))  # the gate end nearer corner 2
-    pieces = (ws[0:2], ws[1:3], np.stack([ws[2], g[near2]]), np.stack([g[1 - near2], ws[3]]))
-    pieces += (np.stack([ws[3], ws[0]]),)
-    d = np.min([point_segment_distance(cells, seg) for seg in pieces], axis=0)
-    return d.astype(np.float32)
+    # One polyline from the gate's far end round the walls to its near end.
+    walls = np.stack([g[1 - near2], ws[3], ws[0], ws[1], ws[2], g[near2]])
+    return point_segment_distance(cells, walls).astype(np.float32)
 
 
 def path_field(
@@ -1010,7 +1009,8 @@ def path_field(
     cells = xp.asarray(cells_np)
     dx = cells[..., 0:1] - centres[:, 0]  # (H, W, N)
     dy = cells[..., 1:2] - centres[:, 1]
-    free = xp.asarray(inside) & xp.all(dx * dx + dy * dy > radii * radii, axis=-1)
+    d2 = dx * dx + dy * dy
+    free = xp.asarray(inside) & xp.all(d2 > radii * radii, axis=-1)
     blocked = xp.asarray(np.float32(FIELD_BLOCKED_M))
     d = xp.where(free & xp.asarray(d_gate <= resolution_m), xp.asarray(d_gate), blocked)
     step, diag = np.float32(resolution_m), np.float32(resolution_m * math.sqrt(2.0))
@@ -1026,7 +1026,7 @@ def path_field(
             np.asarray(workspace, np.float32),
             np.asarray(gate, np.float32),
         )
-        to_circle = xp.min(xp.sqrt(dx * dx + dy * dy) - radii, axis=-1)
+        to_circle = xp.min(xp.sqrt(d2) - radii, axis=-1)
         clear = xp.minimum(to_circle, xp.asarray(walls))
         weight = 1.0 + np.float32(clearance_gain) * xp.clip(
             1.0 - clear / np.float32(clearance_m), 0.0, 1.0
