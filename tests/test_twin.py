@@ -322,9 +322,24 @@ def test_publish_from_another_thread_reaches_a_page(straight_policy):
             assert msgs[-1]["state"]["records"] == n + 1, "not every record reached the model"
             assert len(trail) == n and trail[-1] == pytest.approx([1 + 0.004 * (n - 1), 6])
             assert msgs[-1]["state"]["pose"]["pos_ned"] == trail[-1]
-            # never blocks: a deque append
-            assert np.median(durations) < 50e-6 and max(durations) < 0.05
+            # A deque append: cheap (the median; a single publish can still be descheduled
+            # for a second on a loaded host, so no bound on the slowest one) ...
+            assert np.median(durations) < 50e-6
             assert server.stats["dropped"] == 0
+            # ... and it never waits for the server: with the server's loop stalled (a
+            # blocking callback on it), publishes from this thread still all return.
+            stall, stalled = threading.Event(), threading.Event()
+            server._loop.call_soon_threadsafe(lambda: (stalled.set(), stall.wait(10)))
+            assert stalled.wait(5), "the server's loop did not run the stalling callback"
+            rec = {"kind": "telemetry", "t": 30.0, "pos_ned": [13, 6, 1], "heading_rad": 0.0}
+            try:
+                pub = threading.Thread(target=lambda: [server.publish(rec) for _ in range(100)])
+                pub.start()
+                pub.join(5)
+                assert not pub.is_alive(), "publish waited for the stalled server loop"
+            finally:
+                stall.set()
+            n += 100  # the same record again: the trail and the count grow by 100
             t0 = time.monotonic()
             count = 0
             while time.monotonic() - t0 < 1.0:
