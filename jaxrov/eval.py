@@ -56,6 +56,7 @@ import numpy as np
 from jaxrov import disturbance as D
 from jaxrov import dwa, oracle, planner, rollout, shield, task
 from jaxrov import estimator as E
+from jaxrov.deploy import estimate as estimate_mod
 from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
 from jaxrov.task import CorridorConfig
 
@@ -837,6 +838,33 @@ def _condition_summary(
     return out, s["success_on_unsolvable"]
 
 
+def sweep_estimator(estimator: str, policy=None) -> tuple[E.EstimatorParams | None, str]:
+    """``(params or None, source)``: the filter every method of a sweep decides through.
+
+    ``kalman``: the estimator the policy was trained to observe through when its file
+    records one (meta ``"estimator"``, as the vehicle's ``deploy.run --estimator auto``
+    flies it), else :class:`~jaxrov.estimator.EstimatorParams`' defaults; ``passthrough``:
+    None (the raw fix)."""
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    if estimator == "passthrough":
+        return None, "passthrough"
+    meta = getattr(policy, "meta", None) or {}
+    if meta.get(estimate_mod.META_KEY) is not None:
+        where = f"policy meta '{estimate_mod.META_KEY}'"
+        return estimate_mod.params_from_dict(meta[estimate_mod.META_KEY], where), "policy"
+    return E.EstimatorParams(), "defaults"
+
+
+def _estimator_label(report: dict) -> str:
+    """`` (the policy's, fix sigma 1.0 m at the start)`` for a sweep report's table."""
+    src, p = report.get("estimator_source"), report.get("estimator_params")
+    if not p:
+        return ""
+    whose = "the policy's" if src == "policy" else "defaults"
+    return f" ({whose}, fix sigma {p['fix_std_m']:g} m at the start)"
+
+
 def evaluate_sweep(
     methods: Sequence[str],
     episodes: int = 1000,
@@ -860,8 +888,9 @@ def evaluate_sweep(
 
     One world for all: ``config.n_obstacles`` becomes the pad ``max(obstacles)``; the base
     disturbances are the config's knobs (:func:`jaxrov.disturbance.from_config`); every method
-    decides from the same ``estimator`` estimate (``kalman``: :class:`EstimatorParams`
-    defaults; ``passthrough``: the raw fix), on identical layouts and identical error
+    decides from the same ``estimator`` estimate (``kalman``: the policy file's recorded
+    filter, else :class:`EstimatorParams` defaults, :func:`sweep_estimator`; ``passthrough``:
+    the raw fix), on identical layouts and identical error
     sequences (drawn from the layout keys and the rollout key, never from the method). All
     conditions run as one batch through one compiled rollout per method. ``dwa-tuned`` is
     tuned once, on tuning layouts spread evenly over the conditions. The ceilings
@@ -885,8 +914,6 @@ def evaluate_sweep(
         )
     if any(m.startswith("ppo") for m in methods) and policy is None:
         raise ValueError("methods ppo / ppo-truth need a policy")
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     if config is None:
         config = policy.config if policy is not None else CorridorConfig()
     if policy is not None and policy.observation_size != config.observation_size:
@@ -907,7 +934,7 @@ def evaluate_sweep(
     )
     conds = sweep_conditions(base, obstacles, sweeps)
     env = CorridorEnv(pad, pool_size=0)
-    est = E.EstimatorParams() if estimator == "kalman" else None
+    est, est_source = sweep_estimator(estimator, policy)
     all_params = [env.with_disturbance(env.default_params, p, est) for _, p in conds]
     params0 = all_params[0]
     n_c = len(conds)
@@ -944,6 +971,8 @@ def evaluate_sweep(
         "episodes": int(episodes),
         "seed": int(seed),
         "estimator": estimator,
+        "estimator_source": est_source,
+        "estimator_params": None if est is None else estimate_mod.params_to_dict(est),
         "obstacles": obstacles,
         "sweeps": {name: list(v) for name, v in sweeps},
         "base_disturbance": D.as_dict(base),
@@ -1058,7 +1087,8 @@ def sweep_table(report: dict) -> str:
     head = "| " + " | ".join(axes + shares + [LABELS[m] for m in methods])
     lines = [
         f"Success % [95 % Wilson] over {report['episodes']} layouts per condition (seed "
-        f"{report['seed']}, estimator {report['estimator']}); after the slash: "
+        f"{report['seed']}, estimator {report['estimator']}"
+        f"{_estimator_label(report)}); after the slash: "
         "success % on solvable layouts.",
         "",
         head + " |",

@@ -363,6 +363,7 @@ def test_sweep_cli_json_schema_plots_and_common_random_numbers(tmp_path, policy_
     assert "| obstacles | position_noise_std_m | current_max_mps | solvable % | crossable" in text
     rep = json.loads(out.read_text())
     assert (rep["episodes"], rep["seed"]) == (12, 7)
+    assert (rep["estimator_source"], rep["estimator_params"]) == ("passthrough", None)
     conds = rep["conditions"]
     assert len(conds) == 2 * 2 * 2
     assert [(c["obstacles"], c["position_noise_std_m"], c["current_max_mps"]) for c in conds][
@@ -392,6 +393,30 @@ def test_sweep_cli_json_schema_plots_and_common_random_numbers(tmp_path, policy_
     calm = [c for c in conds if c["position_noise_std_m"] == 0.0]
     for c in calm:
         assert c["methods"]["dwa-tuned"]["counts"] == c["methods"]["dwa-tuned-truth"]["counts"]
+
+
+def test_sweep_estimator_is_the_one_the_policy_was_trained_with():
+    """A sweep's Kalman filter is the policy file's recorded one (as the vehicle flies it),
+    else the defaults; a bad recorded value is refused, naming the field."""
+    from types import SimpleNamespace
+
+    from jaxrov import estimator as E
+
+    trained = SimpleNamespace(meta={"estimator": {"fix_std_m": 0.7, "adapt_rate": 0.1}})
+    p, src = ev.sweep_estimator("kalman", trained)
+    assert src == "policy" and float(p.fix_std_m) == pytest.approx(0.7)
+    assert (
+        float(p.adapt_rate) == pytest.approx(0.1) and p.step_std_m == E.EstimatorParams().step_std_m
+    )
+    for policy in (None, SimpleNamespace(meta={})):
+        assert ev.sweep_estimator("kalman", policy) == (E.EstimatorParams(), "defaults")
+    assert ev.sweep_estimator("passthrough", trained) == (None, "passthrough")
+    with pytest.raises(ValueError, match="policy meta 'estimator'.fix_std_m must lie in"):
+        ev.sweep_estimator("kalman", SimpleNamespace(meta={"estimator": {"fix_std_m": -1}}))
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        ev.sweep_estimator("ekf", trained)
+    rep = {"estimator_source": src, "estimator_params": {"fix_std_m": 0.7}}
+    assert ev._estimator_label(rep) == " (the policy's, fix sigma 0.7 m at the start)"
 
 
 def test_sweep_conditions_and_parsing():
