@@ -284,8 +284,8 @@ ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
 #: grid looks in more directions than the paper's (reason at the constant), and it observes
 #: the path cues of a 0.5 m cost-to-go field (``path_field_resolution_m``) weighed by
 #: clearance (``path_field_clearance_m``): trained so, over 8-24 obstacles, the preset's
-#: policy crosses 99.6 % of the solvable 15-obstacle layouts and 94.7 % at 20 (92.6 and
-#: 73.3 % without the cues), and 98.2 % at sigma 0.5 m + 0.2 m/s (93.9 %) (README,
+#: policy crosses 99.1 % of the solvable 15-obstacle layouts and 93.1 % at 20 (92.6 and
+#: 73.3 % without the cues), and 98.4 % at sigma 0.5 m + 0.2 m/s (93.9 %) (README,
 #: "Robustness"); the cues cost nothing in training speed, the 24 obstacle slots ~5 %.
 PRESET_ENV: dict[str, dict[str, Any]] = {
     "default": {},
