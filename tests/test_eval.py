@@ -507,7 +507,9 @@ def test_ppo_plan_in_a_sweep_plans_from_the_estimate(policy_file):
     """ppo+plan and ppo+plan+shield in a robustness sweep: from the Kalman estimate under
     noisy fixes and a current, on the layouts and draws of the other methods. Kept plans
     are dropped when the next estimate moves them into trouble; the shielded one reports the
-    shield's interventions too; both fail less often than the bare policy."""
+    shield's interventions too; both end in a collision or an exit less often than the bare
+    policy (random weights here), the planner alone crossing more often too (the shielded one
+    may hold instead: a timeout is its price, as in the README)."""
     from jaxrov.export import NumpyPolicy
 
     rep = ev.evaluate_sweep(
@@ -523,5 +525,7 @@ def test_ppo_plan_in_a_sweep_plans_from_the_estimate(policy_file):
     assert plan["invalidated_rate"] > 0 and plan["decisions"] > 0
     assert plan["uncertainty_gain"] == ev.PLAN_UNCERTAINTY_GAIN
     assert "intervention_rate" in both and "intervention_rate" not in plan
-    assert plan["success"] > c["ppo"]["success"] and both["success"] > c["ppo"]["success"]
+    unsafe = {m: c[m]["collision"] + c[m]["out_of_area"] for m in c}
+    assert unsafe["ppo+plan"] < unsafe["ppo"] and unsafe["ppo+plan+shield"] < unsafe["ppo"]
+    assert plan["success"] > c["ppo"]["success"]
     json.dumps(rep)
