@@ -849,10 +849,9 @@ def sweep_estimator(estimator: str, policy=None) -> tuple[E.EstimatorParams | No
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     if estimator == "passthrough":
         return None, "passthrough"
-    meta = getattr(policy, "meta", None) or {}
-    if meta.get(estimate_mod.META_KEY) is not None:
-        where = f"policy meta '{estimate_mod.META_KEY}'"
-        return estimate_mod.params_from_dict(meta[estimate_mod.META_KEY], where), "policy"
+    recorded = estimate_mod.from_policy_meta(getattr(policy, "meta", None))
+    if recorded is not None:
+        return recorded, "policy"
     return E.EstimatorParams(), "defaults"
 
 

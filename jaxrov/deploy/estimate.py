@@ -148,6 +148,14 @@ def mission_block(d, where: str) -> dict:
     }
 
 
+def from_policy_meta(policy_meta: dict | None) -> estimator.EstimatorParams | None:
+    """The filter a policy file records (meta :data:`META_KEY`: the one it was trained to
+    observe through), validated; None when it records none. Raises ValueError naming the
+    field for a bad value."""
+    meta = (policy_meta or {}).get(META_KEY)
+    return None if meta is None else params_from_dict(meta, f"policy meta '{META_KEY}'")
+
+
 def resolve(policy_meta: dict, mission, choice: str = "auto") -> tuple:
     """``(params or None for passthrough, source, update_period_s)``.
 
@@ -162,9 +170,9 @@ def resolve(policy_meta: dict, mission, choice: str = "auto") -> tuple:
         return estimator.EstimatorParams(), "defaults (--estimator default)", period
     if choice != "auto":
         raise ValueError(f"--estimator must be auto, off or default, got {choice!r}")
-    meta = (policy_meta or {}).get(META_KEY)
-    if meta is not None:
-        return params_from_dict(meta, f"policy meta '{META_KEY}'"), "policy meta", period
+    recorded = from_policy_meta(policy_meta)
+    if recorded is not None:
+        return recorded, "policy meta", period
     if block.get("passthrough"):
         return None, "passthrough (mission)", period
     if block.get("has_params"):
@@ -334,6 +342,7 @@ __all__ = [
     "META_KEY",
     "PARAM_BOUNDS",
     "VehicleEstimator",
+    "from_policy_meta",
     "mission_block",
     "params_from_dict",
     "params_to_dict",
