@@ -1087,9 +1087,14 @@ def _field_cells_at(field, xp, i, j):
     return field[i, j]
 
 
-def path_field_at(field, points, workspace, resolution_m):
+def path_field_at(field, points, workspace, resolution_m, free_corners: bool = False):
     """Bilinear value of a :func:`path_field` ``(H, W)`` (or a :class:`PooledField`) at
-    points ``(..., 2)``: ``(...)``. Points off the grid read its nearest edge."""
+    points ``(..., 2)``: ``(...)``. Points off the grid read its nearest edge.
+
+    ``free_corners``: interpolate over the cell's free corners only (their bilinear weights
+    renormalised), :data:`FIELD_BLOCKED_M` when all four are blocked: a point beside an
+    obstacle reads the cost-to-go of the free water around it, not a mix with the 100 m of
+    a blocked corner."""
     xp = kernel_namespace(field.own if type(field) is PooledField else field, points)
     _, lo = _field_cells(workspace, resolution_m)
     h, w = field.shape[-2], field.shape[-1]
@@ -1103,4 +1108,12 @@ def path_field_at(field, points, workspace, resolution_m):
     v00, v01 = _field_cells_at(field, xp, i0, j0), _field_cells_at(field, xp, i0, j0 + 1)
     v10, v11 = _field_cells_at(field, xp, i0 + 1, j0), _field_cells_at(field, xp, i0 + 1, j0 + 1)
     one = np.float32(1.0)
-    return (one - ax) * ((one - ay) * v00 + ay * v01) + ax * ((one - ay) * v10 + ay * v11)
+    if not free_corners:
+        return (one - ax) * ((one - ay) * v00 + ay * v01) + ax * ((one - ay) * v10 + ay * v11)
+    blocked = np.float32(FIELD_BLOCKED_M)
+    weights = ((one - ax) * (one - ay), (one - ax) * ay, ax * (one - ay), ax * ay)
+    values = (v00, v01, v10, v11)
+    w = [xp.where(v < blocked, wi, np.float32(0.0)) for wi, v in zip(weights, values, strict=True)]
+    total = w[0] + w[1] + w[2] + w[3]
+    value = w[0] * v00 + w[1] * v01 + w[2] * v10 + w[3] * v11
+    return xp.where(total > 0, value / xp.maximum(total, np.float32(1e-12)), blocked)

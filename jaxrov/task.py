@@ -93,6 +93,13 @@ class CorridorConfig:
       within this distance of an obstacle or a wall costing up to
       ``1 + PATH_FIELD_CLEARANCE_GAIN`` (:func:`grid.path_field`), so the cues lead through
       wide gaps and away from the walls unless a narrow way saves more than it costs.
+    * ``path_cues_check_moves`` (False: off): when True, the cues read the field over the
+      free corners of its cells (``grid.path_field_at(..., free_corners=True)``), and an
+      action whose one step would end the episode by :func:`classify` (its swept segment
+      touches an inflated obstacle, or it ends outside the workspace) reads -1
+      (:func:`path_cues`). The plain bilinear read mixes in the 100 m of a blocked corner,
+      so beside an obstacle a safe step and a fatal one both read -1, and a step that cuts
+      an obstacle's edge between two free cells reads as safe.
     """
 
     workspace_ned: tuple = ((0.0, 0.0), (0.0, 20.0), (25.0, 20.0), (25.0, 0.0))
@@ -124,6 +131,7 @@ class CorridorConfig:
     candidates_per_obstacle: int = 32
     path_field_resolution_m: float = 0.0
     path_field_clearance_m: float = 0.0
+    path_cues_check_moves: bool = False
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -210,6 +218,15 @@ class CorridorConfig:
         need(
             not m or r > 0,
             "path_field_clearance_m weighs the cost-to-go field: set path_field_resolution_m > 0",
+        )
+        c = self.path_cues_check_moves
+        need(
+            isinstance(c, bool | np.bool_),
+            f"path_cues_check_moves must be True or False, got {c!r}",
+        )
+        need(
+            not c or r > 0,
+            "path_cues_check_moves marks the path cues: set path_field_resolution_m > 0",
         )
         exit_len = float(np.linalg.norm(ws[3] - ws[2]))
         need(
@@ -407,6 +424,8 @@ class CorridorConfig:
             spec["layout"] = spec["layout"][:-1] + ", path_cues(action)]"
         if self.path_field_clearance_m > 0:
             spec["path_field_clearance_m"] = self.path_field_clearance_m
+        if self.path_cues_check_moves:
+            spec["path_cues_check_moves"] = True
         return spec
 
 
@@ -495,23 +514,33 @@ def _layout_field(config, shape, obstacles, radii):
     return field
 
 
-def path_cues(config: CorridorConfig, pos_ned, heading_rad, field):
+def path_cues(
+    config: CorridorConfig, pos_ned, heading_rad, field, obstacles_ned=None, radii_m=None
+):
     """For each action, the cost-to-go it gains in one step (the move of :func:`move`
     without drift), in steps: ``(field(pos) - field(pos + step u_a)) / step``, clipped to
     [-1, 1]; ``(..., A)``. 1: the action goes straight down the geodesic to the gate; -1:
     it goes back, or into a blocked cell. ``field`` the layout's :func:`path_field` (or a
     :class:`grid.PooledField` that reads it from a table). On a costmap
     (``config.path_field_clearance_m`` > 0) a metre costs up to ``1 + gain``, so the drop
-    is divided by ``step * (1 + gain)`` instead: 1 is still the most a step can gain."""
+    is divided by ``step * (1 + gain)`` instead: 1 is still the most a step can gain.
+    With ``config.path_cues_check_moves`` the field is read over free corners only, and an
+    action whose step :func:`classify` would end as a collision or an exit reads -1
+    (``obstacles_ned`` ``(N, 2)`` and the true ``radii_m`` ``(N,)`` then needed)."""
     xp = namespace(pos_ned, heading_rad)
     u = grid._rotated(xp, heading_rad, config.action_angles_rad)  # (A, 2)
     step = config.step_length_m
-    here = grid.path_field_at(field, pos_ned, config.workspace, config.path_field_resolution_m)
-    ahead = grid.path_field_at(
-        field, pos_ned + step * u, config.workspace, config.path_field_resolution_m
-    )
+    res, free = config.path_field_resolution_m, config.path_cues_check_moves
+    here = grid.path_field_at(field, pos_ned, config.workspace, res, free)
+    ahead = grid.path_field_at(field, pos_ned + step * u, config.workspace, res, free)
     scale = step * (1.0 + PATH_FIELD_CLEARANCE_GAIN if config.path_field_clearance_m > 0 else 1.0)
-    return xp.clip((here - ahead) / scale, -1.0, 1.0)
+    cues = xp.clip((here - ahead) / scale, -1.0, 1.0)
+    if not config.path_cues_check_moves:
+        return cues
+    if obstacles_ned is None or radii_m is None:
+        raise ValueError("path_cues_check_moves needs the layout's obstacles_ned and radii_m")
+    out = classify(config, pos_ned, pos_ned + step * u, obstacles_ned, radii_m)
+    return xp.where((out == COLLISION) | (out == OUT_OF_AREA), _c(-1.0, cues), cues)
 
 
 def observe(
@@ -561,7 +590,8 @@ def observe(
                     "field= (task.path_field, once per layout)"
                 )
             field = layout_field(config, obstacles_ned, radii_m)
-        parts.append(path_cues(config, pos_ned, heading_rad, field).astype(np.float32))
+        cues = path_cues(config, pos_ned, heading_rad, field, obstacles_ned, radii_m)
+        parts.append(cues.astype(np.float32))
     out = xp.concatenate(parts, axis=-1)
     return out if out.dtype == np.float32 else out.astype(np.float32)
 

@@ -320,3 +320,87 @@ def test_the_clearance_costmap_prefers_the_wide_gap():
             dataclasses.replace(plain, path_field_clearance_m=bad)
     with pytest.raises(ValueError, match="set path_field_resolution_m > 0"):
         CorridorConfig(path_field_clearance_m=1.0)
+
+
+def test_checked_cues_mark_the_moves_that_end_the_episode():
+    # One small obstacle whose inflated disc (0.1 + 0.5 m) the straight step from (12, 10)
+    # north cuts, though both ends of the step lie outside it; and a vehicle facing the
+    # west wall, 0.6 m from it.
+    centres = np.array([[12.5, 10.5], [3.0, 15.0]], np.float32)
+    radii = np.array([0.1, 0.5], np.float32)
+    plain = CorridorConfig(n_obstacles=2, path_field_resolution_m=RES, path_field_clearance_m=1.0)
+    checked = dataclasses.replace(plain, path_cues_check_moves=True)
+    field = task.path_field(plain, centres, radii)
+    angles = np.asarray(plain.action_angles_rad)
+    cue_jit = jax.jit(lambda p, h, f, o, r: task.path_cues(checked, p, h, f, o, r))
+    for pos, heading in (([12.0, 10.0], 0.0), ([12.0, 0.6], -np.pi / 2), ([18.0, 10.0], 0.3)):
+        pos, heading = np.float32(pos), np.float32(heading)
+        cues = task.path_cues(checked, pos, heading, field, centres, radii)
+        here = grid.path_field_at(field, pos, plain.workspace, RES, free_corners=True)
+        scale = 1.0 + task.PATH_FIELD_CLEARANCE_GAIN  # a costmap metre costs up to this
+        for a, angle in enumerate(angles):  # each action's step judged on its own
+            end, _ = task.move(plain, pos, heading, np.float32(angle))
+            outcome = task.classify(plain, pos, end, centres, radii)
+            ahead = grid.path_field_at(field, end, plain.workspace, RES, free_corners=True)
+            gain = np.clip((here - ahead) / (plain.step_length_m * scale), -1.0, 1.0)
+            fatal = outcome in (task.COLLISION, task.OUT_OF_AREA)
+            want = -1.0 if fatal else gain
+            np.testing.assert_allclose(cues[a], want, atol=1e-6, err_msg=f"{pos} {a} {outcome}")
+        jax_cues = cue_jit(pos, heading, jnp.asarray(field), jnp.asarray(centres), radii)
+        np.testing.assert_allclose(np.asarray(jax_cues), cues, atol=1e-5)
+        obs = task.observe(checked, pos, heading, centres, radii)
+        np.testing.assert_array_equal(obs[-plain.num_actions :], cues)
+    straight = int(np.argmin(np.abs(angles)))
+    assert task.path_cues(plain, np.float32([12, 10]), np.float32(0), field)[straight] > -1
+    assert (
+        task.path_cues(checked, np.float32([12, 10]), np.float32(0), field, centres, radii)[
+            straight
+        ]
+        == -1
+    )  # the step that cuts the disc's edge
+    assert np.all(task.path_cues(checked, np.float32([12, 0.6]), np.float32(-np.pi / 2), field,
+                                 centres, radii)[np.abs(angles) < 0.5] == -1)  # fmt: skip
+    with pytest.raises(ValueError, match="needs the layout's obstacles"):
+        task.path_cues(checked, np.float32([12, 10]), np.float32(0), field)
+    assert checked.observation_spec()["path_cues_check_moves"] is True
+    assert "path_cues_check_moves" not in plain.observation_spec()
+    for bad in (1, "yes", None):
+        with pytest.raises(ValueError, match="path_cues_check_moves must be True or False"):
+            dataclasses.replace(plain, path_cues_check_moves=bad)
+    with pytest.raises(ValueError, match="path_cues_check_moves marks the path cues"):
+        CorridorConfig(path_cues_check_moves=True)
+
+
+def test_free_corner_reads_ignore_blocked_cells():
+    centres, radii = _wall_with_a_gap()
+    config = CorridorConfig(n_obstacles=len(centres), path_field_resolution_m=RES)
+    field = task.path_field(config, centres, radii)
+    blocked = np.float32(grid.FIELD_BLOCKED_M)
+    cells, _ = grid._field_cells(config.workspace, RES)
+    # Cell corners beside the wall: free, with a blocked neighbour to the north.
+    free = field < blocked
+    edge = free[:-1, :] & ~free[1:, :]
+    i, j = np.argwhere(edge)[0]
+    point = (cells[i, j] + cells[i + 1, j]) / 2  # half-way to the blocked corner
+    args = (config.workspace, RES)
+    mixed = grid.path_field_at(field, point, *args)
+    clean = grid.path_field_at(field, point, *args, free_corners=True)
+    assert mixed > 40.0  # half of the 100 m of the blocked corner
+    np.testing.assert_allclose(clean, field[i, j], rtol=1e-6)  # the free corner's value
+    inside = np.argwhere(~free[:-1, :-1] & ~free[1:, :-1] & ~free[:-1, 1:] & ~free[1:, 1:])[0]
+    assert (
+        grid.path_field_at(field, cells[tuple(inside)] + 0.1, *args, free_corners=True) == blocked
+    )
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([0, 0], [25, 20], (200, 2)).astype(np.float32)
+    want = grid.path_field_at(field, pts, *args, free_corners=True)
+    got = jax.jit(lambda f, p: grid.path_field_at(f, p, *args, free_corners=True))(field, pts)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5)
+    assert np.all((want < blocked) | (want == blocked))
+    # With no blocked cell, both reads are the same bilinear value.
+    ramp = np.arange(field.size, dtype=np.float32).reshape(field.shape) / 40.0
+    np.testing.assert_allclose(
+        grid.path_field_at(ramp, pts, *args, free_corners=True),
+        grid.path_field_at(ramp, pts, *args),
+        rtol=1e-6,
+    )

@@ -429,6 +429,7 @@ _SPEC_KEYS = (
     "safety_radius_m",
     "path_field_resolution_m",
     "path_field_clearance_m",
+    "path_cues_check_moves",
     "layout",
 )
 
