@@ -283,10 +283,12 @@ ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
 #: from which the evaluation and the vehicle build the same observation. The robust preset's
 #: grid looks in more directions than the paper's (reason at the constant), and it observes
 #: the path cues of a 0.5 m cost-to-go field (``path_field_resolution_m``) weighed by
-#: clearance (``path_field_clearance_m``): trained so, over 8-24 obstacles, the preset's
-#: policy crosses 99.1 % of the solvable 15-obstacle layouts and 93.1 % at 20 (92.6 and
-#: 73.3 % without the cues), and 98.4 % at sigma 0.5 m + 0.2 m/s (93.9 %) (README,
-#: "Robustness"); the cues cost nothing in training speed, the 24 obstacle slots ~5 %.
+#: clearance (``path_field_clearance_m``), checked (``path_cues_check_moves``: read over free
+#: cells, a step that would end the episode reads -1): trained so, over 8-24 obstacles, the
+#: preset's policy crosses 99.9 / 99.8 % of the solvable 15-obstacle layouts and 96.4 / 97.0 %
+#: at 20 (seeds 0 / 1; 93.1 / 92.9 % with unchecked cues, 73.3 % without cues), and 97.4 /
+#: 98.1 % at sigma 0.5 m + 0.2 m/s (README, "Robustness"); the cues cost little in training
+#: speed, the 24 obstacle slots ~5 %.
 PRESET_ENV: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {},
@@ -294,6 +296,7 @@ PRESET_ENV: dict[str, dict[str, Any]] = {
         "grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD,
         "path_field_resolution_m": ROBUST_PATH_FIELD_RESOLUTION_M,
         "path_field_clearance_m": ROBUST_PATH_FIELD_CLEARANCE_M,
+        "path_cues_check_moves": True,
     },
 }
 

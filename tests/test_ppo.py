@@ -518,7 +518,7 @@ def test_robust_preset_trains_on_the_randomised_harbour():
 
 def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     """--preset robust trains in PRESET_ENV's environment (the grid's 17 directions and the
-    path cues of a clearance costmap; train() records its env overrides in config.json and
+    checked path cues of a clearance costmap; train() records its env overrides in config.json and
     the config in policy.npz); --env overrides a field of it; the other presets keep the
     paper's observation."""
     from jaxrov import train as train_mod
@@ -533,6 +533,7 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     field = {
         "path_field_resolution_m": ppo.ROBUST_PATH_FIELD_RESOLUTION_M,
         "path_field_clearance_m": ppo.ROBUST_PATH_FIELD_CLEARANCE_M,
+        "path_cues_check_moves": True,
     }
     assert seen == [
         {"grid_directions_rad": ROBUST_GRID_DIRECTIONS_RAD, **field},
@@ -541,13 +542,13 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     ]
     robust = train_mod.make_env_config(seen[0])
     assert robust.grid_shape == (1, 10, 17) and robust.observation_size == 184 + 7
-    assert robust.path_field_clearance_m == 1.0
+    assert robust.path_field_clearance_m == 1.0 and robust.path_cues_check_moves
     # The paper's directions are among them (every other one of the middle nine).
     assert robust.grid_directions_rad[4:13:2] == pytest.approx(PAPER_ACTION_ANGLES_RAD[1:6])
     paper = train_mod.make_env_config(seen[2])
     assert paper.grid_directions_rad == PAPER_ACTION_ANGLES_RAD
     assert paper.path_field_resolution_m == 0 and paper.observation_size == 84
-    assert paper.path_field_clearance_m == 0
+    assert paper.path_field_clearance_m == 0 and not paper.path_cues_check_moves
     assert set(ppo.PRESET_ENV) == set(ppo.PRESETS)
     with pytest.raises(ValueError, match="unknown preset"):
         ppo.preset_env("storm")
