@@ -12,7 +12,8 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 * ``preset``: the same with the observation of ``--preset robust`` (``ppo.PRESET_ENV``: 17
   grid directions, not 7, and the path cues of the layout's cost-to-go field), what that
   preset trains on;
-* ``preset_no_cues``: the preset's world without the path cues (what they cost).
+* ``preset_no_cues``: the preset's world without the path cues (what they cost);
+* ``preset_unchecked``: the preset's world with the cues unchecked (what the check costs).
 
 Rounds alternate the worlds; the figure per world is the best round, the ratio is
 robust / nominal of the best rounds (and the median of per-round ratios).
@@ -51,11 +52,19 @@ def main(argv=None) -> int:
     config = ppo.make_config("robust", pool_size=args.pool_size)
     worlds["robust"] = train.make_env(config, train.make_env_config({}))
     worlds["preset"] = train.make_env(config, train.make_env_config(ppo.preset_env("robust")))
-    # The preset's world without its path cues: what the cues cost, interleaved.
+    # The preset's world without its path cues, and with them unchecked: what the cues and
+    # their step check cost, interleaved.
     no_cues = ppo.preset_env(
-        "robust", {"path_field_resolution_m": 0.0, "path_field_clearance_m": 0.0}
+        "robust",
+        {
+            "path_field_resolution_m": 0.0,
+            "path_field_clearance_m": 0.0,
+            "path_cues_check_moves": False,
+        },
     )
     worlds["preset_no_cues"] = train.make_env(config, train.make_env_config(no_cues))
+    unchecked = ppo.preset_env("robust", {"path_cues_check_moves": False})
+    worlds["preset_unchecked"] = train.make_env(config, train.make_env_config(unchecked))
     n, t = args.num_envs, args.steps
 
     def make(env):
@@ -110,7 +119,8 @@ def main(argv=None) -> int:
         f"{best['nominal'] / best['zero']:.0%}; preset/nominal "
         f"{best['nominal'] / best['preset']:.0%}; preset/preset_no_cues "
         f"{best['preset_no_cues'] / best['preset']:.0%} (best rounds), "
-        f"{np.median(cue_ratios):.0%} (median of rounds)"
+        f"{np.median(cue_ratios):.0%} (median of rounds); preset/preset_unchecked "
+        f"{best['preset_unchecked'] / best['preset']:.0%} (best rounds)"
     )
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), one XLA:CPU device")
     return 0

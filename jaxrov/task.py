@@ -226,7 +226,8 @@ class CorridorConfig:
         )
         need(
             not c or r > 0,
-            "path_cues_check_moves marks the path cues: set path_field_resolution_m > 0",
+            "path_cues_check_moves marks the path cues: set path_field_resolution_m > 0 "
+            "(or path_cues_check_moves=False)",
         )
         exit_len = float(np.linalg.norm(ws[3] - ws[2]))
         need(

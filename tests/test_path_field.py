@@ -352,14 +352,11 @@ def test_checked_cues_mark_the_moves_that_end_the_episode():
         np.testing.assert_array_equal(obs[-plain.num_actions :], cues)
     straight = int(np.argmin(np.abs(angles)))
     assert task.path_cues(plain, np.float32([12, 10]), np.float32(0), field)[straight] > -1
-    assert (
-        task.path_cues(checked, np.float32([12, 10]), np.float32(0), field, centres, radii)[
-            straight
-        ]
-        == -1
-    )  # the step that cuts the disc's edge
-    assert np.all(task.path_cues(checked, np.float32([12, 0.6]), np.float32(-np.pi / 2), field,
-                                 centres, radii)[np.abs(angles) < 0.5] == -1)  # fmt: skip
+    cut = task.path_cues(checked, np.float32([12, 10]), np.float32(0), field, centres, radii)
+    assert cut[straight] == -1  # the step that cuts the disc's edge
+    west = np.float32(-np.pi / 2)
+    wall = task.path_cues(checked, np.float32([12, 0.6]), west, field, centres, radii)
+    assert np.all(wall[np.abs(angles) < 0.5] == -1)  # the steps that leave the workspace
     with pytest.raises(ValueError, match="needs the layout's obstacles"):
         task.path_cues(checked, np.float32([12, 10]), np.float32(0), field)
     assert checked.observation_spec()["path_cues_check_moves"] is True
