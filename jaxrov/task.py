@@ -532,15 +532,16 @@ def path_cues(
     u = grid._rotated(xp, heading_rad, config.action_angles_rad)  # (A, 2)
     step = config.step_length_m
     res, free = config.path_field_resolution_m, config.path_cues_check_moves
+    end = pos_ned + step * u  # (A, 2): each action's step
     here = grid.path_field_at(field, pos_ned, config.workspace, res, free)
-    ahead = grid.path_field_at(field, pos_ned + step * u, config.workspace, res, free)
+    ahead = grid.path_field_at(field, end, config.workspace, res, free)
     scale = step * (1.0 + PATH_FIELD_CLEARANCE_GAIN if config.path_field_clearance_m > 0 else 1.0)
     cues = xp.clip((here - ahead) / scale, -1.0, 1.0)
     if not config.path_cues_check_moves:
         return cues
     if obstacles_ned is None or radii_m is None:
         raise ValueError("path_cues_check_moves needs the layout's obstacles_ned and radii_m")
-    out = classify(config, pos_ned, pos_ned + step * u, obstacles_ned, radii_m)
+    out = classify(config, pos_ned, end, obstacles_ned, radii_m)
     return xp.where((out == COLLISION) | (out == OUT_OF_AREA), _c(-1.0, cues), cues)
 
 
