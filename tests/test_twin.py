@@ -383,18 +383,54 @@ def test_slow_client_is_coalesced_then_dropped_without_holding_others():
             # publish is a deque append (~20 ms for all 40 000 on an idle core); a publish that
             # waited on the stalled page would take the send timeout per message instead
             assert time.perf_counter() - t_pub < 15.0
-            t0, got, last = time.monotonic(), 0, None
-            while time.monotonic() - t0 < 3.0:
-                last = json.loads(ws.recv(timeout=2))
+            # the reading page keeps getting updates until the backlog is fed and the stalled
+            # page dropped (a slow host takes seconds: the deadline is generous, the counts
+            # are what is checked)
+            t0, got, st = time.monotonic(), 0, None
+            while time.monotonic() - t0 < 30.0:
+                st = json.loads(ws.recv(timeout=10))["state"]
                 got += 1
-            assert got >= 5, f"the reading page got {got} updates in 3 s (rate_hz 20)"
+                fed = st["records"] + st["server"]["stats"]["dropped"] == 40001
+                if got >= 5 and fed and server.stats["clients_dropped"] >= 1:
+                    break
+            assert got >= 5, f"the reading page got {got} updates (rate_hz 20)"
             # every record reached the model or was counted as dropped (queue bound 20000)
-            st = last["state"]
             assert st["records"] + st["server"]["stats"]["dropped"] == 40001
             assert st["server"]["stats"]["dropped"] > 0
             assert server.stats["clients_dropped"] >= 1
             assert server.stats["clients"] == 1
         slow.close()
+
+
+def test_a_burst_is_fed_over_several_ticks_while_the_page_gets_updates():
+    """A backlog is fed a budget per tick, not in one go: the page sees the twin catch up.
+    Each record is made to take 1 ms, so 1 000 of them (a second of feeding) span ~40 ticks
+    of a 20 Hz server with its 25 ms budget; fed in one tick, no update would show a
+    partial count."""
+    from websockets.sync.client import connect
+
+    with TwinServer(port=0, rate_hz=20) as server:
+        feed = server.model.feed
+
+        def slow_feed(rec):
+            time.sleep(0.001)
+            feed(rec)
+
+        server.model.feed = slow_feed
+        with connect(ws_url(server)) as ws:
+            ws.recv(timeout=5)
+            server.publish({"kind": "start", "t": 0.0})
+            for i in range(1000):
+                server.publish({"kind": "telemetry", "t": 0.1 * i, "pos_ned": [0.0, 1.0, 0.0]})
+            partial, t0 = set(), time.monotonic()
+            while time.monotonic() - t0 < 30.0:
+                n = json.loads(ws.recv(timeout=10))["state"]["records"]
+                if n == 1001:
+                    break
+                partial.add(n)
+            assert n == 1001
+            assert len(partial - {0}) >= 5, f"updates while the burst was fed: {sorted(partial)}"
+        assert server.stats["tick_ms_max"] < 1000
 
 
 def test_replay_source_plays_seeks_and_clamps(straight_policy):

@@ -5,10 +5,11 @@ calls :meth:`TwinServer.publish` (a ``deque.append``: thread-safe in CPython, O(
 blocks, no lock shared with the server). Every ``1 / rate_hz`` seconds the server thread
 drains the queue into its :class:`~jaxrov.deploy.twin.model.TwinModel` (which computes the
 twin's prediction at each decision record, off the control path) and wakes every
-connected page. Each page has one pending-update flag, not a queue: a slow page gets fewer,
-newer updates (coalesced) and never holds up the others or the loop; a page that cannot
-take an update for ``send_timeout_s`` is dropped. Updates carry the latest state plus the
-trail points the page has not yet received.
+connected page; a burst is drained over several ticks (``feed_budget_s`` a tick), so the
+pages never freeze while it is fed. Each page has one pending-update flag, not a queue: a
+slow page gets fewer, newer updates (coalesced) and never holds up the others or the loop;
+a page that cannot take an update for ``send_timeout_s`` is dropped. Updates carry the
+latest state plus the trail points the page has not yet received.
 
 Routes: ``/`` the page, ``/static/*`` its assets (package data: no CDN, no web font),
 ``/api/state`` the latest state as JSON, ``/ws`` the WebSocket (JSON messages, see
@@ -106,7 +107,10 @@ class ReplaySource:
     def seek(self, t: float) -> None:
         self._seek_to = min(max(float(t), self.t0), self.t1)
 
-    def advance(self, model: TwinModel, feed) -> None:
+    def advance(self, model: TwinModel, feed, deadline: float | None = None) -> None:
+        """Feed the records up to the replay's clock. With ``deadline`` (a
+        ``time.monotonic()`` value) stop feeding there; the next call goes on from where this
+        one stopped (a seek across a long log is fed over several ticks, not in one)."""
         now = time.monotonic()
         if self._seek_to is not None:
             target, self._seek_to = self._seek_to, None
@@ -123,6 +127,8 @@ class ReplaySource:
                 break
             feed(recs[self._i])
             self._i += 1
+            if deadline is not None and time.monotonic() >= deadline:
+                break
         if self.t >= self.t1 and self._i >= len(recs):
             self.playing = False
 
@@ -155,7 +161,7 @@ class TwinServer:
     (optional); ``divergence_m``: the alarm threshold (m, see
     :mod:`jaxrov.deploy.twin.model`); ``horizon_steps``: prediction length limit;
     ``rate_hz``: page updates per second; ``replay``: a :class:`ReplaySource` (then
-    :meth:`publish` is not used); ``max_pending``: records held between two ticks before the
+    :meth:`publish` is not used); ``max_pending``: records waiting to be fed before the
     oldest are dropped (counted in ``stats["dropped"]``); ``send_timeout_s``: a page that
     takes no update for this long is disconnected; ``send_buffer_bytes``: the kernel send
     buffer of each page's connection (default: the system's), which with uvicorn's 64 KiB
@@ -192,6 +198,8 @@ class TwinServer:
         self.host, self._port = host, int(port)
         self.model = TwinModel(policy, divergence_m=divergence_m, horizon_steps=horizon_steps)
         self.rate_hz = float(rate_hz)
+        #: seconds of record feeding per tick at most (half the tick period, at most 50 ms)
+        self.feed_budget_s = min(0.5 / self.rate_hz, 0.05)
         self.replay = replay
         self.send_timeout_s = float(send_timeout_s)
         self.send_buffer_bytes = send_buffer_bytes
@@ -406,8 +414,11 @@ class TwinServer:
         nxt = time.monotonic()
         while True:
             t0 = time.monotonic()
+            # a burst (a backlog, a long seek) is fed over several ticks: the pages keep
+            # getting updates meanwhile (fed in one go, 20 000 records held every page ~1 s)
+            deadline = t0 + self.feed_budget_s
             q = self._queue
-            while q:
+            while q and time.monotonic() < deadline:
                 at, rec = q.popleft()
                 self._n_popped += 1
                 self._feed(rec, at)
@@ -416,7 +427,7 @@ class TwinServer:
             self.stats["dropped"] = max(0, n_pub - self._n_popped - len(q))
             if self.replay is not None:
                 try:
-                    self.replay.advance(self.model, self._feed)
+                    self.replay.advance(self.model, self._feed, deadline)
                 except Exception as e:  # noqa: BLE001 - the page goes on with what it has
                     self.stats["feed_errors"] += 1
                     self.stats["last_feed_error"] = f"replay: {type(e).__name__}: {e}"
