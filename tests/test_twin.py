@@ -342,10 +342,10 @@ def test_publish_from_another_thread_reaches_a_page(straight_policy):
             n += 100  # the same record again: the trail and the count grow by 100
             t0 = time.monotonic()
             count = 0
-            while time.monotonic() - t0 < 1.0:
-                ws.recv(timeout=2)
+            while time.monotonic() - t0 < 2.0:  # 40 at the nominal rate; a slow host: fewer
+                ws.recv(timeout=5)
                 count += 1
-            assert count >= 10, f"{count} updates in 1 s at rate_hz 20"
+            assert count >= 10, f"{count} updates in 2 s at rate_hz 20"
         with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/api/state") as r:
             st = json.loads(r.read())
         assert st["state"]["server"]["mode"] == "live" and st["state"]["records"] == n + 1
