@@ -554,7 +554,15 @@ def test_live_telemetry_age_grows_while_no_fix_arrives():
         server.publish({"kind": "start", "t": 0.0, "time_scale": 2.0})
         server.publish({"kind": "telemetry", "t": 1.0, "pos_ned": [1, 2, 0], "accepted": True})
         time.sleep(0.2)
-        a1 = json.loads(server._message(None))["state"]["link"]["telemetry_age_s"]
+
+        def age():  # the state is computed inside the call: bracket it with the wall clock
+            t0 = time.monotonic()
+            a = json.loads(server._message(None))["state"]["link"]["telemetry_age_s"]
+            return a, t0, time.monotonic()
+
+        a1, s1, e1 = age()
         time.sleep(0.5)
-        a2 = json.loads(server._message(None))["state"]["link"]["telemetry_age_s"]
-        assert a1 is not None and a2 - a1 == pytest.approx(1.0, abs=0.3)  # 0.5 s wall x 2
+        a2, s2, e2 = age()
+        # the age grows at twice the wall clock (time scale 2), however the host schedules us
+        assert a1 is not None and 2 * (s2 - e1) - 0.02 <= a2 - a1 <= 2 * (e2 - s1) + 0.02
+        assert a2 - a1 >= 0.98  # at least 0.5 s wall x 2
