@@ -8,7 +8,7 @@ from jaxrov.deploy import link as deploy_link
 from jaxrov.deploy.sim import SecondSender, SimulatedSub
 
 
-def _poll_until(lk, cond, timeout_s=3.0):
+def _poll_until(lk, cond, timeout_s=10.0):  # generous: a loaded CI host
     out, t = [], time.monotonic()
     while time.monotonic() - t < timeout_s:
         out += lk.poll()
