@@ -16,7 +16,15 @@ MISSION = {
     "obstacles": [{"ned": [6.0, 6.5], "radius_m": 1.2}],
     "depth_m": 1.0,
     # generous setup timeouts (mission s): at time scale 10 on a loaded CI machine
-    "timeouts": {"heartbeat_wait_s": 30, "command_s": 10, "hold_max_s": 10, "max_duration_s": 80},
+    # heartbeat_lost_s at its bound (10 mission s, 1 s of wall time at 10x): these missions
+    # are not about the heartbeat, and 3 s (0.3 s of wall time) failed on a loaded host
+    "timeouts": {
+        "heartbeat_wait_s": 30,
+        "command_s": 10,
+        "hold_max_s": 10,
+        "max_duration_s": 80,
+        "heartbeat_lost_s": 10,
+    },
     "sim": {"start_ned": [1, 6], "start_heading_deg": 0},
 }
 

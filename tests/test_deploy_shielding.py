@@ -26,7 +26,15 @@ MISSION = {
     "gate_width_m": 6.0,
     "obstacles": [{"ned": [6.0, 6.0], "radius_m": 1.0}],
     "depth_m": 1.0,
-    "timeouts": {"heartbeat_wait_s": 5, "command_s": 5, "hold_max_s": 5, "max_duration_s": 30},
+    # heartbeat_lost_s at its bound (10 mission s, 1 s of wall time at 10x): these missions
+    # are not about the heartbeat, and 3 s (0.3 s of wall time) failed on a loaded host
+    "timeouts": {
+        "heartbeat_wait_s": 5,
+        "command_s": 5,
+        "hold_max_s": 5,
+        "max_duration_s": 30,
+        "heartbeat_lost_s": 10,
+    },
     "sim": {"start_ned": [1, 6], "start_heading_deg": 0},
 }
 
