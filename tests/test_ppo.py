@@ -432,7 +432,8 @@ def _run_on_host_devices(code: str, n: int):
 def test_network_split_equals_the_unsplit_update():
     """parallel "networks" steps the actor and the critic on different devices; the update
     must be the same as on one device (clipped and unclipped gradients), and with 4 devices
-    (2 network groups x 2 environment shards) the same as the 2-shard data-parallel one."""
+    (2 network groups x 2 environment shards, clipped) the same as the 2-shard data-parallel
+    one."""
     code = textwrap.dedent("""
         import jax, numpy as np
         from jaxrov import env as env_mod, ppo
@@ -456,8 +457,10 @@ def test_network_split_equals_the_unsplit_update():
             kw = dict(max_grad_norm=clip, kl_target=0.01)
             ref = one_update(devs[:1], **kw)
             close(one_update(devs[:2], parallel="networks", **kw), ref)
-            close(one_update(devs[:4], parallel="networks", **kw),
-                  one_update(devs[:2], parallel="envs", **kw))
+        # 4 devices with the clipped update only (its norm spans both groups and both shards;
+        # each configuration is a ~15 s compile)
+        close(one_update(devs[:4], parallel="networks", **kw),
+              one_update(devs[:2], parallel="envs", **kw))
         print("OK")
     """)
     _run_on_host_devices(code, 4)
