@@ -107,10 +107,66 @@ class Layout:
 
 @struct.dataclass
 class ResetPool:
-    """Pre-sampled layouts ``(P, ...)`` and their initial observations ``(P, D)``."""
+    """Pre-sampled layouts ``(P, ...)`` and their initial observations ``(P, D)``.
 
-    layouts: Layout
-    obs: chex.Array
+    Stored as one row per entry and dtype (``rows``, ``(P, W)`` each; ``spec`` says which
+    columns hold which field): the auto-reset gathers every environment's entry at every step
+    (and keeps it only where an episode ended), and one gather of a row costs less than one
+    gather per field (6 of them in the nominal world, some 30 in a disturbed one; measured
+    +9-11 % env-steps/s in both, README "Throughput"). The layouts' cost-to-go ``field``
+    ``(P, H, W)``, when the config observes it, stays a table of its own (read a few cells
+    at a time, :class:`grid.PooledField`). Build it with :meth:`from_layouts`; read it with
+    :attr:`layouts`, :attr:`obs` and :meth:`entry`."""
+
+    rows: tuple
+    field: chex.Array | None = None
+    spec: tuple = struct.field(pytree_node=False, default=())
+
+    @classmethod
+    def from_layouts(cls, layouts: Layout, obs) -> ResetPool:
+        leaves, treedef = jax.tree_util.tree_flatten((obs, layouts.replace(field=None)))
+        size = obs.shape[0]
+        dtypes, groups, columns = [], [], []
+        for leaf in leaves:
+            dtype = jnp.dtype(leaf.dtype)
+            if dtype not in dtypes:
+                dtypes.append(dtype)
+                groups.append([])
+            g = dtypes.index(dtype)
+            offset = sum(x.shape[1] for x in groups[g])
+            groups[g].append(jnp.reshape(leaf, (size, -1)))
+            columns.append((g, offset, groups[g][-1].shape[1], tuple(leaf.shape[1:])))
+        rows = tuple(jnp.concatenate(g, axis=1) for g in groups)
+        return cls(rows=rows, field=layouts.field, spec=(treedef, tuple(columns)))
+
+    def _unpack(self, rows):
+        treedef, columns = self.spec
+        leaves = [
+            jnp.reshape(rows[g][..., o : o + w], rows[g].shape[:-1] + shape)
+            for g, o, w, shape in columns
+        ]
+        return jax.tree_util.tree_unflatten(treedef, leaves)
+
+    @property
+    def size(self) -> int:
+        """``P``, the number of entries."""
+        return self.rows[0].shape[-2]
+
+    @property
+    def obs(self):
+        """``(P, D)`` the entries' initial observations."""
+        return self._unpack(self.rows)[0]
+
+    @property
+    def layouts(self) -> Layout:
+        """The entries as a batched :class:`Layout` (``field`` included)."""
+        return self._unpack(self.rows)[1].replace(field=self.field)
+
+    def entry(self, idx):
+        """``(layout, obs)`` of entry ``idx`` (one gather per dtype), its ``field`` None:
+        an episode reads it from :attr:`field` by index (:func:`field_source`)."""
+        obs, layout = self._unpack(tuple(r[idx] for r in self.rows))
+        return layout, obs
 
 
 @struct.dataclass
@@ -370,20 +426,20 @@ def field_source(state: EnvState, params: EnvParams):
     if state.field is None:
         return None
     pool = params.reset_pool
-    if pool is None or pool.layouts.field is None:
+    if pool is None or pool.field is None:
         return state.field
-    return grid.PooledField(state.field, pool.layouts.field, state.field_index)
+    return grid.PooledField(state.field, pool.field, state.field_index)
 
 
-def _pool_episode(pool: ResetPool, idx, state: EnvState, config, estimator=None) -> EnvState:
-    """The initial state of pool entry ``idx``, without gathering its field: the episode
-    reads it from the pool (``field_index``); the field leaf keeps ``state``'s, so the
-    auto-reset's select leaves it alone."""
-    layout = jax.tree_util.tree_map(lambda x: x[idx], pool.layouts.replace(field=None))
+def _pool_episode(pool: ResetPool, idx, state: EnvState, config, estimator=None):
+    """``(initial state, initial observation)`` of pool entry ``idx``, without gathering its
+    field: the episode reads it from the pool (``field_index``); the field leaf keeps
+    ``state``'s, so the auto-reset's select leaves it alone."""
+    layout, obs = pool.entry(idx)
     state_re = _initial_state(layout, config, estimator)
     if state.field is None:
-        return state_re
-    return state_re.replace(field=state.field, field_index=idx.astype(jnp.int32))
+        return state_re, obs
+    return state_re.replace(field=state.field, field_index=idx.astype(jnp.int32)), obs
 
 
 def _is_tracer(x) -> bool:
@@ -476,7 +532,7 @@ class CorridorEnv(gymnax_env.Environment):
             key, size, params.config, params.disturbance, params.observe_truth
         )
         _raise_if_invalid(n_bad, size, params.config)
-        return params.replace(reset_pool=ResetPool(layouts=layouts, obs=obs))
+        return params.replace(reset_pool=ResetPool.from_layouts(layouts, obs))
 
     def with_disturbance(
         self,
@@ -537,7 +593,7 @@ class CorridorEnv(gymnax_env.Environment):
         if params.reset_pool is not None:
             if pool_key is None:
                 pool_key = jax.random.fold_in(jax.random.PRNGKey(self.pool_seed), POOL_STREAM)
-            out = self.with_reset_pool(out, pool_key, params.reset_pool.obs.shape[0])
+            out = self.with_reset_pool(out, pool_key, params.reset_pool.size)
         return out
 
     def layouts(
@@ -763,13 +819,10 @@ class CorridorEnv(gymnax_env.Environment):
             )
             # One draw of raw bits (randint draws twice to remove a modulo bias that is at
             # most pool_size / 2**32 here, and none for a power-of-two pool).
-            idx = jax.random.bits(k_idx, (), jnp.uint32) % jnp.uint32(pool.obs.shape[0])
-            state_re = _pool_episode(pool, idx, state_st, c)
-            obs_re = (
-                self._noisy_observe(k_noise, state_re, c, field_source(state_re, params))
-                if c.position_noise_std_m > 0.0
-                else pool.obs[idx]
-            )
+            idx = jax.random.bits(k_idx, (), jnp.uint32) % jnp.uint32(pool.size)
+            state_re, obs_re = _pool_episode(pool, idx, state_st, c)
+            if c.position_noise_std_m > 0.0:
+                obs_re = self._noisy_observe(k_noise, state_re, c, field_source(state_re, params))
         else:
             obs_re, state_re = self.reset_env(k_reset, params)
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
@@ -796,9 +849,8 @@ class CorridorEnv(gymnax_env.Environment):
         if pool is None:
             obs_re, state_re = self.reset_env(k_reset, params)
         else:
-            idx = words[0] % jnp.uint32(pool.obs.shape[0])
-            state_re = _pool_episode(pool, idx, state_st, params.config, params.estimator)
-            obs_re = pool.obs[idx]
+            idx = words[0] % jnp.uint32(pool.size)
+            state_re, obs_re = _pool_episode(pool, idx, state_st, params.config, params.estimator)
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
         obs = jnp.where(done, obs_re, obs_st)
         return obs, state, reward, terminated, truncated, {**info, "final_observation": obs_st}

@@ -231,6 +231,26 @@ def test_auto_reset_obs_comes_from_the_pool_and_final_observation_is_the_state_r
     assert not np.allclose(obs, info["final_observation"])
 
 
+def test_reset_pool_rows_give_back_every_field_and_entry():
+    """The pool stores its layouts and observations as one row per entry and dtype: the
+    fields it gives back, whole or one entry at a time, are the ones it was built from, bit
+    for bit (a disturbed pool: float32, int32 and bool fields)."""
+    from jaxrov.env import ResetPool
+
+    pool = ENV.with_disturbance(ENV.default_params).reset_pool
+    layouts, obs = pool.layouts, pool.obs
+    assert layouts.disturbance is not None and obs.shape == (512, CFG.observation_size)
+    assert [r.dtype for r in pool.rows] == [jnp.float32, jnp.int32, jnp.bool_]
+    again = ResetPool.from_layouts(layouts, obs)
+    chex.assert_trees_all_equal(again.layouts, layouts)
+    chex.assert_trees_all_equal(again.rows, pool.rows)
+    for i in (0, 7, 511):
+        layout, o = jax.jit(pool.entry)(jnp.uint32(i))
+        chex.assert_trees_all_equal(layout, jax.tree_util.tree_map(lambda x, i=i: x[i], layouts))
+        np.testing.assert_array_equal(o, obs[i])
+    assert pool.size == 512
+
+
 def test_full_reset_without_a_pool():
     """Without a pool, step falls back to a full fresh reset (as gymnax does)."""
     env = CorridorEnv(CFG, pool_size=0)
