@@ -119,8 +119,8 @@ class ResetPool:
     :attr:`layouts`, :attr:`obs` and :meth:`entry`."""
 
     rows: tuple
+    spec: tuple = struct.field(pytree_node=False)
     field: chex.Array | None = None
-    spec: tuple = struct.field(pytree_node=False, default=())
 
     @classmethod
     def from_layouts(cls, layouts: Layout, obs) -> ResetPool:

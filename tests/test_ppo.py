@@ -459,8 +459,9 @@ def test_network_split_equals_the_unsplit_update():
             close(one_update(devs[:2], parallel="networks", **kw), ref)
         # 4 devices with the clipped update only (its norm spans both groups and both shards;
         # each configuration is a ~15 s compile)
-        close(one_update(devs[:4], parallel="networks", **kw),
-              one_update(devs[:2], parallel="envs", **kw))
+        clipped = dict(max_grad_norm=0.5, kl_target=0.01)
+        close(one_update(devs[:4], parallel="networks", **clipped),
+              one_update(devs[:2], parallel="envs", **clipped))
         print("OK")
     """)
     _run_on_host_devices(code, 4)
