@@ -13,21 +13,63 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
   grid directions, not 7, and the path cues of the layout's cost-to-go field), what that
   preset trains on;
 * ``preset_no_cues``: the preset's world without the path cues (what they cost);
-* ``preset_unchecked``: the preset's world with the cues unchecked (what the check costs).
+* ``preset_unchecked``: the preset's world with the cues unchecked (what the check costs);
+* with ``--ref REV``, ``ref_nominal``: the nominal world of the package as it was at git ref
+  ``REV`` (``git archive``, loaded beside this checkout as ``jaxrov_ref``). Issue 12 asks the
+  randomised world to keep 80 % of "today's" throughput, the nominal world when the issue was
+  written: ``--ref cf52fc8`` (the last commit before that round's work) times it interleaved.
 
 Rounds alternate the worlds; the figure per world is the best round, the ratio is
 robust / nominal of the best rounds (and the median of per-round ratios).
 
     python benchmarks/robust_throughput.py --num-envs 2048 --steps 200 --rounds 5
+    python benchmarks/robust_throughput.py --steps 50 --rounds 8 --ref cf52fc8
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import io
 import os
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
 import time
 
 import numpy as np
+
+_IMPORT = re.compile(r"\b(from|import) jaxrov\b")
+
+
+def load_ref_env(ref: str, root: str, into: str):
+    """``jaxrov_ref.env`` of git ref ``ref``: its whole ``jaxrov`` package extracted under
+    ``into`` as ``jaxrov_ref`` (imports rewritten, its ``__init__`` left empty)."""
+    try:
+        tar = subprocess.run(
+            ["git", "-C", root, "archive", ref, "jaxrov"], check=True, capture_output=True
+        ).stdout
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"cannot read jaxrov/ at {ref!r}: {e.stderr.decode().strip()}") from None
+    with tarfile.open(fileobj=io.BytesIO(tar)) as archive:
+        for member in archive.getmembers():
+            if not member.isfile():
+                continue
+            path = os.path.join(into, "jaxrov_ref", os.path.relpath(member.name, "jaxrov"))
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            data = archive.extractfile(member).read()
+            if path.endswith("__init__.py") and os.path.dirname(path) == os.path.join(
+                into, "jaxrov_ref"
+            ):
+                data = b""  # the package's registrations and re-exports: not needed here
+            elif path.endswith(".py"):
+                data = _IMPORT.sub(r"\1 jaxrov_ref", data.decode()).encode()
+            with open(path, "wb") as f:
+                f.write(data)
+    sys.path.insert(0, into)
+    return importlib.import_module("jaxrov_ref.env")
 
 
 def main(argv=None) -> int:
@@ -36,7 +78,14 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--pool-size", type=int, default=16384)
+    p.add_argument(
+        "--ref",
+        default=None,
+        help="also time the nominal world of this git ref's package (e.g. cf52fc8, the code "
+        "issue 12 measured 'today's throughput' on)",
+    )
     args = p.parse_args(argv)
+    tmp = tempfile.TemporaryDirectory() if args.ref else None
 
     import jax
     import jax.numpy as jnp
@@ -65,6 +114,10 @@ def main(argv=None) -> int:
     worlds["preset_no_cues"] = train.make_env(config, train.make_env_config(no_cues))
     unchecked = ppo.preset_env("robust", {"path_cues_check_moves": False})
     worlds["preset_unchecked"] = train.make_env(config, train.make_env_config(unchecked))
+    if args.ref:
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        ref_env = load_ref_env(args.ref, root, tmp.name).CorridorEnv(pool_size=args.pool_size)
+        worlds["ref_nominal"] = (ref_env, ref_env.default_params)
     n, t = args.num_envs, args.steps
 
     def make(env):
@@ -75,7 +128,8 @@ def main(argv=None) -> int:
                 state, checksum = carry
                 k_a, k_s = jax.random.split(k)
                 a = jax.random.randint(k_a, (n,), 0, 7)
-                obs, state, r, term, trunc, _ = vstep(jax.random.split(k_s, n), state, a, params)
+                # obs, state, reward first: gymnax 1.x's 6-tuple, or an older ref's 5-tuple
+                obs, state, r = vstep(jax.random.split(k_s, n), state, a, params)[:3]
                 return (state, checksum + obs.sum() + r.sum()), None
 
             (state, c), _ = jax.lax.scan(body, (state, jnp.float32(0)), jax.random.split(key, t))
@@ -93,7 +147,7 @@ def main(argv=None) -> int:
         print(f"{name}: compiled in {time.perf_counter() - t0:.1f} s")
         states[name] = state
     best = {k: np.inf for k in worlds}
-    ratios, cue_ratios = [], []
+    ratios, cue_ratios, ref_ratios = [], [], []
     for r in range(args.rounds):
         times = {}
         for name, (_, params) in worlds.items():
@@ -106,6 +160,8 @@ def main(argv=None) -> int:
                 raise RuntimeError(f"{name}: non-finite observation or reward")
         ratios.append(times["nominal"] / times["robust"])
         cue_ratios.append(times["preset_no_cues"] / times["preset"])
+        if args.ref:
+            ref_ratios.append(times["ref_nominal"] / times["robust"])
         print(
             f"round {r + 1}: "
             + ", ".join(f"{k} {n * t / v / 1e6:.2f}M/s" for k, v in times.items())
@@ -122,6 +178,13 @@ def main(argv=None) -> int:
         f"{np.median(cue_ratios):.0%} (median of rounds); preset/preset_unchecked "
         f"{best['preset_unchecked'] / best['preset']:.0%} (best rounds)"
     )
+    if args.ref:
+        print(
+            f"robust / nominal at {args.ref}: {best['ref_nominal'] / best['robust']:.0%} (best "
+            f"rounds), {np.median(ref_ratios):.0%} (median of rounds); nominal here / at "
+            f"{args.ref}: {best['ref_nominal'] / best['nominal']:.2f}x"
+        )
+        tmp.cleanup()
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), one XLA:CPU device")
     return 0
 
