@@ -2,8 +2,8 @@
 
 Timing two versions in separate processes on a shared machine mostly measures the load at the
 moment; stepping both alternately in one process compares them under the same load. The ref's
-``jaxrov/grid.py``, ``task.py`` and ``numpy_env.py`` (``git show REF:...``) are loaded as a
-second package, ``jaxrov_ref``; each side steps :class:`NumpyCorridorEnv` on 64 pre-sampled
+package is loaded as a second one, ``jaxrov_ref`` (``_ref_package.py``), and its
+``numpy_env`` used; each side steps :class:`NumpyCorridorEnv` on 64 pre-sampled
 layouts with the same random actions (the "reset(layout) from pre-sampled layouts" line of
 ``benchmarks/env_throughput.py``), ``--rounds`` times each, alternating; the best round of
 each is reported (steps/s wall-clock and per CPU-second) with their ratio.
@@ -17,42 +17,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
-import subprocess
-import sys
 import tempfile
 import time
 
 import numpy as np
-
-_MODULES = ("grid", "task", "numpy_env")
-
-
-def load_ref(ref: str, root: str, into: str):
-    """``jaxrov_ref.numpy_env`` built from ``ref``'s files (imports of ``jaxrov`` rewritten)."""
-    pkg = os.path.join(into, "jaxrov_ref")
-    os.makedirs(pkg, exist_ok=True)
-    open(os.path.join(pkg, "__init__.py"), "w").close()
-    for name in _MODULES:
-        try:
-            src = subprocess.run(
-                ["git", "-C", root, "show", f"{ref}:jaxrov/{name}.py"],
-                check=True,
-                capture_output=True,
-                text=True,
-            ).stdout
-        except subprocess.CalledProcessError as e:
-            raise SystemExit(
-                f"cannot read jaxrov/{name}.py at {ref!r}: {e.stderr.strip()}"
-            ) from None
-        for mod in _MODULES:  # from jaxrov import grid, task / from jaxrov.task import ...
-            src = src.replace(f"from jaxrov.{mod} import", f"from jaxrov_ref.{mod} import")
-        src = src.replace("from jaxrov import", "from jaxrov_ref import")
-        with open(os.path.join(pkg, f"{name}.py"), "w") as f:
-            f.write(src)
-    sys.path.insert(0, into)
-    return importlib.import_module("jaxrov_ref.numpy_env")
+from _ref_package import load_ref_module
 
 
 def make_run(mod, steps: int, seed: int):
@@ -84,11 +54,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.steps <= 0 or args.rounds <= 0:
         p.error("--steps and --rounds must be positive")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     import jaxrov.numpy_env as here
 
     with tempfile.TemporaryDirectory() as tmp:
-        ref = load_ref(args.ref, root, tmp)
+        ref = load_ref_module(args.ref, "numpy_env", tmp)
         runs = {
             args.ref: make_run(ref, args.steps, args.seed),
             "this checkout": make_run(here, args.steps, args.seed),

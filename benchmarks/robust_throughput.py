@@ -15,7 +15,7 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 * ``preset_no_cues``: the preset's world without the path cues (what they cost);
 * ``preset_unchecked``: the preset's world with the cues unchecked (what the check costs);
 * with ``--ref REV``, ``ref_nominal``: the nominal world of the package as it was at git ref
-  ``REV`` (``git archive``, loaded beside this checkout as ``jaxrov_ref``). Issue 12 asks the
+  ``REV`` (``_ref_package.py``: loaded beside this checkout as ``jaxrov_ref``). Issue 12 asks the
   randomised world to keep 80 % of "today's" throughput, the nominal world when the issue was
   written: ``--ref cf52fc8`` (the last commit before that round's work) times it interleaved.
 
@@ -29,47 +29,12 @@ robust / nominal of the best rounds (and the median of per-round ratios).
 from __future__ import annotations
 
 import argparse
-import importlib
-import io
 import os
-import re
-import subprocess
-import sys
-import tarfile
 import tempfile
 import time
 
 import numpy as np
-
-_IMPORT = re.compile(r"\b(from|import) jaxrov\b")
-
-
-def load_ref_env(ref: str, root: str, into: str):
-    """``jaxrov_ref.env`` of git ref ``ref``: its whole ``jaxrov`` package extracted under
-    ``into`` as ``jaxrov_ref`` (imports rewritten, its ``__init__`` left empty)."""
-    try:
-        tar = subprocess.run(
-            ["git", "-C", root, "archive", ref, "jaxrov"], check=True, capture_output=True
-        ).stdout
-    except subprocess.CalledProcessError as e:
-        raise SystemExit(f"cannot read jaxrov/ at {ref!r}: {e.stderr.decode().strip()}") from None
-    with tarfile.open(fileobj=io.BytesIO(tar)) as archive:
-        for member in archive.getmembers():
-            if not member.isfile():
-                continue
-            path = os.path.join(into, "jaxrov_ref", os.path.relpath(member.name, "jaxrov"))
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            data = archive.extractfile(member).read()
-            if path.endswith("__init__.py") and os.path.dirname(path) == os.path.join(
-                into, "jaxrov_ref"
-            ):
-                data = b""  # the package's registrations and re-exports: not needed here
-            elif path.endswith(".py"):
-                data = _IMPORT.sub(r"\1 jaxrov_ref", data.decode()).encode()
-            with open(path, "wb") as f:
-                f.write(data)
-    sys.path.insert(0, into)
-    return importlib.import_module("jaxrov_ref.env")
+from _ref_package import load_ref_module
 
 
 def main(argv=None) -> int:
@@ -115,8 +80,7 @@ def main(argv=None) -> int:
     unchecked = ppo.preset_env("robust", {"path_cues_check_moves": False})
     worlds["preset_unchecked"] = train.make_env(config, train.make_env_config(unchecked))
     if args.ref:
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        ref_env = load_ref_env(args.ref, root, tmp.name).CorridorEnv(pool_size=args.pool_size)
+        ref_env = load_ref_module(args.ref, "env", tmp.name).CorridorEnv(pool_size=args.pool_size)
         worlds["ref_nominal"] = (ref_env, ref_env.default_params)
     n, t = args.num_envs, args.steps
 

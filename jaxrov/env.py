@@ -128,16 +128,18 @@ class ResetPool:
         ``(P, D)``: every field but ``field`` packed into the rows of its dtype."""
         leaves, treedef = jax.tree_util.tree_flatten((obs, layouts.replace(field=None)))
         size = obs.shape[0]
-        dtypes, groups, columns = [], [], []
+        dtypes, groups, widths, columns = [], [], [], []
         for leaf in leaves:
             dtype = jnp.dtype(leaf.dtype)
             if dtype not in dtypes:
                 dtypes.append(dtype)
                 groups.append([])
+                widths.append(0)
             g = dtypes.index(dtype)
-            offset = sum(x.shape[1] for x in groups[g])
-            groups[g].append(jnp.reshape(leaf, (size, -1)))
-            columns.append((g, offset, groups[g][-1].shape[1], tuple(leaf.shape[1:])))
+            column = jnp.reshape(leaf, (size, -1))
+            columns.append((g, widths[g], column.shape[1], tuple(leaf.shape[1:])))
+            groups[g].append(column)
+            widths[g] += column.shape[1]
         rows = tuple(jnp.concatenate(g, axis=1) for g in groups)
         return cls(rows=rows, field=layouts.field, spec=(treedef, tuple(columns)))
 
