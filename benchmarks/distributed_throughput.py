@@ -36,9 +36,9 @@ def _chunk_rates(run_dir: str) -> list[float]:
 def allreduce_bytes(preset: str, **overrides) -> dict:
     """Bytes one PPO update all-reduces across the environment shards (float32), for
     ``parallel="envs"`` (with "networks" each half all-reduces its own network only)."""
-    from jaxrov import ppo
+    from jaxrov import presets
 
-    cfg = ppo.make_config(preset, **overrides)
+    cfg = presets.make_config(preset, **overrides)
     h = cfg.hidden_sizes
     sizes = (84, *h, 7)  # the stacked pair: the critic's 1-wide head padded to the actor's 7
     per_net = sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))

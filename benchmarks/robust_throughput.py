@@ -9,7 +9,7 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 * ``zero``: the same world through the disturbed step (every disturbance zero, traced);
 * ``robust``: ``disturbance.training_params()`` (8-24 obstacles padded to 24) with the Kalman
   estimate, on the paper's grid: the cost of the randomised world itself;
-* ``preset``: the same with the observation of ``--preset robust`` (``ppo.PRESET_ENV``: 17
+* ``preset``: the same with the observation of ``--preset robust`` (``presets.PRESET_ENV``: 17
   grid directions, not 7, and the path cues of the layout's cost-to-go field), what that
   preset trains on;
 * ``preset_no_cues``: the preset's world without the path cues (what they cost);
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from jaxrov import ppo, train
+    from jaxrov import presets, train
     from jaxrov.env import CorridorEnv
 
     nominal = CorridorEnv(pool_size=args.pool_size)
@@ -63,12 +63,12 @@ def main(argv=None) -> int:
     worlds["zero"] = (nominal, nominal.with_disturbance(nominal.default_params))
     # The training worlds themselves (train.make_env: padded to 24, 96 placement candidates,
     # the Kalman estimate, the reset pool), on the paper's grid and on the preset's.
-    config = ppo.make_config("robust", pool_size=args.pool_size)
+    config = presets.make_config("robust", pool_size=args.pool_size)
     worlds["robust"] = train.make_env(config, train.make_env_config({}))
-    worlds["preset"] = train.make_env(config, train.make_env_config(ppo.preset_env("robust")))
+    worlds["preset"] = train.make_env(config, train.make_env_config(presets.preset_env("robust")))
     # The preset's world without its path cues, and with them unchecked: what the cues and
     # their step check cost, interleaved.
-    no_cues = ppo.preset_env(
+    no_cues = presets.preset_env(
         "robust",
         {
             "path_field_resolution_m": 0.0,
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
         },
     )
     worlds["preset_no_cues"] = train.make_env(config, train.make_env_config(no_cues))
-    unchecked = ppo.preset_env("robust", {"path_cues_check_moves": False})
+    unchecked = presets.preset_env("robust", {"path_cues_check_moves": False})
     worlds["preset_unchecked"] = train.make_env(config, train.make_env_config(unchecked))
     if args.ref:
         ref_env = load_ref_module(args.ref, "env", tmp.name).CorridorEnv(pool_size=args.pool_size)

@@ -200,9 +200,9 @@ def jaxrov_paper_timer(updates: int = 20):
     ``(time_call, note)``; ``time_call()`` runs ``updates`` updates and returns env-steps/s."""
     import jax
 
-    from jaxrov import devices, ppo
+    from jaxrov import devices, ppo, presets
 
-    cfg = ppo.make_config("paper", updates_per_chunk=updates)
+    cfg = presets.make_config("paper", updates_per_chunk=updates)
     n = min(devices.use_cpu_devices(devices.auto_cpu_devices(cfg)), len(jax.devices()))
     # Only now: importing the env imports gymnax, whose import runs a JAX computation and so
     # fixes the device count (it pinned this comparison to one device).

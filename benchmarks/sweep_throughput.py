@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 from jaxrov import devices as jdevices
-from jaxrov import ppo, sweep, train
+from jaxrov import presets, sweep, train
 
 GRID = {"lr": (3e-4, 1e-3, 2e-3, 3e-3), "ent_coef": (0.0, 0.003, 0.01, 0.03)}
 
@@ -63,7 +63,7 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--eval-layouts", type=int, default=100)
     args = p.parse_args(argv)
-    cfg = ppo.make_config(
+    cfg = presets.make_config(
         num_envs=args.num_envs, num_steps=16, total_steps=args.steps, updates_per_chunk=10,
         checkpoint_every=0, eval_layouts=args.eval_layouts, pool_size=4096,
     )  # fmt: skip

@@ -29,7 +29,8 @@ import jax
 import numpy as np
 
 from jaxrov import devices as jdevices
-from jaxrov import ppo, train
+from jaxrov import ppo, presets, train
+from jaxrov.cli import train as cli_train
 from jaxrov.task import CorridorConfig
 
 # jaxrov.env is not imported here: it imports gymnax, whose import runs a JAX computation and
@@ -38,7 +39,7 @@ from jaxrov.task import CorridorConfig
 
 def prepare(preset: str, updates: int, devices, shield=None, **overrides) -> dict:
     """Build, initialise and compile one trainer: what :func:`time_chunk` then calls."""
-    cfg = ppo.make_config(preset, updates_per_chunk=updates, **overrides)
+    cfg = presets.make_config(preset, updates_per_chunk=updates, **overrides)
     t0 = time.perf_counter()
     env, params = train.make_env(cfg, CorridorConfig(), shield)
     jax.block_until_ready(params.reset_pool.obs)
@@ -119,7 +120,7 @@ def main(argv=None):
     p.add_argument("--num-seeds", type=int, default=None)
     p.add_argument(
         "--cpu-devices",
-        type=train.parse_cpu_devices,
+        type=cli_train.parse_cpu_devices,
         default="auto",
         metavar="N|auto",
         help="XLA:CPU devices (auto: as python -m jaxrov.ppo)",
@@ -143,7 +144,7 @@ def main(argv=None):
     }
     want = {
         pr: (
-            jdevices.auto_cpu_devices(ppo.make_config(pr, **over))
+            jdevices.auto_cpu_devices(presets.make_config(pr, **over))
             if args.cpu_devices == "auto"
             else args.cpu_devices
         )

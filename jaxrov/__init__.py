@@ -3,7 +3,7 @@
 Importing the package is light: it imports neither JAX, gymnax nor Gymnasium (the vehicle
 side, :mod:`jaxrov.deploy`, runs with NumPy and pymavlink alone). It makes
 ``gymnax.make("jaxrov/Corridor-v0")`` and ``gymnasium.make("jaxrov/Corridor-v0")`` work (and
-the density variants, :data:`jaxrov._registration.ENV_IDS`): for a library already imported
+the density variants, :data:`jaxrov.registration.ENV_IDS`): for a library already imported
 the ids are registered now, otherwise a small import hook registers them right after that
 library's own import has run.
 """
@@ -11,7 +11,7 @@ library's own import has run.
 import importlib.abc
 import sys
 
-from jaxrov import _registration
+from jaxrov import registration
 
 
 class _RegisterAfterLoad(importlib.abc.Loader):
@@ -29,7 +29,7 @@ class _RegisterAfterLoad(importlib.abc.Loader):
         _ImportHook.pending.discard(self._name)
         if not _ImportHook.pending:
             sys.meta_path[:] = [f for f in sys.meta_path if not isinstance(f, _ImportHook)]
-        _registration.REGISTER[self._name]()
+        registration.REGISTER[self._name]()
 
 
 class _ImportHook(importlib.abc.MetaPathFinder):
@@ -55,7 +55,7 @@ class _ImportHook(importlib.abc.MetaPathFinder):
         return spec
 
 
-for _name, _register in _registration.REGISTER.items():
+for _name, _register in registration.REGISTER.items():
     if _name in sys.modules:
         _register()
     else:

@@ -70,6 +70,58 @@ class DeviceLayout:
         )
 
 
+def layout_errors(config, num_devices: int, split: bool = True) -> list[str]:
+    """What keeps ``config`` (a :class:`jaxrov.ppo.PPOConfig`) from being laid out on
+    ``num_devices`` devices: seeds per group of devices, an even split for parallel
+    "networks", and (with ``split``, once every other value is sane) environments and
+    minibatches per device. One message each; empty when it fits."""
+
+    def _is_int(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    errors = []
+    ms = config.member_shards
+    per_group = num_devices // ms if _is_int(ms) and ms > 0 else num_devices
+    if _is_int(ms) and ms > 0 and _is_int(config.num_seeds) and config.num_seeds % ms:
+        errors.append(
+            f"num_seeds {config.num_seeds} is not divisible by member_shards {ms} (each "
+            "group of devices runs the same number of seeds)"
+        )
+    elif _is_int(ms) and ms > 0 and num_devices % ms:
+        errors.append(
+            f"member_shards {ms} does not divide the {num_devices} device(s) (each "
+            "group of seeds gets the same number of devices)"
+        )
+    if config.parallel not in ("envs", "networks"):
+        errors.append(f"parallel must be 'envs' or 'networks', got {config.parallel!r}")
+    elif config.parallel == "networks" and per_group > 1 and per_group % 2:
+        errors.append(
+            f"parallel 'networks' needs an even number of devices (the actor on "
+            f"one half, the critic on the other), got {per_group}"
+            + (" per group of seeds" if per_group != num_devices else "")
+        )
+    if split and not errors:
+        _, shards = config.device_split(num_devices)
+        if config.num_envs % shards:
+            errors.append(
+                f"num_envs {config.num_envs} is not divisible by the {shards} "
+                "devices it is split across"
+                + (
+                    " (parallel 'networks' splits them within each half of the devices)"
+                    if shards != per_group
+                    else ""
+                )
+            )
+        elif (config.batch_size // shards) % config.num_minibatches:
+            errors.append(
+                f"the batch num_envs * num_steps = {config.num_envs} * {config.num_steps} = "
+                f"{config.batch_size}"
+                + (f" ({config.batch_size // shards} per device)" if shards > 1 else "")
+                + f" is not divisible by num_minibatches = {config.num_minibatches}"
+            )
+    return errors
+
+
 def shard_run(
     chunk: Callable, devices: Sequence, layout: DeviceLayout
 ) -> tuple[Callable, Callable]:

@@ -15,7 +15,7 @@ the reset. It batches with ``jax.vmap`` (params broadcast with ``in_axes=None``)
 (observation, kinematics, outcome, reward) are those of :mod:`jaxrov.task`, shared with
 the NumPy simulator and the deployment loop. ``import jaxrov`` registers the ids
 ``jaxrov/Corridor-v0`` (10 obstacles, the paper's) and ``jaxrov/Corridor-{5,15,20}-v0``
-with ``gymnax.make`` (see :mod:`jaxrov._registration`).
+with ``gymnax.make`` (see :mod:`jaxrov.registration`).
 
 Design choices, and why:
 

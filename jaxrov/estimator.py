@@ -282,12 +282,95 @@ def estimate(state: EstimatorState, params: EstimatorParams):
     return state.pos_ned, state.heading_rad, pos_std.astype(np.float32), xp.sqrt(state.p_h)
 
 
+# -- The JSON codec: a policy file's meta and a mission's block name the filter by its fields.
+
+#: The policy-meta key: ``meta["estimator"] = {EstimatorParams field: number (or null)}``.
+META_KEY = "estimator"
+
+#: Hard bounds ``(lo, hi)`` of every parameter on the vehicle (wherever it comes from).
+#: ``None`` upper bound for a gate: ``null`` / inf means "no gate" (every fresh fix used).
+PARAM_BOUNDS = {
+    "fix_std_m": (0.0, 5.0),
+    "fix_std_min_m": (0.0, 5.0),
+    "fix_std_max_m": (0.0, 10.0),
+    "adapt_rate": (0.0, 1.0),
+    "bias_std_m": (0.0, 3.0),
+    "step_std_m": (0.0, 2.0),
+    "step_std_frac": (0.0, 1.0),
+    "drift_std_mps": (0.0, 1.0),
+    "drift_walk_mps": (0.0, 0.5),
+    "heading_fix_std_rad": (0.0, 0.5),
+    "heading_step_std_rad": (0.0, 0.5),
+    "gate_chi2": (1.0, None),
+    "heading_gate_chi2": (1.0, None),
+    "max_rejects": (1, 20),
+}
+
+
+def params_from_dict(d, where: str) -> EstimatorParams:
+    """Validated :class:`EstimatorParams` from a JSON object of its fields
+    (others refused). Raises ValueError naming ``where`` and the field."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where} must be a JSON object of estimator parameters, got {d!r:.80}")
+    unknown = sorted(set(d) - set(PARAM_BOUNDS))
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown estimator parameter(s) {unknown}; known: {sorted(PARAM_BOUNDS)}"
+        )
+    out = {}
+    for k, v in d.items():
+        lo, hi = PARAM_BOUNDS[k]
+        if v is None and hi is None:
+            out[k] = math.inf  # no gate
+            continue
+        ok = not isinstance(v, bool) and isinstance(v, (int, float))
+        try:
+            ok = ok and math.isfinite(v)
+        except OverflowError:
+            ok = False
+        if not ok:
+            raise ValueError(f"{where}.{k} must be a finite number, got {v!r:.80}")
+        if k == "max_rejects" and v != int(v):
+            raise ValueError(f"{where}.{k} must be a whole number, got {v!r}")
+        if v < lo or (hi is not None and v > hi):
+            raise ValueError(
+                f"{where}.{k} must lie in [{lo}, {'inf' if hi is None else hi}], got {v!r}"
+            )
+        out[k] = v
+    try:
+        return make_params(**out)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from e
+
+
+def params_to_dict(params: EstimatorParams) -> dict:
+    """The JSON form of :data:`META_KEY` (inf gates as ``None``)."""
+    out = {}
+    for k, v in params._asdict().items():
+        v = float(v) if k != "max_rejects" else int(v)
+        out[k] = None if isinstance(v, float) and math.isinf(v) else v
+    return out
+
+
+def from_policy_meta(policy_meta: dict | None) -> EstimatorParams | None:
+    """The filter a policy file records (meta :data:`META_KEY`: the one it was trained to
+    observe through), validated; None when it records none. Raises ValueError naming the
+    field for a bad value."""
+    meta = (policy_meta or {}).get(META_KEY)
+    return None if meta is None else params_from_dict(meta, f"policy meta '{META_KEY}'")
+
+
 __all__ = [
+    "META_KEY",
+    "PARAM_BOUNDS",
     "EstimatorParams",
     "EstimatorState",
     "estimate",
+    "from_policy_meta",
     "init",
     "make_params",
+    "params_from_dict",
+    "params_to_dict",
     "passthrough_params",
     "predict",
     "update",

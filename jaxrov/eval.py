@@ -45,7 +45,6 @@ import functools
 import itertools
 import json
 import math
-import sys
 import time
 from collections.abc import Sequence
 
@@ -56,7 +55,6 @@ import numpy as np
 from jaxrov import disturbance as D
 from jaxrov import dwa, oracle, planner, rollout, shield, task
 from jaxrov import estimator as E
-from jaxrov.deploy import estimate as estimate_mod
 from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
 from jaxrov.task import CorridorConfig
 
@@ -849,7 +847,7 @@ def sweep_estimator(estimator: str, policy=None) -> tuple[E.EstimatorParams | No
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     if estimator == "passthrough":
         return None, "passthrough"
-    recorded = estimate_mod.from_policy_meta(getattr(policy, "meta", None))
+    recorded = E.from_policy_meta(getattr(policy, "meta", None))
     if recorded is not None:
         return recorded, "policy"
     return E.EstimatorParams(), "defaults"
@@ -971,7 +969,7 @@ def evaluate_sweep(
         "seed": int(seed),
         "estimator": estimator,
         "estimator_source": est_source,
-        "estimator_params": None if est is None else estimate_mod.params_to_dict(est),
+        "estimator_params": None if est is None else E.params_to_dict(est),
         "obstacles": obstacles,
         "sweeps": {name: list(v) for name, v in sweeps},
         "base_disturbance": D.as_dict(base),
@@ -1189,7 +1187,7 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # python -m jaxrov.eval: the evaluation CLI (jaxrov.figures)
-    from jaxrov import figures
+if __name__ == "__main__":  # python -m jaxrov.eval: the evaluation command, jaxrov.cli.eval
+    import runpy
 
-    figures.eval_main(sys.argv[1:])
+    runpy.run_module("jaxrov.cli.eval", run_name="__main__", alter_sys=True)

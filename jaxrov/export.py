@@ -12,7 +12,7 @@ observation the policy was trained on and to check it matches a mission:
   (:meth:`jaxrov.shield.ShieldConfig.as_dict`) the policy was trained with, which
   :meth:`NumpyPolicy.shielded_act` applies; ``estimator`` (optional): the state
   estimator's parameters the policy was trained to observe through
-  (:func:`jaxrov.deploy.estimate.params_to_dict`; the vehicle runs the same filter with
+  (:func:`jaxrov.estimator.params_to_dict`; the vehicle runs the same filter with
   them, ``deploy.run --estimator auto``), and ``disturbance`` (optional): the randomised
   world it was trained over (:func:`jaxrov.disturbance.as_dict`, a record for the reader).
 * ``obs_mean``, ``obs_var`` ``(D,)`` float32 and ``obs_clip``: running observation
@@ -31,10 +31,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from jaxrov import shield as shield_mod
+from jaxrov.obsnorm import OBS_NORM_EPS
 from jaxrov.task import CorridorConfig
 
 FORMAT_VERSION = 1
-OBS_NORM_EPS = 1e-8
 
 
 class PolicyFileError(ValueError):
@@ -93,11 +93,11 @@ def save_policy(
     if shield is not None:
         meta["shield"] = shield_mod.ShieldConfig.from_dict(shield).as_dict()
     if estimator is not None:
-        from jaxrov.deploy import estimate as estimate_mod
+        from jaxrov import estimator as estimator_mod
 
         # Refuse what the vehicle would refuse, now rather than at the quay.
-        estimate_mod.params_from_dict(estimator, "estimator")
-        meta[estimate_mod.META_KEY] = dict(estimator)
+        estimator_mod.params_from_dict(estimator, "estimator")
+        meta[estimator_mod.META_KEY] = dict(estimator)
     if disturbance is not None:
         if not isinstance(disturbance, dict):
             raise ValueError(f"disturbance must be a JSON object, got {disturbance!r:.80}")

@@ -33,7 +33,7 @@ _CONSTANTS_F32: dict = {}  # the float32 ones again, by value (one lookup, no tu
 _FLOAT32 = np.dtype(np.float32)
 
 
-def _c(value, like):
+def const_like(value, like):
     """The Python float ``value`` as a read-only 0-d array of ``like``'s float dtype: the
     operand NumPy (and JAX) would convert it to in an operation with ``like``, made once.
     A NumPy ufunc on a small array takes about twice as long with a Python float operand as
@@ -378,10 +378,10 @@ def rotated_unit_vectors(heading_rad, offsets_rad):
     batch pays one ``cos``/``sin`` per vehicle instead of one per ray.
     """
     xp = kernel_namespace(heading_rad, offsets_rad)
-    return _rotated(xp, heading_rad, offsets_rad)
+    return rotated_directions(xp, heading_rad, offsets_rad)
 
 
-def _rotated(xp, heading_rad, offsets_rad):
+def rotated_directions(xp, heading_rad, offsets_rad):
     """:func:`rotated_unit_vectors`: the offsets' rows turned by the heading, three
     operations on the ``(..., K, 2)`` directions (the kernels below take them whole)."""
     ch, sh = xp.cos(heading_rad), xp.sin(heading_rad)
@@ -415,14 +415,14 @@ def _dot2(xp, u, w):
     return u[..., :, 0:1] * w[..., 0:1, :] + u[..., :, 1:2] * w[..., 1:2, :]
 
 
-def _col(xp, a):
+def as_column(xp, a):
     """``a`` ``(...)`` as ``(..., 1)``, to broadcast against ``(..., K)``; a 0-d ``a`` (one
     vehicle) as a 0-d array, which NumPy combines with an array about twice as fast as a
     1-element array or a NumPy scalar."""
     return xp.asarray(a) if getattr(a, "ndim", 0) == 0 else a[..., None]
 
 
-def _xy(points):
+def xy_components(points):
     """The components ``points[..., 0], points[..., 1]`` of points ``(..., 2)``; of one point
     ``(2,)``, its two elements as scalars (the same values: NumPy arithmetic on its scalars is
     about twice as fast as on the 0-d arrays ``[..., 0]`` gives)."""
@@ -462,7 +462,7 @@ def _ray_circle_hit_u(xp, origin, u, centres, radii):
     b = _dot2(xp, u, w)  # (..., R, N): w . u
     c = wx * wx + wy * wy - radii * radii  # (..., N): |w|^2 - r^2
     disc = b * b - _row(c)
-    zero = _c(0.0, disc)
+    zero = const_like(0.0, disc)
     # Roots t^2 + 2 b t + c = 0 (the clamp keeps a missed circle's finite). A circle is met
     # ahead when its far root is >= 0, at its near root, or at 0 when the origin is inside
     # or on it (near root <= 0 <= far root): one clamp, no separate inside test.
@@ -489,10 +489,10 @@ def segment_circle_hit(start, end, centres, radii):
     ``(...)`` bool.
     """
     xp = kernel_namespace(start, end, centres, radii)
-    return _segment_circle_hit_xy(xp, *_xy(start), *_xy(end), centres, radii)
+    return segment_circle_hit_xy(xp, *xy_components(start), *xy_components(end), centres, radii)
 
 
-def _segment_circle_hit_xy(xp, sx, sy, ex, ey, centres, radii):
+def segment_circle_hit_xy(xp, sx, sy, ex, ey, centres, radii):
     """:func:`segment_circle_hit` from the end points' components ``(...)``."""
     ox, oy = _segment_offsets_xy(xp, sx, sy, ex, ey, centres)
     return xp.any(ox * ox + oy * oy <= radii * radii, axis=-1)
@@ -502,12 +502,12 @@ def _segment_offsets_xy(xp, sx, sy, ex, ey, centres):
     """From each centre's closest point on the segment ``(sx, sy) -> (ex, ey)`` (components
     ``(...)``) to the centre: ``(ox, oy)`` ``(..., N)``; a zero-length segment is its point."""
     dx, dy = ex - sx, ey - sy
-    len2 = _col(xp, xp.maximum(dx * dx + dy * dy, _c(1e-12, dx)))
-    dx, dy = _col(xp, dx), _col(xp, dy)
-    wx = centres[..., 0] - _col(xp, sx)  # (..., N): from the start to each centre
-    wy = centres[..., 1] - _col(xp, sy)
+    len2 = as_column(xp, xp.maximum(dx * dx + dy * dy, const_like(1e-12, dx)))
+    dx, dy = as_column(xp, dx), as_column(xp, dy)
+    wx = centres[..., 0] - as_column(xp, sx)  # (..., N): from the start to each centre
+    wy = centres[..., 1] - as_column(xp, sy)
     # Parameter of the closest point along the segment, clamped to its ends.
-    s = xp.clip((wx * dx + wy * dy) / len2, _c(0.0, wx), _c(1.0, wx))
+    s = xp.clip((wx * dx + wy * dy) / len2, const_like(0.0, wx), const_like(1.0, wx))
     return wx - s * dx, wy - s * dy
 
 
@@ -591,7 +591,7 @@ def _halfplanes(xp, vertices):
 def _side_distances(xp, px, py, normals, off):
     """``d_i = n_i . a_i - n_i . p`` ``(..., V)`` of the sides :func:`_halfplanes` gives: how
     far the point ``px, py`` ``(...)`` lies inside each side; all ``>= 0`` inside."""
-    return off - (_col(xp, px) * normals[0] + _col(xp, py) * normals[1])
+    return off - (as_column(xp, px) * normals[0] + as_column(xp, py) * normals[1])
 
 
 #: How far outside a side (metres) a point still counts as on it (rounding, not slack).
@@ -602,7 +602,7 @@ def _inside_from_distances(xp, d):
     """Inside the polygon, from :func:`_side_distances` ``(..., V)``: inside every side, up to
     rounding (the nearest side decides; for NumPy a count of the sides passed is cheaper than
     their minimum)."""
-    return xp.all(d >= _c(-_INSIDE_TOLERANCE_M, d), axis=-1)
+    return xp.all(d >= const_like(-_INSIDE_TOLERANCE_M, d), axis=-1)
 
 
 def ray_convex_exit_distance(origin, direction, vertices):
@@ -619,23 +619,23 @@ def ray_convex_exit_distance(origin, direction, vertices):
     ``(V, 2)`` a convex polygon (NumPy constant, either orientation). Returns ``(..., R)``.
     """
     xp = kernel_namespace(origin, direction)
-    return _ray_convex_exit_u(xp, origin, direction, vertices)
+    return ray_convex_exit_u(xp, origin, direction, vertices)
 
 
-def _ray_convex_exit_u(xp, origin, u, vertices, inside=None):
+def ray_convex_exit_u(xp, origin, u, vertices, inside=None):
     """:func:`ray_convex_exit_distance` with its arguments as they are (directions ``u``
     ``(..., R, 2)``). ``inside`` ``(...)``: what :func:`point_in_convex_polygon` says of the
     origin, when the caller has it already (the outcome check of the step that led there);
     ``None`` computes it."""
     normals, off = _halfplanes(xp, vertices)
-    d_side = _side_distances(xp, *_xy(origin), normals, off)  # (..., V), >= 0 inside
+    d_side = _side_distances(xp, *xy_components(origin), normals, off)  # (..., V), >= 0 inside
     toward = _dot2(xp, u, normals)  # (..., R, V): n_i . u
     # Inside as the outcome check decides it (point_in_convex_polygon: the same distances
     # and tolerance), so a point on a side within rounding does not read as outside here
     # while the episode goes on. There d_i may be a hair below 0: that side's rays read 0.
-    zero = _c(0.0, d_side)
+    zero = const_like(0.0, d_side)
     d = xp.maximum(d_side, zero)
-    eps = _c(1e-12, toward)
+    eps = const_like(1e-12, toward)
     moving_out = toward > eps
     # Only the sides ahead count (the masked minimum): the others may divide by anything
     # positive (no division by 0 or a negative, no warning), so a maximum, not a select.
@@ -645,7 +645,7 @@ def _ray_convex_exit_u(xp, origin, u, vertices, inside=None):
         return exit_t
     if inside is None:
         inside = _inside_from_distances(xp, d_side)
-    return xp.where(_col(xp, inside), exit_t, zero)
+    return xp.where(as_column(xp, inside), exit_t, zero)
 
 
 def signed_area(vertices):
@@ -668,10 +668,10 @@ def point_in_convex_polygon(points, vertices):
     Works for either corner orientation. Returns ``(...)`` bool.
     """
     xp = kernel_namespace(points, vertices)
-    return _inside_convex_xy(xp, *_xy(points), vertices)
+    return inside_convex_xy(xp, *xy_components(points), vertices)
 
 
-def _inside_convex_xy(xp, px, py, vertices):
+def inside_convex_xy(xp, px, py, vertices):
     """:func:`point_in_convex_polygon` on components ``px, py`` ``(...)``: inside every
     side, up to rounding."""
     return _inside_from_distances(xp, _side_distances(xp, px, py, *_halfplanes(xp, vertices)))
@@ -725,7 +725,7 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
         (s_in, s_out, ei_x, ei_y, len_in, eo_x, eo_y, len_out, ai_x, ai_y, ao_x, ao_y) = (
             _cached_constant("progress_sides", _progress_sides, entry_a, entry_b, exit_a, exit_b)
         )
-        px, py = _xy(points)
+        px, py = xy_components(points)
         # _cross(e, points - a) / |e|, componentwise (the same float operations)
         d_in = s_in * ((ei_x * (py - ai_y) - ei_y * (px - ai_x)) / len_in)
         d_out = s_out * ((eo_x * (py - ao_y) - eo_y * (px - ao_x)) / len_out)
@@ -733,16 +733,22 @@ def corridor_progress(points, entry_a, entry_b, exit_a, exit_b):
         inward_in, inward_out = _inward_signs(entry_a, entry_b, exit_a, exit_b)
         d_in = inward_in * line_distance(points, entry_a, entry_b)
         d_out = inward_out * line_distance(points, exit_a, exit_b)
-    return xp.clip(d_in / xp.maximum(d_in + d_out, _c(1e-12, d_in)), _c(0.0, d_in), _c(1.0, d_in))
+    return xp.clip(
+        d_in / xp.maximum(d_in + d_out, const_like(1e-12, d_in)),
+        const_like(0.0, d_in),
+        const_like(1.0, d_in),
+    )
 
 
 def segments_intersect(p0, p1, a, b):
     """Whether segments ``p0 -> p1`` (``(..., 2)``) and ``a -> b`` (``(2,)``) intersect."""
     xp = kernel_namespace(p0, p1, a, b)
-    return _segments_intersect_xy(xp, *_xy(p0), *_xy(p1), *_xy(a), *_xy(b))
+    return segments_intersect_xy(
+        xp, *xy_components(p0), *xy_components(p1), *xy_components(a), *xy_components(b)
+    )
 
 
-def _segments_intersect_xy(xp, p0x, p0y, p1x, p1y, ax, ay, bx, by):
+def segments_intersect_xy(xp, p0x, p0y, p1x, p1y, ax, ay, bx, by):
     """:func:`segments_intersect` from the end points' components ``(...)``."""
     # Componentwise: d = p1 - p0, e = b - a, ap = a - p0 and their cross products.
     dx, dy = p1x - p0x, p1y - p0y
@@ -751,7 +757,7 @@ def _segments_intersect_xy(xp, p0x, p0y, p1x, p1y, ax, ay, bx, by):
     # Not parallel (built-in abs and no inversion: on one segment's scalars a NumPy ufunc
     # costs several times the comparison).
     crossing = abs(denom) >= 1e-12
-    safe = xp.where(crossing, denom, _c(1.0, denom))
+    safe = xp.where(crossing, denom, const_like(1.0, denom))
     apx, apy = ax - p0x, ay - p0y
     t = (apx * ey - apy * ex) / safe
     s = (apx * dy - apy * dx) / safe
@@ -778,11 +784,11 @@ def occupancy_grid(position, heading_rad, centres, radii, directions_rad, distan
       ``(..., J, K)`` (or ``(..., S, J, K)``) in {0, 1}, the dtype of ``position``.
     """
     xp = kernel_namespace(position, heading_rad, centres, directions_rad, distances_m)
-    u = _rotated(xp, heading_rad, directions_rad)
-    return _occupancy_grid_u(xp, position, u, centres, radii, distances_m)
+    u = rotated_directions(xp, heading_rad, directions_rad)
+    return occupancy_grid_u(xp, position, u, centres, radii, distances_m)
 
 
-def _occupancy_grid_u(xp, position, u, centres, radii, distances_m):
+def occupancy_grid_u(xp, position, u, centres, radii, distances_m):
     """:func:`occupancy_grid` along given unit vectors ``u`` ``(..., K, 2)``."""
     t = _ray_circle_hit_u(xp, position, u, centres, radii)
     t = xp.reshape(t, t.shape[:-1] + (1,) * distances_m.ndim + t.shape[-1:])
@@ -867,7 +873,7 @@ def segment_circle_clearance(start, end, centres, radii):
     Returns ``(...)``; ``inf`` when there are no circles. A zero-length segment is a point.
     """
     xp = kernel_namespace(start, end, centres, radii)
-    ox, oy = _segment_offsets_xy(xp, *_xy(start), *_xy(end), centres)
+    ox, oy = _segment_offsets_xy(xp, *xy_components(start), *xy_components(end), centres)
     return xp.min(xp.sqrt(ox * ox + oy * oy) - radii, axis=-1, initial=NO_HIT)
 
 

@@ -59,7 +59,7 @@ except ImportError as exc:  # pragma: no cover - depends on the install
         "`pip install 'jaxrov[gym]'` (or `pip install gymnasium`)"
     ) from None
 
-from jaxrov import _registration, task
+from jaxrov import registration, task
 from jaxrov.numpy_env import NumpyCorridorEnv, seeded_layout
 from jaxrov.task import CorridorConfig
 
@@ -205,7 +205,7 @@ class CorridorGymEnv(gymnasium.Env):
             legend=None,
             title=f"step {self.sim.step_count}, return {self.sim.episode_return:+.2f}",
         )
-        render._heading_arrow(ax, self.sim.pos_ned, float(self.sim.heading_rad), "ned")
+        render.heading_arrow(ax, self.sim.pos_ned, float(self.sim.heading_rad), "ned")
         fig.canvas.draw()
         return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
@@ -357,9 +357,9 @@ class CorridorVectorEnv(gymnasium.vector.VectorEnv):
 
 def register_envs() -> None:
     """Register ``jaxrov/Corridor-v0`` and the density variants with Gymnasium
-    (idempotent; :func:`jaxrov._registration.register_gymnasium`). The single env is
+    (idempotent; :func:`jaxrov.registration.register_gymnasium`). The single env is
     :class:`CorridorGymEnv`, the vector entry point :class:`CorridorVectorEnv`."""
-    _registration.register_gymnasium()
+    registration.register_gymnasium()
 
 
 register_envs()

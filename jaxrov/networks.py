@@ -5,6 +5,8 @@
 * :func:`stack_networks` / :func:`unstack_networks` / :func:`stacked_forward`: the actor
   and the critic as one network with a leading axis of 2, so that one program takes both
   gradient steps (vmapped on one device, or one network per device group).
+* :class:`ObsStats`: running mean and variance of the raw observations, which normalise the
+  networks' input (kept in the train state, exported with the weights).
 * :func:`actor_layers`: the actor's weights as NumPy pairs (what :mod:`jaxrov.export`
   writes); :class:`ActorLogits`: a hashable greedy-logits function for evaluation.
 """
@@ -17,6 +19,38 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
+from flax import struct
+
+from jaxrov.obsnorm import OBS_NORM_EPS
+
+
+@struct.dataclass
+class ObsStats:
+    """Running mean/variance of raw observations ``(D,)``; ``count`` transitions seen."""
+
+    mean: jax.Array
+    var: jax.Array
+    count: jax.Array
+
+    @classmethod
+    def create(cls, size: int) -> ObsStats:
+        # count 1e-4 as gym's RunningMeanStd: the first batch sets the statistics.
+        return cls(jnp.zeros(size, jnp.float32), jnp.ones(size, jnp.float32), jnp.float32(1e-4))
+
+    def normalise(self, obs, clip: float):
+        return jnp.clip((obs - self.mean) / jnp.sqrt(self.var + OBS_NORM_EPS), -clip, clip)
+
+    def merge(self, batch_mean, batch_var, batch_count) -> ObsStats:
+        """Chan et al.'s parallel update of (mean, var, count) with a batch's moments."""
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        mean = self.mean + delta * batch_count / total
+        m2 = (
+            self.var * self.count
+            + batch_var * batch_count
+            + delta**2 * self.count * batch_count / total
+        )
+        return ObsStats(mean, m2 / total, total)
 
 
 class MLP(nn.Module):

@@ -1,56 +1,39 @@
 """PPO in pure JAX, PureJaxRL style: the algorithm only, for any gymnax-style environment.
 
-Read top to bottom:
+Read top to bottom: 1. :class:`PPOConfig`, every hyperparameter, validated before anything
+compiles; 2. the :class:`TrainState` (its hyperparameters traced, :mod:`jaxrov.hparams`), GAE;
+3. :func:`compute_ppo_loss`, one network's loss on a minibatch (Brax-style, top level);
+4. :func:`make_train` ``(config, env, env_params)`` -> :class:`Trainer`, whose pure ``update``
+does one iteration (a rollout of ``num_steps x num_envs`` transitions, GAE, ``update_epochs x
+num_minibatches`` gradient steps under ``lax.scan``) and whose ``run_chunk`` scans several
+updates in one jitted call, returning per-update scalars.
 
-1. :class:`PPOConfig` and :data:`PRESETS`: every hyperparameter, validated before anything
-   compiles. ``paper`` is the paper's RLlib table; ``default`` is tuned for fast learning
-   with 2048 environments on a CPU.
-2. Networks (:class:`MLP`), running observation statistics (:class:`ObsStats`), the traced
-   hyperparameters (:class:`HParams`) and the :class:`TrainState` (networks, optimiser,
-   statistics, environments, key, KL coefficient, hyperparameters).
-3. :func:`compute_ppo_loss`: one network's loss on a minibatch (Brax-style, top level).
-4. :func:`make_train` ``(config, env, env_params)`` -> :class:`Trainer` whose pure
-   ``update`` does one PPO iteration: a rollout of ``num_steps x num_envs`` transitions,
-   GAE, then ``update_epochs x num_minibatches`` gradient steps under ``lax.scan``;
-   ``run_chunk`` scans several updates in one jitted call and returns per-update scalars.
+Nothing here knows the corridor: the environment gives its spaces, and the outcome rates it
+wants logged as ``env.outcome_metrics`` (metric name -> ``info["outcome"]`` code). The
+networks and the observation statistics are :mod:`jaxrov.networks`, the masked categorical
+:mod:`jaxrov.distributions`, the device mesh :mod:`jaxrov.devices`; the run around it
+(presets, progress, checkpoints, export) is :mod:`jaxrov.train`.
 
-The run around it (progress, checkpoints, metrics files, curves, export, CLI) is
-:mod:`jaxrov.train`; the device mesh and its collectives are :mod:`jaxrov.devices`; greedy
-evaluation on held-out layouts is :mod:`jaxrov.rollout`. Nothing here knows the corridor:
-the environment gives its spaces, and the outcome rates it wants logged as
-``env.outcome_metrics`` (metric name -> ``info["outcome"]`` code).
+Beyond PureJaxRL:
 
-What it does beyond PureJaxRL:
-
-* **Truncation bootstrap.** A time-limit truncation is not a terminal state. For a
-  transition with ``truncated`` the reward becomes ``r + gamma * V(final_observation)``
-  (``info["final_observation"]``, the observation reached before the auto-reset) and the
-  GAE trace is still cut there, since the next observation belongs to a new episode.
+* **Truncation bootstrap.** A time-limit truncation is not terminal: its reward becomes
+  ``r + gamma * V(info["final_observation"])`` and the GAE trace is still cut there.
 * **Observation normalisation in the train state** (parallel mean/variance merge of every
-  rollout batch), exported with the weights. A rollout and the epochs that learn from it
-  use the same statistics (the normalised observations are stored), so the first
-  minibatch's probability ratio is exactly 1; statistics are merged after the update.
-* **Adaptive KL coefficient** (RLlib): ``kl_coeff`` x1.5 when the update's mean KL exceeds
-  ``2 kl_target``, x0.5 when it falls under ``kl_target / 2``.
+  rollout batch, exported with the weights). A rollout and the epochs that learn from it use
+  the same statistics, so the first minibatch's probability ratio is exactly 1.
+* **Adaptive KL coefficient** (RLlib): x1.5 above ``2 kl_target``, x0.5 under half of it.
 * **Metrics reduced inside the scan**: one row of scalars per update, never per step.
-* **Several devices** (:mod:`jaxrov.devices`): ``parallel="envs"`` splits the environments
-  and averages gradients (the update equals the one-device update on the whole batch);
-  ``parallel="networks"`` (the paper preset) steps the actor and the critic at once on two
-  halves of the devices, which makes two CPU cores useful for 450 small sequential steps.
-* **Several seeds** (``num_seeds``): independent runs ``vmap``-ed in one program; with
-  ``member_shards`` M they are split across M groups of the devices (``num_seeds / M``
-  each), e.g. one group per process of a multi-process run.
-* **Hyperparameters as values** (as rejax does): :data:`HPARAM_FIELDS` (learning rate, clip,
-  coefficients, gamma, lambda, gradient-norm bound) are leaves of the train state, not
-  constants of the program, so ``init(key, HParams.create(config, points))`` trains a grid
-  of G points x ``num_seeds`` seeds in one compiled program (:mod:`jaxrov.sweep`).
-* **Invalid-action masking** (MaskablePPO, Huang & Ontanon 2020), only when the env has an
-  ``action_mask(state, params) -> (A,) bool`` method (e.g. a safety shield,
-  :class:`jaxrov.env.ShieldedCorridorEnv`): actions are sampled from the masked
-  categorical, the mask of each state is stored with the transition, and log-probabilities,
-  entropy and KL of old and new policy are taken over the allowed actions only
-  (:func:`masked_policy_terms`). The observation is unchanged; without the method nothing
-  of it is traced, so unmasked runs are bit-exact as before.
+* **Several devices**: ``parallel="envs"`` splits the environments and averages gradients
+  (equal to the one-device update on the whole batch); ``parallel="networks"`` steps the
+  actor and the critic at once on two halves of the devices.
+* **Several seeds and hyperparameters as values** (as rejax): ``num_seeds`` runs are
+  ``vmap``-ed in one program (``member_shards`` groups of devices share them), and
+  :data:`HPARAM_FIELDS` are leaves of the train state, so ``init(key, HParams.create(config,
+  points))`` trains a grid of points x seeds in one compiled program (:mod:`jaxrov.sweep`).
+* **Invalid-action masking** (MaskablePPO), only when the env has an ``action_mask(state,
+  params) -> (A,) bool`` method: actions come from the masked categorical, the mask is stored
+  with the transition, and log-probabilities, entropy and KL are over the allowed actions.
+  Without the method nothing of it is traced, so unmasked runs are bit-exact as before.
 """
 
 from __future__ import annotations
@@ -66,10 +49,12 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from jaxrov import export, task
-from jaxrov.devices import DeviceLayout, shard_run
+from jaxrov import distributions
+from jaxrov.devices import DeviceLayout, layout_errors, shard_run
+from jaxrov.hparams import HParams
 from jaxrov.networks import (
     MLP,
+    ObsStats,
     make_networks,
     stack_networks,
     stacked_forward,
@@ -82,8 +67,7 @@ from jaxrov.networks import (
 
 
 _POSITIVE_INTS = ("num_envs", "num_steps", "total_steps", "update_epochs", "num_minibatches")
-_POSITIVE_INTS += ("num_seeds", "member_shards", "updates_per_chunk", "keep_checkpoints")
-_POSITIVE_INTS += ("eval_layouts",)
+_POSITIVE_INTS += ("num_seeds", "member_shards", "updates_per_chunk")
 
 
 def _is_int(v) -> bool:
@@ -135,14 +119,6 @@ class PPOConfig:
     # devices; each group splits its environments (or networks) within itself
     member_shards: int = 1
     updates_per_chunk: int = 10  # updates scanned in one jitted call (at most the run)
-    checkpoint_every: int = 5  # chunks between checkpoints (0: only at the end)
-    keep_checkpoints: int = 3
-    pool_size: int = 16384  # auto-reset pool of pre-sampled layouts (see jaxrov.env)
-    eval_layouts: int = 1000
-    eval_seed: int = 10_000  # held-out layouts: EVAL_STREAM, and distinct from `seed`
-    # the training world: "none" (the config's world) | "robust" (issue 12: the randomised
-    # harbour of disturbance.training_params() with the Kalman estimate; see train.py)
-    disturbance: str = "none"
 
     @property
     def batch_size(self) -> int:
@@ -175,11 +151,16 @@ class PPOConfig:
 
     def validate(self, num_devices: int = 1) -> PPOConfig:
         """Raise ``ValueError`` listing every bad value; cheap, runs before any compilation."""
+        errors = self.errors(num_devices)
+        if errors:
+            raise ValueError("invalid PPO configuration: " + "; ".join(errors))
+        return self
+
+    def errors(self, num_devices: int = 1) -> list[str]:
+        """Every bad value, one message each (empty: valid); a subclass adds its own."""
         errors = []
         checks = (  # (fields, test, what they must be)
             (_POSITIVE_INTS, lambda v: _is_int(v) and v > 0, "be a positive integer"),
-            (("checkpoint_every", "pool_size"), lambda v: _is_int(v) and v >= 0,
-             "be a non-negative integer"),
             (("lr", "adam_eps", "clip_eps", "vf_clip", "obs_clip"),
              lambda v: _is_finite(v) and v > 0, "be a finite number > 0"),
             (("vf_coef", "ent_coef", "kl_target", "kl_coeff", "max_grad_norm"),
@@ -194,220 +175,12 @@ class PPOConfig:
         hs = self.hidden_sizes
         if not hs or not all(isinstance(h, int) and h > 0 for h in hs):
             errors.append(f"hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
-        ms = self.member_shards
-        per_group = num_devices // ms if _is_int(ms) and ms > 0 else num_devices
-        if _is_int(ms) and ms > 0 and _is_int(self.num_seeds) and self.num_seeds % ms:
-            errors.append(
-                f"num_seeds {self.num_seeds} is not divisible by member_shards {ms} (each "
-                "group of devices runs the same number of seeds)"
-            )
-        elif _is_int(ms) and ms > 0 and num_devices % ms:
-            errors.append(
-                f"member_shards {ms} does not divide the {num_devices} device(s) (each "
-                "group of seeds gets the same number of devices)"
-            )
-        if self.disturbance not in ("none", "robust"):
-            errors.append(f"disturbance must be 'none' or 'robust', got {self.disturbance!r}")
-        if self.parallel not in ("envs", "networks"):
-            errors.append(f"parallel must be 'envs' or 'networks', got {self.parallel!r}")
-        elif self.parallel == "networks" and per_group > 1 and per_group % 2:
-            errors.append(
-                f"parallel 'networks' needs an even number of devices (the actor on "
-                f"one half, the critic on the other), got {per_group}"
-                + (" per group of seeds" if per_group != num_devices else "")
-            )
-        if not errors:
-            _, shards = self.device_split(num_devices)
-            if self.num_envs % shards:
-                errors.append(
-                    f"num_envs {self.num_envs} is not divisible by the {shards} "
-                    "devices it is split across"
-                    + (
-                        " (parallel 'networks' splits them within each half of the devices)"
-                        if shards != per_group
-                        else ""
-                    )
-                )
-            elif (self.batch_size // shards) % self.num_minibatches:
-                errors.append(
-                    f"the batch num_envs * num_steps = {self.num_envs} * {self.num_steps} = "
-                    f"{self.batch_size}"
-                    + (f" ({self.batch_size // shards} per device)" if shards > 1 else "")
-                    + f" is not divisible by num_minibatches = {self.num_minibatches}"
-                )
-        if errors:
-            raise ValueError("invalid PPO configuration: " + "; ".join(errors))
-        return self
-
-
-#: Named starting points; CLI flags override them field by field.
-PRESETS: dict[str, dict[str, Any]] = {
-    # Tuned for 2048 environments on a 2-core CPU (see the README's training section).
-    "default": {},
-    # The paper's RLlib table. RLlib collects `rollout_fragment_length` 30 steps per
-    # environment until `train_batch_size` 1950 steps: 1950 / 30 = 65 environments x 30
-    # steps. Its SGD minibatch of 128 does not divide 1950 (RLlib runs 15 of 128 plus one
-    # of 30); we run 15 minibatches of 130. RLlib's vf_clip_param clips the squared value
-    # error itself (vf_clip_mode "loss"); lr is constant; no gradient clipping (RLlib's
-    # grad_clip=None); advantages are standardised (per minibatch here).
-    "paper": {
-        **dict(num_envs=65, num_steps=30, num_minibatches=15, update_epochs=30),
-        **dict(lr=2.5e-4, anneal_lr=False, max_grad_norm=0.0, gamma=0.95, gae_lambda=1.0),
-        **dict(clip_eps=0.3, kl_target=0.01, kl_coeff=0.2, ent_coef=0.0, vf_coef=1.0),
-        **dict(vf_clip=10.0, vf_clip_mode="loss", total_steps=7020 * 1950, updates_per_chunk=20),
-        # 450 sequential gradient steps on 130 samples per update: split the two networks
-        # over two devices (two CPU cores) rather than the 65 environments, which don't split.
-        "parallel": "networks",
-    },
-    # Issue 12: one policy over the randomised harbour (disturbance.training_params(): the
-    # ranges of robust_params(), 8-24 obstacles, 30 % of the episodes calm; reasons in the
-    # README's "Robustness" section), observing the Kalman estimate. More steps than the
-    # default: the distribution is wider (8-24 obstacles, noisy fixes). 20 M rather than
-    # 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (README); 4-12 min here.
-    "robust": dict(disturbance="robust", total_steps=20_000_000),
-}
-
-
-#: The cost-to-go grid's resolution in the robust preset, metres: half the vehicle's 1 m
-#: step, so a gap between inflated obstacles reads open or closed to within half a step; a
-#: layout's field then costs ~5 ms in NumPy (once per mission). The only value trained.
-ROBUST_PATH_FIELD_RESOLUTION_M = 0.5
-#: The cost-to-go field's clearance in the robust preset, metres (``path_field_clearance_m``):
-#: a metre within 1 m of an inflated obstacle or a wall costs up to 4, so the cues lead
-#: through the wide gaps and off the lateral walls, where the plain field's cues led through
-#: the narrowest open gap (README, "Robustness").
-ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
-
-#: The environment (:class:`jaxrov.task.CorridorConfig` fields) a preset trains in; ``--env
-#: KEY=VALUE`` overrides each field. It is recorded in the run's config.json and policy.npz,
-#: from which the evaluation and the vehicle build the same observation. The robust preset's
-#: grid looks in more directions than the paper's (reason at the constant), and it observes
-#: the path cues of a 0.5 m cost-to-go field (``path_field_resolution_m``) weighed by
-#: clearance (``path_field_clearance_m``), checked (``path_cues_check_moves``: read over free
-#: cells, a step that would end the episode reads -1): trained so, over 8-24 obstacles, the
-#: preset's policy crosses 99.9 / 99.8 % of the solvable 15-obstacle layouts and 96.4 / 97.0 %
-#: at 20 (seeds 0 / 1; 93.1 / 92.9 % with unchecked cues, 73.3 % without cues), and 97.4 /
-#: 98.1 % at sigma 0.5 m + 0.2 m/s (README, "Robustness"); the cues cost little in training
-#: speed, the 24 obstacle slots ~5 %.
-PRESET_ENV: dict[str, dict[str, Any]] = {
-    "default": {},
-    "paper": {},
-    "robust": {
-        "grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD,
-        "path_field_resolution_m": ROBUST_PATH_FIELD_RESOLUTION_M,
-        "path_field_clearance_m": ROBUST_PATH_FIELD_CLEARANCE_M,
-        "path_cues_check_moves": True,
-    },
-}
-
-
-def preset_env(preset: str = "default", overrides: dict | None = None) -> dict:
-    """The environment overrides of a run of ``preset``: :data:`PRESET_ENV` with
-    ``overrides`` (``--env``) on top; an unknown preset is a ``ValueError``."""
-    if preset not in PRESET_ENV:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESET_ENV)}")
-    return {**PRESET_ENV[preset], **(overrides or {})}
-
-
-def make_config(preset: str = "default", **overrides: Any) -> PPOConfig:
-    """A preset with field overrides; unknown preset or field names are a ``ValueError``."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    fields = {f.name for f in dataclasses.fields(PPOConfig)}
-    unknown = sorted(set(overrides) - fields)
-    if unknown:
-        raise ValueError(f"unknown PPO option(s) {unknown}; known: {sorted(fields)}")
-    values = {**PRESETS[preset], **overrides}
-    if "hidden_sizes" in values:
-        values["hidden_sizes"] = tuple(values["hidden_sizes"])
-    return PPOConfig(**values)
+        return errors + layout_errors(self, num_devices, split=not errors)
 
 
 # ---------------------------------------------------------------------------------------
-# 2. Networks, observation statistics, train state
+# 2. Train state, transitions, GAE
 # ---------------------------------------------------------------------------------------
-
-
-@struct.dataclass
-class ObsStats:
-    """Running mean/variance of raw observations ``(D,)``; ``count`` transitions seen."""
-
-    mean: jax.Array
-    var: jax.Array
-    count: jax.Array
-
-    @classmethod
-    def create(cls, size: int) -> ObsStats:
-        # count 1e-4 as gym's RunningMeanStd: the first batch sets the statistics.
-        return cls(jnp.zeros(size, jnp.float32), jnp.ones(size, jnp.float32), jnp.float32(1e-4))
-
-    def normalise(self, obs, clip: float):
-        return jnp.clip((obs - self.mean) / jnp.sqrt(self.var + export.OBS_NORM_EPS), -clip, clip)
-
-    def merge(self, batch_mean, batch_var, batch_count) -> ObsStats:
-        """Chan et al.'s parallel update of (mean, var, count) with a batch's moments."""
-        delta = batch_mean - self.mean
-        total = self.count + batch_count
-        mean = self.mean + delta * batch_count / total
-        m2 = (
-            self.var * self.count
-            + batch_var * batch_count
-            + delta**2 * self.count * batch_count / total
-        )
-        return ObsStats(mean, m2 / total, total)
-
-
-#: The PPOConfig fields that are values of the compiled program (float32 leaves of
-#: ``TrainState.hparams``). Every other field changes shapes or control flow and is compiled
-#: in; gradient clipping is compiled in when ``config.max_grad_norm > 0``, and a member with
-#: ``max_grad_norm`` 0 is then left unclipped.
-HPARAM_FIELDS = ("lr", "clip_eps", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm")
-
-
-@struct.dataclass
-class HParams:
-    """The traced hyperparameters of one run (leaves ``()``) or of G grid points (``(G,)``)."""
-
-    lr: jax.Array  # the base learning rate (annealed linearly to 0 when anneal_lr)
-    clip_eps: jax.Array
-    ent_coef: jax.Array
-    vf_coef: jax.Array
-    gamma: jax.Array
-    gae_lambda: jax.Array
-    max_grad_norm: jax.Array
-
-    @classmethod
-    def create(cls, config: PPOConfig, points: Sequence[dict] | None = None) -> HParams:
-        """``config``'s values, or one grid point per dict of ``points`` (leaves ``(G,)``),
-        each overriding ``config``'s values (checked by :func:`grid_configs`)."""
-        if points is None:
-            return cls(**{n: jnp.float32(getattr(config, n)) for n in HPARAM_FIELDS})
-        rows = grid_configs(config, points)
-        return cls(**{n: jnp.asarray([getattr(c, n) for c in rows], jnp.float32)
-                      for n in HPARAM_FIELDS})  # fmt: skip
-
-
-def grid_configs(config: PPOConfig, points: Sequence[dict]) -> list[PPOConfig]:
-    """``config`` at each grid point, validated; ``ValueError`` for a field that is not in
-    :data:`HPARAM_FIELDS` or a bad value. Pure Python (runs before JAX starts)."""
-    rows = []
-    for i, pt in enumerate(points):
-        bad = sorted(set(pt) - set(HPARAM_FIELDS))
-        if bad:
-            raise ValueError(
-                f"grid point {i}: {bad} cannot vary within one program (compiled in: they change "
-                f"shapes or control flow; run one job per value); sweepable: {list(HPARAM_FIELDS)}"
-            )
-        if pt.get("max_grad_norm", 0) > 0 and not config.max_grad_norm > 0:
-            raise ValueError(
-                f"grid point {i}: max_grad_norm {pt['max_grad_norm']} > 0 needs gradient "
-                "clipping compiled in: give the configuration a max_grad_norm > 0"
-            )
-        try:
-            rows.append(dataclasses.replace(config, **pt).validate())
-        except ValueError as e:
-            raise ValueError(f"grid point {i} {pt}: {e}") from None
-    return rows
 
 
 @struct.dataclass
@@ -469,38 +242,9 @@ def compute_gae(rewards, values, dones, last_value, gamma: float, gae_lambda: fl
     return adv, adv + values
 
 
-def permutation(key, n: int, rounds: int = 2):
-    """A uniformly shuffled ``arange(n)`` (int32), as ``jax.random.permutation`` but ~4x
-    cheaper on XLA:CPU, whose sort is fast only for one plain integer array: each round
-    sorts ``uint32`` words holding random high bits over the index in the low
-    ``ceil(log2 n)`` bits. Equal random parts keep their index order, so each round is a
-    sort on ``32 - ceil(log2 n)`` random bits; ``rounds`` of them compose to a permutation
-    that is uniform up to ties in every round (``jax.random.permutation`` likewise sorts
-    2 rounds of 32-bit keys). For ``n > 2**16`` (under 16 random bits) it falls back to
-    ``jax.random.permutation``."""
-    if n > 2**16:
-        return jax.random.permutation(key, n)
-    bits = max(1, (n - 1).bit_length())
-    mask = jnp.uint32((1 << bits) - 1)
-    perm = jnp.arange(n, dtype=jnp.int32)
-    for k in jax.random.split(key, rounds):
-        words = (jax.random.bits(k, (n,), jnp.uint32) & ~mask) | jnp.arange(n, dtype=jnp.uint32)
-        perm = perm[(jax.lax.sort(words) & mask).astype(jnp.int32)]
-    return perm
-
-
 # ---------------------------------------------------------------------------------------
 # 3. The loss
 # ---------------------------------------------------------------------------------------
-
-
-def masked_policy_terms(logits, old_logits, mask):
-    """``(log pi_new (B, A), log pi_old (B, A), entropy (B,), KL(old || new) (B,))`` of the
-    categorical over the allowed actions only (``mask`` (B, A) bool, never all False):
-    the masked helpers of :mod:`jaxrov.shield`, which are environment-agnostic."""
-    from jaxrov import shield
-
-    return shield.masked_policy_terms(logits, old_logits, mask)
 
 
 def compute_ppo_loss(
@@ -521,7 +265,9 @@ def compute_ppo_loss(
     out = stacked_forward(params, mb["obs"])
     mask = mb.get("mask")  # invalid-action masking: the stored mask for old and new policy
     if mask is not None:
-        logp_all, old_logp_all, ent_b, kl_b = masked_policy_terms(out, mb["logits"], mask)
+        logp_all, old_logp_all, ent_b, kl_b = distributions.masked_policy_terms(
+            out, mb["logits"], mask
+        )
     else:
         logp_all = jax.nn.log_softmax(out)
     logp = jnp.take_along_axis(logp_all, mb["action"][:, None], -1)[:, 0]
@@ -742,7 +488,7 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
         flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_local,) + x.shape[2:]), flat)
 
         def epoch(carry, key):
-            perm = permutation(key, batch_local)
+            perm = distributions.permutation(key, batch_local)
             mbs = jax.tree_util.tree_map(
                 lambda x: x[perm].reshape((config.num_minibatches, mb_local) + x.shape[1:]), flat
             )
@@ -834,11 +580,8 @@ def make_train(config: PPOConfig, env, env_params, devices: Sequence | None = No
 
 def _masked_action(key, logits, mask):
     """Sample from the masked categorical: ``(action (B,), log pi(action) (B,), mask)``."""
-    from jaxrov import shield
-
-    action = jax.random.categorical(key, shield.mask_logits(logits, mask))
-    logp_all = shield.masked_log_softmax(logits, mask)
-    return action, jnp.take_along_axis(logp_all, action[:, None], -1)[:, 0], mask
+    action = distributions.masked_sample(key, logits, mask)
+    return action, distributions.masked_log_prob(logits, mask, action), mask
 
 
 def seed_slice(tree, k: int):
@@ -846,9 +589,7 @@ def seed_slice(tree, k: int):
     return jax.tree_util.tree_map(lambda x: x[k], tree)
 
 
-if __name__ == "__main__":  # python -m jaxrov.ppo: the training CLI
-    import sys
+if __name__ == "__main__":  # python -m jaxrov.ppo: the training command, jaxrov.cli.train
+    import runpy
 
-    from jaxrov import train
-
-    train.main(sys.argv[1:])
+    runpy.run_module("jaxrov.cli.train", run_name="__main__", alter_sys=True)

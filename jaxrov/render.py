@@ -219,7 +219,7 @@ def _new_ax(ax, figsize=(7.0, 6.0)):
     return ax
 
 
-def _heading_arrow(ax, pos_ned, heading_rad, frame, length_m=1.5, color="k", gid="heading"):
+def heading_arrow(ax, pos_ned, heading_rad, frame, length_m=1.5, color="k", gid="heading"):
     tip = pos_ned + length_m * grid.unit_vectors(np.asarray(heading_rad))
     (x0, y0), (x1, y1) = to_plot(pos_ned, frame), to_plot(tip, frame)
     arrow = patches.FancyArrowPatch(
@@ -335,7 +335,7 @@ def plot_layout(
     if show_start:
         s = to_plot(lay["start_pos_ned"], frame)
         _markers(ax, [s[0]], [s[1]], "start", marker="o", ms=7, color="k", zorder=6, label="start")
-        _heading_arrow(ax, lay["start_pos_ned"], lay["start_heading_rad"], frame)
+        heading_arrow(ax, lay["start_pos_ned"], lay["start_heading_rad"], frame)
 
     lo, hi = ws.min(0), ws.max(0)
     pad = 0.06 * float(np.max(hi - lo))
@@ -520,7 +520,7 @@ def plot_observation(
         )
         line.set_gid("goal_line")
     _markers(ax, [p0[0]], [p0[1]], "vehicle", marker="o", ms=7, color="k", zorder=6)
-    _heading_arrow(ax, pos, heading, frame, gid="vehicle_heading")
+    heading_arrow(ax, pos, heading, frame, gid="vehicle_heading")
     _label_axes(ax, frame)
     return ax
 
@@ -780,7 +780,7 @@ def animate_episode(
                 show_goal_line=False,
             )
         else:
-            _heading_arrow(ax, pos[t], head[t], frame, gid="vehicle_heading")
+            heading_arrow(ax, pos[t], head[t], frame, gid="vehicle_heading")
         (trail,) = ax.plot(
             trail_xy[: t + 1, 0], trail_xy[: t + 1, 1], color="tab:blue", lw=1.8, zorder=7
         )

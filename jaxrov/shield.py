@@ -4,7 +4,7 @@ Preemptive shielding (Alshiekh et al., "Safe Reinforcement Learning via Shieldin
 before an action is executed, the shield decides which of the ``A`` heading changes are
 *safe* from the current state, and replaces an unsafe choice. Training masks the policy's
 logits instead (invalid-action masking, Huang & Ontanon 2020), with the masked categorical's
-log-probabilities, entropy and KL over the allowed actions only (helpers at the bottom).
+log-probabilities, entropy and KL over the allowed actions only (:mod:`jaxrov.distributions`).
 
 **What "safe" means.** An action is safe when
 
@@ -73,11 +73,6 @@ import numpy as np
 from jaxrov import grid, task
 from jaxrov.grid import namespace
 from jaxrov.task import CorridorConfig
-
-#: Logit given to disallowed actions by :func:`mask_logits`: finite, so ``0 * logit`` terms
-#: stay 0 (``-inf`` would turn entropy and KL into NaN), and far enough below any real logit
-#: that ``exp`` of it underflows to exactly 0 in float32.
-MASKED_LOGIT = -1e9
 
 #: The largest look-ahead accepted: the tree has ``A ** (k + 1)`` leaves (7**5 = 16 807 at
 #: k = 4), beyond which a decision no longer fits a control period on a companion computer.
@@ -742,7 +737,7 @@ def action_mask(
     """The actions a masked policy may choose, never empty: the safe ones, or, where none
     is safe, only the least-unsafe one (the fallback of :func:`filter_action`). Returns
     ``(allowed (..., A) bool, any_safe (...) bool)``; pass ``allowed`` to
-    :func:`mask_logits` and the ``masked_*`` helpers."""
+    :func:`jaxrov.distributions.mask_logits` and the ``masked_*`` helpers."""
     tree, _ = _evaluate(
         config, shield_cfg, pos_ned, heading_rad, obstacles_ned, radii_m, None, drift_ned_mps
     )
@@ -825,74 +820,3 @@ def filter_action(
     if return_mask:
         return chosen, chosen != a, any_safe, safe
     return chosen, chosen != a, any_safe
-
-
-# ---- masked categorical (training) -----------------------------------------------------
-def mask_logits(logits, mask):
-    """Logits ``(..., A)`` with disallowed actions set to :data:`MASKED_LOGIT`. A row whose
-    ``mask`` ``(..., A)`` bool is all False is left unmasked (never the case for
-    :func:`action_mask`'s output, which always allows the least-unsafe action)."""
-    xp = namespace(logits, mask)
-    keep = mask | ~xp.any(mask, axis=-1, keepdims=True)
-    return xp.where(keep, logits, xp.asarray(MASKED_LOGIT, dtype=logits.dtype))
-
-
-def _effective_mask(mask):
-    xp = namespace(mask)
-    return mask | ~xp.any(mask, axis=-1, keepdims=True)
-
-
-def masked_log_softmax(logits, mask):
-    """Log-probabilities ``(..., A)`` of the masked categorical: normalised over the allowed
-    actions; disallowed entries are :data:`MASKED_LOGIT`-sized negatives (probability 0)."""
-    xp = namespace(logits, mask)
-    z = mask_logits(logits, mask)
-    z = z - xp.max(z, axis=-1, keepdims=True)
-    return z - xp.log(xp.sum(xp.exp(z), axis=-1, keepdims=True))
-
-
-def masked_log_prob(logits, mask, action):
-    """``log pi(action)`` ``(...)`` under the masked categorical (``action`` ``(...)`` int)."""
-    xp = namespace(logits, mask, action)
-    logp = masked_log_softmax(logits, mask)
-    return xp.take_along_axis(logp, xp.asarray(action)[..., None].astype(np.int32), axis=-1)[..., 0]
-
-
-def masked_entropy(logits, mask):
-    """Entropy ``(...)`` of the masked categorical, a sum over the allowed actions only."""
-    xp = namespace(logits, mask)
-    logp = masked_log_softmax(logits, mask)
-    keep = _effective_mask(mask)
-    return -xp.sum(xp.where(keep, xp.exp(logp) * logp, 0.0), axis=-1)
-
-
-def masked_kl(logits_p, logits_q, mask):
-    """``KL(p || q)`` ``(...)`` of two masked categoricals sharing one mask (the same state
-    under the old and the new policy), a sum over the allowed actions only."""
-    xp = namespace(logits_p, logits_q, mask)
-    logp = masked_log_softmax(logits_p, mask)
-    logq = masked_log_softmax(logits_q, mask)
-    keep = _effective_mask(mask)
-    return xp.sum(xp.where(keep, xp.exp(logp) * (logp - logq), 0.0), axis=-1)
-
-
-def masked_policy_terms(logits, old_logits, mask):
-    """Everything a masked policy-gradient loss needs from two log-softmaxes:
-    ``(log pi_new (..., A), log pi_old (..., A), entropy of new (...), KL(old || new) (...))``
-    of the masked categoricals sharing ``mask`` (the same values as :func:`masked_log_softmax`,
-    :func:`masked_entropy` and :func:`masked_kl`, which compute three more log-softmaxes
-    between them; the trainer calls this once per minibatch and network)."""
-    xp = namespace(logits, old_logits, mask)
-    keep = _effective_mask(mask)
-    logp = masked_log_softmax(logits, mask)
-    old = masked_log_softmax(old_logits, mask)
-    ent = -xp.sum(xp.where(keep, xp.exp(logp) * logp, 0.0), axis=-1)
-    kl = xp.sum(xp.where(keep, xp.exp(old) * (old - logp), 0.0), axis=-1)
-    return logp, old, ent, kl
-
-
-def masked_sample(key, logits, mask):
-    """Sample actions ``(...)`` from the masked categorical (JAX only: needs a PRNG key)."""
-    import jax
-
-    return jax.random.categorical(key, mask_logits(logits, mask), axis=-1)

@@ -1,5 +1,5 @@
 """Hyperparameter grids x seeds in one compiled program: the bookkeeping around
-:mod:`jaxrov.ppo`'s traced hyperparameters (:class:`jaxrov.ppo.HParams`).
+:mod:`jaxrov.ppo`'s traced hyperparameters (:class:`jaxrov.hparams.HParams`).
 
     python -m jaxrov.ppo --sweep lr=3e-4,1e-3 --sweep ent_coef=0,0.01 --num-seeds 4
 
@@ -22,7 +22,7 @@ of the whole member batch, resumable), and:
 * ``summary.json``: every member (values, seed, curve statistics, greedy evaluation, policy
   file) and every point (mean and spread over its seeds), and the best member.
 
-Only :data:`jaxrov.ppo.HPARAM_FIELDS` can be swept: every other field changes shapes or
+Only :data:`jaxrov.hparams.HPARAM_FIELDS` can be swept: every other field changes shapes or
 control flow, so it is compiled in (one job per value). Parsing and checks here are pure
 Python, so the CLI rejects a bad grid before JAX starts.
 """
@@ -38,7 +38,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from jaxrov.ppo import HPARAM_FIELDS, PPOConfig, grid_configs
+from jaxrov.hparams import HPARAM_FIELDS, grid_configs
+from jaxrov.ppo import PPOConfig
+from jaxrov.run_config import RunConfig
 
 BEST_RULE = (
     "highest final greedy success on the held-out layouts, ties by greedy return, then the "
@@ -56,7 +58,7 @@ def parse_sweep(specs: Sequence[str]) -> dict[str, tuple[float, ...]]:
     0.01)}``, in the order given. ``ValueError`` (what was wrong, what is expected) for a
     malformed spec, a name given twice, an unknown or compiled-in field, a non-number or a
     repeated value."""
-    fields = {f.name for f in dataclasses.fields(PPOConfig)}
+    fields = {f.name for f in dataclasses.fields(RunConfig)}
     sweep: dict[str, tuple[float, ...]] = {}
     for spec in specs:
         name, sep, values = spec.partition("=")
@@ -98,7 +100,7 @@ def grid_points(sweep: dict[str, Sequence[float]]) -> list[dict[str, float]]:
 
 def sweep_config(config: PPOConfig, sweep: dict[str, Sequence[float]]) -> PPOConfig:
     """The configuration the grid's program is built from, every point checked
-    (:func:`jaxrov.ppo.grid_configs`). A swept ``max_grad_norm`` sets the configuration's to
+    (:func:`jaxrov.hparams.grid_configs`). A swept ``max_grad_norm`` sets the configuration's to
     the grid's largest, so gradient clipping is compiled in whenever a point clips."""
     if "max_grad_norm" in sweep:
         config = dataclasses.replace(config, max_grad_norm=max(sweep["max_grad_norm"]))

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from jaxrov import grid
-from jaxrov.grid import _c
+from jaxrov.grid import const_like
 from jaxrov.grid import kernel_namespace as namespace  # numpy's fast twin for NumPy
 
 # Outcome codes reported in ``info["outcome"]`` (0 while an episode is running).
@@ -435,7 +435,7 @@ def goal_cues(config: CorridorConfig, pos_ned, heading_rad):
     """o1 = (distance to goal / d_max, |heading error to goal| / pi); ``(..., 2)``."""
     xp = namespace(pos_ned, heading_rad)
     gx, gy = config._goal_xy
-    px, py = grid._xy(pos_ned)
+    px, py = grid.xy_components(pos_ned)
     tx, ty = gx - px, gy - py  # to the goal, componentwise
     dist = xp.sqrt(tx * tx + ty * ty)
     err = grid.wrap_angle(xp.arctan2(ty, tx) - heading_rad)
@@ -446,19 +446,19 @@ def occupancy(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii
     """o2: the occupancy grid ``(..., S, J, K)`` over obstacles inflated by the safety
     radius; ``S`` is the optional velocity dimension (``grid_speed_scales``)."""
     xp = namespace(pos_ned, heading_rad, obstacles_ned)
-    u = grid._rotated(xp, heading_rad, config.grid_directions_rad)
+    u = grid.rotated_directions(xp, heading_rad, config.grid_directions_rad)
     return _occupancy_u(config, xp, pos_ned, u, obstacles_ned, radii_m)
 
 
 def _occupancy_u(config, xp, pos_ned, u, obstacles_ned, radii_m):
     """:func:`occupancy` along the grid directions' unit vectors ``u`` ``(..., K, 2)``
     (what :func:`grid.occupancy_grid` computes from the heading)."""
-    return grid._occupancy_grid_u(
+    return grid.occupancy_grid_u(
         xp,
         pos_ned,
         u,
         obstacles_ned,
-        radii_m + grid._c(config.safety_radius_m, radii_m),
+        radii_m + grid.const_like(config.safety_radius_m, radii_m),
         config.grid_distance_table,
     )
 
@@ -467,16 +467,16 @@ def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
     """o3: q rays, distance to the workspace boundary / ray_max, clipped to [0, 1]
     (0 once the vehicle is outside the workspace)."""
     xp = namespace(pos_ned, heading_rad)
-    u = grid._rotated(xp, heading_rad, config.ray_angles_rad)
+    u = grid.rotated_directions(xp, heading_rad, config.ray_angles_rad)
     return _boundary_rays_u(config, xp, pos_ned, u)
 
 
 def _boundary_rays_u(config, xp, pos_ned, u, inside=None):
     """:func:`boundary_rays` along the rays' unit vectors ``u`` ``(..., q, 2)``; ``inside``
     as :func:`observe` takes it."""
-    d = grid._ray_convex_exit_u(xp, pos_ned, u, config.workspace, inside)
+    d = grid.ray_convex_exit_u(xp, pos_ned, u, config.workspace, inside)
     # The exit distance is >= 0 (0 outside), so only the upper end needs clipping.
-    return xp.minimum(d / grid._c(config.ray_max_m, d), grid._c(1.0, d))
+    return xp.minimum(d / grid.const_like(config.ray_max_m, d), grid.const_like(1.0, d))
 
 
 def path_field(config: CorridorConfig, obstacles_ned, radii_m):
@@ -490,7 +490,7 @@ def path_field(config: CorridorConfig, obstacles_ned, radii_m):
         config.workspace,
         config.gate,
         obstacles_ned,
-        radii_m + grid._c(config.safety_radius_m, radii_m),
+        radii_m + grid.const_like(config.safety_radius_m, radii_m),
         config.path_field_resolution_m,
         config.path_field_iterations,
         config.path_field_clearance_m,
@@ -529,7 +529,7 @@ def path_cues(
     action whose step :func:`classify` would end as a collision or an exit reads -1
     (``obstacles_ned`` ``(N, 2)`` and the true ``radii_m`` ``(N,)`` then needed)."""
     xp = namespace(pos_ned, heading_rad)
-    u = grid._rotated(xp, heading_rad, config.action_angles_rad)  # (A, 2)
+    u = grid.rotated_directions(xp, heading_rad, config.action_angles_rad)  # (A, 2)
     step = config.step_length_m
     res, free = config.path_field_resolution_m, config.path_cues_check_moves
     end = pos_ned + step * u  # (A, 2): each action's step
@@ -542,7 +542,7 @@ def path_cues(
     if obstacles_ned is None or radii_m is None:
         raise ValueError("path_cues_check_moves needs the layout's obstacles_ned and radii_m")
     out = classify(config, pos_ned, end, obstacles_ned, radii_m)
-    return xp.where((out == COLLISION) | (out == OUT_OF_AREA), _c(-1.0, cues), cues)
+    return xp.where((out == COLLISION) | (out == OUT_OF_AREA), const_like(-1.0, cues), cues)
 
 
 def observe(
@@ -566,7 +566,7 @@ def observe(
     o1 = goal_cues(config, pos_ned, heading_rad)
     # The grid directions and the boundary rays rotated by the heading in one go (the same
     # values as rotating each set on its own), then split.
-    u = grid._rotated(xp, heading_rad, config._observation_directions)
+    u = grid.rotated_directions(xp, heading_rad, config._observation_directions)
     k = len(config.grid_directions_rad)
     o2 = _occupancy_u(
         config,
@@ -615,7 +615,7 @@ def move(
         heading = heading + heading_noise_rad
     heading = grid.wrap_angle(heading)
     u = grid.unit_vectors(heading)
-    pos = pos_ned + grid._c(config.step_length_m, u) * u
+    pos = pos_ned + grid.const_like(config.step_length_m, u) * u
     if current_ned_mps is not None:
         pos = pos + config.decision_period_s * current_ned_mps
     return pos, heading
@@ -630,11 +630,11 @@ def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii
     xp = namespace(prev_pos_ned, pos_ned, obstacles_ned)
     # The three tests of grid.segment_circle_hit, grid.segments_intersect and
     # grid.point_in_convex_polygon, on the end points' components taken once.
-    (sx, sy), (ex, ey) = grid._xy(prev_pos_ned), grid._xy(pos_ned)
-    radii = radii_m + _c(config.safety_radius_m, radii_m)
-    hit = grid._segment_circle_hit_xy(xp, sx, sy, ex, ey, obstacles_ned, radii)
-    through_gate = grid._segments_intersect_xy(xp, sx, sy, ex, ey, *config._gate_xy)
-    inside = grid._inside_convex_xy(xp, ex, ey, config.workspace)
+    (sx, sy), (ex, ey) = grid.xy_components(prev_pos_ned), grid.xy_components(pos_ned)
+    radii = radii_m + const_like(config.safety_radius_m, radii_m)
+    hit = grid.segment_circle_hit_xy(xp, sx, sy, ex, ey, obstacles_ned, radii)
+    through_gate = grid.segments_intersect_xy(xp, sx, sy, ex, ey, *config._gate_xy)
+    inside = grid.inside_convex_xy(xp, ex, ey, config.workspace)
     return xp.where(
         hit, COLLISION, xp.where(through_gate, SUCCESS, xp.where(inside, RUNNING, OUT_OF_AREA))
     )
@@ -658,16 +658,20 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
     m, bonus = config._milestone_arrays
     # Paid when crossed (p_prev < m <= p_new, so p advanced), once: a start beyond a
     # milestone does not pay it on the first forward step.
-    crossed = (grid._col(xp, p_prev) < m) & (grid._col(xp, p_new) >= m)
+    crossed = (grid.as_column(xp, p_prev) < m) & (grid.as_column(xp, p_new) >= m)
     newly = crossed > milestones_done  # crossed, not paid before
     r_prog = xp.where(
-        p_new > p_prev, config.b_prog * p_new + xp.sum(newly * bonus, axis=-1), _c(0.0, p_new)
+        p_new > p_prev,
+        config.b_prog * p_new + xp.sum(newly * bonus, axis=-1),
+        const_like(0.0, p_new),
     )
     r = xp.where(
         outcome == SUCCESS,
-        _c(config.b_succ, r_prog),
+        const_like(config.b_succ, r_prog),
         xp.where(
-            (outcome == COLLISION) | (outcome == OUT_OF_AREA), _c(config.b_fail, r_prog), r_prog
+            (outcome == COLLISION) | (outcome == OUT_OF_AREA),
+            const_like(config.b_fail, r_prog),
+            r_prog,
         ),
     )
     return (r if r.dtype == np.float32 else r.astype(np.float32)), milestones_done | newly

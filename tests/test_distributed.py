@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from jaxrov import distributed, launch, train
+from jaxrov.cli import train as cli_train
 
 CFG = dict(
     num_envs=16,
@@ -44,10 +45,10 @@ PAIR = textwrap.dedent(f"""
     from jaxrov import distributed
     distributed.init_distributed(cpu_devices=1, heartbeat_timeout_s={HEARTBEAT_S})
     import jax
-    from jaxrov import ppo, train
+    from jaxrov import ppo, presets, train
     assert jax.process_count() == 2 and len(jax.devices()) == 2, jax.devices()
     out, doomed = sys.argv[1], sys.argv[2]
-    cfg = ppo.make_config(**{CFG!r})
+    cfg = presets.make_config(**{CFG!r})
     r = train.train(cfg, {ENV!r}, out=out, log=print, stop_after_chunks=1)
     assert r["interrupted"]
     r = train.train(cfg, {ENV!r}, resume=out, log=print)
@@ -74,10 +75,10 @@ PAIR = textwrap.dedent(f"""
 
 SINGLE = textwrap.dedent(f"""
     import os, sys, jax
-    from jaxrov import ppo, train
+    from jaxrov import ppo, presets, train
     assert jax.process_count() == 1 and len(jax.devices()) == 2
     out = sys.argv[1]
-    r = train.train(ppo.make_config(**{CFG!r}), {ENV!r}, out=out, log=print)
+    r = train.train(presets.make_config(**{CFG!r}), {ENV!r}, out=out, log=print)
     import numpy as np
     np.savez(os.path.join(out, "final_params.npz"),
              *jax.tree_util.tree_leaves(r["state"].params))
@@ -199,7 +200,7 @@ def test_a_dead_process_stops_the_other_with_a_clear_error(runs):
 def test_resume_with_another_process_count_is_refused(runs, capsys):
     before = open(os.path.join(runs["pair_out"], "metrics.jsonl")).read()
     with pytest.raises(SystemExit) as e:
-        train.main(["--resume", runs["pair_out"], "--total-steps", str(CFG["total_steps"] * 2)])
+        cli_train.main(["--resume", runs["pair_out"], "--total-steps", str(CFG["total_steps"] * 2)])
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "trained by 2 process(es), this one has 1" in err
@@ -280,13 +281,13 @@ def test_seeds_split_across_device_groups_equal_the_vmapped_seeds():
     of the seeds; the seeds' metrics and weights are those of all seeds on one device."""
     code = textwrap.dedent("""
         import jax, numpy as np
-        from jaxrov import env as env_mod, ppo
+        from jaxrov import env as env_mod, ppo, presets
         devs = jax.devices()
         assert len(devs) == 2
         env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=128)
 
         def run(devices, **kw):
-            cfg = ppo.make_config(num_envs=8, num_steps=8, total_steps=128, hidden_sizes=(16,),
+            cfg = presets.make_config(num_envs=8, num_steps=8, total_steps=128, hidden_sizes=(16,),
                                   num_minibatches=2, update_epochs=2, updates_per_chunk=2,
                                   num_seeds=2, **kw)
             tr = ppo.make_train(cfg, env, env.default_params, devices)
@@ -305,7 +306,7 @@ def test_seeds_split_across_device_groups_equal_the_vmapped_seeds():
             np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-6)
         for bad in (dict(num_seeds=3, member_shards=2), dict(member_shards=3)):
             try:
-                ppo.make_config(num_envs=8, **bad).validate(2)
+                presets.make_config(num_envs=8, **bad).validate(2)
                 raise SystemExit(f"accepted {bad}")
             except ValueError as e:
                 assert "member_shards" in str(e), e

@@ -10,8 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from jaxrov import dwa, figures, grid, oracle, task
+from jaxrov import dwa, grid, oracle, task
 from jaxrov import eval as ev
+from jaxrov.cli import eval as cli_eval
 from jaxrov.env import CorridorEnv
 from jaxrov.export import find_policy, save_policy
 from jaxrov.task import CorridorConfig
@@ -259,7 +260,7 @@ def test_cli_json_schema_and_plots(tmp_path, policy_file, capsys):
     ev.save_tuned(
         str(tuned), CFG, {"params": dwa.make_params(CFG, beta=4.0, distances_m=[2.0]).describe()}
     )
-    figures.eval_main(
+    cli_eval.main(
         [
             "--methods",
             "ppo,dwa,dwa-tuned,random,oracle",
@@ -320,7 +321,7 @@ def test_cli_finds_the_latest_run(tmp_path, policy_file):
 )
 def test_cli_rejects_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
-        figures.eval_main(argv)
+        cli_eval.main(argv)
     assert e.value.code == 2
     assert message in capsys.readouterr().err
 
@@ -331,22 +332,22 @@ def test_cli_errors_come_before_any_compilation(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ev, "evaluate", boom)
     with pytest.raises(SystemExit, match="none found under"):
-        figures.eval_main(["--compare", "dwa", "--runs-dir", str(tmp_path / "empty")])
+        cli_eval.main(["--compare", "dwa", "--runs-dir", str(tmp_path / "empty")])
     with pytest.raises(SystemExit, match="policy file not found"):
-        figures.eval_main(["--policy", str(tmp_path / "missing.npz")])
+        cli_eval.main(["--policy", str(tmp_path / "missing.npz")])
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     with pytest.raises(SystemExit, match="not a readable policy"):
-        figures.eval_main(["--policy", str(bad)])
+        cli_eval.main(["--policy", str(bad)])
     with pytest.raises(SystemExit, match="--obstacles 200"):
-        figures.eval_main(["--methods", "dwa", "--obstacles", "200"])
+        cli_eval.main(["--methods", "dwa", "--obstacles", "200"])
     cache = tmp_path / "tuned.json"
     cache.write_text("{}")
     with pytest.raises(SystemExit, match="not a tuned-DWA cache"):
-        figures.eval_main(["--methods", "dwa-tuned", "--tuned", str(cache)])
+        cli_eval.main(["--methods", "dwa-tuned", "--tuned", str(cache)])
     ev.save_tuned(str(cache), CFG, {"params": dwa.paper_params(CFG).describe()})
     with pytest.raises(SystemExit, match="tuned for another task .n_obstacles 10 vs 15"):
-        figures.eval_main(["--methods", "dwa-tuned", "--tuned", str(cache), "--obstacles", "15"])
+        cli_eval.main(["--methods", "dwa-tuned", "--tuned", str(cache), "--obstacles", "15"])
 
 
 # ---- robustness sweeps (issue 12) -------------------------------------------------------
@@ -358,7 +359,7 @@ def test_sweep_cli_json_schema_plots_and_common_random_numbers(tmp_path, policy_
     argv += ["--seed", "7", "--episodes", "12", "--obstacles", "5,10", "--tuned", str(tuned)]
     argv += ["--sweep", "position_noise_std_m=0,1.0", "--sweep", "current_max_mps=0,0.3"]
     argv += ["--estimator", "passthrough", "--json", str(out), "--plots", str(plots)]
-    figures.eval_main(argv)
+    cli_eval.main(argv)
     text = capsys.readouterr().out
     assert "| obstacles | position_noise_std_m | current_max_mps | solvable % | crossable" in text
     rep = json.loads(out.read_text())
@@ -457,7 +458,7 @@ def test_sweep_conditions_and_parsing():
 )
 def test_sweep_cli_rejects_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
-        figures.eval_main(argv)
+        cli_eval.main(argv)
     assert e.value.code == 2
     assert message in capsys.readouterr().err
 

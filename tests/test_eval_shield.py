@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from jaxrov import eval as jeval
-from jaxrov import figures, shield
+from jaxrov import shield
+from jaxrov.cli import eval as cli_eval
 from jaxrov.env import CorridorEnv
 from jaxrov.task import CorridorConfig
 
@@ -54,14 +55,14 @@ def test_shielded_policy_wraps_any_policy():
 
 
 def test_cli_shield_options(capsys):
-    a = figures.parse_eval_args(
+    a = cli_eval.parse_eval_args(
         ["--methods", "dwa+shield", "--env", "position_noise_std_m=0.5", "--shield-margin", "0.3"]
     )
     assert a.env_overrides == {"position_noise_std_m": 0.5}
     assert a.shield_cfg == shield.ShieldConfig(margin_m=0.3)
     for bad in (["--env", "nope=1"], ["--shield-lookahead", "7"], ["--chunk", "0"]):
         with pytest.raises(SystemExit):
-            figures.parse_eval_args(["--methods", "dwa+shield", *bad])
+            cli_eval.parse_eval_args(["--methods", "dwa+shield", *bad])
     with pytest.raises(ValueError, match="needs a policy"):
         jeval.evaluate(["ppo+shield"], episodes=2)
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrov import export, networks, ppo
+from jaxrov import export, networks, ppo, presets
 from jaxrov.task import CorridorConfig
 
 
@@ -19,7 +19,7 @@ def exported(tmp_path_factory):
     """A paper-sized actor ([128, 128, 128] tanh, 7 logits) with weights and observation
     statistics far from their initial values, written with save_policy."""
     config = CorridorConfig()
-    cfg = ppo.make_config()
+    cfg = presets.make_config()
     actor, _ = networks.make_networks(cfg, config.num_actions)
     d = config.observation_size
     params = actor.init(jax.random.PRNGKey(0), jnp.zeros(d))

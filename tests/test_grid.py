@@ -643,11 +643,14 @@ def test_fast_numpy_scalar_paths_match_numpy_exactly():
 
 def test_dtype_constants_are_what_numpy_converts_a_python_float_to():
     for like in (np.zeros(3, np.float32), np.float64(1.0), jnp.zeros(2, jnp.float32)):
-        c = grid._c(1e-9, like)
+        c = grid.const_like(1e-9, like)
         assert c.shape == () and c.dtype == like.dtype and not c.flags.writeable
         assert (np.asarray(like) * 0 + c).dtype == (np.asarray(like) * 0 + 1e-9).dtype
         assert c == np.asarray(like, like.dtype).dtype.type(1e-9)
-    assert grid._c(0.5, np.zeros(2, np.int32)) == 0.5 and type(grid._c(0.5, 3)) is float
+    assert (
+        grid.const_like(0.5, np.zeros(2, np.int32)) == 0.5
+        and type(grid.const_like(0.5, 3)) is float
+    )
 
 
 def test_cached_constants_by_identity_only_for_immutable_inputs():

@@ -16,7 +16,7 @@ from gymnax.wrappers.compat import LegacyStepAPIWrapper
 from gymnax.wrappers.purerl import FlattenObservationWrapper, LogWrapper
 
 import jaxrov  # noqa: F401  (registers the ids)
-from jaxrov import ppo
+from jaxrov import ppo, presets
 from jaxrov.env import CorridorEnv
 
 ENV, PARAMS = gymnax.make("jaxrov/Corridor-v0", n_obstacles=4, pool_size=256)
@@ -154,7 +154,7 @@ def test_ppo_trains_on_another_gymnax_env():
     """make_train reads only the gymnax API: CartPole under LogWrapper runs and learns a bit."""
     env, params = gymnax.make("CartPole-v1")
     env = LogWrapper(env)
-    cfg = ppo.make_config(
+    cfg = presets.make_config(
         num_envs=16,
         num_steps=32,
         total_steps=16 * 32 * 20,

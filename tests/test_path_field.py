@@ -226,10 +226,10 @@ def test_a_policy_with_the_cues_passes_the_mission_check_and_the_twin_reads_its_
 
 
 def test_a_short_training_with_the_cues_writes_a_policy_that_observes_them(tmp_path):
-    from jaxrov import ppo, train
+    from jaxrov import presets, train
     from jaxrov.export import NumpyPolicy
 
-    cfg = ppo.make_config(
+    cfg = presets.make_config(
         num_envs=32, num_steps=8, total_steps=32 * 8 * 2, hidden_sizes=(16,), pool_size=64,
         updates_per_chunk=1, eval_layouts=16, checkpoint_every=0,
     )  # fmt: skip

@@ -17,7 +17,8 @@ import pytest
 from flax import struct
 from gymnax.environments import spaces
 
-from jaxrov import export, networks, ppo, rollout, train
+from jaxrov import distributions, export, networks, ppo, presets, rollout, train
+from jaxrov.cli import train as cli_train
 
 # Learns the corridor with 4 obstacles within ~200k steps (a few seconds once compiled); the
 # KL penalty is on so that the adaptive coefficient is exercised. Every run-level test below
@@ -43,7 +44,7 @@ def quiet(_):
 
 # ---- configuration ----------------------------------------------------------------------
 def test_presets_and_validation_errors():
-    paper = ppo.make_config("paper")
+    paper = presets.make_config("paper")
     assert (paper.lr, paper.gamma, paper.gae_lambda, paper.clip_eps, paper.kl_target) == (
         2.5e-4,
         0.95,
@@ -53,30 +54,30 @@ def test_presets_and_validation_errors():
     )
     assert (paper.update_epochs, paper.num_steps, paper.batch_size) == (30, 30, 1950)
     assert abs(paper.minibatch_size - 128) <= 2 and paper.batch_size % paper.num_minibatches == 0
-    assert ppo.make_config().num_envs == 2048
+    assert presets.make_config().num_envs == 2048
     with pytest.raises(ValueError, match="unknown preset"):
-        ppo.make_config("nope")
+        presets.make_config("nope")
     with pytest.raises(ValueError, match="unknown PPO option"):
-        ppo.make_config(learning_rate=1e-3)
+        presets.make_config(learning_rate=1e-3)
     with pytest.raises(ValueError, match="not divisible by num_minibatches"):
-        ppo.make_config(num_envs=10, num_steps=3, num_minibatches=4).validate()
+        presets.make_config(num_envs=10, num_steps=3, num_minibatches=4).validate()
     with pytest.raises(ValueError, match="num_envs must be a positive integer"):
-        ppo.make_config(num_envs=-1).validate()
+        presets.make_config(num_envs=-1).validate()
     with pytest.raises(ValueError, match="gamma must lie in"):
-        ppo.make_config(gamma=1.5).validate()
+        presets.make_config(gamma=1.5).validate()
     with pytest.raises(ValueError, match="divisible by the 2 devices"):
-        ppo.make_config(num_envs=33).validate(num_devices=2)
+        presets.make_config(num_envs=33).validate(num_devices=2)
     with pytest.raises(ValueError, match="parallel must be"):
-        ppo.make_config(parallel="model").validate()
+        presets.make_config(parallel="model").validate()
     with pytest.raises(ValueError, match="even number of devices"):
-        ppo.make_config("paper").validate(num_devices=3)
+        presets.make_config("paper").validate(num_devices=3)
     # The paper's 65 environments cannot be split, but the networks can: one device each.
     assert paper.parallel == "networks" and paper.validate(num_devices=2)
     assert paper.device_split(2) == (2, 1) and paper.device_split(1) == (1, 1)
     with pytest.raises(ValueError, match="within each half"):
         paper.validate(num_devices=4)
     # Whole chunks: the update count is rounded up to a multiple of the chunk.
-    c = ppo.make_config(num_envs=4, num_steps=5, total_steps=101, updates_per_chunk=4)
+    c = presets.make_config(num_envs=4, num_steps=5, total_steps=101, updates_per_chunk=4)
     assert (c.updates_per_chunk, c.num_updates) == (4, 8)
 
 
@@ -91,7 +92,7 @@ def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
     ]
     for argv, msg in cases:
         with pytest.raises(SystemExit) as e:
-            train.main(argv)
+            cli_train.main(argv)
         assert e.value.code == 2
         assert msg in capsys.readouterr().err, argv
     assert not os.listdir(tmp_path)
@@ -99,7 +100,7 @@ def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
 
 # ---- pieces of the update -------------------------------------------------------------
 def test_stacked_networks_round_trip_and_forward():
-    cfg = ppo.make_config(hidden_sizes=(32, 16))
+    cfg = presets.make_config(hidden_sizes=(32, 16))
     actor, critic = networks.make_networks(cfg, 7)
     k1, k2 = jax.random.split(jax.random.PRNGKey(3))
     params = {"actor": actor.init(k1, jnp.zeros(84)), "critic": critic.init(k2, jnp.zeros(84))}
@@ -120,18 +121,18 @@ def test_stacked_networks_round_trip_and_forward():
 
 
 def test_permutation_is_a_uniform_shuffle():
-    perm = jax.jit(ppo.permutation, static_argnums=1)
+    perm = jax.jit(distributions.permutation, static_argnums=1)
     for n in (1, 2, 130, 1950, 5000):
         p = np.asarray(perm(jax.random.PRNGKey(n), n))
         assert p.dtype == np.int32 and np.array_equal(np.sort(p), np.arange(n))
     # All 24 orders of 4 items, equally often (chi-square, 23 dof: 99.9 % quantile 49.7).
     keys = jax.random.split(jax.random.PRNGKey(0), 24_000)
-    ps = np.asarray(jax.jit(jax.vmap(lambda k: ppo.permutation(k, 4)))(keys))
+    ps = np.asarray(jax.jit(jax.vmap(lambda k: distributions.permutation(k, 4)))(keys))
     _, counts = np.unique(ps @ (4 ** np.arange(4)), return_counts=True)
     assert len(counts) == 24
     assert np.sum((counts - 1000.0) ** 2 / 1000.0) < 49.7
     # Every item equally likely in every position of a long shuffle.
-    ps = np.asarray(jax.jit(jax.vmap(lambda k: ppo.permutation(k, 64)))(keys[:6400]))
+    ps = np.asarray(jax.jit(jax.vmap(lambda k: distributions.permutation(k, 64)))(keys[:6400]))
     first = np.bincount(ps[:, 0], minlength=64)
     assert np.sum((first - 100.0) ** 2 / 100.0) < 110  # 63 dof: 99.9 % quantile 103.4
 
@@ -217,7 +218,7 @@ class _ForeverEnv:
 
 def test_truncation_is_bootstrapped_not_terminal():
     gamma = 0.8  # true value 5; the truncated-as-terminal value would be about 2.3
-    cfg = ppo.make_config(
+    cfg = presets.make_config(
         num_envs=16,
         num_steps=10,
         total_steps=16 * 10 * 60,
@@ -247,7 +248,7 @@ def test_truncation_is_bootstrapped_not_terminal():
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("learn") / "run")
-    cfg = ppo.make_config(**LEARN)
+    cfg = presets.make_config(**LEARN)
     res = train.train(cfg, EASY_ENV, out=out, log=quiet)
     return cfg, out, res
 
@@ -381,7 +382,7 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
             f"--{k.replace('_', '-')}",
             ",".join(map(str, v)) if isinstance(v, tuple) else str(v),
         ]
-    res = train.main(argv)
+    res = cli_train.main(argv)
     text = capsys.readouterr().out
     assert "steps/s" in text and "ETA" in text
     assert "arrival_success_mean  mean" in text and "Greedy evaluation" in text
@@ -396,7 +397,7 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
     ):
         assert os.path.isfile(os.path.join(out, name)), name
     with pytest.raises(SystemExit):
-        train.main(["--resume", out, "--lr", "0.1"])
+        cli_train.main(["--resume", out, "--lr", "0.1"])
     assert "only --total-steps may change" in capsys.readouterr().err
     # A checkpoint that does not fit the training state (here: the saved configuration was
     # edited) is a usage error, and the run folder is left as it was.
@@ -408,7 +409,7 @@ def test_cli_smoke_and_resume_guard(tmp_path, capsys):
         json.dump(saved, f)
     before = open(path).read()
     with pytest.raises(SystemExit) as e:
-        train.main(["--resume", out, "--total-steps", "300000"])
+        cli_train.main(["--resume", out, "--total-steps", "300000"])
     assert e.value.code == 2 and "does not match" in capsys.readouterr().err
     assert open(path).read() == before
 
@@ -436,13 +437,13 @@ def test_network_split_equals_the_unsplit_update():
     one."""
     code = textwrap.dedent("""
         import jax, numpy as np
-        from jaxrov import env as env_mod, ppo
+        from jaxrov import env as env_mod, ppo, presets
         devs = jax.devices()
         assert len(devs) == 4
         env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=256)
 
         def one_update(devices, **kw):
-            cfg = ppo.make_config(num_envs=8, num_steps=8, total_steps=128,
+            cfg = presets.make_config(num_envs=8, num_steps=8, total_steps=128,
                                   hidden_sizes=(32, 32), num_minibatches=2, update_epochs=3,
                                   updates_per_chunk=2, **kw)
             tr = ppo.make_train(cfg, env, env.default_params, devices)
@@ -470,9 +471,9 @@ def test_network_split_equals_the_unsplit_update():
 def test_sharded_training_on_two_host_devices():
     code = textwrap.dedent("""
         import jax, numpy as np
-        from jaxrov import env as env_mod, ppo
+        from jaxrov import env as env_mod, ppo, presets
         assert len(jax.devices()) == 2
-        cfg = ppo.make_config(num_envs=32, num_steps=8, total_steps=512, hidden_sizes=(16,),
+        cfg = presets.make_config(num_envs=32, num_steps=8, total_steps=512, hidden_sizes=(16,),
                               num_minibatches=2, update_epochs=2, updates_per_chunk=2,
                               num_seeds=2)  # seeds vmapped inside the sharded program
         env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=256)
@@ -503,7 +504,7 @@ def test_robust_preset_trains_on_the_randomised_harbour():
     from jaxrov import train as train_mod
     from jaxrov.task import CorridorConfig
 
-    config = ppo.make_config("robust", pool_size=32)
+    config = presets.make_config("robust", pool_size=32)
     assert config.disturbance == "robust"
     env, params = train_mod.make_env(config, CorridorConfig())
     assert env.config.n_obstacles == 24 and params.estimator is not None
@@ -517,7 +518,7 @@ def test_robust_preset_trains_on_the_randomised_harbour():
     np.testing.assert_array_equal(np.asarray(ep.speed_factor)[calm], 1.0)
     np.testing.assert_array_equal(np.asarray(ep.current_mean_ned_mps)[calm], 0.0)
     with pytest.raises(ValueError, match="disturbance must be"):
-        ppo.make_config(disturbance="storm").validate()
+        presets.make_config(disturbance="storm").validate()
 
 
 def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
@@ -531,12 +532,12 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     seen = []
     monkeypatch.setattr(train_mod, "train", lambda config, env, **kw: seen.append(env))
     out = str(tmp_path / "r")
-    train_mod.main(["--preset", "robust", "--out", out])
-    train_mod.main(["--preset", "robust", "--out", out, "--env", "grid_directions_rad=(0.0,)"])
-    train_mod.main(["--out", out, "--env", "n_obstacles=5"])
+    cli_train.main(["--preset", "robust", "--out", out])
+    cli_train.main(["--preset", "robust", "--out", out, "--env", "grid_directions_rad=(0.0,)"])
+    cli_train.main(["--out", out, "--env", "n_obstacles=5"])
     field = {
-        "path_field_resolution_m": ppo.ROBUST_PATH_FIELD_RESOLUTION_M,
-        "path_field_clearance_m": ppo.ROBUST_PATH_FIELD_CLEARANCE_M,
+        "path_field_resolution_m": presets.ROBUST_PATH_FIELD_RESOLUTION_M,
+        "path_field_clearance_m": presets.ROBUST_PATH_FIELD_CLEARANCE_M,
         "path_cues_check_moves": True,
     }
     assert seen == [
@@ -553,9 +554,9 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     assert paper.grid_directions_rad == PAPER_ACTION_ANGLES_RAD
     assert paper.path_field_resolution_m == 0 and paper.observation_size == 84
     assert paper.path_field_clearance_m == 0 and not paper.path_cues_check_moves
-    assert set(ppo.PRESET_ENV) == set(ppo.PRESETS)
+    assert set(presets.PRESET_ENV) == set(presets.PRESETS)
     with pytest.raises(ValueError, match="unknown preset"):
-        ppo.preset_env("storm")
+        presets.preset_env("storm")
 
 
 def test_robust_policy_records_its_estimator_and_world(tmp_path):
@@ -569,11 +570,11 @@ def test_robust_policy_records_its_estimator_and_world(tmp_path):
     from jaxrov.deploy import estimate
     from jaxrov.task import CorridorConfig
 
-    config = ppo.make_config("robust", pool_size=32)
+    config = presets.make_config("robust", pool_size=32)
     _, params = train_mod.make_env(config, CorridorConfig())
     world = train_mod._world_meta(config, params)
     assert world["disturbance"] == D.as_dict(D.training_params())
-    assert train_mod._world_meta(ppo.make_config(), params) == {}
+    assert train_mod._world_meta(presets.make_config(), params) == {}
     rng = np.random.default_rng(0)
     d = CorridorConfig().observation_size
     layers = [(rng.normal(size=(d, 8)), np.zeros(8)), (rng.normal(size=(8, 7)), np.zeros(7))]

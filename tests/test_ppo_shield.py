@@ -11,10 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxrov import distributions, export, ppo, presets, shield, train
 from jaxrov import env as env_mod
-from jaxrov import export, ppo, shield, train
+from jaxrov.cli import train as cli_train
 
-CFG = ppo.make_config(num_envs=4, num_steps=4, num_minibatches=1, hidden_sizes=(8,))
+CFG = presets.make_config(num_envs=4, num_steps=4, num_minibatches=1, hidden_sizes=(8,))
 
 
 def _mb(key, b=64, a=7, mask=None):
@@ -41,7 +42,7 @@ def test_masked_terms_match_brute_force_over_allowed_actions():
     new = jax.random.normal(key, (b, a))
     old = jax.random.normal(jax.random.PRNGKey(1), (b, a))
     mask = jax.random.bernoulli(jax.random.PRNGKey(2), 0.5, (b, a)).at[:, 3].set(True)
-    logp, old_logp, ent, kl = ppo.masked_policy_terms(new, old, mask)
+    logp, old_logp, ent, kl = distributions.masked_policy_terms(new, old, mask)
     for i in range(b):
         m = np.asarray(mask[i])
         p = np.exp(np.asarray(new[i])[m]) / np.exp(np.asarray(new[i])[m]).sum()
@@ -102,7 +103,7 @@ def test_shielded_env_mask_is_the_shields_and_changes_nothing_else():
 def test_shielded_training_run_has_no_collisions_and_records_the_shield(tmp_path):
     """A tiny ``--shield`` run end to end: no collision or exit in any update (the shield's
     invariant set from safe starts), the settings in config.json and policy.npz."""
-    cfg = ppo.make_config(
+    cfg = presets.make_config(
         num_envs=32, num_steps=16, total_steps=32 * 16 * 4, hidden_sizes=(16,), pool_size=256,
         updates_per_chunk=4, eval_layouts=16, num_minibatches=2, update_epochs=1,
     )  # fmt: skip
@@ -122,20 +123,20 @@ def test_shielded_training_run_has_no_collisions_and_records_the_shield(tmp_path
 
 
 def test_cli_shield_flags_are_checked():
-    p = train.build_parser()
-    assert train.shield_from_args(p.parse_args([])) is None
-    got = train.shield_from_args(p.parse_args(["--shield", "--shield-lookahead", "1"]))
+    p = cli_train.build_parser()
+    assert cli_train.shield_from_args(p.parse_args([])) is None
+    got = cli_train.shield_from_args(p.parse_args(["--shield", "--shield-lookahead", "1"]))
     assert got == shield.ShieldConfig(
         lookahead_steps=1, hold_straight_steps=train.TRAIN_SHIELD_HOLD_STEPS
     )
     assert got.hold_straight_steps < shield.ShieldConfig().hold_straight_steps  # cheaper mask
-    assert train.shield_from_args(p.parse_args(["--shield"])).lookahead_steps == (
+    assert cli_train.shield_from_args(p.parse_args(["--shield"])).lookahead_steps == (
         train.TRAIN_SHIELD_LOOKAHEAD
     )
     with pytest.raises(ValueError, match="need --shield"):
-        train.shield_from_args(p.parse_args(["--shield-margin", "0.2"]))
+        cli_train.shield_from_args(p.parse_args(["--shield-margin", "0.2"]))
     with pytest.raises(ValueError, match="lookahead_steps"):
-        train.shield_from_args(p.parse_args(["--shield", "--shield-lookahead", "9"]))
+        cli_train.shield_from_args(p.parse_args(["--shield", "--shield-lookahead", "9"]))
 
 
 def test_policy_file_shield_meta_round_trip_and_bad_values(tmp_path):

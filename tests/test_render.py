@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jaxrov import figures, frames, render, task
+from jaxrov import frames, render, task
+from jaxrov.cli import figures as cli_figures
 from jaxrov.task import CorridorConfig
 
 CONFIG = CorridorConfig()
@@ -270,13 +271,13 @@ def test_render_does_not_import_jax():
 
 def test_cli_writes_readme_figure(tmp_path):
     out = tmp_path / "figs"
-    assert figures.main(["--out", str(out), "--dpi", "50"]) == 0
+    assert cli_figures.main(["--out", str(out), "--dpi", "50"]) == 0
     png = out / "layout_observation.png"
     assert 0 < png.stat().st_size < 300_000
     with Image.open(png) as im:
         assert im.format == "PNG" and im.size[0] > 300
     with pytest.raises(SystemExit):
-        figures.main(["--index", "-1"])
+        cli_figures.main(["--index", "-1"])
 
 
 def test_headings_from_path_recovers_the_task_headings():
@@ -304,7 +305,9 @@ def test_cli_with_policy_writes_trajectories_and_gif(tmp_path):
     )
     out = tmp_path / "figs"
     assert (
-        figures.main(["--out", str(out), "--policy", str(pol), "--dpi", "40", "--gif-dpi", "40"])
+        cli_figures.main(
+            ["--out", str(out), "--policy", str(pol), "--dpi", "40", "--gif-dpi", "40"]
+        )
         == 0
     )
     for name in ("layout_observation.png", "trajectories.png", "episode.gif"):
@@ -312,4 +315,4 @@ def test_cli_with_policy_writes_trajectories_and_gif(tmp_path):
     with Image.open(out / "episode.gif") as im:
         assert im.n_frames >= 2
     with pytest.raises(SystemExit):
-        figures.main(["--out", str(out), "--policy", str(tmp_path / "missing.npz")])
+        cli_figures.main(["--out", str(out), "--policy", str(tmp_path / "missing.npz")])

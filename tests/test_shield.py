@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrov import shield, task
+from jaxrov import distributions, shield, task
 from jaxrov.env import CorridorEnv
 from jaxrov.numpy_env import NumpyCorridorEnv, sample_layout
 from jaxrov.task import COLLISION, OUT_OF_AREA, CorridorConfig
@@ -516,13 +516,13 @@ def test_masked_categorical_against_brute_force():
     mask[1] = True
     acts = np.array([rng.choice(np.flatnonzero(m)) if m.any() else 0 for m in mask])
     for xp in (np, jnp):
-        lp = np.asarray(shield.masked_log_softmax(xp.asarray(logits), xp.asarray(mask)))
-        ent = np.asarray(shield.masked_entropy(xp.asarray(logits), xp.asarray(mask)))
+        lp = np.asarray(distributions.masked_log_softmax(xp.asarray(logits), xp.asarray(mask)))
+        ent = np.asarray(distributions.masked_entropy(xp.asarray(logits), xp.asarray(mask)))
         kl = np.asarray(
-            shield.masked_kl(xp.asarray(logits), xp.asarray(logits_q), xp.asarray(mask))
+            distributions.masked_kl(xp.asarray(logits), xp.asarray(logits_q), xp.asarray(mask))
         )
         lpa = np.asarray(
-            shield.masked_log_prob(xp.asarray(logits), xp.asarray(mask), xp.asarray(acts))
+            distributions.masked_log_prob(xp.asarray(logits), xp.asarray(mask), xp.asarray(acts))
         )
         for i in range(50):
             allowed = mask[i] if mask[i].any() else np.ones(7, bool)
@@ -545,15 +545,15 @@ def test_masked_categorical_gradients_are_finite_and_ignore_masked_logits():
 
     def loss(z):
         return (
-            shield.masked_entropy(z, mask)
-            + shield.masked_log_prob(z, mask, 2)
-            + shield.masked_kl(z, z * 0.5, mask)
+            distributions.masked_entropy(z, mask)
+            + distributions.masked_log_prob(z, mask, 2)
+            + distributions.masked_kl(z, z * 0.5, mask)
         )
 
     g = jax.jit(jax.grad(loss))(logits)
     assert np.all(np.isfinite(np.asarray(g)))
     np.testing.assert_array_equal(np.asarray(g)[~np.asarray(mask)], 0.0)
-    samples = jax.jit(jax.vmap(lambda k: shield.masked_sample(k, logits, mask)))(
+    samples = jax.jit(jax.vmap(lambda k: distributions.masked_sample(k, logits, mask)))(
         jax.random.split(jax.random.PRNGKey(0), 2000)
     )
     assert np.all(np.asarray(mask)[np.asarray(samples)])
@@ -589,12 +589,12 @@ def test_bad_input_is_a_clear_error():
 def test_numpy_callers_never_import_jax():
     code = (
         "import sys, numpy as np\n"
-        "from jaxrov import shield\n"
+        "from jaxrov import distributions, shield\n"
         "from jaxrov.task import CorridorConfig\n"
         "c = CorridorConfig()\n"
         "a = shield.filter_action(c, shield.ShieldConfig(), 3, np.array([5., 10.], np.float32),"
         " np.float32(0), np.array([[8., 10.]], np.float32), np.ones(1, np.float32))\n"
-        "shield.masked_entropy(np.zeros(7), np.ones(7, bool))\n"
+        "distributions.masked_entropy(np.zeros(7), np.ones(7, bool))\n"
         "assert 'jax' not in sys.modules, 'jax was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

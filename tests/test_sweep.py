@@ -1,4 +1,4 @@
-"""Tests of jaxrov.sweep and the traced hyperparameters (jaxrov.ppo.HParams): parsing and its
+"""Tests of jaxrov.sweep and the traced hyperparameters (jaxrov.hparams.HParams): parsing and its
 errors, the grid and member bookkeeping, the best-member rule, and runs: a sweep of one point
 is the plain run bit for bit, a grid member is the plain run of its point, the run folder,
 stop/resume of a grid, and a bound of 0 under compiled-in clipping (unclipped)."""
@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from jaxrov import env as env_mod
-from jaxrov import export, ppo, sweep, train
+from jaxrov import export, hparams, ppo, presets, sweep, train
+from jaxrov.cli import train as cli_train
 
 # Small enough for seconds per run once compiled; the adaptive KL penalty is on so that it
 # is exercised under the grid too. The runs below share compilations by member count.
@@ -80,7 +81,7 @@ def test_grid_members_and_checks():
         {"lr": 3e-3, "ent_coef": 0.0},
         {"lr": 3e-3, "ent_coef": 0.01},
     ]  # the first flag outermost
-    cfg = ppo.make_config(**{**SMALL, "num_seeds": 3, "seed": 5})
+    cfg = presets.make_config(**{**SMALL, "num_seeds": 3, "seed": 5})
     mem = sweep.Members(cfg, GRID)
     assert mem.count == 12 and mem.header() == ("member", "point", "hp_lr", "hp_ent_coef")
     assert mem.fields(7) == {"seed": 6, "member": 7, "point": 2, "hp_lr": 3e-3, "hp_ent_coef": 0.0}
@@ -90,13 +91,13 @@ def test_grid_members_and_checks():
     with pytest.raises(ValueError, match=r"grid point 1 .*gamma must lie in \[0, 1\]"):
         sweep.sweep_config(cfg, {"gamma": (0.9, 1.5)})
     with pytest.raises(ValueError, match="cannot vary within one program"):
-        ppo.HParams.create(cfg, [{"num_envs": 32}])
+        hparams.HParams.create(cfg, [{"num_envs": 32}])
     # Clipping is compiled in when a point clips; a configuration without it refuses one.
     assert sweep.sweep_config(cfg, {"max_grad_norm": (0.0, 0.5, 2.0)}).max_grad_norm == 2.0
     unclipped = dataclasses.replace(cfg, max_grad_norm=0.0)
     with pytest.raises(ValueError, match="needs gradient clipping compiled in"):
-        ppo.grid_configs(unclipped, [{"max_grad_norm": 0.5}])
-    hp = ppo.HParams.create(cfg, pts)
+        hparams.grid_configs(unclipped, [{"max_grad_norm": 0.5}])
+    hp = hparams.HParams.create(cfg, pts)
     np.testing.assert_array_equal(hp.lr, np.float32([1e-3, 1e-3, 3e-3, 3e-3]))
     assert hp.gamma.shape == (4,) and float(hp.gamma[0]) == np.float32(cfg.gamma)
 
@@ -122,7 +123,7 @@ def test_cli_rejects_bad_sweeps_before_compiling(capsys, tmp_path):
         (["--sweep", "clip=0.1"], "unknown PPO option 'clip'"),
     ):
         with pytest.raises(SystemExit) as e:
-            train.main(["--out", out, *argv])
+            cli_train.main(["--out", out, *argv])
         assert e.value.code == 2 and msg in capsys.readouterr().err, argv
     assert not os.path.exists(out)
 
@@ -131,13 +132,13 @@ def test_cli_rejects_bad_sweeps_before_compiling(capsys, tmp_path):
 @pytest.fixture(scope="module")
 def plain(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("plain") / "run")
-    return out, train.train(ppo.make_config(**SMALL), ENV, out=out, log=quiet)
+    return out, train.train(presets.make_config(**SMALL), ENV, out=out, log=quiet)
 
 
 def test_sweep_of_one_point_is_the_plain_run(plain, tmp_path):
     a, res_a = plain
     b = str(tmp_path / "one")
-    cfg = ppo.make_config(**SMALL)
+    cfg = presets.make_config(**SMALL)
     res_b = train.train(cfg, ENV, out=b, log=quiet, sweep={"lr": (cfg.lr,)})
     assert _rows(b) == _rows(a)  # every metric of every update, to the last bit
     _leaves_equal(res_a["state"], res_b["state"])
@@ -157,12 +158,12 @@ def grid(tmp_path_factory):
         ]
     for k, v in GRID.items():
         argv += ["--sweep", f"{k}={','.join(map(str, v))}"]
-    return out, train.main(argv)
+    return out, cli_train.main(argv)
 
 
 def test_grid_run_folder(grid, capsys):
     out, res = grid
-    cfg = ppo.make_config(**SMALL)
+    cfg = presets.make_config(**SMALL)
     conf = json.load(open(os.path.join(out, "config.json")))
     assert conf["sweep"] == {k: list(v) for k, v in GRID.items()}
     rows = train.read_metrics(out)
@@ -207,11 +208,11 @@ def test_grid_member_is_the_plain_run_of_its_point(grid, plain):
     same initialisation and layouts, and the same update (the batch of 8 members against 2
     may round differently, so the first update is compared closely, not bitwise)."""
     out, _ = grid
-    cfg = ppo.make_config(**{**SMALL, "lr": 3e-3, "ent_coef": 0.0})
+    cfg = presets.make_config(**{**SMALL, "lr": 3e-3, "ent_coef": 0.0})
     env, env_params, trainer = train.cached_trainer(
         cfg, train.make_env_config(ENV), tuple(jax.devices())
     )
-    ts = trainer.init(jax.random.PRNGKey(cfg.seed), ppo.HParams.create(cfg))
+    ts = trainer.init(jax.random.PRNGKey(cfg.seed), hparams.HParams.create(cfg))
     _, m = trainer.run_chunk(ts, 1)
     rows = [r for r in train.read_metrics(out) if r["update"] == 0 and r["point"] == 2]
     for s, r in enumerate(rows):
@@ -224,12 +225,12 @@ def test_grid_member_is_the_plain_run_of_its_point(grid, plain):
 def test_grid_stop_and_resume_is_bit_exact(grid, tmp_path, capsys):
     a, res_a = grid
     b = str(tmp_path / "b")
-    cfg = sweep.sweep_config(ppo.make_config(**SMALL), GRID)
+    cfg = sweep.sweep_config(presets.make_config(**SMALL), GRID)
     res_b = train.train(cfg, ENV, out=b, log=quiet, stop_after_chunks=2, sweep=GRID)
     assert res_b["interrupted"] and res_b["greedy_eval"] == [None] * 8
     with pytest.raises(train.ResumeError, match="keeps its grid"):
         train.train(cfg, ENV, resume=b, log=quiet, sweep={"lr": (1e-3,)})
-    res_b2 = train.main(["--resume", b])  # the grid comes from config.json
+    res_b2 = cli_train.main(["--resume", b])  # the grid comes from config.json
     assert _rows(a) == _rows(b) and train.read_metrics(b)[-1]["hp_lr"] == 3e-3
     _leaves_equal(res_a["state"], res_b2["state"])
     assert res_a["greedy_eval"] == res_b2["greedy_eval"]
@@ -242,9 +243,9 @@ def test_zero_bound_under_compiled_clipping_is_unclipped():
                  update_epochs=2, updates_per_chunk=2)  # fmt: skip
 
     def run(max_grad_norm, points):
-        cfg = ppo.make_config(max_grad_norm=max_grad_norm, **small)
+        cfg = presets.make_config(max_grad_norm=max_grad_norm, **small)
         tr = ppo.make_train(cfg, env, env.default_params)
-        ts, _ = tr.run_chunk(tr.init(jax.random.PRNGKey(0), ppo.HParams.create(cfg, points)), 2)
+        ts, _ = tr.run_chunk(tr.init(jax.random.PRNGKey(0), hparams.HParams.create(cfg, points)), 2)
         return jax.device_get(ts.params)
 
     clipped = run(0.5, [{"max_grad_norm": 0.0}, {"max_grad_norm": 0.01}])

@@ -84,14 +84,14 @@ def _num(v):
     return f if math.isfinite(f) else None
 
 
-def _clean(x):
+def to_json_safe(x):
     """JSON-safe copy: arrays -> lists, non-finite floats -> None."""
     if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
+        return {str(k): to_json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
+        return [to_json_safe(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
+        return to_json_safe(x.tolist())
     if isinstance(x, (float, np.floating)):
         f = float(x)
         return f if math.isfinite(f) else None
@@ -337,7 +337,7 @@ class TwinModel:
                 speed_mps=cfg.speed_mps,
                 decision_period_s=cfg.decision_period_s,
             )
-        self.static = _clean(s)
+        self.static = to_json_safe(s)
         self.static_version += 1
         if self.policy is not None and cfg is not None:
             try:
@@ -454,7 +454,7 @@ class TwinModel:
                 grid = (o[2 : 2 + n_grid] > 0.5).astype(int).reshape(cfg.grid_shape).tolist()
                 # the boundary rays only (a policy with path cues observes more after them)
                 rays = o[2 + n_grid : 2 + n_grid + len(cfg.ray_angles_rad)].tolist()
-        self.decision = _clean(
+        self.decision = to_json_safe(
             {
                 "t": t,
                 "index": rec.get("index"),
@@ -529,7 +529,7 @@ class TwinModel:
         hb_age = self.link.get("heartbeat_age_s")
         hb_age = None if hb_age is None else hb_age + since
         pred = self.prediction
-        return _clean(
+        return to_json_safe(
             {
                 "t": self.t,
                 "records": self.records,

@@ -34,7 +34,7 @@ import socket
 import threading
 import time
 
-from jaxrov.deploy.twin.model import TwinModel, _clean
+from jaxrov.deploy.twin.model import TwinModel, to_json_safe
 
 STATIC_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "static")
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1", "[::1]")
@@ -471,7 +471,7 @@ class TwinServer:
                 "stop_needs_token": self.require_token,
                 "stop_requests": self.stop_requests,
             }
-            js = json.dumps(_clean(st), allow_nan=False, default=str)
+            js = json.dumps(to_json_safe(st), allow_nan=False, default=str)
             self._state_cache = (self._tick, js)
         return js
 
@@ -496,7 +496,7 @@ class TwinServer:
             client.epoch, client.static_version = m.epoch, m.static_version
             client.n_trail, client.n_fixes = n_trail + len(trail), n_fixes + len(fixes)
         body = json.dumps(
-            _clean({**head, "trail": trail, "fixes": fixes}), allow_nan=False, default=str
+            to_json_safe({**head, "trail": trail, "fixes": fixes}), allow_nan=False, default=str
         )
         return body[:-1] + ', "state": ' + self._state_json() + "}"
 
