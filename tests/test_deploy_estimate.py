@@ -274,6 +274,7 @@ def test_harbour_fix_error_is_held_per_usbl_update_with_gaps_and_compass_noise()
         again.stop()
 
 
+@pytest.mark.slow
 def test_passthrough_decisions_are_todays(straight, tmp_path):
     """No estimator anywhere: each decision's estimate *is* the accepted fix (float64, bit
     for bit), the observation is task.observe of it, and the target is its heading + the
@@ -321,6 +322,7 @@ def _jump_for(mission_s, east_m):
     return during
 
 
+@pytest.mark.slow
 def test_a_multipath_jump_stops_on_the_raw_fix_but_not_with_the_estimator(straight, tmp_path):
     """A 3 m multipath jump towards an obstacle held for 3.5 s (the USBL's error is held
     between updates, so the safety monitor re-acquires it as a new track after 3 agreeing
@@ -363,6 +365,7 @@ def _dropouts_only():
 
 
 @pytest.mark.parametrize("est", [None, {"fix_std_m": 0.2}])
+@pytest.mark.slow
 def test_usbl_dropouts_hold_then_resume(straight, est):
     """USBL gaps of 1-2 s (1 Hz updates): the stale-telemetry rule holds (zero velocity)
     and the loop resumes on the next fix, with or without the estimator (it does not license
@@ -390,6 +393,7 @@ def demo_policy(request, tmp_path_factory):
     return demo_support.demo_policy(request, tmp_path_factory)
 
 
+@pytest.mark.slow
 def test_moderate_rough_harbour_demo_policy_reaches_the_gate(demo_policy, tmp_path):
     """The demo policy in a moderately rough harbour (0.2 m fix noise, 0.1 m bias, 3 %
     multipath jumps of 1-3 m, 5 % dropouts, 2 deg compass noise, a 0.1 m/s current, 0.9-1.1

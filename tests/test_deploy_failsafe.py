@@ -73,6 +73,7 @@ def test_vehicle_killed_heartbeat_lost(straight):
 @pytest.mark.parametrize(
     "fault,reason", [("freeze", "stale"), ("repeat", "stale"), ("nan", "non-finite")]
 )
+@pytest.mark.slow
 def test_bad_telemetry_holds_then_resumes(straight, tmp_path, fault, reason):
     """Telemetry stops / repeats the same sample / turns NaN for ~3 s (mission): the loop
     sends zero velocity and holds, then resumes on fresh telemetry and completes."""
@@ -110,6 +111,7 @@ def test_telemetry_lost_for_too_long_stops(straight):
     assert np.allclose(sim.setpoint_log[-1][1:3], 0.0)
 
 
+@pytest.mark.slow
 def test_position_jump_holds_until_the_new_track_is_confirmed(straight, tmp_path):
     log = tmp_path / "m.jsonl"
 
@@ -187,6 +189,7 @@ def test_mission_time_limit(straight):
     assert result.exit_code == ExitCode.MISSION_TIMEOUT
 
 
+@pytest.mark.slow
 def test_current_and_noise_still_cross(straight):
     """A 0.05 m/s cross current (about 1.5 m of drift over the crossing) and 0.15 m
     USBL-like noise: the straight policy still makes the 6 m gate from the centre of the
@@ -216,6 +219,7 @@ def envelope_ok(sim, m):
     "field,value,reason",
     [("z", math.nan, "non-finite"), ("yaw", math.inf, "non-finite"), ("z", 1e30, "depth")],
 )
+@pytest.mark.slow
 def test_a_bad_field_in_a_fix_never_reaches_the_vehicle(straight, tmp_path, field, value, reason):
     """Issue 11.1: finite x, y with a NaN / inf / 1e30 depth or yaw for 2 s: those fixes are
     refused (hold), no such value reaches a command, and the crossing completes."""
@@ -237,6 +241,7 @@ def test_a_bad_field_in_a_fix_never_reaches_the_vehicle(straight, tmp_path, fiel
     assert abs(sim.track[-1][3] - 1.0) < 0.3  # depth still held
 
 
+@pytest.mark.slow
 def test_one_far_future_frame_costs_one_sample_not_the_mission(straight, tmp_path):
     """Issue 11.2: a single fix stamped an hour ahead is refused; later real fixes go on."""
     log = tmp_path / "m.jsonl"
@@ -253,6 +258,7 @@ def test_one_far_future_frame_costs_one_sample_not_the_mission(straight, tmp_pat
     assert len(refused) <= 3 and runner.safety.clock_resyncs == 0
 
 
+@pytest.mark.slow
 def test_autopilot_clock_restart_is_resynchronised(straight, tmp_path):
     """Issue 11.2: time_boot_ms restarts from 0 (reboot): re-synchronised after a few
     consistent samples, the crossing completes, and 'stale telemetry' is never the reason."""
@@ -379,6 +385,7 @@ def _spoof(kind):
 
 
 @pytest.mark.parametrize("kind", ["other-component", "other-system", "second-sender"])
+@pytest.mark.slow
 def test_spoofed_heartbeats_and_tracks_are_ignored(straight, kind):
     """Issue 11.9: the vehicle is pinned by system id, component id and address."""
     m = mission(obstacles=[{"ned": [6.0, 8.5], "radius_m": 1.0}])

@@ -23,6 +23,7 @@ MISSION = {
 
 
 @pytest.mark.parametrize("seed,spoof", [(0, False), (1, True)])
+@pytest.mark.slow
 def test_fuzzed_frames_never_crash_never_exceed_the_envelope(tmp_path, seed, spoof):
     policy = NumpyPolicy.load(save_constant_policy(tmp_path / "p.npz"))
     m = mission_from_dict(json.loads(json.dumps(MISSION)), "fuzz.json")

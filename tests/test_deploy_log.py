@@ -43,6 +43,7 @@ def test_subscribers_get_every_record_exactly_as_written(tmp_path, capsys):
     assert mem == [{"kind": "status", "t": 2.0}]
 
 
+@pytest.mark.slow
 def test_a_live_subscriber_sees_what_a_supervisor_needs(tmp_path):
     policy = NumpyPolicy.load(save_constant_policy(tmp_path / "p.npz"))
     m = mission_from_dict(json.loads(json.dumps(MISSION)), "m.json")

@@ -145,6 +145,7 @@ def _garbage_sender(rng, period_s):
     return garbage
 
 
+@pytest.mark.slow
 def test_random_and_truncated_bytes_never_crash_the_loop(demo_policy):
     """Garbage every ~30 ms (wall) between the vehicle's frames: the crossing completes."""
     result, sim, runner = simulated_run(
@@ -389,6 +390,7 @@ def test_shadow_run_is_the_numpy_env_rollout(demo_policy):
     assert task.OUTCOME_NAMES[code if code != task.RUNNING else task.TIMEOUT] == a["outcome"]
 
 
+@pytest.mark.slow
 def test_the_action_filter_sits_between_the_policy_and_the_command(straight_policy, tmp_path):
     """The place for a safety shield: ``action_filter(decision)`` returns the action to fly,
     or None for "no safe action" (that step is a zero-velocity hold)."""

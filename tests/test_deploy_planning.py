@@ -71,6 +71,7 @@ def test_the_shield_gets_the_stage_s_action_and_its_time():
     assert seen[0].action != STRAIGHT and seen[0].compute_us > d.compute_us
 
 
+@pytest.mark.slow
 def test_run_with_plan_steers_a_straight_policy_off_the_obstacle(tmp_path, capsys):
     """A policy that always holds its heading, with an obstacle dead ahead: without the
     shield it ends at the obstacle's hard stop (exit 8, the shield's test). With ``--plan``,

@@ -86,6 +86,7 @@ def test_filter_keeps_safe_changes_unsafe_and_holds_without_a_safe_action(capsys
         ShieldFilter(C, shield.ShieldConfig(), ring, np.full(12, 0.3), margin_m=-1.0)
 
 
+@pytest.mark.slow
 def test_run_flies_a_straight_policy_around_an_obstacle_with_the_shield(tmp_path, capsys):
     """Without the shield, straight ahead ends at the obstacle's hard stop (exit 8); with
     it (the default) the vehicle is steered round (or stopped and held) and the mission
@@ -117,6 +118,7 @@ def test_run_flies_a_straight_policy_around_an_obstacle_with_the_shield(tmp_path
     assert (tmp_path / "on.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_margin_grows_with_the_estimate_sigma_and_its_age():
     """One rule (shield.margin_for): base + kappa * sigma + speed * latency, where latency is
     the estimate's age plus the decision's compute time; a proposal safe from an exact

@@ -23,6 +23,8 @@ import pytest
 from jaxrov import distributed, launch, train
 from jaxrov.cli import train as cli_train
 
+pytestmark = pytest.mark.slow
+
 CFG = dict(
     num_envs=16,
     num_steps=8,

@@ -153,6 +153,7 @@ def long_rollout(params):
     return jax.tree_util.tree_map(np.asarray, recs)
 
 
+@pytest.mark.slow
 def test_10k_step_rollout_stays_finite_and_outcomes_partition(long_rollout):
     r = long_rollout
     assert r["reward"].shape == (10_000, 32)
@@ -231,6 +232,7 @@ def test_auto_reset_obs_comes_from_the_pool_and_final_observation_is_the_state_r
     assert not np.allclose(obs, info["final_observation"])
 
 
+@pytest.mark.slow
 def test_reset_pool_rows_give_back_every_field_and_entry():
     """The pool stores its layouts and observations as one row per entry and dtype: the
     fields it gives back, whole or one entry at a time, are the ones it was built from, bit
@@ -281,6 +283,7 @@ def test_same_key_same_trajectory(params, long_rollout):
     assert not np.array_equal(np.asarray(b["pos"]), long_rollout["pos"])
 
 
+@pytest.mark.slow
 def test_identical_layouts_on_demand(params):
     batch = ENV.layouts(0, 32)  # the parity test's layouts: one compilation for both
     for i in (0, 3, 31):
@@ -675,6 +678,7 @@ def test_obstacle_free_world_samples_and_steps():
     assert not np.asarray(obs[2:72]).any() and np.isfinite(np.asarray(obs)).all()
 
 
+@pytest.mark.slow
 def test_unplaceable_clutter_is_refused_not_silently_overlapped():
     # Passes the config's density estimate, but the clearance zones leave too little room.
     cfg = CorridorConfig(
@@ -690,6 +694,7 @@ def test_unplaceable_clutter_is_refused_not_silently_overlapped():
         _ = env.default_params
 
 
+@pytest.mark.slow
 def test_layout_is_valid_flags_overlap_and_blocked_start():
     from jaxrov.env import layout_is_valid
 
@@ -744,10 +749,12 @@ def test_nominal_world_matches_the_pre_disturbance_env_exactly(name):
 
 
 @pytest.mark.parametrize("name", ["nominal10", "nominal5"])
+@pytest.mark.slow
 def test_zero_disturbances_through_the_disturbed_step_match_it_exactly(name):
     _golden_check(name, GOLDEN_CASES[name], disturbed=True)
 
 
+@pytest.mark.slow
 def test_padded_layouts_keep_the_k_obstacle_layouts_and_park_the_rest():
     env = CorridorEnv(CorridorConfig(n_obstacles=20), pool_size=0)
     for k in (5, 15):
@@ -824,6 +831,7 @@ def _robust_run(params, key, n_steps):
     return jax.lax.scan(body, state, jax.random.split(key, n_steps))[1]
 
 
+@pytest.mark.slow
 def test_randomised_world_one_program_many_conditions():
     base = ROBUST_ENV.with_disturbance(
         ROBUST_ENV.default_params, D.robust_params(), E.EstimatorParams()

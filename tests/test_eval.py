@@ -89,6 +89,7 @@ def test_wilson_interval_rejects_impossible_counts():
 
 
 # ---- the protocol --------------------------------------------------------------------
+@pytest.mark.slow
 def test_layouts_identical_across_methods_and_batches(evaluation):
     res = evaluation.results
     for m in ("dwa", "random"):
@@ -351,6 +352,7 @@ def test_cli_errors_come_before_any_compilation(tmp_path, monkeypatch):
 
 
 # ---- robustness sweeps (issue 12) -------------------------------------------------------
+@pytest.mark.slow
 def test_sweep_cli_json_schema_plots_and_common_random_numbers(tmp_path, policy_file, capsys):
     out, plots, tuned = tmp_path / "sweep.json", tmp_path / "plots", tmp_path / "tuned.json"
     ev.save_tuned(str(tuned), CFG, {"params": dwa.make_params(CFG, beta=4.0).describe()})
@@ -481,6 +483,7 @@ def test_crossings_of_layouts_the_oracle_blocks_are_counted_not_fatal():
     assert ev.summarise(result, np.ones(4, bool))["success_on_unsolvable"] == 0
 
 
+@pytest.mark.slow
 def test_ppo_through_the_viability_filter(policy_file):
     """ppo+plan: the random-weights policy through the viability filter, stepping the
     evaluation's environment on its layouts: no collision and no exit on a layout the vehicle
@@ -504,6 +507,7 @@ def test_ppo_through_the_viability_filter(policy_file):
     assert "| PPO + viability filter |" in ev.markdown_table(rep)
 
 
+@pytest.mark.slow
 def test_ppo_plan_in_a_sweep_plans_from_the_estimate(policy_file):
     """ppo+plan and ppo+plan+shield in a robustness sweep: from the Kalman estimate under
     noisy fixes and a current, on the layouts and draws of the other methods. Kept plans

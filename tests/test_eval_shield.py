@@ -22,6 +22,7 @@ def ev():
     return jeval.evaluate(["dwa", "dwa+shield"], episodes=12, seed=3, chunk=5, log=lambda *_: None)
 
 
+@pytest.mark.slow
 def test_shielded_dwa_never_collides_and_reports_its_interventions(ev):
     rep = ev.report["methods"]
     s, plain = rep["dwa+shield"], rep["dwa"]
@@ -67,6 +68,7 @@ def test_cli_shield_options(capsys):
         jeval.evaluate(["ppo+shield"], episodes=2)
 
 
+@pytest.mark.slow
 def test_sweep_runs_shielded_methods_from_the_estimate():
     """METHOD+shield in a robustness sweep: the shield plans from the Kalman estimate (its
     margin grown by kappa * sigma), and the condition reports its interventions."""

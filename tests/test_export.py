@@ -52,6 +52,7 @@ def exported(tmp_path_factory):
     return path, actor, params, stats, cfg
 
 
+@pytest.mark.slow
 def test_numpy_and_flax_actor_agree_on_10k_observations(exported):
     path, actor, params, stats, cfg = exported
     pol = export.NumpyPolicy.load(path)

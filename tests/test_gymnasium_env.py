@@ -140,6 +140,7 @@ def venv():
     v.close()
 
 
+@pytest.mark.slow
 def test_vector_env_autoresets_in_the_same_step(venv):
     assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
     obs, _ = venv.reset(seed=0)

@@ -30,6 +30,7 @@ def _python(code: str) -> str:
     return p.stdout
 
 
+@pytest.mark.slow
 def test_registration_works_whichever_is_imported_first():
     out = _python("""
         import sys
@@ -58,6 +59,7 @@ def test_registration_works_whichever_is_imported_first():
     assert "OK" in out
 
 
+@pytest.mark.slow
 def test_make_passes_options_and_rejects_unknown_ones():
     env, params = gymnax.make("jaxrov/Corridor-5-v0", pool_size=8, max_steps=30)
     assert isinstance(env, CorridorEnv) and env.config.max_steps == 30
@@ -117,6 +119,7 @@ def test_log_wrapper_reports_our_episode_returns():
     )
 
 
+@pytest.mark.slow
 def test_flatten_and_legacy_step_wrappers():
     flat = FlattenObservationWrapper(ENV)
     assert flat.observation_space(PARAMS).shape == (84,)
@@ -130,6 +133,7 @@ def test_flatten_and_legacy_step_wrappers():
     assert legacy.action_space(PARAMS).n == 7  # env.action_space(env_params).n works
 
 
+@pytest.mark.slow
 def test_gymnasium_converters():
     from gymnax.wrappers.gym import GymnaxToGymWrapper, GymnaxToVectorGymWrapper
 
@@ -150,6 +154,7 @@ def test_gymnasium_converters():
     assert obs.shape == (4, 84) and r.shape == term.shape == trunc.shape == (4,)
 
 
+@pytest.mark.slow
 def test_ppo_trains_on_another_gymnax_env():
     """make_train reads only the gymnax API: CartPole under LogWrapper runs and learns a bit."""
     env, params = gymnax.make("CartPole-v1")

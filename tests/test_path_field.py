@@ -74,6 +74,7 @@ def test_cues_point_down_the_geodesic():
     assert np.all(back < 0)
 
 
+@pytest.mark.slow
 def test_numpy_and_jax_fields_and_observations_agree(params):
     lay = jax.tree_util.tree_map(np.asarray, params.reset_pool.layouts)
     fields = np.asarray(
@@ -133,6 +134,7 @@ def _scripted(layouts, actions, params):
     return jax.vmap(episode)(layouts, actions)
 
 
+@pytest.mark.slow
 def test_numpy_jax_trajectory_parity_with_the_cues(params):
     n, t_max = 12, 40
     layouts = ENV.layouts(0, n)
@@ -225,6 +227,7 @@ def test_a_policy_with_the_cues_passes_the_mission_check_and_the_twin_reads_its_
     assert len(model.state()["decision"]["rays"]) == 12  # the rays, not the cues after them
 
 
+@pytest.mark.slow
 def test_a_short_training_with_the_cues_writes_a_policy_that_observes_them(tmp_path):
     from jaxrov import presets, train
     from jaxrov.export import NumpyPolicy
@@ -262,6 +265,7 @@ def _pool_rollout(key, params):
     return first, jax.lax.scan(body, state, jax.random.split(k1, 120))[1]
 
 
+@pytest.mark.slow
 def test_episodes_from_the_pool_read_their_own_field(params):
     """The auto-reset does not copy a field into each new episode's state: it reads the
     pool's row (field_index). Every observation must still be the one of its own layout."""

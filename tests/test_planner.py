@@ -25,6 +25,7 @@ def _fly(config, start, heading, obstacles, radii, plan):
     return info, terminated or truncated
 
 
+@pytest.mark.slow
 def test_kinematic_plans_fly_to_the_gate_in_the_simulator():
     """Every plan is a real action sequence: flown through the NumPy simulator (the same
     rules, one vehicle at a time) it ends at the gate on its last action; and a layout the
@@ -105,6 +106,7 @@ FIELDS = ("start_pos_ned", "start_heading_rad", "obstacles_ned", "obstacle_radii
 
 
 @pytest.mark.parametrize("proposer", ["sharp-left", "random"])
+@pytest.mark.slow
 def test_the_viability_filter_takes_any_proposer_to_the_gate(proposer):
     """With the exact pose a filtered vehicle that starts with a plan reaches the gate: no
     collision, no exit, no timeout, whatever is proposed (here a sharp left turn every
@@ -190,6 +192,7 @@ def test_a_kept_plan_that_no_longer_holds_from_the_next_estimate_is_dropped():
     assert planner.plan_holds(CFG, p1[0], h1[0], c[0], r[0], rest)
 
 
+@pytest.mark.slow
 def test_a_margin_wider_than_the_gap_leaves_the_proposal_uncertified():
     """A call's own margin (grown with the estimate's sigma): 1 m more clearance on every
     obstacle closes the 1 m gap, so nothing is certified and the proposal is flown."""

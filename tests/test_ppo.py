@@ -99,6 +99,7 @@ def test_cli_rejects_bad_values_before_compiling(capsys, tmp_path):
 
 
 # ---- pieces of the update -------------------------------------------------------------
+@pytest.mark.slow
 def test_stacked_networks_round_trip_and_forward():
     cfg = presets.make_config(hidden_sizes=(32, 16))
     actor, critic = networks.make_networks(cfg, 7)
@@ -216,6 +217,7 @@ class _ForeverEnv:
         )
 
 
+@pytest.mark.slow
 def test_truncation_is_bootstrapped_not_terminal():
     gamma = 0.8  # true value 5; the truncated-as-terminal value would be about 2.3
     cfg = presets.make_config(
@@ -253,6 +255,7 @@ def learned(tmp_path_factory):
     return cfg, out, res
 
 
+@pytest.mark.slow
 def test_ci_run_learns(learned):
     cfg, out, res = learned
     rows = train.read_metrics(out)
@@ -278,6 +281,7 @@ def test_ci_run_learns(learned):
     assert ev0["success"] < 0.2 and ev["success"] > ev0["success"] + 0.4
 
 
+@pytest.mark.slow
 def test_run_folder_contents(learned):
     cfg, out, res = learned
     conf = json.load(open(os.path.join(out, "config.json")))
@@ -309,6 +313,7 @@ def test_run_folder_contents(learned):
     assert pol.config.n_obstacles == 4 and pol.meta["info"]["greedy_eval"]["success"] > 0.6
 
 
+@pytest.mark.slow
 def test_exported_policy_matches_trained_actor_on_real_observations(learned):
     cfg, out, res = learned
     pol = export.NumpyPolicy.load(os.path.join(out, "policy.npz"))
@@ -323,6 +328,7 @@ def test_exported_policy_matches_trained_actor_on_real_observations(learned):
     np.testing.assert_array_equal(pol.act(obs), want.argmax(-1))
 
 
+@pytest.mark.slow
 def test_checkpoint_restore_round_trip(learned):
     cfg, out, res = learned
     env, env_params, trainer = train.cached_trainer(
@@ -344,6 +350,7 @@ def _rows(out):
     return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in train.read_metrics(out)]
 
 
+@pytest.mark.slow
 def test_resume_and_determinism(learned, tmp_path):
     cfg, a, res_a = learned
     b, c = str(tmp_path / "b"), str(tmp_path / "c")
@@ -374,6 +381,7 @@ def test_resume_and_determinism(learned, tmp_path):
         assert r1["kl_coeff"] == pytest.approx(k, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_cli_smoke_and_resume_guard(tmp_path, capsys):
     out = str(tmp_path / "cli")
     argv = ["--out", out, "--env", "n_obstacles=4"]
@@ -430,6 +438,7 @@ def _run_on_host_devices(code: str, n: int):
     assert p.returncode == 0 and "OK" in p.stdout, p.stderr[-3000:]
 
 
+@pytest.mark.slow
 def test_network_split_equals_the_unsplit_update():
     """parallel "networks" steps the actor and the critic on different devices; the update
     must be the same as on one device (clipped and unclipped gradients), and with 4 devices
@@ -468,6 +477,7 @@ def test_network_split_equals_the_unsplit_update():
     _run_on_host_devices(code, 4)
 
 
+@pytest.mark.slow
 def test_sharded_training_on_two_host_devices():
     code = textwrap.dedent("""
         import jax, numpy as np
@@ -497,6 +507,7 @@ def test_sharded_training_on_two_host_devices():
     _run_on_host_devices(code, 2)
 
 
+@pytest.mark.slow
 def test_robust_preset_trains_on_the_randomised_harbour():
     """--preset robust (issue 12): the env is padded to 24 obstacles, its params carry the
     robust ranges and the Kalman estimator, and the pool's episodes their disturbances."""

@@ -53,6 +53,7 @@ def test_masked_terms_match_brute_force_over_allowed_actions():
         np.testing.assert_allclose(float(kl[i]), (q * np.log(q / p)).sum(), rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_loss_with_all_true_mask_equals_unmasked_loss():
     """With nothing masked the masked categorical is the categorical: the same loss."""
     actor, critic = ppo.make_networks(CFG, 7)
@@ -82,6 +83,7 @@ def test_masked_sampler_never_picks_a_disallowed_action():
     np.testing.assert_allclose(np.exp(np.asarray(logp[:2048])), 0.25, rtol=1e-5)  # 4 left
 
 
+@pytest.mark.slow
 def test_shielded_env_mask_is_the_shields_and_changes_nothing_else():
     cfg = env_mod.CorridorConfig()
     sh = shield.ShieldConfig(lookahead_steps=0)
@@ -100,6 +102,7 @@ def test_shielded_env_mask_is_the_shields_and_changes_nothing_else():
         env_mod.ShieldedCorridorEnv(cfg, shield={"lookahead_steps": 0})
 
 
+@pytest.mark.slow
 def test_shielded_training_run_has_no_collisions_and_records_the_shield(tmp_path):
     """A tiny ``--shield`` run end to end: no collision or exit in any update (the shield's
     invariant set from safe starts), the settings in config.json and policy.npz."""
@@ -159,6 +162,7 @@ def test_policy_file_shield_meta_round_trip_and_bad_values(tmp_path):
         export.save_policy(tmp_path / "r.npz", layers, np.zeros(d), np.ones(d), c, shield={"k": 1})
 
 
+@pytest.mark.slow
 def test_shielded_env_plans_from_what_the_observation_was_built_from():
     """Config-knob position noise: the state keeps the observation's noisy position (rebuilt
     observations equal the env's, through steps and auto-resets, with and without a pool),
@@ -218,6 +222,7 @@ def test_shielded_env_plans_from_what_the_observation_was_built_from():
     assert float(std) == 0.0 and drift is None
 
 
+@pytest.mark.slow
 def test_shielded_env_plans_from_the_estimate_in_the_randomised_world():
     from jaxrov import disturbance as D
     from jaxrov import estimator as E

@@ -291,6 +291,7 @@ def test_headings_from_path_recovers_the_task_headings():
         render.headings_from_path(pos, np.zeros(2))
 
 
+@pytest.mark.slow
 def test_cli_with_policy_writes_trajectories_and_gif(tmp_path):
     from jaxrov import export
 

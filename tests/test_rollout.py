@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 
 from jaxrov import disturbance as D
 from jaxrov import estimator as E
@@ -11,6 +12,7 @@ from jaxrov.env import CorridorEnv
 from jaxrov.task import CorridorConfig
 
 
+@pytest.mark.slow
 def test_a_host_stage_that_keeps_the_proposals_gives_the_scan_s_episodes():
     """Same keys, same draws: with noisy fixes, a current and random actions (each drawn from
     the rollout's key), a stage that returns the proposals reproduces :func:`rollout` exactly;

@@ -436,6 +436,7 @@ def _shielded_rollout(sh, layouts, key, margin_m):
     return jax.vmap(episode)(layouts, jax.random.split(key, n))
 
 
+@pytest.mark.slow
 def test_shielded_random_proposals_never_collide_jax_env():
     layouts = _ENV.layouts(5, N_EPISODES)
     outcome, n_none, n_int = _shielded_rollout(

@@ -135,6 +135,7 @@ def plain(tmp_path_factory):
     return out, train.train(presets.make_config(**SMALL), ENV, out=out, log=quiet)
 
 
+@pytest.mark.slow
 def test_sweep_of_one_point_is_the_plain_run(plain, tmp_path):
     a, res_a = plain
     b = str(tmp_path / "one")
@@ -161,6 +162,7 @@ def grid(tmp_path_factory):
     return out, cli_train.main(argv)
 
 
+@pytest.mark.slow
 def test_grid_run_folder(grid, capsys):
     out, res = grid
     cfg = presets.make_config(**SMALL)
@@ -203,6 +205,7 @@ def test_grid_run_folder(grid, capsys):
     assert p0["mean"] == pytest.approx(np.mean(s0)) and p0["min"] == min(s0)
 
 
+@pytest.mark.slow
 def test_grid_member_is_the_plain_run_of_its_point(grid, plain):
     """Point 2 (lr 3e-3, ent 0) seed s of the grid against the plain run of that point: the
     same initialisation and layouts, and the same update (the batch of 8 members against 2
@@ -222,6 +225,7 @@ def test_grid_member_is_the_plain_run_of_its_point(grid, plain):
     assert rows[0]["policy_loss"] != rows[1]["policy_loss"]
 
 
+@pytest.mark.slow
 def test_grid_stop_and_resume_is_bit_exact(grid, tmp_path, capsys):
     a, res_a = grid
     b = str(tmp_path / "b")
@@ -237,6 +241,7 @@ def test_grid_stop_and_resume_is_bit_exact(grid, tmp_path, capsys):
     assert res_b2["best"]["member"] == res_a["best"]["member"]
 
 
+@pytest.mark.slow
 def test_zero_bound_under_compiled_clipping_is_unclipped():
     env = env_mod.CorridorEnv(env_mod.task.CorridorConfig(n_obstacles=4), pool_size=256)
     small = dict(num_envs=8, num_steps=8, total_steps=128, hidden_sizes=(16,), num_minibatches=2,

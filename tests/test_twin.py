@@ -245,6 +245,7 @@ def test_model_tolerates_missing_unknown_and_future_fields(straight_policy):
     assert later["heartbeat_age_s"] == pytest.approx(1.2)
 
 
+@pytest.mark.slow
 def test_model_on_simulated_missions_alarm_only_with_a_current(demo_policy, tmp_path):
     """The loop's own records: with no current the vehicle stays within 0.5 m of the twin;
     a 0.35 m/s cross current pushes it off by more (about current x decision period)."""
@@ -282,6 +283,7 @@ def test_parse_host_port_and_loopback():
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.2.2")
 
 
+@pytest.mark.slow
 def test_publish_from_another_thread_reaches_a_page(straight_policy):
     from websockets.sync.client import connect
 
@@ -402,6 +404,7 @@ def test_slow_client_is_coalesced_then_dropped_without_holding_others():
         slow.close()
 
 
+@pytest.mark.slow
 def test_a_burst_is_fed_over_several_ticks_while_the_page_gets_updates():
     """A backlog is fed a budget per tick, not in one go: the page sees the twin catch up.
     Each record is made to take 1 ms, so 1 000 of them (a second of feeding) span ~40 ticks

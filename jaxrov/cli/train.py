@@ -22,19 +22,12 @@ import jax
 
 from jaxrov import distributed
 from jaxrov import sweep as sweep_mod
+from jaxrov import train as train_lib
 from jaxrov.devices import auto_cpu_devices, use_cpu_devices
 from jaxrov.hparams import HPARAM_FIELDS
 from jaxrov.presets import PRESETS, make_config, preset_env
 from jaxrov.run_config import RunConfig
 from jaxrov.shield import ShieldConfig
-from jaxrov.train import (
-    TRAIN_SHIELD_LOOKAHEAD,
-    ResumeError,
-    check_resume_processes,
-    make_env_config,
-    train,
-    training_shield,
-)
 
 
 def add_distributed_args(p: argparse.ArgumentParser) -> None:
@@ -202,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="K",
-        help=f"shield look-ahead steps during training (default {TRAIN_SHIELD_LOOKAHEAD}: "
-        "with the hold-pattern backup it keeps the guarantee at a fraction of k=1's cost)",
+        help="shield look-ahead steps during training (default "
+        f"{train_lib.TRAIN_SHIELD_LOOKAHEAD}: with the hold-pattern backup it keeps the "
+        "guarantee at a fraction of k=1's cost)",
     )
     p.add_argument(
         "--shield-margin",
@@ -243,9 +237,9 @@ def shield_from_args(args) -> ShieldConfig | None:
         if args.shield_lookahead is not None or args.shield_margin is not None:
             raise ValueError("--shield-lookahead/--shield-margin need --shield")
         return None
-    k = TRAIN_SHIELD_LOOKAHEAD if args.shield_lookahead is None else args.shield_lookahead
+    k = train_lib.TRAIN_SHIELD_LOOKAHEAD if args.shield_lookahead is None else args.shield_lookahead
     try:
-        return training_shield(k, args.shield_margin)
+        return train_lib.training_shield(k, args.shield_margin)
     except ValueError as e:
         raise ValueError(f"--shield: {e}") from None
 
@@ -294,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             if sweep:
                 config = sweep_mod.sweep_config(config, sweep)
             shield = shield_from_args(args)
-        make_env_config(env_overrides)
+        train_lib.make_env_config(env_overrides)
         config.validate()
         start_distributed(args, config)
         if not args.distributed and (
@@ -309,11 +303,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 )
         config.validate(len(jax.devices()))
         if args.resume is not None:
-            check_resume_processes(args.resume)  # before anything compiles
+            train_lib.check_resume_processes(args.resume)  # before anything compiles
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     try:
-        return train(
+        return train_lib.train(
             config,
             env_overrides,
             out=args.out,
@@ -322,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             sweep=sweep,
             shield=shield,
         )
-    except (ResumeError, FileExistsError) as e:
+    except (train_lib.ResumeError, FileExistsError) as e:
         parser.error(str(e))
     except Exception as e:
         if jax.process_count() > 1:
