@@ -22,7 +22,6 @@ starts the processes (``srun``), and JAX reads SLURM's variables itself.
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import socket
@@ -173,38 +172,7 @@ def launch(
     return max(causes or statuses)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--" in argv:
-        k = argv.index("--")
-        own, command = argv[:k], argv[k + 1 :]
-    else:
-        own, command = argv, []
-    p = argparse.ArgumentParser(
-        prog="python -m jaxrov.launch",
-        usage="python -m jaxrov.launch -n N [options] -- COMMAND ...",
-        description=__doc__.split("\n\n")[0],
-    )
-    p.add_argument("-n", "--num-processes", type=int, required=True, metavar="N")
-    p.add_argument("--host", default="127.0.0.1", help="the coordinator's address")
-    p.add_argument("--port", type=int, default=None, help="the coordinator's port (default: free)")
-    p.add_argument(
-        "--grace", type=float, default=10.0, metavar="S",
-        help="seconds between SIGTERM and SIGKILL for the others when one process fails",
-    )  # fmt: skip
-    p.add_argument(
-        "--one-device-each", action="store_true",
-        help="process i uses GPU i only (JAX_LOCAL_DEVICE_IDS=i): N GPUs of one node",
-    )  # fmt: skip
-    args = p.parse_args(own)
-    if not command:
-        p.error("no command after '--': python -m jaxrov.launch -n N -- COMMAND ...")
-    if args.num_processes < 1:
-        p.error(f"-n must be >= 1, got {args.num_processes}")
-    return launch(
-        command, args.num_processes, args.host, args.port, args.grace, args.one_device_each
-    )
+if __name__ == "__main__":  # python -m jaxrov.launch: the command, jaxrov.cli.launch
+    import runpy
 
-
-if __name__ == "__main__":
-    sys.exit(main())
+    runpy.run_module("jaxrov.cli.launch", run_name="__main__", alter_sys=True)

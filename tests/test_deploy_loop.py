@@ -68,6 +68,7 @@ def min_obstacle_gap(sim, m):
     return float(gaps.min())
 
 
+@pytest.mark.slow
 def test_gate_reached_with_no_collision_and_a_complete_log(demo_policy, tmp_path):
     m = mission()
     log = tmp_path / "mission.jsonl"

@@ -207,6 +207,7 @@ def test_describe_round_trip():
 
 
 # ---- batching ------------------------------------------------------------------------
+@pytest.mark.slow
 def test_vmapped_over_settings_and_layouts_matches_single_calls():
     env = CorridorEnv(CFG, pool_size=0)
     lay = env.layouts(3, 6, env.default_params)
@@ -243,6 +244,7 @@ def test_vmapped_over_settings_and_layouts_matches_single_calls():
             assert got[s, i] == a
 
 
+@pytest.mark.slow
 def test_policy_runs_an_open_corridor_to_the_gate():
     cfg = CorridorConfig(n_obstacles=0)
     env = CorridorEnv(cfg, pool_size=0)

@@ -184,6 +184,7 @@ def test_10k_step_rollout_stays_finite_and_outcomes_partition(long_rollout):
     )
 
 
+@pytest.mark.slow
 def test_auto_reset_starts_fresh_episodes_and_returns_add_up(long_rollout):
     r = long_rollout
     done = r["done"]
@@ -275,6 +276,7 @@ def test_full_reset_without_a_pool():
 
 
 # ---- determinism, identical layouts, single compilation ---------------------------------
+@pytest.mark.slow
 def test_same_key_same_trajectory(params, long_rollout):
     a = _random_rollout(jax.random.PRNGKey(42), params, 32, 10_000)
     for k in ("pos", "reward", "outcome", "step_count"):
@@ -743,7 +745,13 @@ def _golden_check(name, n, disturbed):
             np.testing.assert_array_equal(v, gv[nm], err_msg=f"{name} {nm}")
 
 
-@pytest.mark.parametrize("name", sorted(GOLDEN_CASES))
+@pytest.mark.parametrize(
+    "name",  # one case in the fast lane, every case in the full suite
+    [
+        n if n == "nominal10" else pytest.param(n, marks=pytest.mark.slow)
+        for n in sorted(GOLDEN_CASES)
+    ],
+)
 def test_nominal_world_matches_the_pre_disturbance_env_exactly(name):
     _golden_check(name, GOLDEN_CASES[name], disturbed=False)
 

@@ -37,6 +37,7 @@ def test_shielded_dwa_never_collides_and_reports_its_interventions(ev):
     assert "Interventions" in jeval.markdown_table(ev.report)
 
 
+@pytest.mark.slow
 def test_chunked_rollout_equals_the_one_call_rollout(ev):
     env = CorridorEnv(CorridorConfig(), pool_size=0)
     params = env.default_params

@@ -165,6 +165,7 @@ def test_vector_env_autoresets_in_the_same_step(venv):
         venv.step(np.zeros(3, int))
 
 
+@pytest.mark.slow
 def test_vector_env_matches_the_gym_env_on_the_jax_evaluation_layouts(venv):
     import jax
 

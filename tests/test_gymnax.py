@@ -70,6 +70,7 @@ def test_make_passes_options_and_rejects_unknown_ones():
         gymnax.make("jaxrov/Corridor-v0", bogus=1)
 
 
+@pytest.mark.slow
 def test_spaces_and_the_six_tuple_step():
     a_space, o_space = ENV.action_space(PARAMS), ENV.observation_space(PARAMS)
     assert isinstance(a_space, spaces.Discrete) and a_space.n == 7
@@ -106,6 +107,7 @@ def _scan(env, params, n_envs=16, n_steps=60):
     return jax.device_get(run(jax.random.PRNGKey(0)))
 
 
+@pytest.mark.slow
 def test_log_wrapper_reports_our_episode_returns():
     obs, (r, term, trunc, info) = _scan(LogWrapper(ENV), PARAMS)
     done = term | trunc

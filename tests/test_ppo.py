@@ -570,6 +570,7 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
         presets.preset_env("storm")
 
 
+@pytest.mark.slow
 def test_robust_policy_records_its_estimator_and_world(tmp_path):
     """A policy trained in the randomised harbour carries the estimator's parameters (the
     vehicle's ``--estimator auto`` runs the same filter from them) and the disturbance

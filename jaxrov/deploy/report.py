@@ -32,7 +32,6 @@ decision, and the true track when a truth log is given.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -41,6 +40,7 @@ import sys
 import numpy as np
 
 from jaxrov import grid
+from jaxrov.deploy import cli
 from jaxrov.deploy.log import read_log
 
 
@@ -326,23 +326,7 @@ def main(argv=None) -> int:
         from jaxrov.deploy.twin.__main__ import main as twin_main
 
         return twin_main(["replay", *[x for x in args if x != "--serve"]])
-    ap = argparse.ArgumentParser(
-        prog="python -m jaxrov.deploy.report",
-        description="Vehicle vs shadow simulation of a mission log.",
-    )
-    ap.add_argument("log", help="mission log (JSONL) written by python -m jaxrov.deploy.run")
-    ap.add_argument("--out", help="PNG path (default: LOG with .png)")
-    ap.add_argument("--json", action="store_true", help="print the statistics as JSON")
-    ap.add_argument(
-        "--truth",
-        help="the simulator's truth log (default: sim_truth.jsonl beside LOG, if there)",
-    )
-    ap.add_argument(  # twin (issue 15): handled above, listed for --help
-        "--serve",
-        action="store_true",
-        help="play the log on the twin page instead (python -m jaxrov.deploy.twin replay "
-        "LOG [--speed X] [--port P] [--policy FILE])",
-    )
+    ap = cli.report_parser()
     a = ap.parse_args(args)
     if not os.path.isfile(a.log):
         print(f"error: log not found: {a.log}", file=sys.stderr)

@@ -15,7 +15,6 @@ that is not loopback, a warning says what anyone on it can do. Exit status: see
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import signal
@@ -23,15 +22,13 @@ import sys
 import time
 from urllib.parse import urlparse
 
-from jaxrov.deploy import link
+from jaxrov.deploy import cli, link
 from jaxrov.deploy.estimate import VehicleEstimator
 from jaxrov.deploy.log import MissionLog
 from jaxrov.deploy.loop import Clock, LoopOptions, MissionRunner
 from jaxrov.deploy.mission import MissionError, check_policy_compatible, load_mission, sim_start
 from jaxrov.deploy.safety import ExitCode
 from jaxrov.export import NumpyPolicy, PolicyFileError, find_policy
-
-EXIT_CODE_HELP = "\n".join(f"  {int(c):3d}  {c.name}" for c in ExitCode)
 
 
 class InputError(Exception):
@@ -58,144 +55,6 @@ def _is_loopback(url: str) -> bool:
         "127.0.0.1",
         "localhost",
     )
-
-
-def _mavlink_id(text: str) -> int:
-    try:
-        return link.check_id("a MAVLink id", int(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"a MAVLink system id must be an integer 1..255, got {text!r}"
-        ) from None
-
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="python -m jaxrov.deploy.run",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Fly a jaxrov policy across a corridor mission on an ArduSub BlueROV2.",
-        epilog="exit status:\n" + EXIT_CODE_HELP,
-    )
-    ap.add_argument(
-        "--connect",
-        default="udpin:0.0.0.0:14550",
-        help="pymavlink URL of the vehicle (default udpin:0.0.0.0:14550)",
-    )
-    ap.add_argument("--policy", help="policy.npz (default: newest runs/*/policy.npz)")
-    ap.add_argument("--mission", help="mission JSON (default: the bundled example)")
-    ap.add_argument("--arm", action="store_true", help="arm the vehicle (else wait for the pilot)")
-    ap.add_argument(
-        "--dry-run",
-        action="store_true",
-        help="decide and log, but send no mode change, arming or motion command",
-    )
-    ap.add_argument(
-        "--signing-key", metavar="FILE", help="MAVLink 2 signing key: 32 raw bytes or 64 hex digits"
-    )
-    ap.add_argument("--log", help="mission log path (default runs/deploy/<time>/mission.jsonl)")
-    ap.add_argument(
-        "--sim", action="store_true", help="start a simulated ArduSub vehicle in-process"
-    )
-    ap.add_argument(
-        "--sim-current",
-        type=float,
-        nargs=2,
-        default=(0.0, 0.0),
-        metavar=("N", "E"),
-        help="simulated drift current, m/s",
-    )
-    ap.add_argument(
-        "--sim-noise",
-        type=float,
-        default=0.0,
-        help="simulated position noise std, m (legacy Gauss-Markov model; see --sim-fix-noise-m)",
-    )
-    ap.add_argument(
-        "--sim-require-signing",
-        action="store_true",
-        help="the simulated vehicle requires signing with --signing-key",
-    )
-    ap.add_argument(
-        "--time-scale",
-        type=float,
-        default=1.0,
-        help="run all timers this many times faster (only with --sim or a loopback URL)",
-    )
-    ap.add_argument(
-        "--source-system",
-        type=_mavlink_id,
-        default=1,
-        help="our MAVLink system id, 1..255 (default 1: the vehicle's, as a companion computer)",
-    )
-    ap.add_argument(
-        "--vehicle-sysid",
-        type=_mavlink_id,
-        default=1,
-        help="the vehicle's MAVLink system id, 1..255 (default 1); only its autopilot "
-        "component (1) is listened to and commanded",
-    )
-    ap.add_argument(
-        "--estimator",
-        choices=("auto", "off", "default"),
-        default="auto",
-        help="state estimate: auto = the policy meta's 'estimator', else the mission's, else "
-        "passthrough (estimate = fix); off = passthrough; default = jaxrov.estimator defaults",
-    )
-    from jaxrov.deploy.sim import add_harbour_flags
-
-    add_harbour_flags(ap)
-    ap.add_argument("--quiet", action="store_true")
-    # --- twin (issue 15) ---
-    ap.add_argument(
-        "--twin",
-        metavar="[HOST:]PORT",
-        help="serve the live digital twin page on PORT (bound to 127.0.0.1 unless HOST is "
-        'given; needs pip install "jaxrov[twin]")',
-    )
-    ap.add_argument(
-        "--twin-divergence-m",
-        type=float,
-        default=0.5,
-        help="twin alarm: the vehicle is farther than this (m) from the part of the twin's "
-        "predicted path covered since the last decision (default 0.5)",
-    )
-    ap.add_argument(
-        "--twin-stop",
-        action="store_true",
-        help="add a STOP button to the twin page: it stops the mission as Ctrl-C does; "
-        "bound beyond 127.0.0.1 it needs the token printed in the page's URL",
-    )
-    # --- end twin ---
-    # --- shield (issue 13) ---
-    ap.add_argument(
-        "--no-shield",
-        action="store_true",
-        help="switch the safety shield off (on by default: the policy's recorded settings, "
-        "else the defaults; no safe action -> stop and hold)",
-    )
-    ap.add_argument(
-        "--shield-margin",
-        type=float,
-        default=None,
-        help="shield clearance margin, metres (default: the policy's; grow it with the "
-        "position error)",
-    )
-    # --- end shield ---
-    ap.add_argument(
-        "--plan",
-        action="store_true",
-        help="fly the policy through the viability filter before the shield: its action when "
-        "a way to the gate starts where it leads, else a plan's (off by default; NumPy, "
-        "~0.05 s a decision at 20 obstacles)",
-    )
-    ap.add_argument(
-        "--plan-budget-ms",
-        type=float,
-        default=None,
-        help="--plan: give up each search after this many milliseconds (default "
-        "200; 1..1000): no plan found, the policy's action goes to the shield",
-    )
-    return ap
 
 
 def prepare(args) -> tuple:
@@ -260,12 +119,11 @@ def prepare(args) -> tuple:
 def main(argv=None, subscribers=()) -> int:
     """The CLI. ``subscribers``: callables given every mission-log record as it is written
     (see :class:`jaxrov.deploy.log.MissionLog`), e.g. a live twin."""
-    ap = build_parser()
+    ap = cli.run_parser()
     args = ap.parse_args(argv)
-    from jaxrov.deploy.sim import harbour_from_args
 
     try:
-        harbour, usbl_rate, sim_seed = harbour_from_args(args)
+        harbour, usbl_rate, sim_seed = cli.harbour_from_args(args)
     except ValueError as e:
         ap.error(str(e))
     if harbour is not None and not args.sim:

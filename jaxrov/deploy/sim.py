@@ -58,7 +58,6 @@ Every time in here is *mission* time: wall time multiplied by ``time_scale``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -68,7 +67,7 @@ import time
 import numpy as np
 
 from jaxrov import disturbance, grid
-from jaxrov.deploy import link
+from jaxrov.deploy import cli, link
 from jaxrov.deploy.link import mavlink
 
 GUIDED_VEL_TIMEOUT_S = 3.0  # ArduSub GUIDED_VEL_TIMEOUT_MS
@@ -894,155 +893,11 @@ def fuzz_run(
     }
 
 
-# ---- the rough-harbour flags (this module's CLI and ``deploy.run --sim``) ----------------
-#: flag -> (DisturbanceParams field, hard bound (lo, hi) on the values, unit conversion)
-HARBOUR_FLAGS = {
-    "--sim-fix-noise-m": ("fix_noise_std_m", (0.0, 5.0), 1.0),
-    "--sim-bias-m": ("bias_std_m", (0.0, 5.0), 1.0),
-    "--sim-outlier-prob": ("outlier_prob", (0.0, 1.0), 1.0),
-    "--sim-outlier-jump-m": ("outlier_jump_m", (0.0, 20.0), 1.0),
-    "--sim-dropout-prob": ("dropout_prob", (0.0, 1.0), 1.0),
-    "--sim-compass-noise-deg": ("heading_fix_noise_std_rad", (0.0, 30.0), math.pi / 180.0),
-    "--sim-current-mps": ("current_speed_mps", (0.0, 2.0), 1.0),
-    "--sim-speed-factor": ("speed_factor", (0.5, 1.5), 1.0),
-}
-HARBOUR_HELP = {
-    "--sim-fix-noise-m": "sigma of the USBL fix noise per axis, m (per update)",
-    "--sim-bias-m": "stationary sigma of the slowly varying (AR(1), 60 s) fix bias, m",
-    "--sim-outlier-prob": "probability that a USBL update is a multipath jump",
-    "--sim-outlier-jump-m": "multipath jump size, m (default 1,5 with an outlier prob)",
-    "--sim-dropout-prob": "probability that a USBL dropout starts at an update",
-    "--sim-compass-noise-deg": "sigma of the compass (ATTITUDE yaw) noise, degrees",
-    "--sim-current-mps": "harbour current speed, m/s (direction drawn, slowly veering)",
-    "--sim-speed-factor": "speed travelled / commanded (thrust mismatch)",
-}
-
-
-def _range_arg(flag: str):
-    field, (lo, hi), _ = HARBOUR_FLAGS[flag]
-
-    def parse(text: str):
-        try:
-            vals = [float(x) for x in str(text).split(",")]
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{flag} takes a number or a range LO,HI, got {text!r}"
-            ) from None
-        if len(vals) not in (1, 2) or not all(math.isfinite(v) for v in vals):
-            raise argparse.ArgumentTypeError(
-                f"{flag} takes a finite number or a range LO,HI, got {text!r}"
-            )
-        a, b = vals[0], vals[-1]
-        if a > b or a < lo or b > hi:
-            raise argparse.ArgumentTypeError(
-                f"{flag} must lie in [{lo}, {hi}] (a range LO,HI with LO <= HI), got {text!r}"
-            )
-        return (a, b)
-
-    return parse
-
-
-def add_harbour_flags(ap: argparse.ArgumentParser) -> None:
-    """The ``--sim-*`` rough-harbour flags (see the module docstring)."""
-    g = ap.add_argument_group(
-        "simulated rough harbour (jaxrov.disturbance; values: a number or a range LO,HI drawn "
-        "once per run)"
-    )
-    g.add_argument(
-        "--sim-harbour",
-        choices=("calm", "rough"),
-        default="calm",
-        help="calm: no disturbance (default); rough: the robust training preset "
-        "(jaxrov.disturbance.robust_params); the flags below override its fields",
-    )
-    for flag, help_ in HARBOUR_HELP.items():
-        g.add_argument(flag, type=_range_arg(flag), metavar="V|LO,HI", help=help_)
-    g.add_argument(
-        "--sim-dropout-max",
-        type=int,
-        metavar="N",
-        help="a dropout lasts 1..N USBL updates (default 3)",
-    )
-    g.add_argument(
-        "--sim-usbl-rate-hz",
-        type=float,
-        default=1.0,
-        metavar="HZ",
-        help="USBL update rate, 0.1-10 Hz (default 1: a Water Linked-class USBL does 1-4 Hz); "
-        "LOCAL_POSITION_NED is still streamed at the requested interval",
-    )
-    g.add_argument("--sim-seed", type=int, default=0, help="seed of the harbour draws")
-
-
-def harbour_from_args(a) -> tuple:
-    """``(DisturbanceParams or None, usbl_rate_hz, seed)`` from the parsed flags; raises
-    ValueError (what was wrong, which flag) for a bad combination."""
-    fields = {}
-    for flag, (field, _, scale) in HARBOUR_FLAGS.items():
-        v = getattr(a, flag[2:].replace("-", "_"))
-        if v is not None:
-            fields[field] = (v[0] * scale, v[1] * scale)
-    n = a.sim_dropout_max
-    if n is not None:
-        if not 1 <= n <= 20:
-            raise ValueError(f"--sim-dropout-max must be 1..20 USBL updates, got {n}")
-        fields["dropout_max_steps"] = n
-    rate = a.sim_usbl_rate_hz
-    if not (math.isfinite(rate) and 0.1 <= rate <= 10.0):
-        raise ValueError(f"--sim-usbl-rate-hz must lie in [0.1, 10] Hz, got {rate}")
-    if a.sim_harbour == "calm" and not fields:
-        return None, rate, a.sim_seed
-    base = disturbance.robust_params() if a.sim_harbour == "rough" else disturbance.make_params()
-    if a.sim_harbour == "calm":
-        if float(fields.get("outlier_prob", (0.0, 0.0))[1]) > 0 and "outlier_jump_m" not in fields:
-            fields["outlier_jump_m"] = (1.0, 5.0)
-        if (
-            float(fields.get("dropout_prob", (0.0, 0.0))[1]) > 0
-            and "dropout_max_steps" not in fields
-        ):
-            fields["dropout_max_steps"] = 3
-        # no obstacle sampling here: the mission's obstacles are the obstacles
-    try:
-        return disturbance.replace(base, **fields), rate, a.sim_seed
-    except ValueError as e:
-        raise ValueError(f"--sim-* harbour flags: {e}") from e
-
-
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m jaxrov.deploy.sim", description=__doc__.split("\n")[0]
-    )
-    ap.add_argument(
-        "--connect",
-        default="udpout:127.0.0.1:14550",
-        help="pymavlink URL (default udpout:127.0.0.1:14550)",
-    )
-    ap.add_argument("--mission", help="mission file: start position/heading from its 'sim' entry")
-    ap.add_argument("--start-ned", type=float, nargs=2, metavar=("N", "E"))
-    ap.add_argument("--start-heading-deg", type=float)
-    ap.add_argument(
-        "--current-ned",
-        type=float,
-        nargs=2,
-        default=(0.0, 0.0),
-        metavar=("N", "E"),
-        help="drift current, m/s",
-    )
-    ap.add_argument("--noise-m", type=float, default=0.0, help="USBL-like position noise std, m")
-    ap.add_argument("--dropout-rate", type=float, default=0.0, help="telemetry dropouts per second")
-    ap.add_argument(
-        "--no-position", action="store_true", help="no position estimate (GUIDED refused)"
-    )
-    ap.add_argument(
-        "--require-signing", metavar="KEY_FILE", help="require MAVLink 2 signing with this key"
-    )
-    ap.add_argument("--time-scale", type=float, default=1.0)
-    ap.add_argument("--duration", type=float, help="stop after this many (mission) seconds")
-    ap.add_argument("--truth-log", help="write the simulator's truth log (JSONL) here at exit")
-    add_harbour_flags(ap)
+    ap = cli.sim_parser(__doc__.split("\n")[0])
     a = ap.parse_args(argv)
     try:
-        harbour, usbl_rate, seed = harbour_from_args(a)
+        harbour, usbl_rate, seed = cli.harbour_from_args(a)
     except ValueError as e:
         ap.error(str(e))
     params = SimParams(

@@ -3,41 +3,15 @@ finished mission on the twin page (``http://127.0.0.1:P/``) with a time slider."
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
 
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="python -m jaxrov.deploy.twin",
-        description="The live digital twin's page, for a finished mission (replay).",
-    )
-    sub = ap.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("replay", help="play a mission.jsonl on the twin page")
-    r.add_argument("log", help="mission log (JSONL) written by python -m jaxrov.deploy.run")
-    r.add_argument("--speed", type=float, default=1.0, help="x mission time (default 1)")
-    r.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free)")
-    r.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    r.add_argument(
-        "--policy",
-        help="the mission's policy.npz: recompute the twin's predictions and divergence "
-        "(without it the page shows the logged shadow run only)",
-    )
-    r.add_argument(
-        "--twin-divergence-m",
-        type=float,
-        default=0.5,
-        help="divergence alarm threshold, m (default 0.5)",
-    )
-    r.add_argument("--paused", action="store_true", help="start paused at the beginning")
-    r.add_argument("--duration", type=float, help="serve this many seconds, then exit")
-    return ap
+from jaxrov.deploy import cli
 
 
 def main(argv=None) -> int:
-    a = build_parser().parse_args(argv)
+    a = cli.twin_parser().parse_args(argv)
     from jaxrov.deploy.log import read_log
     from jaxrov.deploy.twin import check_web_stack
     from jaxrov.deploy.twin.server import ReplaySource, TwinServer
