@@ -185,7 +185,7 @@ def auto_cpu_devices(config, cores: int | None = None) -> int:
     :class:`jaxrov.ppo.PPOConfig`) on a ``cores``-core CPU should use: 2 for parallel
     "networks" (one per network), else the most devices up to one per core that the
     environments divide into. XLA:CPU gains little from its own threads on these small
-    programs (see the README's training section), so a device per core is how a CPU run
+    programs (see docs/training.md), so a device per core is how a CPU run
     uses its cores."""
     cores = cores or os.cpu_count() or 1
     if config.parallel == "networks":

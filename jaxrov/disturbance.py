@@ -300,13 +300,13 @@ def training_params() -> DisturbanceParams:
     such a calm day (a harbour has them, and a well-calibrated USBL at short range comes
     close). With 30 % of the episodes calm the same 20 M steps gave 70.6 % there and 98.7 %
     nominal (98.0 % without), the rough conditions within their intervals; 50 % calm gave
-    more in clutter (73.7 %) and lost more under noise (README, "Robustness").
+    more in clutter (73.7 %) and lost more under noise (docs/robustness.md).
 
     And :data:`TRAINING_OBSTACLE_COUNT`, 8-24 obstacles rather than 5-20: trained up to 20,
     the policy met the evaluation's densest layouts only at the edge of its range (one
     episode in eight at 19 or 20); trained up to 24, 20 obstacles lie inside it, and the floor
     of 8 keeps the sparse layouts, which the policy flies anyway, from taking the episodes.
-    Measured over the 24-condition sweep (README, "Robustness"): 94.7 % of the solvable
+    Measured over the 24-condition sweep (docs/robustness.md): 94.7 % of the solvable
     20-obstacle layouts against 92.5 %, 89.1 % at sigma 1.0 m against 87.9 %, the rest within
     the intervals (86.8 -> 88.6 % and 85.2 -> 87.3 % without the clearance costmap), for
     ~5 % more training time (24 obstacle slots, not 20).

@@ -113,7 +113,7 @@ class ResetPool:
     columns hold which field): the auto-reset gathers every environment's entry at every step
     (and keeps it only where an episode ended), and one gather of a row costs less than one
     gather per field (6 of them in the nominal world, some 30 in a disturbed one; measured
-    +8-11 % env-steps/s in both, README "Throughput"). The layouts' cost-to-go ``field``
+    +8-11 % env-steps/s in both, docs/benchmarks.md). The layouts' cost-to-go ``field``
     ``(P, H, W)``, when the config observes it, stays a table of its own (read a few cells
     at a time, :class:`grid.PooledField`). Build it with :meth:`from_layouts`; read it with
     :attr:`layouts`, :attr:`obs` and :meth:`entry`."""

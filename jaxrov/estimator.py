@@ -67,8 +67,8 @@ class EstimatorParams(NamedTuple):
     # Starts at the worst fix noise the robust preset trains for (disturbance.robust_params:
     # sigma up to 1 m) and adapts down: started at 0.5 m, the filter trusted a 1 m USBL's
     # first fixes too much: its error stayed near 1 m for the first ~6 decisions, and 59 of
-    # a policy's 93 collisions at sigma 1.0 m came in the first 10 (README, "The filter's
-    # first fixes").
+    # a policy's 93 collisions at sigma 1.0 m came in the first 10 (docs/robust-preset.md,
+    # "The filter's first fixes").
     fix_std_m: np.ndarray = np.float32(1.0)
     fix_std_min_m: np.ndarray = np.float32(0.05)
     fix_std_max_m: np.ndarray = np.float32(2.0)

@@ -20,7 +20,7 @@ it is only as safe as the estimate (grow ``margin_m`` with its uncertainty).
 
 Unlike :mod:`jaxrov.shield` (a vectorised certificate of a few steps and a holding pattern,
 JAX and NumPy), this searches all the way to the gate, so it cannot fly holding patterns in
-clutter; it is NumPy only and costs ~0.05 s a decision at 20 obstacles (README).
+clutter; it is NumPy only and costs ~0.05 s a decision at 20 obstacles (docs/planner.md).
 """
 
 from __future__ import annotations

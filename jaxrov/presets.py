@@ -17,7 +17,7 @@ from jaxrov.run_config import RunConfig
 
 #: Named starting points; CLI flags override them field by field.
 PRESETS: dict[str, dict[str, Any]] = {
-    # Tuned for 2048 environments on a 2-core CPU (see the README's training section).
+    # Tuned for 2048 environments on a 2-core CPU (see docs/training.md).
     "default": {},
     # The paper's RLlib table. RLlib collects `rollout_fragment_length` 30 steps per
     # environment until `train_batch_size` 1950 steps: 1950 / 30 = 65 environments x 30
@@ -36,9 +36,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # Issue 12: one policy over the randomised harbour (disturbance.training_params(): the
     # ranges of robust_params(), 8-24 obstacles, 30 % of the episodes calm; reasons in the
-    # README's "Robustness" section), observing the Kalman estimate. More steps than the
+    # docs/robustness.md), observing the Kalman estimate. More steps than the
     # default: the distribution is wider (8-24 obstacles, noisy fixes). 20 M rather than
-    # 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (README); 4-12 min here.
+    # 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (docs/robust-preset.md);
+    # 4-12 min here.
     "robust": dict(disturbance="robust", total_steps=20_000_000),
 }
 
@@ -50,7 +51,7 @@ ROBUST_PATH_FIELD_RESOLUTION_M = 0.5
 #: The cost-to-go field's clearance in the robust preset, metres (``path_field_clearance_m``):
 #: a metre within 1 m of an inflated obstacle or a wall costs up to 4, so the cues lead
 #: through the wide gaps and off the lateral walls, where the plain field's cues led through
-#: the narrowest open gap (README, "Robustness").
+#: the narrowest open gap (docs/robustness.md).
 ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
 
 #: The environment (:class:`jaxrov.task.CorridorConfig` fields) a preset trains in; ``--env
@@ -62,7 +63,7 @@ ROBUST_PATH_FIELD_CLEARANCE_M = 1.0
 #: cells, a step that would end the episode reads -1): trained so, over 8-24 obstacles, the
 #: preset's policy crosses 99.9 / 99.8 % of the solvable 15-obstacle layouts and 96.4 / 97.0 %
 #: at 20 (seeds 0 / 1; 93.1 / 92.9 % with unchecked cues, 73.3 % without cues), and 97.4 /
-#: 98.1 % at sigma 0.5 m + 0.2 m/s (README, "Robustness"); the cues cost little in training
+#: 98.1 % at sigma 0.5 m + 0.2 m/s (docs/robustness.md); the cues cost little in training
 #: speed, the 24 obstacle slots ~5 %.
 PRESET_ENV: dict[str, dict[str, Any]] = {
     "default": {},

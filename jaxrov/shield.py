@@ -32,7 +32,7 @@ exceeds the margin. The same number ranks unsafe actions for the fallback.
 
 **Why the backup.** A look-ahead alone promises ``k + 1`` steps, not more: a vehicle that
 cannot stop and turns at most 45 degrees a step needs room to turn round, and a k-step
-shield walks into dead ends from which no action is safe (measured: README). With the
+shield walks into dead ends from which no action is safe (measured: docs/shield.md). With the
 backup the set of allowed states is invariant: if action ``a`` is safe at ``s``, then at the
 next state the rest of its certificate (the remaining tree path, then what is left of the
 backup -- fewer straight steps, or the same closed loop) certifies some action again. So,
@@ -45,7 +45,7 @@ with it: the tree's steps and the backups' straight legs exactly, each holding p
 the capsule its disc sweeps over one drifting loop. A drifting loop does not close, so the
 safe set is no longer invariant: the certificate covers the look-ahead and one loop. With the
 true current the vehicle stays clear far more often than with a calm-water model, not always
-(measured: README, "Robustness").
+(measured: docs/robustness.md).
 
 **What it does not cover.** The model is the noiseless kinematics from the *estimated*
 state: heading noise and position error (and a drift the estimator has not yet seen) are
@@ -105,7 +105,7 @@ class ShieldConfig:
       it the shield only looks ``k + 1`` steps ahead and can lead the vehicle into a state
       with no safe action; with it the safe set is invariant (module docstring).
 
-    The defaults are the measured choice (README, "Safety shield"): with the backup, zero
+    The defaults are the measured choice (docs/shield.md): with the backup, zero
     collisions and zero decisions without a safe action for random and DWA proposals on 1000
     held-out layouts at every k tried (0..2); k = 1 with 6 straight steps gave DWA 97.7 %
     success (93.4 % at k = 0, 98.7 % at k = 2) at about the 0.5 ms NumPy budget; each further
@@ -658,7 +658,7 @@ def _least_unsafe(values, m):
 
     * When some action's full k-step clearance (look-ahead and backup) is still positive,
       the one with the largest: its whole certificate holds at a smaller margin, which is
-      what a margin grown from an estimate's uncertainty gives way to (measured: README);
+      what a margin grown from an estimate's uncertainty gives way to (measured: docs/shield.md);
       the guarantee then holds for an estimate error below that clearance.
     * Otherwise the one safe for the most steps (j-step clearance > margin for the largest
       j), then, among those, the largest clearance at the first horizon it fails. The
@@ -769,7 +769,7 @@ def filter_action(
     ``subtree_first`` (one NumPy vehicle): try the proposal's own subtree first, a seventh
     of the work, and build the whole tree only when it is unsafe -- the cheapest median; off,
     every decision builds the whole tree once -- the same time whatever the proposal, which
-    is what a control loop with a deadline wants (measured: README).
+    is what a control loop with a deadline wants (measured: docs/shield.md).
 
     * the proposed ``action`` ``(...)`` int when it is safe (``intervened`` False);
     * otherwise the safe action whose heading change is nearest the proposed one; ties

@@ -36,7 +36,7 @@ PAPER_ACTION_ANGLES_RAD = tuple(
 #: The occupancy grid's directions in the robust preset (``python -m jaxrov.ppo --preset
 #: robust``), radians: -60 to +60 deg in 7.5 deg steps (17), where the paper's grid looks along
 #: its 7 actions (-45 to +45 deg in 15). Measured over the 24-condition robustness sweep
-#: (README, "Robustness"): more directions, finer or wider, gain 2-3 points on average there.
+#: (docs/robustness.md): more directions, finer or wider, gain 2-3 points on average there.
 ROBUST_GRID_DIRECTIONS_RAD = tuple(math.radians(7.5 * i) for i in range(-8, 9))
 #: The costmap's weight at contact (``CorridorConfig.path_field_clearance_m``): a metre
 #: touching an obstacle or a wall costs ``1 + gain``, so a narrow gap is taken only when

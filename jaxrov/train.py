@@ -831,16 +831,16 @@ def _run_chunk_checked(trainer, ts, chunk_n: int, run_dir: str):
         raise distributed.PeerLost(distributed.peer_lost_message(e, run_dir)) from e
 
 
-#: The shield's look-ahead while training (``--shield-lookahead``): see the README's
-#: "Safety shield" section for the measured cost per update of k = 0 vs 1.
+#: The shield's look-ahead while training (``--shield-lookahead``): see docs/shield.md for
+#: the measured cost per update of k = 0 vs 1.
 TRAIN_SHIELD_LOOKAHEAD = 0
 #: The training mask's backup: up to 4 straight steps before the holding pattern, where the
 #: evaluation's and the vehicle's shield allow 12 (``ShieldConfig``'s default). The JAX mask's
 #: cost grows with them (6.5 us per state at 6, 12.4 at 12, one XLA:CPU device), and so does
 #: the shield's cost per update: 1.33-1.35x at 6, 1.14-1.16x at 4 (2 048 envs, interleaved,
-#: README). 4 is a certified mask too (it allows a subset of 12's actions), it is what
+#: docs/shield.md). 4 is a certified mask too (it allows a subset of 12's actions), it is what
 #: ``policy.npz`` records and the vehicle then applies for a shield-trained policy, and a
-#: policy trained with it does as well through the evaluation shield (README).
+#: policy trained with it does as well through the evaluation shield (docs/shield.md).
 TRAIN_SHIELD_HOLD_STEPS = 4
 
 

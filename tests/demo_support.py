@@ -6,7 +6,7 @@ import hashlib
 import json
 
 from jaxrov.deploy.mission import mission_from_dict
-from jaxrov.export import NumpyPolicy, save_policy
+from jaxrov.export import save_policy
 from jaxrov.task import CorridorConfig
 
 MISSION = {
@@ -59,7 +59,3 @@ def demo_policy_path(request, tmp_path_factory) -> str:
         layers, mean, var, _ = jaxrov.imitation.fit_imitation_policy(config, **kw)
         save_policy(path, layers, mean, var, config, info={"kind": "imitation-demo"})
     return str(path)
-
-
-def demo_policy(request, tmp_path_factory) -> NumpyPolicy:
-    return NumpyPolicy.load(demo_policy_path(request, tmp_path_factory))

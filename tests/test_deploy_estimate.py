@@ -385,14 +385,6 @@ def test_usbl_dropouts_hold_then_resume(straight, est):
         assert runner.est.gate_counts["no-fix"] >= 1 or runner.est.gate_counts["accepted"] > 3
 
 
-@pytest.fixture(scope="module")
-def demo_policy(request, tmp_path_factory):
-    """The imitation demo policy (tests/demo_support.py, the deploy tests' cached fit)."""
-    import demo_support
-
-    return demo_support.demo_policy(request, tmp_path_factory)
-
-
 @pytest.mark.slow
 def test_moderate_rough_harbour_demo_policy_reaches_the_gate(demo_policy, tmp_path):
     """The demo policy in a moderately rough harbour (0.2 m fix noise, 0.1 m bias, 3 %

@@ -8,7 +8,6 @@ import sys
 import threading
 import time
 
-import demo_support
 import numpy as np
 import pytest
 
@@ -48,12 +47,6 @@ def mission(**kw):
     d = json.loads(json.dumps(MISSION))
     d.update(kw)
     return mission_from_dict(d, "test-mission")
-
-
-@pytest.fixture(scope="module")
-def demo_policy(request, tmp_path_factory):
-    """A small imitation policy fitted in NumPy (tests/demo_support.py)."""
-    return demo_support.demo_policy(request, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -26,11 +26,6 @@ from jaxrov.numpy_env import NumpyCorridorEnv
 
 
 @pytest.fixture(scope="module")
-def demo_policy(request, tmp_path_factory):
-    return demo_support.demo_policy(request, tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
 def straight_policy(tmp_path_factory):
     return NumpyPolicy.load(save_constant_policy(tmp_path_factory.mktemp("c") / "policy.npz"))
 

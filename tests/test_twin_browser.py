@@ -38,11 +38,6 @@ pytestmark = [
 
 
 @pytest.fixture(scope="module")
-def policy_path(request, tmp_path_factory):
-    return demo_support.demo_policy_path(request, tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
 def browser(tmp_path_factory):
     with playwright_sync.sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(
@@ -83,14 +78,14 @@ def start_and_read_url(cmd, pattern, timeout_s=60):
 
 
 @pytest.fixture(scope="module")
-def live_mission(policy_path, tmp_path_factory):
+def live_mission(demo_policy_path, tmp_path_factory):
     """``deploy.run --sim --twin`` on the small mission with a 0.35 m/s westward current."""
     tmp = tmp_path_factory.mktemp("live")
     mission = tmp / "mission.json"
     mission.write_text(json.dumps(demo_support.MISSION))
     log = tmp / "mission.jsonl"
     cmd = [sys.executable, "-m", "jaxrov.deploy.run", "--sim", "--time-scale", "4"]
-    cmd += ["--policy", policy_path, "--mission", str(mission), "--log", str(log)]
+    cmd += ["--policy", demo_policy_path, "--mission", str(mission), "--log", str(log)]
     cmd += ["--sim-current", "0", "-0.35", "--twin", "127.0.0.1:0", "--twin-divergence-m", "0.5"]
     proc, url, lines = start_and_read_url(cmd, "digital twin:")
     yield {"proc": proc, "url": url, "log": log, "lines": lines}
@@ -152,11 +147,11 @@ def test_live_page_follows_the_mission_and_raises_the_divergence_alarm(live_miss
     page.close()
 
 
-def test_replay_plays_the_saved_log(live_mission, policy_path, browser):
+def test_replay_plays_the_saved_log(live_mission, demo_policy_path, browser):
     assert live_mission["proc"].wait(120) == 0
     log = str(live_mission["log"])
     cmd = [sys.executable, "-m", "jaxrov.deploy.report", log, "--serve", "--speed", "4"]
-    cmd += ["--port", "0", "--policy", policy_path, "--duration", "60"]
+    cmd += ["--port", "0", "--policy", demo_policy_path, "--duration", "60"]
     proc, url, lines = start_and_read_url(cmd, r"on")
     try:
         page = browser.new_page()
@@ -195,11 +190,18 @@ def test_replay_plays_the_saved_log(live_mission, policy_path, browser):
         proc.wait(10)
 
 
-def test_stop_button_stops_the_mission_through_the_safety_path(policy_path, browser, tmp_path):
+def test_stop_button_stops_the_mission_through_the_safety_path(demo_policy_path, browser, tmp_path):
     mission = tmp_path / "mission.json"
     mission.write_text(json.dumps(demo_support.MISSION))
     cmd = [sys.executable, "-m", "jaxrov.deploy.run", "--sim", "--time-scale", "4"]
-    cmd += ["--policy", policy_path, "--mission", str(mission), "--log", str(tmp_path / "m.jsonl")]
+    cmd += [
+        "--policy",
+        demo_policy_path,
+        "--mission",
+        str(mission),
+        "--log",
+        str(tmp_path / "m.jsonl"),
+    ]
     cmd += ["--twin", "127.0.0.1:0", "--twin-stop"]
     proc, url, lines = start_and_read_url(cmd, "STOP button enabled:")
     try:
@@ -227,7 +229,7 @@ def test_stop_button_stops_the_mission_through_the_safety_path(policy_path, brow
             proc.wait(10)
 
 
-def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(policy_path, browser):
+def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(demo_policy_path, browser):
     """Tomorrow's fields (link health, safety state, the shield's mask) when present, "—"
     for what a record lacks; served in-process from a replay of hand-made records."""
     import dataclasses
@@ -237,7 +239,7 @@ def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(policy_path, b
     from jaxrov.deploy.twin.server import ReplaySource, TwinServer
     from jaxrov.export import NumpyPolicy
 
-    policy = NumpyPolicy.load(policy_path)
+    policy = NumpyPolicy.load(demo_policy_path)
     m = demo_support.mission()
     config = check_policy_compatible(m, policy)
     recs = [

@@ -195,7 +195,7 @@ _TOP_KEYS = {
 
 
 #: Hard bounds on the limits a mission may set: ``(lo, hi)``, seconds / Hz / m / m/s. A
-#: mission can tighten a failsafe, never loosen it past these (README, "Failsafes").
+#: mission can tighten a failsafe, never loosen it past these (docs/deployment.md).
 TIMEOUT_BOUNDS = {
     # the loop keeps re-sending the last setpoint while telemetry is fresh, so ArduSub's own
     # 3 s guided-velocity timeout never fires: 2 s of dead reckoning is one 1 m step at 0.5 m/s

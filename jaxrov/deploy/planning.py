@@ -45,7 +45,7 @@ from jaxrov import planner
 from jaxrov.deploy.shielding import planning_drift
 
 #: Each search's time budget on the vehicle, seconds (``--plan-budget-ms``): a crossable
-#: layout is settled in ~0.05 s at 20 obstacles on a laptop core (README).
+#: layout is settled in ~0.05 s at 20 obstacles on a laptop core (docs/planner.md).
 DEFAULT_BUDGET_S = 0.2
 
 

@@ -52,7 +52,7 @@ MAX_DEPTH_M = 1000.0
 
 
 class ExitCode(enum.IntEnum):
-    """Exit status of ``python -m jaxrov.deploy.run`` (documented in the README)."""
+    """Exit status of ``python -m jaxrov.deploy.run`` (documented in docs/deployment.md)."""
 
     GATE_REACHED = 0  # success: the vehicle crossed the gate and holds
     ERROR = 1  # unexpected internal error (a bug: please report it)

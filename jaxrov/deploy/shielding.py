@@ -5,7 +5,7 @@ Before every command the policy's greedy action goes through
 :func:`jaxrov.shield.filter_action` from the decision's pose estimate, with the settings the
 policy was trained with (``policy.npz`` meta ``shield``) or :data:`VEHICLE_DEFAULT`
 (k = 0 with the hold-pattern backup: the measured choice within the 0.5 ms budget, see the
-README's "Safety shield" section; the guarantee holds at every k with the backup). The
+docs/shield.md; the guarantee holds at every k with the backup). The
 filter returns
 
 * the policy's action when it is safe;
