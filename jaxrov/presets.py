@@ -35,7 +35,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "parallel": "networks",
     },
     # Issue 12: one policy over the randomised harbour (disturbance.training_params(): the
-    # ranges of robust_params(), 8-24 obstacles, 30 % of the episodes calm; reasons in the
+    # ranges of robust_params(), 8-24 obstacles, 30 % of the episodes calm; reasons in
     # docs/robustness.md), observing the Kalman estimate. More steps than the
     # default: the distribution is wider (8-24 obstacles, noisy fixes). 20 M rather than
     # 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (docs/robust-preset.md);
