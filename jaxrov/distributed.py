@@ -2,7 +2,7 @@
 
 Every process runs the same program (``python -m jaxrov.ppo --distributed ...``) on its own
 devices; ``jax.devices()`` then lists every process's devices, and the trainer's mesh
-(:func:`jaxrov.devices.shard_run`) spans them, so the update's all-reduces cross processes
+(:func:`jaxrov.mesh.shard_run`) spans them, so the update's all-reduces cross processes
 (gloo over TCP on CPUs, NCCL on GPUs) and nothing else in the algorithm changes. This module
 holds what the *run* needs on top of that (:mod:`jaxrov.train` calls it):
 

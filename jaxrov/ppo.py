@@ -11,7 +11,7 @@ updates in one jitted call, returning per-update scalars.
 Nothing here knows the corridor: the environment gives its spaces, and the outcome rates it
 wants logged as ``env.outcome_metrics`` (metric name -> ``info["outcome"]`` code). The
 networks and the observation statistics are :mod:`jaxrov.networks`, the masked categorical
-:mod:`jaxrov.distributions`, the device mesh :mod:`jaxrov.devices`; the run around it
+:mod:`jaxrov.distributions`, the device mesh :mod:`jaxrov.mesh`; the run around it
 (presets, progress, checkpoints, export) is :mod:`jaxrov.train`.
 
 Beyond PureJaxRL:
@@ -50,8 +50,8 @@ import optax
 from flax import struct
 
 from jaxrov import distributions
-from jaxrov.devices import DeviceLayout, layout_errors, shard_run
 from jaxrov.hparams import HParams
+from jaxrov.mesh import DeviceLayout, layout_errors, shard_run
 from jaxrov.networks import (
     MLP,
     ObsStats,

@@ -128,7 +128,7 @@ def test_ppo_is_the_algorithm_alone():
     with open(MODULES["jaxrov.ppo"]) as f:
         assert len(f.read().splitlines()) <= 600
     allowed_roots = {"jax", "flax", "optax", "chex", "numpy", "__future__"}
-    allowed_project = {"jaxrov.networks", "jaxrov.distributions", "jaxrov.devices"}
+    allowed_project = {"jaxrov.networks", "jaxrov.distributions", "jaxrov.mesh"}
     allowed_project |= {"jaxrov.hparams"}
     stdlib = {"dataclasses", "functools", "math", "collections", "typing", "runpy"}
     bad = [
