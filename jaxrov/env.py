@@ -212,7 +212,7 @@ class EnvState:
 class EnvParams:
     """Static configuration plus the (traced) auto-reset pool and disturbances.
 
-    ``disturbance``: None (today's world, the config's knobs; the disturbances compile out) or
+    ``disturbance``: None (the nominal world: the disturbances compile out) or
     :class:`jaxrov.disturbance.DisturbanceParams`, every range a traced leaf, so one compiled
     program covers a distribution and a sweep does not recompile; ``config.n_obstacles`` is
     then the static pad ``k_pad >= obstacle_count[1]``. ``estimator``: the filter's noise
@@ -313,7 +313,9 @@ def sample_layout(
     of the undisturbed sampler (``split(k, K)`` is a prefix of ``split(k, k_pad)``).
     """
     n, m = config.n_obstacles, config.candidates_per_obstacle
-    k_start, k_obs, k_cur, k_cur_dir = jax.random.split(key, 4)
+    # Four keys, two unused since the drift current became a disturbance: the layouts of a
+    # seed stay those of every earlier version.
+    k_start, k_obs, _, _ = jax.random.split(key, 4)
     start = config.start_point(jax.random.uniform(k_start, ()))
     to_goal = jnp.asarray(config.goal) - start
     heading = jnp.arctan2(to_goal[1], to_goal[0])
@@ -371,15 +373,12 @@ def sample_layout(
             first_fix_heading_rad=fix_h,
             field=field,
         )
-    speed = config.current_max_mps * jax.random.uniform(k_cur, ())
-    cur_dir = jax.random.uniform(k_cur_dir, (), minval=-jnp.pi, maxval=jnp.pi)
-    current = speed * grid.unit_vectors(cur_dir)
     return Layout(
         start.astype(jnp.float32),
         heading.astype(jnp.float32),
         centres,
         radii,
-        current.astype(jnp.float32),
+        jnp.zeros((2,), jnp.float32),  # still water: a current is a disturbance
         field=field,
     )
 
@@ -446,6 +445,17 @@ def _pool_episode(pool: ResetPool, idx, state: EnvState, config, estimator=None)
     return state_re.replace(field=state.field, field_index=idx.astype(jnp.int32)), obs
 
 
+def knob_world(config: CorridorConfig) -> tuple[D.DisturbanceParams, E.EstimatorParams | None]:
+    """The disturbed world a config's noise knobs name (:data:`jaxrov.task.NOISE_KNOBS`):
+    :func:`jaxrov.disturbance.from_config` (i.i.d. fix noise, execution noise on each turn, a
+    still current drawn up to ``current_max_mps``), observed through the raw fix: a
+    pass-through estimator that reports ``position_noise_std_m`` as its sigma
+    (:func:`jaxrov.estimator.passthrough_params`; None, the plain pass-through, without
+    position noise)."""
+    sigma = config.position_noise_std_m
+    return D.from_config(config), (E.passthrough_params(sigma) if sigma > 0.0 else None)
+
+
 def _is_tracer(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
@@ -482,9 +492,15 @@ class CorridorEnv(gymnax_env.Environment):
     ):
         if not isinstance(pool_size, int) or pool_size < 0:
             raise ValueError(f"pool_size must be a non-negative int, got {pool_size!r}")
-        self.config = config if config is not None else CorridorConfig()
-        if not isinstance(self.config, CorridorConfig):
-            raise ValueError(f"config must be a CorridorConfig, got {type(self.config).__name__}")
+        config = config if config is not None else CorridorConfig()
+        if not isinstance(config, CorridorConfig):
+            raise ValueError(f"config must be a CorridorConfig, got {type(config).__name__}")
+        #: The config's noise knobs (``CorridorConfig.noise_knobs``) as the world takes them:
+        #: disturbances and a pass-through estimator (``knob_world``); the world runs the
+        #: config without them (``self.config``).
+        self.noise_knobs = config.noise_knobs()
+        self.config = config.without_noise_knobs()
+        self._knob_config = config
         self.pool_size = pool_size
         self.pool_seed = pool_seed
         self._default_params = None
@@ -522,12 +538,21 @@ class CorridorEnv(gymnax_env.Environment):
     def default_params(self) -> EnvParams:
         """Params with this env's config and a reset pool (built once, then cached)."""
         if self._default_params is None:
-            params = EnvParams(config=self.config)
+            params = self.world_params
             if self.pool_size > 0:
                 key = jax.random.fold_in(jax.random.PRNGKey(self.pool_seed), POOL_STREAM)
                 params = self.with_reset_pool(params, key, self.pool_size)
             self._default_params = params
         return self._default_params
+
+    @property
+    def world_params(self) -> EnvParams:
+        """Params of this env's world without a reset pool: the nominal world, or with noise
+        knobs set the disturbed world they name (:func:`knob_world`)."""
+        if not self.noise_knobs:
+            return EnvParams(config=self.config)
+        disturbance, estimator = knob_world(self._knob_config)
+        return self._disturbed(EnvParams(config=self.config), disturbance, estimator, False)
 
     def with_reset_pool(self, params: EnvParams, key: chex.PRNGKey, size: int) -> EnvParams:
         """``params`` with a fresh pool of ``size`` layouts drawn from ``key`` (with their
@@ -548,34 +573,44 @@ class CorridorEnv(gymnax_env.Environment):
     ) -> EnvParams:
         """``params`` (default: this env's) in a disturbed world, checked here.
 
-        ``disturbance`` default :func:`jaxrov.disturbance.from_config` (the config's knobs as
-        ranges: the same world, now with traced leaves); the config's own knobs must then be
-        zero (they would count twice) and ``config.n_obstacles`` (the pad) must hold the
-        largest count. A reset pool, if ``params`` has one, is drawn again (from ``pool_key``,
-        default this env's pool key) so its episodes carry the disturbances."""
+        ``disturbance`` default: the params' own (an env built with noise knobs has them), else
+        :func:`knob_world` of the config (the knobs as ranges: the same world, now with traced
+        leaves), with that world's estimator unless ``estimator`` is given. Disturbances given
+        with the knobs set are refused (they would count twice). ``config.n_obstacles`` (the
+        pad) must hold the largest count. A reset pool, if ``params`` has one, is drawn again
+        (from ``pool_key``, default this env's pool key) so its episodes carry the
+        disturbances."""
         params = self.default_params if params is None else params
         c = params.config
-        if disturbance is None:
-            disturbance = D.from_config(c)
-            c = dataclasses.replace(
-                c, position_noise_std_m=0.0, heading_noise_std_rad=0.0, current_max_mps=0.0
+        if disturbance is None:  # the params' own disturbances, or the config's knobs
+            if params.disturbance is not None:
+                disturbance, own_estimator = params.disturbance, params.estimator
+            else:
+                disturbance, own_estimator = knob_world(c)
+            estimator = own_estimator if estimator is None else estimator
+            c = c.without_noise_knobs()
+        elif self.noise_knobs or c.noise_knobs():
+            raise ValueError(
+                f"CorridorConfig knobs {self.noise_knobs or c.noise_knobs()} are set and "
+                "disturbances are given: the knobs would count twice; set them to 0 and put "
+                "them in the DisturbanceParams (disturbance.from_config(config) translates them)"
             )
+        out = self._disturbed(params.replace(config=c), disturbance, estimator, observe_truth)
+        if params.reset_pool is not None:
+            if pool_key is None:
+                pool_key = jax.random.fold_in(jax.random.PRNGKey(self.pool_seed), POOL_STREAM)
+            out = self.with_reset_pool(out, pool_key, params.reset_pool.size)
+        return out
+
+    @staticmethod
+    def _disturbed(params: EnvParams, disturbance, estimator, observe_truth) -> EnvParams:
+        """Checked params of the disturbed world (without a reset pool)."""
+        c = params.config
         if not isinstance(disturbance, D.DisturbanceParams):
             raise ValueError(
                 f"disturbance must be a DisturbanceParams, got {type(disturbance).__name__}"
             )
         D.validate(disturbance)
-        knobs = {
-            k: getattr(c, k)
-            for k in ("position_noise_std_m", "heading_noise_std_rad", "current_max_mps")
-            if getattr(c, k) != 0.0
-        }
-        if knobs:
-            raise ValueError(
-                f"CorridorConfig knobs {knobs} are set and disturbances are given: the knobs "
-                "would count twice; set them to 0 and put them in the DisturbanceParams "
-                "(disturbance.from_config(config) translates them)"
-            )
         k_max = int(np.max(np.asarray(disturbance.obstacle_count)[..., 1]))
         if k_max > c.n_obstacles:
             raise ValueError(
@@ -586,7 +621,7 @@ class CorridorEnv(gymnax_env.Environment):
             raise ValueError(
                 f"estimator must be an EstimatorParams, got {type(estimator).__name__}"
             )
-        out = EnvParams(
+        return EnvParams(
             config=c,
             disturbance=D.DisturbanceParams(*(jnp.asarray(v) for v in disturbance)),
             estimator=None
@@ -594,11 +629,6 @@ class CorridorEnv(gymnax_env.Environment):
             else E.EstimatorParams(*(jnp.asarray(v) for v in estimator)),
             observe_truth=bool(observe_truth),
         )
-        if params.reset_pool is not None:
-            if pool_key is None:
-                pool_key = jax.random.fold_in(jax.random.PRNGKey(self.pool_seed), POOL_STREAM)
-            out = self.with_reset_pool(out, pool_key, params.reset_pool.size)
-        return out
 
     def layouts(
         self, seed: int, num: int, params: EnvParams | None = None, start: int = 0
@@ -606,7 +636,7 @@ class CorridorEnv(gymnax_env.Environment):
         """Layouts ``start .. start + num - 1`` of the seeded evaluation set ``seed`` (with
         their episodes' disturbances when ``params.disturbance`` is set: drawn from the layout
         key, so every method, and every condition of a sweep, reuses the same draws)."""
-        params = params or EnvParams(config=self.config)
+        params = params or self.world_params
         config = params.config
         layouts, n_bad = _make_layouts(
             int(seed), jnp.arange(start, start + num), config, params.disturbance
@@ -640,12 +670,10 @@ class CorridorEnv(gymnax_env.Environment):
 
     def reset_env(self, key: chex.PRNGKey, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """gymnax's reset hook: a layout from :func:`sample_layout`."""
-        k_layout, k_noise = jax.random.split(key)
+        k_layout = jax.random.split(key)[0]
         layout = sample_layout(k_layout, params.config, params.disturbance)
         state = _initial_state(layout, params.config, params.estimator)
-        if params.disturbance is not None:
-            return _observe_layout(layout, params.config, params.observe_truth), state
-        return self._noisy_observe(k_noise, state, params.config), state
+        return _observe_layout(layout, params.config, params.observe_truth), state
 
     def is_truncated(self, state: EnvState, params: EnvParams) -> jax.Array:
         """The step limit ``config.max_steps`` is reached."""
@@ -668,120 +696,87 @@ class CorridorEnv(gymnax_env.Environment):
             field=field_source(state, params),
         )
 
-    def _noisy_observe(self, key, state: EnvState, config: CorridorConfig, field=None):
-        """The observation of ``state`` with the config's knob noise; ``field`` the
-        episode's :func:`field_source` (None: ``state.field``)."""
-        pos = state.pos_ned
-        if config.position_noise_std_m > 0.0:  # static: noise off compiles it out
-            pos = pos + config.position_noise_std_m * jax.random.normal(key, (2,))
-        return task.observe(
-            config,
-            pos,
-            state.heading_rad,
-            state.obstacles_ned,
-            state.obstacle_radii_m,
-            field=state.field if field is None else field,
-        )
-
     def step_env(self, key, state: EnvState, action, params: EnvParams):
         """One decision without auto-reset (gymnax's hook). Returns ``obs, state, reward,
         terminated, info``; ``info["truncated"]`` says the step limit was reached (then
         ``info["outcome"]`` is ``TIMEOUT``), ``terminated`` never includes it."""
-        c = params.config
-        self._check_action(action, c)
-        if params.disturbance is not None:
-            u = D.uniforms(key, N_STEP_DRAWS)
-            return self._step_disturbed(u, state, action, params)
-        # Keys are split only for the noise that is switched on (static): threefry is a
-        # noticeable share of a step on CPU.
-        k_head, k_obs = (
-            jax.random.split(key)
-            if c.heading_noise_std_rad > 0.0 and c.position_noise_std_m > 0.0
-            else (key, key)
-        )
-        angles = jnp.asarray(c.action_angles_rad, jnp.float32)
-        dtheta = angles[jnp.clip(action, 0, c.num_actions - 1)]
-        noise = (
-            c.heading_noise_std_rad * jax.random.normal(k_head, ())
-            if c.heading_noise_std_rad > 0.0
-            else None
-        )
-        current = state.current_ned_mps if c.current_max_mps > 0.0 else None
-        pos, heading = task.move(c, state.pos_ned, state.heading_rad, dtheta, current, noise)
-        outcome, p, r, milestones, steps, terminated, truncated = _judge(c, state, pos)
-        new_state = state.replace(
-            pos_ned=pos.astype(jnp.float32),
-            heading_rad=heading.astype(jnp.float32),
-            progress=p,
-            milestones_done=milestones,
-            step_count=steps,
-            episode_return=state.episode_return + r,
-        )
-        obs = self._noisy_observe(k_obs, new_state, c, field_source(new_state, params))
-        info = {
-            "terminated": terminated,
-            "truncated": truncated,
-            "outcome": outcome,
-            "episode_return": new_state.episode_return,
-            "episode_length": steps,
-            "progress": p,
-            # The estimate is the truth here (observation noise, if on, is not filtered).
-            "estimate_error_m": jnp.float32(0.0),
-            "pos_std_m": jnp.float32(c.position_noise_std_m),
-            "fix_valid": jnp.bool_(True),
-        }
-        return obs, new_state, r, terminated, info
+        self._check_action(action, params.config)
+        u = D.uniforms(key, N_STEP_DRAWS) if params.disturbance is not None else None
+        return self._transition(u, state, action, params)
 
-    def _step_disturbed(self, u, state: EnvState, action, params: EnvParams):
-        """One disturbed decision from ``u`` (``N_STEP_DRAWS`` uniforms): the estimator
-        predicts with the commanded turn and step (from the estimated heading), the vehicle
-        moves truly (execution error, speed mismatch, current), the outcome and reward are
-        judged on the TRUE move, the positioning system reports a fix of the true pose, the
-        estimator fuses it, and the observation is built from the estimate."""
+    def _transition(self, u, state: EnvState, action, params: EnvParams):
+        """One decision, the world's one step skeleton: move, judge, fix, estimate, observe.
+
+        ``u``: the step's ``N_STEP_DRAWS`` uniforms in a disturbed world, None in the nominal
+        one. Each stage chooses statically (``params.disturbance is None``): the nominal world
+        draws nothing and compiles to the lean program (the vehicle moves as commanded, the
+        estimate is the truth), the disturbed one runs the estimator's prediction with the
+        commanded turn and step (from the estimated heading), the TRUE motion (execution
+        error, speed mismatch, current), the fix of the true pose and its fusion, and builds
+        the observation from the estimate (or from the truth, ``observe_truth``). The outcome
+        and the reward are always judged on the true move."""
         c = params.config
-        est_p = E.passthrough_params() if params.estimator is None else params.estimator
-        e = state.disturbance
+        if c.noise_knobs():
+            raise ValueError(
+                f"EnvParams.config sets the noise knobs {c.noise_knobs()}: the world takes "
+                "them as disturbances; build the params with CorridorEnv(config).default_params "
+                "or env.with_disturbance()"
+            )
+        disturbed = params.disturbance is not None  # static
         angles = jnp.asarray(c.action_angles_rad, jnp.float32)
         dtheta = angles[jnp.clip(action, 0, c.num_actions - 1)]
-        est = state.estimate
-        commanded = c.step_length_m * grid.unit_vectors(est.heading_rad + dtheta)
-        est = E.predict(est, commanded, c.decision_period_s, est_p, dtheta)
-        pos, heading, current = D.drift_from_draws(
-            u[D.N_FIX_DRAWS :],
-            e,
-            state.current_ned_mps,
-            state.pos_ned,
-            state.heading_rad,
-            dtheta,
-            c.step_length_m,
-            c.decision_period_s,
-        )
+        # ---- move
+        if disturbed:
+            est_p = E.passthrough_params() if params.estimator is None else params.estimator
+            e = state.disturbance
+            commanded = c.step_length_m * grid.unit_vectors(state.estimate.heading_rad + dtheta)
+            est = E.predict(state.estimate, commanded, c.decision_period_s, est_p, dtheta)
+            pos, heading, current = D.drift_from_draws(
+                u[D.N_FIX_DRAWS :],
+                e,
+                state.current_ned_mps,
+                state.pos_ned,
+                state.heading_rad,
+                dtheta,
+                c.step_length_m,
+                c.decision_period_s,
+            )
+        else:
+            pos, heading = task.move(c, state.pos_ned, state.heading_rad, dtheta)
+            pos, heading = pos.astype(jnp.float32), heading.astype(jnp.float32)
+        # ---- judge (the true move)
         outcome, p, r, milestones, steps, terminated, truncated = _judge(c, state, pos)
-        fix_pos, fix_h, valid, fix_state = D.fix_from_draws(
-            u[: D.N_FIX_DRAWS], e, state.fix, pos, heading
-        )
-        est = E.update(est, fix_pos, fix_h, valid, est_p)
-        est_pos, est_h, pos_std, _ = E.estimate(est, est_p)
+        # ---- fix and estimate
+        if disturbed:
+            fix_pos, fix_h, valid, fix_state = D.fix_from_draws(
+                u[: D.N_FIX_DRAWS], e, state.fix, pos, heading
+            )
+            est = E.update(est, fix_pos, fix_h, valid, est_p)
+            obs_pos, obs_h, pos_std, _ = E.estimate(est, est_p)
+            extra = dict(current_ned_mps=current, fix=fix_state, estimate=est)
+            estimate_error = jnp.linalg.norm(est.pos_ned - pos)
+        else:  # the estimate is the truth
+            obs_pos, obs_h, pos_std, valid = pos, heading, jnp.float32(0.0), jnp.bool_(True)
+            extra, estimate_error = {}, jnp.float32(0.0)
         new_state = state.replace(
             pos_ned=pos,
             heading_rad=heading,
-            current_ned_mps=current,
             progress=p,
             milestones_done=milestones,
             step_count=steps,
             episode_return=state.episode_return + r,
-            fix=fix_state,
-            estimate=est,
+            **extra,
         )
+        # ---- observe
         if params.observe_truth:
-            est_pos, est_h = pos, heading
+            obs_pos, obs_h = pos, heading
         obs = task.observe(
             c,
-            est_pos,
-            est_h,
+            obs_pos,
+            obs_h,
             state.obstacles_ned,
             state.obstacle_radii_m,
-            field=field_source(state, params),
+            field=field_source(new_state, params),
         )
         info = {
             "terminated": terminated,
@@ -790,7 +785,7 @@ class CorridorEnv(gymnax_env.Environment):
             "episode_return": new_state.episode_return,
             "episode_length": steps,
             "progress": p,
-            "estimate_error_m": jnp.linalg.norm(est.pos_ned - pos),
+            "estimate_error_m": estimate_error,
             "pos_std_m": pos_std,
             "fix_valid": valid,
         }
@@ -804,56 +799,34 @@ class CorridorEnv(gymnax_env.Environment):
         ``info`` describes the transition just taken (``terminated``, ``truncated``,
         ``outcome``, ``episode_return``, ``episode_length``, ``progress``) and holds
         ``final_observation``, the observation of the state reached before the reset;
-        the returned ``obs`` and ``state`` are those of the new episode where it ended."""
-        params = self.default_params if params is None else params
-        c = params.config
-        if params.disturbance is not None:
-            return self._step_disturbed_reset(key, state, action, params)
-        noisy = c.position_noise_std_m > 0.0 or c.heading_noise_std_rad > 0.0  # static
-        # Without noise the step draws no random numbers, so the key goes to the reset draw
-        # alone: threefry is a large share of a CPU step (one split saved per env-step).
-        k_step, k_reset = jax.random.split(key) if noisy else (key, key)
-        obs_st, state_st, reward, terminated, info = self.step_env(k_step, state, action, params)
-        truncated = info["truncated"]
-        done = terminated | truncated
-        if params.reset_pool is not None:
-            pool = params.reset_pool
-            k_idx, k_noise = (
-                jax.random.split(k_reset) if c.position_noise_std_m > 0.0 else (k_reset, k_reset)
-            )
-            # One draw of raw bits (randint draws twice to remove a modulo bias that is at
-            # most pool_size / 2**32 here, and none for a power-of-two pool).
-            idx = jax.random.bits(k_idx, (), jnp.uint32) % jnp.uint32(pool.size)
-            state_re, obs_re = _pool_episode(pool, idx, state_st, c)
-            if c.position_noise_std_m > 0.0:
-                obs_re = self._noisy_observe(k_noise, state_re, c, field_source(state_re, params))
-        else:
-            obs_re, state_re = self.reset_env(k_reset, params)
-        state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
-        obs = jnp.where(done, obs_re, obs_st)
-        return obs, state, reward, terminated, truncated, {**info, "final_observation": obs_st}
+        the returned ``obs`` and ``state`` are those of the new episode where it ended.
 
-    def _step_disturbed_reset(self, key, state: EnvState, action, params: EnvParams):
-        """:meth:`step` in a disturbed world: ONE draw of raw bits per step (word 0 picks the
-        pool entry, as the undisturbed step's single draw does; the other two seed the
-        step's uniforms), and the reset branch is a gather that draws nothing."""
+        Random numbers: with a pool, ONE draw of raw bits per step (word 0 picks the pool
+        entry; in a disturbed world words 1-2 seed the step's uniforms,
+        :func:`jaxrov.disturbance.expand_words`, one threefry pair rather than one per
+        word) and the reset is a gather that draws nothing. Threefry is a large share of a
+        CPU step, so the nominal world splits no key at all."""
+        params = self.default_params if params is None else params
         self._check_action(action, params.config)
-        pool = params.reset_pool
+        pool, disturbed = params.reset_pool, params.disturbance is not None
+        u = None
         if pool is None:
-            k_step, k_reset = jax.random.split(key)
-            u = D.uniforms(k_step, N_STEP_DRAWS)
-        else:
-            # Word 0 is bits(key, ()), the undisturbed step's pool index; words 1-2 seed
-            # the step's uniforms (D.expand_words: one threefry pair, not one per word).
+            k_step, k_reset = jax.random.split(key) if disturbed else (key, key)
+            if disturbed:
+                u = D.uniforms(k_step, N_STEP_DRAWS)
+        elif disturbed:
             words = jax.random.bits(key, (3,), jnp.uint32)
             u = D.uniforms_from_bits(D.expand_words(words[1:], (N_STEP_DRAWS + 1) // 2))
-        obs_st, state_st, reward, terminated, info = self._step_disturbed(u, state, action, params)
+            pool_word = words[0]
+        else:
+            pool_word = jax.random.bits(key, (), jnp.uint32)
+        obs_st, state_st, reward, terminated, info = self._transition(u, state, action, params)
         truncated = info["truncated"]
         done = terminated | truncated
         if pool is None:
             obs_re, state_re = self.reset_env(k_reset, params)
         else:
-            idx = words[0] % jnp.uint32(pool.size)
+            idx = pool_word % jnp.uint32(pool.size)
             state_re, obs_re = _pool_episode(pool, idx, state_st, params.config, params.estimator)
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
         obs = jnp.where(done, obs_re, obs_st)
@@ -870,17 +843,6 @@ class CorridorEnv(gymnax_env.Environment):
             raise ValueError(
                 f"action {a.tolist()} out of range: expected 0..{config.num_actions - 1}"
             )
-
-
-@struct.dataclass
-class ShieldedEnvState(EnvState):
-    """:class:`EnvState` plus ``obs_pos_ned`` (2,): the position the observation was built
-    from. Only :class:`ShieldedCorridorEnv` in the config-knob world with position noise
-    (``CorridorConfig.position_noise_std_m > 0``, no ``EnvParams.disturbance``) uses it: there
-    the observation's noisy position is drawn inside the step and kept nowhere else, and the
-    shield must plan from what the method saw."""
-
-    obs_pos_ned: chex.Array | None = None
 
 
 class ShieldedCorridorEnv(CorridorEnv):
@@ -900,9 +862,6 @@ class ShieldedCorridorEnv(CorridorEnv):
         from jaxrov import shield as shield_mod
 
         super().__init__(config, pool_size, pool_seed)
-        # The unshielded dynamics, called directly where this class adds the observation's
-        # position to the state (so that CorridorEnv.step's auto-reset merges plain states).
-        self._plain_env = CorridorEnv(self.config, pool_size=0, pool_seed=pool_seed)
         self.shield = shield if shield is not None else shield_mod.ShieldConfig()
         if not isinstance(self.shield, shield_mod.ShieldConfig):
             raise ValueError(f"shield must be a ShieldConfig, got {type(self.shield).__name__}")
@@ -913,33 +872,22 @@ class ShieldedCorridorEnv(CorridorEnv):
         pose the method's observation is built from, its 1-sigma position uncertainty per
         axis, and the drift the shield's kinematics add to every step.
 
-        * randomised world (``params.disturbance``): the state estimator's estimate
-          (:func:`jaxrov.estimator.estimate`), its sigma and its drift estimate (what the
-          vehicle's shield is given); the truth, sigma 0 and the true current, with
-          ``observe_truth``;
-        * config-knob position noise: the noisy position the observation was drawn with
-          (:class:`ShieldedEnvState`), the true heading (the observation's), sigma
-          ``position_noise_std_m`` (each step's error is an independent draw);
-        * noiseless: the true pose, sigma 0 (the estimate is exact).
-
-        The config-knob world has no estimator: its shield models calm water (drift None),
-        as it always has.
+        * disturbed world (``params.disturbance``, noise knobs included): the state
+          estimator's estimate (:func:`jaxrov.estimator.estimate`), its sigma and its drift
+          estimate (what the vehicle's shield is given); the truth, sigma 0 and the true
+          current, with ``observe_truth``;
+        * nominal: the true pose, sigma 0 (the estimate is exact), calm water.
         """
         from jaxrov import shield as shield_mod
 
-        if params.disturbance is not None:
-            if params.observe_truth:
-                return state.pos_ned, state.heading_rad, jnp.float32(0.0), state.current_ned_mps
-            est_p = E.passthrough_params() if params.estimator is None else params.estimator
-            pos, heading, pos_std, _ = E.estimate(state.estimate, est_p)
-            drift = shield_mod.drift_for(
-                state.estimate.drift_ned_mps, jnp.sqrt(state.estimate.p_vv)
-            )
-            return pos, heading, pos_std, drift
-        if self._knob_noise(params):
-            sigma = jnp.float32(params.config.position_noise_std_m)
-            return state.obs_pos_ned, state.heading_rad, sigma, None
-        return state.pos_ned, state.heading_rad, jnp.float32(0.0), None
+        if params.disturbance is None:
+            return state.pos_ned, state.heading_rad, jnp.float32(0.0), None
+        if params.observe_truth:
+            return state.pos_ned, state.heading_rad, jnp.float32(0.0), state.current_ned_mps
+        est_p = E.passthrough_params() if params.estimator is None else params.estimator
+        pos, heading, pos_std, _ = E.estimate(state.estimate, est_p)
+        drift = shield_mod.drift_for(state.estimate.drift_ned_mps, jnp.sqrt(state.estimate.p_vv))
+        return pos, heading, pos_std, drift
 
     def shield_margin(self, pos_std_m, margin_m=None):
         """The margin for a view's sigma: :func:`jaxrov.shield.margin_for`."""
@@ -964,72 +912,6 @@ class ShieldedCorridorEnv(CorridorEnv):
             drift,
         )
         return allowed
-
-    # ---- config-knob position noise: keep the observation's position --------------------
-    @staticmethod
-    def _knob_noise(params: EnvParams) -> bool:
-        return params.disturbance is None and params.config.position_noise_std_m > 0.0
-
-    @staticmethod
-    def _plain(state: EnvState) -> EnvState:
-        if not isinstance(state, ShieldedEnvState):
-            return state
-        return EnvState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(EnvState)})
-
-    @staticmethod
-    def _with_obs_pos(state: EnvState, obs_pos) -> ShieldedEnvState:
-        return ShieldedEnvState(
-            **{f.name: getattr(state, f.name) for f in dataclasses.fields(EnvState)},
-            obs_pos_ned=jnp.asarray(obs_pos, jnp.float32),
-        )
-
-    def _obs_noise(self, key, config: CorridorConfig):
-        """The draw :meth:`CorridorEnv._noisy_observe` makes from ``key``."""
-        return config.position_noise_std_m * jax.random.normal(key, (2,))
-
-    def _step_obs_key(self, key, config: CorridorConfig):
-        """The observation-noise key :meth:`CorridorEnv.step_env` derives from its key."""
-        return jax.random.split(key)[1] if config.heading_noise_std_rad > 0.0 else key
-
-    def reset_env(self, key, params: EnvParams):
-        obs, state = self._plain_env.reset_env(key, params)
-        if not self._knob_noise(params):
-            return obs, state
-        k_noise = jax.random.split(key)[1]  # CorridorEnv.reset_env's split
-        return obs, self._with_obs_pos(
-            state, state.pos_ned + self._obs_noise(k_noise, params.config)
-        )
-
-    def reset_to_layout(self, layout: Layout, params: EnvParams):
-        obs, state = super().reset_to_layout(layout, params)
-        if not self._knob_noise(params):
-            return obs, state
-        return obs, self._with_obs_pos(state, state.pos_ned)  # the first observation is exact
-
-    def step_env(self, key, state: EnvState, action, params: EnvParams):
-        if not (self._knob_noise(params) and isinstance(state, ShieldedEnvState)):
-            return super().step_env(key, state, action, params)
-        obs, st, r, term, info = self._plain_env.step_env(key, self._plain(state), action, params)
-        noise = self._obs_noise(self._step_obs_key(key, params.config), params.config)
-        return obs, self._with_obs_pos(st, st.pos_ned + noise), r, term, info
-
-    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
-        params = self.default_params if params is None else params
-        if not self._knob_noise(params):
-            return super().step(key, state, action, params)
-        c = params.config
-        # CorridorEnv.step on the plain state (its auto-reset merges plain states), then the
-        # observation's position from the same keys: the step's, or the reset's where the
-        # episode ended (the pool's reset and the fresh reset split k_reset alike).
-        plain = self._plain(state)
-        obs, st, r, term, trunc, info = self._plain_env.step(key, plain, action, params)
-        k_step, k_reset = jax.random.split(key)
-        noise = jnp.where(
-            term | trunc,
-            self._obs_noise(jax.random.split(k_reset)[1], c),
-            self._obs_noise(self._step_obs_key(k_step, c), c),
-        )
-        return obs, self._with_obs_pos(st, st.pos_ned + noise), r, term, trunc, info
 
 
 def _layouts_from_keys(keys, config: CorridorConfig, disturbance=None) -> Layout:

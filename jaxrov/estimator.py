@@ -112,14 +112,22 @@ def make_params(**fields) -> EstimatorParams:
     return p
 
 
-def passthrough_params() -> EstimatorParams:
+def passthrough_params(assumed_std_m: float = 0.0) -> EstimatorParams:
     """The estimate *is* the fix (zero fix noise, every fresh fix accepted): the noiseless
-    world's observation, bit for bit. A stale fix still predicts with the commanded step."""
+    world's observation, bit for bit. A stale fix still predicts with the commanded step.
+    It estimates no drift (a shield or planner given it models still water): differencing
+    raw fixes would read their noise as a current.
+
+    ``assumed_std_m``: the fix's sigma the estimate reports as its uncertainty (through
+    ``bias_std_m``, which only adds to the reported sigma), so that a shield planning from
+    the raw fix still grows its margin; the estimate stays the fix."""
     return make_params(
         fix_std_m=0.0,
         fix_std_min_m=0.0,
         adapt_rate=0.0,
-        bias_std_m=0.0,
+        bias_std_m=float(assumed_std_m),
+        drift_std_mps=0.0,
+        drift_walk_mps=0.0,
         heading_fix_std_rad=0.0,
         gate_chi2=np.inf,
         heading_gate_chi2=np.inf,

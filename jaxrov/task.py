@@ -53,6 +53,10 @@ def _tuple(x) -> tuple:
     return tuple(float(v) for v in np.asarray(x, dtype=np.float64).ravel())
 
 
+#: The config's old noise knobs: names for disturbances (:func:`jaxrov.disturbance.from_config`).
+NOISE_KNOBS = ("position_noise_std_m", "heading_noise_std_rad", "current_max_mps")
+
+
 @dataclasses.dataclass(frozen=True)
 class CorridorConfig:
     """Static configuration of the corridor task. Hashable, so JAX treats it as static.
@@ -81,8 +85,12 @@ class CorridorConfig:
     * Reward: ``b_prog`` 0.45, milestones +1 each, ``B_succ`` +10, ``B_fail`` -10: a clean
       crossing collects about 5.4 + 3 + 10 = +18.4 (the paper's best return, 18.5) and an
       early failure about -9 to -10 (the paper's worst, -8.7).
-    * Robustness knobs (off by default): observation position noise (USBL-like), heading
-      noise on each executed turn, and a per-episode drift current.
+    * Noise knobs (off by default): position noise on each fix (USBL-like), heading noise
+      on each executed turn, and a per-episode drift current. They are names for the
+      simplest disturbances: :class:`jaxrov.env.CorridorEnv` translates them into
+      :class:`jaxrov.disturbance.DisturbanceParams` (:func:`jaxrov.disturbance.from_config`),
+      the world's one source of noise, and :meth:`without_noise_knobs` is the config the
+      world then runs.
     * ``path_field_resolution_m`` (0: off, the paper's observation): when > 0, the
       observation ends with one more input per action, the cost-to-go that action gains in
       one step (:func:`path_cues`): the layout's geodesic distance to the gate around the
@@ -277,6 +285,17 @@ class CorridorConfig:
                 "the start and gate clearance zones leave no room for obstacles; reduce "
                 "start_clearance_m / gate_clearance_m or the obstacle radii"
             )
+
+    def noise_knobs(self) -> dict:
+        """``{name: value}`` of the :data:`NOISE_KNOBS` that are switched on."""
+        return {k: getattr(self, k) for k in NOISE_KNOBS if getattr(self, k) != 0.0}
+
+    def without_noise_knobs(self) -> CorridorConfig:
+        """This config with the :data:`NOISE_KNOBS` off (what the world runs once they are
+        translated into disturbances)."""
+        if not self.noise_knobs():
+            return self
+        return dataclasses.replace(self, **dict.fromkeys(NOISE_KNOBS, 0.0))
 
     # ---- derived geometry (NumPy constants) ----------------------------------------------
     # Computed once per config and cached (the config is frozen, so they cannot go stale;

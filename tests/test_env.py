@@ -560,10 +560,11 @@ def test_numpy_jax_parity_with_a_drift_current(params):
     config = CorridorConfig(current_max_mps=0.1)
     env = CorridorEnv(config, pool_size=0)
     rng = np.random.default_rng(2)
-    # Any current will do for the rules: put a random one on the shared layouts.
-    layouts = ENV.layouts(0, 32).replace(
-        current_ned_mps=jnp.asarray(rng.uniform(-0.07, 0.07, (32, 2)), jnp.float32)
-    )
+    # The knob is a disturbance: each layout carries its drawn current (steady: no wander),
+    # which the NumPy simulator reads from the layout.
+    layouts = env.layouts(0, 32)
+    assert env.default_params.disturbance is not None
+    assert float(np.max(np.linalg.norm(np.asarray(layouts.current_ned_mps), axis=1))) > 0.02
     actions = rng.choice(7, size=(32, CFG.max_steps), p=ACTION_P).astype(np.int32)
     _, rec_j = jax.tree_util.tree_map(
         np.asarray, _scripted_rollout(env)(layouts, jnp.asarray(actions), env.default_params)

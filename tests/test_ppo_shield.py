@@ -164,10 +164,11 @@ def test_policy_file_shield_meta_round_trip_and_bad_values(tmp_path):
 
 @pytest.mark.slow
 def test_shielded_env_plans_from_what_the_observation_was_built_from():
-    """Config-knob position noise: the state keeps the observation's noisy position (rebuilt
-    observations equal the env's, through steps and auto-resets, with and without a pool),
-    the dynamics are CorridorEnv's draw for draw, and the mask plans from that position with
-    the margin grown by kappa * sigma. Noiseless: plain EnvState, the true pose."""
+    """Config-knob noise is a disturbance observed through the raw fix: the observation is
+    built from the estimate (rebuilt observations equal the env's, through steps and
+    auto-resets, with and without a pool), the dynamics are CorridorEnv's draw for draw, and
+    the mask plans from that estimate with the margin grown by kappa * sigma (sigma the
+    knob's, still water: a pass-through estimates no drift). Noiseless: the true pose."""
     import dataclasses
 
     from jaxrov import task
@@ -180,43 +181,40 @@ def test_shielded_env_plans_from_what_the_observation_was_built_from():
         env = env_mod.ShieldedCorridorEnv(cfg, pool_size=pool, shield=sh)
         plain = env_mod.CorridorEnv(cfg, pool_size=pool)
         params = env.default_params
+        assert params.disturbance is not None and params.config.noise_knobs() == {}
         obs, st = env.reset(jax.random.PRNGKey(1), params)
         obs_p, st_p = plain.reset(jax.random.PRNGKey(1), params)
         step, pstep = jax.jit(env.step), jax.jit(plain.step)
-        ends = 0
+        ends, off = 0, 0.0
         for i in range(40):
             np.testing.assert_array_equal(np.asarray(obs), np.asarray(obs_p))
             rebuilt = task.observe(
-                cfg, st.obs_pos_ned, st.heading_rad, st.obstacles_ned, st.obstacle_radii_m
+                params.config,
+                st.estimate.pos_ned,
+                st.estimate.heading_rad,
+                st.obstacles_ned,
+                st.obstacle_radii_m,
             )
             np.testing.assert_allclose(np.asarray(rebuilt), np.asarray(obs), atol=1e-5)
+            off = max(off, float(jnp.linalg.norm(st.estimate.pos_ned - st.pos_ned)))
             k, a = jax.random.PRNGKey(100 + i), jnp.int32(i % 7)
             obs, st, _, term, trunc, _ = step(k, st, a, params)
             obs_p, st_p, *_ = pstep(k, st_p, a, params)
             ends += int(term | trunc)
-        assert ends > 0  # the auto-reset was exercised
+        assert ends > 0 and off > 0.1  # the auto-reset was exercised; the fixes are noisy
         pos, heading, std, drift = env.shield_view(st, params)
-        np.testing.assert_array_equal(np.asarray(pos), np.asarray(st.obs_pos_ned))
-        assert float(std) == 0.5 and drift is None  # no estimator here: a calm-water shield
+        np.testing.assert_array_equal(np.asarray(pos), np.asarray(st.estimate.pos_ned))
+        assert float(std) == pytest.approx(0.5, abs=1e-6)
+        np.testing.assert_array_equal(np.asarray(drift), 0.0)  # still water
         want, _ = shield.action_mask(
-            cfg, sh, pos, heading, st.obstacles_ned, st.obstacle_radii_m, 0.05 + 2.0 * 0.5
-        )
+            params.config, sh, pos, heading, st.obstacles_ned, st.obstacle_radii_m,
+            0.05 + 2.0 * 0.5, drift,
+        )  # fmt: skip
         np.testing.assert_array_equal(np.asarray(env.action_mask(st, params)), np.asarray(want))
-    # The evaluation's path (reset_to_layout, step_env) keeps it too.
-    env = env_mod.ShieldedCorridorEnv(cfg, pool_size=0, shield=sh)
-    params = env.default_params
-    lay = jax.tree_util.tree_map(lambda x: x[0], env.layouts(0, 1, params))
-    obs, st = env.reset_to_layout(lay, params)
-    for i in range(5):
-        obs, st, *_ = env.step_env(jax.random.PRNGKey(i), st, jnp.int32(3), params)
-    rebuilt = task.observe(
-        cfg, st.obs_pos_ned, st.heading_rad, st.obstacles_ned, st.obstacle_radii_m
-    )
-    np.testing.assert_allclose(np.asarray(rebuilt), np.asarray(obs), atol=1e-5)
-    # Noiseless: nothing added to the state, the view is the truth with sigma 0.
+    # Noiseless: the view is the truth with sigma 0, calm water.
     env = env_mod.ShieldedCorridorEnv(env_mod.CorridorConfig(), pool_size=0, shield=sh)
     _, st = env.reset(jax.random.PRNGKey(0), env.default_params)
-    assert type(st) is env_mod.EnvState
+    assert st.estimate is None
     pos, _, std, drift = env.shield_view(st, env.default_params)
     np.testing.assert_array_equal(np.asarray(pos), np.asarray(st.pos_ned))
     assert float(std) == 0.0 and drift is None

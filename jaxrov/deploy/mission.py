@@ -125,15 +125,12 @@ class Mission:
         action angles and the safety radius stay the policy's."""
         try:
             return dataclasses.replace(
-                base,
+                base.without_noise_knobs(),
                 workspace_ned=self.workspace_ned,
                 gate_width_m=self.gate_width_m,
                 n_obstacles=0,  # obstacles are given, not sampled: skip the sampler checks
                 speed_mps=self.speed_mps,
                 decision_period_s=self.decision_period_s,
-                position_noise_std_m=0.0,
-                heading_noise_std_rad=0.0,
-                current_max_mps=0.0,
             )
         except ValueError as e:
             raise MissionError(
