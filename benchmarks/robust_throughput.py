@@ -15,9 +15,11 @@ steps in one jitted ``lax.scan`` with uniform random actions and pool auto-reset
 * ``preset_no_cues``: the preset's world without the path cues (what they cost);
 * ``preset_unchecked``: the preset's world with the cues unchecked (what the check costs);
 * with ``--ref REV``, ``ref_nominal``: the nominal world of the package as it was at git ref
-  ``REV`` (``_ref_package.py``: loaded beside this checkout as ``jaxrov_ref``). Issue 12 asks the
-  randomised world to keep 80 % of "today's" throughput, the nominal world when the issue was
-  written: ``--ref cf52fc8`` (the last commit before that round's work) times it interleaved.
+  ``REV`` (``_ref_package.py``: loaded beside this checkout as ``jaxrov_ref``), and where the
+  ref has ``presets.py`` (6e06eb5 on) ``ref_robust``, its randomised training world. Issue 12
+  asks the randomised world to keep 80 % of "today's" throughput, the nominal world when the
+  issue was written: ``--ref cf52fc8`` (the last commit before that round's work) times it
+  interleaved.
 
 Rounds alternate the worlds; the figure per world is the best round, the ratio is
 robust / nominal of the best rounds (and the median of per-round ratios).
@@ -29,6 +31,7 @@ robust / nominal of the best rounds (and the median of per-round ratios).
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import tempfile
 import time
@@ -82,6 +85,16 @@ def main(argv=None) -> int:
     if args.ref:
         ref_env = load_ref_module(args.ref, "env", tmp.name).CorridorEnv(pool_size=args.pool_size)
         worlds["ref_nominal"] = (ref_env, ref_env.default_params)
+        # The ref's randomised training world too, where the ref has presets.make_config
+        # (from 6e06eb5 on): "the randomised world is no slower than today" (issue 31).
+        ref_train = importlib.import_module("jaxrov_ref.train")
+        try:
+            ref_presets = importlib.import_module("jaxrov_ref.presets")
+        except ModuleNotFoundError:
+            ref_presets = None
+        if ref_presets is not None:
+            ref_config = ref_presets.make_config("robust", pool_size=args.pool_size)
+            worlds["ref_robust"] = ref_train.make_env(ref_config, ref_train.make_env_config({}))
     n, t = args.num_envs, args.steps
 
     def make(env):
@@ -111,7 +124,7 @@ def main(argv=None) -> int:
         print(f"{name}: compiled in {time.perf_counter() - t0:.1f} s")
         states[name] = state
     best = {k: np.inf for k in worlds}
-    ratios, cue_ratios, ref_ratios = [], [], []
+    ratios, cue_ratios, ref_ratios, same_ratios, same_robust = [], [], [], [], []
     for r in range(args.rounds):
         times = {}
         for name, (_, params) in worlds.items():
@@ -126,6 +139,9 @@ def main(argv=None) -> int:
         cue_ratios.append(times["preset_no_cues"] / times["preset"])
         if args.ref:
             ref_ratios.append(times["ref_nominal"] / times["robust"])
+            same_ratios.append(times["ref_nominal"] / times["nominal"])
+        if "ref_robust" in times:
+            same_robust.append(times["ref_robust"] / times["robust"])
         print(
             f"round {r + 1}: "
             + ", ".join(f"{k} {n * t / v / 1e6:.2f}M/s" for k, v in times.items())
@@ -142,11 +158,17 @@ def main(argv=None) -> int:
         f"{np.median(cue_ratios):.0%} (median of rounds); preset/preset_unchecked "
         f"{best['preset_unchecked'] / best['preset']:.0%} (best rounds)"
     )
+    if "ref_robust" in best:
+        print(
+            f"robust here / at {args.ref}: {best['ref_robust'] / best['robust']:.2f}x (best "
+            f"rounds), {np.median(same_robust):.2f}x (median of rounds)"
+        )
     if args.ref:
         print(
             f"robust / nominal at {args.ref}: {best['ref_nominal'] / best['robust']:.0%} (best "
             f"rounds), {np.median(ref_ratios):.0%} (median of rounds); nominal here / at "
-            f"{args.ref}: {best['ref_nominal'] / best['nominal']:.2f}x"
+            f"{args.ref}: {best['ref_nominal'] / best['nominal']:.2f}x (best rounds), "
+            f"{np.median(same_ratios):.2f}x (median of rounds)"
         )
         tmp.cleanup()
     print(f"load average at the end: {os.getloadavg()[0]:.2f} (1 min), one XLA:CPU device")

@@ -19,8 +19,8 @@ The protocol, step by step:
 3. **Policies** share one signature, ``policy(key, obs, state) -> action index ()``, for
    one vehicle (the rollout vmaps it): PPO reads ``obs``, DWA reads the state (positions
    and obstacles), the random policy reads ``key``. Every method gets the same key
-   stream, so with the robustness knobs on (heading noise, observation noise) the noise
-   draws are common to all methods too.
+   stream, so with disturbances on (the config's noise knobs are disturbances too) the
+   noise draws are common to all methods.
 4. **Tuned DWA.** :func:`tune_dwa` runs the sweep of :func:`jaxrov.dwa.default_sweep`
    (settings x layouts, vmapped) on *tuning* layouts, indices ``TUNE_START ..`` of the same
    seed, disjoint from the evaluation layouts ``0 .. episodes - 1``, and keeps the best
@@ -41,7 +41,6 @@ the vehicle's safety disc to the obstacles at the decision points (metres; 0 = t
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import json
 import math
@@ -55,40 +54,43 @@ import numpy as np
 from jaxrov import disturbance as D
 from jaxrov import dwa, oracle, planner, rollout, shield, task
 from jaxrov import estimator as E
-from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
+from jaxrov import methods as M
+from jaxrov.env import CorridorEnv, EnvParams, Layout
+from jaxrov.methods import (  # noqa: F401 (the runners live in jaxrov.methods; kept here too)
+    EVAL_CHUNK,
+    PLAN_UNCERTAINTY_GAIN,
+    SHIELD_SUFFIX,
+    Policy,
+    ppo_policy,
+    random_policy,
+    run_chunked,
+    run_dwa,
+    run_planned,
+    run_policy,
+    run_random,
+    shield_env,
+    shielded_policy,
+)
 from jaxrov.task import CorridorConfig
 
-BASE_METHODS = ("ppo", "dwa", "dwa-tuned", "random", "oracle", "oracle-kinematic")
+#: Every method of a plain evaluation, and of a sweep (where the ceilings ``-truth`` exist
+#: too), with their table labels: from the registry (:mod:`jaxrov.methods`).
+METHODS = M.names()
+SWEEP_ALL = M.names(sweep=True)
 #: The oracles: shares of the layouts, not controllers (no rollout, no outcome table row).
-ORACLES = ("oracle", "oracle-kinematic")
-#: ``METHOD+shield``: the method's action through the safety shield (:mod:`jaxrov.shield`).
-SHIELD_SUFFIX = "+shield"
-SHIELDED = tuple(m + SHIELD_SUFFIX for m in ("ppo", "dwa", "dwa-tuned", "random"))
-#: PPO through :class:`jaxrov.planner.ViabilityFilter`, flown in the NumPy simulator.
-PLANNED = ("ppo+plan", "ppo+plan+shield")
-METHODS = BASE_METHODS + SHIELDED + PLANNED
+ORACLES = tuple(m for m in METHODS if M.parse(m).oracle)
+#: Ceilings of a sweep (not fair baselines): the same controllers with the TRUE pose under
+#: the same disturbances (outcomes, layouts and error sequences unchanged).
+CEILING_METHODS = tuple(m for m in SWEEP_ALL if M.parse(m).truth)
+SWEEP_METHODS = tuple(m for m in SWEEP_ALL if not M.parse(m).oracle)
+LABELS = {m: M.label(m) for m in SWEEP_ALL}
 OUTCOMES = ("success", "collision", "out_of_area", "timeout")
 #: The paper's table (100 episodes, 10 obstacles), percent: success, collisions, out of area.
 PAPER_TABLE = {"dwa": (8, 76, 16), "ppo": (55, 17, 28)}
-LABELS = {
-    "ppo": "PPO",
-    "dwa": "DWA (paper form)",
-    "dwa-tuned": "DWA (tuned)",
-    "random": "Random",
-    "oracle": "Oracle",
-    "oracle-kinematic": "Oracle (the vehicle's moves)",
-}
-LABELS.update({m: LABELS[m.removesuffix(SHIELD_SUFFIX)] + " + shield" for m in SHIELDED})
-LABELS["ppo+plan"] = "PPO + viability filter"
-LABELS["ppo+plan+shield"] = "PPO + viability filter + shield"
-#: Layouts per compiled rollout call in :func:`evaluate`: bounds memory for any --episodes.
-EVAL_CHUNK = 10_000
 #: Tuning layouts are indices TUNE_START.. of the evaluation seed: never evaluated on.
 TUNE_START = 1_000_000
 MAX_EPISODES = TUNE_START
 Z95 = 1.959963984540054  # standard normal quantile at 0.975
-
-Policy = rollout.Policy
 
 
 # ---- statistics -------------------------------------------------------------------------
@@ -105,169 +107,6 @@ def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
     # Exact ends at k = 0 and k = n (the formula gives them up to rounding).
     return (0.0 if k == 0 else max(0.0, centre - half), 1.0 if k == n else min(1.0, centre + half))
-
-
-# ---- policies -----------------------------------------------------------------------------
-def ppo_policy(logits_fn) -> Policy:
-    """Greedy PPO: ``argmax`` of the exported actor's logits (``NumpyPolicy.jax_logits_fn``)."""
-
-    def policy(key, obs, state):
-        del key, state
-        return jnp.argmax(logits_fn(obs), axis=-1).astype(jnp.int32)
-
-    return policy
-
-
-def random_policy(config: CorridorConfig) -> Policy:
-    """Uniform over the discrete heading changes."""
-
-    def policy(key, obs, state):
-        del obs, state
-        return jax.random.randint(key, (), 0, config.num_actions, dtype=jnp.int32)
-
-    policy.uses_obs = False
-    return policy
-
-
-def shielded_policy(
-    policy: Policy,
-    config: CorridorConfig,
-    shield_cfg: shield.ShieldConfig,
-    margin_m: float | None = None,
-    view=None,
-) -> Policy:
-    """``policy`` with the safety shield between its choice and the environment.
-
-    The shield plans from what the vehicle sees: ``view(state) -> (pos_ned, heading_rad,
-    pos_std_m, drift_ned_mps)`` (:meth:`jaxrov.env.ShieldedCorridorEnv.shield_view`, bound to
-    the params: the state estimate and its drift estimate in the randomised world, the
-    observation's noisy position under the config's position noise, else the true pose), with
-    the margin ``margin_m`` (default the shield's) grown by ``uncertainty_gain * pos_std_m``
-    (:func:`jaxrov.shield.margin_for`). ``view`` None: the true pose, sigma 0, calm water (a
-    noiseless world). Returns ``(action, counts)``: ``intervened`` (the method's choice was
-    replaced) and ``no_safe_action`` (the least-unsafe fallback was flown; the vehicle would
-    stop and hold), summed per episode by :func:`jaxrov.rollout.rollout`."""
-
-    def shielded(key, obs, state):
-        proposed = policy(key, obs, state)
-        if view is None:
-            pos, heading, pos_std, drift = state.pos_ned, state.heading_rad, None, None
-        else:
-            pos, heading, pos_std, drift = view(state)
-        action, intervened, any_safe = shield.filter_action(
-            config,
-            shield_cfg,
-            proposed,
-            pos,
-            heading,
-            state.obstacles_ned,
-            state.obstacle_radii_m,
-            shield.margin_for(shield_cfg, pos_std, margin_m=margin_m),
-            drift,
-        )
-        return action, {"intervened": intervened, "no_safe_action": ~any_safe}
-
-    shielded.uses_obs = getattr(policy, "uses_obs", True)
-    shielded.count_names = ("intervened", "no_safe_action")
-    return shielded
-
-
-def shield_env(config: CorridorConfig, shield_cfg: shield.ShieldConfig, params: EnvParams):
-    """``(env, view)`` for ``METHOD+shield`` runs: a :class:`ShieldedCorridorEnv` (the same
-    dynamics and draws as :class:`CorridorEnv`; under the config's position noise its state
-    also keeps the observation's position) and its :meth:`~ShieldedCorridorEnv.shield_view`
-    bound to ``params``."""
-    env = ShieldedCorridorEnv(config, pool_size=0, shield=shield_cfg)
-    return env, functools.partial(env.shield_view, params=params)
-
-
-def run_chunked(run, layouts: Layout, key, chunk: int = EVAL_CHUNK) -> tuple[dict, float, float]:
-    """``run(layouts, key) -> (results, compile s, run s)`` over ``chunk`` layouts at a time
-    (the last chunk padded to the same shape, so one program serves all): memory stays
-    bounded for any number of episodes. Chunk ``i > 0`` runs with ``fold_in(key, i)``; one
-    chunk is exactly ``run(layouts, key)``. Returns the concatenated results and the summed
-    times."""
-    n = int(layouts.start_pos_ned.shape[0])
-    if n <= chunk:
-        return run(layouts, key)
-    parts, t_compile, t_run = [], 0.0, 0.0
-    for i, lo in enumerate(range(0, n, chunk)):
-        idx = np.minimum(np.arange(lo, lo + chunk), n - 1)
-        part = jax.tree_util.tree_map(lambda x: x[idx], layouts)  # noqa: B023
-        res, tc, tr = run(part, key if i == 0 else jax.random.fold_in(key, i))
-        keep = min(chunk, n - lo)
-        parts.append(jax.tree_util.tree_map(lambda x: x[:keep], res))  # noqa: B023
-        t_compile, t_run = t_compile + tc, t_run + tr
-    return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts), t_compile, t_run
-
-
-#: ``ppo+plan``'s margin grows by this many of the estimate's 1-sigma position uncertainty
-#: (per axis) over :data:`jaxrov.planner.FILTER_MARGIN_M` (the vehicle's rule).
-PLAN_UNCERTAINTY_GAIN = planner.UNCERTAINTY_GAIN
-
-
-def run_planned(
-    policy,
-    config: CorridorConfig,
-    env_params: EnvParams,
-    layouts: Layout,
-    key,
-    margin_m: float | None = None,
-    uncertainty_gain: float = PLAN_UNCERTAINTY_GAIN,
-    shield_cfg: shield.ShieldConfig | None = None,
-    shield_margin_m: float | None = None,
-) -> tuple:
-    """``ppo+plan``: the greedy policy through :class:`jaxrov.planner.ViabilityFilter`, one
-    filter per layout, in the JAX environment (:func:`jaxrov.rollout.rollout_host`: the
-    rollout's keys, so the same disturbances as every other method). The filter plans from
-    what the shield sees (:meth:`jaxrov.env.ShieldedCorridorEnv.shield_view`: the state
-    estimate, its sigma and drift estimate in the randomised world, the true pose in a
-    noiseless one), with the margin ``margin_m`` (default
-    :data:`~jaxrov.planner.FILTER_MARGIN_M`) plus ``uncertainty_gain`` times the sigma.
-    With ``shield_cfg`` (``ppo+plan+shield``, the vehicle's ``deploy.run --plan``) the
-    filter's actions then go through the NumPy shield, from the same view, with the margin of
-    :func:`shielded_policy` (``shield_margin_m`` grown by its gain times the sigma); the
-    results add its per-episode ``counts`` (``intervened``, ``no_safe_action``).
-    Returns ``(results, filters)``: the fields of :func:`summarise` and the filters with
-    their counters (:func:`plan_summary`)."""
-    if not (np.isfinite(uncertainty_gain) and uncertainty_gain >= 0):
-        raise ValueError(f"uncertainty_gain must be finite and >= 0, got {uncertainty_gain}")
-    base = planner.FILTER_MARGIN_M if margin_m is None else float(margin_m)
-    n = int(layouts.start_pos_ned.shape[0])
-    filters = [planner.ViabilityFilter(config, base) for _ in range(n)]
-    env, view = shield_env(config, shield.ShieldConfig(), env_params)
-
-    def see(state):
-        return (*view(state), state.obstacles_ned, state.obstacle_radii_m)
-
-    counts = {"intervened": np.zeros(n, np.int32), "no_safe_action": np.zeros(n, np.int32)}
-
-    def stage(proposals, live, steps, v):
-        pos, heading, std, drift, obstacles, radii = v
-        out = np.array(proposals)
-        idx = np.flatnonzero(live)
-        for i in idx:
-            out[i], _ = filters[i](
-                pos[i], heading[i], obstacles[i], radii[i], int(proposals[i]),
-                config.max_steps - int(steps[i]), margin_m=base + uncertainty_gain * float(std[i]),
-                current_ned_mps=None if drift is None else drift[i],
-            )  # fmt: skip
-        if shield_cfg is not None and idx.size:  # the live vehicles' shields, in one batch
-            out[idx], intervened, any_safe = shield.filter_action(
-                config, shield_cfg, out[idx].astype(np.int64), pos[idx], heading[idx],
-                obstacles[idx], radii[idx],
-                shield.margin_for(shield_cfg, std[idx], margin_m=shield_margin_m),
-                None if drift is None else drift[idx],
-            )  # fmt: skip
-            counts["intervened"][idx] += intervened
-            counts["no_safe_action"][idx] += ~any_safe
-        return out
-
-    pol = ppo_policy(policy.jax_logits_fn())
-    res = rollout.rollout_host(pol, stage, env, env_params, layouts, key, see)
-    if shield_cfg is not None:
-        res["counts"] = counts
-    return res, filters
 
 
 def plan_summary(
@@ -317,69 +156,6 @@ def _add_shield_summary(summary: dict, result: dict, shield_cfg, margin_m) -> No
     sh = shield_summary(result, shield_cfg, margin_m)
     summary["ci95"].update(sh.pop("ci95"))
     summary.update(sh)
-
-
-# ---- running the methods -------------------------------------------------------------
-def run_policy(
-    policy: Policy,
-    env: CorridorEnv,
-    env_params: EnvParams,
-    layouts: Layout,
-    key,
-    record_paths: bool = False,
-) -> tuple[dict, float, float]:
-    """Compile (ahead of time) and run :func:`jaxrov.rollout.rollout`. Returns ``(results as
-    NumPy, compile seconds, run seconds)``: run time excludes compilation."""
-    fn = lambda lay, k: rollout.rollout(policy, env, env_params, lay, k, record_paths)  # noqa: E731
-    return rollout.compile_and_run(fn, layouts, key)
-
-
-def _dwa_rollout(dwa_params, env_params, layouts, key, record_paths):
-    c = env_params.config
-    return rollout.rollout(
-        dwa.dwa_policy(dwa_params, c),
-        CorridorEnv(c, pool_size=0),
-        env_params,
-        layouts,
-        key,
-        record_paths,
-    )
-
-
-def _random_rollout(env_params, layouts, key, record_paths):
-    c = env_params.config
-    return rollout.rollout(
-        random_policy(c), CorridorEnv(c, pool_size=0), env_params, layouts, key, record_paths
-    )
-
-
-def _sweep_outcomes(settings, env_params, layouts, key):
-    """Outcomes ``(S, L)`` of ``S`` stacked DWA settings on ``L`` layouts."""
-    run = lambda p: _dwa_rollout(p, env_params, layouts, key, False)["outcome"]  # noqa: E731
-    return jax.vmap(run)(settings)
-
-
-def run_dwa(
-    dwa_params: dwa.DWAParams,
-    env_params: EnvParams,
-    layouts: Layout,
-    key,
-    record_paths: bool = False,
-) -> tuple[dict, float, float]:
-    """:func:`run_policy` for a DWA setting (compiled once per candidate count: the setting
-    is a traced argument)."""
-    return rollout.compile_and_run(
-        _dwa_rollout, dwa_params, env_params, layouts, key, record_paths=record_paths
-    )
-
-
-def run_random(
-    env_params: EnvParams, layouts: Layout, key, record_paths: bool = False
-) -> tuple[dict, float, float]:
-    """:func:`run_policy` for the uniform random policy."""
-    return rollout.compile_and_run(
-        _random_rollout, env_params, layouts, key, record_paths=record_paths
-    )
 
 
 def summarise(
@@ -439,6 +215,12 @@ def _oracle_summary(mask: np.ndarray, resolution_m: float, seconds: float) -> di
 
 
 # ---- tuned DWA ---------------------------------------------------------------------------
+def _sweep_outcomes(settings, env_params, layouts, key):
+    """Outcomes ``(S, L)`` of ``S`` stacked DWA settings on ``L`` layouts."""
+    run = lambda p: M.dwa_rollout(p, env_params, layouts, key, False)["outcome"]  # noqa: E731
+    return jax.vmap(run)(settings)
+
+
 def tune_dwa(
     env: CorridorEnv,
     env_params: EnvParams,
@@ -568,6 +350,18 @@ def load_tuned(path: str, config: CorridorConfig) -> dict:
 
 
 # ---- the protocol -----------------------------------------------------------------------
+def _specs(methods: Sequence[str], allowed: Sequence[str], policy) -> list[M.Spec]:
+    """The methods parsed by the registry, checked against ``allowed`` and the policy."""
+    unknown = [m for m in methods if m not in allowed]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(allowed)}")
+    specs = [M.parse(m) for m in methods]
+    needy = [s.name for s in specs if s.needs_policy]
+    if needy and policy is None:
+        raise ValueError(f"method {needy[0]} needs a policy (so do: {', '.join(needy)})")
+    return specs
+
+
 @dataclasses.dataclass
 class Evaluation:
     """What :func:`evaluate` returns: the JSON report and the raw per-layout results."""
@@ -619,11 +413,7 @@ def evaluate(
             f"episodes must be in 1..{MAX_EPISODES} (indices from {TUNE_START} "
             f"are the tuning layouts), got {episodes}"
         )
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
-    if any(m.startswith("ppo") for m in methods) and policy is None:
-        raise ValueError("method ppo needs a policy")
+    specs = _specs(methods, M.names(), policy)
     if not (isinstance(chunk, int) and chunk >= 1):
         raise ValueError(f"chunk must be a positive int, got {chunk!r}")
     shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
@@ -676,78 +466,50 @@ def evaluate(
             f"the vehicle's moves ({kinematic_resolution_m} m cells, {t_kin:.1f} s)"
         )
 
+    run = M.Run(config, env, env_params, layouts, key, policy=policy, shield_cfg=shield_cfg,
+                shield_margin_m=shield_margin_m, plan_uncertainty_gain=plan_uncertainty_gain,
+                chunk=chunk, record_paths=record_paths)  # fmt: skip
     results = {}
-    tuned_params = None  # dwa-tuned and dwa-tuned+shield share one tuning
-    for m in methods:
+    tuning = None  # dwa-tuned and dwa-tuned+shield share one tuning
+    for spec in specs:
+        m = spec.name
         if m == "oracle":
             report["methods"]["oracle"] = _oracle_summary(solvable, oracle_resolution_m, t_oracle)
             continue
         if m == "oracle-kinematic":
             report["methods"][m] = _oracle_summary(kinematic, kinematic_resolution_m, t_kin)
             continue
-        if m in PLANNED:
-            t0 = time.perf_counter()
-            sh = shield_cfg if m.endswith(SHIELD_SUFFIX) else None
-            res, filters = run_planned(policy, config, env_params, layouts, key,
-                                       uncertainty_gain=plan_uncertainty_gain, shield_cfg=sh,
-                                       shield_margin_m=shield_margin_m)  # fmt: skip
-            t_run = time.perf_counter() - t0
-            results[m] = res
-            summary = summarise(res, solvable, kinematic)
-            if sh is not None:
-                _add_shield_summary(summary, res, shield_cfg, shield_margin_m)
-            plan = plan_summary(filters, plan_uncertainty_gain)
-            summary["ci95"].update(plan.pop("ci95"))
-            summary.update(plan, seconds=t_run, compile_seconds=0.0)
-            summary["policy_info"] = policy.meta.get("info", {})
-            report["methods"][m] = summary
-            log(f"{m}: success {summary['success']:.1%}, {t_run:.1f} s for {episodes} layouts")
-            continue
         extra = {}
-        base, shielded = m.removesuffix(SHIELD_SUFFIX), m.endswith(SHIELD_SUFFIX)
-        if base == "ppo":
+        if spec.needs_policy:
             extra["policy_info"] = policy.meta.get("info", {})
-            extra["policy_shield"] = policy.meta.get("shield")
-            pol = ppo_policy(policy.jax_logits_fn())
-        elif base == "random":
-            pol = random_policy(config) if shielded else None
-        else:
-            if base == "dwa":
-                p = dwa.paper_params(config)
-            elif tuned_params is not None:
-                p = tuned_params
+            if not spec.plan:
+                extra["policy_shield"] = policy.meta.get("shield")
+        if spec.needs_tuning:
+            if run.tuned is not None:
                 extra["tuning"] = {"shared_with": "dwa-tuned"}
             elif tuned is None:
                 log(
                     f"dwa-tuned: sweeping {len(dwa.default_sweep(config))} settings on "
                     f"{tune_layouts} tuning layouts ..."
                 )
-                p, tune_report = tune_dwa(env, env_params, seed, tune_layouts)
-                extra["tuning"] = tune_report
-                log(f"dwa-tuned: best {tune_report['best']} ({tune_report['seconds']:.1f} s)")
+                run.tuned, tuning = tune_dwa(env, env_params, seed, tune_layouts)
+                extra["tuning"] = tuning
+                log(f"dwa-tuned: best {tuning['best']} ({tuning['seconds']:.1f} s)")
             else:
-                p = params_from_description(config, tuned)
+                run.tuned = params_from_description(config, tuned)
                 extra["tuning"] = {"cached": True}
-            if base == "dwa-tuned":
-                tuned_params = p
-            extra["params"] = p.describe()
-            pol = dwa.dwa_policy(p, config) if shielded else None
-        run_env = env
-        if shielded:
-            run_env, view = shield_env(config, shield_cfg, env_params)
-            pol = shielded_policy(pol, config, shield_cfg, shield_margin_m, view)
-        if pol is not None:
-            fn = _policy_rollout_fn(pol, run_env, env_params, record_paths)
-            run = lambda lay, k: rollout.compile_and_run(fn, lay, k)  # noqa: E731, B023
-        elif base == "random":
-            run = lambda lay, k: run_random(env_params, lay, k, record_paths)  # noqa: E731
-        else:
-            run = lambda lay, k: run_dwa(p, env_params, lay, k, record_paths)  # noqa: E731, B023
-        res, t_compile, t_run = run_chunked(run, layouts, key, chunk)
+            extra["params"] = run.tuned.describe()
+        elif spec.base.name == "dwa":
+            extra["params"] = dwa.paper_params(config).describe()
+        res, t_compile, t_run, filters = M.run(spec, run)
         results[m] = res
         summary = summarise(res, solvable, kinematic)
-        if shielded:
+        if spec.shield:
             _add_shield_summary(summary, res, shield_cfg, shield_margin_m)
+        if filters is not None:
+            plan = plan_summary(filters, plan_uncertainty_gain)
+            summary["ci95"].update(plan.pop("ci95"))
+            summary.update(plan)
         summary.update(extra)
         summary["seconds"] = t_run
         summary["compile_seconds"] = t_compile
@@ -759,18 +521,7 @@ def evaluate(
     return Evaluation(report, results, solvable, layouts, config)
 
 
-def _policy_rollout_fn(pol, env, env_params, record_paths):
-    """One rollout function per method, built once, so that every chunk of
-    :func:`run_chunked` hits :func:`jaxrov.rollout.compile_and_run`'s cache."""
-    return lambda lay, k: rollout.rollout(pol, env, env_params, lay, k, record_paths)
-
-
 # ---- robustness sweeps (issue 12) ------------------------------------------------------
-#: Ceilings of a sweep (not fair baselines): the same controllers with the TRUE pose under
-#: the same disturbances (outcomes, layouts and error sequences unchanged).
-CEILING_METHODS = ("ppo-truth", "dwa-tuned-truth")
-SWEEP_METHODS = tuple(m for m in METHODS if m not in ORACLES) + CEILING_METHODS
-LABELS.update({"ppo-truth": "PPO, true pose", "dwa-tuned-truth": "DWA (tuned), true pose"})
 #: Estimators an evaluation sweep can fit (every method decides from the same estimate).
 ESTIMATORS = ("kalman", "passthrough")
 SWEEP_KEYS = ("success", "collision", "out_of_area", "timeout", "success_on_solvable")
@@ -904,13 +655,7 @@ def evaluate_sweep(
     currents) and each method ``success_on_kinematic``."""
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(f"episodes must be in 1..{MAX_EPISODES}, got {episodes}")
-    unknown = [m for m in methods if m not in SWEEP_METHODS + ORACLES]
-    if unknown:
-        raise ValueError(
-            f"unknown sweep method(s) {unknown}; choose from {', '.join(SWEEP_METHODS + ORACLES)}"
-        )
-    if any(m.startswith("ppo") for m in methods) and policy is None:
-        raise ValueError("methods ppo / ppo-truth need a policy")
+    specs = _specs(methods, M.names(sweep=True), policy)
     if config is None:
         config = policy.config if policy is not None else CorridorConfig()
     if policy is not None and policy.observation_size != config.observation_size:
@@ -922,13 +667,7 @@ def evaluate_sweep(
     if min(obstacles) < 0:
         raise ValueError(f"obstacle counts must be >= 0, got {obstacles}")
     base = D.from_config(config)
-    pad = dataclasses.replace(
-        config,
-        n_obstacles=max(obstacles),
-        position_noise_std_m=0.0,
-        heading_noise_std_rad=0.0,
-        current_max_mps=0.0,
-    )
+    pad = dataclasses.replace(config.without_noise_knobs(), n_obstacles=max(obstacles))
     conds = sweep_conditions(base, obstacles, sweeps)
     env = CorridorEnv(pad, pool_size=0)
     est, est_source = sweep_estimator(estimator, policy)
@@ -978,7 +717,7 @@ def evaluate_sweep(
         "timing": {},
     }
     tuned_p = None
-    if any(m.startswith("dwa-tuned") for m in methods):
+    if any(spec.needs_tuning for spec in specs):
         if tuned is not None:
             tuned_p = params_from_description(pad, tuned)
             report["tuning"] = {"cached": True, "params": tuned_p.describe()}
@@ -996,46 +735,19 @@ def evaluate_sweep(
             log(f"dwa-tuned: best {rep['best']} ({rep['seconds']:.1f} s)")
 
     shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
-    results, planned = {}, {}
-    for m in methods:
-        if m in ORACLES:
+    run = M.Run(pad, env, params0, batch, key, policy=policy, tuned=tuned_p,
+                shield_cfg=shield_cfg, shield_margin_m=shield_margin_m,
+                plan_uncertainty_gain=plan_uncertainty_gain, chunk=None)  # fmt: skip
+    results, planned, shielded = {}, {}, set()
+    for spec in specs:
+        if spec.oracle:
             continue
-        t0 = time.perf_counter()
-        if m in PLANNED:  # one filter per episode, from the same estimate as the others
-            res, filters = run_planned(
-                policy, pad, params0, batch, key, uncertainty_gain=plan_uncertainty_gain,
-                shield_cfg=shield_cfg if m.endswith(SHIELD_SUFFIX) else None,
-                shield_margin_m=shield_margin_m,
-            )  # fmt: skip
-            t_c, t_r = 0.0, time.perf_counter() - t0
+        m = spec.name
+        res, t_c, t_r, filters = M.run(spec, run)
+        if filters is not None:  # one filter per episode, from the same estimate as the others
             planned[m] = filters
-        elif m.endswith(SHIELD_SUFFIX):  # the method from the estimate, through the shield
-            base = m.removesuffix(SHIELD_SUFFIX)
-            if base == "ppo":
-                pol = ppo_policy(policy.jax_logits_fn())
-            elif base == "random":
-                pol = random_policy(pad)
-            else:
-                pol = dwa.dwa_policy(dwa.paper_params(pad) if base == "dwa" else tuned_p, pad)
-            senv, view = shield_env(pad, shield_cfg, params0)
-            pol = shielded_policy(pol, pad, shield_cfg, shield_margin_m, view)
-            res, t_c, t_r = run_policy(pol, senv, params0, batch, key)
-        elif m in ("ppo", "ppo-truth"):
-            p = params0.replace(observe_truth=(m == "ppo-truth"))
-            res, t_c, t_r = run_policy(ppo_policy(policy.jax_logits_fn()), env, p, batch, key)
-        elif m == "random":
-            res, t_c, t_r = run_random(params0, batch, key)
-        elif m == "dwa":
-            res, t_c, t_r = run_dwa(dwa.paper_params(pad), params0, batch, key)
-        else:
-            res, t_c, t_r = rollout.compile_and_run(
-                _dwa_truth_rollout if m == "dwa-tuned-truth" else _dwa_rollout,
-                tuned_p,
-                params0,
-                batch,
-                key,
-                record_paths=False,
-            )
+        if spec.shield:
+            shielded.add(m)
         results[m] = res
         report["timing"][m] = {"compile_s": t_c, "run_s": t_r}
         log(f"{m}: {n_c * episodes} episodes in {t_r:.1f} s (compile {t_c:.1f} s)")
@@ -1046,7 +758,7 @@ def evaluate_sweep(
         for m, res in results.items():
             part = _slice_result(res, i, episodes)
             c["methods"][m], crossed = _condition_summary(part, solvable[i], kinematic[i])
-            if m.endswith(SHIELD_SUFFIX):
+            if m in shielded:
                 _add_shield_summary(c["methods"][m], part, shield_cfg, shield_margin_m)
             if m in planned:
                 part_f = planned[m][i * episodes : (i + 1) * episodes]
@@ -1063,25 +775,13 @@ def evaluate_sweep(
     return report
 
 
-def _dwa_truth_rollout(dwa_params, env_params, layouts, key, record_paths):
-    c = env_params.config
-    return rollout.rollout(
-        dwa.dwa_policy(dwa_params, c, truth=True),
-        CorridorEnv(c, pool_size=0),
-        env_params,
-        layouts,
-        key,
-        record_paths,
-    )
-
-
 def sweep_table(report: dict) -> str:
     """The sweep as a markdown table: success % [95 % interval] per condition and method."""
     methods = [m for m in report["methods"] if m not in ORACLES]
     axes = ["obstacles", *report["sweeps"]]
     kin = "kinematic_solvable" in report["conditions"][0] if report["conditions"] else False
     shares = ["solvable %"] + (["crossable % (vehicle's moves)"] if kin else [])
-    head = "| " + " | ".join(axes + shares + [LABELS[m] for m in methods])
+    head = "| " + " | ".join(axes + shares + [M.label(m) for m in methods])
     lines = [
         f"Success % [95 % Wilson] over {report['episodes']} layouts per condition (seed "
         f"{report['seed']}, estimator {report['estimator']}"
@@ -1130,7 +830,7 @@ def markdown_table(report: dict) -> str:
         paper = " / ".join(str(v) for v in PAPER_TABLE[m]) if m in PAPER_TABLE else "-"
         solv = _pct(s, "success_on_solvable") if s.get("success_on_solvable") is not None else "-"
         lines.append(
-            f"| {LABELS[m]} | {_pct(s, 'success')} | {_pct(s, 'collision')} | "
+            f"| {M.label(m)} | {_pct(s, 'success')} | {_pct(s, 'collision')} | "
             f"{_pct(s, 'out_of_area')} | {_pct(s, 'timeout')} | {solv} | {paper} |"
         )
     lines += [
@@ -1149,10 +849,10 @@ def markdown_table(report: dict) -> str:
     f = lambda v, fmt: "-" if v is None else format(v, fmt)  # noqa: E731
     for m, s in report["methods"].items():
         if m in ORACLES:
-            lines.append(f"| {LABELS[m]} | - | - | - | {s['seconds']:.2f} |")
+            lines.append(f"| {M.label(m)} | - | - | - | {s['seconds']:.2f} |")
             continue
         lines.append(
-            f"| {LABELS[m]} | {f(s['success_path_length_m'], '.2f')} | "
+            f"| {M.label(m)} | {f(s['success_path_length_m'], '.2f')} | "
             f"{f(s['success_steps'], '.1f')} | {f(s['success_min_clearance_m'], '.2f')} | "
             f"{s['seconds']:.2f} |"
         )
@@ -1162,7 +862,7 @@ def markdown_table(report: dict) -> str:
                   "per decision | Margin |", "|---|---|---|---|---|"]  # fmt: skip
         for m, s in planned.items():
             lines.append(
-                f"| {LABELS[m]} | {_pct(s, 'override_rate')} | {_pct(s, 'uncertified_rate')} "
+                f"| {M.label(m)} | {_pct(s, 'override_rate')} | {_pct(s, 'uncertified_rate')} "
                 f"| {s['searches_per_decision']:.2f} | {s['margin_m']} m + "
                 f"{s.get('uncertainty_gain', 0.0):g} sigma |"
             )
@@ -1173,7 +873,7 @@ def markdown_table(report: dict) -> str:
         for m, s in shielded.items():
             c = s["shield"]
             lines.append(
-                f"| {LABELS[m]} | {_pct(s, 'intervention_rate')} | "
+                f"| {M.label(m)} | {_pct(s, 'intervention_rate')} | "
                 f"{_pct(s, 'no_safe_action_rate')} | k={c['lookahead_steps']}, margin "
                 f"{s['shield_margin_m']} m |"
             )

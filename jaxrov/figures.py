@@ -24,6 +24,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from jaxrov import eval as jeval
+from jaxrov import methods as registry
 from jaxrov import render, task
 from jaxrov.env import CorridorEnv
 from jaxrov.export import NumpyPolicy
@@ -51,7 +52,7 @@ def write_plots(ev: jeval.Evaluation, out_dir: str, num_layouts: int = 4) -> lis
     bottom = np.zeros(len(methods))
     for o in jeval.OUTCOMES:
         v = np.array([100 * ev.report["methods"][m][o] for m in methods])
-        ax.bar([jeval.LABELS[m] for m in methods], v, bottom=bottom, color=colours[o], label=o)
+        ax.bar([registry.label(m) for m in methods], v, bottom=bottom, color=colours[o], label=o)
         bottom += v
     ax.set_ylabel("% of episodes")
     ax.set_title(
@@ -66,12 +67,6 @@ def write_plots(ev: jeval.Evaluation, out_dir: str, num_layouts: int = 4) -> lis
     with_paths = [m for m in methods if "paths_ned" in ev.results.get(m, {})]
     if not with_paths:
         return written
-    path_colour = {
-        "ppo": "tab:blue",
-        "dwa": "tab:red",
-        "dwa-tuned": "tab:purple",
-        "random": "tab:gray",
-    }
     k = min(num_layouts, ev.report["episodes"])
     cols = min(k, 2)
     rows = math.ceil(k / cols)
@@ -86,8 +81,8 @@ def write_plots(ev: jeval.Evaluation, out_dir: str, num_layouts: int = 4) -> lis
         paths, outcomes = {}, {}
         for m in with_paths:
             res = ev.results[m]
-            paths[jeval.LABELS[m]] = res["paths_ned"][i, : int(res["steps"][i]) + 1]
-            outcomes[jeval.LABELS[m]] = int(res["outcome"][i])
+            paths[registry.label(m)] = res["paths_ned"][i, : int(res["steps"][i]) + 1]
+            outcomes[registry.label(m)] = int(res["outcome"][i])
         solv = "solvable" if ev.solvable is None or ev.solvable[i] else "UNSOLVABLE"
         render.plot_trajectories(
             ev.config,
@@ -96,7 +91,7 @@ def write_plots(ev: jeval.Evaluation, out_dir: str, num_layouts: int = 4) -> lis
             ax,
             outcomes=outcomes,
             index=i,
-            colors=[path_colour[m] for m in with_paths],
+            colors=[registry.parse(m).colour for m in with_paths],
             title=f"layout {i} (seed {ev.report['seed']}, {solv})",
         )
         # Only the paths in the legend, under the panel (panels sit side by side).
@@ -220,23 +215,6 @@ def readme_figures(
     return out
 
 
-SWEEP_COLOURS = {
-    "ppo": "tab:blue",
-    "dwa": "tab:red",
-    "dwa-tuned": "tab:purple",
-    "random": "tab:gray",
-    "ppo-truth": "lightsteelblue",
-    "dwa-tuned-truth": "thistle",
-    # shielded methods: their own colours (the colour cycle would repeat PPO's blue)
-    "ppo+shield": "tab:cyan",
-    "dwa+shield": "salmon",
-    "dwa-tuned+shield": "mediumorchid",
-    "random+shield": "silver",
-    "ppo+plan": "tab:green",
-    "ppo+plan+shield": "darkgreen",
-}
-
-
 def write_sweep_plots(report: dict, out_dir: str, name: str = "robustness.png") -> list[str]:
     """Success (95 % Wilson intervals) against each sweep axis, methods side by side.
 
@@ -291,8 +269,8 @@ def write_sweep_plots(report: dict, out_dir: str, name: str = "robustness.png") 
                 width,
                 yerr=np.stack([p - ci[:, 0], ci[:, 1] - p]),
                 capsize=3,
-                color=SWEEP_COLOURS.get(m, None),
-                label=jeval.LABELS.get(m, m),
+                color=registry.parse(m).colour,
+                label=registry.label(m),
             )
         ax.set_xticks(x, [f"{v:g}" for v in values])
         ax.set_xlabel(a)

@@ -22,6 +22,7 @@ if __name__ == "__main__":  # a command runs headless; the library never picks a
     matplotlib.use("Agg")
 
 from jaxrov import eval as jeval  # noqa: E402
+from jaxrov import methods as registry  # noqa: E402
 from jaxrov import oracle  # noqa: E402
 from jaxrov.export import NumpyPolicy, PolicyFileError, find_policy  # noqa: E402
 from jaxrov.figures import write_plots, write_sweep_plots  # noqa: E402
@@ -37,11 +38,12 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument(
         "--compare",
         metavar="METHOD",
-        choices=[m for m in jeval.METHODS if m != "ppo"],
+        choices=[m for m in registry.names() if m != "ppo"],
         help="compare ppo with METHOD (e.g. dwa): the same as --methods ppo,METHOD",
     )
     ap.add_argument(
-        "--methods", help=f"comma-separated list of {', '.join(jeval.METHODS)} (default: ppo,dwa)"
+        "--methods",
+        help="comma-separated list of methods (default: ppo,dwa). " + registry.help_text(),
     )
     ap.add_argument(
         "--policy",
@@ -129,7 +131,7 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         args.obstacle_list is not None and len(args.obstacle_list) > 1
     )
     args.obstacles = args.obstacle_list[0] if args.obstacle_list and not args.is_sweep else None
-    allowed = jeval.SWEEP_METHODS + jeval.ORACLES if args.is_sweep else jeval.METHODS
+    allowed = registry.names(sweep=args.is_sweep)
     if args.compare and args.methods:
         errors.append("give either --compare METHOD or --methods LIST, not both")
     if args.methods:
@@ -240,7 +242,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     # Everything a user can get wrong is checked here, before any compilation.
     policy = None
-    if any(m.removesuffix(jeval.SHIELD_SUFFIX).startswith("ppo") for m in args.method_list):
+    if any(registry.parse(m).needs_policy for m in args.method_list):
         try:
             path = find_policy(args.policy, args.runs_dir)
             policy = NumpyPolicy.load(path)
@@ -265,7 +267,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         except (TypeError, ValueError) as e:
             raise SystemExit(f"error: --env {args.env_overrides}: {e}") from None
     tuned = None
-    if "dwa-tuned" in args.method_list and args.tuned and os.path.isfile(args.tuned):
+    tuned_method = next((m for m in args.method_list if registry.parse(m).needs_tuning), None)
+    if tuned_method and args.tuned and os.path.isfile(args.tuned):
         try:
             tuned = jeval.load_tuned(args.tuned, config)
         except (OSError, ValueError) as e:
@@ -290,8 +293,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     )
     print()
     print(jeval.markdown_table(ev.report))
-    if args.tuned and tuned is None and "dwa-tuned" in ev.report["methods"]:
-        jeval.save_tuned(args.tuned, config, ev.report["methods"]["dwa-tuned"])
+    if args.tuned and tuned is None and tuned_method:
+        jeval.save_tuned(args.tuned, config, ev.report["methods"][tuned_method])
         print(f"\ntuned DWA setting written to {args.tuned}")
     if args.json:
         with open(args.json, "w") as f:
@@ -306,12 +309,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
 # ---- robustness sweeps (issue 12) ---------------------------------------------------------
 def sweep_main(args, policy, config: CorridorConfig) -> dict:
     """The sweep branch of :func:`main` (``--sweep`` or an ``--obstacles`` list)."""
-    pad = dataclasses.replace(config, n_obstacles=max(args.obstacle_list or [config.n_obstacles]))
     pad = dataclasses.replace(
-        pad, position_noise_std_m=0.0, heading_noise_std_rad=0.0, current_max_mps=0.0
+        config.without_noise_knobs(),
+        n_obstacles=max(args.obstacle_list or [config.n_obstacles]),
     )
     tuned = None
-    if any(m.startswith("dwa-tuned") for m in args.method_list) and args.tuned:
+    if any(registry.parse(m).needs_tuning for m in args.method_list) and args.tuned:
         if os.path.isfile(args.tuned):
             try:
                 tuned = jeval.load_tuned(args.tuned, pad)

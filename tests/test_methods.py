@@ -1,0 +1,103 @@
+"""The method registry (jaxrov.methods): names, wrappers, the one dispatcher, and that a new
+method lands in one place (its register call) for the evaluation, the sweep and the CLI."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrov import eval as ev
+from jaxrov import methods as M
+from jaxrov.cli import eval as cli_eval
+
+
+def test_every_name_parses_back_to_itself_with_its_wrappers():
+    plain, sweep = M.names(), M.names(sweep=True)
+    assert set(plain) < set(sweep)
+    assert plain[:6] == ("ppo", "dwa", "dwa-tuned", "random", "oracle", "oracle-kinematic")
+    for name in sweep:
+        spec = M.parse(name)
+        assert spec.name == name and spec.base.name in M.REGISTRY
+        rebuilt = (
+            spec.base.name
+            + (M.TRUTH_SUFFIX if spec.truth else "")
+            + (M.PLAN_SUFFIX if spec.plan else "")
+            + (M.SHIELD_SUFFIX if spec.shield else "")
+        )
+        assert rebuilt == name
+    assert [m for m in sweep if M.parse(m).truth] == ["ppo-truth", "dwa-tuned-truth"]
+    assert M.label("ppo+plan+shield") == "PPO + viability filter + shield"
+    assert M.label("dwa-tuned-truth") == "DWA (tuned), true pose"
+    assert M.parse("ppo+shield").needs_policy and M.parse("dwa-tuned+shield").needs_tuning
+    assert M.parse("oracle").oracle and not M.parse("random").oracle
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["nope", "dwa-truth", "random+plan", "oracle+shield", "ppo-truth+shield", "ppo+shield+plan"],
+)
+def test_unknown_methods_and_wrappers_a_base_does_not_take_are_refused(name):
+    with pytest.raises(ValueError, match="unknown method"):
+        M.parse(name)
+
+
+def test_register_refuses_duplicates_and_suffixed_names():
+    with pytest.raises(ValueError, match="registered already"):
+        M.register(M.Method("ppo", "again", None, "dup", policy=lambda r: None))
+    with pytest.raises(ValueError, match="wrapper suffix"):
+        M.register(M.Method("x+shield", "x", None, "bad", policy=lambda r: None))
+
+
+def test_the_cli_lists_and_explains_the_registered_methods(capsys):
+    with pytest.raises(SystemExit):
+        cli_eval.parse_eval_args(["--help"])
+    out = "".join(capsys.readouterr().out.split())  # argparse wraps lines, even at "-"
+    for m in M.REGISTRY.values():
+        assert "".join(f"{m.name}: {m.help}".split()) in out
+
+
+@pytest.fixture
+def straight():
+    """A method registered for the test alone: always the heading change closest to zero."""
+
+    def policy(r):
+        a = int(np.argmin(np.abs(np.asarray(r.config.action_angles_rad))))
+
+        def go(key, obs, state):
+            del key, obs, state
+            return jnp.int32(a)
+
+        go.uses_obs = False
+        return go
+
+    method = M.register(
+        M.Method("straight", "Straight ahead", "black", "never turns", policy=policy, shield=True)
+    )
+    yield method
+    del M.REGISTRY["straight"]
+
+
+def test_a_new_method_needs_only_its_register_call(straight):
+    assert "straight+shield" in M.names() and "straight" in M.help_text()
+    args = cli_eval.parse_eval_args(["--methods", "straight,straight+shield,dwa"])
+    assert args.method_list == ["straight", "straight+shield", "dwa"]
+    e = ev.evaluate(["straight", "straight+shield", "oracle"], episodes=16, log=lambda *a: None)
+    s, sh = e.report["methods"]["straight"], e.report["methods"]["straight+shield"]
+    assert s["counts"]["success"] + s["counts"]["collision"] > 0
+    assert sh["intervention_rate"] > 0 and sh["collision"] <= s["collision"]
+    assert "Straight ahead + shield" in ev.markdown_table(e.report)
+    rep = ev.evaluate_sweep(["straight"], episodes=8, obstacles=[5, 10], log=lambda *a: None)
+    assert [set(c["methods"]) for c in rep["conditions"]] == [{"straight"}, {"straight"}]
+    assert "Straight ahead" in ev.sweep_table(rep)
+
+
+def test_the_dispatcher_refuses_what_a_method_lacks():
+    from jaxrov.env import CorridorEnv
+
+    env = CorridorEnv(pool_size=0)
+    r = M.Run(env.config, env, env.default_params, env.layouts(0, 2), jnp.zeros(2, jnp.uint32))
+    with pytest.raises(ValueError, match="needs a policy"):
+        M.run(M.parse("ppo"), r)
+    with pytest.raises(ValueError, match="tuned DWA"):
+        M.run(M.parse("dwa-tuned"), r)
+    with pytest.raises(ValueError, match="oracle"):
+        M.run(M.parse("oracle"), r)
