@@ -320,6 +320,80 @@ def training_params() -> DisturbanceParams:
     )
 
 
+#: The named harbours (issue 32): the evaluation's conditions ``--harbour NAME`` and
+#: ``--sweep harbour=calm,typical,rough``. Each sets every disturbance but the obstacles (the
+#: others stay calm); fixed values are the harbour's, ``(lo, hi)`` a per-episode range.
+#:
+#: ============================  ==========================  ==========================
+#: field                         typical                     rough
+#: ============================  ==========================  ==========================
+#: fix noise sigma               0.25 m                      0.5 m
+#: fix bias sigma (tau 60 s)     0.15 m                      0.3 m
+#: outliers                      2 %, 3 m jumps              5 %, 3 m jumps
+#: dropouts                      5 %, up to 3 decisions      10 %, up to 3 decisions
+#: compass noise                 1.5 deg                     3 deg
+#: turn error                    2.5 deg                     5 deg
+#: current                       U(0, 0.15) m/s, wander      U(0, 0.2) m/s, wander
+#:                               0.025 m/s (tau 120 s)       0.05 m/s (tau 120 s)
+#: speed factor                  0.9                         0.8
+#: fix latency                   1 s: NOT MODELLED YET       2 s: NOT MODELLED YET
+#: ============================  ==========================  ==========================
+#:
+#: Why these values: a Water Linked-class USBL at this site's 10-30 m slant range gives
+#: 0.1-0.3 m (typical 0.25 m) and up to 0.5 m degraded (rough); the rest is the rough half of
+#: :func:`robust_params`' ranges at their middle (typical) and top (rough), as fixed values so a
+#: condition is one harbour, not a distribution. The fix latency of the issue's table is not in
+#: the world yet (:data:`HARBOUR_LATENCY_S` records it): these harbours are that much gentler
+#: than the issue's until it is.
+HARBOURS: dict[str, dict] = {
+    "calm": {},
+    "typical": dict(
+        fix_noise_std_m=0.25,
+        bias_std_m=0.15,
+        bias_tau_s=60.0,
+        outlier_prob=0.02,
+        outlier_jump_m=3.0,
+        dropout_prob=0.05,
+        dropout_max_steps=3,
+        heading_fix_noise_std_rad=math.radians(1.5),
+        heading_exec_noise_std_rad=math.radians(2.5),
+        current_speed_mps=(0.0, 0.15),
+        current_wander_std_mps=0.025,
+        current_tau_s=120.0,
+        speed_factor=0.9,
+    ),
+    "rough": dict(
+        fix_noise_std_m=0.5,
+        bias_std_m=0.3,
+        bias_tau_s=60.0,
+        outlier_prob=0.05,
+        outlier_jump_m=3.0,
+        dropout_prob=0.10,
+        dropout_max_steps=3,
+        heading_fix_noise_std_rad=math.radians(3.0),
+        heading_exec_noise_std_rad=math.radians(5.0),
+        current_speed_mps=(0.0, 0.2),
+        current_wander_std_mps=0.05,
+        current_tau_s=120.0,
+        speed_factor=0.8,
+    ),
+}
+#: The fix latency each harbour names, seconds; not modelled yet (see :data:`HARBOURS`).
+HARBOUR_LATENCY_S = {"calm": 0.0, "typical": 1.0, "rough": 2.0}
+
+
+def harbour(name: str, params: DisturbanceParams | None = None) -> DisturbanceParams:
+    """``params`` (default: the noiseless world) in harbour ``name`` (:data:`HARBOURS`): every
+    disturbance the harbour's, the obstacle count and radii kept."""
+    if name not in HARBOURS:
+        raise ValueError(f"unknown harbour {name!r}; known: {', '.join(HARBOURS)}")
+    params = DisturbanceParams() if params is None else params
+    calm = DisturbanceParams()._replace(
+        obstacle_count=params.obstacle_count, obstacle_radius_m=params.obstacle_radius_m
+    )
+    return replace(calm, **HARBOURS[name])
+
+
 def sweep_value(params: DisturbanceParams, name: str, value: float) -> DisturbanceParams:
     """``params`` with the condition ``name=value`` of an evaluation sweep.
 

@@ -91,6 +91,16 @@ PAPER_TABLE = {"dwa": (8, 76, 16), "ppo": (55, 17, 28)}
 TUNE_START = 1_000_000
 MAX_EPISODES = TUNE_START
 Z95 = 1.959963984540054  # standard normal quantile at 0.975
+#: Evaluation seeds below ``TEST_SEED_START`` are for design and tuning (every choice of the
+#: presets, the costmap, the filter's start and the cue check was scored on seed 0); seeds
+#: from it on are the test seeds that reports are made on, never looked at while designing.
+#: Every report records which kind it used (``seed_kind``).
+TEST_SEED_START = 1000
+
+
+def seed_kind(seed: int) -> str:
+    """``"design"`` or ``"test"`` (:data:`TEST_SEED_START`)."""
+    return "test" if int(seed) >= TEST_SEED_START else "design"
 
 
 # ---- statistics -------------------------------------------------------------------------
@@ -446,6 +456,7 @@ def evaluate(
     report = {
         "episodes": int(episodes),
         "seed": int(seed),
+        "seed_kind": seed_kind(seed),
         "obstacles": int(config.n_obstacles),
         "methods": {},
         "solvable": float(np.mean(solvable)),
@@ -527,13 +538,27 @@ ESTIMATORS = ("kalman", "passthrough")
 SWEEP_KEYS = ("success", "collision", "out_of_area", "timeout", "success_on_solvable")
 
 
-def parse_sweep(text: str) -> tuple[str, list[float]]:
+#: The sweep axis of the named harbours (:data:`jaxrov.disturbance.HARBOURS`).
+HARBOUR_AXIS = "harbour"
+
+
+def parse_sweep(text: str) -> tuple[str, list]:
     """``"NAME=v1,v2,..."`` -> ``(NAME, [v1, v2, ...])``, NAME a disturbance parameter or a
-    :data:`jaxrov.disturbance.SWEEP_ALIASES` name; every value is checked (``ValueError``)."""
+    :data:`jaxrov.disturbance.SWEEP_ALIASES` name (numbers), or ``harbour`` (names of
+    :data:`jaxrov.disturbance.HARBOURS`); every value is checked (``ValueError``)."""
     name, sep, values = text.partition("=")
     name = name.strip()
     if not sep or not name or not values.strip():
         raise ValueError(f"--sweep {text!r}: expected NAME=v1,v2,... (e.g. current_max_mps=0,0.2)")
+    if name == HARBOUR_AXIS:
+        names = [v.strip() for v in values.split(",") if v.strip()]
+        bad = [v for v in names if v not in D.HARBOURS]
+        if bad:
+            raise ValueError(f"--sweep {text!r}: unknown harbour(s) {bad}; known: "
+                             + ", ".join(D.HARBOURS))  # fmt: skip
+        if len(set(names)) != len(names):
+            raise ValueError(f"--sweep {text!r}: repeated values")
+        return name, names
     try:
         vals = [float(v) for v in values.split(",") if v.strip()]
     except ValueError:
@@ -551,7 +576,8 @@ def sweep_conditions(
     base: D.DisturbanceParams, obstacles: Sequence[int], sweeps: Sequence[tuple[str, list]]
 ) -> list[tuple[dict, D.DisturbanceParams]]:
     """The cartesian product ``obstacles x sweep axes``: ``[(labels, params), ...]`` with
-    ``labels = {"obstacles": K, name: value, ...}``; every condition starts from ``base``."""
+    ``labels = {"obstacles": K, name: value, ...}``; every condition starts from ``base``.
+    A ``harbour`` axis sets the whole harbour first; the single-knob axes then change it."""
     names = [n for n, _ in sweeps]
     if len(set(names)) != len(names):
         raise ValueError(f"--sweep: an axis is given twice ({names})")
@@ -560,9 +586,11 @@ def sweep_conditions(
         k, values = int(combo[0]), combo[1:]
         p = D.replace(base, obstacle_count=(k, k))
         labels = {"obstacles": k}
+        pairs = sorted(zip(names, values, strict=True), key=lambda nv: nv[0] != HARBOUR_AXIS)
+        for name, v in pairs:
+            p = D.harbour(v, p) if name == HARBOUR_AXIS else D.sweep_value(p, name, v)
         for name, v in zip(names, values, strict=True):
-            p = D.sweep_value(p, name, v)
-            labels[name] = float(v)
+            labels[name] = v if name == HARBOUR_AXIS else float(v)
         out.append((labels, p))
     return out
 
@@ -604,6 +632,18 @@ def sweep_estimator(estimator: str, policy=None) -> tuple[E.EstimatorParams | No
     return E.EstimatorParams(), "defaults"
 
 
+def _seed_label(report: dict) -> str:
+    """`` (a test seed)`` for a table's caption."""
+    kind = report.get("seed_kind")
+    return f" (a {kind} seed)" if kind else ""
+
+
+def _harbour_label(report: dict) -> str:
+    """``, harbour rough (fix latency not modelled)`` for a sweep table's caption."""
+    name = report.get("harbour")
+    return f", harbour {name} (fix latency not modelled)" if name else ""
+
+
 def _estimator_label(report: dict) -> str:
     """`` (the policy's, fix sigma 1.0 m at the start)`` for a sweep report's table."""
     src, p = report.get("estimator_source"), report.get("estimator_params")
@@ -630,6 +670,7 @@ def evaluate_sweep(
     shield_margin_m: float | None = None,
     kinematic_resolution_m: float = oracle.KINEMATIC_RESOLUTION_M,
     plan_uncertainty_gain: float = PLAN_UNCERTAINTY_GAIN,
+    harbour: str | None = None,
 ) -> dict:
     """A robustness sweep: every method on layouts ``0 .. episodes - 1`` of ``seed`` under
     each condition of ``obstacles x sweeps`` (:func:`sweep_conditions`).
@@ -667,6 +708,13 @@ def evaluate_sweep(
     if min(obstacles) < 0:
         raise ValueError(f"obstacle counts must be >= 0, got {obstacles}")
     base = D.from_config(config)
+    if harbour is not None:
+        if config.noise_knobs():
+            raise ValueError(
+                f"harbour {harbour!r} sets every disturbance: drop the config's noise knobs "
+                f"{config.noise_knobs()}, or sweep them on top (--sweep NAME=...)"
+            )
+        base = D.harbour(harbour, base)
     pad = dataclasses.replace(config.without_noise_knobs(), n_obstacles=max(obstacles))
     conds = sweep_conditions(base, obstacles, sweeps)
     env = CorridorEnv(pad, pool_size=0)
@@ -706,6 +754,9 @@ def evaluate_sweep(
     report = {
         "episodes": int(episodes),
         "seed": int(seed),
+        "seed_kind": seed_kind(seed),
+        "harbour": harbour,
+        "fix_latency_modelled": False,
         "estimator": estimator,
         "estimator_source": est_source,
         "estimator_params": None if est is None else E.params_to_dict(est),
@@ -784,8 +835,8 @@ def sweep_table(report: dict) -> str:
     head = "| " + " | ".join(axes + shares + [M.label(m) for m in methods])
     lines = [
         f"Success % [95 % Wilson] over {report['episodes']} layouts per condition (seed "
-        f"{report['seed']}, estimator {report['estimator']}"
-        f"{_estimator_label(report)}); after the slash: "
+        f"{report['seed']}{_seed_label(report)}{_harbour_label(report)}, estimator "
+        f"{report['estimator']}{_estimator_label(report)}); after the slash: "
         "success % on solvable layouts.",
         "",
         head + " |",
@@ -817,7 +868,7 @@ def markdown_table(report: dict) -> str:
     """The paper's table layout, our figures with 95 % intervals, the paper's beside them."""
     n = report["episodes"]
     lines = [
-        f"Over {n} identical layouts (seed {report['seed']}, "
+        f"Over {n} identical layouts (seed {report['seed']}{_seed_label(report)}, "
         f"{report['obstacles']} obstacles); percent with 95 % Wilson intervals.",
         "",
         "| Method | Success % | Collisions % | Out-of-area % | Timeout % "

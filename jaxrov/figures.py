@@ -233,7 +233,9 @@ def write_sweep_plots(report: dict, out_dir: str, name: str = "robustness.png") 
     axs = fig.subplots(1, len(axes_names), squeeze=False)[0]
     width = 0.8 / max(1, len(methods))
     for ax, a in zip(axs, axes_names, strict=True):
-        values = sorted({c[a] for c in report["conditions"]})
+        values = list(dict.fromkeys(c[a] for c in report["conditions"]))  # as swept
+        if a != "harbour":
+            values = sorted(values)
         x = np.arange(len(values))
         for j, m in enumerate(methods):
             k = np.array(
@@ -272,7 +274,7 @@ def write_sweep_plots(report: dict, out_dir: str, name: str = "robustness.png") 
                 color=registry.parse(m).colour,
                 label=registry.label(m),
             )
-        ax.set_xticks(x, [f"{v:g}" for v in values])
+        ax.set_xticks(x, [v if isinstance(v, str) else f"{v:g}" for v in values])
         ax.set_xlabel(a)
         ax.set_ylim(0, 100)
         ax.set_ylabel("success % (95 % Wilson)")

@@ -60,6 +60,29 @@ def random_policy(config: CorridorConfig) -> Policy:
     return policy
 
 
+def cue_policy(config: CorridorConfig) -> Policy:
+    """Greedy on the path cues (the known map's cost-to-go gained by each action, with its
+    one-step check: :func:`jaxrov.task.path_cues`), read from the observation, so from the
+    same estimate the policy decides from; ties go to the smaller turn. The global-planner
+    baseline of the known-map track: the policy against a planner with the same map."""
+    if not config.path_field_resolution_m > 0:
+        raise ValueError(
+            "method cue follows the path cues: the evaluation world must observe them "
+            "(CorridorConfig.path_field_resolution_m > 0, e.g. a --preset robust policy)"
+        )
+    # Actions by increasing |turn|: argmax takes the first maximum, so the smallest turn.
+    order = np.argsort(np.abs(np.asarray(config.action_angles_rad)), kind="stable")
+    order_j = jnp.asarray(order, jnp.int32)
+    a = config.num_actions
+
+    def policy(key, obs, state):
+        del key, state
+        cues = obs[-a:]
+        return order_j[jnp.argmax(cues[order_j])]
+
+    return policy
+
+
 def shielded_policy(
     policy: Policy,
     config: CorridorConfig,
@@ -521,6 +544,12 @@ register(Method(
 register(Method(
     "random", "Random", "tab:gray", "uniform over the heading changes",
     policy=lambda r: random_policy(r.config), rollout=_random_run, shield=True,
+))  # fmt: skip
+register(Method(
+    "cue", "Cue follower (known map)", "tab:olive",
+    "greedy on the path cues, the known map's cost-to-go from the same estimate (the world must "
+    "observe them: a --preset robust policy)",
+    policy=lambda r: cue_policy(r.config), truth=True, shield=True,
 ))  # fmt: skip
 register(Method(
     "oracle", "Oracle", None, "the share of layouts with a collision-free path (a grid search)"

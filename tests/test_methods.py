@@ -13,7 +13,8 @@ from jaxrov.cli import eval as cli_eval
 def test_every_name_parses_back_to_itself_with_its_wrappers():
     plain, sweep = M.names(), M.names(sweep=True)
     assert set(plain) < set(sweep)
-    assert plain[:6] == ("ppo", "dwa", "dwa-tuned", "random", "oracle", "oracle-kinematic")
+    assert plain[:4] == ("ppo", "dwa", "dwa-tuned", "random")
+    assert {"cue", "oracle", "oracle-kinematic", "cue+shield"} <= set(plain)
     for name in sweep:
         spec = M.parse(name)
         assert spec.name == name and spec.base.name in M.REGISTRY
@@ -24,7 +25,7 @@ def test_every_name_parses_back_to_itself_with_its_wrappers():
             + (M.SHIELD_SUFFIX if spec.shield else "")
         )
         assert rebuilt == name
-    assert [m for m in sweep if M.parse(m).truth] == ["ppo-truth", "dwa-tuned-truth"]
+    assert [m for m in sweep if M.parse(m).truth] == ["ppo-truth", "dwa-tuned-truth", "cue-truth"]
     assert M.label("ppo+plan+shield") == "PPO + viability filter + shield"
     assert M.label("dwa-tuned-truth") == "DWA (tuned), true pose"
     assert M.parse("ppo+shield").needs_policy and M.parse("dwa-tuned+shield").needs_tuning
@@ -101,3 +102,23 @@ def test_the_dispatcher_refuses_what_a_method_lacks():
         M.run(M.parse("dwa-tuned"), r)
     with pytest.raises(ValueError, match="oracle"):
         M.run(M.parse("oracle"), r)
+
+
+def test_the_cue_follower_flies_the_known_maps_cost_to_go():
+    """``cue``: greedy on the observed path cues (the preset's world), from the same
+    estimate; it needs a world that observes them, and ties go to the smaller turn."""
+    from jaxrov import presets, task
+
+    with pytest.raises(ValueError, match="path cues"):
+        ev.evaluate(["cue"], episodes=2, log=lambda *a: None)
+    cfg = task.CorridorConfig(**presets.preset_env("robust"))
+    e = ev.evaluate(["cue", "dwa"], episodes=48, config=cfg, log=lambda *a: None)
+    cue, dwa = e.report["methods"]["cue"], e.report["methods"]["dwa"]
+    assert cue["success"] >= 0.9 and cue["success"] > dwa["success"]
+    pol = M.cue_policy(cfg)
+    a = cfg.num_actions
+    obs = jnp.zeros(cfg.observation_size).at[-a:].set(1.0)  # every action gains a full step
+    straight = int(np.argmin(np.abs(np.asarray(cfg.action_angles_rad))))
+    assert int(pol(None, obs, None)) == straight
+    obs = obs.at[-a:].set(jnp.arange(a, dtype=jnp.float32) / a)  # the last action gains most
+    assert int(pol(None, obs, None)) == a - 1

@@ -23,7 +23,7 @@ if __name__ == "__main__":  # a command runs headless; the library never picks a
 
 from jaxrov import eval as jeval  # noqa: E402
 from jaxrov import methods as registry  # noqa: E402
-from jaxrov import oracle  # noqa: E402
+from jaxrov import oracle, presets  # noqa: E402
 from jaxrov.export import NumpyPolicy, PolicyFileError, find_policy  # noqa: E402
 from jaxrov.figures import write_plots, write_sweep_plots  # noqa: E402
 from jaxrov.task import CorridorConfig  # noqa: E402
@@ -70,7 +70,15 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         metavar="NAME=v1,v2,...",
         help="a robustness sweep axis over a disturbance parameter (repeatable; conditions are "
         "the cartesian product with --obstacles): a jaxrov.disturbance.DisturbanceParams field "
-        "or one of " + ", ".join(sorted(jeval.D.SWEEP_ALIASES)),
+        "or one of " + ", ".join(sorted(jeval.D.SWEEP_ALIASES)) + "; or harbour=calm,typical,rough "
+        "(the named harbours of jaxrov.disturbance.HARBOURS)",
+    )
+    ap.add_argument(
+        "--harbour",
+        choices=tuple(jeval.D.HARBOURS),
+        default=None,
+        help="evaluate in this named harbour (jaxrov.disturbance.HARBOURS; makes it a sweep: "
+        "every method decides from the same estimate); --sweep axes change it further",
     )
     ap.add_argument(
         "--estimator",
@@ -127,8 +135,10 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             args.sweep_axes.append(jeval.parse_sweep(text))
         except ValueError as e:
             errors.append(str(e))
-    args.is_sweep = bool(args.sweep) or (
-        args.obstacle_list is not None and len(args.obstacle_list) > 1
+    args.is_sweep = (
+        bool(args.sweep)
+        or args.harbour is not None
+        or (args.obstacle_list is not None and len(args.obstacle_list) > 1)
     )
     args.obstacles = args.obstacle_list[0] if args.obstacle_list and not args.is_sweep else None
     allowed = registry.names(sweep=args.is_sweep)
@@ -193,6 +203,14 @@ def add_shield_args(ap: argparse.ArgumentParser) -> None:
         help=f"shield margin, metres (default {d.margin_m}; grow it with position noise)",
     )
     ap.add_argument(
+        "--world",
+        choices=tuple(presets.PRESET_ENV),
+        default=None,
+        help="without a policy (planners only): evaluate in this preset's world "
+        "(jaxrov.presets.PRESET_ENV; robust observes the path cues that cue follows); "
+        "default the paper's; with a policy its own world is the evaluation world",
+    )
+    ap.add_argument(
         "--env",
         action="append",
         default=[],
@@ -253,7 +271,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
         except PolicyFileError as e:
             raise SystemExit(f"error: {e}") from None
         print(f"ppo: {path}")
-    config = policy.config if policy is not None else CorridorConfig()
+    if policy is not None:
+        if args.world is not None:
+            raise SystemExit(
+                "error: --world names the world of a run without a policy; the policy's own "
+                "world is the evaluation world (--env changes it)"
+            )
+        config = policy.config
+    else:
+        config = CorridorConfig(**presets.preset_env(args.world or "default"))
     if args.is_sweep:
         return sweep_main(args, policy, config)
     if args.obstacles is not None:
@@ -338,6 +364,7 @@ def sweep_main(args, policy, config: CorridorConfig) -> dict:
             shield_margin_m=args.shield_margin,
             kinematic_resolution_m=args.kinematic_resolution,
             plan_uncertainty_gain=args.plan_uncertainty_gain,
+            harbour=args.harbour,
         )
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
