@@ -283,8 +283,9 @@ def test_cli_json_schema_and_plots(tmp_path, policy_file, capsys):
     assert "| Method | Success % | Collisions % | Out-of-area % | Timeout %" in text
     assert "| DWA (paper form) |" in text and "8 / 76 / 16" in text and "55 / 17 / 28" in text
     rep = json.loads(out.read_text())
-    assert set(rep) == {"episodes", "seed", "obstacles", "methods", "solvable"}
+    assert set(rep) == {"episodes", "seed", "seed_kind", "obstacles", "methods", "solvable"}
     assert (rep["episodes"], rep["seed"], rep["obstacles"]) == (N, 7, 10)
+    assert rep["seed_kind"] == "design"
     assert 0.0 <= rep["solvable"] <= 1.0
     assert set(rep["methods"]) == {"ppo", "dwa", "dwa-tuned", "random", "oracle"}
     for m in ("ppo", "dwa", "dwa-tuned", "random"):
