@@ -215,7 +215,8 @@ def add_shield_args(ap: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="evaluation-world (CorridorConfig) override, e.g. --env position_noise_std_m=0.5",
+        help="evaluation-world (CorridorConfig) override, in sweeps too, e.g. --env "
+        "position_noise_std_m=0.5 or --env candidates_per_obstacle=96 (dense layouts)",
     )
     ap.add_argument(
         "--chunk",
@@ -280,6 +281,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         config = policy.config
     else:
         config = CorridorConfig(**presets.preset_env(args.world or "default"))
+    if args.env_overrides:  # e.g. position noise for the shield's estimate, more candidates
+        try:
+            config = dataclasses.replace(config, **args.env_overrides)
+        except (TypeError, ValueError) as e:
+            raise SystemExit(f"error: --env {args.env_overrides}: {e}") from None
     if args.is_sweep:
         return sweep_main(args, policy, config)
     if args.obstacles is not None:
@@ -287,11 +293,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
             config = dataclasses.replace(config, n_obstacles=args.obstacles)
         except ValueError as e:
             raise SystemExit(f"error: --obstacles {args.obstacles}: {e}") from None
-    if args.env_overrides:  # shield (issue 13): e.g. position noise for the shield's estimate
-        try:
-            config = dataclasses.replace(config, **args.env_overrides)
-        except (TypeError, ValueError) as e:
-            raise SystemExit(f"error: --env {args.env_overrides}: {e}") from None
     tuned = None
     tuned_method = next((m for m in args.method_list if registry.parse(m).needs_tuning), None)
     if tuned_method and args.tuned and os.path.isfile(args.tuned):
