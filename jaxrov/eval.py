@@ -103,6 +103,13 @@ def seed_kind(seed: int) -> str:
     return "test" if int(seed) >= TEST_SEED_START else "design"
 
 
+def tuning_seed(seed: int) -> int:
+    """The seed whose tuning layouts tune ``dwa-tuned`` for an evaluation on ``seed``: the
+    seed itself for a design seed, design seed 0 for a test seed (a test seed's layouts, even
+    its tuning indices, are never used to choose anything)."""
+    return int(seed) if seed_kind(seed) == "design" else 0
+
+
 # ---- statistics -------------------------------------------------------------------------
 def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     """The Wilson score interval of ``k`` successes in ``n`` trials (95 % by default)."""
@@ -239,7 +246,8 @@ def tune_dwa(
     sweep: Sequence[dict] | None = None,
     chunk: int = 64,
 ) -> tuple[dwa.DWAParams, dict]:
-    """Pick the best DWA setting on tuning layouts (indices ``TUNE_START ..`` of ``seed``).
+    """Pick the best DWA setting on tuning layouts (indices ``TUNE_START ..`` of
+    :func:`tuning_seed` of ``seed``: ``seed`` itself, or design seed 0 for a test seed).
 
     ``sweep``: keyword dicts of :func:`jaxrov.dwa.make_params` (default
     :func:`jaxrov.dwa.default_sweep`). Settings x layouts run vmapped, ``chunk`` settings
@@ -251,6 +259,7 @@ def tune_dwa(
     sweep = list(dwa.default_sweep(config) if sweep is None else sweep)
     if not sweep:
         raise ValueError("the DWA sweep is empty")
+    seed = tuning_seed(seed)
     layouts = env.layouts(seed, num_layouts, env_params, start=TUNE_START)
     return _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk)
 
@@ -289,6 +298,7 @@ def _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk):
         for r, j in enumerate(order[:5])
     ]
     report = {
+        "tuning_seed": int(seed),
         "tuning_layouts": num_layouts,
         "tuning_indices": [TUNE_START, TUNE_START + num_layouts],
         "settings": n,
@@ -774,12 +784,13 @@ def evaluate_sweep(
             report["tuning"] = {"cached": True, "params": tuned_p.describe()}
         else:
             per = max(1, tune_layouts // n_c)
-            tl = _concat([env.layouts(seed, per, p, start=TUNE_START) for p in all_params])
+            t_seed = tuning_seed(seed)
+            tl = _concat([env.layouts(t_seed, per, p, start=TUNE_START) for p in all_params])
             log(
                 f"dwa-tuned: sweeping {len(dwa.default_sweep(pad))} settings on {per} x {n_c} "
-                "tuning layouts ..."
+                f"tuning layouts of seed {t_seed} ..."
             )
-            tuned_p, rep = _tune_on_layouts(pad, params0, tl, dwa.default_sweep(pad), seed, 64)
+            tuned_p, rep = _tune_on_layouts(pad, params0, tl, dwa.default_sweep(pad), t_seed, 64)
             rep["tuning_indices"] = [TUNE_START, TUNE_START + per]
             rep["tuning_layouts"] = per * n_c
             report["tuning"] = {**rep, "params": tuned_p.describe()}

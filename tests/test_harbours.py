@@ -73,3 +73,13 @@ def test_the_cli_takes_a_harbour_as_a_sweep():
     assert a.sweep_axes == [("harbour", ["calm", "typical"])]
     with pytest.raises(SystemExit):
         cli_eval.parse_eval_args(["--methods", "dwa", "--harbour", "stormy"])
+
+
+def test_a_test_seed_tunes_dwa_on_a_design_seed():
+    assert ev.tuning_seed(3) == 3 and ev.tuning_seed(ev.TEST_SEED_START + 5) == 0
+    from jaxrov.env import CorridorEnv
+
+    env = CorridorEnv(pool_size=0)
+    sweep = [{"beta": 1.0}, {"beta": 4.0}]
+    _, rep = ev.tune_dwa(env, env.default_params, ev.TEST_SEED_START, 4, sweep)
+    assert rep["tuning_seed"] == 0
