@@ -495,12 +495,10 @@ class CorridorEnv(gymnax_env.Environment):
         config = config if config is not None else CorridorConfig()
         if not isinstance(config, CorridorConfig):
             raise ValueError(f"config must be a CorridorConfig, got {type(config).__name__}")
-        #: The config's noise knobs (``CorridorConfig.noise_knobs``) as the world takes them:
-        #: disturbances and a pass-through estimator (``knob_world``); the world runs the
-        #: config without them (``self.config``).
-        self.noise_knobs = config.noise_knobs()
-        self.config = config.without_noise_knobs()
+        # The config as given, its noise knobs included (the world they name: knob_world);
+        # the world runs the config without them.
         self._knob_config = config
+        self.config = config.without_noise_knobs()
         self.pool_size = pool_size
         self.pool_seed = pool_seed
         self._default_params = None
@@ -544,6 +542,12 @@ class CorridorEnv(gymnax_env.Environment):
                 params = self.with_reset_pool(params, key, self.pool_size)
             self._default_params = params
         return self._default_params
+
+    @property
+    def noise_knobs(self) -> dict:
+        """The config's noise knobs that are on (``CorridorConfig.noise_knobs``): this env
+        runs them as disturbances (:func:`knob_world`)."""
+        return self._knob_config.noise_knobs()
 
     @property
     def world_params(self) -> EnvParams:

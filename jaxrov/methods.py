@@ -482,21 +482,19 @@ def run(spec: Spec, r: Run) -> tuple[dict, float, float, list | None]:
             shield_margin_m=r.shield_margin_m,
         )  # fmt: skip
         return res, 0.0, time.perf_counter() - t0, filters
-    if spec.shield:
-        env, view = shield_env(r.config, r.shield_cfg, r.params)
-        pol = shielded_policy(spec.base.policy(r), r.config, r.shield_cfg, r.shield_margin_m, view)
-        fn = policy_rollout_fn(pol, env, r.params, r.record_paths)
-        go = lambda lay, k: rollout.compile_and_run(fn, lay, k)  # noqa: E731
-    elif spec.base.rollout is not None:
+    if spec.base.rollout is not None and not spec.shield:
         go = spec.base.rollout(r, spec.truth)
-    else:
-        params = r.params.replace(observe_truth=True) if spec.truth else r.params
-        fn = policy_rollout_fn(spec.base.policy(r), r.env, params, r.record_paths)
+    else:  # the generic rollout of the method's policy (through the shield, or the truth)
+        env, params, pol = r.env, r.params, spec.base.policy(r)
+        if spec.shield:
+            env, view = shield_env(r.config, r.shield_cfg, r.params)
+            pol = shielded_policy(pol, r.config, r.shield_cfg, r.shield_margin_m, view)
+        elif spec.truth:
+            params = r.params.replace(observe_truth=True)
+        fn = policy_rollout_fn(pol, env, params, r.record_paths)
         go = lambda lay, k: rollout.compile_and_run(fn, lay, k)  # noqa: E731
-    if r.chunk is None:
-        res, t_compile, t_run = go(r.layouts, r.key)
-    else:
-        res, t_compile, t_run = run_chunked(go, r.layouts, r.key, r.chunk)
+    n = int(r.layouts.start_pos_ned.shape[0])
+    res, t_compile, t_run = run_chunked(go, r.layouts, r.key, r.chunk or n)
     return res, t_compile, t_run, None
 
 
