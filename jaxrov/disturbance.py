@@ -57,7 +57,7 @@ PARKED_NED = (1.0e4, 1.0e4)
 
 #: Number of uniforms each random formula consumes (its last axis). The environment may draw
 #: ``N_FIX_DRAWS + N_DRIFT_DRAWS`` in one call and slice.
-N_EPISODE_DRAWS = 15
+N_EPISODE_DRAWS = 16
 N_FIX_DRAWS = 11
 N_DRIFT_DRAWS = 4
 
@@ -99,6 +99,10 @@ class DisturbanceParams(NamedTuple):
       outlier_jump_m: (2,) range of the jump magnitude, metres (direction uniform).
       dropout_prob: (2,) range of the per-episode probability that a dropout starts at a fix.
       dropout_max_steps: () int32 N: a dropout lasts U{1..N} decisions, the last fix reused.
+      fix_latency_s: (2,) range of the per-episode age of a fix when it arrives, seconds
+        (acoustic travel and the USBL's processing): the fix describes the pose that long
+        before. Up to one decision period (a longer age is clipped to it, see
+        :func:`fix_from_draws`); the fix's time stamp says its age, so the estimator knows it.
     Heading:
       heading_fix_noise_std_rad: (2,) range of the sigma of the reported heading's noise.
       heading_exec_noise_std_rad: (2,) range of the sigma of the executed turn's error (today's
@@ -124,6 +128,7 @@ class DisturbanceParams(NamedTuple):
     outlier_jump_m: np.ndarray = _f32(0.0)
     dropout_prob: np.ndarray = _f32(0.0)
     dropout_max_steps: np.ndarray = _i32(0)
+    fix_latency_s: np.ndarray = _f32(0.0)
     heading_fix_noise_std_rad: np.ndarray = _f32(0.0)
     heading_exec_noise_std_rad: np.ndarray = _f32(0.0)
     current_speed_mps: np.ndarray = _f32(0.0)
@@ -255,6 +260,8 @@ def robust_params() -> DisturbanceParams:
       path bouncing once: a fix metres off, not a small wobble.
     * dropout_prob 0-10 %, up to 3 decisions (6 s): the acoustic path shadowed by an
       obstacle or the vehicle's own frame; the topside keeps reporting the last fix.
+    * fix_latency_s 0.5-2 s: a USBL fix is 0.5-2 s old when it arrives (the acoustic round
+      trip over 10-30 m, the transponder's turnaround and the topside's processing).
     * heading_fix_noise_std_rad 0-3 deg: the BlueROV2 compass near steel structures.
     * heading_exec_noise_std_rad 0-5 deg: ArduSub's yaw hold settles within a few degrees in
       the 2 s of a decision.
@@ -273,6 +280,7 @@ def robust_params() -> DisturbanceParams:
         outlier_jump_m=(1.0, 5.0),
         dropout_prob=(0.0, 0.10),
         dropout_max_steps=3,
+        fix_latency_s=(0.5, 2.0),
         heading_fix_noise_std_rad=(0.0, math.radians(3.0)),
         heading_exec_noise_std_rad=(0.0, math.radians(5.0)),
         current_speed_mps=(0.0, 0.3),
@@ -336,15 +344,14 @@ def training_params() -> DisturbanceParams:
 #: current                       U(0, 0.15) m/s, wander      U(0, 0.2) m/s, wander
 #:                               0.025 m/s (tau 120 s)       0.05 m/s (tau 120 s)
 #: speed factor                  0.9                         0.8
-#: fix latency                   1 s: NOT MODELLED YET       2 s: NOT MODELLED YET
+#: fix latency                   1 s                         2 s
 #: ============================  ==========================  ==========================
 #:
 #: Why these values: a Water Linked-class USBL at this site's 10-30 m slant range gives
 #: 0.1-0.3 m (typical 0.25 m) and up to 0.5 m degraded (rough); the rest is the rough half of
 #: :func:`robust_params`' ranges at their middle (typical) and top (rough), as fixed values so a
-#: condition is one harbour, not a distribution. The fix latency of the issue's table is not in
-#: the world yet (:data:`HARBOUR_LATENCY_S` records it): these harbours are that much gentler
-#: than the issue's until it is.
+#: condition is one harbour, not a distribution. The fix latency is the USBL's at short range
+#: (1 s) and at its slowest update with processing (2 s, one whole decision period).
 HARBOURS: dict[str, dict] = {
     "calm": {},
     "typical": dict(
@@ -355,6 +362,7 @@ HARBOURS: dict[str, dict] = {
         outlier_jump_m=3.0,
         dropout_prob=0.05,
         dropout_max_steps=3,
+        fix_latency_s=1.0,
         heading_fix_noise_std_rad=math.radians(1.5),
         heading_exec_noise_std_rad=math.radians(2.5),
         current_speed_mps=(0.0, 0.15),
@@ -370,6 +378,7 @@ HARBOURS: dict[str, dict] = {
         outlier_jump_m=3.0,
         dropout_prob=0.10,
         dropout_max_steps=3,
+        fix_latency_s=2.0,
         heading_fix_noise_std_rad=math.radians(3.0),
         heading_exec_noise_std_rad=math.radians(5.0),
         current_speed_mps=(0.0, 0.2),
@@ -378,8 +387,8 @@ HARBOURS: dict[str, dict] = {
         speed_factor=0.8,
     ),
 }
-#: The fix latency each harbour names, seconds; not modelled yet (see :data:`HARBOURS`).
-HARBOUR_LATENCY_S = {"calm": 0.0, "typical": 1.0, "rough": 2.0}
+#: The fix latency each harbour names, seconds (its ``fix_latency_s``).
+HARBOUR_LATENCY_S = {k: float(v.get("fix_latency_s", 0.0)) for k, v in HARBOURS.items()}
 
 
 def harbour(name: str, params: DisturbanceParams | None = None) -> DisturbanceParams:
@@ -522,7 +531,9 @@ class EpisodeDisturbance(NamedTuple):
 
     n_obstacles () int32; fix_noise_std_m, bias_std_m, bias_phi (AR(1) coefficient per
     decision), outlier_prob, outlier_jump_lo_m, outlier_jump_hi_m, dropout_prob () float32;
-    dropout_max_steps () int32; heading_fix_noise_std_rad, heading_exec_noise_std_rad ();
+    dropout_max_steps () int32; fix_latency_s () the age of each fix, seconds, and
+    fix_lag_frac () that age over the decision period, clipped to [0, 1];
+    heading_fix_noise_std_rad, heading_exec_noise_std_rad ();
     current_mean_ned_mps (2,), current_wander_std_mps (), current_phi (); speed_factor ();
     bias0_ned (2,) and current0_ned_mps (2,): the initial AR(1) states (stationary draws).
     """
@@ -536,6 +547,8 @@ class EpisodeDisturbance(NamedTuple):
     outlier_jump_hi_m: np.ndarray
     dropout_prob: np.ndarray
     dropout_max_steps: np.ndarray
+    fix_latency_s: np.ndarray
+    fix_lag_frac: np.ndarray
     heading_fix_noise_std_rad: np.ndarray
     heading_exec_noise_std_rad: np.ndarray
     current_mean_ned_mps: np.ndarray
@@ -576,6 +589,7 @@ def episode_from_draws(u, params: DisturbanceParams, dt_s: float) -> EpisodeDist
         return f32(xp.where(xp.reshape(rough, rough.shape + (1,) * (x.ndim - rough.ndim)), x, calm))
 
     jump = xp.asarray(p.outlier_jump_m)
+    latency = off(pick(p.fix_latency_s, 15))
     return EpisodeDisturbance(
         n_obstacles=xp.asarray(n_obs, dtype=np.int32),
         fix_noise_std_m=off(pick(p.fix_noise_std_m, 1)),
@@ -586,6 +600,8 @@ def episode_from_draws(u, params: DisturbanceParams, dt_s: float) -> EpisodeDist
         outlier_jump_hi_m=f32(jump[..., 1] + 0.0 * u[..., 3]),
         dropout_prob=off(pick(p.dropout_prob, 4)),
         dropout_max_steps=xp.asarray(xp.asarray(p.dropout_max_steps) + 0 * n_obs, np.int32),
+        fix_latency_s=latency,
+        fix_lag_frac=f32(xp.clip(latency / dt_s, 0.0, 1.0)),
         heading_fix_noise_std_rad=off(pick(p.heading_fix_noise_std_rad, 5)),
         heading_exec_noise_std_rad=off(pick(p.heading_exec_noise_std_rad, 6)),
         current_mean_ned_mps=off(mean),
@@ -625,10 +641,24 @@ def init_fix_state(episode: EpisodeDisturbance) -> FixState:
     return FixState(b, xp.zeros_like(b), xp.zeros(b.shape[:-1], np.int32), zero > 0)
 
 
-def fix_from_draws(u, episode: EpisodeDisturbance, state: FixState, true_pos_ned, true_heading_rad):
+def fix_from_draws(
+    u,
+    episode: EpisodeDisturbance,
+    state: FixState,
+    true_pos_ned,
+    true_heading_rad,
+    prev_true_pos_ned=None,
+):
     """The formula of :func:`step_fix`; ``u`` ``(..., N_FIX_DRAWS)`` uniforms.
 
-    fix = truth + bias + sigma * N(0, I) + (multipath jump, with probability outlier_prob);
+    Latency: the fix measures the true pose ``fix_latency_s`` before now. Over a decision the
+    vehicle runs a straight line from ``prev_true_pos_ned`` (the pose one decision period ago)
+    to ``true_pos_ned``, so that pose is ``truth + fix_lag_frac (prev - truth)``; an age over
+    one decision period is clipped to it (the harbours' 2 s is one period). Without
+    ``prev_true_pos_ned`` (the episode's first fix: the vehicle waited at the start) the
+    measured pose is the truth. The heading is the compass's, now (no latency).
+
+    fix = measured pose + bias + sigma * N(0, I) + (multipath jump, with probability outlier_prob);
     the bias follows ``b' = phi b + sqrt(1 - phi^2) sigma_b N(0, I)`` (one step per decision,
     during dropouts too). A dropout starts with probability ``dropout_prob`` at a fix that is
     not already dropped, lasts U{1..N} decisions, and reports the last fix with
@@ -649,7 +679,11 @@ def fix_from_draws(u, episode: EpisodeDisturbance, state: FixState, true_pos_ned
     jump = scale_uniform(u[..., 8], e.outlier_jump_lo_m, e.outlier_jump_hi_m)
     jump_vec = jump[..., None] * grid.unit_vectors((2.0 * np.pi) * u[..., 7])
     noise = e.fix_noise_std_m[..., None] * xp.stack([n0, n1], axis=-1)
-    fresh = true_pos_ned + bias + noise
+    measured = true_pos_ned
+    if prev_true_pos_ned is not None:
+        lag = e.fix_lag_frac[..., None]
+        measured = xp.where(lag > 0.0, measured + lag * (prev_true_pos_ned - measured), measured)
+    fresh = measured + bias + noise
     fresh = xp.where(outlier[..., None], fresh + jump_vec, fresh)
     h_noise = e.heading_fix_noise_std_rad * h0
     fresh_h = xp.where(
@@ -667,12 +701,16 @@ def fix_from_draws(u, episode: EpisodeDisturbance, state: FixState, true_pos_ned
     return fix, fresh_h.astype(np.float32), ~dropped, new_state
 
 
-def step_fix(key_or_rng, episode, noise_state, true_pos_ned, true_heading_rad):
+def step_fix(
+    key_or_rng, episode, noise_state, true_pos_ned, true_heading_rad, prev_true_pos_ned=None
+):
     """What the positioning system reports now: ``(fix_pos_ned (..., 2), fix_heading_rad (...),
     fix_valid (...) bool, new_noise_state)``. See :func:`fix_from_draws`."""
     shape = np.shape(true_heading_rad)
     u = uniforms(key_or_rng, N_FIX_DRAWS, shape)
-    return fix_from_draws(u, episode, noise_state, true_pos_ned, true_heading_rad)
+    return fix_from_draws(
+        u, episode, noise_state, true_pos_ned, true_heading_rad, prev_true_pos_ned
+    )
 
 
 # ---- the true motion --------------------------------------------------------------------

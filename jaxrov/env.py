@@ -752,10 +752,14 @@ class CorridorEnv(gymnax_env.Environment):
         outcome, p, r, milestones, steps, terminated, truncated = _judge(c, state, pos)
         # ---- fix and estimate
         if disturbed:
+            # the fix is e.fix_latency_s old: of the pose that far back on this decision's
+            # straight run; its time stamp tells the estimator so
             fix_pos, fix_h, valid, fix_state = D.fix_from_draws(
-                u[: D.N_FIX_DRAWS], e, state.fix, pos, heading
+                u[: D.N_FIX_DRAWS], e, state.fix, pos, heading, state.pos_ned
             )
-            est = E.update(est, fix_pos, fix_h, valid, est_p)
+            est = E.update(
+                est, fix_pos, fix_h, valid, est_p, e.fix_latency_s, commanded, c.decision_period_s
+            )
             obs_pos, obs_h, pos_std, _ = E.estimate(est, est_p)
             extra = dict(current_ned_mps=current, fix=fix_state, estimate=est)
             estimate_error = jnp.linalg.norm(est.pos_ned - pos)

@@ -9,7 +9,14 @@ The model, per NED axis, is a constant-velocity Kalman filter in which the *velo
 unmodelled drift (current, speed mismatch), since the commanded motion is known::
 
     predict:  p' = p + u + v dt        v' = v            (u: the commanded step, metres)
-    update:   z  = p + noise           (the position fix, when it is fresh)
+    update:   z  = p - a v - (a / dt) u + noise    (the position fix, when it is fresh)
+
+A fix ``a`` seconds old (its time stamp says so: the USBL's latency) measures the pose ``a``
+before now; over the last decision the vehicle moved ``u + v dt`` in a straight line, so that
+pose is ``p - (a / dt)(u + v dt)``: the delayed-measurement update, ``H = [1, -a]`` on
+``(p, v)`` with the known commanded part moved to the left-hand side. ``a`` is clipped to the
+last decision's ``dt`` (older fixes would need the state further back). ``a = 0`` is the
+plain update, bit for bit.
 
 Both axes share one 2 x 2 covariance (``p_pp``, ``p_pv``, ``p_vv``): the process and fix
 noise are modelled isotropic, so the covariance is the same on north and east and the filter
@@ -204,10 +211,38 @@ def predict(
     )
 
 
+def delayed_innovation(state: EstimatorState, fix_pos_ned, fix_age_s=0.0, step_ned=0.0, dt_s=1.0):
+    """The position fix against the prediction, the fix ``fix_age_s`` old (see
+    :func:`update`): ``(z_now, nu, a, hph)``, the fix carried forward to now
+    (``z + a v + (a / dt) u``; ``z`` itself when ``a = 0``), the innovation ``z_now - p``, the
+    age used (clipped to ``[0, dt]``) and ``H P H' = p_pp - 2 a p_pv + a^2 p_vv``. The gate's
+    distance is ``|nu|^2 / (hph + fix_var)``."""
+    xp = namespace(*state, fix_pos_ned, fix_age_s, step_ned, dt_s)
+    s = state
+    z = xp.asarray(fix_pos_ned, dtype=np.float32)
+    dt = xp.maximum(xp.asarray(dt_s, dtype=np.float32), 1e-6)
+    a = xp.clip(xp.asarray(fix_age_s, dtype=np.float32), 0.0, dt)
+    ahead = a[..., None] * s.drift_ned_mps + (a / dt)[..., None] * step_ned
+    z_now = xp.where((a > 0.0)[..., None], z + ahead, z)
+    hph = s.p_pp + a * (a * s.p_vv - 2.0 * s.p_pv)
+    return z_now, z_now - s.pos_ned, a, hph
+
+
 def update(
-    state: EstimatorState, fix_pos_ned, fix_heading_rad, fix_valid, params: EstimatorParams
+    state: EstimatorState,
+    fix_pos_ned,
+    fix_heading_rad,
+    fix_valid,
+    params: EstimatorParams,
+    fix_age_s=0.0,
+    step_ned=0.0,
+    dt_s=1.0,
 ) -> EstimatorState:
     """Fuse a fix (position ``(..., 2)``, heading ``(...)``, ``fix_valid`` ``(...)`` bool).
+
+    ``fix_age_s`` ``(...)``: how old the position fix is (seconds; 0: it describes now);
+    ``step_ned`` ``(..., 2)`` and ``dt_s``: the commanded step and the period of the last
+    :func:`predict` (the motion the fix's age reaches back into). See the module docstring.
 
     A stale fix changes nothing. A fresh one is accepted when its Mahalanobis distance is
     within the gate (or after ``max_rejects`` rejections in a row, when the filter restarts
@@ -215,32 +250,39 @@ def update(
     ``x + (P / S) nu``) so that ``R = 0`` gives ``x' = z`` exactly."""
     xp = namespace(*state, fix_pos_ned, fix_heading_rad, fix_valid, *params)
     s = state
-    z = xp.asarray(fix_pos_ned, dtype=np.float32)
     valid = xp.asarray(fix_valid, dtype=bool)
 
-    # ---- position (2 dof, isotropic) ----
+    # ---- position (2 dof, isotropic), the fix a = age seconds old: H = [1, -a] ----
+    z_now, nu, a, hph = delayed_innovation(s, fix_pos_ned, fix_age_s, step_ned, dt_s)
     r = s.fix_var
-    nu = z - s.pos_ned
     nu2 = xp.sum(nu * nu, axis=-1)
-    big_s = xp.maximum(s.p_pp + r, _TINY)
+    # P H' = (p_pp - a p_pv, p_pv - a p_vv)
+    big_s = xp.maximum(hph + r, _TINY)
     d2 = nu2 / big_s
     within = d2 <= params.gate_chi2
     forced = ~within & (s.rejects + 1 > params.max_rejects)
     accept = valid & within
     restart = valid & forced
-    k_v = s.p_pv / big_s
-    upd_pos = z - (r / big_s)[..., None] * nu
+    g_p = s.p_pp - a * s.p_pv
+    g_v = s.p_pv - a * s.p_vv
+    k_v = g_v / big_s
+    # x + (g_p / S) nu, written z_now - ((S - g_p) / S) nu: exactly z_now when R = 0 = a
+    upd_pos = z_now - ((r + a * (a * s.p_vv - s.p_pv)) / big_s)[..., None] * nu
     upd_drift = s.drift_ned_mps + k_v[..., None] * nu
-    upd_pp = s.p_pp * (r / big_s)
-    upd_pv = s.p_pv * (r / big_s)
-    upd_vv = s.p_vv - s.p_pv * k_v
-    # Adapt R from accepted innovations: E[nu nu'] = P + R per axis.
-    r_obs = 0.5 * nu2 - s.p_pp
+    upd_pp = s.p_pp - g_p * (g_p / big_s)
+    upd_pv = s.p_pv - g_p * k_v
+    upd_vv = s.p_vv - g_v * k_v
+    # a = 0: the forms the filter always had (P R / S), bit for bit
+    upd_pp = xp.where(a > 0.0, upd_pp, s.p_pp * (r / big_s))
+    upd_pv = xp.where(a > 0.0, upd_pv, s.p_pv * (r / big_s))
+    upd_vv = xp.where(a > 0.0, upd_vv, s.p_vv - s.p_pv * k_v)
+    # Adapt R from accepted innovations: E[nu nu'] = H P H' + R per axis.
+    r_obs = 0.5 * nu2 - hph
     lo, hi = params.fix_std_min_m**2, params.fix_std_max_m**2
     r_new = xp.clip((1.0 - params.adapt_rate) * r + params.adapt_rate * r_obs, lo, hi)
     r_new = xp.where(params.adapt_rate > 0.0, r_new, r)
 
-    pos = xp.where(accept[..., None], upd_pos, xp.where(restart[..., None], z, s.pos_ned))
+    pos = xp.where(accept[..., None], upd_pos, xp.where(restart[..., None], z_now, s.pos_ned))
     # A restart also forgets the drift: a wrong drift is what usually lost the filter (an
     # accepted outlier kicks the velocity, and the good fixes after it are gated out).
     drift = xp.where(
@@ -373,6 +415,7 @@ __all__ = [
     "PARAM_BOUNDS",
     "EstimatorParams",
     "EstimatorState",
+    "delayed_innovation",
     "estimate",
     "from_policy_meta",
     "init",

@@ -649,9 +649,9 @@ def _seed_label(report: dict) -> str:
 
 
 def _harbour_label(report: dict) -> str:
-    """``, harbour rough (fix latency not modelled)`` for a sweep table's caption."""
+    """``, harbour rough`` for a sweep table's caption."""
     name = report.get("harbour")
-    return f", harbour {name} (fix latency not modelled)" if name else ""
+    return f", harbour {name}" if name else ""
 
 
 def _estimator_label(report: dict) -> str:
@@ -766,7 +766,7 @@ def evaluate_sweep(
         "seed": int(seed),
         "seed_kind": seed_kind(seed),
         "harbour": harbour,
-        "fix_latency_modelled": False,
+        "fix_latency_s": None if harbour is None else D.HARBOUR_LATENCY_S[harbour],
         "estimator": estimator,
         "estimator_source": est_source,
         "estimator_params": None if est is None else E.params_to_dict(est),

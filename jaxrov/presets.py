@@ -41,6 +41,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 12 M: better in 19 of the sweep's 24 conditions, worse in 4 (docs/robust-preset.md);
     # 4-12 min here.
     "robust": dict(disturbance="robust", total_steps=20_000_000),
+    # Issue 32: the map-free track's robust policy. The same harbour and budget as `robust`;
+    # its world (PRESET_ENV) has no path cues: the paper's premise, obstacles sensed locally.
+    "robust-mapfree": dict(disturbance="robust", total_steps=20_000_000),
 }
 
 
@@ -74,6 +77,9 @@ PRESET_ENV: dict[str, dict[str, Any]] = {
         "path_field_clearance_m": ROBUST_PATH_FIELD_CLEARANCE_M,
         "path_cues_check_moves": True,
     },
+    # The map-free track (the paper's premise: obstacle positions not known a priori): the
+    # robust preset's grid, goal cues and rays, no cost-to-go from the mission's map.
+    "robust-mapfree": {"grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD},
 }
 
 

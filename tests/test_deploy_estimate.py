@@ -130,7 +130,9 @@ def test_vehicle_estimator_is_jaxrov_estimator_once_per_decision():
         ve.command(t - 0.05, (0.5, 0.0), 0.1)  # the same command re-sent
         gates.append(ve.step(t))
         ref = estimator.predict(ref, np.float32([1.0, 0.0]), np.float32(2.0), params, 0.0)
-        ref = estimator.update(ref, z.astype(np.float32), np.float32(0.1), True, params)
+        # the fix came 0.05 s before the step: fused as 0.05 s old (the delayed update)
+        z32, step = z.astype(np.float32), np.float32([1.0, 0.0])
+        ref = estimator.update(ref, z32, np.float32(0.1), True, params, 0.05, step, 2.0)
         np.testing.assert_allclose(ve.state.pos_ned, ref.pos_ned, atol=1e-5)
         np.testing.assert_allclose(ve.state.p_pp, ref.p_pp, rtol=1e-5)
     assert gates[4] == "rejected" and gates.count("accepted") == 6
@@ -146,6 +148,39 @@ def test_vehicle_estimator_is_jaxrov_estimator_once_per_decision():
     assert drift_std == pytest.approx(math.sqrt(float(ref.p_vv)), rel=1e-6)
     assert ve.drift()[0] is not drift
     assert dest.VehicleEstimator(None, 2.0).drift() is None
+
+
+def test_a_late_fix_is_fused_as_the_pose_of_its_stamp():
+    """A USBL fix arriving 2 s after the pose it describes (its stamp says so): the vehicle
+    estimator's step is the delayed-measurement update with that age, and tracks the vehicle
+    where taking the fix for now would trail it by a decision's run."""
+    params = estimator.EstimatorParams()
+    rng = np.random.default_rng(1)
+    late, naive = (dest.VehicleEstimator(params, 2.0) for _ in range(2))
+    for ve in (late, naive):
+        ve.fix(0.0, [1.0, 2.0, 0.5], 0.0, 0.0)
+        ve.command(0.0, (0.5, 0.0), 0.0)
+    ref = estimator.init(np.float32([1.0, 2.0]), np.float32(0.0), params)
+    err_late, err_naive = [], []
+    for k in range(1, 12):
+        t = 2.0 * k
+        truth = np.array([1.0 + 1.0 * k, 2.0])
+        z = truth - [1.0, 0.0] + rng.normal(0, 0.1, 2)  # the pose of 2 s ago
+        late.fix(t - 0.05, z, 0.0, t - 2.05, age_s=1.95)
+        naive.fix(t - 0.05, z, 0.0, t - 2.05)
+        for ve in (late, naive):
+            ve.command(t - 0.05, (0.5, 0.0), 0.0)
+            assert ve.step(t) == "accepted"
+        assert late.last_fix_age_s == pytest.approx(2.0)
+        step = np.float32([1.0, 0.0])
+        ref = estimator.predict(ref, step, np.float32(2.0), params, 0.0)
+        ref = estimator.update(
+            ref, z.astype(np.float32), np.float32(0.0), True, params, 2.0, step, 2.0
+        )
+        np.testing.assert_allclose(late.state.pos_ned, ref.pos_ned, atol=1e-5)
+        err_late.append(np.linalg.norm(late.current(t)[0] - truth))
+        err_naive.append(np.linalg.norm(naive.current(t)[0] - truth))
+    assert np.mean(err_late[-6:]) < 0.15 < 0.7 < np.mean(err_naive[-6:])
 
 
 def test_restart_after_max_rejects_and_no_fix_steps():
@@ -383,6 +418,24 @@ def test_usbl_dropouts_hold_then_resume(straight, est):
     assert np.diff(times).min() >= 0.95 * m.decision_period_s * 0.99
     if est is not None:
         assert runner.est.gate_counts["no-fix"] >= 1 or runner.est.gate_counts["accepted"] > 3
+
+
+@pytest.mark.slow
+def test_late_usbl_fixes_are_stamped_late_and_fused_by_their_age(straight, tmp_path):
+    """The simulated vehicle's fixes 2 s late (``fix_latency_s``): LOCAL_POSITION_NED reports
+    the pose of its own stamp, 2 s behind ATTITUDE's; the loop reads the age from the two,
+    the estimator fuses each fix that late, and the mission reaches the gate."""
+    m = mission(estimator={"fix_std_m": 0.2})
+    p = SimParams(
+        start_ned=(1.0, 6.0, 1.0), harbour=disturbance.make_params(fix_latency_s=2.0), seed=2
+    )
+    log = tmp_path / "m.jsonl"
+    r, sim, runner = simulated_run(m, straight, time_scale=SCALE, params=p, log_path=log)
+    assert r.exit_code == ExitCode.GATE_REACHED, r.reason
+    assert sim.fix_latency_s == 2.0
+    ages = [x["fix_age_s"] for x in read_log(log) if x["kind"] == "telemetry" and x["accepted"]]
+    assert ages and np.median(ages) == pytest.approx(2.0, abs=0.1)
+    assert runner.est.last_fix_age_s == pytest.approx(2.0, abs=0.3)
 
 
 @pytest.mark.slow

@@ -54,7 +54,7 @@ def test_a_sweep_over_harbours_records_them_and_the_seed_kind():
         ["dwa"], episodes=8, sweeps=[("harbour", ["calm", "rough"])], log=lambda *a: None
     )
     assert [c["harbour"] for c in rep["conditions"]] == ["calm", "rough"]
-    assert rep["seed_kind"] == "design" and rep["fix_latency_modelled"] is False
+    assert rep["seed_kind"] == "design" and rep["fix_latency_s"] is None
     assert "| obstacles | harbour |" in ev.sweep_table(rep)
     assert "(a design seed)" in ev.sweep_table(rep)
     one = ev.evaluate_sweep(
@@ -62,7 +62,7 @@ def test_a_sweep_over_harbours_records_them_and_the_seed_kind():
     )
     assert one["harbour"] == "typical" and one["seed_kind"] == "test"
     assert one["base_disturbance"]["fix_noise_std_m"] == [0.25, 0.25]
-    assert "harbour typical (fix latency not modelled)" in ev.sweep_table(one)
+    assert "harbour typical" in ev.sweep_table(one)
     assert ev.seed_kind(0) == "design" and ev.seed_kind(ev.TEST_SEED_START + 7) == "test"
 
 

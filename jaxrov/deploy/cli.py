@@ -254,6 +254,7 @@ HARBOUR_FLAGS = {
     "--sim-compass-noise-deg": ("heading_fix_noise_std_rad", (0.0, 30.0), math.pi / 180.0),
     "--sim-current-mps": ("current_speed_mps", (0.0, 2.0), 1.0),
     "--sim-speed-factor": ("speed_factor", (0.5, 1.5), 1.0),
+    "--sim-fix-latency-s": ("fix_latency_s", (0.0, 5.0), 1.0),
 }
 HARBOUR_HELP = {
     "--sim-fix-noise-m": "sigma of the USBL fix noise per axis, m (per update)",
@@ -264,6 +265,7 @@ HARBOUR_HELP = {
     "--sim-compass-noise-deg": "sigma of the compass (ATTITUDE yaw) noise, degrees",
     "--sim-current-mps": "harbour current speed, m/s (direction drawn, slowly veering)",
     "--sim-speed-factor": "speed travelled / commanded (thrust mismatch)",
+    "--sim-fix-latency-s": "age of a USBL fix when it arrives, s (acoustic travel, processing)",
 }
 
 
@@ -299,9 +301,10 @@ def add_harbour_flags(ap: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--sim-harbour",
-        choices=("calm", "rough"),
+        choices=("calm", "typical", "rough", "training"),
         default="calm",
-        help="calm: no disturbance (default); rough: the robust training preset "
+        help="calm: no disturbance (default); typical, rough: the evaluation's named harbours "
+        "(jaxrov.disturbance.HARBOURS); training: the robust preset's ranges "
         "(jaxrov.disturbance.robust_params); the flags below override its fields",
     )
     for flag, help_ in HARBOUR_HELP.items():
@@ -341,7 +344,10 @@ def harbour_from_args(a) -> tuple:
         raise ValueError(f"--sim-usbl-rate-hz must lie in [0.1, 10] Hz, got {rate}")
     if a.sim_harbour == "calm" and not fields:
         return None, rate, a.sim_seed
-    base = disturbance.robust_params() if a.sim_harbour == "rough" else disturbance.make_params()
+    if a.sim_harbour == "training":
+        base = disturbance.robust_params()
+    else:  # the named harbours: the evaluation's conditions, on the vehicle
+        base = disturbance.harbour(a.sim_harbour)
     if a.sim_harbour == "calm":
         if float(fields.get("outlier_prob", (0.0, 0.0))[1]) > 0 and "outlier_jump_m" not in fields:
             fields["outlier_jump_m"] = (1.0, 5.0)

@@ -123,7 +123,8 @@ class VehicleEstimator:
         self.source = source
         self.state: estimator.EstimatorState | None = None
         self._fix = None  # latest accepted (pos (2,), heading) as received (float64)
-        self._pending = None  # accepted fix not yet used by a filter step: (pos, heading, stamp)
+        # accepted fix not yet used by a filter step: (pos, heading, stamp, local time measured)
+        self._pending = None
         self._t_last_step = None
         self._t_integrated = None
         self._disp = np.zeros(2)  # commanded displacement since the last step, m
@@ -131,6 +132,7 @@ class VehicleEstimator:
         self._cmd_heading: float | None = None  # yaw of the motion command in force
         self.last_gate = "none"  # accepted | rejected | restart | no-fix | passthrough
         self.last_fix_stamp_s: float | None = None
+        self.last_fix_age_s: float | None = None  # age of the fix the last step fused, s
         self.steps = 0
         self.gate_counts = {"accepted": 0, "rejected": 0, "restart": 0, "no-fix": 0}
 
@@ -161,8 +163,12 @@ class VehicleEstimator:
         moving = float(np.hypot(*self._vel)) > 0.0
         self._cmd_heading = float(heading_rad) if moving and heading_rad is not None else None
 
-    def fix(self, t: float, pos_ned, heading_rad: float, stamp_s: float) -> None:
-        """A fix the safety monitor accepted (plausible: the jump check is in front)."""
+    def fix(
+        self, t: float, pos_ned, heading_rad: float, stamp_s: float, age_s: float = 0.0
+    ) -> None:
+        """A fix the safety monitor accepted (plausible: the jump check is in front), received
+        at ``t`` and ``age_s`` old then (its time stamp against the vehicle's clock: a USBL
+        fix describes the pose of its stamp, the acoustic latency before)."""
         p = np.asarray(pos_ned, np.float64)[:2].copy()
         self._fix = (p, float(heading_rad))
         self.last_fix_stamp_s = float(stamp_s)
@@ -175,7 +181,7 @@ class VehicleEstimator:
             self._disp[:] = 0.0
             self.last_gate = "accepted"
             return
-        self._pending = (p, float(heading_rad), float(stamp_s))
+        self._pending = (p, float(heading_rad), float(stamp_s), float(t) - max(float(age_s), 0.0))
 
     # ---- the filter ------------------------------------------------------------------
     def _integrate(self, t: float) -> None:
@@ -220,18 +226,24 @@ class VehicleEstimator:
             return self.last_gate
         prior = self._predicted(t)
         p = self.params
+        dt = np.float32(max(float(t - self._t_last_step), 1e-6))
+        disp = self._disp.astype(np.float32)
+        age = np.float32(0.0)
         if self._pending is None:
             z, zh, valid = prior.pos_ned, prior.heading_rad, False
         else:
-            z, zh, _ = self._pending
+            z, zh, _, t_measured = self._pending
             z, zh, valid = z.astype(np.float32), np.float32(zh), True
-        post = estimator.update(prior, z, zh, np.bool_(valid), p)
+            age = np.float32(max(float(t) - t_measured, 0.0))  # the delayed update's age
+        post = estimator.update(prior, z, zh, np.bool_(valid), p, age, disp, dt)
+        self.last_fix_age_s = float(age) if valid else None
         if not valid:
             gate = "no-fix"
         else:
-            # the filter's own gate (estimator.update): d^2 = |nu|^2 / (P + R)
-            nu = np.asarray(z, np.float64) - np.asarray(prior.pos_ned, np.float64)
-            d2 = float(nu @ nu) / max(float(prior.p_pp + prior.fix_var), 1e-12)
+            # the filter's own gate (estimator.update): d^2 = |nu|^2 / (H P H' + R)
+            _, nu, _, hph = estimator.delayed_innovation(prior, z, age, disp, dt)
+            nu = np.asarray(nu, np.float64)
+            d2 = float(nu @ nu) / max(float(hph + prior.fix_var), 1e-12)
             if d2 <= float(p.gate_chi2):
                 gate = "accepted"
             elif int(post.rejects) == 0:

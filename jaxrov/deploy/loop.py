@@ -322,12 +322,19 @@ class MissionRunner:
             self.other_heartbeats.append((m.type, m.autopilot))
 
     def _ingest_fix(self, t: float, m) -> None:
-        """A LOCAL_POSITION_NED with the ATTITUDE of the same moment -> the safety monitor."""
+        """A LOCAL_POSITION_NED with the latest ATTITUDE -> the safety monitor.
+
+        The position's own time stamp says when the pose it reports was measured; the
+        ATTITUDE's is the vehicle's clock now (the compass has no acoustic latency), so their
+        difference is the fix's age: up to ``timeouts.fix_age_max_s`` (a USBL fix is 0.5-2 s
+        late), the estimator fuses it that late."""
         stamp = m.time_boot_ms * 1e-3
         raw = np.array([m.x, m.y, m.z], np.float64)
         self.raw_fix = raw
-        if self.att is None or abs(self.att[0] - stamp) > self.mission.timeouts.telemetry_stale_s:
-            return  # no attitude for this fix: not a complete sample
+        to = self.mission.timeouts
+        age = None if self.att is None else self.att[0] - stamp
+        if age is None or not -to.telemetry_stale_s <= age <= to.fix_age_max_s:
+            return  # no attitude for this fix (or one from another moment): not a sample
         yaw = self.att[1]
         # an out-of-range yaw is passed on unwrapped, so the monitor refuses it
         heading = float(mavlink_yaw_to_heading(yaw)) if abs(yaw) <= math.pi else yaw
@@ -336,7 +343,7 @@ class MissionRunner:
             self.new_fix = True
             # the implausible-jump rejection is in front of the filter (only accepted fixes
             # reach it); the geofence and obstacle rules run on the estimate + 1 sigma
-            self.est.fix(t, raw, heading, stamp)
+            self.est.fix(t, raw, heading, stamp, max(age, 0.0))
             self._fix_t = t  # arrival time of the newest accepted fix (the shield's latency)
             pos, _, std, _ = self.est.current(t)
             self.safety.check_position(pos, std)
@@ -348,6 +355,7 @@ class MissionRunner:
                 pos_ned=raw,
                 heading_rad=heading,
                 stamp_s=stamp,
+                fix_age_s=age,
                 accepted=ok,
                 **extra,
             )

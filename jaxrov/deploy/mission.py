@@ -66,6 +66,9 @@ class Timeouts:
     command_s: wait this long for a COMMAND_ACK / mode / arming confirmation.
     arm_wait_s: without ``--arm``, wait this long for the pilot to arm the vehicle.
     max_duration_s: the whole crossing; past it -> stop and exit (mission timeout).
+    fix_age_max_s: a position fix stamped more than this before the vehicle's clock (the
+      ATTITUDE of the same moment) is not used: a USBL fix arrives 0.5-2 s after the pose
+      it describes, and the estimator fuses it that late (a delayed-measurement update).
     """
 
     telemetry_stale_s: float = 1.0
@@ -75,6 +78,7 @@ class Timeouts:
     command_s: float = 5.0
     arm_wait_s: float = 60.0
     max_duration_s: float = 400.0
+    fix_age_max_s: float = 3.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +209,8 @@ TIMEOUT_BOUNDS = {
     "command_s": (0.5, 30.0),
     "arm_wait_s": (1.0, 600.0),
     "max_duration_s": (1.0, 3600.0),
+    # one 2 s decision and a margin: the estimator's delayed update reaches back one decision
+    "fix_age_max_s": (0.1, 5.0),
 }
 #: (lo, hi) of the other limits: below 5 Hz ArduSub's 3 s guided-velocity timeout is too
 #: close; above 50 Hz the setpoints flood a radio link for nothing.

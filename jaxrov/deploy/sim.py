@@ -32,7 +32,10 @@ held until the next update, while ArduSub keeps re-publishing LOCAL_POSITION_NED
 requested interval as truth + that error (its EKF carries the relative motion between USBL
 fixes); a dropout (``dropout_prob``, up to ``dropout_max_steps`` updates) publishes *no*
 LOCAL_POSITION_NED until the next good update, as a USBL gap looks on the link (ATTITUDE goes
-on: the compass is on the vehicle). ATTITUDE's yaw gets compass noise
+on: the compass is on the vehicle). The fix latency (``fix_latency_s``, one value per episode)
+makes every LOCAL_POSITION_NED the pose of that long ago, stamped with that moment's
+``time_boot_ms`` (ATTITUDE keeps the present's stamp: the loop reads the fix's age from the
+two). ATTITUDE's yaw gets compass noise
 (``heading_fix_noise_std_rad``, drawn per message). The true motion gets the speed mismatch
 (thrust gives ``speed_factor`` x the commanded velocity) and the current (the episode's mean
 plus its AR(1) wander, updated per USBL update with :func:`jaxrov.disturbance.drift`'s
@@ -58,6 +61,7 @@ Every time in here is *mission* time: wall time multiplied by ``time_scale``.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import sys
@@ -191,6 +195,7 @@ class SimulatedSub:
         self.fix_error = np.zeros(2)  # fix - truth of the last good USBL update (held)
         self.usbl_dropout = False  # True: no LOCAL_POSITION_NED until the next good update
         self.usbl_log: list = []  # (t, true n, e, fix n, e, valid) per USBL update
+        self.fix_latency_s = 0.0  # a position fix reports the pose this long ago
         self._next_usbl: float | None = None
         if p.harbour is None:
             return
@@ -204,6 +209,7 @@ class SimulatedSub:
         self.fix_state = disturbance.init_fix_state(self.episode)
         self.current = np.asarray(self.episode.current0_ned_mps, np.float64)
         self.speed_factor = float(self.episode.speed_factor)
+        self.fix_latency_s = float(self.episode.fix_latency_s)
 
     def _usbl(self, t: float) -> None:
         """One USBL update when due: a new held fix error (or a dropout), the current's
@@ -567,8 +573,10 @@ class SimulatedSub:
             if self.repeat and self._last_tel is not None:
                 stamp, pos, vel, yaw = self._last_tel
             else:
+                lag = self.fix_latency_s if is_pos else 0.0
                 with self.lock:
-                    pos = self.pos.copy()
+                    # a late fix: the pose (and its stamp) of ``lag`` seconds ago
+                    pos = self._pose_at(t - lag) if lag > 0.0 else self.pos.copy()
                     pos[:2] += self.noise + self.jump_ned + self.fix_error
                     if self.nan:
                         pos[:2] = np.nan
@@ -582,9 +590,16 @@ class SimulatedSub:
                         if k in self.override:
                             pos[i] = self.override[k]
                     yaw = self.override.get("yaw", yaw)
-                stamp = self.time_boot_ms(t)
+                stamp = self.time_boot_ms(t - lag)
                 self._last_tel = (stamp, pos, vel, yaw)
             self._send_fix(stamp, pos, vel, yaw, position=is_pos)
+
+    def _pose_at(self, t: float) -> np.ndarray:
+        """The true position at time ``t`` (the physics sample at or before it; the first
+        one before the track starts)."""
+        i = bisect.bisect_right(self.track, t, key=lambda r: r[0])
+        row = self.track[max(i - 1, 0)] if self.track else None
+        return self.pos.copy() if row is None else np.asarray(row[1:4], np.float64)
 
     def _send_fix(self, stamp, pos, vel, yaw, position=True, both=False):
         try:
