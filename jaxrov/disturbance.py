@@ -442,6 +442,15 @@ def mask_obstacles(obstacles_ned, radii_m, mask):
     )
 
 
+def known_obstacles(obstacles_ned, radii_m, sensed=None):
+    """The obstacles a planner may use: all of them (the known map), or with ``sensed``
+    ``(..., N)`` bool (the map-free track's memory of what the grid has seen) only those,
+    the others parked as :func:`mask_obstacles` parks padding."""
+    if sensed is None:
+        return obstacles_ned, radii_m
+    return mask_obstacles(obstacles_ned, radii_m, sensed)
+
+
 def scale_uniform(u, lo, hi):
     """``u`` in [0, 1) -> [lo, hi), exactly as ``jax.random.uniform(key, minval=lo, maxval=hi)``
     does (so the layout sampler can take traced radius ranges and keep today's draws)."""
@@ -775,6 +784,7 @@ __all__ = [
     "fix_from_draws",
     "from_config",
     "init_fix_state",
+    "known_obstacles",
     "make_params",
     "mask_obstacles",
     "obstacle_mask",

@@ -6,7 +6,9 @@ term by term. For each candidate command ``(dtheta, d)``:
 * predicted position ``x' = x + d (cos(theta + dtheta), sin(theta + dtheta))``, in jaxrov's
   frame (NED, heading from north clockwise, so the unit vector is (north, east); see
   :mod:`jaxrov.frames`);
-* goal cost ``C_goal = ||x' - g||``, ``g`` the centre of the exit gate;
+* goal cost ``C_goal = ||x' - g||``, ``g`` the centre of the exit gate (``dwa-path``: the
+  cost-to-go field at ``x'`` instead, a global plan under the local planner, as a ROS
+  navigation stack has it; see :func:`dwa_policy`);
 * clearance ``delta = min_i(||x' - o_i|| - r_i - r_robot - m_s)``; a candidate with
   ``delta <= 0`` is rejected;
 * ``S_clear = min(1, delta / D_max)`` and ``S_prog = d``;
@@ -52,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxrov import grid
+from jaxrov import disturbance, grid
 from jaxrov.task import CorridorConfig
 
 
@@ -208,6 +210,15 @@ def default_sweep(config: CorridorConfig) -> list[dict]:
     return out
 
 
+def path_sweep(config: CorridorConfig) -> list[dict]:
+    """``dwa-path``'s tuning grid: :func:`default_sweep`'s single-distance candidate sets
+    (one, two or three steps ahead), its weights and margins, the walls counted: 3 x 4 x 4 x 2
+    = 96 settings. Fewer than ``dwa-tuned``'s 321 because its goal term already goes round
+    the obstacles and off the walls (the costmap), and on the map-free track every decision
+    plans a field: the mixed-distance sets and the wall-blind settings are left out."""
+    return [s for s in default_sweep(config) if s and s["boundary"] and len(s["distances_m"]) == 1]
+
+
 def build_settings(config: CorridorConfig, sweep: Iterable[dict]) -> DWAParams:
     """Stacked DWAParams ``(S, ...)`` of the settings in ``sweep`` (padded to one size)."""
     sweep = list(sweep)
@@ -250,19 +261,34 @@ def wall_clearance(config: CorridorConfig, points_ned):
 
 
 def cost_terms(
-    params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m
+    params: DWAParams,
+    config: CorridorConfig,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+    field=None,
+    field_config: CorridorConfig | None = None,
 ) -> dict:
     """Every term of the paper's cost for each candidate of one vehicle.
 
     ``pos_ned`` (2,), ``heading_rad`` (), ``obstacles_ned`` (N, 2), ``radii_m`` (N,) (true
-    radii). Returns ``(C,)`` arrays: ``x_pred`` (C, 2) predicted positions, ``c_goal``,
+    radii). ``field``: a cost-to-go field (:func:`jaxrov.task.path_field` of
+    ``field_config``): the goal cost is its value at ``x'`` (read over free corners when the
+    config checks its moves) rather than the distance to the gate. Returns ``(C,)`` arrays:
+    ``x_pred`` (C, 2) predicted positions, ``c_goal``,
     ``delta`` (clearance, metres), ``s_clear``, ``s_prog``, ``j`` (the objective J),
     ``admissible`` (valid and ``delta > 0``).
     """
     headings = heading_rad + params.cand_dtheta_rad  # (C,)
     x_pred = pos_ned + params.cand_d_m[:, None] * grid.unit_vectors(headings)  # (C, 2)
-    goal = jnp.asarray(config.goal)
-    c_goal = jnp.linalg.norm(x_pred - goal, axis=-1)
+    if field is None:
+        c_goal = jnp.linalg.norm(x_pred - jnp.asarray(config.goal), axis=-1)
+    else:
+        fc = field_config
+        c_goal = grid.path_field_at(
+            field, x_pred, fc.workspace, fc.path_field_resolution_m, fc.path_cues_check_moves
+        )
     delta_obs = (
         grid.circle_clearance(x_pred, obstacles_ned, radii_m)
         - config.safety_radius_m
@@ -294,13 +320,25 @@ def nearest_action(config: CorridorConfig, dtheta_rad):
     return jnp.argmin(err, axis=-1).astype(jnp.int32)
 
 
-def decide(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
+def decide(
+    params: DWAParams,
+    config: CorridorConfig,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+    field=None,
+    field_config=None,
+):
     """One DWA decision. Returns ``(candidate index (), action index (), all_rejected ())``.
 
     The admissible ``argmax J``; if no candidate is admissible, the valid candidate with
-    the largest clearance ``delta`` (see the module docstring).
+    the largest clearance ``delta`` (see the module docstring). ``field``: see
+    :func:`cost_terms`.
     """
-    t = cost_terms(params, config, pos_ned, heading_rad, obstacles_ned, radii_m)
+    t = cost_terms(
+        params, config, pos_ned, heading_rad, obstacles_ned, radii_m, field, field_config
+    )
     best = jnp.argmax(jnp.where(t["admissible"], t["j"], -jnp.inf))
     fallback = jnp.argmax(jnp.where(params.cand_valid, t["delta"], -jnp.inf))
     none_ok = ~jnp.any(t["admissible"])
@@ -308,31 +346,38 @@ def decide(params: DWAParams, config: CorridorConfig, pos_ned, heading_rad, obst
     return idx, nearest_action(config, params.cand_dtheta_rad[idx]), none_ok
 
 
-def action(params: DWAParams, state, config: CorridorConfig, truth: bool = False):
+def action(params: DWAParams, state, config: CorridorConfig, truth: bool = False, field_fn=None):
     """The DWA action index for one :class:`jaxrov.env.EnvState`.
 
     It plans from the pose a controller may know: the state estimate in a disturbed world
     (``state.estimate``, the same noisy estimate PPO's observation is built from), the true
     pose otherwise. ``truth=True`` plans from the true pose whatever the world (the ceiling
-    of a sweep, not a fair baseline)."""
+    of a sweep, not a fair baseline). It plans around the obstacles the vehicle knows: the
+    map, or on the map-free track what its grid has seen (``state.sensed``).
+    ``field_fn``: ``(field_fn(state) -> field, its config)``, the goal term's cost-to-go."""
     est = getattr(state, "estimate", None)
     if est is None or truth:
         pos, heading = state.pos_ned, state.heading_rad
     else:
         pos, heading = est.pos_ned, est.heading_rad
-    _, a, _ = decide(params, config, pos, heading, state.obstacles_ned, state.obstacle_radii_m)
+    obstacles, radii = disturbance.known_obstacles(
+        state.obstacles_ned, state.obstacle_radii_m, getattr(state, "sensed", None)
+    )
+    field, fcfg = (None, None) if field_fn is None else (field_fn[0](state), field_fn[1])
+    _, a, _ = decide(params, config, pos, heading, obstacles, radii, field, fcfg)
     return a
 
 
-def dwa_policy(params: DWAParams, config: CorridorConfig, truth: bool = False):
+def dwa_policy(params: DWAParams, config: CorridorConfig, truth: bool = False, field_fn=None):
     """DWA as a policy with the common signature ``policy(key, obs, state) -> action``
     (see :mod:`jaxrov.eval`): it ignores ``key`` and ``obs`` and reads the pose (the
     estimate, see :func:`action`) and the obstacle map from the state, as the paper's
-    planner does."""
+    planner does. ``field_fn`` (see :func:`action`): ``dwa-path``, the goal term read from
+    a cost-to-go field."""
 
     def policy(key, obs, state):
         del key, obs
-        return action(params, state, config, truth)
+        return action(params, state, config, truth, field_fn)
 
     policy.uses_obs = False  # lets the rollout skip computing observations
     return policy

@@ -206,6 +206,7 @@ class EnvState:
     estimate: E.EstimatorState | None = None
     field: chex.Array | None = None
     field_index: chex.Array | None = None
+    sensed: chex.Array | None = None
 
 
 @struct.dataclass
@@ -217,6 +218,9 @@ class EnvParams:
     program covers a distribution and a sweep does not recompile; ``config.n_obstacles`` is
     then the static pad ``k_pad >= obstacle_count[1]``. ``estimator``: the filter's noise
     model (None: :func:`jaxrov.estimator.passthrough_params`, the estimate is the fix).
+    ``sensed_map`` (static; the map-free track's evaluation): the state remembers which
+    obstacles the occupancy grid has seen (``EnvState.sensed``, from the observed pose), and
+    the planners and the shield plan on those only (:func:`known_obstacles`).
     ``observe_truth`` (static): build the observation from the true pose (the ceiling: what
     a policy with perfect positioning achieves under the same disturbances). Build them with
     :meth:`CorridorEnv.with_disturbance`, which checks them.
@@ -227,11 +231,27 @@ class EnvParams:
     disturbance: D.DisturbanceParams | None = None
     estimator: E.EstimatorParams | None = None
     observe_truth: bool = struct.field(pytree_node=False, default=False)
+    sensed_map: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def max_steps_in_episode(self) -> int:
         """gymnax's name for the step limit (``config.max_steps``)."""
         return self.config.max_steps
+
+
+def known_obstacles(state: EnvState):
+    """``(obstacles_ned, radii_m)`` a planner or shield may use in this state: the mission's
+    map, or on the map-free track (``EnvParams.sensed_map``) what the grid has seen so far."""
+    return D.known_obstacles(state.obstacles_ned, state.obstacle_radii_m, state.sensed)
+
+
+def _with_sensed(state: EnvState, params: EnvParams, pos, heading) -> EnvState:
+    """``state`` with its memory of sensed obstacles grown by what the grid sees from
+    ``(pos, heading)`` (a map-free evaluation; otherwise ``state`` itself)."""
+    if not params.sensed_map:
+        return state
+    now = task.sensed(params.config, pos, heading, state.obstacles_ned, state.obstacle_radii_m)
+    return state.replace(sensed=now if state.sensed is None else state.sensed | now)
 
 
 def estimated_pose(state: EnvState):
@@ -408,6 +428,13 @@ def _initial_state(
         field_index=None if layout.field is None else jnp.int32(-1),
         **extra,
     )
+
+
+def _first_pose(state: EnvState, params: EnvParams):
+    """The pose the first observation is built from (the first fix's estimate, or truth)."""
+    if params.observe_truth:
+        return state.pos_ned, state.heading_rad
+    return estimated_pose(state)
 
 
 def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool = False):
@@ -664,6 +691,7 @@ class CorridorEnv(gymnax_env.Environment):
         elif c.path_field_resolution_m <= 0 and layout.field is not None:
             layout = layout.replace(field=None)  # made for a config that observes it
         state = _initial_state(layout, c, params.estimator)
+        state = _with_sensed(state, params, *_first_pose(state, params))
         return _observe_layout(layout, c, params.observe_truth), state
 
     def reset(
@@ -677,6 +705,7 @@ class CorridorEnv(gymnax_env.Environment):
         k_layout = jax.random.split(key)[0]
         layout = sample_layout(k_layout, params.config, params.disturbance)
         state = _initial_state(layout, params.config, params.estimator)
+        state = _with_sensed(state, params, *_first_pose(state, params))
         return _observe_layout(layout, params.config, params.observe_truth), state
 
     def is_truncated(self, state: EnvState, params: EnvParams) -> jax.Array:
@@ -775,9 +804,10 @@ class CorridorEnv(gymnax_env.Environment):
             episode_return=state.episode_return + r,
             **extra,
         )
-        # ---- observe
+        # ---- observe (and remember what the grid saw, on the map-free track)
         if params.observe_truth:
             obs_pos, obs_h = pos, heading
+        new_state = _with_sensed(new_state, params, obs_pos, obs_h)
         obs = task.observe(
             c,
             obs_pos,
@@ -836,6 +866,7 @@ class CorridorEnv(gymnax_env.Environment):
         else:
             idx = pool_word % jnp.uint32(pool.size)
             state_re, obs_re = _pool_episode(pool, idx, state_st, params.config, params.estimator)
+            state_re = _with_sensed(state_re, params, *_first_pose(state_re, params))
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_re, state_st)
         obs = jnp.where(done, obs_re, obs_st)
         return obs, state, reward, terminated, truncated, {**info, "final_observation": obs_st}

@@ -232,9 +232,10 @@ def _oracle_summary(mask: np.ndarray, resolution_m: float, seconds: float) -> di
 
 
 # ---- tuned DWA ---------------------------------------------------------------------------
-def _sweep_outcomes(settings, env_params, layouts, key):
-    """Outcomes ``(S, L)`` of ``S`` stacked DWA settings on ``L`` layouts."""
-    run = lambda p: M.dwa_rollout(p, env_params, layouts, key, False)["outcome"]  # noqa: E731
+def _sweep_outcomes(settings, env_params, layouts, key, path=False):
+    """Outcomes ``(S, L)`` of ``S`` stacked DWA settings on ``L`` layouts (``path``:
+    ``dwa-path``'s goal term)."""
+    run = lambda p: M.dwa_rollout(p, env_params, layouts, key, False, path)["outcome"]  # noqa: E731
     return jax.vmap(run)(settings)
 
 
@@ -245,6 +246,7 @@ def tune_dwa(
     num_layouts: int = 256,
     sweep: Sequence[dict] | None = None,
     chunk: int = 64,
+    path: bool = False,
 ) -> tuple[dwa.DWAParams, dict]:
     """Pick the best DWA setting on tuning layouts (indices ``TUNE_START ..`` of
     :func:`tuning_seed` of ``seed``: ``seed`` itself, or design seed 0 for a test seed).
@@ -254,17 +256,21 @@ def tune_dwa(
     per compiled call; settings are grouped by candidate count, so a 7-candidate setting
     never pays for padding to 21. Returns the best setting (most successes, then fewest
     collisions) and a report (the top five settings with their tuning scores, timing).
+    ``path``: tune ``dwa-path`` (its goal term the cost-to-go; default sweep
+    :func:`jaxrov.dwa.path_sweep`).
     """
     config = env_params.config
-    sweep = list(dwa.default_sweep(config) if sweep is None else sweep)
+    if sweep is None:
+        sweep = dwa.path_sweep(config) if path else dwa.default_sweep(config)
+    sweep = list(sweep)
     if not sweep:
         raise ValueError("the DWA sweep is empty")
     seed = tuning_seed(seed)
     layouts = env.layouts(seed, num_layouts, env_params, start=TUNE_START)
-    return _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk)
+    return _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk, path)
 
 
-def _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk):
+def _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk, path=False):
     """The body of :func:`tune_dwa` on given (tuning) layouts."""
     num_layouts = int(layouts.start_pos_ned.shape[0])
     n = len(sweep)
@@ -282,7 +288,9 @@ def _tune_on_layouts(config, env_params, layouts, sweep, seed, chunk):
             ids = members[i : i + size]
             ids_padded = ids + [ids[-1]] * (size - len(ids))  # one shape per group
             part = dwa.stack_params([singles[j] for j in ids_padded])
-            res, _, _ = rollout.compile_and_run(_sweep_outcomes, part, env_params, layouts, key)
+            res, _, _ = rollout.compile_and_run(
+                _sweep_outcomes, part, env_params, layouts, key, path=path
+            )
             out[ids] = res[: len(ids)]
     seconds = time.perf_counter() - t0
     succ = np.mean(out == task.SUCCESS, axis=1)
@@ -447,6 +455,10 @@ def evaluate(
             f"evaluation world makes {config.observation_size}"
         )
     env = CorridorEnv(config, pool_size=0)  # no reset pool: evaluation resets to layouts
+    # The paper's table: its planners know the whole map (the paper's DWA, a stronger
+    # baseline than the policy's local grid); the sweeps' map-free track gives them the
+    # sensed map only (evaluate_sweep), the same information as the policy.
+    track = M.track(config)
     env_params = env.default_params
     layouts = env.layouts(seed, episodes, env_params)
     key = jax.random.PRNGKey(seed)
@@ -467,6 +479,8 @@ def evaluate(
         "episodes": int(episodes),
         "seed": int(seed),
         "seed_kind": seed_kind(seed),
+        "track": track,
+        "planners_map": "the whole map",
         "obstacles": int(config.n_obstacles),
         "methods": {},
         "solvable": float(np.mean(solvable)),
@@ -520,6 +534,15 @@ def evaluate(
                 run.tuned = params_from_description(config, tuned)
                 extra["tuning"] = {"cached": True}
             extra["params"] = run.tuned.describe()
+        elif spec.needs_path_tuning:
+            if run.tuned_path is not None:
+                extra["tuning"] = {"shared_with": "dwa-path"}
+            else:
+                log(f"dwa-path: sweeping {len(dwa.path_sweep(config))} settings ...")
+                run.tuned_path, extra["tuning"] = tune_dwa(
+                    env, env_params, seed, tune_layouts, path=True
+                )
+            extra["params"] = run.tuned_path.describe()
         elif spec.base.name == "dwa":
             extra["params"] = dwa.paper_params(config).describe()
         res, t_compile, t_run, filters = M.run(spec, run)
@@ -729,7 +752,11 @@ def evaluate_sweep(
     conds = sweep_conditions(base, obstacles, sweeps)
     env = CorridorEnv(pad, pool_size=0)
     est, est_source = sweep_estimator(estimator, policy)
-    all_params = [env.with_disturbance(env.default_params, p, est) for _, p in conds]
+    track = M.track(pad)
+    all_params = [
+        env.with_disturbance(env.default_params, p, est).replace(sensed_map=track == "map-free")
+        for _, p in conds
+    ]
     params0 = all_params[0]
     n_c = len(conds)
     log(f"sweep: {n_c} condition(s) x {episodes} layouts, estimator {estimator}")
@@ -765,6 +792,8 @@ def evaluate_sweep(
         "episodes": int(episodes),
         "seed": int(seed),
         "seed_kind": seed_kind(seed),
+        "track": track,
+        "planners_map": "the whole map" if track == "known-map" else "what the grid has sensed",
         "harbour": harbour,
         "fix_latency_s": None if harbour is None else D.HARBOUR_LATENCY_S[harbour],
         "estimator": estimator,
@@ -796,9 +825,29 @@ def evaluate_sweep(
             report["tuning"] = {**rep, "params": tuned_p.describe()}
             log(f"dwa-tuned: best {rep['best']} ({rep['seconds']:.1f} s)")
 
+    tuned_path_p = None
+    if any(spec.needs_path_tuning for spec in specs):
+        per = max(1, tune_layouts // n_c)
+        t_seed = tuning_seed(seed)
+        # Map-free: tuned on the same tuning layouts with the known map's field (computed
+        # once per layout) rather than the sensed one (planned at every decision: ~100 x
+        # the cost for 96 settings); the weights mean the same on either field.
+        t_cfg = M.field_config(pad)
+        t_env = env if t_cfg is pad else CorridorEnv(t_cfg, pool_size=0)
+        t_params = [t_env.with_disturbance(t_env.default_params, p, est) for _, p in conds]
+        tl = _concat([t_env.layouts(t_seed, per, p, start=TUNE_START) for p in t_params])
+        sweep_p = dwa.path_sweep(pad)
+        log(f"dwa-path: sweeping {len(sweep_p)} settings on {per} x {n_c} tuning layouts ...")
+        tuned_path_p, rep = _tune_on_layouts(t_cfg, t_params[0], tl, sweep_p, t_seed, 64, path=True)
+        rep["tuning_indices"] = [TUNE_START, TUNE_START + per]
+        rep["tuning_layouts"] = per * n_c
+        rep["tuned_on"] = "the known map's field" if t_cfg is not pad else "the field it plans on"
+        report["tuning_path"] = {**rep, "params": tuned_path_p.describe()}
+        log(f"dwa-path: best {rep['best']} ({rep['seconds']:.1f} s)")
+
     shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
     run = M.Run(pad, env, params0, batch, key, policy=policy, tuned=tuned_p,
-                shield_cfg=shield_cfg, shield_margin_m=shield_margin_m,
+                tuned_path=tuned_path_p, shield_cfg=shield_cfg, shield_margin_m=shield_margin_m,
                 plan_uncertainty_gain=plan_uncertainty_gain, chunk=None)  # fmt: skip
     results, planned, shielded = {}, {}, set()
     for spec in specs:
@@ -953,3 +1002,62 @@ if __name__ == "__main__":  # python -m jaxrov.eval: the evaluation command, jax
     import runpy
 
     runpy.run_module("jaxrov.cli.eval", run_name="__main__", alter_sys=True)
+
+
+# ---- results pages (issue 32): regenerated from the JSON ------------------------------
+def _ahead(a: dict, b: dict) -> str:
+    """``a`` against ``b`` on success: ``ahead`` / ``behind`` when their 95 % intervals do
+    not overlap, else ``tied``."""
+    (alo, ahi), (blo, bhi) = a["ci95"]["success"], b["ci95"]["success"]
+    return "ahead" if alo > bhi else "behind" if ahi < blo else "tied"
+
+
+def results_table(report: dict, policy: str = "ppo") -> str:
+    """One sweep report as the results page's table: a row per condition, a cell per method
+    with success and collisions (%, 95 % Wilson intervals), and where ``policy`` stands
+    against each planner with the same information (the methods neither ``-truth`` nor an
+    oracle nor itself): ``ahead``, ``tied`` (intervals overlap) or ``behind``."""
+    methods = [m for m in report["methods"] if m not in ORACLES]
+    axes = ["obstacles", *report["sweeps"]]
+    peers = [
+        m for m in methods if m != policy and not M.parse(m).truth and not m.startswith(policy)
+    ]
+    track = report.get("track", "?")
+    lines = [
+        f"Track **{track}**; seed {report['seed']}{_seed_label(report)}, {report['episodes']} "
+        f"layouts per condition{_harbour_label(report)}, estimator {report['estimator']}"
+        f"{_estimator_label(report)}; the planners and the shield know "
+        f"{report.get('planners_map', 'the whole map')}. Each cell: success % [95 % interval]"
+        " · collisions % [95 % interval].",
+        "",
+        "| " + " | ".join(axes + ["solvable %"] + [M.label(m) for m in methods])
+        + (f" | {M.label(policy)} against the planners |" if policy in methods else " |"),
+        "|" + "---|" * (len(axes) + 1 + len(methods) + (policy in methods)),
+    ]  # fmt: skip
+    for c in report["conditions"]:
+        cells = [str(c[a]) for a in axes] + [f"{100 * c['solvable']:.1f}"]
+        for m in methods:
+            s = c["methods"][m]
+            cells.append(f"{_pct(s, 'success')} · {_pct(s, 'collision')}")
+        if policy in methods:
+            p = c["methods"][policy]
+            verdict = {m: _ahead(p, c["methods"][m]) for m in peers}
+            not_ahead = [f"{verdict[m]} of {M.label(m)}" for m in peers if verdict[m] != "ahead"]
+            cells.append("; ".join(not_ahead) if not_ahead else "ahead of all")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def results_page(reports: Sequence[dict], title: str = "Results", command: str = "") -> str:
+    """A markdown page of :func:`results_table` per report (one per track), with what made
+    it: the command, each report's seed kind, date and commit when recorded."""
+    out = [f"# {title}", ""]
+    if command:
+        out += ["Made by:", "", "```", command, "```", ""]
+    for r in reports:
+        out += [f"## {r.get('track', 'track ?')}", ""]
+        meta = r.get("provenance", {})
+        if meta:
+            out += [", ".join(f"{k}: {v}" for k, v in meta.items()), ""]
+        out += [results_table(r), ""]
+    return "\n".join(out)

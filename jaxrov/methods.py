@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrov import dwa, planner, rollout, shield
-from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv
+from jaxrov import dwa, planner, presets, rollout, shield, task
+from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv, known_obstacles
 from jaxrov.task import CorridorConfig
 
 Policy = rollout.Policy
@@ -83,6 +83,69 @@ def cue_policy(config: CorridorConfig) -> Policy:
     return policy
 
 
+def track(config: CorridorConfig) -> str:
+    """The evaluation's track for a world: ``known-map`` when it observes the path cues (the
+    mission's virtual obstacles, as in the paper's harbour trial), else ``map-free`` (the
+    paper's premise: obstacles sensed locally; the planners and the shield then know only
+    what the occupancy grid has seen, ``EnvParams.sensed_map``)."""
+    return "known-map" if config.path_field_resolution_m > 0 else "map-free"
+
+
+def field_config(config: CorridorConfig) -> CorridorConfig:
+    """The cost-to-go a planner computes: the world's own (known map), or on the map-free
+    track the robust preset's (0.5 m cells, 1 m clearance costmap, checked moves), so
+    ``cue-sensed`` is ``cue``'s follower on another map."""
+    if config.path_field_resolution_m > 0:
+        return config
+    return dataclasses.replace(
+        config,
+        path_field_resolution_m=presets.ROBUST_PATH_FIELD_RESOLUTION_M,
+        path_field_clearance_m=presets.ROBUST_PATH_FIELD_CLEARANCE_M,
+        path_cues_check_moves=True,
+    )
+
+
+def planning_field(fcfg: CorridorConfig):
+    """``state -> cost-to-go field``: the layout's (known map, computed at reset), or on the
+    map-free track the field of what the grid has seen so far, unknown water free, planned
+    again at every decision (D* Lite's free-space assumption)."""
+
+    def field(state):
+        if state.sensed is None:
+            return state.field
+        return task.path_field(fcfg, *known_obstacles(state))
+
+    return field
+
+
+def _pose(state, truth: bool):
+    est = state.estimate
+    if est is None or truth:
+        return state.pos_ned, state.heading_rad
+    return est.pos_ned, est.heading_rad
+
+
+def cue_sensed_policy(config: CorridorConfig, truth: bool = False) -> Policy:
+    """Greedy on the path cues of the SENSED map (:func:`planning_field`), from the estimate
+    (``truth``: the true pose), the one-step check against the sensed obstacles, ties to the
+    smaller turn: ``cue``'s follower with exactly the map-free policy's information."""
+    fcfg = field_config(config)
+    field_of = planning_field(fcfg)
+    order_j = jnp.asarray(
+        np.argsort(np.abs(np.asarray(config.action_angles_rad)), kind="stable"), jnp.int32
+    )
+
+    def policy(key, obs, state):
+        del key, obs
+        pos, heading = _pose(state, truth)
+        obstacles, radii = known_obstacles(state)
+        cues = task.path_cues(fcfg, pos, heading, field_of(state), obstacles, radii)
+        return order_j[jnp.argmax(cues[order_j])]
+
+    policy.uses_obs = False
+    return policy
+
+
 def shielded_policy(
     policy: Policy,
     config: CorridorConfig,
@@ -108,14 +171,15 @@ def shielded_policy(
             pos, heading, pos_std, drift = state.pos_ned, state.heading_rad, None, None
         else:
             pos, heading, pos_std, drift = view(state)
+        obstacles, radii = known_obstacles(state)  # the map-free track: what it has sensed
         action, intervened, any_safe = shield.filter_action(
             config,
             shield_cfg,
             proposed,
             pos,
             heading,
-            state.obstacles_ned,
-            state.obstacle_radii_m,
+            obstacles,
+            radii,
             shield.margin_for(shield_cfg, pos_std, margin_m=margin_m),
             drift,
         )
@@ -191,7 +255,7 @@ def run_planned(
     env, view = shield_env(config, shield.ShieldConfig(), env_params)
 
     def see(state):
-        return (*view(state), state.obstacles_ned, state.obstacle_radii_m)
+        return (*view(state), *known_obstacles(state))
 
     counts = {"intervened": np.zeros(n, np.int32), "no_safe_action": np.zeros(n, np.int32)}
 
@@ -237,10 +301,18 @@ def run_policy(
     return rollout.compile_and_run(fn, layouts, key)
 
 
-def dwa_rollout(dwa_params, env_params, layouts, key, record_paths):
+def _field_fn(config: CorridorConfig, path: bool):
+    if not path:
+        return None
+    fcfg = field_config(config)
+    return planning_field(fcfg), fcfg
+
+
+def dwa_rollout(dwa_params, env_params, layouts, key, record_paths, path=False):
+    """DWA's rollout; ``path`` (static): ``dwa-path``, its goal term the cost-to-go."""
     c = env_params.config
     return rollout.rollout(
-        dwa.dwa_policy(dwa_params, c),
+        dwa.dwa_policy(dwa_params, c, field_fn=_field_fn(c, path)),
         CorridorEnv(c, pool_size=0),
         env_params,
         layouts,
@@ -262,11 +334,12 @@ def run_dwa(
     layouts: Layout,
     key,
     record_paths: bool = False,
+    path: bool = False,
 ) -> tuple[dict, float, float]:
     """:func:`run_policy` for a DWA setting (compiled once per candidate count: the setting
-    is a traced argument)."""
+    is a traced argument); ``path``: ``dwa-path``."""
     return rollout.compile_and_run(
-        dwa_rollout, dwa_params, env_params, layouts, key, record_paths=record_paths
+        dwa_rollout, dwa_params, env_params, layouts, key, record_paths=record_paths, path=path
     )
 
 
@@ -285,12 +358,12 @@ def policy_rollout_fn(pol, env, env_params, record_paths):
     return lambda lay, k: rollout.rollout(pol, env, env_params, lay, k, record_paths)
 
 
-def dwa_truth_rollout(dwa_params, env_params, layouts, key, record_paths):
+def dwa_truth_rollout(dwa_params, env_params, layouts, key, record_paths, path=False):
     c = env_params.config
     return rollout.rollout(
-        dwa.dwa_policy(dwa_params, c, truth=True),
+        dwa.dwa_policy(dwa_params, c, truth=True, field_fn=_field_fn(c, path)),
         CorridorEnv(c, pool_size=0),
-        env_params,
+        env_params.replace(observe_truth=True) if env_params.sensed_map else env_params,
         layouts,
         key,
         record_paths,
@@ -319,6 +392,7 @@ class Run:
     key: jax.Array
     policy: object = None
     tuned: dwa.DWAParams | None = None
+    tuned_path: dwa.DWAParams | None = None
     shield_cfg: shield.ShieldConfig = dataclasses.field(default_factory=shield.ShieldConfig)
     shield_margin_m: float | None = None
     plan_uncertainty_gain: float = PLAN_UNCERTAINTY_GAIN
@@ -385,6 +459,10 @@ class Spec:
     @property
     def needs_tuning(self) -> bool:
         return "tuning" in self.base.needs
+
+    @property
+    def needs_path_tuning(self) -> bool:
+        return "path-tuning" in self.base.needs
 
     @property
     def label(self) -> str:
@@ -473,6 +551,8 @@ def run(spec: Spec, r: Run) -> tuple[dict, float, float, list | None]:
         raise ValueError(f"method {spec.name} needs a policy")
     if spec.needs_tuning and r.tuned is None:
         raise ValueError(f"method {spec.name} needs the tuned DWA setting (Run.tuned)")
+    if spec.needs_path_tuning and r.tuned_path is None:
+        raise ValueError(f"method {spec.name} needs the tuned dwa-path setting (Run.tuned_path)")
     if spec.plan:
         t0 = time.perf_counter()
         res, filters = run_planned(
@@ -498,16 +578,32 @@ def run(spec: Spec, r: Run) -> tuple[dict, float, float, list | None]:
     return res, t_compile, t_run, None
 
 
-def _dwa_run(setting: Callable[[Run], dwa.DWAParams]):
+def _dwa_run(setting: Callable[[Run], dwa.DWAParams], path: bool = False):
     def make(r: Run, truth: bool):
         p = setting(r)
         if truth:
             return lambda lay, k: rollout.compile_and_run(
-                dwa_truth_rollout, p, r.params, lay, k, record_paths=r.record_paths
+                dwa_truth_rollout, p, r.params, lay, k, record_paths=r.record_paths, path=path
             )
-        return lambda lay, k: run_dwa(p, r.params, lay, k, r.record_paths)
+        return lambda lay, k: run_dwa(p, r.params, lay, k, r.record_paths, path)
 
     return make
+
+
+def _cue_sensed(r: Run) -> Policy:
+    if not r.params.sensed_map:
+        raise ValueError(
+            "method cue-sensed is the map-free track's planner: evaluate a map-free world (a "
+            "--preset robust-mapfree policy, or --world robust-mapfree); on the known map, cue"
+        )
+    return cue_sensed_policy(r.config)
+
+
+def _cue_sensed_run(r: Run, truth: bool):
+    _cue_sensed(r)  # the same check
+    params = r.params.replace(observe_truth=True) if truth else r.params
+    fn = policy_rollout_fn(cue_sensed_policy(r.config, truth), r.env, params, r.record_paths)
+    return lambda lay, k: rollout.compile_and_run(fn, lay, k)
 
 
 def _random_run(r: Run, truth: bool):
@@ -521,6 +617,10 @@ def _paper_dwa(r: Run) -> dwa.DWAParams:
 
 def _tuned_dwa(r: Run) -> dwa.DWAParams:
     return r.tuned
+
+
+def _tuned_path_dwa(r: Run) -> dwa.DWAParams:
+    return r.tuned_path
 
 
 register(Method(
@@ -540,6 +640,17 @@ register(Method(
     rollout=_dwa_run(_tuned_dwa), needs=("tuning",), truth=True, shield=True,
 ))  # fmt: skip
 register(Method(
+    "dwa-path", "DWA on the cost-to-go (tuned)", "tab:pink",
+    "DWA whose goal term is the cost-to-go field (the known map's; map-free: of what it has "
+    "sensed, planned again each decision), tuned on tuning layouts: a ROS-style global + local "
+    "planner",
+    policy=lambda r: dwa.dwa_policy(
+        _tuned_path_dwa(r), r.config, field_fn=_field_fn(r.config, True)
+    ),
+    rollout=_dwa_run(_tuned_path_dwa, path=True), needs=("path-tuning",), truth=True,
+    shield=True,
+))  # fmt: skip
+register(Method(
     "random", "Random", "tab:gray", "uniform over the heading changes",
     policy=lambda r: random_policy(r.config), rollout=_random_run, shield=True,
 ))  # fmt: skip
@@ -548,6 +659,12 @@ register(Method(
     "greedy on the path cues, the known map's cost-to-go from the same estimate (the world must "
     "observe them: a --preset robust policy)",
     policy=lambda r: cue_policy(r.config), truth=True, shield=True,
+))  # fmt: skip
+register(Method(
+    "cue-sensed", "Cue follower (sensed map)", "goldenrod",
+    "greedy on the cost-to-go of what the grid has sensed so far, unknown water free, planned "
+    "again each decision (the map-free track's planner)",
+    policy=_cue_sensed, rollout=_cue_sensed_run, truth=True, shield=True,
 ))  # fmt: skip
 register(Method(
     "oracle", "Oracle", None, "the share of layouts with a collision-free path (a grid search)"

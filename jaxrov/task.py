@@ -482,6 +482,21 @@ def _occupancy_u(config, xp, pos_ned, u, obstacles_ned, radii_m):
     )
 
 
+def sensed(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
+    """``(..., N)`` bool: which obstacles the occupancy grid sees from this pose (one of its
+    points lies within the obstacle inflated by the safety radius: a cell :func:`occupancy`
+    marks). What a map-free vehicle can know of an obstacle: that it has been in reach."""
+    xp = namespace(pos_ned, heading_rad, obstacles_ned)
+    u = grid.rotated_directions(xp, heading_rad, config.grid_directions_rad)  # (..., K, 2)
+    d = xp.asarray(np.unique(config.grid_distance_table).astype(np.float32))  # (J,)
+    pts = pos_ned[..., None, None, :] + d[:, None, None] * u[..., None, :, :]  # (..., J, K, 2)
+    pts = xp.reshape(pts, pts.shape[:-3] + (-1, 2))
+    diff = pts[..., :, None, :] - obstacles_ned[..., None, :, :]  # (..., P, N, 2)
+    r = radii_m + grid.const_like(config.safety_radius_m, radii_m)
+    inside = xp.sum(diff * diff, axis=-1) <= (r * r)[..., None, :]
+    return xp.any(inside, axis=-2) & (radii_m > 0)
+
+
 def boundary_rays(config: CorridorConfig, pos_ned, heading_rad):
     """o3: q rays, distance to the workspace boundary / ray_max, clipped to [0, 1]
     (0 once the vehicle is outside the workspace)."""

@@ -283,7 +283,9 @@ def test_cli_json_schema_and_plots(tmp_path, policy_file, capsys):
     assert "| Method | Success % | Collisions % | Out-of-area % | Timeout %" in text
     assert "| DWA (paper form) |" in text and "8 / 76 / 16" in text and "55 / 17 / 28" in text
     rep = json.loads(out.read_text())
-    assert set(rep) == {"episodes", "seed", "seed_kind", "obstacles", "methods", "solvable"}
+    keys = {"episodes", "seed", "seed_kind", "track", "obstacles", "methods", "solvable"}
+    assert set(rep) == keys | {"planners_map"} and rep["track"] == "map-free"  # the paper's
+    assert rep["planners_map"] == "the whole map"  # the paper's DWA knows the map
     assert (rep["episodes"], rep["seed"], rep["obstacles"]) == (N, 7, 10)
     assert rep["seed_kind"] == "design"
     assert 0.0 <= rep["solvable"] <= 1.0

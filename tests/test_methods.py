@@ -13,8 +13,8 @@ from jaxrov.cli import eval as cli_eval
 def test_every_name_parses_back_to_itself_with_its_wrappers():
     plain, sweep = M.names(), M.names(sweep=True)
     assert set(plain) < set(sweep)
-    assert plain[:4] == ("ppo", "dwa", "dwa-tuned", "random")
-    assert {"cue", "oracle", "oracle-kinematic", "cue+shield"} <= set(plain)
+    assert plain[:5] == ("ppo", "dwa", "dwa-tuned", "dwa-path", "random")
+    assert {"cue", "cue-sensed", "oracle", "oracle-kinematic", "cue+shield"} <= set(plain)
     for name in sweep:
         spec = M.parse(name)
         assert spec.name == name and spec.base.name in M.REGISTRY
@@ -25,7 +25,9 @@ def test_every_name_parses_back_to_itself_with_its_wrappers():
             + (M.SHIELD_SUFFIX if spec.shield else "")
         )
         assert rebuilt == name
-    assert [m for m in sweep if M.parse(m).truth] == ["ppo-truth", "dwa-tuned-truth", "cue-truth"]
+    assert [m for m in sweep if M.parse(m).truth] == [
+        "ppo-truth", "dwa-tuned-truth", "dwa-path-truth", "cue-truth", "cue-sensed-truth"
+    ]  # fmt: skip
     assert M.label("ppo+plan+shield") == "PPO + viability filter + shield"
     assert M.label("dwa-tuned-truth") == "DWA (tuned), true pose"
     assert M.parse("ppo+shield").needs_policy and M.parse("dwa-tuned+shield").needs_tuning

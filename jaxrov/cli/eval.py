@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import os
+import shlex
 import sys
 from collections.abc import Sequence
 
@@ -87,6 +88,13 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="sweeps only: the state estimate every method decides from (default kalman)",
     )
     ap.add_argument("--json", help="write the report as JSON to this path")
+    ap.add_argument(
+        "--markdown",
+        metavar="PATH",
+        help="a sweep: write its results page (success and collisions with intervals, where "
+        "the policy stands against each planner) to PATH; benchmarks/results_page.py "
+        "regenerates a page from saved JSON reports",
+    )
     ap.add_argument("--plots", help="write outcomes.png and trajectories.png to this folder")
     ap.add_argument(
         "--tune-layouts", type=int, default=256, help="tuning layouts for dwa-tuned (default 256)"
@@ -173,7 +181,12 @@ def parse_eval_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     g = args.plan_uncertainty_gain
     if not (math.isfinite(g) and 0.0 <= g <= 10.0):
         errors.append(f"--plan-uncertainty-gain must be in [0, 10] (sigmas), got {g}")
-    for name in ("json", "plots"):
+    if args.markdown is not None and not args.is_sweep:
+        errors.append("--markdown writes a sweep's results page: give --sweep or --obstacles A,B")
+    args.command = "python -m jaxrov.eval " + shlex.join(
+        sys.argv[1:] if argv is None else list(argv)
+    )
+    for name in ("json", "plots", "markdown"):
         v = getattr(args, name)
         if v is not None:
             parent = os.path.dirname(os.path.abspath(v))
@@ -378,6 +391,10 @@ def sweep_main(args, policy, config: CorridorConfig) -> dict:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)
         print(f"report written to {args.json}")
+    if args.markdown:
+        with open(args.markdown, "w") as f:
+            f.write(jeval.results_page([report], command=args.command))
+        print(f"results page written to {args.markdown}")
     if args.plots:
         for p in write_sweep_plots(report, args.plots):
             print(f"plot written to {p}")
