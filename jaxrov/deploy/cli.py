@@ -126,6 +126,7 @@ def run_parser() -> argparse.ArgumentParser:
         help="add a STOP button to the twin page: it stops the mission as Ctrl-C does; "
         "bound beyond 127.0.0.1 it needs the token printed in the page's URL",
     )
+    add_site_flags(ap)
     # --- end twin ---
     # --- shield (issue 13) ---
     ap.add_argument(
@@ -240,7 +241,66 @@ def twin_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--paused", action="store_true", help="start paused at the beginning")
     r.add_argument("--duration", type=float, help="serve this many seconds, then exit")
+    add_site_flags(r)
     return ap
+
+
+# ---- the 3D twin's site model (deploy.run --twin and the replay) --------------------------
+def add_site_flags(ap: argparse.ArgumentParser) -> None:
+    """``--twin-site FILE`` and its transform flags (:mod:`jaxrov.deploy.site`); each
+    transform flag overrides that field of the mission's ``site_transform``."""
+    g = ap.add_argument_group(
+        "3D twin site model (jaxrov.deploy.site: p_ned = offset + scale * Rz(yaw) @ axes @ "
+        "p_model; each flag overrides the mission's site_transform field)"
+    )
+    g.add_argument(
+        "--twin-site",
+        metavar="FILE",
+        help="draw this site model under the vehicle in the page's 3D view: .glb, .gltf, .ply "
+        "or .obj (checked at start; 'example': the bundled example-site.glb)",
+    )
+    g.add_argument(
+        "--twin-site-axes",
+        metavar="XYZ",
+        help="the NED direction (N S E W U D) of the model's x, y, z axes, e.g. ENU, EUS "
+        "(glTF's y-up), NED (default)",
+    )
+    g.add_argument("--twin-site-scale", type=float, metavar="S", help="model units -> metres")
+    g.add_argument(
+        "--twin-site-yaw-deg",
+        type=float,
+        metavar="DEG",
+        help="turn the model about the down axis, clockwise from north, degrees",
+    )
+    g.add_argument(
+        "--twin-site-offset",
+        type=float,
+        nargs=3,
+        metavar=("N", "E", "D"),
+        help="where the model's origin lies, NED metres",
+    )
+
+
+def site_from_args(a, mission_transform: dict | None = None):
+    """The checked :class:`~jaxrov.deploy.site.SiteModel` for the parsed flags, or ``None``
+    without ``--twin-site``; the transform is ``mission_transform`` (a mission's
+    ``site_transform``) with the flags' fields over it. Raises
+    :class:`~jaxrov.deploy.site.SiteError` (one line) for a bad file or transform."""
+    from jaxrov.deploy import site
+
+    over = {
+        "axes": a.twin_site_axes,
+        "scale": a.twin_site_scale,
+        "yaw_deg": a.twin_site_yaw_deg,
+        "offset_ned": None if a.twin_site_offset is None else list(a.twin_site_offset),
+    }
+    if a.twin_site is None:
+        if any(v is not None for v in over.values()):
+            raise site.SiteError("the --twin-site-* transform flags need --twin-site FILE")
+        return None
+    base = None if mission_transform is None else site.transform_from_dict(mission_transform)
+    transform = site.merge_transform(base, **over)
+    return site.load_site(site.resolve_site_path(a.twin_site), transform)
 
 
 # ---- the rough-harbour flags (deploy.sim and deploy.run --sim) ---------------------------

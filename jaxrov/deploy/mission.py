@@ -16,7 +16,9 @@ A mission is a JSON object (an example ships as ``jaxrov/deploy/missions/example
       "setpoint_rate_hz": 10, "telemetry_rate_hz": 10,
       "max_vehicle_speed_mps": 1.5, "jump_tolerance_m": 1.0,
       "sim": {"start_ned": [1, 10], "start_heading_deg": 0},  # only for the simulated vehicle
-      "estimator": {"fix_std_m": 0.3, "update_period_s": 2.0}  # optional, see deploy.estimate
+      "estimator": {"fix_std_m": 0.3, "update_period_s": 2.0}, # optional, see deploy.estimate
+      "site_transform": {"axes": "EUS", "scale": 1.0, "yaw_deg": 0.0,  # optional: the 3D
+                         "offset_ned": [12.5, 10.0, 0.0]}     # twin's site model -> NED
     }
 
 Local NED is the frame ArduSub reports in ``LOCAL_POSITION_NED`` (origin at its EKF origin);
@@ -45,6 +47,7 @@ import numpy as np
 
 from jaxrov import grid
 from jaxrov.deploy.estimate import mission_block
+from jaxrov.deploy.site import SiteError, transform_from_dict
 from jaxrov.task import CorridorConfig
 
 EXAMPLE_MISSION = "example.json"
@@ -104,6 +107,9 @@ class Mission:
     source: str = "<dict>"
     #: the optional ``estimator`` block, validated (:func:`jaxrov.deploy.estimate.mission_block`)
     estimator: dict | None = None
+    #: the optional ``site_transform``: the 3D twin's site model frame -> this mission's NED
+    #: (:func:`jaxrov.deploy.site.transform_from_dict`), as a validated dict
+    site_transform: dict | None = None
 
     @property
     def obstacles(self) -> np.ndarray:
@@ -187,6 +193,7 @@ _TOP_KEYS = {
     "max_depth_rate_mps",
     "sim",
     "estimator",
+    "site_transform",
     "comment",
 }
 
@@ -338,6 +345,12 @@ def _mission_from_dict(d: dict, source: str) -> Mission:
             est = mission_block(d["estimator"], f"{w}estimator")
         except ValueError as e:
             raise MissionError(str(e)) from e
+    site_transform = None
+    if "site_transform" in d:
+        try:
+            site_transform = transform_from_dict(d["site_transform"], "site_transform").as_dict()
+        except SiteError as e:
+            raise MissionError(f"{w}{e}") from e
     name = d.get("name", os.path.splitext(os.path.basename(source))[0])
     if not isinstance(name, str):
         raise MissionError(f"{w}name must be a string")
@@ -368,6 +381,7 @@ def _mission_from_dict(d: dict, source: str) -> Mission:
         sim_start_heading_rad=None if heading is None else math.radians(heading),
         source=source,
         estimator=est,
+        site_transform=site_transform,
     )
     if m.speed_mps > m.max_vehicle_speed_mps:
         raise MissionError(

@@ -116,6 +116,19 @@ def prepare(args) -> tuple:
     return mission, path, policy, config, key, est
 
 
+def prepare_site(args, mission):
+    """The 3D twin's site model (``--twin-site``), checked before anything is sent, or
+    ``None``. Raises :class:`InputError` (one line) for a bad file or transform."""
+    from jaxrov.deploy.site import SiteError
+
+    if args.twin is None and (args.twin_site is not None or args.twin_site_axes is not None):
+        raise InputError("--twin-site needs --twin [HOST:]PORT")
+    try:
+        return cli.site_from_args(args, mission.site_transform)
+    except SiteError as e:
+        raise InputError(str(e)) from e
+
+
 def main(argv=None, subscribers=()) -> int:
     """The CLI. ``subscribers``: callables given every mission-log record as it is written
     (see :class:`jaxrov.deploy.log.MissionLog`), e.g. a live twin."""
@@ -131,6 +144,7 @@ def main(argv=None, subscribers=()) -> int:
     say = (lambda *a, **k: None) if args.quiet else (lambda *a, **k: print(*a, **k, flush=True))
     try:
         mission, path, policy, config, key, est = prepare(args)
+        site = prepare_site(args, mission)  # the 3D twin's site model (issue 35)
     except InputError as e:
         print(f"error: {e} (exit {int(ExitCode.BAD_INPUT)}; nothing was sent)", file=sys.stderr)
         return int(ExitCode.BAD_INPUT)
@@ -197,7 +211,9 @@ def main(argv=None, subscribers=()) -> int:
         from jaxrov.deploy.twin import start_twin
 
         try:
-            twin = start_twin(args.twin, policy=policy, divergence_m=args.twin_divergence_m)
+            twin = start_twin(
+                args.twin, policy=policy, divergence_m=args.twin_divergence_m, site=site
+            )
         except (OSError, RuntimeError) as e:
             print(
                 f"error: --twin {args.twin}: {e} "
@@ -210,6 +226,8 @@ def main(argv=None, subscribers=()) -> int:
                 sim.stop()
             return int(ExitCode.BAD_INPUT)
         log.subscribe(twin.publish)
+        if site is not None:
+            say(f"3D twin site: {site.summary()}")
         say(f"digital twin: {twin.url}")
     # --- shield (issue 13): the NumPy shield before every command, unless --no-shield ---
     shield_filter = None

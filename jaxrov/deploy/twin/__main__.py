@@ -1,5 +1,6 @@
-"""``python -m jaxrov.deploy.twin replay mission.jsonl [--speed X] [--port P]``: play a
-finished mission on the twin page (``http://127.0.0.1:P/``) with a time slider."""
+"""``python -m jaxrov.deploy.twin replay mission.jsonl [--speed X] [--port P] [--twin-site F]``:
+play a finished mission on the twin page (``http://127.0.0.1:P/``) with a time slider, in 2D
+and 3D (the site's transform: the logged mission's ``site_transform`` under the flags)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from jaxrov.deploy import cli
 def main(argv=None) -> int:
     a = cli.twin_parser().parse_args(argv)
     from jaxrov.deploy.log import read_log
+    from jaxrov.deploy.site import SiteError
     from jaxrov.deploy.twin import check_web_stack
     from jaxrov.deploy.twin.server import ReplaySource, TwinServer
 
@@ -27,12 +29,23 @@ def main(argv=None) -> int:
 
             policy = NumpyPolicy.load(a.policy)
         replay = ReplaySource(read_log(a.log), speed=a.speed, playing=not a.paused)
+        site = cli.site_from_args(a, replay.site_transform())  # the 3D twin (issue 35)
         server = TwinServer(
-            a.host, a.port, policy=policy, divergence_m=a.twin_divergence_m, replay=replay
+            a.host,
+            a.port,
+            policy=policy,
+            divergence_m=a.twin_divergence_m,
+            replay=replay,
+            site=site,
         ).start()
+    except SiteError as e:  # before the ValueError below: the message names the site file
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     except (ImportError, ValueError, OSError) as e:
         print(f"error: {a.log}: {e}", file=sys.stderr)
         return 3
+    if site is not None:
+        print(f"3D twin site: {site.summary()}", flush=True)
     print(
         f"replaying {a.log} ({replay.t1 - replay.t0:.1f} mission s, x{a.speed}) on "
         f"{server.url}  (Ctrl-C to stop)",

@@ -25,6 +25,14 @@ before it is refreshed). The alarm is on while the divergence exceeds ``divergen
 Records are read tolerantly: any missing field shows as ``None`` ("—" on the page), so a
 log from an older or newer loop still plays. Field names looked up (first one present):
 see ``_FIELDS``.
+
+Sonar (no sonar flies yet: these are the names a sonar-carrying loop is to log, and what the
+3D view draws when a record of any kind carries them; :data:`SONAR_FIELDS`):
+
+* ``sonar_returns_ned``: ``[[n, e, d], ...]`` the latest scan's returns, NED metres (each
+  record replaces the last scan; at most :data:`MAX_SONAR_POINTS` are kept);
+* ``map_obstacles_ned`` ``[[n, e], ...]`` and ``map_obstacle_radii_m`` ``[r, ...]``: the
+  built map so far, as obstacles in the mission's format (each record replaces the map).
 """
 
 from __future__ import annotations
@@ -50,7 +58,14 @@ _FIELDS = {
     "safety_reason": ("safety_reason",),
     "shield_mask": ("shield_mask",),
     "est_pos_ned": ("est_pos_ned", "estimate_ned", "pos_est_ned"),
+    "sonar_returns_ned": ("sonar_returns_ned",),
+    "map_obstacles_ned": ("map_obstacles_ned",),
+    "map_obstacle_radii_m": ("map_obstacle_radii_m",),
 }
+#: the sonar's record fields (module docstring), drawn by the 3D view
+SONAR_FIELDS = ("sonar_returns_ned", "map_obstacles_ned", "map_obstacle_radii_m")
+#: sonar returns and built-map obstacles kept (the latest), at most
+MAX_SONAR_POINTS = 5000
 
 
 def _get(rec: dict, name: str):
@@ -74,6 +89,22 @@ def _xy(v):
     if a.size < 2 or not np.all(np.isfinite(a[:2])):
         return None
     return [float(a[0]), float(a[1])]
+
+
+def _points(v, dim: int):
+    """``v`` as a list of finite ``dim``-long points (bad rows dropped), at most
+    :data:`MAX_SONAR_POINTS` (the latest), or ``None`` if ``v`` is not a list."""
+    if not isinstance(v, list):
+        return None
+    out = []
+    for p in v[-MAX_SONAR_POINTS:]:
+        try:
+            a = [float(x) for x in p[:dim]]
+        except (TypeError, ValueError):
+            continue
+        if len(a) == dim and all(math.isfinite(x) for x in a):
+            out.append(a)
+    return out
 
 
 def _num(v):
@@ -245,6 +276,7 @@ class TwinModel:
         self.alarm_count = 0
         self.alarm_last_t = None
         self.divergence_max = None
+        self.sonar = None  # dict(returns_ned, t, map_obstacles_ned, map_obstacle_radii_m)
         self.predictions = 0
         self.prediction_ms = None
         self._pred_cache: dict = {}
@@ -291,6 +323,8 @@ class TwinModel:
             self.safety = {**self.safety, "state": sf.get("state"), "reason": sf.get("reason")}
         if rec.get("last_exit_reason") is not None:
             self.safety = {**self.safety, "last_event": rec.get("last_exit_reason")}
+        if any(k in rec for k in SONAR_FIELDS):
+            self._sonar(rec, t)
         handler = getattr(self, f"_on_{kind}", None) if isinstance(kind, str) else None
         if handler is not None:
             handler(rec, t)
@@ -349,6 +383,20 @@ class TwinModel:
                 self.predictor = Predictor(self.policy, cfg, np.reshape(obstacles, (-1, 2)), radii)
             except Exception as e:  # noqa: BLE001 - no prediction, say why on the page
                 self.predictor_error = f"no prediction: {e}"
+
+    def _sonar(self, rec, t) -> None:
+        s = dict(self.sonar or {})
+        returns = _points(_get(rec, "sonar_returns_ned"), 3)
+        if returns is not None:
+            s.update(returns_ned=returns, t=t)
+        centres = _points(_get(rec, "map_obstacles_ned"), 2)
+        if centres is not None:
+            radii = _get(rec, "map_obstacle_radii_m")
+            radii = radii if isinstance(radii, list) else []
+            r = [_num(x) for x in radii[-len(centres) :]] if centres else []
+            r += [None] * (len(centres) - len(r))
+            s.update(map_obstacles_ned=centres, map_obstacle_radii_m=r, map_t=t)
+        self.sonar = s or None
 
     def _on_telemetry(self, rec, t) -> None:
         pos = _xy(rec.get("pos_ned"))
@@ -554,6 +602,7 @@ class TwinModel:
                     "last_reject": self.last_reject,
                 },
                 "shadow": self.shadow,
+                "sonar": self.sonar,
                 "twin": {
                     "path_ned": None if pred is None else pred["path_ned"],
                     "outcome": None if pred is None else pred["outcome"],

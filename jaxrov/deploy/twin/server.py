@@ -11,12 +11,14 @@ slow page gets fewer, newer updates (coalesced) and never holds up the others or
 a page that cannot take an update for ``send_timeout_s`` is dropped. Updates carry the
 latest state plus the trail points the page has not yet received.
 
-Routes: ``/`` the page, ``/static/*`` its assets (package data: no CDN, no web font),
-``/api/state`` the latest state as JSON, ``/ws`` the WebSocket (JSON messages, see
-:meth:`TwinServer._message`), ``/api/stop`` (POST; only with ``on_stop``, see
-:class:`TwinServer`). Read-only by default: otherwise the only messages a page may send are
-replay controls (play, pause, seek, speed), and only to a replay. Bound to loopback, requests
-must name a loopback ``Host`` (a DNS-rebinding page cannot read the twin).
+Routes: ``/`` the page, ``/static/*`` its assets (package data: no CDN, no web font; three.js
+vendored under ``static/vendor/three``), ``/api/state`` the latest state as JSON,
+``/api/site`` and ``/site/NAME`` the 3D view's site model (its description, its files),
+``/ws`` the WebSocket (JSON messages, see :meth:`TwinServer._message`), ``/api/stop``
+(POST; only with ``on_stop``, see :class:`TwinServer`). Read-only by default: otherwise the
+only messages a page may send are replay controls (play, pause, seek, speed), and only to a
+replay. Bound to loopback, requests must name a loopback ``Host`` (a DNS-rebinding page
+cannot read the twin).
 """
 
 from __future__ import annotations
@@ -132,6 +134,13 @@ class ReplaySource:
         if self.t >= self.t1 and self._i >= len(recs):
             self.playing = False
 
+    def site_transform(self) -> dict | None:
+        """The logged mission's ``site_transform`` (the 3D twin's site frame), if any."""
+        start = next(r for r in self.records if r.get("kind") == "start")
+        m = start.get("mission")
+        st = m.get("site_transform") if isinstance(m, dict) else None
+        return st if isinstance(st, dict) else None
+
     def info(self) -> dict:
         return {
             "t0": self.t0,
@@ -174,6 +183,9 @@ class TwinServer:
     which is never granted) and, when ``require_token`` (default: bound beyond loopback),
     ``X-Twin-Token``: :attr:`token`, which :attr:`url` carries as ``?token=``.
 
+    ``site``: a checked :class:`~jaxrov.deploy.site.SiteModel` for the page's 3D view
+    (``/api/site`` describes it, ``/site/NAME`` serves its files and nothing else).
+
     ``start()`` binds (raising ``OSError`` with the address if it cannot) and returns once
     serving; ``stop()`` ends the thread."""
 
@@ -192,6 +204,7 @@ class TwinServer:
         send_buffer_bytes: int | None = None,
         on_stop=None,
         require_token: bool | None = None,
+        site=None,
     ):
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 100):
             raise ValueError(f"rate_hz must be in (0, 100], got {rate_hz}")
@@ -204,6 +217,7 @@ class TwinServer:
         self.send_timeout_s = float(send_timeout_s)
         self.send_buffer_bytes = send_buffer_bytes
         self.on_stop = on_stop  # may be set after start(); read at each request
+        self.site = site
         self.require_token = (not is_loopback(host)) if require_token is None else require_token
         self.token = secrets.token_urlsafe(16) if self.require_token else None
         self.stop_requests = 0
@@ -356,6 +370,16 @@ class TwinServer:
         async def state(_request):
             return JSONResponse(json.loads(self._message(None)))
 
+        async def site_info(_request):  # the 3D view's site model (issue 35)
+            return JSONResponse({"site": None if self.site is None else self.site.info()})
+
+        async def site_file(request):
+            name = request.path_params["name"]
+            path = None if self.site is None else self.site.files.get(name)
+            if path is None:  # only the checked model's own files are served
+                return JSONResponse({"error": f"no site file {name!r}"}, 404)
+            return FileResponse(path, headers={"Cache-Control": "no-store"})
+
         middleware = []
         if is_loopback(self.host):
             middleware.append(
@@ -365,6 +389,8 @@ class TwinServer:
             routes=[
                 Route("/", index),
                 Route("/api/state", state),
+                Route("/api/site", site_info),
+                Route("/site/{name:path}", site_file),
                 Route("/favicon.ico", favicon),
                 Route("/api/stop", stop, methods=["POST"]),
                 WebSocketRoute("/ws", self._ws),
