@@ -1,8 +1,10 @@
 """The vehicle's command lines: every flag of ``jaxrov.deploy``'s commands, defined once.
 
 ``python -m jaxrov.deploy.run`` (:func:`run_parser`), ``jaxrov.deploy.sim``
-(:func:`sim_parser`), ``jaxrov.deploy.report`` (:func:`report_parser`) and
-``jaxrov.deploy.twin`` (:func:`twin_parser`); the simulated rough harbour's ``--sim-*`` flags
+(:func:`sim_parser`), ``jaxrov.deploy.report`` (:func:`report_parser`),
+``jaxrov.deploy.twin`` (:func:`twin_parser`) and ``jaxrov.deploy.twin.example_site``
+(:func:`example_site_parser`); the 3D twin's site flags (:func:`add_site_flags`, read back by
+:func:`site_from_args`); the simulated rough harbour's ``--sim-*`` flags
 (:func:`add_harbour_flags`, read back by :func:`harbour_from_args`) are one group that the
 simulator and ``deploy.run --sim`` share. argparse lives here and nowhere else in the vehicle
 package, which stays NumPy only (the light install); the library's own commands are
@@ -279,6 +281,18 @@ def add_site_flags(ap: argparse.ArgumentParser) -> None:
         metavar=("N", "E", "D"),
         help="where the model's origin lies, NED metres",
     )
+
+
+def example_site_parser(description: str) -> argparse.ArgumentParser:
+    """``python -m jaxrov.deploy.twin.example_site``: write the example site model."""
+    ap = argparse.ArgumentParser(
+        prog="python -m jaxrov.deploy.twin.example_site", description=description
+    )
+    ap.add_argument("--out", required=True, help="folder to write example-site.<fmt> into")
+    ap.add_argument("--triangles", type=int, help="about this many triangles (default 7 816)")
+    ap.add_argument("--formats", default="glb,ply", help="comma-separated: glb, ply, obj")
+    ap.add_argument("--stem", default="example-site", help="file name without extension")
+    return ap
 
 
 def site_from_args(a, mission_transform: dict | None = None):

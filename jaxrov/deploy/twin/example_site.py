@@ -19,7 +19,6 @@ states. The GLB, PLY and OBJ writers are plain: positions, per-vertex colours, t
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import struct
@@ -226,13 +225,9 @@ def write_example(
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxrov.deploy.twin.example_site",
-                                 description=__doc__.split("\n")[0])  # fmt: skip
-    ap.add_argument("--out", required=True, help="folder to write example-site.<fmt> into")
-    ap.add_argument("--triangles", type=int, help="about this many triangles (default 7 816)")
-    ap.add_argument("--formats", default="glb,ply", help="comma-separated: glb, ply, obj")
-    ap.add_argument("--stem", default="example-site", help="file name without extension")
-    a = ap.parse_args(argv)
+    from jaxrov.deploy import cli
+
+    a = cli.example_site_parser(__doc__.split("\n")[0]).parse_args(argv)
     cells = (72, 52) if a.triangles is None else cells_for_triangles(a.triangles)
     paths = write_example(a.out, cells, a.formats.split(","), a.stem)
     from jaxrov.deploy.site import load_site
