@@ -351,6 +351,7 @@ class TwinModel:
             if mission.get("safety_radius_m") is not None
             else (cfg.safety_radius_m if cfg else None),
             "geofence_margin_m": mission.get("geofence_margin_m"),
+            "depth_m": mission.get("depth_m"),
             "time_scale": rec.get("time_scale"),
             "url": rec.get("url"),
             "policy_info": rec.get("policy_info"),

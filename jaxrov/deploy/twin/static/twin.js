@@ -285,6 +285,7 @@
     panel(m.state);
     drawProbs(m.state);
     draw();
+    window.dispatchEvent(new CustomEvent("twin:update")); // the 3D view (twin3d.js) follows
   }
   function connect() {
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
