@@ -336,6 +336,12 @@ function update() {
       mapGroup.add(column(c[0], c[1], num(r) ? r : 0.3, 0, floorDepth, mat));
     });
   }
+  t3.counts = {
+    trail: trailLine.geometry.drawRange.count, prediction: predLine.geometry.drawRange.count,
+    fixes: fixPts.geometry.drawRange.count, rejected: rejPts.geometry.drawRange.count,
+    sonar: sonarPts.geometry.drawRange.count, map: mapGroup.children.length, alarm,
+  };
+  t3.updates = (t3.updates || 0) + 1;
   dirty = true;
 }
 
@@ -368,6 +374,8 @@ function frame() {
   t3.rate = arrivals.length / 2;
   $("rate3d").textContent = `${t3.rate.toFixed(1)} frames/s, ${t3.renderMs.toFixed(0)} ms`;
 }
+
+t3.setSiteVisible = (v) => { if (siteGroup) siteGroup.visible = !!v; dirty = true; };
 
 // screen position of a NED point in the overview canvas (pixels; tests and tooling)
 t3.project = (n, e, d) => {
