@@ -56,9 +56,10 @@ def loadavg() -> str:
         return "n/a"
 
 
-def fly(policy: str, log: str, time_scale: float, twin: bool, browser_ctx=None) -> dict:
+def fly(policy: str, log: str, time_scale: float, twin: bool, browser_ctx=None, extra=()) -> dict:
+    """One ``deploy.run --sim`` mission (``extra``: more flags, e.g. ``--twin-site F``)."""
     cmd = [sys.executable, "-m", "jaxrov.deploy.run", "--sim", "--policy", policy]
-    cmd += ["--log", log, "--time-scale", str(time_scale)]
+    cmd += ["--log", log, "--time-scale", str(time_scale), *extra]
     if twin:
         cmd += ["--twin", "127.0.0.1:0"]
     env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -83,9 +84,10 @@ def fly(policy: str, log: str, time_scale: float, twin: bool, browser_ctx=None) 
         page = browser_ctx.new_page()
         page.goto(url["u"])
     rc = proc.wait(900)
-    page_rate = None
+    page_rate = frames3d = None
     if page is not None:
         page_rate = page.evaluate("window.twin.messages")
+        frames3d = page.evaluate("window.twin3d ? window.twin3d.frames : null")
         page.close()
     if rc != 0:
         raise RuntimeError(f"mission failed (exit {rc}):\n{''.join(out)}")
@@ -100,7 +102,21 @@ def fly(policy: str, log: str, time_scale: float, twin: bool, browser_ctx=None) 
         "interval_err_ms": np.abs(np.diff(t) - period) * 1e3 / time_scale,  # wall ms
         "decisions": len(dec),
         "page_messages": page_rate,
+        "page_frames3d": frames3d,
     }
+
+
+def demo_policy(tmp: str) -> str:
+    """Fit the NumPy imitation demo policy (as the tests do) into ``tmp``; its path."""
+    from jaxrov.export import save_policy
+    from jaxrov.imitation import fit_imitation_policy
+    from jaxrov.task import CorridorConfig
+
+    policy = os.path.join(tmp, "policy.npz")
+    c = CorridorConfig()
+    layers, mean, var, _ = fit_imitation_policy(c, seed=0, samples=12000, epochs=8, dagger_rounds=2)
+    save_policy(policy, layers, mean, var, c, info={"kind": "imitation-demo"})
+    return policy
 
 
 def bench_publish(n: int = 20000) -> np.ndarray:
@@ -155,18 +171,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load average {loadavg()}")
     tmp = tempfile.mkdtemp(prefix="twin-latency-")
-    policy = a.policy
-    if policy is None:
-        from jaxrov.export import save_policy
-        from jaxrov.imitation import fit_imitation_policy
-        from jaxrov.task import CorridorConfig
-
-        policy = os.path.join(tmp, "policy.npz")
-        c = CorridorConfig()
-        layers, mean, var, _ = fit_imitation_policy(
-            c, seed=0, samples=12000, epochs=8, dagger_rounds=2
-        )
-        save_policy(policy, layers, mean, var, c, info={"kind": "imitation-demo"})
+    policy = a.policy or demo_policy(tmp)
     configs = ["no twin", "twin, no page"]
     pw = ctx = None
     if not a.no_browser and os.path.exists(CHROMIUM):

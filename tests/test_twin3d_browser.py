@@ -20,7 +20,7 @@ from test_twin_browser import CHROMIUM, FLAGS, start_and_read_url
 from jaxrov.deploy.log import clean
 from jaxrov.deploy.mission import check_policy_compatible, load_mission
 from jaxrov.deploy.site import EXAMPLE_SITE, load_site
-from jaxrov.deploy.twin.example_site import EXAMPLE_TRANSFORM, write_example
+from jaxrov.deploy.twin.example_site import EXAMPLE_TRANSFORM, cells_for_triangles, write_example
 from jaxrov.deploy.twin.server import TwinServer
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
@@ -187,7 +187,10 @@ def test_glb_site_is_drawn_the_avatar_moves_and_the_virtual_camera_turns(
 
 
 def test_ply_site_is_drawn(browser3d, mission, demo_policy, tmp_path):
-    site = load_site(write_example(tmp_path, formats=("ply",))["ply"], EXAMPLE_TRANSFORM)
+    """A PLY large enough (50 000 triangles) to be cut for speed: tiles for the virtual
+    camera, a vertex-clustered copy for the overview (twin3d.js, splitLarge)."""
+    cells = cells_for_triangles(50_000)
+    site = load_site(write_example(tmp_path, cells, ("ply",))["ply"], EXAMPLE_TRANSFORM)
     errors = []
     with TwinServer(port=0, policy=demo_policy, site=site) as server:
         server.publish(start_record(mission, demo_policy))
@@ -196,7 +199,10 @@ def test_ply_site_is_drawn(browser3d, mission, demo_policy, tmp_path):
         assert page.evaluate("twin3d.siteError") is None
         assert page.evaluate("twin3d.site.format") == "ply"
         assert page.evaluate("twin3d.site.drawnTriangles") == site.triangles
+        assert page.evaluate("twin3d.site.split") == 1
+        assert 10_000 < page.evaluate("twin3d.site.overviewTriangles") < 0.8 * site.triangles
         at(page, 4.0, 10.0)
+        assert drawn(shot(page, "#vcam"))  # the camera's tiles
         with_site = shot(page, "#overview")
         page.evaluate("twin3d.setSiteVisible(false)")
         settle(page)

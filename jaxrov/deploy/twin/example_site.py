@@ -58,31 +58,60 @@ class Mesh:
         self.n += len(positions)
 
     def box(self, n0, n1, e0, e1, d0, d1, color) -> None:
-        """An axis-aligned box, NED ranges (d0 < d1: top to bottom)."""
-        v = [(n, e, d) for n in (n0, n1) for e in (e0, e1) for d in (d0, d1)]
-        # corners index = 4 i_n + 2 i_e + i_d; faces wound outward
+        """An axis-aligned box, NED ranges (d0 < d1: top to bottom); 4 vertices a face, so
+        each face keeps its own normal (flat shading, :meth:`arrays`)."""
+        c = np.array([(n, e, d) for n in (n0, n1) for e in (e0, e1) for d in (d0, d1)])
+        # corner index = 4 i_n + 2 i_e + i_d; faces wound outward
         q = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
-        self.add(v, [t for a, b, c, d in q for t in ((a, b, c), (a, c, d))], color)
+        pts = np.concatenate([c[list(f)] for f in q])
+        tri = [
+            t
+            for k in range(6)
+            for t in ((4 * k, 4 * k + 1, 4 * k + 2), (4 * k, 4 * k + 2, 4 * k + 3))
+        ]
+        self.add(pts, tri, color)
 
     def column(self, n, e, r, d0, d1, color, sides=16) -> None:
-        """A vertical cylinder of radius ``r`` from depth ``d0`` down to ``d1``."""
+        """A vertical cylinder of radius ``r`` from depth ``d0`` down to ``d1`` (the caps
+        apart from the side, so the side's normals stay horizontal)."""
         a = np.linspace(0, 2 * np.pi, sides, endpoint=False)
         ring = np.stack([n + r * np.cos(a), e + r * np.sin(a)], 1)
-        top = np.column_stack([ring, np.full(sides, d0)])
-        bot = np.column_stack([ring, np.full(sides, d1)])
-        pts = np.vstack([top, bot, [[n, e, d0], [n, e, d1]]])
+        top, bot = (
+            np.column_stack([ring, np.full(sides, d0)]),
+            np.column_stack([ring, np.full(sides, d1)]),
+        )
         f = []
         for i in range(sides):
             j = (i + 1) % sides
             f += [(i, j, sides + j), (i, sides + j, sides + i)]
-            f += [(2 * sides, j, i), (2 * sides + 1, sides + i, sides + j)]
-        self.add(pts, f, color)
+        self.add(np.vstack([top, bot]), f, color)
+        self.add(
+            np.vstack([top, [[n, e, d0]]]),
+            [(sides, (i + 1) % sides, i) for i in range(sides)],
+            color,
+        )
+        self.add(
+            np.vstack([bot, [[n, e, d1]]]),
+            [(sides, i, (i + 1) % sides) for i in range(sides)],
+            color,
+        )
 
     def arrays(self):
+        """``(positions (V, 3) f4, colors (V, 3) f4, faces (T, 3) u4)``; the colours carry
+        baked light (a sun from above the south-west, as a photogrammetric texture carries
+        the site's own light: the page draws site colours unlit)."""
+        p, c, f = np.vstack(self.p), np.vstack(self.c), np.vstack(self.f)
+        fn = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
+        vn = np.zeros_like(p)
+        for k in range(3):
+            np.add.at(vn, f[:, k], fn)
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+        sun = np.array([-0.35, -0.45, -0.82]) / np.linalg.norm([-0.35, -0.45, -0.82])
+        shade = 0.45 + 0.6 * np.abs(vn @ sun)[:, None]
         return (
-            np.vstack(self.p).astype(np.float32),
-            np.vstack(self.c).astype(np.float32),
-            np.vstack(self.f).astype(np.uint32),
+            p.astype(np.float32),
+            np.clip(c * shade, 0, 1).astype(np.float32),
+            f.astype(np.uint32),
         )
 
 

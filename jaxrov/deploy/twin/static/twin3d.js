@@ -31,7 +31,14 @@ const ROV = { length_m: 0.457, width_m: 0.575, height_m: 0.254 };
 // view underwater (64 deg vertical at 4:3), docs/twin3d.md says where this comes from.
 const CAMERA = { hfov_deg: 80, aspect: 4 / 3 };
 const vfovDeg = (h, aspect) => (2 * Math.atan(Math.tan((h * Math.PI) / 360) / aspect) * 180) / Math.PI;
+const FOG_FAR_M = 18; // the virtual camera sees this far in the harbour's water
 const AVATAR_LAYER = 1; // drawn in the overview, not in the vehicle's own camera
+// A large site is drawn twice over, each copy for one camera (software WebGL is vertex-bound):
+// the full mesh cut in tiles, so the virtual camera draws only the tiles in its view; a
+// vertex-clustered copy for the overview, whose cells are ~4 px on screen (the paper also
+// downsampled its photogrammetry for its Unity twin).
+const SITE_CAMERA_LAYER = 2, SITE_OVERVIEW_LAYER = 3;
+const LARGE_SITE_TRIANGLES = 20000, OVERVIEW_TRIANGLES = 40000, TILES = 8;
 
 const t3 = (window.twin3d = {
   ready: false, error: null, site: null, siteError: null, frames: 0, rate: 0, renderMs: null,
@@ -128,9 +135,11 @@ function init() {
   scene.add(sun);
   overview = new THREE.PerspectiveCamera(50, canvas.width / canvas.height, 0.1, 500);
   overview.layers.enable(AVATAR_LAYER);
+  overview.layers.enable(SITE_OVERVIEW_LAYER);
   controls = new OrbitControls(overview, canvas);
   controls.addEventListener("change", () => (dirty = true));
-  vcam = new THREE.PerspectiveCamera(vfovDeg(CAMERA.hfov_deg, CAMERA.aspect), CAMERA.aspect, 0.05, 80);
+  vcam = new THREE.PerspectiveCamera(vfovDeg(CAMERA.hfov_deg, CAMERA.aspect), CAMERA.aspect, 0.05, FOG_FAR_M + 2);
+  vcam.layers.enable(SITE_CAMERA_LAYER);
   avatar = buildAvatar();
   avatar.group.add(vcam);
   vcam.position.set(0, 0.03, -ROV.length_m / 2 - 0.01); // behind the dome, looking forward (-z)
@@ -236,6 +245,93 @@ function countTriangles(root) {
   return { triangles: Math.round(tris), points };
 }
 
+// the horizontal axes of a model: the two of its local axes with the largest extent
+function extent(pos) {
+  const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+  for (let i = 0; i < pos.count; i++) for (let k = 0; k < 3; k++) { const v = pos.getComponent(i, k); if (v < lo[k]) lo[k] = v; if (v > hi[k]) hi[k] = v; }
+  const order = [0, 1, 2].sort((a, b) => hi[b] - lo[b] - (hi[a] - lo[a]));
+  return { lo, hi, u: order[0], v: order[1] };
+}
+function subMesh(mesh, index, layer) {
+  const g = new THREE.BufferGeometry();
+  for (const [name, attr] of Object.entries(mesh.geometry.attributes)) g.setAttribute(name, attr); // shared: uploaded once
+  g.setIndex(new THREE.BufferAttribute(index, 1));
+  const pos = g.getAttribute("position"), box = new THREE.Box3(), p = new THREE.Vector3();
+  for (let i = 0; i < index.length; i++) box.expandByPoint(p.fromBufferAttribute(pos, index[i]));
+  g.boundingBox = box;
+  g.boundingSphere = box.getBoundingSphere(new THREE.Sphere());
+  const m = new THREE.Mesh(g, mesh.material);
+  m.matrix.copy(mesh.matrix); m.matrixAutoUpdate = mesh.matrixAutoUpdate;
+  m.position.copy(mesh.position); m.quaternion.copy(mesh.quaternion); m.scale.copy(mesh.scale);
+  m.layers.set(layer);
+  return m;
+}
+// the full mesh in TILES x TILES tiles (by triangle centroid over the horizontal axes)
+function tiles(mesh, ext) {
+  const idx = mesh.geometry.index.array, pos = mesh.geometry.getAttribute("position"), nt = idx.length / 3;
+  const { lo, hi, u, v } = ext, tile = new Uint16Array(nt), counts = new Uint32Array(TILES * TILES);
+  const cu = (hi[u] - lo[u]) / TILES || 1, cv = (hi[v] - lo[v]) / TILES || 1;
+  for (let t = 0; t < nt; t++) {
+    let su = 0, sv = 0;
+    for (let k = 0; k < 3; k++) { su += pos.getComponent(idx[3 * t + k], u); sv += pos.getComponent(idx[3 * t + k], v); }
+    const i = Math.min(TILES - 1, Math.floor((su / 3 - lo[u]) / cu)), j = Math.min(TILES - 1, Math.floor((sv / 3 - lo[v]) / cv));
+    tile[t] = i * TILES + j; counts[tile[t]]++;
+  }
+  const parts = Array.from(counts, (c) => new Uint32Array(3 * c)), fill = new Uint32Array(TILES * TILES);
+  for (let t = 0; t < nt; t++) { const k = tile[t]; parts[k].set(idx.subarray(3 * t, 3 * t + 3), 3 * fill[k]++); }
+  return parts.filter((a) => a.length).map((a) => subMesh(mesh, a, SITE_CAMERA_LAYER));
+}
+// vertex clustering: every vertex snaps to the first vertex of its grid cell, collapsed
+// triangles go; the cell is sized for about OVERVIEW_TRIANGLES triangles
+function clustered(mesh, ext) {
+  const idx = mesh.geometry.index.array, pos = mesh.geometry.getAttribute("position");
+  const { lo, hi, u, v } = ext, w = [0, 1, 2].find((k) => k !== u && k !== v);
+  const cell = Math.sqrt(((hi[u] - lo[u]) * (hi[v] - lo[v])) / (OVERVIEW_TRIANGLES / 2)) || 1;
+  const nu = Math.floor((hi[u] - lo[u]) / cell) + 1, nv = Math.floor((hi[v] - lo[v]) / cell) + 1;
+  const rep = new Uint32Array(pos.count), first = new Map();
+  for (let i = 0; i < pos.count; i++) {
+    const key = Math.floor((pos.getComponent(i, u) - lo[u]) / cell) + nu * (Math.floor((pos.getComponent(i, v) - lo[v]) / cell)
+      + nv * Math.floor((pos.getComponent(i, w) - lo[w]) / cell));
+    let r = first.get(key);
+    if (r === undefined) { r = i; first.set(key, i); }
+    rep[i] = r;
+  }
+  const out = new Uint32Array(idx.length);
+  let n = 0;
+  for (let t = 0; t < idx.length; t += 3) {
+    const a = rep[idx[t]], b = rep[idx[t + 1]], c = rep[idx[t + 2]];
+    if (a !== b && b !== c && a !== c) { out[n++] = a; out[n++] = b; out[n++] = c; }
+  }
+  return subMesh(mesh, out.slice(0, n), SITE_OVERVIEW_LAYER);
+}
+function splitLarge(root) {
+  const large = [];
+  root.traverse((o) => { if (o.isMesh && o.geometry.index && o.geometry.index.count / 3 > LARGE_SITE_TRIANGLES) large.push(o); });
+  let overviewTris = 0;
+  for (const mesh of large) {
+    const ext = extent(mesh.geometry.getAttribute("position"));
+    const parent = mesh.parent, lod = clustered(mesh, ext);
+    parent.remove(mesh);
+    parent.add(lod, ...tiles(mesh, ext));
+    overviewTris += lod.geometry.index.count / 3;
+  }
+  return { split: large.length, overviewTriangles: overviewTris };
+}
+
+// A photogrammetric model's colours (texture or per-vertex) were taken in the site's own
+// light: draw them as they are (unlit, MeshBasicMaterial, also the cheapest for software
+// WebGL). Only a model without colours is lit (Lambert), or its shape would not show.
+function siteMaterial(orig, geometry) {
+  const colors = !!(geometry && geometry.getAttribute && geometry.getAttribute("color"));
+  const map = orig && orig.map ? orig.map : null;
+  if (colors || map) {
+    return new THREE.MeshBasicMaterial({
+      map, vertexColors: colors, color: orig && orig.color ? orig.color : 0xffffff, side: THREE.DoubleSide,
+    });
+  }
+  return new THREE.MeshLambertMaterial({ color: orig && orig.color ? orig.color : 0x9aa0a6, side: THREE.DoubleSide });
+}
+
 async function loadSite() {
   let info;
   try {
@@ -246,9 +342,7 @@ async function loadSite() {
   }
   if (!info) { $("status3d").textContent = "no site model (--twin-site FILE)"; return; }
   $("status3d").textContent = `loading ${info.name} ...`;
-  const material = (o) => new THREE.MeshLambertMaterial({
-    color: o && o.vertexColors ? 0xffffff : 0x9aa0a6, vertexColors: !!(o && o.vertexColors), side: THREE.DoubleSide,
-  });
+  const material = (o) => siteMaterial(null, o);
   const onError = (e) => {
     t3.siteError = fail(`site model ${info.name} could not be drawn (the 2D map and the rest of the 3D view go on)`, e);
     $("status3d").textContent = "site failed";
@@ -265,15 +359,16 @@ async function loadSite() {
     siteGroup = g;
     if (info.bbox_ned) floorDepth = Math.max(1, info.bbox_ned[1][2]);
     if (twin.static) { staticKey = null; }
-    const c = countTriangles(g);
-    t3.site = { ...info, loaded: true, drawnTriangles: c.triangles, drawnPoints: c.points };
+    const c = countTriangles(g); // the whole model, before it is cut for speed
+    const speed = splitLarge(g);
+    t3.site = { ...info, loaded: true, drawnTriangles: c.triangles, drawnPoints: c.points, ...speed };
     $("status3d").textContent = `${info.name}: ${info.points ? c.points + " points" : c.triangles + " triangles"}`;
     dirty = true;
   };
   try {
     if (info.format === "glb" || info.format === "gltf") {
       new GLTFLoader().load(info.url, (gltf) => {
-        gltf.scene.traverse((o) => { if (o.isMesh && o.material) o.material.side = THREE.DoubleSide; });
+        gltf.scene.traverse((o) => { if (o.isMesh && o.material) o.material = siteMaterial(o.material, o.geometry); });
         place(gltf.scene);
       }, undefined, onError);
     } else if (info.format === "ply") {
@@ -282,13 +377,13 @@ async function loadSite() {
         if (info.points || !geo.index) {
           place(new THREE.Points(geo, new THREE.PointsMaterial({ size: 0.05, vertexColors: colors, color: colors ? 0xffffff : 0x9aa0a6 })));
         } else {
-          if (!geo.getAttribute("normal")) geo.computeVertexNormals();
-          place(new THREE.Mesh(geo, material({ vertexColors: colors })));
+          if (!colors && !geo.getAttribute("normal")) geo.computeVertexNormals();
+          place(new THREE.Mesh(geo, material(geo)));
         }
       }, undefined, onError);
     } else if (info.format === "obj") {
       new OBJLoader().load(info.url, (obj) => {
-        obj.traverse((o) => { if (o.isMesh) { o.geometry.computeVertexNormals(); o.material = material(null); } });
+        obj.traverse((o) => { if (o.isMesh) { o.geometry.computeVertexNormals(); o.material = material(o.geometry); } });
         place(obj);
       }, undefined, onError);
     } else onError(new Error(`unknown format ${info.format}`));
@@ -353,9 +448,11 @@ function followCamera() {
   overview.lookAt(toThree(a.n + 2 * Math.cos(h), a.e + 2 * Math.sin(h), a.d));
 }
 
+// t3.continuous = true (benchmarks/twin3d_speed.py): draw at every animation frame, not only
+// on a new state, to measure how many frames/s the page could draw
 function frame() {
   requestAnimationFrame(frame);
-  if (!dirty) return;
+  if (!dirty && !t3.continuous) return;
   dirty = false;
   const t0 = performance.now();
   if (t3.mode === "follow") followCamera();
@@ -364,7 +461,7 @@ function frame() {
   renderer.render(scene, overview);
   // the virtual camera: under water, so fog and a water background
   scene.background = new THREE.Color(0x0b3d4f);
-  scene.fog = new THREE.Fog(0x0b3d4f, 1.0, 18.0);
+  scene.fog = new THREE.Fog(0x0b3d4f, 1.0, FOG_FAR_M);
   camRenderer.render(scene, vcam);
   const now = performance.now();
   t3.renderMs = now - t0;
