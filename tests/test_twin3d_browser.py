@@ -178,6 +178,14 @@ def test_glb_site_is_drawn_the_avatar_moves_and_the_virtual_camera_turns(
         assert drawn(c0) and drawn(c1)
         assert np.abs(c1 - c0).mean() > 10, np.abs(c1 - c0).mean()
 
+        # the follow camera: behind the vehicle, the avatar in the middle of the overview
+        page.select_option("#cam-mode", "follow")
+        settle(page)
+        c = page.evaluate(f"twin3d.project(14, 6, {DEPTH})")
+        assert page.evaluate("twin3d.mode") == "follow"
+        assert abs(c["x"] - 320) < 5 and 200 < c["y"] < 400, c  # canvas 640 x 400
+        assert np.abs(shot(page, "#overview") - b).mean() > 10  # a different view
+
         # sonar returns and a built map, when a record carries them (model.SONAR_FIELDS)
         sonar = {"kind": "sonar", "t": 3.5, "sonar_returns_ned": [[16, 6, 2], [16, 7, 2.5]]}
         server.publish({**sonar, "map_obstacles_ned": [[17.0, 6.0]], "map_obstacle_radii_m": [0.4]})
