@@ -180,12 +180,12 @@ def test_gltf_with_external_buffers_serves_only_its_own_files(example, tmp_path)
     doc, rest = _glb_parts(example[0]["glb"])
     n = struct.unpack_from("<I", rest, 0)[0]
     (tmp_path / "bufs").mkdir()
-    (tmp_path / "bufs" / "site.bin").write_bytes(rest[8 : 8 + n])
-    doc["buffers"][0]["uri"] = "bufs/site.bin"
+    (tmp_path / "bufs" / "my site.bin").write_bytes(rest[8 : 8 + n])
+    doc["buffers"][0]["uri"] = "bufs/my%20site.bin"  # as the page will ask for it: decoded
     (tmp_path / "s.gltf").write_text(json.dumps(doc))
     s = load_site(tmp_path / "s.gltf")
     assert s.format == "gltf" and s.triangles == len(example[1][2])
-    assert set(s.files) == {"s.gltf", "bufs/site.bin"}
+    assert set(s.files) == {"s.gltf", "bufs/my site.bin"}
     for uri, words in (
         ("../x.bin", "leaves"),
         ("http://cdn/x.bin", "offline"),

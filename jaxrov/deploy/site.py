@@ -371,8 +371,9 @@ def _index(obj, key, seq, what):
     return seq[i]
 
 
-def _uri_file(uri: str, base_dir: str, what: str) -> str:
-    """A relative URI beside the model: the file's path (it must exist, inside base_dir)."""
+def _uri_file(uri: str, base_dir: str, what: str) -> tuple[str, str]:
+    """A relative URI beside the model: ``(the name the page asks for, the file's path)``;
+    the file must exist, inside ``base_dir``."""
     from urllib.parse import unquote
 
     if re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*:", uri) or uri.startswith(("/", "\\")):
@@ -386,7 +387,7 @@ def _uri_file(uri: str, base_dir: str, what: str) -> str:
     p = os.path.join(base_dir, rel)
     if not os.path.isfile(p):
         raise SiteError(f"{what}: file {rel} not found beside the model")
-    return p
+    return rel.replace(os.sep, "/"), p
 
 
 def _check_gltf(doc, base_dir: str, bin_len):
@@ -415,10 +416,10 @@ def _check_gltf(doc, base_dir: str, bin_len):
             if n > bin_len:
                 raise SiteError(f"buffers[{i}] is {n} bytes, the BIN chunk only {bin_len}")
         elif not str(uri).startswith("data:"):
-            p = _uri_file(str(uri), base_dir, f"buffers[{i}]")
+            name, p = _uri_file(str(uri), base_dir, f"buffers[{i}]")
             if os.path.getsize(p) < n:
                 raise SiteError(f"buffers[{i}]: {uri} is shorter than its byteLength {n}")
-            extra[os.path.normpath(str(uri)).replace(os.sep, "/")] = p
+            extra[name] = p
         lengths.append(n)
     views = doc.get("bufferViews") or []
     for i, v in enumerate(views):
@@ -445,9 +446,8 @@ def _check_gltf(doc, base_dir: str, bin_len):
     for i, im in enumerate(doc.get("images") or []):
         uri = im.get("uri")
         if uri is not None and not str(uri).startswith("data:"):
-            extra[os.path.normpath(str(uri)).replace(os.sep, "/")] = _uri_file(
-                str(uri), base_dir, f"images[{i}]"
-            )
+            name, p = _uri_file(str(uri), base_dir, f"images[{i}]")
+            extra[name] = p
     meshes = doc.get("meshes") or []
     per_mesh, verts_per_mesh, boxes = [], [], []
     for i, m in enumerate(meshes):

@@ -390,13 +390,17 @@ class TwinModel:
         returns = _points(_get(rec, "sonar_returns_ned"), 3)
         if returns is not None:
             s.update(returns_ned=returns, t=t)
-        centres = _points(_get(rec, "map_obstacles_ned"), 2)
-        if centres is not None:
+        raw = _get(rec, "map_obstacles_ned")
+        if isinstance(raw, list):  # centres and radii paired first, then bad rows dropped
             radii = _get(rec, "map_obstacle_radii_m")
             radii = radii if isinstance(radii, list) else []
-            r = [_num(x) for x in radii[-len(centres) :]] if centres else []
-            r += [None] * (len(centres) - len(r))
-            s.update(map_obstacles_ned=centres, map_obstacle_radii_m=r, map_t=t)
+            pairs = [(c, radii[i] if i < len(radii) else None) for i, c in enumerate(raw)]
+            keep = [(p[0], _num(r)) for c, r in pairs[-MAX_SONAR_POINTS:] if (p := _points([c], 2))]
+            s.update(
+                map_obstacles_ned=[c for c, _ in keep],
+                map_obstacle_radii_m=[r for _, r in keep],
+                map_t=t,
+            )
         self.sonar = s or None
 
     def _on_telemetry(self, rec, t) -> None:
