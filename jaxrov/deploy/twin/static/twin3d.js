@@ -25,10 +25,11 @@ const NED_TO_THREE = new THREE.Matrix4().makeBasis(toThree(1, 0, 0), toThree(0, 
 const headingToYaw = (psi) => -psi;
 
 // ---- the vehicle and its camera ------------------------------------------------------------
-// BlueROV2 Heavy, Blue Robotics' published outline: 457 mm long, 575 mm wide, 254 mm high.
+// BlueROV2 Heavy's outline as Blue Robotics publishes it: 457 mm long, 575 mm wide, 254 mm
+// high (docs/twin3d.md: not re-read this session).
 const ROV = { length_m: 0.457, width_m: 0.575, height_m: 0.254 };
 // Blue Robotics Low-Light HD USB camera behind the BlueROV2's dome: 80 deg horizontal field of
-// view underwater (64 deg vertical at 4:3), docs/twin3d.md says where this comes from.
+// view underwater (64 deg vertical at 4:3); docs/twin3d.md says where this comes from.
 const CAMERA = { hfov_deg: 80, aspect: 4 / 3 };
 const vfovDeg = (h, aspect) => (2 * Math.atan(Math.tan((h * Math.PI) / 360) / aspect) * 180) / Math.PI;
 const FOG_FAR_M = 18; // the virtual camera sees this far in the harbour's water
@@ -306,7 +307,9 @@ function clustered(mesh, ext) {
 }
 function splitLarge(root) {
   const large = [];
-  root.traverse((o) => { if (o.isMesh && o.geometry.index && o.geometry.index.count / 3 > LARGE_SITE_TRIANGLES) large.push(o); });
+  root.traverse((o) => { // (a multi-material mesh keeps its groups: left whole)
+    if (o.isMesh && !Array.isArray(o.material) && o.geometry.index && o.geometry.index.count / 3 > LARGE_SITE_TRIANGLES) large.push(o);
+  });
   let overviewTris = 0;
   for (const mesh of large) {
     const ext = extent(mesh.geometry.getAttribute("position"));
@@ -368,7 +371,10 @@ async function loadSite() {
   try {
     if (info.format === "glb" || info.format === "gltf") {
       new GLTFLoader().load(info.url, (gltf) => {
-        gltf.scene.traverse((o) => { if (o.isMesh && o.material) o.material = siteMaterial(o.material, o.geometry); });
+        gltf.scene.traverse((o) => {
+          if (!o.isMesh || !o.material) return;
+          o.material = Array.isArray(o.material) ? o.material.map((m) => siteMaterial(m, o.geometry)) : siteMaterial(o.material, o.geometry);
+        });
         place(gltf.scene);
       }, undefined, onError);
     } else if (info.format === "ply") {
