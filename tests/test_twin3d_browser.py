@@ -222,6 +222,19 @@ def test_ply_site_is_drawn(browser3d, mission, demo_policy, tmp_path):
     assert not errors, errors
 
 
+def test_obj_site_is_drawn(browser3d, mission, demo_policy, tmp_path):
+    site = load_site(write_example(tmp_path, formats=("obj",))["obj"], EXAMPLE_TRANSFORM)
+    with TwinServer(port=0, policy=demo_policy, site=site) as server:
+        server.publish(start_record(mission, demo_policy))
+        server.publish(fix(1.0, 4.0, 10.0))
+        page = open_page(browser3d, server.url, [])
+        assert page.evaluate("twin3d.siteError") is None
+        assert page.evaluate("twin3d.site.drawnTriangles") == site.triangles == 7816
+        at(page, 4.0, 10.0)
+        assert drawn(shot(page, "#overview"))
+        page.close()
+
+
 def test_a_site_the_browser_cannot_draw_shows_the_error_and_the_2d_twin_runs(
     pw, browser3d, mission, demo_policy, tmp_path
 ):

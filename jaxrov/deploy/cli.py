@@ -213,7 +213,7 @@ def report_parser() -> argparse.ArgumentParser:
         "--serve",
         action="store_true",
         help="play the log on the twin page instead (python -m jaxrov.deploy.twin replay "
-        "LOG [--speed X] [--port P] [--policy FILE])",
+        "LOG [--speed X] [--port P] [--policy FILE] [--twin-site FILE])",
     )
     return ap
 
