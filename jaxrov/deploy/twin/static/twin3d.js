@@ -231,7 +231,9 @@ function buildStatic(st) {
   // the overview's home: from the south-west, above, looking at the workspace's middle
   const cn = (nmin + nmax) / 2, ce = (emin + emax) / 2, r = Math.max(nmax - nmin, emax - emin);
   t3.home = { position: toThree(cn - 0.95 * r, ce - 0.55 * r, -0.85 * r), target: toThree(cn, ce, depth) };
-  if (t3.mode === "orbit") setMode("orbit");
+  const homeKey = JSON.stringify([ws, depth]); // refit for a new workspace, keep the user's view otherwise
+  if (t3.mode === "orbit" && homeKey !== t3.homeKey) setMode("orbit");
+  t3.homeKey = homeKey;
 }
 
 // ---- the site model ------------------------------------------------------------------------
