@@ -1042,7 +1042,8 @@ def results_table(report: dict, policy: str = "ppo") -> str:
         if policy in methods:
             p = c["methods"][policy]
             verdict = {m: _ahead(p, c["methods"][m]) for m in peers}
-            not_ahead = [f"{verdict[m]} of {M.label(m)}" for m in peers if verdict[m] != "ahead"]
+            words = {"tied": "tied with", "behind": "behind"}
+            not_ahead = [f"{words[v]} {M.label(m)}" for m, v in verdict.items() if v != "ahead"]
             cells.append("; ".join(not_ahead) if not_ahead else "ahead of all")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -121,8 +121,8 @@ def test_the_results_table_says_where_the_policy_does_not_beat_a_planner():
     table = ev.results_table(report)
     assert "Track **known-map**" in table and "(a test seed)" in table
     rows = table.splitlines()[4:]
-    assert rows[0].endswith("| behind of Cue follower (known map) |")
-    assert rows[1].endswith("| tied of DWA (tuned) |")
+    assert rows[0].endswith("| behind Cue follower (known map) |")
+    assert rows[1].endswith("| tied with DWA (tuned) |")
     assert "99.0 [" in rows[0] and " · 1.0 [" in rows[0]
     page = ev.results_page([report], command="python -m jaxrov.eval ...")
     assert page.startswith("# Results") and "## known-map" in page
