@@ -45,6 +45,7 @@ def test_the_latency_is_a_traced_range_and_calm_episodes_have_none():
     now = rng.normal(size=(6, 2)).astype(np.float32)
     head = np.zeros(6, np.float32)
     fix_jx = jax.jit(D.fix_from_draws)
+    sizes = []
     for lat in (0.5, 1.7):
         p = D.make_params(fix_latency_s=lat, fix_noise_std_m=0.2)
         ep_np = D.episode_from_draws(u_ep, p, DT)
@@ -52,7 +53,8 @@ def test_the_latency_is_a_traced_range_and_calm_episodes_have_none():
         ep_jx = D.episode_from_draws(jnp.asarray(u_ep), jax.tree.map(jnp.asarray, p), DT)
         out_jx = fix_jx(u_fix, ep_jx, D.init_fix_state(ep_jx), now, head, prev)
         np.testing.assert_allclose(np.asarray(out_jx[0]), out_np[0], atol=1e-5)
-    assert fix_jx._cache_size() == 1
+        sizes.append(fix_jx._cache_size())  # (shared with other jits of the same function)
+    assert sizes[1] == sizes[0]  # another latency: no new compilation
 
 
 def _track(latency_s, delayed, n=60, seed=0):
