@@ -253,7 +253,7 @@ class MissionRunner:
             task.layout_field(config, self.obstacles, self.radii)
         self.acks: dict = {}
         self.raw_fix: np.ndarray | None = None  # last LOCAL_POSITION_NED (n, e, d), as received
-        self.att: tuple | None = None  # (stamp_s, yaw) of the last ATTITUDE
+        self.att: tuple | None = None  # (stamp_s, yaw, local receipt t) of the last ATTITUDE
         self.new_fix = False
         self.other_heartbeats: list = []
         self.other_vehicles: set = set()  # (sysid, compid) of submarine heartbeats not pinned
@@ -294,7 +294,7 @@ class MissionRunner:
                 self.link.foreign_frames += 1  # another system or component id
                 continue
             elif kind == "ATTITUDE":
-                self.att = (m.time_boot_ms * 1e-3, float(m.yaw))
+                self.att = (m.time_boot_ms * 1e-3, float(m.yaw), t)
             elif kind == "LOCAL_POSITION_NED":
                 self._ingest_fix(t, m)
             elif kind == "COMMAND_ACK":
@@ -326,13 +326,17 @@ class MissionRunner:
 
         The position's own time stamp says when the pose it reports was measured; the
         ATTITUDE's is the vehicle's clock now (the compass has no acoustic latency), so their
-        difference is the fix's age: up to ``timeouts.fix_age_max_s`` (a USBL fix is 0.5-2 s
-        late), the estimator fuses it that late."""
+        difference, plus the time since that ATTITUDE arrived (it streams at its own rate), is
+        the fix's age: up to ``timeouts.fix_age_max_s`` (a USBL fix is 0.5-2 s late), the
+        estimator fuses it that late. An ATTITUDE older than ``telemetry_stale_s`` makes no
+        sample."""
         stamp = m.time_boot_ms * 1e-3
         raw = np.array([m.x, m.y, m.z], np.float64)
         self.raw_fix = raw
         to = self.mission.timeouts
-        age = None if self.att is None else self.att[0] - stamp
+        age = None
+        if self.att is not None and t - self.att[2] <= to.telemetry_stale_s:
+            age = self.att[0] + (t - self.att[2]) - stamp  # the vehicle's clock now - the stamp
         if age is None or not -to.telemetry_stale_s <= age <= to.fix_age_max_s:
             return  # no attitude for this fix (or one from another moment): not a sample
         yaw = self.att[1]
