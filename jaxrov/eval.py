@@ -812,38 +812,22 @@ def evaluate_sweep(
             tuned_p = params_from_description(pad, tuned)
             report["tuning"] = {"cached": True, "params": tuned_p.describe()}
         else:
-            per = max(1, tune_layouts // n_c)
-            t_seed = tuning_seed(seed)
-            tl = _concat([env.layouts(t_seed, per, p, start=TUNE_START) for p in all_params])
-            log(
-                f"dwa-tuned: sweeping {len(dwa.default_sweep(pad))} settings on {per} x {n_c} "
-                f"tuning layouts of seed {t_seed} ..."
+            tuned_p, report["tuning"] = _tune_in_sweep(
+                "dwa-tuned", env, all_params, dwa.default_sweep(pad), seed, tune_layouts, log
             )
-            tuned_p, rep = _tune_on_layouts(pad, params0, tl, dwa.default_sweep(pad), t_seed, 64)
-            rep["tuning_indices"] = [TUNE_START, TUNE_START + per]
-            rep["tuning_layouts"] = per * n_c
-            report["tuning"] = {**rep, "params": tuned_p.describe()}
-            log(f"dwa-tuned: best {rep['best']} ({rep['seconds']:.1f} s)")
-
     tuned_path_p = None
     if any(spec.needs_path_tuning for spec in specs):
-        per = max(1, tune_layouts // n_c)
-        t_seed = tuning_seed(seed)
         # Map-free: tuned on the same tuning layouts with the known map's field (computed
         # once per layout) rather than the sensed one (planned at every decision: ~100 x
         # the cost for 96 settings); the weights mean the same on either field.
         t_cfg = M.field_config(pad)
         t_env = env if t_cfg is pad else CorridorEnv(t_cfg, pool_size=0)
         t_params = [t_env.with_disturbance(t_env.default_params, p, est) for _, p in conds]
-        tl = _concat([t_env.layouts(t_seed, per, p, start=TUNE_START) for p in t_params])
-        sweep_p = dwa.path_sweep(pad)
-        log(f"dwa-path: sweeping {len(sweep_p)} settings on {per} x {n_c} tuning layouts ...")
-        tuned_path_p, rep = _tune_on_layouts(t_cfg, t_params[0], tl, sweep_p, t_seed, 64, path=True)
-        rep["tuning_indices"] = [TUNE_START, TUNE_START + per]
-        rep["tuning_layouts"] = per * n_c
+        tuned_path_p, rep = _tune_in_sweep(
+            "dwa-path", t_env, t_params, dwa.path_sweep(pad), seed, tune_layouts, log, path=True
+        )
         rep["tuned_on"] = "the known map's field" if t_cfg is not pad else "the field it plans on"
-        report["tuning_path"] = {**rep, "params": tuned_path_p.describe()}
-        log(f"dwa-path: best {rep['best']} ({rep['seconds']:.1f} s)")
+        report["tuning_path"] = rep
 
     shield_cfg = shield_cfg if shield_cfg is not None else shield.ShieldConfig()
     run = M.Run(pad, env, params0, batch, key, policy=policy, tuned=tuned_p,
@@ -884,6 +868,25 @@ def evaluate_sweep(
                 )
         report["conditions"].append(c)
     return report
+
+
+def _tune_in_sweep(name, env, params_list, sweep, seed, tune_layouts, log, path=False):
+    """Tune a DWA (``path``: ``dwa-path``) once for a whole sweep, on tuning layouts spread
+    evenly over its conditions (``params_list``, one per condition, for ``env``). Returns the
+    best setting and the report's tuning entry (with the setting)."""
+    n_c = len(params_list)
+    per = max(1, tune_layouts // n_c)
+    t_seed = tuning_seed(seed)
+    tl = _concat([env.layouts(t_seed, per, p, start=TUNE_START) for p in params_list])
+    log(
+        f"{name}: sweeping {len(sweep)} settings on {per} x {n_c} tuning layouts of seed "
+        f"{t_seed} ..."
+    )
+    best, rep = _tune_on_layouts(env.config, params_list[0], tl, sweep, t_seed, 64, path)
+    rep["tuning_indices"] = [TUNE_START, TUNE_START + per]
+    rep["tuning_layouts"] = per * n_c
+    log(f"{name}: best {rep['best']} ({rep['seconds']:.1f} s)")
+    return best, {**rep, "params": best.describe()}
 
 
 def sweep_table(report: dict) -> str:

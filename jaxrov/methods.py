@@ -29,7 +29,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrov import dwa, planner, presets, rollout, shield, task
-from jaxrov.env import CorridorEnv, EnvParams, Layout, ShieldedCorridorEnv, known_obstacles
+from jaxrov.env import (
+    CorridorEnv,
+    EnvParams,
+    Layout,
+    ShieldedCorridorEnv,
+    estimated_pose,
+    known_obstacles,
+)
 from jaxrov.task import CorridorConfig
 
 Policy = rollout.Policy
@@ -70,9 +77,7 @@ def cue_policy(config: CorridorConfig) -> Policy:
             "method cue follows the path cues: the evaluation world must observe them "
             "(CorridorConfig.path_field_resolution_m > 0, e.g. a --preset robust policy)"
         )
-    # Actions by increasing |turn|: argmax takes the first maximum, so the smallest turn.
-    order = np.argsort(np.abs(np.asarray(config.action_angles_rad)), kind="stable")
-    order_j = jnp.asarray(order, jnp.int32)
+    order_j = _smallest_turn_first(config)
     a = config.num_actions
 
     def policy(key, obs, state):
@@ -81,6 +86,13 @@ def cue_policy(config: CorridorConfig) -> Policy:
         return order_j[jnp.argmax(cues[order_j])]
 
     return policy
+
+
+def _smallest_turn_first(config: CorridorConfig):
+    """The actions by increasing |turn|: an argmax over cues in this order takes the first
+    maximum, so ties go to the smaller turn."""
+    order = np.argsort(np.abs(np.asarray(config.action_angles_rad)), kind="stable")
+    return jnp.asarray(order, jnp.int32)
 
 
 def track(config: CorridorConfig) -> str:
@@ -118,26 +130,17 @@ def planning_field(fcfg: CorridorConfig):
     return field
 
 
-def _pose(state, truth: bool):
-    est = state.estimate
-    if est is None or truth:
-        return state.pos_ned, state.heading_rad
-    return est.pos_ned, est.heading_rad
-
-
 def cue_sensed_policy(config: CorridorConfig, truth: bool = False) -> Policy:
     """Greedy on the path cues of the SENSED map (:func:`planning_field`), from the estimate
     (``truth``: the true pose), the one-step check against the sensed obstacles, ties to the
     smaller turn: ``cue``'s follower with exactly the map-free policy's information."""
     fcfg = field_config(config)
     field_of = planning_field(fcfg)
-    order_j = jnp.asarray(
-        np.argsort(np.abs(np.asarray(config.action_angles_rad)), kind="stable"), jnp.int32
-    )
+    order_j = _smallest_turn_first(config)
 
     def policy(key, obs, state):
         del key, obs
-        pos, heading = _pose(state, truth)
+        pos, heading = (state.pos_ned, state.heading_rad) if truth else estimated_pose(state)
         obstacles, radii = known_obstacles(state)
         cues = task.path_cues(fcfg, pos, heading, field_of(state), obstacles, radii)
         return order_j[jnp.argmax(cues[order_j])]
@@ -363,7 +366,7 @@ def dwa_truth_rollout(dwa_params, env_params, layouts, key, record_paths, path=F
     return rollout.rollout(
         dwa.dwa_policy(dwa_params, c, truth=True, field_fn=_field_fn(c, path)),
         CorridorEnv(c, pool_size=0),
-        env_params.replace(observe_truth=True) if env_params.sensed_map else env_params,
+        env_params.replace(observe_truth=True),  # the sensed map, too, seen from the truth
         layouts,
         key,
         record_paths,

@@ -483,9 +483,11 @@ def _occupancy_u(config, xp, pos_ned, u, obstacles_ned, radii_m):
 
 
 def sensed(config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m):
-    """``(..., N)`` bool: which obstacles the occupancy grid sees from this pose (one of its
-    points lies within the obstacle inflated by the safety radius: a cell :func:`occupancy`
-    marks). What a map-free vehicle can know of an obstacle: that it has been in reach."""
+    """``(..., N)`` bool: which obstacles the occupancy grid reaches from this pose: one of its
+    points (each direction at each of its distances) lies within the obstacle inflated by the
+    safety radius. (:func:`occupancy` marks a cell by the ray's first hit, over all obstacles
+    at once; this asks per obstacle, at the grid's points.) What a map-free vehicle can know of
+    an obstacle: that it has been in reach."""
     xp = namespace(pos_ned, heading_rad, obstacles_ned)
     u = grid.rotated_directions(xp, heading_rad, config.grid_directions_rad)  # (..., K, 2)
     d = xp.asarray(np.unique(config.grid_distance_table).astype(np.float32))  # (J,)
