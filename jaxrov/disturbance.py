@@ -622,9 +622,23 @@ def episode_from_draws(u, params: DisturbanceParams, dt_s: float) -> EpisodeDist
     )
 
 
+#: Uniforms an episode drew before the fix latency existed (its uniform is the last one).
+_PRE_LATENCY_EPISODE_DRAWS = 15
+
+
 def sample_episode(key_or_rng, params: DisturbanceParams, dt_s: float, shape=()):
-    """Draw one episode's conditions (``shape`` episodes) from a JAX key or a NumPy Generator."""
-    return episode_from_draws(uniforms(key_or_rng, N_EPISODE_DRAWS, shape), params, dt_s)
+    """Draw one episode's conditions (``shape`` episodes) from a JAX key or a NumPy Generator.
+
+    The latency's uniform (the last) costs a JAX key nothing (its words come in pairs, the
+    16th was drawn and unused), but a NumPy Generator's stream would shift by it: every later
+    draw, so every seeded simulated vehicle (``--sim-seed``, the tests' harbours), would
+    change. So a Generator draws it from a child (``Generator.spawn``, which leaves the
+    parent's stream as it was) and a seed's episodes and fixes stay those they always were."""
+    if not isinstance(key_or_rng, np.random.Generator):
+        return episode_from_draws(uniforms(key_or_rng, N_EPISODE_DRAWS, shape), params, dt_s)
+    first = uniforms(key_or_rng, _PRE_LATENCY_EPISODE_DRAWS, shape)
+    rest = uniforms(key_or_rng.spawn(1)[0], N_EPISODE_DRAWS - _PRE_LATENCY_EPISODE_DRAWS, shape)
+    return episode_from_draws(np.concatenate([first, rest], axis=-1), params, dt_s)
 
 
 # ---- the position fix -------------------------------------------------------------------
