@@ -437,7 +437,9 @@ def _first_pose(state: EnvState, params: EnvParams):
     return estimated_pose(state)
 
 
-def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool = False):
+def _observe_layout(
+    layout: Layout, config: CorridorConfig, observe_truth: bool = False, estimator=None
+):
     disturbed = layout.disturbance is not None and not observe_truth
     return task.observe(
         config,
@@ -446,7 +448,23 @@ def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool 
         layout.obstacles_ned,
         layout.obstacle_radii_m,
         field=layout.field,
+        pos_std_m=_first_pos_std(layout, estimator) if disturbed else jnp.float32(0.0),
     )
+
+
+def _first_pos_std(layout: Layout, estimator):
+    """The estimate's sigma at the first fix (:func:`jaxrov.estimator.init`'s)."""
+    est_p = E.passthrough_params() if estimator is None else estimator
+    init = E.init(layout.first_fix_ned, layout.first_fix_heading_rad, est_p)
+    return E.estimate(init, est_p)[2]
+
+
+def _pos_std(state: EnvState, params: EnvParams):
+    """The sigma the observation reports: the estimate's, 0 for the truth."""
+    if state.estimate is None or params.observe_truth:
+        return jnp.float32(0.0)
+    est_p = E.passthrough_params() if params.estimator is None else params.estimator
+    return E.estimate(state.estimate, est_p)[2]
 
 
 def field_source(state: EnvState, params: EnvParams):
@@ -493,7 +511,10 @@ def _judge(c: CorridorConfig, state: EnvState, pos):
     the step limit truncates (outcome TIMEOUT) an episode nothing else ended."""
     outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
     p = task.progress(c, pos).astype(jnp.float32)
-    r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome)
+    clearance = None
+    if c.near_miss_penalty > 0:  # static
+        clearance = task.obstacle_clearance(c, pos, state.obstacles_ned, state.obstacle_radii_m)
+    r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome, clearance)
     steps = state.step_count + 1
     terminated = outcome != task.RUNNING
     truncated = (~terminated) & (steps >= c.max_steps)
@@ -589,7 +610,7 @@ class CorridorEnv(gymnax_env.Environment):
         """``params`` with a fresh pool of ``size`` layouts drawn from ``key`` (with their
         episodes' disturbances and first fixes when ``params.disturbance`` is set)."""
         layouts, obs, n_bad = _make_pool(
-            key, size, params.config, params.disturbance, params.observe_truth
+            key, size, params.config, params.disturbance, params.observe_truth, params.estimator
         )
         _raise_if_invalid(n_bad, size, params.config)
         return params.replace(reset_pool=ResetPool.from_layouts(layouts, obs))
@@ -692,7 +713,7 @@ class CorridorEnv(gymnax_env.Environment):
             layout = layout.replace(field=None)  # made for a config that observes it
         state = _initial_state(layout, c, params.estimator)
         state = _with_sensed(state, params, *_first_pose(state, params))
-        return _observe_layout(layout, c, params.observe_truth), state
+        return _observe_layout(layout, c, params.observe_truth, params.estimator), state
 
     def reset(
         self, key: chex.PRNGKey, params: EnvParams | None = None
@@ -706,7 +727,7 @@ class CorridorEnv(gymnax_env.Environment):
         layout = sample_layout(k_layout, params.config, params.disturbance)
         state = _initial_state(layout, params.config, params.estimator)
         state = _with_sensed(state, params, *_first_pose(state, params))
-        return _observe_layout(layout, params.config, params.observe_truth), state
+        return _observe_layout(layout, params.config, params.observe_truth, params.estimator), state
 
     def is_truncated(self, state: EnvState, params: EnvParams) -> jax.Array:
         """The step limit ``config.max_steps`` is reached."""
@@ -727,6 +748,7 @@ class CorridorEnv(gymnax_env.Environment):
             state.obstacles_ned,
             state.obstacle_radii_m,
             field=field_source(state, params),
+            pos_std_m=_pos_std(state, params),
         )
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
@@ -805,8 +827,9 @@ class CorridorEnv(gymnax_env.Environment):
             **extra,
         )
         # ---- observe (and remember what the grid saw, on the map-free track)
+        obs_std = pos_std
         if params.observe_truth:
-            obs_pos, obs_h = pos, heading
+            obs_pos, obs_h, obs_std = pos, heading, jnp.float32(0.0)
         new_state = _with_sensed(new_state, params, obs_pos, obs_h)
         obs = task.observe(
             c,
@@ -815,6 +838,7 @@ class CorridorEnv(gymnax_env.Environment):
             state.obstacles_ned,
             state.obstacle_radii_m,
             field=field_source(new_state, params),
+            pos_std_m=obs_std,
         )
         info = {
             "terminated": terminated,
@@ -969,9 +993,11 @@ def _count_invalid(layouts: Layout, config: CorridorConfig) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 4))
-def _make_pool(key, size: int, config: CorridorConfig, disturbance=None, observe_truth=False):
+def _make_pool(
+    key, size: int, config: CorridorConfig, disturbance=None, observe_truth=False, estimator=None
+):
     layouts = _layouts_from_keys(jax.random.split(key, size), config, disturbance)
-    obs = jax.vmap(lambda lay: _observe_layout(lay, config, observe_truth))(layouts)
+    obs = jax.vmap(lambda lay: _observe_layout(lay, config, observe_truth, estimator))(layouts)
     return layouts, obs, _count_invalid(layouts, config)
 
 

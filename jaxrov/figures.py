@@ -148,6 +148,7 @@ def readme_figures(
         np.float32(lay["start_heading_rad"]),
         lay["obstacles_ned"].astype(np.float32),
         lay["obstacle_radii_m"].astype(np.float32),
+        pos_std_m=np.float32(0.0),  # the noiseless world's start
     )
 
     fig = plt.figure(figsize=(11.5, 6.2), layout="constrained")

@@ -239,6 +239,7 @@ class NumpyCorridorEnv:
             self.obstacles_ned,
             self.obstacle_radii_m,
             field=self.field,
+            pos_std_m=np.float32(0.0),
         )
 
     def _noisy_observe(self, inside=None) -> np.ndarray:
@@ -250,8 +251,16 @@ class NumpyCorridorEnv:
         if c.position_noise_std_m > 0.0:
             pos = (pos + c.position_noise_std_m * self.rng.standard_normal(2)).astype(np.float32)
             inside = None  # the fix, not the true position, is observed
+        # as the knobs' JAX world: the raw fix observed, the knob reported as its sigma
         return task.observe(
-            c, pos, self.heading_rad, self.obstacles_ned, self.obstacle_radii_m, inside, self.field
+            c,
+            pos,
+            self.heading_rad,
+            self.obstacles_ned,
+            self.obstacle_radii_m,
+            inside,
+            self.field,
+            np.float32(c.position_noise_std_m),
         )
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -285,7 +294,12 @@ class NumpyCorridorEnv:
         p = task.progress(c, pos)
         if type(p) is not np.float32:
             p = np.float32(p)
-        r, self.milestones_done = task.reward(c, self.progress, p, self.milestones_done, code)
+        clearance = None
+        if c.near_miss_penalty > 0:
+            clearance = task.obstacle_clearance(c, pos, self.obstacles_ned, self.obstacle_radii_m)
+        r, self.milestones_done = task.reward(
+            c, self.progress, p, self.milestones_done, code, clearance
+        )
         r = float(r)
         self.pos_ned, self.heading_rad, self.progress = pos, heading, p
         self.step_count += 1

@@ -57,6 +57,11 @@ def _tuple(x) -> tuple:
 NOISE_KNOBS = ("position_noise_std_m", "heading_noise_std_rad", "current_max_mps")
 
 
+#: The estimate's sigma that reads 1 in the observation (``observe_pos_std``), metres: twice
+#: the rough harbour's fix noise, beyond which every berth is too narrow anyway.
+POS_STD_SCALE_M = 2.0
+
+
 @dataclasses.dataclass(frozen=True)
 class CorridorConfig:
     """Static configuration of the corridor task. Hashable, so JAX treats it as static.
@@ -85,6 +90,12 @@ class CorridorConfig:
     * Reward: ``b_prog`` 0.45, milestones +1 each, ``B_succ`` +10, ``B_fail`` -10: a clean
       crossing collects about 5.4 + 3 + 10 = +18.4 (the paper's best return, 18.5) and an
       early failure about -9 to -10 (the paper's worst, -8.7).
+    * ``near_miss_m``, ``near_miss_penalty`` (0: off, the paper's reward): a risk-aware
+      reward for training under an uncertain pose. A running step that ends ``c`` metres
+      from the nearest inflated obstacle, ``c < near_miss_m``, pays ``near_miss_penalty *
+      (1 - c / near_miss_m)``: judged on the TRUE pose, so the policy learns the berth its
+      estimate's error needs (it observes only the estimate). Reward only: the outcome is
+      unchanged.
     * Noise knobs (off by default): position noise on each fix (USBL-like), heading noise
       on each executed turn, and a per-episode drift current. They are names for the
       simplest disturbances: :class:`jaxrov.env.CorridorEnv` translates them into
@@ -108,6 +119,12 @@ class CorridorConfig:
       (:func:`path_cues`). The plain bilinear read mixes in the 100 m of a blocked corner,
       so beside an obstacle a safe step and a fatal one both read -1, and a step that cuts
       an obstacle's edge between two free cells reads as safe.
+    * ``observe_pos_std`` (False: off): when True, the observation ends with one more
+      input, the state estimate's 1-sigma position uncertainty per axis over
+      :data:`POS_STD_SCALE_M`, clipped to [0, 1] (the noiseless world's and the truth's
+      0), so one policy can learn how wide a berth its estimate needs: wide in a rough
+      harbour, tight in calm water. Every caller then passes ``pos_std_m`` to
+      :func:`observe` (the vehicle its filter's, :meth:`VehicleEstimator.current`).
     """
 
     workspace_ned: tuple = ((0.0, 0.0), (0.0, 20.0), (25.0, 20.0), (25.0, 0.0))
@@ -133,6 +150,8 @@ class CorridorConfig:
     milestone_bonus: tuple = (1.0, 1.0, 1.0)
     b_succ: float = 10.0
     b_fail: float = -10.0
+    near_miss_m: float = 0.0
+    near_miss_penalty: float = 0.0
     position_noise_std_m: float = 0.0
     heading_noise_std_rad: float = 0.0
     current_max_mps: float = 0.0
@@ -140,6 +159,7 @@ class CorridorConfig:
     path_field_resolution_m: float = 0.0
     path_field_clearance_m: float = 0.0
     path_cues_check_moves: bool = False
+    observe_pos_std: bool = False
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -176,9 +196,15 @@ class CorridorConfig:
             "position_noise_std_m",
             "heading_noise_std_rad",
             "current_max_mps",
+            "near_miss_m",
+            "near_miss_penalty",
         ):
             v = getattr(self, name)
             need(math.isfinite(v) and v >= 0.0, f"{name} must be finite and >= 0, got {v}")
+        need(
+            (self.near_miss_penalty > 0) <= (self.near_miss_m > 0),
+            f"near_miss_penalty {self.near_miss_penalty} needs near_miss_m > 0",
+        )
         for name in ("speed_mps", "decision_period_s", "ray_max_m", "gate_width_m"):
             v = getattr(self, name)
             need(math.isfinite(v) and v > 0.0, f"{name} must be finite and > 0, got {v}")
@@ -231,6 +257,10 @@ class CorridorConfig:
         need(
             isinstance(c, bool | np.bool_),
             f"path_cues_check_moves must be True or False, got {c!r}",
+        )
+        need(
+            isinstance(self.observe_pos_std, bool | np.bool_),
+            f"observe_pos_std must be True or False, got {self.observe_pos_std!r}",
         )
         need(
             not c or r > 0,
@@ -396,7 +426,8 @@ class CorridorConfig:
     @property
     def observation_size(self) -> int:
         cues = self.num_actions if self.path_field_resolution_m > 0 else 0
-        return 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad) + cues
+        sigma = 1 if self.observe_pos_std else 0
+        return 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad) + cues + sigma
 
     @property
     def path_field_iterations(self) -> int:
@@ -446,6 +477,10 @@ class CorridorConfig:
             spec["path_field_clearance_m"] = self.path_field_clearance_m
         if self.path_cues_check_moves:
             spec["path_cues_check_moves"] = True
+        if self.observe_pos_std:
+            spec["observe_pos_std"] = True
+            spec["pos_std_scale_m"] = POS_STD_SCALE_M
+            spec["layout"] = spec["layout"][:-1] + ", pos_std/pos_std_scale_m]"
         return spec
 
 
@@ -582,7 +617,14 @@ def path_cues(
 
 
 def observe(
-    config: CorridorConfig, pos_ned, heading_rad, obstacles_ned, radii_m, inside=None, field=None
+    config: CorridorConfig,
+    pos_ned,
+    heading_rad,
+    obstacles_ned,
+    radii_m,
+    inside=None,
+    field=None,
+    pos_std_m=None,
 ):
     """The full observation ``o = [o1, o2, o3]`` (and ``o4``, the path cues, when
     ``config.path_field_resolution_m`` > 0) as float32 ``(..., observation_size)``.
@@ -595,8 +637,11 @@ def observe(
     outside. ``None`` (the default) computes it. ``field``: the layout's
     :func:`path_field`, for the path cues of one vehicle (NumPy callers may omit it:
     :func:`layout_field` computes and remembers it; JAX callers must pass it).
+    ``pos_std_m`` ``(...)``: the estimate's 1-sigma position uncertainty, observed when
+    ``config.observe_pos_std`` (required then; 0 for the truth), ignored otherwise.
     """
-    xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m)
+    sigma_in = [pos_std_m] if config.observe_pos_std and pos_std_m is not None else []
+    xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m, *sigma_in)
     pos_ned = xp.asarray(pos_ned, dtype=np.float32)
     heading_rad = xp.asarray(heading_rad, dtype=np.float32)[()]  # one vehicle: a scalar
     o1 = goal_cues(config, pos_ned, heading_rad)
@@ -630,6 +675,14 @@ def observe(
             field = layout_field(config, obstacles_ned, radii_m)
         cues = path_cues(config, pos_ned, heading_rad, field, obstacles_ned, radii_m)
         parts.append(cues.astype(np.float32))
+    if config.observe_pos_std:
+        if pos_std_m is None:
+            raise ValueError(
+                "this config observes the estimate's uncertainty: pass pos_std_m (the "
+                "filter's 1-sigma position error per axis, metres; 0 for the true pose)"
+            )
+        sigma = xp.asarray(pos_std_m, dtype=np.float32) / np.float32(POS_STD_SCALE_M)
+        parts.append(xp.clip(xp.broadcast_to(sigma, lead), 0.0, 1.0)[..., None])
     out = xp.concatenate(parts, axis=-1)
     return out if out.dtype == np.float32 else out.astype(np.float32)
 
@@ -676,21 +729,32 @@ def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii
     )
 
 
+def obstacle_clearance(config: CorridorConfig, pos_ned, obstacles_ned, radii_m):
+    """Metres from ``pos_ned`` ``(..., 2)`` to the nearest obstacle inflated by the safety
+    radius (negative inside one; large with no obstacles): what the near-miss penalty reads."""
+    return grid.circle_clearance(
+        pos_ned, obstacles_ned, radii_m + const_like(config.safety_radius_m, radii_m)
+    )
+
+
 def progress(config: CorridorConfig, pos_ned):
     """Normalised corridor progress ``p in [0, 1]``."""
     return grid.corridor_progress(pos_ned, *config._side_corners)
 
 
-def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
+def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome, clearance_m=None):
     """The paper's shaped reward (section "Reward Shaping", "Final Instantaneous Reward").
 
     ``b_prog * p_t`` plus the bonus of each milestone crossed by this step
     (``p_prev < m <= p_t``, each paid at most once) when ``p`` increased, else 0;
     ``B_fail`` on collision or leaving the area; ``B_succ`` at the gate. Terminal rewards
-    replace the progress term. ``milestones_done`` ``(..., M)`` bool.
+    replace the progress term. ``milestones_done`` ``(..., M)`` bool. With
+    ``config.near_miss_penalty`` > 0, ``clearance_m`` (...) is the new position's clearance to
+    the nearest inflated obstacle (:func:`obstacle_clearance`), and a running step pays the
+    near-miss penalty (see :class:`CorridorConfig`).
     Returns ``(reward (...), milestones_done')``.
     """
-    xp = namespace(p_prev, p_new, milestones_done)
+    xp = namespace(p_prev, p_new, milestones_done, *([] if clearance_m is None else [clearance_m]))
     m, bonus = config._milestone_arrays
     # Paid when crossed (p_prev < m <= p_new, so p advanced), once: a start beyond a
     # milestone does not pay it on the first forward step.
@@ -701,6 +765,9 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome):
         config.b_prog * p_new + xp.sum(newly * bonus, axis=-1),
         const_like(0.0, p_new),
     )
+    if config.near_miss_penalty > 0:
+        closeness = xp.clip(1.0 - clearance_m / config.near_miss_m, 0.0, 1.0)
+        r_prog = r_prog - const_like(config.near_miss_penalty, r_prog) * closeness
     r = xp.where(
         outcome == SUCCESS,
         const_like(config.b_succ, r_prog),

@@ -17,6 +17,7 @@ from jaxrov.deploy.mission import (
 )
 from jaxrov.export import NumpyPolicy
 from jaxrov.imitation import save_constant_policy
+from jaxrov import task
 from jaxrov.task import CorridorConfig
 
 BASE = {
@@ -165,3 +166,23 @@ def test_corridor_config_keeps_the_policy_rules(policy):
         assert getattr(config, f) == getattr(base, f)
     assert config.gate_width_m == 6.0
     assert dataclasses.replace(config).workspace_ned == m.workspace_ned
+
+
+def test_a_policy_observing_its_sigma_gets_the_vehicles_and_a_mismatch_is_refused(tmp_path):
+    cfg = CorridorConfig(observe_pos_std=True)
+    sigma_policy = NumpyPolicy.load(save_constant_policy(tmp_path / "s.npz", cfg))
+    m = mission_from_dict(with_())
+    config = check_policy_compatible(m, sigma_policy)
+    assert config.observe_pos_std and config.observation_size == 85
+    pos, heading = np.asarray([5.0, 10.0]), 0.0
+    d = decide(sigma_policy, config, m.obstacles, m.radii, pos, heading, pos_std_m=0.6)
+    assert d.obs[-1] == pytest.approx(0.6 / 2.0) and d.pos_std_m == 0.6
+    plain = task.observe(
+        CorridorConfig(), pos.astype(np.float32), np.float32(0.0), m.obstacles, m.radii
+    )
+    np.testing.assert_array_equal(d.obs[:-1], plain)
+    # a policy file whose spec says otherwise than the config it is flown with is refused
+    forged = copy.copy(sigma_policy)
+    forged.spec = {**config.observation_spec(), "observe_pos_std": None}
+    with pytest.raises(MissionError, match="observ"):
+        check_policy_compatible(m, forged)

@@ -587,6 +587,66 @@ def test_numpy_jax_parity_with_a_drift_current(params):
     assert drifted > 1e-3
 
 
+def test_numpy_jax_reward_parity_with_the_near_miss_penalty(params):
+    config = CorridorConfig(near_miss_m=1.5, near_miss_penalty=1.0)
+    env = CorridorEnv(config, pool_size=0)
+    layouts = env.layouts(0, 16)
+    actions = np.random.default_rng(3).choice(7, size=(16, CFG.max_steps), p=ACTION_P)
+    _, rec_j = jax.tree_util.tree_map(
+        np.asarray,
+        _scripted_rollout(env)(layouts, jnp.asarray(actions, jnp.int32), env.default_params),
+    )
+    _, rec_plain = jax.tree_util.tree_map(
+        np.asarray, _SCRIPTED(layouts, jnp.asarray(actions, jnp.int32), params)
+    )
+    np_env = NumpyCorridorEnv(config)
+    penalised = 0
+    for i in range(16):
+        _, recs = _numpy_episode(
+            np_env, jax.tree_util.tree_map(lambda x, i=i: x[i], layouts), actions[i]
+        )
+        for t, rec in enumerate(recs):
+            assert rec[3] == pytest.approx(float(rec_j["reward"][i, t]), abs=1e-5)
+            penalised += int(rec_j["reward"][i, t] < rec_plain["reward"][i, t] - 1e-6)
+    assert penalised > 0  # some steps came near an obstacle and paid for it
+
+
+def test_an_observed_pos_std_is_the_filters_and_the_truth_reads_zero():
+    from jaxrov import disturbance as D
+    from jaxrov import estimator as E
+
+    config = CorridorConfig(observe_pos_std=True)
+    env = CorridorEnv(config, pool_size=0)
+    est = E.EstimatorParams()
+    rough = env.with_disturbance(env.default_params, D.harbour("rough"), est)
+    layouts = env.layouts(0, 4, rough)
+    obs0, state = _VRESET(env)(layouts, rough)
+    sigma0 = np.asarray(jax.vmap(lambda s: E.estimate(s, est)[2])(state.estimate))
+    np.testing.assert_allclose(np.asarray(obs0)[:, -1], sigma0 / task.POS_STD_SCALE_M, atol=1e-6)
+    assert np.all(sigma0 > 0.5)  # the filter starts at its worst assumed noise
+    actions = jnp.full((4,), 3, jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    step = jax.jit(jax.vmap(env.step_env, (0, 0, 0, None)))
+    obs1, state1, _, _, info = step(keys, state, actions, rough)
+    np.testing.assert_allclose(
+        np.asarray(obs1)[:, -1], np.asarray(info["pos_std_m"]) / task.POS_STD_SCALE_M, atol=1e-6
+    )
+    observe = jax.jit(jax.vmap(env.observe, (0, None)))
+    np.testing.assert_allclose(np.asarray(observe(state1, rough)), np.asarray(obs1), atol=1e-5)
+    truth = env.with_disturbance(env.default_params, D.harbour("rough"), est, observe_truth=True)
+    obs_t, state_t = _VRESET(env)(env.layouts(0, 4, truth), truth)
+    assert np.all(np.asarray(obs_t)[:, -1] == 0.0)
+    obs_t1 = step(keys, state_t, actions, truth)[0]
+    assert np.all(np.asarray(obs_t1)[:, -1] == 0.0)
+    # the auto-reset pool's first observations carry the first fix's sigma too
+    pooled = env.with_reset_pool(rough, jax.random.PRNGKey(1), 8)
+    assert np.all(np.asarray(pooled.reset_pool.obs)[:, -1] == pytest.approx(sigma0[0] / 2.0))
+
+
+def _VRESET(env):
+    return jax.jit(jax.vmap(env.reset_to_layout, (0, None)))
+
+
 def test_numpy_env_api_and_layout_inputs():
     env = NumpyCorridorEnv(CFG, seed=3)
     with pytest.raises(RuntimeError, match="reset"):

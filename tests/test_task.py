@@ -63,6 +63,8 @@ def test_default_config_is_the_papers_world():
         ({"milestones": (0.5,)}, "same length"),
         ({"milestones": (0.0, 0.5, 1.0)}, r"\(0, 1\)"),
         ({"b_fail": 1.0}, "b_fail"),
+        ({"near_miss_m": -1.0}, "near_miss_m"),
+        ({"near_miss_penalty": 1.0}, "needs near_miss_m"),
         ({"start_offset_m": 30.0}, "corridor length"),
         ({"start_lateral_fraction": 1.5}, "start_lateral_fraction"),
         ({"start_clearance_m": 40.0}, "no room for obstacles"),
@@ -265,6 +267,46 @@ def test_reward_batched_numpy_matches_jax():
     np.testing.assert_allclose(np.asarray(r_jx), r_np, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(m_jx), m_np)
     assert isinstance(r_jx, jnp.ndarray)
+
+
+def test_near_miss_penalty_reads_the_true_clearance_on_running_steps_only():
+    cfg = dataclasses.replace(CFG, near_miss_m=1.0, near_miss_penalty=2.0)
+    obstacles, radii = _p([10.0, 10.0]), np.asarray([1.0], F32)  # inflated radius 1.5 m
+    # 0.25 m from the inflated circle: 2.0 * (1 - 0.25) = 1.5 taken off the progress term
+    pos = np.asarray([10.0, 11.75], F32)
+    c = task.obstacle_clearance(cfg, pos, obstacles, radii)
+    assert float(c) == pytest.approx(0.25, abs=1e-6)
+    done = np.zeros(3, bool)
+    r, _ = task.reward(cfg, F32(0.30), F32(0.34), done, np.int32(RUNNING), c)
+    assert float(r) == pytest.approx(CFG.b_prog * 0.34 - 1.5, rel=1e-5)
+    # beyond near_miss_m: the paper's reward, exactly
+    far = task.obstacle_clearance(cfg, np.asarray([10.0, 13.0], F32), obstacles, radii)
+    r_far, _ = task.reward(cfg, F32(0.30), F32(0.34), done, np.int32(RUNNING), far)
+    assert float(r_far) == float(task.reward(CFG, F32(0.30), F32(0.34), done, np.int32(RUNNING))[0])
+    # a terminal step pays the terminal reward alone
+    r_col, _ = task.reward(cfg, F32(0.30), F32(0.34), done, np.int32(COLLISION), F32(-0.1))
+    assert float(r_col) == CFG.b_fail
+    # NumPy and JAX agree
+    r_jx, _ = jax.jit(lambda c: task.reward(cfg, F32(0.30), F32(0.34), done, np.int32(RUNNING), c))(
+        c
+    )
+    assert float(r_jx) == pytest.approx(float(r), abs=1e-6)
+
+
+def test_observed_pos_std_is_the_last_input_scaled_and_required():
+    cfg = dataclasses.replace(CFG, observe_pos_std=True)
+    assert cfg.observation_size == CFG.observation_size + 1
+    assert cfg.observation_spec()["observe_pos_std"] is True
+    args = (np.asarray([5.0, 10.0], F32), F32(0.0), _p([12.0, 10.0]), np.asarray([1.0], F32))
+    plain = task.observe(CFG, *args)
+    for sigma, want in [(0.0, 0.0), (0.5, 0.5 / task.POS_STD_SCALE_M), (9.0, 1.0)]:
+        o = task.observe(cfg, *args, pos_std_m=F32(sigma))
+        np.testing.assert_array_equal(o[:-1], plain)
+        assert o[-1] == pytest.approx(want)
+        o_jx = jax.jit(lambda s: task.observe(cfg, *args, pos_std_m=s))(F32(sigma))
+        np.testing.assert_allclose(np.asarray(o_jx), o, atol=1e-6)
+    with pytest.raises(ValueError, match="pass pos_std_m"):
+        task.observe(cfg, *args)
 
 
 def test_rules_run_without_importing_jax():

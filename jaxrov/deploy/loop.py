@@ -122,15 +122,28 @@ class Decision:
 
 
 def decide(
-    policy, config: task.CorridorConfig, obstacles_ned, radii_m, pos_ned, heading_rad
+    policy,
+    config: task.CorridorConfig,
+    obstacles_ned,
+    radii_m,
+    pos_ned,
+    heading_rad,
+    pos_std_m: float = 0.0,
 ) -> Decision:
     """Observation (same rules as training) + greedy policy action -> target heading.
 
     ``policy`` is anything with ``probs(obs)`` (a :class:`~jaxrov.export.NumpyPolicy`);
-    ``pos_ned`` (2,), ``heading_rad`` scalar, ``obstacles_ned`` (N, 2), ``radii_m`` (N,)."""
+    ``pos_ned`` (2,), ``heading_rad`` scalar, ``obstacles_ned`` (N, 2), ``radii_m`` (N,);
+    ``pos_std_m`` the estimate's 1-sigma (observed by a policy trained with
+    ``observe_pos_std``; passthrough: 0)."""
     t0 = time.perf_counter()
     obs = task.observe(
-        config, np.asarray(pos_ned, np.float32), np.float32(heading_rad), obstacles_ned, radii_m
+        config,
+        np.asarray(pos_ned, np.float32),
+        np.float32(heading_rad),
+        obstacles_ned,
+        radii_m,
+        pos_std_m=np.float32(pos_std_m),
     )
     probs = np.asarray(policy.probs(obs), np.float64)
     action = int(np.argmax(probs))
@@ -138,7 +151,15 @@ def decide(
     dtheta = float(config.action_angles_rad[action])
     target = float(grid.wrap_angle(float(heading_rad) + dtheta))
     return Decision(
-        obs, action, probs, dtheta, target, dt_us, np.asarray(pos_ned), float(heading_rad)
+        obs,
+        action,
+        probs,
+        dtheta,
+        target,
+        dt_us,
+        np.asarray(pos_ned),
+        float(heading_rad),
+        float(pos_std_m),
     )
 
 
@@ -757,7 +778,7 @@ class MissionRunner:
         est = self.est
         gate = est.step(t)  # the filter steps at every decision (passthrough: nothing to do)
         pos, heading, pos_std, heading_std = est.current(t)
-        d = decide(self.policy, self.config, self.obstacles, self.radii, pos, heading)
+        d = decide(self.policy, self.config, self.obstacles, self.radii, pos, heading, pos_std)
         action, filtered = d.action, None
         if self.action_filter is not None:
             # the shield's margin grows with the estimate's sigma and its age (issue 13)

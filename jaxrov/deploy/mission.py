@@ -447,6 +447,7 @@ _SPEC_KEYS = (
     "path_field_resolution_m",
     "path_field_clearance_m",
     "path_cues_check_moves",
+    "observe_pos_std",
     "layout",
 )
 

@@ -501,6 +501,7 @@ class TwinModel:
                     np.float32(heading),
                     np.asarray(self.static["obstacles_ned"], np.float32).reshape(-1, 2),
                     np.asarray(self.static["obstacle_radii_m"], np.float32).reshape(-1),
+                    pos_std_m=np.float32(rec.get("pos_std_m") or 0.0),
                 ).astype(np.float64)
             if o is not None:
                 n_grid = int(np.prod(cfg.grid_shape))
