@@ -569,13 +569,12 @@ class CorridorEnv(gymnax_env.Environment):
 
     def observation_space(self, params: EnvParams | None = None) -> spaces.Box:
         """``[d_goal / d_max, |heading error| / pi, grid cells, rays / ray_max]`` (then the
-        path cues in [-1, 1], when the config observes them), float32. Everything else lies
-        in [0, 1] except the goal distance, which is >= 0 and may exceed 1 far from the goal
-        (it is not clipped)."""
+        path cues in [-1, 1], and the estimate's sigma, when the config observes them),
+        float32. Everything else lies in [0, 1] except the goal distance, which is >= 0 and
+        may exceed 1 far from the goal (it is not clipped)."""
         c = params.config if params is not None else self.config
         low = np.zeros(c.observation_size, np.float32)
-        if c.path_field_resolution_m > 0:
-            low[-c.num_actions :] = -1.0  # the path cues (task.path_cues) lie in [-1, 1]
+        low[c.path_cue_slice] = -1.0  # the path cues (task.path_cues) lie in [-1, 1]
         high = np.ones(c.observation_size, np.float32)
         high[0] = np.inf
         return spaces.Box(jnp.asarray(low), jnp.asarray(high), (c.observation_size,), jnp.float32)

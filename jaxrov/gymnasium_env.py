@@ -89,8 +89,7 @@ def observation_bounds(config: CorridorConfig) -> tuple[np.ndarray, np.ndarray]:
     ``config`` lies in (see the module docstring)."""
     low = np.zeros(config.observation_size, np.float32)
     high = np.ones(config.observation_size, np.float32)
-    if config.path_field_resolution_m > 0:
-        low[-config.num_actions :] = -1.0  # the path cues (task.path_cues) lie in [-1, 1]
+    low[config.path_cue_slice] = -1.0  # the path cues (task.path_cues) lie in [-1, 1]
     if config.position_noise_std_m > 0.0:
         high[0] = np.inf  # Gaussian position noise is unbounded
     else:

@@ -78,11 +78,11 @@ def cue_policy(config: CorridorConfig) -> Policy:
             "(CorridorConfig.path_field_resolution_m > 0, e.g. a --preset robust policy)"
         )
     order_j = _smallest_turn_first(config)
-    a = config.num_actions
+    cue_slice = config.path_cue_slice
 
     def policy(key, obs, state):
         del key, state
-        cues = obs[-a:]
+        cues = obs[cue_slice]
         return order_j[jnp.argmax(cues[order_j])]
 
     return policy

@@ -430,6 +430,13 @@ class CorridorConfig:
         return 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad) + cues + sigma
 
     @property
+    def path_cue_slice(self) -> slice:
+        """Where the path cues lie in the observation (after the goal cues, the grid and
+        the rays; before the estimate's sigma when ``observe_pos_std``); empty without cues."""
+        start = 2 + int(np.prod(self.grid_shape)) + len(self.ray_angles_rad)
+        return slice(start, start + (self.num_actions if self.path_field_resolution_m > 0 else 0))
+
+    @property
     def path_field_iterations(self) -> int:
         """The most relaxation rounds of the cost-to-go field: twice the grid's rows plus
         columns, room for a detour of twice the site's perimeter."""

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from jaxrov import task
 from jaxrov.deploy.loop import decide
 from jaxrov.deploy.mission import (
     MissionError,
@@ -17,7 +18,6 @@ from jaxrov.deploy.mission import (
 )
 from jaxrov.export import NumpyPolicy
 from jaxrov.imitation import save_constant_policy
-from jaxrov import task
 from jaxrov.task import CorridorConfig
 
 BASE = {

@@ -124,3 +124,8 @@ def test_the_cue_follower_flies_the_known_maps_cost_to_go():
     assert int(pol(None, obs, None)) == straight
     obs = obs.at[-a:].set(jnp.arange(a, dtype=jnp.float32) / a)  # the last action gains most
     assert int(pol(None, obs, None)) == a - 1
+    # with the estimate's sigma observed after them, the follower still reads the cues
+    sig = task.CorridorConfig(**presets.preset_env("robust-safe"))
+    assert sig.path_cue_slice == slice(cfg.observation_size - a, cfg.observation_size)
+    obs = jnp.zeros(sig.observation_size).at[sig.path_cue_slice].set(jnp.arange(a) / a)
+    assert int(M.cue_policy(sig)(None, obs.at[-1].set(1.0), None)) == a - 1
