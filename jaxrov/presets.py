@@ -44,6 +44,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Issue 32: the map-free track's robust policy. The same harbour and budget as `robust`;
     # its world (PRESET_ENV) has no path cues: the paper's premise, obstacles sensed locally.
     "robust-mapfree": dict(disturbance="robust", total_steps=20_000_000),
+    # Issue 33: the robust presets trained risk-aware (PRESET_ENV): the same harbour and
+    # budget, 7 min 30 s on a quiet machine (docs/safety.md).
+    "robust-safe": dict(disturbance="robust", total_steps=20_000_000),
+    "robust-safe-mapfree": dict(disturbance="robust", total_steps=20_000_000),
 }
 
 
@@ -81,6 +85,15 @@ PRESET_ENV: dict[str, dict[str, Any]] = {
     # robust preset's grid, goal cues and rays, no cost-to-go from the mission's map.
     "robust-mapfree": {"grid_directions_rad": task.ROBUST_GRID_DIRECTIONS_RAD},
 }
+#: Issue 33's risk-aware training (docs/safety.md): a step ending within 1.5 m of an
+#: inflated obstacle pays up to 2 (judged on the true pose), and the policy observes its
+#: estimate's sigma, so it can learn the berth its pose error needs; on the known-map track
+#: the cost-to-go's clearance is 2 m (where the robust preset's is 1 m), so the cues lead wider.
+#: On design seed 0 (1 000 layouts, rough harbour, 10 obstacles) the collisions fell from
+#: 16.7 % to 11.6 %; at 20 obstacles success fell (72.0 -> 63.1 % typical).
+SAFE_ENV = {"near_miss_m": 1.5, "near_miss_penalty": 2.0, "observe_pos_std": True}
+PRESET_ENV["robust-safe"] = {**PRESET_ENV["robust"], **SAFE_ENV, "path_field_clearance_m": 2.0}
+PRESET_ENV["robust-safe-mapfree"] = {**PRESET_ENV["robust-mapfree"], **SAFE_ENV}
 
 
 def preset_env(preset: str = "default", overrides: dict | None = None) -> dict:

@@ -17,7 +17,7 @@ import pytest
 from flax import struct
 from gymnax.environments import spaces
 
-from jaxrov import distributions, export, networks, ppo, presets, rollout, train
+from jaxrov import distributions, export, networks, ppo, presets, rollout, task, train
 from jaxrov.cli import train as cli_train
 
 # Learns the corridor with 4 obstacles within ~200k steps (a few seconds once compiled); the
@@ -568,6 +568,12 @@ def test_robust_preset_trains_with_its_wider_grid(monkeypatch, tmp_path):
     assert set(presets.PRESET_ENV) == set(presets.PRESETS)
     with pytest.raises(ValueError, match="unknown preset"):
         presets.preset_env("storm")
+    # the risk-aware presets: the robust worlds plus the penalty and the observed sigma
+    safe = task.CorridorConfig(**presets.preset_env("robust-safe"))
+    assert safe.observation_size == robust.observation_size + 1 and safe.observe_pos_std
+    assert safe.near_miss_penalty > 0 and safe.path_field_clearance_m == 2.0
+    safe_free = task.CorridorConfig(**presets.preset_env("robust-safe-mapfree"))
+    assert safe_free.path_field_resolution_m == 0 and safe_free.near_miss_m == 1.5
 
 
 @pytest.mark.slow
