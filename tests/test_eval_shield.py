@@ -62,7 +62,10 @@ def test_cli_shield_options(capsys):
     )
     assert a.env_overrides == {"position_noise_std_m": 0.5}
     assert a.shield_cfg == shield.ShieldConfig(margin_m=0.3)
-    for bad in (["--env", "nope=1"], ["--shield-lookahead", "7"], ["--chunk", "0"]):
+    g = cli_eval.parse_eval_args(["--methods", "ppo+shield", "--shield-gain", "0.5"])
+    assert g.shield_cfg == shield.ShieldConfig(uncertainty_gain=0.5)
+    bad_args = (["--env", "nope=1"], ["--shield-lookahead", "7"], ["--chunk", "0"])
+    for bad in (*bad_args, ["--shield-gain", "-1"], ["--shield-gain", "nan"]):
         with pytest.raises(SystemExit):
             cli_eval.parse_eval_args(["--methods", "dwa+shield", *bad])
     with pytest.raises(ValueError, match="needs a policy"):

@@ -216,6 +216,13 @@ def add_shield_args(ap: argparse.ArgumentParser) -> None:
         help=f"shield margin, metres (default {d.margin_m}; grow it with position noise)",
     )
     ap.add_argument(
+        "--shield-gain",
+        type=float,
+        default=d.uncertainty_gain,
+        help="sigmas of the estimate's uncertainty added to the shield's margin "
+        f"(default {d.uncertainty_gain})",
+    )
+    ap.add_argument(
         "--world",
         choices=tuple(presets.PRESET_ENV),
         default=None,
@@ -248,9 +255,13 @@ def check_shield_args(args) -> list[str]:
     errors = []
     try:
         margin = ShieldConfig().margin_m if args.shield_margin is None else args.shield_margin
-        args.shield_cfg = ShieldConfig(lookahead_steps=args.shield_lookahead, margin_m=margin)
+        args.shield_cfg = ShieldConfig(
+            lookahead_steps=args.shield_lookahead,
+            margin_m=margin,
+            uncertainty_gain=args.shield_gain,
+        )
     except ValueError as e:
-        errors.append(f"--shield-lookahead/--shield-margin: {e}")
+        errors.append(f"--shield-lookahead/--shield-margin/--shield-gain: {e}")
     if args.chunk < 1:
         errors.append(f"--chunk must be >= 1, got {args.chunk}")
     args.env_overrides = {}
