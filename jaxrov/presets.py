@@ -45,7 +45,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # its world (PRESET_ENV) has no path cues: the paper's premise, obstacles sensed locally.
     "robust-mapfree": dict(disturbance="robust", total_steps=20_000_000),
     # Issue 33: the robust presets trained risk-aware (PRESET_ENV): the same harbour and
-    # budget, 7 min 30 s on a quiet machine (docs/safety.md).
+    # budget; about 7 min 30 s with little else running (docs/safety.md).
     "robust-safe": dict(disturbance="robust", total_steps=20_000_000),
     "robust-safe-mapfree": dict(disturbance="robust", total_steps=20_000_000),
 }

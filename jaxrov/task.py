@@ -773,6 +773,11 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome, clea
         const_like(0.0, p_new),
     )
     if config.near_miss_penalty > 0:
+        if clearance_m is None:
+            raise ValueError(
+                "this config pays a near-miss penalty: pass clearance_m "
+                "(task.obstacle_clearance of the new position, on the true pose)"
+            )
         closeness = xp.clip(1.0 - clearance_m / config.near_miss_m, 0.0, 1.0)
         r_prog = r_prog - const_like(config.near_miss_penalty, r_prog) * closeness
     r = xp.where(

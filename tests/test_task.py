@@ -286,6 +286,8 @@ def test_near_miss_penalty_reads_the_true_clearance_on_running_steps_only():
     # a terminal step pays the terminal reward alone
     r_col, _ = task.reward(cfg, F32(0.30), F32(0.34), done, np.int32(COLLISION), F32(-0.1))
     assert float(r_col) == CFG.b_fail
+    with pytest.raises(ValueError, match="pass clearance_m"):
+        task.reward(cfg, F32(0.30), F32(0.34), done, np.int32(RUNNING))
     # NumPy and JAX agree
     r_jx, _ = jax.jit(lambda c: task.reward(cfg, F32(0.30), F32(0.34), done, np.int32(RUNNING), c))(
         c
