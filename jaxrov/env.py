@@ -408,11 +408,10 @@ def _initial_state(
 ) -> EnvState:
     extra = {}
     if layout.disturbance is not None:
-        est_p = E.passthrough_params() if estimator is None else estimator
         extra = dict(
             disturbance=layout.disturbance,
             fix=layout.fix,
-            estimate=E.init(layout.first_fix_ned, layout.first_fix_heading_rad, est_p),
+            estimate=E.init(layout.first_fix_ned, layout.first_fix_heading_rad, _filter(estimator)),
         )
     return EnvState(
         pos_ned=layout.start_pos_ned,
@@ -437,9 +436,9 @@ def _first_pose(state: EnvState, params: EnvParams):
     return estimated_pose(state)
 
 
-def _observe_layout(
-    layout: Layout, config: CorridorConfig, observe_truth: bool = False, estimator=None
-):
+def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool, pos_std_m):
+    """The first observation of ``layout``; ``pos_std_m`` the sigma it reports
+    (:func:`_pos_std` of the episode's initial state)."""
     disturbed = layout.disturbance is not None and not observe_truth
     return task.observe(
         config,
@@ -448,23 +447,20 @@ def _observe_layout(
         layout.obstacles_ned,
         layout.obstacle_radii_m,
         field=layout.field,
-        pos_std_m=_first_pos_std(layout, estimator) if disturbed else jnp.float32(0.0),
+        pos_std_m=pos_std_m,
     )
 
 
-def _first_pos_std(layout: Layout, estimator):
-    """The estimate's sigma at the first fix (:func:`jaxrov.estimator.init`'s)."""
-    est_p = E.passthrough_params() if estimator is None else estimator
-    init = E.init(layout.first_fix_ned, layout.first_fix_heading_rad, est_p)
-    return E.estimate(init, est_p)[2]
+def _filter(estimator: E.EstimatorParams | None) -> E.EstimatorParams:
+    """The filter's parameters (None: :func:`jaxrov.estimator.passthrough_params`)."""
+    return E.passthrough_params() if estimator is None else estimator
 
 
-def _pos_std(state: EnvState, params: EnvParams):
+def _pos_std(state: EnvState, estimator, observe_truth: bool):
     """The sigma the observation reports: the estimate's, 0 for the truth."""
-    if state.estimate is None or params.observe_truth:
+    if state.estimate is None or observe_truth:
         return jnp.float32(0.0)
-    est_p = E.passthrough_params() if params.estimator is None else params.estimator
-    return E.estimate(state.estimate, est_p)[2]
+    return E.estimate(state.estimate, _filter(estimator))[2]
 
 
 def field_source(state: EnvState, params: EnvParams):
@@ -509,12 +505,12 @@ def _judge(c: CorridorConfig, state: EnvState, pos):
     """The task's verdict on the TRUE move ``state.pos_ned -> pos``:
     ``(outcome, progress, reward, milestones_done, step_count, terminated, truncated)``;
     the step limit truncates (outcome TIMEOUT) an episode nothing else ended."""
-    outcome = task.classify(c, state.pos_ned, pos, state.obstacles_ned, state.obstacle_radii_m)
+    obstacles = (state.obstacles_ned, state.obstacle_radii_m)
+    outcome = task.classify(c, state.pos_ned, pos, *obstacles)
     p = task.progress(c, pos).astype(jnp.float32)
-    clearance = None
-    if c.near_miss_penalty > 0:  # static
-        clearance = task.obstacle_clearance(c, pos, state.obstacles_ned, state.obstacle_radii_m)
-    r, milestones = task.reward(c, state.progress, p, state.milestones_done, outcome, clearance)
+    r, milestones = task.move_reward(
+        c, state.progress, p, state.milestones_done, outcome, pos, *obstacles
+    )
     steps = state.step_count + 1
     terminated = outcome != task.RUNNING
     truncated = (~terminated) & (steps >= c.max_steps)
@@ -712,7 +708,10 @@ class CorridorEnv(gymnax_env.Environment):
             layout = layout.replace(field=None)  # made for a config that observes it
         state = _initial_state(layout, c, params.estimator)
         state = _with_sensed(state, params, *_first_pose(state, params))
-        return _observe_layout(layout, c, params.observe_truth, params.estimator), state
+        obs = _observe_layout(
+            layout, c, params.observe_truth, _pos_std(state, params.estimator, params.observe_truth)
+        )
+        return obs, state
 
     def reset(
         self, key: chex.PRNGKey, params: EnvParams | None = None
@@ -726,7 +725,8 @@ class CorridorEnv(gymnax_env.Environment):
         layout = sample_layout(k_layout, params.config, params.disturbance)
         state = _initial_state(layout, params.config, params.estimator)
         state = _with_sensed(state, params, *_first_pose(state, params))
-        return _observe_layout(layout, params.config, params.observe_truth, params.estimator), state
+        sigma = _pos_std(state, params.estimator, params.observe_truth)
+        return _observe_layout(layout, params.config, params.observe_truth, sigma), state
 
     def is_truncated(self, state: EnvState, params: EnvParams) -> jax.Array:
         """The step limit ``config.max_steps`` is reached."""
@@ -747,7 +747,7 @@ class CorridorEnv(gymnax_env.Environment):
             state.obstacles_ned,
             state.obstacle_radii_m,
             field=field_source(state, params),
-            pos_std_m=_pos_std(state, params),
+            pos_std_m=_pos_std(state, params.estimator, params.observe_truth),
         )
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
@@ -781,7 +781,7 @@ class CorridorEnv(gymnax_env.Environment):
         dtheta = angles[jnp.clip(action, 0, c.num_actions - 1)]
         # ---- move
         if disturbed:
-            est_p = E.passthrough_params() if params.estimator is None else params.estimator
+            est_p = _filter(params.estimator)
             e = state.disturbance
             commanded = c.step_length_m * grid.unit_vectors(state.estimate.heading_rad + dtheta)
             est = E.predict(state.estimate, commanded, c.decision_period_s, est_p, dtheta)
@@ -946,8 +946,7 @@ class ShieldedCorridorEnv(CorridorEnv):
             return state.pos_ned, state.heading_rad, jnp.float32(0.0), None
         if params.observe_truth:
             return state.pos_ned, state.heading_rad, jnp.float32(0.0), state.current_ned_mps
-        est_p = E.passthrough_params() if params.estimator is None else params.estimator
-        pos, heading, pos_std, _ = E.estimate(state.estimate, est_p)
+        pos, heading, pos_std, _ = E.estimate(state.estimate, _filter(params.estimator))
         drift = shield_mod.drift_for(state.estimate.drift_ned_mps, jnp.sqrt(state.estimate.p_vv))
         return pos, heading, pos_std, drift
 
@@ -996,7 +995,12 @@ def _make_pool(
     key, size: int, config: CorridorConfig, disturbance=None, observe_truth=False, estimator=None
 ):
     layouts = _layouts_from_keys(jax.random.split(key, size), config, disturbance)
-    obs = jax.vmap(lambda lay: _observe_layout(lay, config, observe_truth, estimator))(layouts)
+
+    def first_obs(lay):
+        sigma = _pos_std(_initial_state(lay, config, estimator), estimator, observe_truth)
+        return _observe_layout(lay, config, observe_truth, sigma)
+
+    obs = jax.vmap(first_obs)(layouts)
     return layouts, obs, _count_invalid(layouts, config)
 
 

@@ -294,11 +294,15 @@ class NumpyCorridorEnv:
         p = task.progress(c, pos)
         if type(p) is not np.float32:
             p = np.float32(p)
-        clearance = None
-        if c.near_miss_penalty > 0:
-            clearance = task.obstacle_clearance(c, pos, self.obstacles_ned, self.obstacle_radii_m)
-        r, self.milestones_done = task.reward(
-            c, self.progress, p, self.milestones_done, code, clearance
+        r, self.milestones_done = task.move_reward(
+            c,
+            self.progress,
+            p,
+            self.milestones_done,
+            code,
+            pos,
+            self.obstacles_ned,
+            self.obstacle_radii_m,
         )
         r = float(r)
         self.pos_ned, self.heading_rad, self.progress = pos, heading, p

@@ -790,3 +790,15 @@ def reward(config: CorridorConfig, p_prev, p_new, milestones_done, outcome, clea
         ),
     )
     return (r if r.dtype == np.float32 else r.astype(np.float32)), milestones_done | newly
+
+
+def move_reward(
+    config: CorridorConfig, p_prev, p_new, milestones_done, outcome, pos_ned, obstacles_ned, radii_m
+):
+    """:func:`reward` of a move that ends at ``pos_ned`` (the TRUE pose): the clearance the
+    near-miss penalty reads (:func:`obstacle_clearance`) is computed only when the config pays
+    it. What the JAX and the NumPy environment call."""
+    clearance = None
+    if config.near_miss_penalty > 0:
+        clearance = obstacle_clearance(config, pos_ned, obstacles_ned, radii_m)
+    return reward(config, p_prev, p_new, milestones_done, outcome, clearance)

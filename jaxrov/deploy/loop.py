@@ -788,7 +788,6 @@ class MissionRunner:
             drift, drift_std = est.drift() or (None, 0.0)
             d = dataclasses.replace(
                 d,
-                pos_std_m=float(pos_std),
                 estimate_age_s=age,
                 drift_ned_mps=drift,
                 drift_std_mps=drift_std,
