@@ -62,6 +62,7 @@ from gymnax.environments import spaces
 from jaxrov import disturbance as D
 from jaxrov import estimator as E
 from jaxrov import grid, task
+from jaxrov import sonar as S
 from jaxrov.task import CorridorConfig
 
 # Key streams: layouts for the reset pool and for evaluation never share keys.
@@ -190,6 +191,9 @@ class EnvState:
     observes it (None otherwise), valid while ``field_index`` is -1; an episode that the
     pool's auto-reset started reads its field from the pool's table at row ``field_index``
     (``field`` then still holds an earlier episode's: see :func:`field_source`).
+    ``sonar_map`` ``(H, W)`` and ``sonar_ping`` (): with a sonar (``config.sonar_range_m``),
+    the log-odds map built so far (:mod:`jaxrov.sonar`, at the observed pose) and the pings
+    since the episode began (the head's place in its sweep); None otherwise.
     """
 
     pos_ned: chex.Array
@@ -207,6 +211,8 @@ class EnvState:
     field: chex.Array | None = None
     field_index: chex.Array | None = None
     sensed: chex.Array | None = None
+    sonar_map: chex.Array | None = None
+    sonar_ping: chex.Array | None = None
 
 
 @struct.dataclass
@@ -223,7 +229,9 @@ class EnvParams:
     the planners and the shield plan on those only (:func:`known_obstacles`).
     ``observe_truth`` (static): build the observation from the true pose (the ceiling: what
     a policy with perfect positioning achieves under the same disturbances). Build them with
-    :meth:`CorridorEnv.with_disturbance`, which checks them.
+    :meth:`CorridorEnv.with_disturbance`, which checks them. ``sonar``: the world's sonar
+    conditions when the config has a sonar (None: :class:`jaxrov.sonar.SonarParams`'
+    defaults; :data:`jaxrov.sonar.HARBOUR_SONAR` names a harbour's), traced.
     """
 
     config: CorridorConfig = struct.field(pytree_node=False, default_factory=CorridorConfig)
@@ -232,6 +240,7 @@ class EnvParams:
     estimator: E.EstimatorParams | None = None
     observe_truth: bool = struct.field(pytree_node=False, default=False)
     sensed_map: bool = struct.field(pytree_node=False, default=False)
+    sonar: S.SonarParams | None = None
 
     @property
     def max_steps_in_episode(self) -> int:
@@ -239,9 +248,15 @@ class EnvParams:
         return self.config.max_steps
 
 
-def known_obstacles(state: EnvState):
+def known_obstacles(state: EnvState, config: CorridorConfig | None = None):
     """``(obstacles_ned, radii_m)`` a planner or shield may use in this state: the mission's
-    map, or on the map-free track (``EnvParams.sensed_map``) what the grid has seen so far."""
+    map, or on the map-free track (``EnvParams.sensed_map``) what the grid has seen so far,
+    or with a sonar the built map's occupied cells nearest the estimated pose
+    (:func:`jaxrov.sonar.map_obstacles`; ``config`` then needed for its geometry)."""
+    if state.sonar_map is not None:
+        if config is None or config.sonar is None:
+            raise ValueError("a sonar world's obstacles are its built map: pass its config")
+        return S.map_obstacles(config.sonar, state.sonar_map, estimated_pose(state)[0])
     return D.known_obstacles(state.obstacles_ned, state.obstacle_radii_m, state.sensed)
 
 
@@ -426,7 +441,25 @@ def _initial_state(
         field=layout.field,
         field_index=None if layout.field is None else jnp.int32(-1),
         **extra,
+        **_empty_sonar(config),
     )
+
+
+def _empty_sonar(config: CorridorConfig) -> dict:
+    """A new episode's sonar state: the empty map, no ping yet (nothing without a sonar)."""
+    if config.sonar is None:
+        return {}
+    return dict(sonar_map=config.sonar.empty_map(jnp), sonar_ping=jnp.int32(0))
+
+
+def _sonar_params(params: EnvParams) -> S.SonarParams:
+    return S.SonarParams() if params.sonar is None else params.sonar
+
+
+def _sonar_uniforms(words, config: CorridorConfig):
+    """The sonar's uniforms for one decision from two uint32 seed words."""
+    n = S.draws_per_decision(config.sonar)
+    return D.uniforms_from_bits(D.expand_words(words, (n + 1) // 2))[:n]
 
 
 def _first_pose(state: EnvState, params: EnvParams):
@@ -448,6 +481,7 @@ def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool,
         layout.obstacle_radii_m,
         field=layout.field,
         pos_std_m=pos_std_m,
+        sonar_map=None if config.sonar is None else config.sonar.empty_map(jnp),
     )
 
 
@@ -748,6 +782,7 @@ class CorridorEnv(gymnax_env.Environment):
             state.obstacle_radii_m,
             field=field_source(state, params),
             pos_std_m=_pos_std(state, params.estimator, params.observe_truth),
+            sonar_map=state.sonar_map,
         )
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
@@ -755,10 +790,14 @@ class CorridorEnv(gymnax_env.Environment):
         terminated, info``; ``info["truncated"]`` says the step limit was reached (then
         ``info["outcome"]`` is ``TIMEOUT``), ``terminated`` never includes it."""
         self._check_action(action, params.config)
+        k_sonar = jax.random.fold_in(key, 1)
         u = D.uniforms(key, N_STEP_DRAWS) if params.disturbance is not None else None
-        return self._transition(u, state, action, params)
+        su = None
+        if params.config.sonar is not None:
+            su = _sonar_uniforms(jax.random.bits(k_sonar, (2,), jnp.uint32), params.config)
+        return self._transition(u, state, action, params, su)
 
-    def _transition(self, u, state: EnvState, action, params: EnvParams):
+    def _transition(self, u, state: EnvState, action, params: EnvParams, su=None):
         """One decision, the world's one step skeleton: move, judge, fix, estimate, observe.
 
         ``u``: the step's ``N_STEP_DRAWS`` uniforms in a disturbed world, None in the nominal
@@ -768,7 +807,9 @@ class CorridorEnv(gymnax_env.Environment):
         commanded turn and step (from the estimated heading), the TRUE motion (execution
         error, speed mismatch, current), the fix of the true pose and its fusion, and builds
         the observation from the estimate (or from the truth, ``observe_truth``). The outcome
-        and the reward are always judged on the true move."""
+        and the reward are always judged on the true move. With a sonar, the decision's pings
+        (``su``, their uniforms) leave the true poses along the move and update the map at
+        the observed ones (:func:`jaxrov.sonar.sense`) before the observation reads it."""
         c = params.config
         if c.noise_knobs():
             raise ValueError(
@@ -830,6 +871,26 @@ class CorridorEnv(gymnax_env.Environment):
         if params.observe_truth:
             obs_pos, obs_h, obs_std = pos, heading, jnp.float32(0.0)
         new_state = _with_sensed(new_state, params, obs_pos, obs_h)
+        if c.sonar is not None:
+            prev_obs = state.pos_ned
+            if disturbed and not params.observe_truth:
+                prev_obs = state.estimate.pos_ned
+            sonar_map, _, _ = S.sense(
+                c.sonar,
+                _sonar_params(params),
+                state.sonar_map,
+                state.sonar_ping,
+                (state.pos_ned, pos),
+                heading,
+                (prev_obs, obs_pos),
+                obs_h,
+                state.obstacles_ned,
+                state.obstacle_radii_m,
+                su,
+            )
+            new_state = new_state.replace(
+                sonar_map=sonar_map, sonar_ping=state.sonar_ping + c.sonar.pings
+            )
         obs = task.observe(
             c,
             obs_pos,
@@ -838,6 +899,7 @@ class CorridorEnv(gymnax_env.Environment):
             state.obstacle_radii_m,
             field=field_source(new_state, params),
             pos_std_m=obs_std,
+            sonar_map=new_state.sonar_map,
         )
         info = {
             "terminated": terminated,
@@ -870,18 +932,27 @@ class CorridorEnv(gymnax_env.Environment):
         params = self.default_params if params is None else params
         self._check_action(action, params.config)
         pool, disturbed = params.reset_pool, params.disturbance is not None
-        u = None
+        has_sonar = params.config.sonar is not None
+        u = su = None
         if pool is None:
-            k_step, k_reset = jax.random.split(key) if disturbed else (key, key)
+            k_step, k_reset = jax.random.split(key) if disturbed or has_sonar else (key, key)
             if disturbed:
                 u = D.uniforms(k_step, N_STEP_DRAWS)
-        elif disturbed:
-            words = jax.random.bits(key, (3,), jnp.uint32)
-            u = D.uniforms_from_bits(D.expand_words(words[1:], (N_STEP_DRAWS + 1) // 2))
+            if has_sonar:
+                su = _sonar_uniforms(
+                    jax.random.bits(jax.random.fold_in(k_step, 1), (2,), jnp.uint32),
+                    params.config,
+                )
+        elif disturbed or has_sonar:
+            words = jax.random.bits(key, (5,) if has_sonar else (3,), jnp.uint32)
+            if disturbed:
+                u = D.uniforms_from_bits(D.expand_words(words[1:3], (N_STEP_DRAWS + 1) // 2))
+            if has_sonar:
+                su = _sonar_uniforms(words[3:5], params.config)
             pool_word = words[0]
         else:
             pool_word = jax.random.bits(key, (), jnp.uint32)
-        obs_st, state_st, reward, terminated, info = self._transition(u, state, action, params)
+        obs_st, state_st, reward, terminated, info = self._transition(u, state, action, params, su)
         truncated = info["truncated"]
         done = terminated | truncated
         if pool is None:

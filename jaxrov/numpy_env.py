@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxrov import grid, task
+from jaxrov import grid, sonar, task
 from jaxrov.task import CorridorConfig
 
 _LAYOUT_FIELDS = (
@@ -228,6 +228,9 @@ class NumpyCorridorEnv:
         self.step_count = 0
         self.episode_return = 0.0
         self.done = False
+        # with a sonar: the map it builds (empty before the first ping), pings so far
+        self.sonar_map = None if c.sonar is None else c.sonar.empty_map()
+        self.sonar_ping = 0
         return self._noisy_observe()
 
     def observe(self) -> np.ndarray:
@@ -240,6 +243,7 @@ class NumpyCorridorEnv:
             self.obstacle_radii_m,
             field=self.field,
             pos_std_m=np.float32(0.0),
+            sonar_map=self.sonar_map,
         )
 
     def _noisy_observe(self, inside=None) -> np.ndarray:
@@ -261,6 +265,7 @@ class NumpyCorridorEnv:
             inside,
             self.field,
             np.float32(c.position_noise_std_m),
+            self.sonar_map,
         )
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -305,6 +310,14 @@ class NumpyCorridorEnv:
             self.obstacle_radii_m,
         )
         r = float(r)
+        if c.sonar is not None:  # the decision's pings (the map at the true pose: no filter)
+            u = self.rng.random(sonar.draws_per_decision(c.sonar), dtype=np.float32)
+            move = (prev, pos)
+            self.sonar_map, _, _ = sonar.sense(
+                c.sonar, sonar.SonarParams(), self.sonar_map, np.int32(self.sonar_ping),
+                move, heading, move, heading, self.obstacles_ned, self.obstacle_radii_m, u,
+            )  # fmt: skip
+            self.sonar_ping += c.sonar.pings
         self.pos_ned, self.heading_rad, self.progress = pos, heading, p
         self.step_count += 1
         self.episode_return += r

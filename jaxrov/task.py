@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from jaxrov import grid
+from jaxrov import grid, sonar
 from jaxrov.grid import const_like
 from jaxrov.grid import kernel_namespace as namespace  # numpy's fast twin for NumPy
 
@@ -125,6 +125,16 @@ class CorridorConfig:
       0), so one policy can learn how wide a berth its estimate needs: wide in a rough
       harbour, tight in calm water. Every caller then passes ``pos_std_m`` to
       :func:`observe` (the vehicle its filter's, :meth:`VehicleEstimator.current`).
+    * ``sonar_range_m`` (0: off, the grid reads the mission's obstacles): when > 0, the
+      obstacles are sensed by a Ping360 scanning sonar of this range (:mod:`jaxrov.sonar`)
+      and the occupancy grid reads the map the vehicle builds from its pings, at its
+      estimated pose (every caller then passes ``sonar_map`` to :func:`observe`). The
+      head sweeps ``sonar_sector_deg`` centred on the bow (360: full turns) in steps of
+      ``sonar_step_grad`` gradians, a ping taking its acoustic time plus
+      ``sonar_ping_overhead_s``; the map's cells are ``sonar_map_resolution_m``; the
+      workspace sides ``sonar_wall_sides`` are quay walls that echo (the default: the two
+      lateral sides; the entry and exit are open water). The boundary rays still read the
+      surveyed workspace (a geofence the vehicle knows, open sides included).
     """
 
     workspace_ned: tuple = ((0.0, 0.0), (0.0, 20.0), (25.0, 20.0), (25.0, 0.0))
@@ -160,6 +170,12 @@ class CorridorConfig:
     path_field_clearance_m: float = 0.0
     path_cues_check_moves: bool = False
     observe_pos_std: bool = False
+    sonar_range_m: float = 0.0
+    sonar_sector_deg: float = 150.0
+    sonar_step_grad: int = 2
+    sonar_ping_overhead_s: float = 0.010
+    sonar_map_resolution_m: float = 0.5
+    sonar_wall_sides: tuple = (1, 3)
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -174,6 +190,7 @@ class CorridorConfig:
             "milestones",
             "milestone_bonus",
             "obstacle_radius_range_m",
+            "sonar_wall_sides",
         ):
             set_(name, _tuple(getattr(self, name)))
         errors = []
@@ -267,6 +284,7 @@ class CorridorConfig:
             "path_cues_check_moves marks the path cues: set path_field_resolution_m > 0 "
             "(or path_cues_check_moves=False)",
         )
+        self._check_sonar(need)
         exit_len = float(np.linalg.norm(ws[3] - ws[2]))
         need(
             self.gate_width_m <= exit_len + 1e-9,
@@ -283,6 +301,66 @@ class CorridorConfig:
         if errors:
             raise ValueError("invalid CorridorConfig: " + "; ".join(errors))
         self._check_density()
+
+    def _check_sonar(self, need):
+        r = self.sonar_range_m
+        need(
+            isinstance(r, float | int) and not isinstance(r, bool) and (r == 0 or 2.0 <= r <= 50.0),
+            f"sonar_range_m must be 0 (off: the mission's obstacles) or in [2, 50] m, got {r!r}",
+        )
+        if not r:
+            return
+        need(
+            0.0 < self.sonar_sector_deg <= 360.0,
+            f"sonar_sector_deg must be in (0, 360], got {self.sonar_sector_deg!r}",
+        )
+        need(
+            isinstance(self.sonar_step_grad, int) and 1 <= self.sonar_step_grad <= 10,
+            f"sonar_step_grad must be an int in 1..10 gradians, got {self.sonar_step_grad!r}",
+        )
+        need(
+            0.0 <= self.sonar_ping_overhead_s <= 1.0,
+            f"sonar_ping_overhead_s must be in [0, 1] s, got {self.sonar_ping_overhead_s!r}",
+        )
+        need(
+            0.1 <= self.sonar_map_resolution_m <= 2.0,
+            f"sonar_map_resolution_m must be in [0.1, 2] m, got {self.sonar_map_resolution_m!r}",
+        )
+        need(
+            all(s in (0, 1, 2, 3) for s in self.sonar_wall_sides)
+            and len(set(self.sonar_wall_sides)) == len(self.sonar_wall_sides),
+            f"sonar_wall_sides must be distinct workspace sides 0..3, got {self.sonar_wall_sides}",
+        )
+        need(
+            self.path_field_resolution_m == 0,
+            "the sonar track observes no cost-to-go of the mission's map: set "
+            "path_field_resolution_m 0 with sonar_range_m",
+        )
+        need(
+            self.sonar_range_m >= max(self.grid_distances_m),
+            f"sonar_range_m {r} is shorter than the occupancy grid's reach "
+            f"{max(self.grid_distances_m)} m",
+        )
+
+    @functools.cached_property
+    def sonar(self):
+        """The sonar's :class:`jaxrov.sonar.Geometry` (None: ``sonar_range_m`` 0, the grid
+        reads the mission's obstacles)."""
+        if not self.sonar_range_m:
+            return None
+        from jaxrov import sonar
+
+        return sonar.Geometry.make(
+            self.workspace,
+            self.sonar_range_m,
+            self.sonar_sector_deg,
+            self.sonar_step_grad,
+            self.sonar_ping_overhead_s,
+            self.sonar_map_resolution_m,
+            self.sonar_wall_sides,
+            self.decision_period_s,
+            self.safety_radius_m,
+        )
 
     def _check_density(self):
         """Refuse a clutter the sampler cannot place (more obstacles than fit)."""
@@ -488,6 +566,10 @@ class CorridorConfig:
             spec["observe_pos_std"] = True
             spec["pos_std_scale_m"] = POS_STD_SCALE_M
             spec["layout"] = spec["layout"][:-1] + ", pos_std/pos_std_scale_m]"
+        if self.sonar_range_m:
+            for k in ("range_m", "sector_deg", "step_grad", "map_resolution_m", "wall_sides"):
+                v = getattr(self, "sonar_" + k)
+                spec["sonar_" + k] = list(v) if isinstance(v, tuple) else v
         return spec
 
 
@@ -632,6 +714,7 @@ def observe(
     inside=None,
     field=None,
     pos_std_m=None,
+    sonar_map=None,
 ):
     """The full observation ``o = [o1, o2, o3]`` (and ``o4``, the path cues, when
     ``config.path_field_resolution_m`` > 0) as float32 ``(..., observation_size)``.
@@ -646,6 +729,9 @@ def observe(
     :func:`layout_field` computes and remembers it; JAX callers must pass it).
     ``pos_std_m`` ``(...)``: the estimate's 1-sigma position uncertainty, observed when
     ``config.observe_pos_std`` (required then; 0 for the truth), ignored otherwise.
+    ``sonar_map`` ``(H, W)``: the log-odds map built from the sonar (required when
+    ``config.sonar_range_m`` > 0: the grid reads it instead of the obstacles, which are then
+    ignored; :func:`jaxrov.sonar.Geometry.empty_map` before the first ping).
     """
     sigma_in = [pos_std_m] if config.observe_pos_std and pos_std_m is not None else []
     xp = namespace(pos_ned, heading_rad, obstacles_ned, radii_m, *sigma_in)
@@ -656,14 +742,25 @@ def observe(
     # values as rotating each set on its own), then split.
     u = grid.rotated_directions(xp, heading_rad, config._observation_directions)
     k = len(config.grid_directions_rad)
-    o2 = _occupancy_u(
-        config,
-        xp,
-        pos_ned,
-        u[..., :k, :],
-        xp.asarray(obstacles_ned, dtype=np.float32),
-        xp.asarray(radii_m, dtype=np.float32),
-    )
+    geom = config.sonar
+    if geom is not None:
+        if sonar_map is None or pos_ned.ndim != 1:
+            raise ValueError(
+                "this config senses the obstacles with the sonar: pass sonar_map= (the "
+                "vehicle's log-odds map, sonar.Geometry.empty_map() before the first ping), "
+                "one vehicle at a time"
+            )
+        o2 = sonar.map_grid(geom, sonar_map, pos_ned, u[:k, :], config.grid_distance_table)
+        o2 = o2.astype(np.float32)
+    else:
+        o2 = _occupancy_u(
+            config,
+            xp,
+            pos_ned,
+            u[..., :k, :],
+            xp.asarray(obstacles_ned, dtype=np.float32),
+            xp.asarray(radii_m, dtype=np.float32),
+        )
     o3 = _boundary_rays_u(config, xp, pos_ned, u[..., k:, :], inside)
     lead = o1.shape[:-1]
     parts = [o1, xp.reshape(o2, lead + (-1,)), o3]
