@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxrov import disturbance, grid
+from jaxrov import disturbance, grid, sonar
 from jaxrov.task import CorridorConfig
 
 
@@ -353,16 +353,20 @@ def action(params: DWAParams, state, config: CorridorConfig, truth: bool = False
     (``state.estimate``, the same noisy estimate PPO's observation is built from), the true
     pose otherwise. ``truth=True`` plans from the true pose whatever the world (the ceiling
     of a sweep, not a fair baseline). It plans around the obstacles the vehicle knows: the
-    map, or on the map-free track what its grid has seen (``state.sensed``).
+    map, or on the map-free track what its grid has seen (``state.sensed``), or on the sonar
+    track the map it has built (:func:`jaxrov.sonar.map_obstacles`, from the planning pose).
     ``field_fn``: ``(field_fn(state) -> field, its config)``, the goal term's cost-to-go."""
     est = getattr(state, "estimate", None)
     if est is None or truth:
         pos, heading = state.pos_ned, state.heading_rad
     else:
         pos, heading = est.pos_ned, est.heading_rad
-    obstacles, radii = disturbance.known_obstacles(
-        state.obstacles_ned, state.obstacle_radii_m, getattr(state, "sensed", None)
-    )
+    if getattr(state, "sonar_map", None) is not None:  # the sonar track: the built map
+        obstacles, radii = sonar.map_obstacles(config.sonar, state.sonar_map, pos)
+    else:
+        obstacles, radii = disturbance.known_obstacles(
+            state.obstacles_ned, state.obstacle_radii_m, getattr(state, "sensed", None)
+        )
     field, fcfg = (None, None) if field_fn is None else (field_fn[0](state), field_fn[1])
     _, a, _ = decide(params, config, pos, heading, obstacles, radii, field, fcfg)
     return a

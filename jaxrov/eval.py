@@ -55,6 +55,7 @@ from jaxrov import disturbance as D
 from jaxrov import dwa, oracle, planner, rollout, shield, task
 from jaxrov import estimator as E
 from jaxrov import methods as M
+from jaxrov import sonar as S
 from jaxrov.env import CorridorEnv, EnvParams, Layout
 from jaxrov.methods import (  # noqa: F401 (the runners live in jaxrov.methods; kept here too)
     EVAL_CHUNK,
@@ -605,6 +606,38 @@ def parse_sweep(text: str) -> tuple[str, list]:
     return name, vals
 
 
+def _harbour_sonar(config, labels: dict, harbour: str | None):
+    """The sonar conditions of a condition's harbour (:data:`jaxrov.sonar.HARBOUR_SONAR`;
+    None without a sonar, or without a harbour: the model's defaults, the typical water)."""
+    h = labels.get(HARBOUR_AXIS, harbour)
+    if config.sonar is None or h is None:
+        return None
+    return jax.tree_util.tree_map(jnp.float32, S.HARBOUR_SONAR[h])
+
+
+def _sonar_report(config, conds, harbour) -> dict:
+    g = config.sonar
+    return {
+        "range_m": g.range_m,
+        "sector_deg": config.sonar_sector_deg,
+        "step_grad": g.step_grad,
+        "pings_per_decision": g.pings,
+        "map_resolution_m": g.resolution_m,
+        "conditions": [
+            {
+                **labels,
+                **{
+                    k: round(float(v), 6)
+                    for k, v in (_harbour_sonar(config, labels, harbour) or S.SonarParams())
+                    ._asdict()
+                    .items()
+                },
+            }
+            for labels, _ in conds
+        ],
+    }
+
+
 def sweep_conditions(
     base: D.DisturbanceParams, obstacles: Sequence[int], sweeps: Sequence[tuple[str, list]]
 ) -> list[tuple[dict, D.DisturbanceParams]]:
@@ -754,8 +787,10 @@ def evaluate_sweep(
     est, est_source = sweep_estimator(estimator, policy)
     track = M.track(pad)
     all_params = [
-        env.with_disturbance(env.default_params, p, est).replace(sensed_map=track == "map-free")
-        for _, p in conds
+        env.with_disturbance(env.default_params, p, est).replace(
+            sensed_map=track == "map-free", sonar=_harbour_sonar(pad, labels, harbour)
+        )
+        for labels, p in conds
     ]
     params0 = all_params[0]
     n_c = len(conds)
@@ -793,7 +828,12 @@ def evaluate_sweep(
         "seed": int(seed),
         "seed_kind": seed_kind(seed),
         "track": track,
-        "planners_map": "the whole map" if track == "known-map" else "what the grid has sensed",
+        "planners_map": {
+            "known-map": "the whole map",
+            "map-free": "what the grid has sensed",
+            "sonar": "the map the sonar built (its occupied cells nearest the estimate)",
+        }[track],
+        "sonar": None if pad.sonar is None else _sonar_report(pad, conds, harbour),
         "harbour": harbour,
         "fix_latency_s": None if harbour is None else D.HARBOUR_LATENCY_S[harbour],
         "estimator": estimator,

@@ -99,7 +99,11 @@ def track(config: CorridorConfig) -> str:
     """The evaluation's track for a world: ``known-map`` when it observes the path cues (the
     mission's virtual obstacles, as in the paper's harbour trial), else ``map-free`` (the
     paper's premise: obstacles sensed locally; the planners and the shield then know only
-    what the occupancy grid has seen, ``EnvParams.sensed_map``)."""
+    what the occupancy grid has seen, ``EnvParams.sensed_map``), or ``sonar`` when a
+    Ping360 senses the obstacles (the planners and the shield then plan on the map it
+    built, :func:`jaxrov.env.known_obstacles`)."""
+    if config.sonar_range_m > 0:
+        return "sonar"
     return "known-map" if config.path_field_resolution_m > 0 else "map-free"
 
 
@@ -111,21 +115,23 @@ def field_config(config: CorridorConfig) -> CorridorConfig:
         return config
     return dataclasses.replace(
         config,
+        sonar_range_m=0.0,  # the field's own config: the map it plans on is given
         path_field_resolution_m=presets.ROBUST_PATH_FIELD_RESOLUTION_M,
         path_field_clearance_m=presets.ROBUST_PATH_FIELD_CLEARANCE_M,
         path_cues_check_moves=True,
     )
 
 
-def planning_field(fcfg: CorridorConfig):
+def planning_field(fcfg: CorridorConfig, config: CorridorConfig):
     """``state -> cost-to-go field``: the layout's (known map, computed at reset), or on the
-    map-free track the field of what the grid has seen so far, unknown water free, planned
-    again at every decision (D* Lite's free-space assumption)."""
+    map-free track the field of what the grid has seen so far (on the sonar track, of the
+    map the sonar built), unknown water free, planned again at every decision (D* Lite's
+    free-space assumption). ``config``: the world's."""
 
     def field(state):
-        if state.sensed is None:
+        if state.sensed is None and state.sonar_map is None:
             return state.field
-        return task.path_field(fcfg, *known_obstacles(state))
+        return task.path_field(fcfg, *known_obstacles(state, config))
 
     return field
 
@@ -135,13 +141,13 @@ def cue_sensed_policy(config: CorridorConfig, truth: bool = False) -> Policy:
     (``truth``: the true pose), the one-step check against the sensed obstacles, ties to the
     smaller turn: ``cue``'s follower with exactly the map-free policy's information."""
     fcfg = field_config(config)
-    field_of = planning_field(fcfg)
+    field_of = planning_field(fcfg, config)
     order_j = _smallest_turn_first(config)
 
     def policy(key, obs, state):
         del key, obs
         pos, heading = (state.pos_ned, state.heading_rad) if truth else estimated_pose(state)
-        obstacles, radii = known_obstacles(state)
+        obstacles, radii = known_obstacles(state, config)
         cues = task.path_cues(fcfg, pos, heading, field_of(state), obstacles, radii)
         return order_j[jnp.argmax(cues[order_j])]
 
@@ -174,7 +180,7 @@ def shielded_policy(
             pos, heading, pos_std, drift = state.pos_ned, state.heading_rad, None, None
         else:
             pos, heading, pos_std, drift = view(state)
-        obstacles, radii = known_obstacles(state)  # the map-free track: what it has sensed
+        obstacles, radii = known_obstacles(state, config)  # map-free: what it has sensed
         action, intervened, any_safe = shield.filter_action(
             config,
             shield_cfg,
@@ -258,7 +264,7 @@ def run_planned(
     env, view = shield_env(config, shield.ShieldConfig(), env_params)
 
     def see(state):
-        return (*view(state), *known_obstacles(state))
+        return (*view(state), *known_obstacles(state, config))
 
     counts = {"intervened": np.zeros(n, np.int32), "no_safe_action": np.zeros(n, np.int32)}
 
@@ -308,7 +314,7 @@ def _field_fn(config: CorridorConfig, path: bool):
     if not path:
         return None
     fcfg = field_config(config)
-    return planning_field(fcfg), fcfg
+    return planning_field(fcfg, config), fcfg
 
 
 def dwa_rollout(dwa_params, env_params, layouts, key, record_paths, path=False):
@@ -594,7 +600,7 @@ def _dwa_run(setting: Callable[[Run], dwa.DWAParams], path: bool = False):
 
 
 def _cue_sensed(r: Run) -> Policy:
-    if not r.params.sensed_map:
+    if not (r.params.sensed_map or r.config.sonar_range_m > 0):
         raise ValueError(
             "method cue-sensed is the map-free track's planner: evaluate a map-free world (a "
             "--preset robust-mapfree policy, or --world robust-mapfree); on the known map, cue"
