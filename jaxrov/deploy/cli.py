@@ -130,6 +130,20 @@ def run_parser() -> argparse.ArgumentParser:
     )
     add_site_flags(ap)
     # --- end twin ---
+    # --- sonar (issue 34) ---
+    ap.add_argument(
+        "--sonar",
+        default=None,
+        metavar="udp:HOST:PORT|serial:PATH:BAUD",
+        help="the Ping360 a sonar policy maps its obstacles from (BlueOS serves it over UDP, "
+        "e.g. udp:192.168.2.2:9092); with --sim and none given, a simulated one",
+    )
+    ap.add_argument(
+        "--sonar-mount-grad",
+        type=int,
+        default=0,
+        help="the Ping360's angle (gradians, 0-399) that points at the bow (default 0)",
+    )
     # --- shield (issue 13) ---
     ap.add_argument(
         "--no-shield",

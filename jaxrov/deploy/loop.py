@@ -129,13 +129,15 @@ def decide(
     pos_ned,
     heading_rad,
     pos_std_m: float = 0.0,
+    sonar_map=None,
 ) -> Decision:
     """Observation (same rules as training) + greedy policy action -> target heading.
 
     ``policy`` is anything with ``probs(obs)`` (a :class:`~jaxrov.export.NumpyPolicy`);
     ``pos_ned`` (2,), ``heading_rad`` scalar, ``obstacles_ned`` (N, 2), ``radii_m`` (N,);
     ``pos_std_m`` the estimate's 1-sigma (observed by a policy trained with
-    ``observe_pos_std``; passthrough: 0)."""
+    ``observe_pos_std``; passthrough: 0); ``sonar_map`` the map the Ping360 built, for a
+    policy whose grid reads it (:class:`~jaxrov.deploy.ping360.SonarMapper`)."""
     t0 = time.perf_counter()
     obs = task.observe(
         config,
@@ -144,6 +146,7 @@ def decide(
         obstacles_ned,
         radii_m,
         pos_std_m=np.float32(pos_std_m),
+        sonar_map=sonar_map,
     )
     probs = np.asarray(policy.probs(obs), np.float64)
     action = int(np.argmax(probs))
@@ -256,6 +259,7 @@ class MissionRunner:
         printer=print,
         action_filter=None,
         estimator: VehicleEstimator | None = None,
+        sonar=None,
     ):
         self.link, self.policy, self.mission, self.config = link, policy, mission, config
         self.opt = options or LoopOptions()
@@ -268,6 +272,12 @@ class MissionRunner:
         self.safety.check_on_accept = False
         self.est = estimator or VehicleEstimator(None, mission.decision_period_s, "passthrough")
         self.obstacles, self.radii = mission.obstacles, mission.radii
+        if config.sonar is not None and sonar is None:
+            raise ValueError(
+                "this policy's grid reads a Ping360's map: give the runner a SonarMapper"
+            )
+        self.sonar = sonar  # a jaxrov.deploy.ping360.SonarMapper, or None
+        self._sonar_pos: np.ndarray | None = None  # the estimate at the last decision
         if config.path_field_resolution_m > 0:
             # The policy observes the mission's cost-to-go field: computed (and remembered)
             # before the flight, not inside the first decision's deadline.
@@ -689,7 +699,13 @@ class MissionRunner:
             undone = self._restore()
             reason = e.reason + (f" (left as found: {undone})" if undone else "")
             return self._end(self.clock.now(), Verdict("none", "stopped", reason, e.code), False)
-        return self._fly()
+        if self.sonar is None:
+            return self._fly()
+        self.sonar.start()  # the head turns while the loop flies
+        try:
+            return self._fly()
+        finally:
+            self.sonar.stop()
 
     def _fly(self) -> RunResult:
         t = self.clock.now()
@@ -709,6 +725,8 @@ class MissionRunner:
                 self.safety.request_stop(self._signal)
             if self.new_fix:
                 self._check_gate(t)
+            if self.sonar is not None:  # a stale map holds as stale telemetry does
+                self.safety.sensor_hold = self.sonar.health(t)
             v = self._verdict(t)
             if v.terminal:
                 return self._end(t, v, send=v.command == "stop")
@@ -778,7 +796,19 @@ class MissionRunner:
         est = self.est
         gate = est.step(t)  # the filter steps at every decision (passthrough: nothing to do)
         pos, heading, pos_std, heading_std = est.current(t)
-        d = decide(self.policy, self.config, self.obstacles, self.radii, pos, heading, pos_std)
+        sonar_map = None
+        if self.sonar is not None:
+            # the period's pings folded in from the middle of its move, as in training
+            mid = pos if self._sonar_pos is None else 0.5 * (self._sonar_pos + pos)
+            self._sonar_pos = np.asarray(pos, np.float64)
+            sonar_map, reason = self.sonar.fresh_map(t, mid, heading)
+            if reason is not None:
+                self._sonar_hold(t, reason)
+                return
+            self.log.write("sonar", t, pings=self.sonar.pings, occupied=self.sonar.occupied())
+        d = decide(
+            self.policy, self.config, self.obstacles, self.radii, pos, heading, pos_std, sonar_map
+        )
         action, filtered = d.action, None
         if self.action_filter is not None:
             # the shield's margin grows with the estimate's sigma and its age (issue 13)
@@ -842,6 +872,17 @@ class MissionRunner:
         else:
             self._next_decision = t + period  # late (after a hold): a full period from now
         self._next_setpoint = t  # send the new setpoint now
+        self._sent_kind = None
+
+    def _sonar_hold(self, t: float, reason: str) -> None:
+        """No decision on a stale map: hold (under the stale-telemetry rules), say why on
+        stderr, and look again shortly."""
+        self.safety.sensor_hold = reason
+        self._cmd, self._cmd_kind = self._stop_cmd(), "hold"
+        self.log.write("sonar", t, hold=reason)
+        print(f"[{t:7.2f} s] hold: {reason}", file=sys.stderr, flush=True)
+        self._next_decision = t + 0.25 * self.mission.decision_period_s
+        self._next_setpoint = t
         self._sent_kind = None
 
     def _keepalive(self, t: float, cmd, kind: str, v: Verdict) -> None:

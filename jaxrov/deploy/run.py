@@ -113,7 +113,55 @@ def prepare(args) -> tuple:
         est = VehicleEstimator.for_mission(policy.meta, mission, args.estimator)
     except ValueError as e:
         raise InputError(f"estimator: {e}") from e
+    if config.sonar is not None and args.sonar is None and not args.sim:
+        raise InputError(
+            f"{path} maps its obstacles with a Ping360: give --sonar udp:HOST:PORT (BlueOS) "
+            "or serial:PATH:BAUD, or fly --sim (a simulated Ping360 beside the vehicle)"
+        )
+    if args.sonar is not None:
+        parse_sonar(args.sonar)  # a bad spec is refused before anything is opened
     return mission, path, policy, config, key, est
+
+
+def parse_sonar(spec: str) -> tuple:
+    """``udp:HOST:PORT`` or ``serial:PATH:BAUD`` -> ``(kind, where, number)``."""
+    kind, _, rest = spec.partition(":")
+    where, _, num = rest.rpartition(":")
+    if kind not in ("udp", "serial") or not where or not num.isdigit():
+        raise InputError(f"--sonar {spec!r}: expected udp:HOST:PORT or serial:PATH:BAUD")
+    return kind, where, int(num)
+
+
+def open_sonar(args, config, mission, sim, clock, seed):
+    """``(SonarMapper, simulated device or None)`` for a sonar policy; the device is asked
+    what it is before the mission starts (a :class:`SonarFault` otherwise)."""
+    from jaxrov.deploy.ping360 import Ping360Link, SonarMapper
+
+    sim_sonar = None
+    if args.sonar is None:  # --sim: a simulated Ping360 sees the mission's obstacles
+        from jaxrov.deploy.sim_ping360 import SimPing360
+
+        sim_sonar = SimPing360(
+            config.sonar,
+            lambda: (sim.pos[:2].copy(), float(sim.yaw)),
+            mission.obstacles,
+            mission.radii,
+            seed=seed,
+            ping_overhead_s=config.sonar_ping_overhead_s,
+            time_scale=args.time_scale,
+        ).start()
+        kind, where, num = "udp", *sim_sonar.address
+    else:
+        kind, where, num = parse_sonar(args.sonar)
+    opener = Ping360Link.udp if kind == "udp" else Ping360Link.serial
+    try:
+        sonar_link = opener(where, num, config.sonar, mount_offset_grad=args.sonar_mount_grad)
+        sonar_link.check_device()
+    except BaseException:
+        if sim_sonar is not None:
+            sim_sonar.stop()
+        raise
+    return SonarMapper(sonar_link, config.sonar, clock=clock.now), sim_sonar
 
 
 def prepare_site(args, mission):
@@ -261,17 +309,36 @@ def main(argv=None, subscribers=()) -> int:
             f"viability filter on: up to {stage.max_decisions} decisions, "
             f"{budget * 1e3:.0f} ms a search"
         )
+    clock, sonar, sim_sonar = Clock(args.time_scale), None, None
+    if config.sonar is not None:  # --- sonar (issue 34): the Ping360 the grid reads ---
+        from jaxrov.deploy.ping360 import SonarFault
+
+        try:
+            sonar, sim_sonar = open_sonar(args, config, mission, sim, clock, sim_seed or 0)
+        except (SonarFault, OSError) as e:
+            print(f"error: sonar: {e} (exit {int(ExitCode.SETUP_REFUSED)}; the mission did "
+                  "not start)", file=sys.stderr)  # fmt: skip
+            log.close()
+            vehicle_link.close()
+            if sim:
+                sim.stop()
+            if twin is not None:
+                twin.stop()
+            return int(ExitCode.SETUP_REFUSED)
+        say(f"Ping360 on {args.sonar or 'a simulated device'}: {config.sonar.pings} pings a "
+            f"decision to {config.sonar.range_m:g} m")  # fmt: skip
     runner = MissionRunner(
         vehicle_link,
         policy,
         mission,
         config,
         LoopOptions(arm=args.arm or args.sim, dry_run=args.dry_run, verbose=not args.quiet),
-        clock=Clock(args.time_scale),
+        clock=clock,
         log=log,
         printer=say,
         action_filter=action_filter,  # shield (issue 13), after the viability filter (--plan)
         estimator=est,
+        sonar=sonar,
     )
     if action_filter is not None:  # shield (issue 13) and --plan: their log records
         action_filter.bind(log, runner.clock)
@@ -315,6 +382,8 @@ def main(argv=None, subscribers=()) -> int:
         vehicle_link.close()
         if sim:
             sim.stop()
+        if sim_sonar is not None:
+            sim_sonar.stop()
         if twin is not None:  # twin (issue 15)
             twin.stop()
     truth = ""

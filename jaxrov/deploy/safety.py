@@ -268,6 +268,9 @@ class SafetyMonitor:
             return False
         self._candidate = []
         self._implausible_reason = None
+        #: a sensor the decisions need is not fit to fly on (the sonar's map is stale): a hold
+        #: under the stale-telemetry rules, set by the loop (None: fine)
+        self.sensor_hold: str | None = None
         self.last_reject = None
         self.position_ned, self.heading_rad = pos[:2].copy(), heading
         if len(pos) == 3:
@@ -472,6 +475,8 @@ class SafetyMonitor:
             hold = f"stale telemetry ({age}; limit {lim.telemetry_stale_s} s)"
         elif self._implausible_reason is not None:
             hold = self._implausible_reason
+        elif self.sensor_hold is not None:
+            hold = self.sensor_hold
         if hold is not None:
             if self._hold_since_s is None:
                 self._hold_since_s = float(t_s)
