@@ -34,10 +34,10 @@ import argparse
 import importlib
 import os
 import tempfile
-import time
 
 import numpy as np
 from _ref_package import load_ref_module
+from _scan import compile_worlds, timed_round
 
 
 def main(argv=None) -> int:
@@ -54,9 +54,6 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
     tmp = tempfile.TemporaryDirectory() if args.ref else None
-
-    import jax
-    import jax.numpy as jnp
 
     from jaxrov import presets, train
     from jaxrov.env import CorridorEnv
@@ -97,44 +94,12 @@ def main(argv=None) -> int:
             worlds["ref_robust"] = ref_train.make_env(ref_config, ref_train.make_env_config({}))
     n, t = args.num_envs, args.steps
 
-    def make(env):
-        vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-
-        def run(key, state, params):
-            def body(carry, k):
-                state, checksum = carry
-                k_a, k_s = jax.random.split(k)
-                a = jax.random.randint(k_a, (n,), 0, 7)
-                # obs, state, reward first: gymnax 1.x's 6-tuple, or an older ref's 5-tuple
-                obs, state, r = vstep(jax.random.split(k_s, n), state, a, params)[:3]
-                return (state, checksum + obs.sum() + r.sum()), None
-
-            (state, c), _ = jax.lax.scan(body, (state, jnp.float32(0)), jax.random.split(key, t))
-            return state, c
-
-        return run
-
-    compiled, states = {}, {}
-    for name, (env, params) in worlds.items():
-        _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
-            jax.random.split(jax.random.PRNGKey(0), n), params
-        )
-        t0 = time.perf_counter()
-        compiled[name] = jax.jit(make(env)).lower(jax.random.PRNGKey(1), state, params).compile()
-        print(f"{name}: compiled in {time.perf_counter() - t0:.1f} s")
-        states[name] = state
+    compiled, states = compile_worlds(worlds, n, t, 7)
     best = {k: np.inf for k in worlds}
     ratios, cue_ratios, ref_ratios, same_ratios, same_robust = [], [], [], [], []
     for r in range(args.rounds):
-        times = {}
-        for name, (_, params) in worlds.items():
-            t0 = time.perf_counter()
-            states[name], c = compiled[name](jax.random.PRNGKey(r), states[name], params)
-            jax.block_until_ready(c)
-            times[name] = time.perf_counter() - t0
-            best[name] = min(best[name], times[name])
-            if not np.isfinite(float(c)):
-                raise RuntimeError(f"{name}: non-finite observation or reward")
+        times = timed_round(worlds, compiled, states, r)
+        best = {k: min(best[k], v) for k, v in times.items()}
         ratios.append(times["nominal"] / times["robust"])
         cue_ratios.append(times["preset_no_cues"] / times["preset"])
         if args.ref:

@@ -48,6 +48,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # budget; about 7 min 30 s with little else running (docs/safety.md).
     "robust-safe": dict(disturbance="robust", total_steps=20_000_000),
     "robust-safe-mapfree": dict(disturbance="robust", total_steps=20_000_000),
+    # Issue 34: the map-free risk-aware world, the obstacles sensed by a Ping360 and mapped
+    # at the estimated pose (PRESET_ENV); the same harbour. Fewer steps: a sonar env-step
+    # costs some 40x a map-free one on this CPU (docs/sonar.md).
+    "sonar": dict(disturbance="robust", total_steps=10_000_000),
 }
 
 
@@ -94,6 +98,11 @@ PRESET_ENV: dict[str, dict[str, Any]] = {
 SAFE_ENV = {"near_miss_m": 1.5, "near_miss_penalty": 2.0, "observe_pos_std": True}
 PRESET_ENV["robust-safe"] = {**PRESET_ENV["robust"], **SAFE_ENV, "path_field_clearance_m": 2.0}
 PRESET_ENV["robust-safe-mapfree"] = {**PRESET_ENV["robust-mapfree"], **SAFE_ENV}
+#: Issue 34's sonar track: the map-free risk-aware world with no obstacle known: a Ping360 of
+#: 12 m range (76 pings a decision, 2-gradian steps over 150 deg ahead: jaxrov.sonar) builds
+#: the map the occupancy grid reads; the quay walls (the lateral sides) echo too.
+SONAR_RANGE_M = 12.0
+PRESET_ENV["sonar"] = {**PRESET_ENV["robust-safe-mapfree"], "sonar_range_m": SONAR_RANGE_M}
 
 
 def preset_env(preset: str = "default", overrides: dict | None = None) -> dict:
