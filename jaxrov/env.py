@@ -790,10 +790,10 @@ class CorridorEnv(gymnax_env.Environment):
         terminated, info``; ``info["truncated"]`` says the step limit was reached (then
         ``info["outcome"]`` is ``TIMEOUT``), ``terminated`` never includes it."""
         self._check_action(action, params.config)
-        k_sonar = jax.random.fold_in(key, 1)
         u = D.uniforms(key, N_STEP_DRAWS) if params.disturbance is not None else None
         su = None
         if params.config.sonar is not None:
+            k_sonar = jax.random.fold_in(key, 1)
             su = _sonar_uniforms(jax.random.bits(k_sonar, (2,), jnp.uint32), params.config)
         return self._transition(u, state, action, params, su)
 
