@@ -348,8 +348,6 @@ class CorridorConfig:
         reads the mission's obstacles)."""
         if not self.sonar_range_m:
             return None
-        from jaxrov import sonar
-
         return sonar.Geometry.make(
             self.workspace,
             self.sonar_range_m,

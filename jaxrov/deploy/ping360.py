@@ -207,6 +207,9 @@ class SonarMapper:
         """Why the map is not fit to fly on now (None: it is), without taking the pings."""
         with self._lock:
             fault, last = self._fault, self._last_t
+        return self._stale(t, fault, last)
+
+    def _stale(self, t: float, fault, last) -> str | None:
         if fault is not None:
             return f"sonar: {fault}"
         if last is None or t - last > self.stale_s:
@@ -225,11 +228,9 @@ class SonarMapper:
         with self._lock:
             new, self._new = self._new, []
             fault, last = self._fault, self._last_t
-        if fault is not None:
-            return None, f"sonar: {fault}"
-        if last is None or t - last > self.stale_s:
-            age = "no ping yet" if last is None else f"no ping for {t - last:.1f} s"
-            return None, f"sonar: {age} (the map is stale)"
+        reason = self._stale(t, fault, last)
+        if reason is not None:
+            return None, reason
         if len(new) >= 3 and len({p.rel_grad for p in new}) == 1:
             return None, "sonar: the head has not moved this period (the map is stale)"
         if new:
