@@ -405,7 +405,20 @@ def update_map(geom: Geometry, logodds, pos_ned, heading_rad, rel_grad, det_bin)
     swept = (det <= geom.bins) & (rb >= geom.blank_bins) & (rb < geom.bins)
     delta = xp.where(rb < det, np.float32(-LOGODDS_FREE), np.float32(LOGODDS_HIT))
     delta = xp.where(swept & (rb <= det), delta, np.float32(0.0))
-    return xp.clip(logodds + delta, -LOGODDS_MAX, LOGODDS_MAX).astype(np.float32)
+    new = logodds + delta
+    if xp is np:
+        return np.clip(new, -LOGODDS_MAX, LOGODDS_MAX).astype(np.float32)
+    # JAX: the clip in a loop of two trips (the second a no-op). A loop's result is a buffer
+    # of its own, so XLA cannot fuse the update into the gathers that read the map next (the
+    # grid, the planners' cells). Fused, each of those gathers recomputed its cell's update
+    # in scalar code: 2.7x the sonar step's time (docs/sonar.md, Speed). A one-trip loop, an
+    # identity body or an optimisation barrier is simplified away before fusion.
+    import jax
+
+    def clip(_, m):
+        return xp.clip(m, -LOGODDS_MAX, LOGODDS_MAX)
+
+    return jax.lax.fori_loop(0, 2, clip, new.astype(np.float32))
 
 
 def occupied_cells(logodds):
