@@ -32,8 +32,9 @@ The map (:func:`update_map`): log-odds over a grid of the site (the workspace's 
 and a margin) at ``sonar_map_resolution_m``. Each ping, at the ESTIMATED pose, lowers the
 cells its beam crossed before the first return above :data:`DETECTION_THRESHOLD` and raises
 the cell of that return, so a pose error smears the map as it does on the vehicle. The
-observation's occupancy grid reads the cells above :data:`OCCUPIED_LOGODDS` (unknown cells,
-0, read free) with the safety radius round the vehicle's path (:func:`map_grid`).
+observation's occupancy grid and the planners read the blocked cells (:func:`blocked_cells`:
+those above :data:`OCCUPIED_LOGODDS`, and the unknown ones next to them; other unknown cells
+read free), the grid with the safety radius round the vehicle's path (:func:`map_grid`).
 """
 
 from __future__ import annotations
@@ -422,8 +423,27 @@ def update_map(geom: Geometry, logodds, pos_ned, heading_rad, rel_grad, det_bin)
 
 
 def occupied_cells(logodds):
-    """``(H, W)`` bool: the cells that read occupied (unknown ones, 0, read free)."""
+    """``(H, W)`` bool: the cells whose log-odds say occupied (above :data:`OCCUPIED_LOGODDS`)."""
     return logodds > OCCUPIED_LOGODDS
+
+
+def blocked_cells(logodds):
+    """``(H, W)`` bool: what the grid and the planners treat as an obstacle. The occupied
+    cells, and the unknown cells (never swept, log-odds exactly 0) next to one of them, the
+    eight neighbours: a first return maps only the face of an obstacle that the beam met,
+    and the obstacle goes on into what the sonar has not seen (its sides, its shadow).
+    Known-free cells stay free; unknown cells away from any return read free. Why and what
+    it changed: docs/sonar.md, The map."""
+    xp = namespace(logodds)
+    occ = occupied_cells(logodds)
+    h, w = occ.shape
+    pad = xp.pad(occ, 1)
+    near = occ
+    for di in range(3):
+        for dj in range(3):
+            if di != 1 or dj != 1:
+                near = near | pad[di : di + h, dj : dj + w]
+    return occ | (near & (logodds == 0))
 
 
 def map_lookup(geom: Geometry, occupied, points):
@@ -440,7 +460,7 @@ def map_lookup(geom: Geometry, occupied, points):
 def map_grid(geom: Geometry, logodds, pos_ned, u, distances_m):
     """The occupancy grid ``(S, J, K)`` read from the built map: cell ``(s, j, k)`` is 1 when
     the vehicle, a disc of the safety radius ``r``, moving straight from ``pos_ned`` ``(2,)``
-    along ``u[k]`` ``(K, 2)`` for ``distances_m[s, j]``, would cover an occupied cell: the
+    along ``u[k]`` ``(K, 2)`` for ``distances_m[s, j]``, would cover a blocked cell: the
     map read once a cell along the path and ``r`` to either side, up to ``r`` beyond its end
     (the grid's inflation of the obstacles by the safety radius, done at the read)."""
     xp = namespace(logodds, pos_ned, u)
@@ -456,20 +476,20 @@ def map_grid(geom: Geometry, logodds, pos_ned, u, distances_m):
         + xp.asarray(s)[:, None, None, None] * u[None, :, None, :]
         + xp.asarray(lat)[None, None, :, None] * side[None, :, None, :]
     )  # (M, K, L, 2)
-    hit = xp.any(map_lookup(geom, occupied_cells(logodds), pts), axis=-1)  # (M, K)
+    hit = xp.any(map_lookup(geom, blocked_cells(logodds), pts), axis=-1)  # (M, K)
     n = np.searchsorted(s, d + np.float32(r + 1e-6), side="right")  # samples within each reach
     rows = [xp.any(hit[: max(int(c), 1)], axis=0) for c in n.ravel()]
     return xp.reshape(xp.stack(rows).astype(np.float32), d.shape + (u.shape[0],))
 
 
-#: How many of the built map's occupied cells a planner or the shield plans around.
+#: How many of the built map's blocked cells a planner or the shield plans around.
 MAP_OBSTACLES = 48
 
 
 def map_obstacles(geom: Geometry, logodds, pos_ned, n: int = MAP_OBSTACLES):
     """The built map as obstacles a planner takes (``(n, 2)`` centres, ``(n,)`` radii, the
-    safety radius still to add, like the mission's): the ``n`` occupied cells nearest
-    ``pos_ned`` ``(2,)``, each a circle round its corners; the slots with no occupied cell
+    safety radius still to add, like the mission's): the ``n`` blocked cells nearest
+    ``pos_ned`` ``(2,)`` (:func:`blocked_cells`), each a circle round its corners; the slots with no blocked cell
     within the sonar's range parked far away with radius 0 (as the obstacle padding is).
     What ``dwa``, ``dwa-path`` and the shield know of the obstacles on the sonar track: the
     map the policy reads."""
@@ -477,7 +497,7 @@ def map_obstacles(geom: Geometry, logodds, pos_ned, n: int = MAP_OBSTACLES):
     cx, cy = _cell_centres(geom)
     dx, dy = cx - pos_ned[0], cy - pos_ned[1]
     d2 = xp.reshape(dx * dx + dy * dy, (-1,))
-    occ = xp.reshape(occupied_cells(logodds), (-1,)) & (d2 <= np.float32(geom.range_m**2))
+    occ = xp.reshape(blocked_cells(logodds), (-1,)) & (d2 <= np.float32(geom.range_m**2))
     key = xp.where(occ, d2, np.float32(np.inf))
     if xp is np:
         idx = np.argsort(key, kind="stable")[:n]

@@ -230,6 +230,22 @@ def test_the_sonar_world_builds_its_map_as_it_goes_and_starts_afresh():
     assert out[1].sonar_map.shape == (4,) + G.map_shape
 
 
+def test_an_obstacle_goes_on_into_the_unknown_cells_beside_a_return():
+    m = np.zeros((6, 7), np.float32)
+    m[2, 3] = S.LOGODDS_HIT  # one return
+    m[2, 4] = -S.LOGODDS_FREE  # a neighbour the beams crossed: known free
+    m[5, 6] = 0.3  # a weak vote, below the occupied line, away from the return
+    want = np.zeros((6, 7), bool)
+    want[1:4, 2:5] = True
+    want[2, 4] = False
+    np.testing.assert_array_equal(S.blocked_cells(m), want)
+    np.testing.assert_array_equal(np.asarray(jax.jit(S.blocked_cells)(jnp.asarray(m))), want)
+    assert not S.blocked_cells(np.zeros((4, 4), np.float32)).any()  # nothing seen, nothing read
+    edge = np.zeros((3, 3), np.float32)
+    edge[0, 0] = S.LOGODDS_HIT  # at the map's corner: no wrap-around
+    assert S.blocked_cells(edge).sum() == 4
+
+
 def test_the_planners_plan_on_the_built_map_the_policy_reads():
     from jaxrov import dwa
     from jaxrov import methods as M
@@ -247,9 +263,9 @@ def test_the_planners_plan_on_the_built_map_the_policy_reads():
     centres, radii = env_mod.known_obstacles(state, CFG)
     seen = np.asarray(radii) > 0
     assert seen.any() and np.all(np.asarray(radii)[seen] == pytest.approx(0.5 * np.sqrt(0.5)))
-    occ = np.argwhere(np.asarray(state.sonar_map) > S.OCCUPIED_LOGODDS)
+    occ = np.argwhere(S.blocked_cells(np.asarray(state.sonar_map)))
     cells = occ * G.resolution_m + np.asarray(G.map_origin) + 0.5 * G.resolution_m
-    for c in np.asarray(centres)[seen]:  # every planner obstacle is an occupied cell
+    for c in np.asarray(centres)[seen]:  # every planner obstacle is a cell the grid reads
         assert np.min(np.linalg.norm(cells - c, axis=1)) < 1e-4
     with pytest.raises(ValueError, match="built map"):
         env_mod.known_obstacles(state)
