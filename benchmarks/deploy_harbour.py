@@ -68,7 +68,7 @@ def action_filter(arm, mission, policy):
     return shield_filter
 
 
-def one_run(mission, policy, harbour, seed, arm, time_scale):
+def one_run(mission, policy, harbour, seed, arm, time_scale, sonar_harbour=None):
     filt = action_filter(arm, mission, policy)
     arm_est = arm.split("+")[0]
     start, heading = sim_start(mission)
@@ -97,6 +97,7 @@ def one_run(mission, policy, harbour, seed, arm, time_scale):
         estimator=est,
         join_timeout_s=5.0,
         action_filter=filt,
+        sonar_harbour=sonar_harbour,
     )
     dec = [r for r in recs if r["kind"] == "decision" and r.get("fix_stamp_s") is not None]
     plans = [r for r in recs if r["kind"] == "plan"]
@@ -125,9 +126,16 @@ def one_run(mission, policy, harbour, seed, arm, time_scale):
         out["est_err_m"] = np.linalg.norm(est_p - truth, axis=1).tolist()
         out["pos_std_m"] = [r["estimate"]["pos_std_m"] for r in dec]
     track = np.array([r[1:3] for r in sim.track])
-    if len(mission.radii):
-        gaps = np.linalg.norm(track[:, None] - mission.obstacles[None], axis=-1) - mission.radii
+    # the virtual obstacles and the simulated water's own (a sonar-only mission's)
+    centres = np.concatenate([mission.obstacles, mission.sim_obstacles])
+    radii = np.concatenate([mission.radii, mission.sim_radii])
+    if len(radii):
+        gaps = np.linalg.norm(track[:, None] - centres[None], axis=-1) - radii
         out["true_min_gap_m"] = float(gaps.min())
+    sonar = [r for r in recs if r["kind"] == "sonar"]
+    if sonar:
+        out["sonar_holds"] = sum("hold" in r for r in sonar)
+        out["pings"] = max((r.get("pings", 0) for r in sonar), default=0)
     return out
 
 

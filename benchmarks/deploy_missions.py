@@ -8,7 +8,9 @@ Mission ``i`` is the evaluation's layout ``i`` of ``--seed`` (a test seed by def
 example mission's timeouts and geofence, its obstacles virtual) and flown by
 :func:`jaxrov.deploy.sim.simulated_run`, the code ``python -m jaxrov.deploy.run --sim
 --sim-harbour H --sim-seed i`` runs, in harbour ``H`` of :data:`jaxrov.disturbance.HARBOURS`
-(latency included). Per arm (see ``benchmarks/deploy_harbour.py``): missions at the gate, true
+(latency included). ``--sensed`` moves the obstacles into the simulated water (``sim.obstacles``:
+none virtual), where only a sonar policy's simulated Ping360 finds them. Per arm (see
+``benchmarks/deploy_harbour.py``): missions at the gate, true
 collisions (the simulator's own track within the safety radius of an obstacle: the task's
 collision, which the loop never sees), the loop's exit codes, and the estimate's error.
 """
@@ -35,8 +37,11 @@ from jaxrov.deploy.mission import mission_from_dict  # noqa: E402
 from jaxrov.export import NumpyPolicy  # noqa: E402
 
 
-def missions_from_layouts(policy, n: int, obstacles: int, seed: int) -> list[dict]:
-    """The evaluation's layouts ``0 .. n - 1`` of ``seed`` as mission dicts (JAX, once)."""
+def missions_from_layouts(
+    policy, n: int, obstacles: int, seed: int, sensed: bool = False
+) -> list[dict]:
+    """The evaluation's layouts ``0 .. n - 1`` of ``seed`` as mission dicts (JAX, once);
+    ``sensed``: the obstacles in the simulated water only (``sim.obstacles``), none virtual."""
     from jaxrov.env import CorridorEnv
 
     config = dataclasses.replace(
@@ -64,6 +69,8 @@ def missions_from_layouts(policy, n: int, obstacles: int, seed: int) -> list[dic
             "start_ned": [float(x) for x in np.asarray(lay.start_pos_ned[i])],
             "start_heading_deg": float(np.degrees(float(lay.start_heading_rad[i]))),
         }
+        if sensed:
+            d["sim"]["obstacles"], d["obstacles"] = d["obstacles"], []
         out.append(d)
     return out
 
@@ -77,6 +84,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="layout seed (default: a test seed)")
     ap.add_argument("--arms", default="default+shield", help="comma list (deploy_harbour.py)")
     ap.add_argument("--time-scale", type=float, default=5.0)
+    ap.add_argument(
+        "--sensed",
+        action="store_true",
+        help="the obstacles in the simulated water only, none virtual: a sonar policy must "
+        "find them with its simulated Ping360 (issue 34)",
+    )
     ap.add_argument("--json", help="write every run here")
     a = ap.parse_args(argv)
     if not 1 <= a.missions <= 1000:
@@ -85,12 +98,14 @@ def main(argv=None) -> int:
 
     policy = NumpyPolicy.load(a.policy)
     harbour = disturbance.harbour(a.harbour)
-    dicts = missions_from_layouts(policy, a.missions, a.obstacles, a.seed)
+    if a.sensed and policy.config.sonar is None:
+        ap.error("--sensed needs a sonar policy: nothing else on board can see the obstacles")
+    dicts = missions_from_layouts(policy, a.missions, a.obstacles, a.seed, a.sensed)
     runs = []
     for arm in a.arms.split(","):
         for i, d in enumerate(dicts):
             m = mission_from_dict(d, d["name"])
-            r = one_run(m, policy, harbour, i, arm, a.time_scale)
+            r = one_run(m, policy, harbour, i, arm, a.time_scale, a.harbour)
             gap = r.get("true_min_gap_m", np.inf)
             r["true_collision"] = bool(gap < m.safety_radius_m)
             r["mission"] = d["name"]
@@ -125,6 +140,7 @@ def main(argv=None) -> int:
                     "policy": a.policy,
                     "harbour": a.harbour,
                     "obstacles": a.obstacles,
+                    "obstacles_where": "the simulated water (sonar)" if a.sensed else "virtual",
                     "seed": a.seed,
                     "seed_kind": seed_kind(a.seed),
                     "time_scale": a.time_scale,

@@ -446,6 +446,44 @@ def blocked_cells(logodds):
     return occ | (near & (logodds == 0))
 
 
+def stamp_obstacles(geom: Geometry, logodds, centres, radii):
+    """``logodds`` with known obstacles (a mission's virtual ones, ``centres`` ``(N, 2)``,
+    true ``radii`` ``(N,)``) written in: every cell whose square meets a circle reads
+    :data:`LOGODDS_MAX`. The vehicle stamps them into the map it reads, so a mission may
+    hold virtual obstacles, sensed ones, or both, and the grid sees both."""
+    xp = namespace(logodds, centres, radii)
+    cx, cy = _cell_centres(geom)
+    half = np.float32(0.5 * geom.resolution_m)
+    dx = xp.maximum(xp.abs(cx[None] - centres[:, 0, None, None]) - half, np.float32(0.0))
+    dy = xp.maximum(xp.abs(cy[None] - centres[:, 1, None, None]) - half, np.float32(0.0))
+    hit = xp.any(dx * dx + dy * dy <= (radii * radii)[:, None, None], axis=0)
+    return xp.where(hit, np.float32(LOGODDS_MAX), logodds).astype(np.float32)
+
+
+def returns_ned(geom: Geometry, pos_ned, heading_rad, rel_grad, det_bin):
+    """``(R, 2)`` NED points of the pings' first returns (the bins' centres), seen from
+    ``pos_ned``, ``heading_rad`` as :func:`update_map` folds them in: what the mission log
+    records and the twin draws. NumPy (the vehicle's side)."""
+    det = np.asarray(det_bin)
+    keep = det < geom.bins
+    a = np.float32(heading_rad) + np.asarray(rel_grad, np.float32)[keep] * np.float32(
+        2 * np.pi / GRAD_PER_TURN
+    )
+    r = (det[keep].astype(np.float32) + np.float32(0.5)) * np.float32(geom.bin_m)
+    p = np.asarray(pos_ned, np.float32)
+    return np.stack([p[0] + r * np.cos(a), p[1] + r * np.sin(a)], axis=-1)
+
+
+def blocked_circles(geom: Geometry, logodds):
+    """Every blocked cell of the map (:func:`blocked_cells`) as an obstacle, ``((M, 2)``
+    centres, ``(M,)`` radii round the cells' corners): the built map in the mission's
+    obstacle format, for the mission log and the twin."""
+    idx = np.argwhere(np.asarray(blocked_cells(np.asarray(logodds))))
+    res = geom.resolution_m
+    centres = (idx + 0.5) * res + np.asarray(geom.map_origin, np.float64)
+    return centres.astype(np.float32), np.full(len(idx), res * math.sqrt(0.5), np.float32)
+
+
 def map_lookup(geom: Geometry, occupied, points):
     """``occupied`` read at ``points`` ``(..., 2)`` (False off the map)."""
     xp = namespace(occupied, points)
@@ -489,8 +527,9 @@ MAP_OBSTACLES = 48
 def map_obstacles(geom: Geometry, logodds, pos_ned, n: int = MAP_OBSTACLES):
     """The built map as obstacles a planner takes (``(n, 2)`` centres, ``(n,)`` radii, the
     safety radius still to add, like the mission's): the ``n`` blocked cells nearest
-    ``pos_ned`` ``(2,)`` (:func:`blocked_cells`), each a circle round its corners; the slots with no blocked cell
-    within the sonar's range parked far away with radius 0 (as the obstacle padding is).
+    ``pos_ned`` ``(2,)`` (:func:`blocked_cells`), each a circle round its corners; the slots
+    with no blocked cell within the sonar's range parked far away with radius 0 (as the
+    obstacle padding is).
     What ``dwa``, ``dwa-path`` and the shield know of the obstacles on the sonar track: the
     map the policy reads."""
     xp = namespace(logodds, pos_ned)

@@ -70,11 +70,24 @@ def test_bundled_example_loads_and_fits_a_default_policy(policy):
         ({"speed_mps": 2.0}, "max_vehicle_speed_mps"),
         ({"depth": 2.0}, "unknown mission field"),
         ({"sim": {"start_ned": [1]}}, "sim.start_ned"),
+        ({"sim": {"obstacles": [{"ned": [1, 2], "radius_m": 0}]}}, r"sim\.obstacles\[0\]\.rad"),
+        ({"sim": {"obstacles": {"ned": [1, 2]}}}, "sim.obstacles must be a list"),
+        ({"sim": {"rocks": []}}, "sim must be"),
     ],
 )
 def test_invalid_missions_are_refused_with_the_field_named(patch, match):
     with pytest.raises(MissionError, match=match):
         mission_from_dict(with_(**patch), "m.json")
+
+
+def test_the_simulated_water_holds_obstacles_the_vehicle_does_not_know():
+    m = mission_from_dict(
+        with_(obstacles=[], sim={"obstacles": [{"ned": [9, 7], "radius_m": 1.2}]}), "m.json"
+    )
+    assert m.sensed_only and m.obstacles.shape == (0, 2)  # nothing virtual, nothing known
+    np.testing.assert_allclose(m.sim_obstacles, [[9, 7]])
+    np.testing.assert_allclose(m.sim_radii, [1.2])
+    assert not mission_from_dict(with_(), "m.json").sensed_only
 
 
 def test_missing_and_malformed_files(tmp_path):

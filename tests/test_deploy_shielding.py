@@ -86,6 +86,22 @@ def test_filter_keeps_safe_changes_unsafe_and_holds_without_a_safe_action(capsys
         ShieldFilter(C, shield.ShieldConfig(), ring, np.full(12, 0.3), margin_m=-1.0)
 
 
+def test_filter_plans_on_the_obstacles_the_decision_knows_a_sonars_map():
+    """A sonar decision carries what is known then (the mission's virtual obstacles and the
+    built map's cells): the shield plans on those, not only on the mission's list."""
+    import dataclasses
+
+    mid = np.asarray(C.workspace, np.float64).mean(axis=0)
+    far = np.array([[100.0, 100.0]], np.float32)
+    f, _ = _filter(far, np.array([0.5], np.float32))  # the mission: nothing near
+    seen = (mid + np.array([2.5, 0.0])).astype(np.float32)[None]  # the map: a rock ahead
+    d = dataclasses.replace(
+        _decision(mid, 0.0, STRAIGHT), known_obstacles=(seen, np.array([0.6], np.float32))
+    )
+    assert f(d) not in (None, STRAIGHT)
+    assert f(_decision(mid, 0.0, STRAIGHT)) == STRAIGHT  # without the map: straight on
+
+
 @pytest.mark.slow
 def test_run_flies_a_straight_policy_around_an_obstacle_with_the_shield(tmp_path, capsys):
     """Without the shield, straight ahead ends at the obstacle's hard stop (exit 8); with

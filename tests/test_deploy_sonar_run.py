@@ -78,6 +78,36 @@ def test_the_simulated_vehicle_flies_on_the_simulated_sonar_map(files):
     assert max(len(r["occupied"]) for r in recs) > 0  # the quay walls echo
 
 
+def test_a_sensed_only_mission_maps_the_water_and_logs_what_the_twin_draws(tmp_path):
+    """No virtual obstacle: one in the simulated water only (``sim.obstacles``), beside the
+    path. The simulated Ping360 finds it, the log's sonar records carry the returns and the
+    built map near it, and the twin (a replay feeds the same model) shows them."""
+    from jaxrov.deploy.log import read_log
+    from jaxrov.deploy.twin.model import TwinModel
+
+    rock = [7.0, 10.0]
+    m = {**MISSION, "sim": {**MISSION["sim"], "obstacles": [{"ned": rock, "radius_m": 0.6}]}}
+    (tmp_path / "m.json").write_text(json.dumps(m))
+    policy = save_constant_policy(tmp_path / "p.npz", SONAR)
+    log = tmp_path / "log.jsonl"
+    args = ["--mission", str(tmp_path / "m.json"), "--policy", policy, "--log", str(log)]
+    assert run.main([*args, "--sim", "--time-scale", "10", "--quiet"]) == ExitCode.GATE_REACHED
+    recs = [r for r in read_log(str(log)) if r.get("kind") == "sonar" and "pings" in r]
+    assert recs
+    near = lambda pts: [p for p in pts if np.hypot(p[0] - rock[0], p[1] - rock[1]) < 1.5]  # noqa: E731
+    returns = [p for r in recs for p in r["sonar_returns_ned"]]
+    assert near(returns) and all(p[2] == MISSION["depth_m"] for p in returns)
+    last = recs[-1]
+    assert near(last["map_obstacles_ned"])
+    assert len(last["map_obstacle_radii_m"]) == len(last["map_obstacles_ned"])
+    model = TwinModel()
+    for r in read_log(str(log)):
+        model.feed(r)
+    shown = model.state()["sonar"]
+    assert shown["map_obstacles_ned"] == [list(c) for c in last["map_obstacles_ned"]]
+    assert near(shown["map_obstacles_ned"])
+
+
 def test_a_sonar_that_goes_silent_mid_mission_holds_and_says_why(files, capsys):
     start = (np.array([1.0, 6.0]), 0.0)
     sim = SimPing360(

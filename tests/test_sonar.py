@@ -246,6 +246,47 @@ def test_an_obstacle_goes_on_into_the_unknown_cells_beside_a_return():
     assert S.blocked_cells(edge).sum() == 4
 
 
+def test_virtual_obstacles_stamped_into_the_map_read_as_the_grid_of_the_true_ones():
+    """A mission's virtual obstacles (known, not in the water) stamped into a map of swept,
+    empty water: the grid read from it marks what the grid of the obstacles marks, but for
+    the cells' rounding at the rims."""
+    centres = np.array([[9.0, 7.0], [14.0, 12.5]], np.float32)
+    radii = np.array([1.2, 0.8], np.float32)
+    swept = np.full(G.map_shape, -S.LOGODDS_FREE, np.float32)  # the beams crossed it all
+    m = S.stamp_obstacles(G, swept, centres, radii)
+    cx, cy = S._cell_centres(G)
+    inside = np.hypot(cx - 9.0, cy - 7.0) <= 1.2 - 0.5 * G.resolution_m * np.sqrt(2)
+    assert np.all(m[inside] == S.LOGODDS_MAX)  # every cell within the circle
+    far = np.hypot(cx - 9.0, cy - 7.0) > 1.2 + G.resolution_m * np.sqrt(0.5)
+    far &= np.hypot(cx - 14.0, cy - 12.5) > 0.8 + G.resolution_m * np.sqrt(0.5)
+    assert np.all(m[far] == -S.LOGODDS_FREE)  # and nothing beyond the cells it meets
+    jm = jax.jit(lambda a, c, r: S.stamp_obstacles(G, a, c, r))(
+        jnp.asarray(swept), jnp.asarray(centres), jnp.asarray(radii)
+    )
+    np.testing.assert_array_equal(np.asarray(jm), m)
+    pos, heading = np.array([3.0, 7.0], np.float32), np.float32(0.0)
+    nos = dataclasses.replace(CFG, sonar_range_m=0.0)
+    sigma = dict(pos_std_m=np.float32(0.0))
+    want = task.observe(nos, pos, heading, centres, radii, **sigma)
+    got = task.observe(CFG, pos, heading, centres, radii, sonar_map=m, **sigma)
+    # the cells' squares round each circle out by up to a cell: the stamped grid may mark a
+    # few cells more at the rims (the safe side), never fewer
+    assert np.all(got >= want) and (got - want).sum() <= 6
+
+
+def test_the_returns_the_log_records_lie_where_the_beams_met_the_obstacle():
+    pos, heading = np.array([3.0, 10.0], np.float32), np.float32(0.2)
+    rel = S.head_angles_grad(G, np.int32(0))
+    centres, radii = np.array([[9.0, 10.5]], np.float32), np.array([1.0], np.float32)
+    r = S.returns_m(G, np.repeat(pos[None], G.pings, 0), heading + np.radians(rel * 0.9),
+                    centres, radii)  # fmt: skip
+    det = np.where(np.isfinite(r) & (r < G.range_m), (r / G.bin_m).astype(np.int32), G.bins)
+    pts = S.returns_ned(G, pos, heading, rel, det)
+    assert len(pts) == int((det < G.bins).sum()) > 0
+    gap = np.hypot(*(pts - centres[0]).T) - radii[0]
+    assert np.all(np.abs(gap[gap < 5]) <= G.bin_m + G.range_m * np.tan(np.radians(1)))
+
+
 def test_the_planners_plan_on_the_built_map_the_policy_reads():
     from jaxrov import dwa
     from jaxrov import methods as M

@@ -264,3 +264,37 @@ def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(demo_policy_pa
         assert text(page, "#exit") == "—" and text(page, "#command") == "—"
         assert "steps" in text(page, "#prediction")
         page.close()
+
+
+def test_page_draws_the_sonar_returns_and_the_built_map(demo_policy_path, browser):
+    """A ``sonar`` record's returns and built map (the fields the loop logs, model.SONAR_FIELDS)
+    drawn on the 2D map; a later record replaces them."""
+    import dataclasses
+
+    from jaxrov.deploy.log import clean as _clean
+    from jaxrov.deploy.mission import check_policy_compatible
+    from jaxrov.deploy.twin.server import ReplaySource, TwinServer
+    from jaxrov.export import NumpyPolicy
+
+    policy = NumpyPolicy.load(demo_policy_path)
+    m = demo_support.mission()
+    config = check_policy_compatible(m, policy)
+    recs = [
+        _clean({"kind": "start", "t": 0.0, "mission": m.to_dict(),
+                "config": dataclasses.asdict(config)}),
+        {"kind": "telemetry", "t": 0.5, "pos_ned": [1.0, 6.0, 1.0], "accepted": True},
+        {"kind": "sonar", "t": 1.0, "pings": 76, "sonar_returns_ned": [[8, 6, 1], [8, 7, 1]],
+         "map_obstacles_ned": [[8.25, 6.25], [8.25, 6.75], [8.75, 6.25]],
+         "map_obstacle_radii_m": [0.3536, 0.3536, 0.3536]},
+        {"kind": "sonar", "t": 2.0, "pings": 152, "sonar_returns_ned": [[9, 6, 1]],
+         "map_obstacles_ned": [[8.25, 6.25], [8.25, 6.75], [8.75, 6.25], [9.25, 6.25]],
+         "map_obstacle_radii_m": [0.3536, 0.3536, 0.3536, "bad"]},
+    ]  # fmt: skip
+    with TwinServer(port=0, policy=policy, replay=ReplaySource(recs, speed=20)) as server:
+        page = browser.new_page()
+        page.goto(server.url)
+        page.wait_for_function(
+            "window.twin.sonarDrawn.returns === 1 && window.twin.sonarDrawn.cells === 3",
+            timeout=15000,
+        )  # the second record's: one return, three cells (the row with a bad radius dropped)
+        page.close()

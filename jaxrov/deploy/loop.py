@@ -48,6 +48,7 @@ import time
 import numpy as np
 
 from jaxrov import grid, task
+from jaxrov import sonar as S
 from jaxrov.deploy.estimate import VehicleEstimator
 from jaxrov.deploy.link import (
     GUIDED,
@@ -119,6 +120,11 @@ class Decision:
     #: shield (None: passthrough)
     drift_ned_mps: np.ndarray | None = None
     drift_std_mps: float = 0.0
+    #: ``(centres (N, 2), radii (N,))`` the obstacles known at this decision, for the
+    #: shield: with a sonar, the mission's virtual ones and the built map's blocked cells
+    #: nearest the estimate (:func:`jaxrov.sonar.map_obstacles`, as the evaluation's
+    #: ``+shield`` plans); None: the mission's obstacles
+    known_obstacles: tuple | None = None
 
 
 def decide(
@@ -805,10 +811,17 @@ class MissionRunner:
             if reason is not None:
                 self._sonar_hold(t, reason)
                 return
-            self.log.write("sonar", t, pings=self.sonar.pings, occupied=self.sonar.occupied())
+            self.log.write("sonar", t, **self.sonar.record(m.depth_m))
+            geom = self.config.sonar
+            mc, mr = S.map_obstacles(geom, sonar_map, np.asarray(pos, np.float32))
+            known = (np.concatenate([self.obstacles, mc]), np.concatenate([self.radii, mr]))
+            if len(self.radii):  # the mission's virtual obstacles: known, stamped in
+                sonar_map = S.stamp_obstacles(geom, sonar_map, self.obstacles, self.radii)
         d = decide(
             self.policy, self.config, self.obstacles, self.radii, pos, heading, pos_std, sonar_map
         )
+        if sonar_map is not None:
+            d = dataclasses.replace(d, known_obstacles=known)
         action, filtered = d.action, None
         if self.action_filter is not None:
             # the shield's margin grows with the estimate's sigma and its age (issue 13)

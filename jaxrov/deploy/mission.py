@@ -15,7 +15,8 @@ A mission is a JSON object (an example ships as ``jaxrov/deploy/missions/example
       "timeouts": {"telemetry_stale_s": 1.0, "heartbeat_lost_s": 3.0, ...},
       "setpoint_rate_hz": 10, "telemetry_rate_hz": 10,
       "max_vehicle_speed_mps": 1.5, "jump_tolerance_m": 1.0,
-      "sim": {"start_ned": [1, 10], "start_heading_deg": 0},  # only for the simulated vehicle
+      "sim": {"start_ned": [1, 10], "start_heading_deg": 0,   # only for the simulated vehicle;
+              "obstacles": [...]},     # physical ones it does not know: its sonar must find them
       "estimator": {"fix_std_m": 0.3, "update_period_s": 2.0}, # optional, see deploy.estimate
       "site_transform": {"axes": "EUS", "scale": 1.0, "yaw_deg": 0.0,  # optional: the 3D
                          "offset_ned": [12.5, 10.0, 0.0]}     # twin's site model -> NED
@@ -114,6 +115,10 @@ class Mission:
     #: the optional ``site_transform``: the 3D twin's site model frame -> this mission's NED
     #: (:func:`jaxrov.deploy.site.transform_from_dict`), as a validated dict
     site_transform: dict | None = None
+    #: the simulated water's own obstacles (``sim.obstacles``): physical, unknown to the
+    #: vehicle, seen only by its sensors (the simulated Ping360) and by the simulator's truth
+    sim_obstacles_ned: tuple = ()
+    sim_obstacle_radii_m: tuple = ()
 
     @property
     def obstacles(self) -> np.ndarray:
@@ -124,6 +129,20 @@ class Mission:
     def radii(self) -> np.ndarray:
         """``(N,)`` float32 true obstacle radii, metres."""
         return np.asarray(self.obstacle_radii_m, np.float32).reshape(-1)
+
+    @property
+    def sim_obstacles(self) -> np.ndarray:
+        """``(M, 2)`` float32: the simulated water's physical obstacles (``sim.obstacles``)."""
+        return np.asarray(self.sim_obstacles_ned, np.float32).reshape(-1, 2)
+
+    @property
+    def sim_radii(self) -> np.ndarray:
+        return np.asarray(self.sim_obstacle_radii_m, np.float32).reshape(-1)
+
+    @property
+    def sensed_only(self) -> bool:
+        """No virtual obstacles: everything in the water is to be found by a sensor."""
+        return not self.obstacles_ned
 
     @property
     def workspace(self) -> np.ndarray:
@@ -227,6 +246,25 @@ MAX_DEPTH_M = 300.0  # a BlueROV2's rated depth
 REQUIRED_FIELDS = ("workspace_ned", "gate_width_m", "obstacles", "depth_m")
 
 
+def _obstacles(items, where: str) -> tuple[list, list]:
+    """``(centres, radii)`` of a list of ``{"ned": [n, e], "radius_m": r}``, checked."""
+    if not isinstance(items, list):
+        raise MissionError(f"{where} must be a list of {{'ned': [n, e], 'radius_m': r}}")
+    centres, radii = [], []
+    for i, ob in enumerate(items):
+        if not isinstance(ob, dict) or set(ob) - {"ned", "radius_m", "comment"} or "ned" not in ob:
+            raise MissionError(
+                f"{where}[{i}] must be {{'ned': [north, east], 'radius_m': r}}, got {ob!r}"
+            )
+        c = np.asarray(ob["ned"], dtype=np.float64) if isinstance(ob["ned"], list) else None
+        if c is None or c.shape != (2,) or not np.all(np.isfinite(c)):
+            raise MissionError(f"{where}[{i}].ned must be [north, east] metres, got {ob['ned']!r}")
+        r = _num(ob, "radius_m", None, lo=0.0, lo_open=True, where=f"{where}[{i}].")
+        centres.append(tuple(float(x) for x in c))
+        radii.append(r)
+    return centres, radii
+
+
 def mission_from_dict(d: dict, source: str = "<dict>") -> Mission:
     """Validate a mission dictionary (the parsed JSON). Raises :class:`MissionError`,
     naming the field, for every malformed or out-of-bounds value."""
@@ -269,23 +307,7 @@ def _mission_from_dict(d: dict, source: str) -> Mission:
         )
     ws = np.roll(ws, -entry, axis=0)  # the task's convention: side 0 entry, side 2 exit
 
-    obstacles = d.get("obstacles", [])
-    if not isinstance(obstacles, list):
-        raise MissionError(f"{w}obstacles must be a list of {{'ned': [n, e], 'radius_m': r}}")
-    centres, radii = [], []
-    for i, ob in enumerate(obstacles):
-        if not isinstance(ob, dict) or set(ob) - {"ned", "radius_m", "comment"} or "ned" not in ob:
-            raise MissionError(
-                f"{w}obstacles[{i}] must be {{'ned': [north, east], 'radius_m': r}}, got {ob!r}"
-            )
-        c = np.asarray(ob["ned"], dtype=np.float64) if isinstance(ob["ned"], list) else None
-        if c is None or c.shape != (2,) or not np.all(np.isfinite(c)):
-            raise MissionError(
-                f"{w}obstacles[{i}].ned must be [north, east] metres, got {ob['ned']!r}"
-            )
-        r = _num(ob, "radius_m", None, lo=0.0, lo_open=True, where=f"{w}obstacles[{i}].")
-        centres.append(tuple(float(x) for x in c))
-        radii.append(r)
+    centres, radii = _obstacles(d.get("obstacles", []), f"{w}obstacles")
 
     geo = d.get("geofence", {})
     tmo = d.get("timeouts", {})
@@ -336,8 +358,16 @@ def _mission_from_dict(d: dict, source: str) -> Mission:
             "sample would already be stale"
         )
     sim = d.get("sim", {})
-    if not isinstance(sim, dict) or set(sim) - {"start_ned", "start_heading_deg", "comment"}:
-        raise MissionError(f"{w}sim must be {{'start_ned': [n, e], 'start_heading_deg': deg}}")
+    if not isinstance(sim, dict) or set(sim) - {
+        "start_ned",
+        "start_heading_deg",
+        "obstacles",
+        "comment",
+    }:
+        raise MissionError(
+            f"{w}sim must be {{'start_ned': [n, e], 'start_heading_deg': deg, 'obstacles': [...]}}"
+        )
+    sim_centres, sim_radii = _obstacles(sim.get("obstacles", []), f"{w}sim.obstacles")
     start = sim.get("start_ned")
     if start is not None:
         s = np.asarray(start, dtype=np.float64)
@@ -385,6 +415,8 @@ def _mission_from_dict(d: dict, source: str) -> Mission:
         max_depth_rate_mps=_num(d, "max_depth_rate_mps", 0.2, lo=0.0, hi=1.0, where=w),
         sim_start_ned=start,
         sim_start_heading_rad=None if heading is None else math.radians(heading),
+        sim_obstacles_ned=tuple(sim_centres),
+        sim_obstacle_radii_m=tuple(sim_radii),
         source=source,
         estimator=est,
         site_transform=site_transform,

@@ -89,6 +89,12 @@ class Ping360Link:
         dev.connect_serial(path, int(baudrate))
         return cls(dev, geom, **kw)
 
+    def close(self) -> None:
+        """Close the socket or serial port (``brping`` keeps it as ``iodev``)."""
+        io = getattr(self.device, "iodev", None)
+        if io is not None:
+            io.close()
+
     def _parser_errors(self) -> int:
         return int(getattr(self.device.parser, "errors", 0))
 
@@ -166,6 +172,8 @@ class SonarMapper:
         self.stale_s = float(stale_s)
         self.map = geom.empty_map()
         self.pings = 0  # made since the mission began: the head's place in its sweep
+        #: ``(R, 2)`` the first returns of the pings :meth:`fresh_map` folded in last, NED
+        self.returns_ned = np.zeros((0, 2), np.float32)
         self._new: list[Ping] = []
         self._fault: str | None = None
         self._last_t: float | None = None
@@ -221,6 +229,21 @@ class SonarMapper:
         """The occupied cells' ``[row, column]`` (what the mission log records)."""
         return np.argwhere(S.occupied_cells(self.map)).tolist()
 
+    def record(self, depth_m: float | None = None) -> dict:
+        """The mission log's ``sonar`` record fields: the pings so far, the occupied cells,
+        the last period's returns (``sonar_returns_ned``, ``[n, e, d]``) and the built map
+        as obstacles (``map_obstacles_ned``, ``map_obstacle_radii_m``: every cell the grid
+        reads as blocked): the names the twin draws (``twin.model.SONAR_FIELDS``)."""
+        d = float(depth_m or 0.0)
+        centres, radii = S.blocked_circles(self.geom, self.map)
+        return {
+            "pings": self.pings,
+            "occupied": self.occupied(),
+            "sonar_returns_ned": [[float(n), float(e), d] for n, e in self.returns_ned],
+            "map_obstacles_ned": np.round(centres.astype(np.float64), 3).tolist(),
+            "map_obstacle_radii_m": np.round(radii.astype(np.float64), 4).tolist(),
+        }
+
     def fresh_map(self, t: float, pos_ned, heading_rad):
         """``(map, None)`` with the pings since the last call folded in at ``pos_ned``,
         ``heading_rad`` (the estimate), or ``(None, reason)`` when the map must not be
@@ -237,6 +260,7 @@ class SonarMapper:
             prof = np.stack([p.profile for p in new])
             rel = np.asarray([p.rel_grad for p in new], np.float32)
             det = S.first_return_bin(self.geom, prof)
+            self.returns_ned = S.returns_ned(self.geom, pos_ned, heading_rad, rel, det)
             self.map = S.update_map(
                 self.geom,
                 self.map,
@@ -246,3 +270,17 @@ class SonarMapper:
                 det,
             )
         return self.map, None
+
+
+def open_mapper(kind: str, where: str, num: int, config, clock, mount_offset_grad: int = 0):
+    """A :class:`SonarMapper` on the Ping360 at ``kind`` (``udp``: host, port; ``serial``:
+    path, baud), after asking the device what it is (:class:`SonarFault` if it is silent or
+    not a Ping360)."""
+    opener = Ping360Link.udp if kind == "udp" else Ping360Link.serial
+    link = opener(where, num, config.sonar, mount_offset_grad=mount_offset_grad)
+    try:
+        link.check_device()
+    except BaseException:
+        link.close()
+        raise
+    return SonarMapper(link, config.sonar, clock=clock)

@@ -135,33 +135,22 @@ def parse_sonar(spec: str) -> tuple:
 def open_sonar(args, config, mission, sim, clock, seed):
     """``(SonarMapper, simulated device or None)`` for a sonar policy; the device is asked
     what it is before the mission starts (a :class:`SonarFault` otherwise)."""
-    from jaxrov.deploy.ping360 import Ping360Link, SonarMapper
+    from jaxrov.deploy import sim_ping360
+    from jaxrov.deploy.ping360 import open_mapper
 
     sim_sonar = None
-    if args.sonar is None:  # --sim: a simulated Ping360 sees the mission's obstacles
-        from jaxrov.deploy.sim_ping360 import SimPing360
-
-        sim_sonar = SimPing360(
-            config.sonar,
-            lambda: (sim.pos[:2].copy(), float(sim.yaw)),
-            mission.obstacles,
-            mission.radii,
-            seed=seed,
-            ping_overhead_s=config.sonar_ping_overhead_s,
-            time_scale=args.time_scale,
-        ).start()
+    if args.sonar is None:  # --sim: a simulated Ping360 sees the simulated water's obstacles
+        sim_sonar = sim_ping360.beside(config, mission, sim, args.time_scale, seed,
+                                       args.sim_harbour)  # fmt: skip
         kind, where, num = "udp", *sim_sonar.address
     else:
         kind, where, num = parse_sonar(args.sonar)
-    opener = Ping360Link.udp if kind == "udp" else Ping360Link.serial
     try:
-        sonar_link = opener(where, num, config.sonar, mount_offset_grad=args.sonar_mount_grad)
-        sonar_link.check_device()
+        return open_mapper(kind, where, num, config, clock.now, args.sonar_mount_grad), sim_sonar
     except BaseException:
         if sim_sonar is not None:
             sim_sonar.stop()
         raise
-    return SonarMapper(sonar_link, config.sonar, clock=clock.now), sim_sonar
 
 
 def prepare_site(args, mission):
@@ -199,8 +188,16 @@ def main(argv=None, subscribers=()) -> int:
     info = policy.meta.get("info", {})
     say(
         f"policy {path} ({info.get('kind', 'trained')}), mission {mission.name!r} "
-        f"({len(mission.obstacles_ned)} virtual obstacles)"
+        f"({len(mission.obstacles_ned)} virtual obstacles"
+        + (f", {len(mission.sim_obstacles_ned)} in the simulated water" if args.sim else "")
+        + ")"
     )
+    if args.sim and mission.sim_obstacles_ned and config.sonar is None:
+        print(
+            f"warning: {len(mission.sim_obstacles_ned)} obstacle(s) in the simulated water "
+            "(sim.obstacles) and a policy without a sonar: nothing on board can see them",
+            file=sys.stderr,
+        )
     d = est.describe()
     say(f"state estimate: {d['mode']} ({d['source']})")
     sim = None

@@ -158,7 +158,9 @@ class ShieldFilter:
         self.last_drift = drift
         pos = np.asarray(decision.pos_ned, np.float32)[:2]
         args = (self.config, self.shield_cfg)
-        geo = (pos, np.float32(decision.heading_rad), self.obstacles, self.radii)
+        known = getattr(decision, "known_obstacles", None)  # a sonar's map, else the mission's
+        centres, radii = (self.obstacles, self.radii) if known is None else known
+        geo = (pos, np.float32(decision.heading_rad), centres, radii)
         # The whole tree every time: the same latency for a safe proposal and an unsafe one
         # (a subtree first is cheaper when safe, but an intervention then builds both).
         action, intervened, any_safe, mask = shield.filter_action(

@@ -769,6 +769,7 @@ def simulated_run(
     action_filter=None,
     subscribers=(),
     estimator="auto",
+    sonar_harbour: str | None = None,
 ):
     """Fly ``policy`` on ``mission`` against a :class:`SimulatedSub` over UDP loopback
     (127.0.0.1, ephemeral port), the way ``run --sim`` does, for tests and notebooks.
@@ -778,6 +779,9 @@ def simulated_run(
     (default: the same). ``action_filter`` and ``subscribers`` go to the runner and its log.
     ``estimator``: a :class:`~jaxrov.deploy.estimate.VehicleEstimator`, or a choice for
     :func:`~jaxrov.deploy.estimate.resolve` (``auto``: policy meta, mission, passthrough).
+    A sonar policy flies on a simulated Ping360 beside the vehicle
+    (:func:`jaxrov.deploy.sim_ping360.beside`: it sees ``mission.sim_obstacles``, in the
+    ``sonar_harbour``'s sonar conditions), as ``run --sim`` does.
     Returns ``(result, sim, runner)``; the simulated vehicle is stopped."""
     from jaxrov.deploy.estimate import VehicleEstimator
     from jaxrov.deploy.loop import Clock, LoopOptions, MissionLog, MissionRunner
@@ -802,6 +806,21 @@ def simulated_run(
         signing_key=signing_key,
         vehicle_system=vehicle_system,
     )
+    clock = Clock(time_scale)
+    sonar = sim_sonar = None
+    if config.sonar is not None:
+        from jaxrov.deploy import sim_ping360
+        from jaxrov.deploy.ping360 import open_mapper
+
+        sim_sonar = sim_ping360.beside(config, mission, sim, time_scale, params.seed or 0,
+                                       sonar_harbour)  # fmt: skip
+        try:
+            sonar = open_mapper("udp", *sim_sonar.address, config, clock.now)
+        except BaseException:
+            sim_sonar.stop()
+            vl.close()
+            sim.stop()
+            raise
     log = MissionLog(log_path, subscribers=subscribers)
     runner = MissionRunner(
         vl,
@@ -809,10 +828,11 @@ def simulated_run(
         mission,
         config,
         options or LoopOptions(arm=True, verbose=False),
-        clock=Clock(time_scale),
+        clock=clock,
         log=log,
         action_filter=action_filter,
         estimator=estimator,
+        sonar=sonar,
     )
     if hasattr(action_filter, "bind"):  # a ShieldFilter logs to the mission log (as run does)
         action_filter.bind(log, runner.clock)
@@ -827,6 +847,8 @@ def simulated_run(
         vl.close()
         if worker is not None:
             worker.join(timeout=join_timeout_s)
+        if sim_sonar is not None:
+            sim_sonar.stop()
         sim.stop()
     return result, sim, runner
 

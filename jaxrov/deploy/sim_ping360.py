@@ -172,3 +172,21 @@ class SimPing360:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self.sock.close()
+
+
+def beside(config, mission, sim, time_scale: float, seed: int = 0, harbour: str | None = None):
+    """The simulated Ping360 on a :class:`~jaxrov.deploy.sim.SimulatedSub` (started): it sees
+    the simulated water's obstacles (``mission.sim_obstacles``; a mission's virtual ones are
+    not in the water, the vehicle stamps them into its map) from the vehicle's true pose, in
+    the named ``harbour``'s sonar conditions (:data:`jaxrov.sonar.HARBOUR_SONAR`; None: the
+    model's defaults), paced by ``time_scale``."""
+    return SimPing360(
+        config.sonar,
+        lambda: (sim.pos[:2].copy(), float(sim.yaw)),
+        mission.sim_obstacles,
+        mission.sim_radii,
+        params=None if harbour in (None, "training") else S.HARBOUR_SONAR[harbour],
+        seed=seed,
+        ping_overhead_s=config.sonar_ping_overhead_s,
+        time_scale=time_scale,
+    ).start()

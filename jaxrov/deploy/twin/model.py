@@ -26,8 +26,9 @@ Records are read tolerantly: any missing field shows as ``None`` ("—" on the p
 log from an older or newer loop still plays. Field names looked up (first one present):
 see ``_FIELDS``.
 
-Sonar (no sonar flies yet: these are the names a sonar-carrying loop is to log, and what the
-3D view draws when a record of any kind carries them; :data:`SONAR_FIELDS`):
+Sonar (the loop's ``sonar`` record carries these at every decision,
+:meth:`jaxrov.deploy.ping360.SonarMapper.record`; the 2D and 3D views draw them when a record
+of any kind carries them; :data:`SONAR_FIELDS`):
 
 * ``sonar_returns_ned``: ``[[n, e, d], ...]`` the latest scan's returns, NED metres (each
   record replaces the last scan; at most :data:`MAX_SONAR_POINTS` are kept);

@@ -6,7 +6,7 @@
   const DASH = "\u2014";
   const twin = (window.twin = {
     messages: 0, lastState: null, static: null, trail: [], fixes: [], marker: null,
-    rate: 0, epoch: null, connected: false,
+    rate: 0, epoch: null, connected: false, sonarDrawn: { cells: 0, returns: 0 },
   });
   let arrivals = [];
   let sliderBusy = false;
@@ -92,6 +92,19 @@
       }
     });
     if (!S) return;
+    // the sonar (issue 34): the built map's blocked cells (orange squares, the cells the
+    // grid reads) and the last period's first returns (yellow dots)
+    const so = S.sonar || {}, cells = so.map_obstacles_ned || [], rets = so.returns_ned || [];
+    let drawnCells = 0, drawnReturns = 0;
+    cells.forEach((c, i) => {
+      const r = (so.map_obstacle_radii_m || [])[i];
+      if (!num(r) || !Array.isArray(c)) return;
+      const [x, y] = P(c), h = r * Math.SQRT1_2 * view.s;
+      ctx.fillStyle = "rgba(230,120,0,0.45)"; ctx.fillRect(x - h, y - h, 2 * h, 2 * h);
+      drawnCells++;
+    });
+    rets.forEach((p) => { if (Array.isArray(p)) { dot(p, 1.8, "#ffd600", "#8a6d00"); drawnReturns++; } });
+    twin.sonarDrawn = { cells: drawnCells, returns: drawnReturns };
     // the shadow run (the twin from the start of the crossing)
     if (S.shadow && S.shadow.path_ned) polyline(S.shadow.path_ned, "rgba(255,127,14,0.8)", 1.5, [5, 4]);
     // what the policy saw at the last decision: grid cells and boundary rays
