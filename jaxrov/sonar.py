@@ -63,6 +63,9 @@ DETECTION_THRESHOLD = 0.4
 #: Log-odds a free pass lowers, a return raises, the bound, and what reads occupied.
 LOGODDS_FREE, LOGODDS_HIT, LOGODDS_MAX = 0.4, 0.85, 4.0
 OCCUPIED_LOGODDS = 0.5
+#: Cells a first return raises along its beam: its own and the next (an obstacle is solid
+#: behind the face the beam met; the harbour's are 0.75 m in radius or more).
+RETURN_CELLS = 2
 #: The site map's margin round the workspace's bounding box, metres (a wall's echo lands on
 #: the side itself).
 MAP_MARGIN_M = 1.0
@@ -381,8 +384,8 @@ def update_map(geom: Geometry, logodds, pos_ned, heading_rad, rel_grad, det_bin)
     An inverse sensor model over the whole map, one pass: each cell lies in one slot of the
     head's angular steps (the nearest beam) and one range bin; a slot pinged this decision
     (the nearest return when the sweep crossed it twice) lowers the cells before its return,
-    raises the cell of the return and leaves those behind it, and the blanked ones, as they
-    were. Dense rather than a scatter along each beam: every swept cell gets exactly one
+    raises the :data:`RETURN_CELLS` from the return's on and leaves those behind them, and
+    the blanked ones, as they were. Dense rather than a scatter along each beam: every swept cell gets exactly one
     update, and XLA vectorises it (a scatter of ``P * bins`` updates was 6x dearer on CPU)."""
     xp = namespace(logodds, pos_ned, heading_rad, rel_grad)
     slots, _ = _angular_slots(geom)
@@ -405,7 +408,7 @@ def update_map(geom: Geometry, logodds, pos_ned, heading_rad, rel_grad, det_bin)
     rb = (r / np.float32(geom.bin_m)).astype(np.int32)
     swept = (det <= geom.bins) & (rb >= geom.blank_bins) & (rb < geom.bins)
     delta = xp.where(rb < det, np.float32(-LOGODDS_FREE), np.float32(LOGODDS_HIT))
-    delta = xp.where(swept & (rb <= det), delta, np.float32(0.0))
+    delta = xp.where(swept & (rb <= det + RETURN_CELLS - 1), delta, np.float32(0.0))
     new = logodds + delta
     if xp is np:
         return np.clip(new, -LOGODDS_MAX, LOGODDS_MAX).astype(np.float32)
