@@ -49,9 +49,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "robust-safe": dict(disturbance="robust", total_steps=20_000_000),
     "robust-safe-mapfree": dict(disturbance="robust", total_steps=20_000_000),
     # Issue 34: the map-free risk-aware world, the obstacles sensed by a Ping360 and mapped
-    # at the estimated pose (PRESET_ENV); the same harbour. Fewer steps: a sonar env-step
-    # costs some 40x a map-free one on this CPU (docs/sonar.md).
-    "sonar": dict(disturbance="robust", total_steps=10_000_000),
+    # at the estimated pose (PRESET_ENV); the same harbour and budget. About 17 min on this
+    # CPU with evaluations beside it: a sonar env-step is some 20x a map-free one
+    # (docs/sonar.md).
+    "sonar": dict(disturbance="robust", total_steps=20_000_000),
 }
 
 

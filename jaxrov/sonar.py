@@ -31,7 +31,8 @@ beam's 2 degrees widen each obstacle by ``range * tan(1 deg)``.
 The map (:func:`update_map`): log-odds over a grid of the site (the workspace's bounding box
 and a margin) at ``sonar_map_resolution_m``. Each ping, at the ESTIMATED pose, lowers the
 cells its beam crossed before the first return above :data:`DETECTION_THRESHOLD` and raises
-the cell of that return, so a pose error smears the map as it does on the vehicle. The
+that return's cell and the next (:data:`RETURN_CELLS`), so a pose error smears the map as it
+does on the vehicle. The
 observation's occupancy grid and the planners read the blocked cells (:func:`blocked_cells`:
 those above :data:`OCCUPIED_LOGODDS`, and the unknown ones next to them; other unknown cells
 read free), the grid with the safety radius round the vehicle's path (:func:`map_grid`).
@@ -385,8 +386,9 @@ def update_map(geom: Geometry, logodds, pos_ned, heading_rad, rel_grad, det_bin)
     head's angular steps (the nearest beam) and one range bin; a slot pinged this decision
     (the nearest return when the sweep crossed it twice) lowers the cells before its return,
     raises the :data:`RETURN_CELLS` from the return's on and leaves those behind them, and
-    the blanked ones, as they were. Dense rather than a scatter along each beam: every swept cell gets exactly one
-    update, and XLA vectorises it (a scatter of ``P * bins`` updates was 6x dearer on CPU)."""
+    the blanked ones, as they were. Dense rather than a scatter along each beam: every swept
+    cell gets exactly one update, and XLA vectorises it (a scatter of ``P * bins`` updates
+    was 6x dearer on CPU)."""
     xp = namespace(logodds, pos_ned, heading_rad, rel_grad)
     slots, _ = _angular_slots(geom)
     table = xp.full((slots + 1,), geom.bins + 1, np.int32)  # the last slot: off the sector

@@ -229,9 +229,9 @@ def test_stop_button_stops_the_mission_through_the_safety_path(demo_policy_path,
             proc.wait(10)
 
 
-def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(demo_policy_path, browser):
-    """Tomorrow's fields (link health, safety state, the shield's mask) when present, "—"
-    for what a record lacks; served in-process from a replay of hand-made records."""
+def _replay_of(demo_policy_path, records, speed):
+    """A twin server (in-process) replaying a ``start`` record for the demo mission and then
+    ``records``: ``(server, policy)``."""
     import dataclasses
 
     from jaxrov.deploy.log import clean as _clean
@@ -242,16 +242,23 @@ def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(demo_policy_pa
     policy = NumpyPolicy.load(demo_policy_path)
     m = demo_support.mission()
     config = check_policy_compatible(m, policy)
+    start = _clean({"kind": "start", "t": 0.0, "mission": m.to_dict(),
+                    "config": dataclasses.asdict(config)})  # fmt: skip
+    replay = ReplaySource([start, *records], speed=speed)
+    return TwinServer(port=0, policy=policy, replay=replay)
+
+
+def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(demo_policy_path, browser):
+    """Tomorrow's fields (link health, safety state, the shield's mask) when present, "—"
+    for what a record lacks; served in-process from a replay of hand-made records."""
     recs = [
-        _clean({"kind": "start", "t": 0.0, "mission": m.to_dict(),
-                "config": dataclasses.asdict(config)}),
         {"kind": "telemetry", "t": 0.5, "pos_ned": [1.0, 6.0, 1.0], "accepted": True},
         {"kind": "decision", "t": 1.0, "index": 1, "pos_ned": [1.0, 6.0, 1.0],
          "heading_rad": 0.0, "action": 3, "probs": [0.1, 0.1, 0.1, 0.4, 0.1, 0.1, 0.1],
          "shield_mask": [True, True, False, True, True, False, True],
          "heartbeat_age_s": 0.42, "rejected_frames": 3, "safety_state": "active"},
     ]  # fmt: skip
-    with TwinServer(port=0, policy=policy, replay=ReplaySource(recs, speed=50)) as server:
+    with _replay_of(demo_policy_path, recs, speed=50) as server:
         page = browser.new_page()
         page.goto(server.url)
         page.wait_for_function(
@@ -269,19 +276,7 @@ def test_page_shows_dashes_for_missing_fields_and_the_shield_mask(demo_policy_pa
 def test_page_draws_the_sonar_returns_and_the_built_map(demo_policy_path, browser):
     """A ``sonar`` record's returns and built map (the fields the loop logs, model.SONAR_FIELDS)
     drawn on the 2D map; a later record replaces them."""
-    import dataclasses
-
-    from jaxrov.deploy.log import clean as _clean
-    from jaxrov.deploy.mission import check_policy_compatible
-    from jaxrov.deploy.twin.server import ReplaySource, TwinServer
-    from jaxrov.export import NumpyPolicy
-
-    policy = NumpyPolicy.load(demo_policy_path)
-    m = demo_support.mission()
-    config = check_policy_compatible(m, policy)
     recs = [
-        _clean({"kind": "start", "t": 0.0, "mission": m.to_dict(),
-                "config": dataclasses.asdict(config)}),
         {"kind": "telemetry", "t": 0.5, "pos_ned": [1.0, 6.0, 1.0], "accepted": True},
         {"kind": "sonar", "t": 1.0, "pings": 76, "sonar_returns_ned": [[8, 6, 1], [8, 7, 1]],
          "map_obstacles_ned": [[8.25, 6.25], [8.25, 6.75], [8.75, 6.25]],
@@ -290,7 +285,7 @@ def test_page_draws_the_sonar_returns_and_the_built_map(demo_policy_path, browse
          "map_obstacles_ned": [[8.25, 6.25], [8.25, 6.75], [8.75, 6.25], [9.25, 6.25]],
          "map_obstacle_radii_m": [0.3536, 0.3536, 0.3536, "bad"]},
     ]  # fmt: skip
-    with TwinServer(port=0, policy=policy, replay=ReplaySource(recs, speed=20)) as server:
+    with _replay_of(demo_policy_path, recs, speed=20) as server:
         page = browser.new_page()
         page.goto(server.url)
         page.wait_for_function(
