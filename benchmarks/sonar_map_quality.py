@@ -15,7 +15,9 @@ track's grid, ``task._occupancy_u``):
   ones (the quay walls, which the true grid leaves to the boundary rays, count here, as do
   spurious returns and the unknown cells read on beside a return).
 
-Also the episodes' success and collision rates. Design seeds only: this is a design tool.
+Also the episodes' success and collision rates, and for each collision (``collisions``), at
+the decision before it: the cells of the true grid the map's grid missed and added, and the
+hit obstacle's bearing off the bow. Design seeds only: this is a design tool.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ def measure(policy_path: str, harbour: str, episodes: int, seed: int) -> dict:
     @jax.jit
     def run(obs, state, key):
         def body(c, k_t):
-            obs, st, done, outcome, counts = c
+            obs, st, prev, done, outcome, counts = c
             a = act(jax.random.split(k_t, n), obs, st)
             obs2, st2, _, term, info = step(jax.random.split(k_t, n), st, a, params)
             live = ~done
@@ -78,16 +80,35 @@ def measure(policy_path: str, harbour: str, episodes: int, seed: int) -> dict:
             )
             counts = counts + jnp.where(live, new, 0).sum(-1)
             keep = lambda a, b: jnp.where(live.reshape((n,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+            prev = jax.tree_util.tree_map(keep, st, prev)  # the state each decision left
             st = jax.tree_util.tree_map(keep, st2, st)
             fin = term | info["truncated"]
             outcome = jnp.where(live & fin, info["outcome"], outcome)
-            return (keep(obs2, obs), st, done | fin, outcome, counts), None
+            return (keep(obs2, obs), st, prev, done | fin, outcome, counts), None
 
-        c0 = (obs, state, jnp.zeros(n, bool), jnp.zeros(n, jnp.int32), jnp.zeros(4, jnp.int32))
+        z = jnp.zeros(n, jnp.int32)
+        c0 = (obs, state, state, jnp.zeros(n, bool), z, jnp.zeros(4, jnp.int32))
         return jax.lax.scan(body, c0, jax.random.split(key, config.max_steps))[0]
 
     obs, state = jax.vmap(env.reset_to_layout, (0, None))(layouts, params)
-    _, _, _, outcome, c = jax.device_get(run(obs, state, jax.random.PRNGKey(seed)))
+    _, last, prev, _, outcome, c = jax.device_get(run(obs, state, jax.random.PRNGKey(seed)))
+    collisions = []
+    for i in np.flatnonzero(outcome == task.COLLISION):
+        before = jax.tree_util.tree_map(lambda a: a[i], prev)  # noqa: B023
+        built, true = (np.asarray(g) for g in grids(before))
+        pos, h = (np.asarray(v) for v in estimated_pose(before))
+        centres, radii = np.asarray(last.obstacles_ned[i]), np.asarray(last.obstacle_radii_m[i])
+        j = int(np.argmin(np.linalg.norm(centres - np.asarray(last.pos_ned[i]), axis=1) - radii))
+        off = np.arctan2(*(centres[j] - pos)[::-1]) - h
+        collisions.append(
+            {
+                "layout": int(i),
+                "grid_missed": int((true & ~built).sum()),
+                "grid_extra": int((built & ~true).sum()),
+                "grid_cells": int(true.size),
+                "bearing_off_bow_deg": round(float(np.degrees(np.angle(np.exp(1j * off)))), 1),
+            }
+        )
     return {
         "policy": policy_path,
         "harbour": harbour,
@@ -98,6 +119,7 @@ def measure(policy_path: str, harbour: str, episodes: int, seed: int) -> dict:
         "collision": float(np.mean(outcome == task.COLLISION)),
         "missed": float(c[0] / max(c[1], 1)),
         "extra": float(c[2] / max(c[3], 1)),
+        "collisions": collisions,
     }
 
 

@@ -251,7 +251,7 @@ class EnvParams:
 def known_obstacles(state: EnvState, config: CorridorConfig | None = None):
     """``(obstacles_ned, radii_m)`` a planner or shield may use in this state: the mission's
     map, or on the map-free track (``EnvParams.sensed_map``) what the grid has seen so far,
-    or with a sonar the built map's occupied cells nearest the estimated pose
+    or with a sonar the built map's blocked cells nearest the estimated pose
     (:func:`jaxrov.sonar.map_obstacles`; ``config`` then needed for its geometry)."""
     if state.sonar_map is not None:
         if config is None or config.sonar is None:

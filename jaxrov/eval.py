@@ -831,7 +831,7 @@ def evaluate_sweep(
         "planners_map": {
             "known-map": "the whole map",
             "map-free": "what the grid has sensed",
-            "sonar": "the map the sonar built (its occupied cells nearest the estimate)",
+            "sonar": "the map the sonar built (its blocked cells nearest the estimate)",
         }[track],
         "sonar": None if pad.sonar is None else _sonar_report(pad, conds, harbour),
         "harbour": harbour,
