@@ -84,10 +84,10 @@ def test_the_simulated_water_holds_obstacles_the_vehicle_does_not_know():
     m = mission_from_dict(
         with_(obstacles=[], sim={"obstacles": [{"ned": [9, 7], "radius_m": 1.2}]}), "m.json"
     )
-    assert m.sensed_only and m.obstacles.shape == (0, 2)  # nothing virtual, nothing known
+    assert m.obstacles.shape == (0, 2)  # nothing virtual: the vehicle is told of nothing
     np.testing.assert_allclose(m.sim_obstacles, [[9, 7]])
     np.testing.assert_allclose(m.sim_radii, [1.2])
-    assert not mission_from_dict(with_(), "m.json").sensed_only
+    assert mission_from_dict(with_(), "m.json").sim_obstacles.shape == (0, 2)
 
 
 def test_missing_and_malformed_files(tmp_path):

@@ -140,11 +140,6 @@ class Mission:
         return np.asarray(self.sim_obstacle_radii_m, np.float32).reshape(-1)
 
     @property
-    def sensed_only(self) -> bool:
-        """No virtual obstacles: everything in the water is to be found by a sensor."""
-        return not self.obstacles_ned
-
-    @property
     def workspace(self) -> np.ndarray:
         return np.asarray(self.workspace_ned, np.float64)
 
