@@ -483,10 +483,14 @@ def blocked_circles(geom: Geometry, logodds):
     """Every blocked cell of the map (:func:`blocked_cells`) as an obstacle, ``((M, 2)``
     centres, ``(M,)`` radii round the cells' corners): the built map in the mission's
     obstacle format, for the mission log and the twin."""
-    idx = np.argwhere(np.asarray(blocked_cells(np.asarray(logodds))))
-    res = geom.resolution_m
-    centres = (idx + 0.5) * res + np.asarray(geom.map_origin, np.float64)
-    return centres.astype(np.float32), np.full(len(idx), res * math.sqrt(0.5), np.float32)
+    b = np.asarray(blocked_cells(np.asarray(logodds)))
+    cx, cy = _cell_centres(geom)
+    return np.stack([cx[b], cy[b]], axis=-1), np.full(int(b.sum()), _cell_radius(geom), np.float32)
+
+
+def _cell_radius(geom: Geometry) -> np.float32:
+    """A map cell as an obstacle: the circle round its corners."""
+    return np.float32(geom.resolution_m * math.sqrt(0.5))
 
 
 def map_lookup(geom: Geometry, occupied, points):
@@ -551,7 +555,7 @@ def map_obstacles(geom: Geometry, logodds, pos_ned, n: int = MAP_OBSTACLES):
         idx = jax.lax.top_k(-key, n)[1]
     ok = xp.isfinite(key[idx])
     centres = xp.stack([xp.asarray(cx.reshape(-1))[idx], xp.asarray(cy.reshape(-1))[idx]], -1)
-    radius = np.float32(geom.resolution_m * math.sqrt(0.5))
+    radius = _cell_radius(geom)
     return (
         xp.where(ok[:, None], centres, xp.asarray(PARKED_NED, np.float32)).astype(np.float32),
         xp.where(ok, radius, np.float32(0.0)).astype(np.float32),

@@ -813,14 +813,16 @@ class MissionRunner:
                 return
             self.log.write("sonar", t, **self.sonar.record(m.depth_m))
             geom = self.config.sonar
-            mc, mr = S.map_obstacles(geom, sonar_map, np.asarray(pos, np.float32))
-            known = (np.concatenate([self.obstacles, mc]), np.concatenate([self.radii, mr]))
+            known = None
+            if self.action_filter is not None:  # what the shield plans on (none: not needed)
+                mc, mr = S.map_obstacles(geom, sonar_map, np.asarray(pos, np.float32))
+                known = (np.concatenate([self.obstacles, mc]), np.concatenate([self.radii, mr]))
             if len(self.radii):  # the mission's virtual obstacles: known, stamped in
                 sonar_map = S.stamp_obstacles(geom, sonar_map, self.obstacles, self.radii)
         d = decide(
             self.policy, self.config, self.obstacles, self.radii, pos, heading, pos_std, sonar_map
         )
-        if sonar_map is not None:
+        if sonar_map is not None and known is not None:
             d = dataclasses.replace(d, known_obstacles=known)
         action, filtered = d.action, None
         if self.action_filter is not None:
