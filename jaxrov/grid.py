@@ -995,9 +995,9 @@ def path_field(
     Free cells within one cell of the gate segment start at their distance to it; the rest
     is relaxed over the 8 neighbours (steps of ``resolution_m`` and ``sqrt(2)`` times it,
     so an octile distance, within 8 % of the Euclidean) until nothing changes or
-    ``max_iterations`` rounds (static) have run; each round carries the distance one cell
-    further. Cells not free, or not reached, hold :data:`FIELD_BLOCKED_M`. NumPy or
-    jax.numpy, picked from the obstacles (the same rounds, so the same values).
+    ``max_iterations`` rounds of sweeps (static) have run (:func:`_relax_field`). Cells
+    not free, or not reached, hold :data:`FIELD_BLOCKED_M`. NumPy or jax.numpy, picked
+    from the obstacles (the same sweeps, so the same values).
 
     ``clearance_m`` > 0 (static) weighs the distance by clearance, a costmap: a cell whose
     centre is ``c`` metres from the nearest circle or wall (:func:`_field_wall_distance`)
@@ -1042,16 +1042,68 @@ def path_field(
             (i, j, cost * 0.5 * (weight + wp[i : i + h, j : j + w])) for i, j, cost in moves
         )
 
-    def relax(d):
-        p = xp.pad(d, 1, constant_values=FIELD_BLOCKED_M)
-        best = d
-        for i, j, cost in moves:
-            best = xp.minimum(best, p[i : i + h, j : j + w] + cost)
-        return xp.where(free, best, blocked)
+    cost = {(i, j): c for i, j, c in moves}
+    return _relax_field(xp, d, free, cost, blocked, max_iterations)
+
+
+def _relax_field(xp, d, free, cost, blocked, max_rounds):
+    """Relax the field ``d`` ``(H, W)`` over the free cells until nothing changes (or
+    ``max_rounds`` rounds, static): Gauss-Seidel in four directional sweeps a round, up and
+    down the rows, then left and right along the columns, each line from the line just
+    updated. A sweep carries a distance along any path whose moves all go its way (a
+    straight move and its two diagonals), so a round carries it round a corner or two;
+    random layouts converge in 2 to 4 rounds where relaxing all cells at once (Jacobi)
+    took one round per cell of the longest path. Both end at the same fixed point, the
+    least path sum over the moves. ``cost[(i, j)]`` the cost of reaching a cell from its
+    neighbour ``(r + i - 1, c + j - 1)``: a scalar or ``(H, W)``."""
+    h, w = d.shape
+    c = {k: xp.broadcast_to(xp.asarray(v, np.float32), (h, w)) for k, v in cost.items()}
+    ups = (c[(2, 0)], c[(2, 1)], c[(2, 2)])  # from row r + 1, along the row's cells
+    downs = (c[(0, 0)], c[(0, 1)], c[(0, 2)])  # from row r - 1
+    lefts = (c[(0, 2)].T, c[(1, 2)].T, c[(2, 2)].T)  # from column c + 1, along its cells
+    rights = (c[(0, 0)].T, c[(1, 0)].T, c[(2, 0)].T)  # from column c - 1
+    free_t = free.T
 
     if xp is fast_numpy:
-        for _ in range(max_iterations):
-            new = relax(d)
+
+        def sweep(x, f, costs, reverse):  # each line in place from the one before it
+            out = np.array(x)
+            c0, c1, c2 = costs
+            order = range(len(x) - 1, -1, -1) if reverse else range(len(x))
+            prev = None
+            for r in order:
+                best = out[r]
+                if prev is not None:
+                    np.minimum(best, prev + c1[r], out=best)
+                    np.minimum(best[1:], prev[:-1] + c0[r, 1:], out=best[1:])
+                    np.minimum(best[:-1], prev[1:] + c2[r, :-1], out=best[:-1])
+                    best[~f[r]] = blocked
+                prev = best
+            return out
+
+    else:
+        import jax
+
+        def sweep(x, f, costs, reverse):
+            def body(prev, xs):  # one line from the one before it
+                x, f, c0, c1, c2 = xs
+                n = x.shape[0]
+                p = xp.pad(prev, 1, constant_values=blocked)
+                best = xp.minimum(x, p[0:n] + c0)
+                best = xp.minimum(best, p[1 : n + 1] + c1)
+                new = xp.where(f, xp.minimum(best, p[2 : n + 2] + c2), blocked)
+                return new, new
+
+            first = xp.full((x.shape[1],), blocked, np.float32)
+            return jax.lax.scan(body, first, (x, f, *costs), reverse=reverse)[1]
+
+    def one_round(d):
+        d = sweep(sweep(d, free, ups, True), free, downs, False)
+        return sweep(sweep(d.T, free_t, lefts, True), free_t, rights, False).T
+
+    if xp is fast_numpy:
+        for _ in range(max_rounds):
+            new = one_round(d)
             if np.array_equal(new, d):
                 break
             d = new
@@ -1060,13 +1112,13 @@ def path_field(
 
     def more(carry):
         d, prev, k = carry
-        return (k < max_iterations) & xp.any(d != prev)
+        return (k < max_rounds) & xp.any(d != prev)
 
     def body(carry):
         d, _, k = carry
-        return relax(d), d, k + 1
+        return one_round(d), d, k + 1
 
-    return jax.lax.while_loop(more, body, (relax(d), d, 1))[0]
+    return jax.lax.while_loop(more, body, (one_round(d), d, 1))[0]
 
 
 class PooledField(NamedTuple):

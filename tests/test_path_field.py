@@ -57,6 +57,54 @@ def test_field_is_a_geodesic_distance_to_the_gate():
     )
 
 
+def _dijkstra_field(config, centres, radii):
+    """The reference: the field's graph (8 neighbours, plain costs) solved by Dijkstra in
+    float64, from the same free cells and seeds."""
+    import heapq
+
+    cells, _ = grid._field_cells(config.workspace, RES)
+    inside, d_gate = grid._field_seed(config.workspace, config.gate, RES)
+    r = radii + config.safety_radius_m
+    d2 = ((cells[..., None, :] - centres) ** 2).sum(-1)
+    free = inside & np.all(d2 > r * r, axis=-1)
+    best = np.full(free.shape, grid.FIELD_BLOCKED_M)
+    seeds = np.argwhere(free & (d_gate <= RES))
+    heap = [(float(d_gate[i, j]), (i, j)) for i, j in seeds]
+    for v, ij in heap:
+        best[ij] = v
+    heapq.heapify(heap)
+    while heap:
+        v, (i, j) = heapq.heappop(heap)
+        if v > best[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di or dj) and 0 <= a < free.shape[0] and 0 <= b < free.shape[1]:
+                    u = v + RES * math.hypot(di, dj)
+                    if free[a, b] and u < best[a, b]:
+                        best[a, b] = u
+                        heapq.heappush(heap, (u, (a, b)))
+    return best
+
+
+def test_the_sweeps_solve_a_winding_layout_exactly():
+    """Three walls with gaps at alternate ends: the way from the entry winds twice across
+    the site, so the sweeps need several rounds, and still end where Dijkstra does (NumPy
+    and JAX alike)."""
+    walls = [(6.0, np.arange(4.0, 20.5, 1.0)), (12.0, np.arange(0.0, 16.5, 1.0))]
+    walls.append((18.0, np.arange(4.0, 20.5, 1.0)))
+    centres = np.array([[n, e] for n, es in walls for e in es], np.float32)
+    radii = np.full(len(centres), 0.6, np.float32)
+    config = CorridorConfig(path_field_resolution_m=RES)  # the field takes any obstacles
+    field = task.path_field(config, centres, radii)
+    want = _dijkstra_field(config, centres, radii)
+    np.testing.assert_allclose(field, want, atol=1e-3)
+    assert field[2, 20] > 2 * 24.0  # from the entry (24 m from the gate), winding twice
+    on_jax = jax.jit(lambda o, r: task.path_field(config, o, r))(jnp.asarray(centres), radii)
+    np.testing.assert_allclose(np.asarray(on_jax), field, atol=1e-4)
+
+
 def test_cues_point_down_the_geodesic():
     centres, radii = _wall_with_a_gap()
     config = CorridorConfig(n_obstacles=len(centres), path_field_resolution_m=RES)
