@@ -1029,17 +1029,19 @@ class ShieldedCorridorEnv(CorridorEnv):
 
     def action_mask(self, state: EnvState, params: EnvParams) -> jax.Array:
         """``(A,)`` bool: the actions the shield allows from :meth:`shield_view`, with the
-        margin grown by the view's uncertainty."""
+        margin grown by the view's uncertainty, on the obstacles the vehicle knows
+        (:func:`known_obstacles`: the map, what the grid has sensed, or the sonar's map)."""
         from jaxrov import shield as shield_mod
 
         pos, heading, pos_std, drift = self.shield_view(state, params)
+        obstacles, radii = known_obstacles(state, params.config)
         allowed, _ = shield_mod.action_mask(
             params.config,
             self.shield,
             pos,
             heading,
-            state.obstacles_ned,
-            state.obstacle_radii_m,
+            obstacles,
+            radii,
             self.shield_margin(pos_std),
             drift,
         )

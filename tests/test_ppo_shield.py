@@ -100,6 +100,18 @@ def test_shielded_env_mask_is_the_shields_and_changes_nothing_else():
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     with pytest.raises(ValueError, match="ShieldConfig"):
         env_mod.ShieldedCorridorEnv(cfg, shield={"lookahead_steps": 0})
+    # On the map-free track the mask knows only what the grid has sensed: an obstacle 1 m
+    # ahead blocks the straight move on the map, not before the grid has seen it.
+    one = jax.tree_util.tree_map(lambda x: x[0], state)
+    ahead = one.pos_ned + 1.0 * jnp.stack([jnp.cos(one.heading_rad), jnp.sin(one.heading_rad)])
+    one = one.replace(obstacles_ned=one.obstacles_ned.at[0].set(ahead))
+    straight = int(np.argmin(np.abs(np.asarray(cfg.action_angles_rad))))
+    assert not bool(env.action_mask(one, params)[straight])
+    sensed = params.replace(sensed_map=True)
+    unseen = one.replace(sensed=jnp.zeros(cfg.n_obstacles, bool))
+    assert bool(env.action_mask(unseen, sensed)[straight])
+    seen = unseen.replace(sensed=unseen.sensed.at[0].set(True))
+    assert not bool(env.action_mask(seen, sensed)[straight])
 
 
 @pytest.mark.slow
