@@ -3,7 +3,8 @@ planner (``cue-sensed``, ``dwa-path`` on the map-free and sonar tracks), which p
 of what the vehicle has sensed at every decision.
 
 * ``jax``: ``jax.vmap`` of the field over ``--batch`` random layouts of ``--obstacles``
-  obstacles (the map-free track's field: 0.5 m cells, the 1 m clearance costmap), jitted;
+  circles (the map-free track's field: 0.5 m cells, the 1 m clearance costmap; 48 is the
+  sonar track's, its built map's blocked cells), jitted;
   milliseconds per batch, best and median of ``--repeats``;
 * ``numpy``: the same field of one layout in NumPy (the vehicle's), milliseconds per field.
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -38,7 +40,7 @@ def main(argv=None) -> dict:
     from jaxrov import methods, task
     from jaxrov.task import CorridorConfig
 
-    config = methods.field_config(CorridorConfig(n_obstacles=args.obstacles))
+    config = methods.field_config(CorridorConfig())  # the field takes any number of circles
     rng = np.random.default_rng(0)
     lo, hi = np.min(config.workspace, axis=0), np.max(config.workspace, axis=0)
     centres = rng.uniform(lo, hi, (args.batch, args.obstacles, 2)).astype(np.float32)
@@ -62,6 +64,7 @@ def main(argv=None) -> dict:
         np_ms.append(1e3 * (time.perf_counter() - t) / n_np)
 
     out = {
+        "load_average": [round(x, 2) for x in os.getloadavg()],
         "batch": args.batch,
         "obstacles": args.obstacles,
         "field_shape": list(np.asarray(fields(o[:1], r[:1])).shape[1:]),
