@@ -1042,8 +1042,7 @@ def path_field(
             (i, j, cost * 0.5 * (weight + wp[i : i + h, j : j + w])) for i, j, cost in moves
         )
 
-    cost = {(i, j): c for i, j, c in moves}
-    return _relax_field(xp, d, free, cost, blocked, max_iterations)
+    return _relax_field(xp, d, free, {(i, j): c for i, j, c in moves}, blocked, max_iterations)
 
 
 def _relax_field(xp, d, free, cost, blocked, max_rounds):
@@ -1086,12 +1085,12 @@ def _relax_field(xp, d, free, cost, blocked, max_rounds):
 
         def sweep(x, f, costs, reverse):
             def body(prev, xs):  # one line from the one before it
-                x, f, c0, c1, c2 = xs
-                n = x.shape[0]
+                here, free_here, c0, c1, c2 = xs
+                n = here.shape[0]
                 p = xp.pad(prev, 1, constant_values=blocked)
-                best = xp.minimum(x, p[0:n] + c0)
+                best = xp.minimum(here, p[0:n] + c0)
                 best = xp.minimum(best, p[1 : n + 1] + c1)
-                new = xp.where(f, xp.minimum(best, p[2 : n + 2] + c2), blocked)
+                new = xp.where(free_here, xp.minimum(best, p[2 : n + 2] + c2), blocked)
                 return new, new
 
             first = xp.full((x.shape[1],), blocked, np.float32)
@@ -1108,7 +1107,6 @@ def _relax_field(xp, d, free, cost, blocked, max_rounds):
                 break
             d = new
         return d
-    import jax
 
     def more(carry):
         d, prev, k = carry

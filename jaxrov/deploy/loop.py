@@ -802,7 +802,7 @@ class MissionRunner:
         est = self.est
         gate = est.step(t)  # the filter steps at every decision (passthrough: nothing to do)
         pos, heading, pos_std, heading_std = est.current(t)
-        sonar_map = None
+        sonar_map = known = None  # known: the sonar's map as obstacles, for the shield
         if self.sonar is not None:
             # the period's pings folded in from the middle of its move, as in training
             mid = pos if self._sonar_pos is None else 0.5 * (self._sonar_pos + pos)
@@ -813,7 +813,6 @@ class MissionRunner:
                 return
             self.log.write("sonar", t, **self.sonar.record(m.depth_m))
             geom = self.config.sonar
-            known = None
             if self.action_filter is not None:  # what the shield plans on (none: not needed)
                 mc, mr = S.map_obstacles(geom, sonar_map, np.asarray(pos, np.float32))
                 known = (np.concatenate([self.obstacles, mc]), np.concatenate([self.radii, mr]))
@@ -822,7 +821,7 @@ class MissionRunner:
         d = decide(
             self.policy, self.config, self.obstacles, self.radii, pos, heading, pos_std, sonar_map
         )
-        if sonar_map is not None and known is not None:
+        if known is not None:
             d = dataclasses.replace(d, known_obstacles=known)
         action, filtered = d.action, None
         if self.action_filter is not None:
