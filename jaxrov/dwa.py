@@ -55,6 +55,7 @@ import numpy as np
 from flax import struct
 
 from jaxrov import disturbance, grid, sonar
+from jaxrov.env import controller_pose
 from jaxrov.task import CorridorConfig
 
 
@@ -356,11 +357,7 @@ def action(params: DWAParams, state, config: CorridorConfig, truth: bool = False
     map, or on the map-free track what its grid has seen (``state.sensed``), or on the sonar
     track the map it has built (:func:`jaxrov.sonar.map_obstacles`, from the planning pose).
     ``field_fn``: ``(field_fn(state) -> field, its config)``, the goal term's cost-to-go."""
-    est = getattr(state, "estimate", None)
-    if est is None or truth:
-        pos, heading = state.pos_ned, state.heading_rad
-    else:
-        pos, heading = est.pos_ned, est.heading_rad
+    pos, heading = controller_pose(state, truth)
     if getattr(state, "sonar_map", None) is not None:  # the sonar track: the built map
         obstacles, radii = sonar.map_obstacles(config.sonar, state.sonar_map, pos)
     else:

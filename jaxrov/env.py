@@ -194,6 +194,10 @@ class EnvState:
     ``sonar_map`` ``(H, W)`` and ``sonar_ping`` (): with a sonar (``config.sonar_range_m``),
     the log-odds map built so far (:mod:`jaxrov.sonar`, at the observed pose) and the pings
     since the episode began (the head's place in its sweep); None otherwise.
+    ``course_rad`` and ``crab_rad`` (): with ``config.course_keeping`` in a disturbed world,
+    the course over ground the actions turn (in the estimate's frame: the vehicle's
+    compass) and the crab angle last steered against the estimated drift (course minus the
+    commanded heading, :func:`jaxrov.task.keep_course`); None otherwise.
     """
 
     pos_ned: chex.Array
@@ -213,6 +217,8 @@ class EnvState:
     sensed: chex.Array | None = None
     sonar_map: chex.Array | None = None
     sonar_ping: chex.Array | None = None
+    course_rad: chex.Array | None = None
+    crab_rad: chex.Array | None = None
 
 
 @struct.dataclass
@@ -271,10 +277,29 @@ def _with_sensed(state: EnvState, params: EnvParams, pos, heading) -> EnvState:
 
 def estimated_pose(state: EnvState):
     """``(pos_ned (2,), heading_rad ())`` a controller may use: the estimator's estimate
-    when the world is disturbed, else the (noiseless) true pose."""
+    when the world is disturbed, else the (noiseless) true pose. With course keeping the
+    angle is the course the vehicle makes good (``state.course_rad``), the frame its actions
+    turn."""
     if state.estimate is None:
         return state.pos_ned, state.heading_rad
+    if state.course_rad is not None:
+        return state.estimate.pos_ned, state.course_rad
     return state.estimate.pos_ned, state.estimate.heading_rad
+
+
+def true_pose(state: EnvState):
+    """``(pos_ned (2,), heading_rad ())``, the truth in the frame of :func:`estimated_pose`:
+    with course keeping the true heading plus the crab angle (the course made good but for
+    the drift estimate's error)."""
+    if state.crab_rad is None:
+        return state.pos_ned, state.heading_rad
+    return state.pos_ned, grid.wrap_angle(state.heading_rad + state.crab_rad)
+
+
+def controller_pose(state: EnvState, truth: bool = False):
+    """:func:`true_pose` when ``truth`` (a ceiling, not a fair baseline), else
+    :func:`estimated_pose`: the pose every method plans from."""
+    return true_pose(state) if truth else estimated_pose(state)
 
 
 def layout_key(seed: int, index, stream: int = EVAL_STREAM) -> chex.PRNGKey:
@@ -428,6 +453,8 @@ def _initial_state(
             fix=layout.fix,
             estimate=E.init(layout.first_fix_ned, layout.first_fix_heading_rad, _filter(estimator)),
         )
+        if config.course_keeping:
+            extra.update(course_rad=layout.first_fix_heading_rad, crab_rad=jnp.float32(0.0))
     return EnvState(
         pos_ned=layout.start_pos_ned,
         heading_rad=layout.start_heading_rad,
@@ -464,9 +491,7 @@ def _sonar_uniforms(words, config: CorridorConfig):
 
 def _first_pose(state: EnvState, params: EnvParams):
     """The pose the first observation is built from (the first fix's estimate, or truth)."""
-    if params.observe_truth:
-        return state.pos_ned, state.heading_rad
-    return estimated_pose(state)
+    return controller_pose(state, params.observe_truth)
 
 
 def _observe_layout(layout: Layout, config: CorridorConfig, observe_truth: bool, pos_std_m):
@@ -771,9 +796,7 @@ class CorridorEnv(gymnax_env.Environment):
         gymnax's ``observe(key, state, action, params)`` hook, which this class does not
         use: its ``step`` and ``reset`` are its own.)"""
         c = params.config
-        pos, heading = (
-            (state.pos_ned, state.heading_rad) if params.observe_truth else estimated_pose(state)
-        )
+        pos, heading = controller_pose(state, params.observe_truth)
         return task.observe(
             c,
             pos,
@@ -824,6 +847,12 @@ class CorridorEnv(gymnax_env.Environment):
         if disturbed:
             est_p = _filter(params.estimator)
             e = state.disturbance
+            course = crab = None
+            if c.course_keeping:  # the action turns the course; steer it against the drift
+                course = grid.wrap_angle(state.course_rad + dtheta)
+                target = task.keep_course(course, state.estimate.drift_ned_mps, c.speed_mps)
+                crab = grid.wrap_angle(course - target)
+                dtheta = grid.wrap_angle(target - state.estimate.heading_rad)
             commanded = c.step_length_m * grid.unit_vectors(state.estimate.heading_rad + dtheta)
             est = E.predict(state.estimate, commanded, c.decision_period_s, est_p, dtheta)
             pos, heading, current = D.drift_from_draws(
@@ -852,10 +881,15 @@ class CorridorEnv(gymnax_env.Environment):
                 est, fix_pos, fix_h, valid, est_p, e.fix_latency_s, commanded, c.decision_period_s
             )
             obs_pos, obs_h, pos_std, _ = E.estimate(est, est_p)
+            body_h = obs_h  # the compass: the sonar's head turns with the hull
             extra = dict(current_ned_mps=current, fix=fix_state, estimate=est)
+            if course is not None:
+                obs_h = course
+                extra.update(course_rad=course, crab_rad=crab)
             estimate_error = jnp.linalg.norm(est.pos_ned - pos)
         else:  # the estimate is the truth
             obs_pos, obs_h, pos_std, valid = pos, heading, jnp.float32(0.0), jnp.bool_(True)
+            body_h = heading
             extra, estimate_error = {}, jnp.float32(0.0)
         new_state = state.replace(
             pos_ned=pos,
@@ -869,7 +903,8 @@ class CorridorEnv(gymnax_env.Environment):
         # ---- observe (and remember what the grid saw, on the map-free track)
         obs_std = pos_std
         if params.observe_truth:
-            obs_pos, obs_h, obs_std = pos, heading, jnp.float32(0.0)
+            (obs_pos, obs_h), obs_std = true_pose(new_state), jnp.float32(0.0)
+            body_h = heading
         new_state = _with_sensed(new_state, params, obs_pos, obs_h)
         if c.sonar is not None:
             prev_obs = state.pos_ned
@@ -883,7 +918,7 @@ class CorridorEnv(gymnax_env.Environment):
                 (state.pos_ned, pos),
                 heading,
                 (prev_obs, obs_pos),
-                obs_h,
+                body_h,
                 state.obstacles_ned,
                 state.obstacle_radii_m,
                 su,
@@ -1009,15 +1044,25 @@ class ShieldedCorridorEnv(CorridorEnv):
           estimator's estimate (:func:`jaxrov.estimator.estimate`), its sigma and its drift
           estimate (what the vehicle's shield is given); the truth, sigma 0 and the true
           current, with ``observe_truth``;
-        * nominal: the true pose, sigma 0 (the estimate is exact), calm water.
+        * nominal: the true pose, sigma 0 (the estimate is exact), calm water;
+        * with course keeping the heading is the course (:func:`estimated_pose`) and the
+          drift what the crab does not cancel: none from the estimate (the vehicle steers
+          out the drift it estimates), the estimate's error with ``observe_truth``. The
+          along-course share of the drift, a change in the speed made good, is not modelled.
         """
         from jaxrov import shield as shield_mod
 
         if params.disturbance is None:
             return state.pos_ned, state.heading_rad, jnp.float32(0.0), None
+        keeping = state.course_rad is not None
         if params.observe_truth:
-            return state.pos_ned, state.heading_rad, jnp.float32(0.0), state.current_ned_mps
+            drift = state.current_ned_mps
+            if keeping:
+                drift = drift - state.estimate.drift_ned_mps
+            return *true_pose(state), jnp.float32(0.0), drift
         pos, heading, pos_std, _ = E.estimate(state.estimate, _filter(params.estimator))
+        if keeping:
+            return pos, state.course_rad, pos_std, None
         drift = shield_mod.drift_for(state.estimate.drift_ned_mps, jnp.sqrt(state.estimate.p_vv))
         return pos, heading, pos_std, drift
 

@@ -34,7 +34,7 @@ from jaxrov.env import (
     EnvParams,
     Layout,
     ShieldedCorridorEnv,
-    estimated_pose,
+    controller_pose,
     known_obstacles,
 )
 from jaxrov.task import CorridorConfig
@@ -146,7 +146,7 @@ def cue_sensed_policy(config: CorridorConfig, truth: bool = False) -> Policy:
 
     def policy(key, obs, state):
         del key, obs
-        pos, heading = (state.pos_ned, state.heading_rad) if truth else estimated_pose(state)
+        pos, heading = controller_pose(state, truth)
         obstacles, radii = known_obstacles(state, config)
         cues = task.path_cues(fcfg, pos, heading, field_of(state), obstacles, radii)
         return order_j[jnp.argmax(cues[order_j])]

@@ -125,6 +125,12 @@ class CorridorConfig:
       0), so one policy can learn how wide a berth its estimate needs: wide in a rough
       harbour, tight in calm water. Every caller then passes ``pos_std_m`` to
       :func:`observe` (the vehicle its filter's, :meth:`VehicleEstimator.current`).
+    * ``course_keeping`` (False: off, the paper's heading steering): when True, an action
+      turns the vehicle's course over ground, and the vehicle steers the heading that
+      makes it good against the drift its state estimator estimates (:func:`keep_course`,
+      the crab angle); the observation is built in the course's frame. In the nominal world
+      (no estimator) the course is the heading. The vehicle's loop steers the same way for
+      a policy trained with it (the policy file records it).
     * ``sonar_range_m`` (0: off, the grid reads the mission's obstacles): when > 0, the
       obstacles are sensed by a Ping360 scanning sonar of this range (:mod:`jaxrov.sonar`)
       and the occupancy grid reads the map the vehicle builds from its pings, at its
@@ -170,6 +176,7 @@ class CorridorConfig:
     path_field_clearance_m: float = 0.0
     path_cues_check_moves: bool = False
     observe_pos_std: bool = False
+    course_keeping: bool = False
     sonar_range_m: float = 0.0
     sonar_sector_deg: float = 150.0
     sonar_step_grad: int = 2
@@ -278,6 +285,10 @@ class CorridorConfig:
         need(
             isinstance(self.observe_pos_std, bool | np.bool_),
             f"observe_pos_std must be True or False, got {self.observe_pos_std!r}",
+        )
+        need(
+            isinstance(self.course_keeping, bool | np.bool_),
+            f"course_keeping must be True or False, got {self.course_keeping!r}",
         )
         need(
             not c or r > 0,
@@ -566,6 +577,8 @@ class CorridorConfig:
             spec["observe_pos_std"] = True
             spec["pos_std_scale_m"] = POS_STD_SCALE_M
             spec["layout"] = spec["layout"][:-1] + ", pos_std/pos_std_scale_m]"
+        if self.course_keeping:
+            spec["course_keeping"] = True
         if self.sonar_range_m:
             for k in ("range_m", "sector_deg", "step_grad", "map_resolution_m", "wall_sides"):
                 v = getattr(self, "sonar_" + k)
@@ -812,6 +825,27 @@ def move(
     if current_ned_mps is not None:
         pos = pos + config.decision_period_s * current_ned_mps
     return pos, heading
+
+
+#: The largest crab angle course keeping steers, as the sine of its angle to the course: a
+#: cross-current faster than this share of the vehicle's speed is fought at this angle.
+MAX_CRAB_SINE = 0.8
+
+
+def keep_course(course_rad, drift_ned_mps, speed_mps):
+    """The heading that makes good ``course_rad`` over ground against a drift velocity
+    ``drift_ned_mps`` ``(..., 2)`` NED m/s at water speed ``speed_mps``: the vehicle crabs
+    into the cross-current, ``h = c - asin(d_perp / s)``, where ``d_perp`` is the drift's
+    component to starboard of the course (clipped to :data:`MAX_CRAB_SINE`), so
+    ``s (cos h, sin h) + d`` points along the course; the along-course component changes the
+    speed made good, not the direction. What the environment (``course_keeping``) and the
+    vehicle steer with the filter's drift estimate. NumPy or traced; returns ``(...)``."""
+    xp = namespace(course_rad, drift_ned_mps)
+    d = xp.asarray(drift_ned_mps, dtype=np.float32)
+    c = xp.asarray(course_rad, dtype=np.float32)
+    cross = xp.cos(c) * d[..., 1] - xp.sin(c) * d[..., 0]
+    sine = xp.clip(cross / np.float32(speed_mps), -MAX_CRAB_SINE, MAX_CRAB_SINE)
+    return grid.wrap_angle(c - xp.arcsin(sine)).astype(np.float32)
 
 
 def classify(config: CorridorConfig, prev_pos_ned, pos_ned, obstacles_ned, radii_m):

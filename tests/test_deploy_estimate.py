@@ -534,3 +534,33 @@ def test_sim_cli_rough_preset_prints_its_episode():
         timeout=60,
     )
     assert r.returncode == 0 and "rough harbour: fix noise" in r.stdout and "seed 4" in r.stdout
+
+
+@pytest.mark.slow
+def test_course_keeping_holds_the_track_in_a_cross_current(tmp_path):
+    """A policy trained with ``course_keeping`` flies its course over ground: in a steady
+    0.15 m/s cross-current the loop crabs into the filter's drift estimate (the setpoint's
+    heading, logged beside the course) and ends far nearer the straight track than the same
+    straight policy steering headings, which the current carries sideways."""
+    m = mission(estimator={"fix_std_m": 0.3})
+    p = SimParams(start_ned=(1.0, 6.0, 1.0), current_ned_mps=(0.0, 0.15), seed=0)
+    east = {}
+    for keeping in (False, True):
+        path = tmp_path / f"k{keeping}"
+        path.mkdir()
+        cfg = task.CorridorConfig(course_keeping=keeping)
+        pol = NumpyPolicy.load(save_constant_policy(path / "policy.npz", cfg))
+        log = path / "m.jsonl"
+        _, sim, _ = simulated_run(m, pol, time_scale=SCALE, params=p, log_path=log)
+        track = np.array([t[1:3] for t in sim.track])  # the truth, which the loop never sees
+        dec = [r for r in read_log(log) if r["kind"] == "decision"]
+        assert len(dec) > 5
+        ahead = track[track[:, 0] <= 10.0]  # up to 10 m north, before the gate or the fence
+        east[keeping] = float(np.max(np.abs(ahead[:, 1] - 6.0)))
+        if keeping:
+            assert all(r["course_rad"] == pytest.approx(0.0, abs=1e-6) for r in dec)
+            assert min(r["target_heading_rad"] for r in dec[3:]) < -0.1  # crabs to port
+        else:
+            assert all(r["course_rad"] is None for r in dec)
+    assert east[False] > 1.5
+    assert east[True] < 0.5 * east[False]

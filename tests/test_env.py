@@ -918,3 +918,45 @@ def test_randomised_world_one_program_many_conditions():
     rec2 = jax.tree_util.tree_map(np.asarray, _robust_run(calm, jax.random.PRNGKey(1), 120))
     assert (rec2["k"] == 7).all() and rec2["valid"].all()
     np.testing.assert_allclose(rec2["est_err_state"], 0.0, atol=2e-5)  # noiseless: exact
+
+
+def test_course_keeping_crabs_into_the_estimated_current():
+    """With ``course_keeping`` the action turns the course over ground and the vehicle
+    steers into the current its filter estimates: once the filter has the current, a
+    straight step makes good its course exactly (no cross-track drift), where the paper's
+    heading steering drifts sideways by the current's cross component; the observation is
+    built in the course's frame."""
+    from jaxrov import disturbance as D
+    from jaxrov import estimator as E
+
+    est = E.EstimatorParams()
+    harbour = D.make_params(current_speed_mps=0.2)
+    cross = {}
+    for keeping in (False, True):
+        env = CorridorEnv(CorridorConfig(course_keeping=keeping), pool_size=0)
+        p = env.with_disturbance(env.default_params, harbour, est)
+        _, state = _VRESET(env)(env.layouts(0, 16, p), p)
+        state = state.replace(estimate=state.estimate._replace(drift_ned_mps=state.current_ned_mps))
+        course0 = np.asarray(estimated_pose(state)[1])
+        keys = jax.random.split(jax.random.PRNGKey(0), 16)
+        straight = jnp.full((16,), 3, jnp.int32)
+        obs1, state1, *_ = jax.jit(jax.vmap(env.step_env, (0, 0, 0, None)))(
+            keys, state, straight, p
+        )
+        step = np.asarray(state1.pos_ned - state.pos_ned)
+        u = np.stack([np.cos(course0), np.sin(course0)], -1)
+        cross[keeping] = u[:, 0] * step[:, 1] - u[:, 1] * step[:, 0]
+        assert np.all(u[:, 0] * step[:, 0] + u[:, 1] * step[:, 1] > 0.5)  # it went ahead
+        if keeping:
+            pos, course = estimated_pose(state1)
+            np.testing.assert_allclose(np.asarray(course), course0, atol=1e-6)  # straight on
+            crab = np.asarray(state1.crab_rad)
+            assert np.max(np.abs(crab)) > 0.05  # it steered off its course to hold it
+            want = jax.vmap(functools.partial(task.observe, env.config))(
+                pos, course, state1.obstacles_ned, state1.obstacle_radii_m
+            )
+            np.testing.assert_allclose(np.asarray(obs1), np.asarray(want), atol=1e-5)
+        else:
+            assert state1.course_rad is None and state1.crab_rad is None
+    assert np.max(np.abs(cross[False])) > 0.2  # 0.2 m/s for 2 s, across the track
+    np.testing.assert_allclose(cross[True], 0.0, atol=2e-5)

@@ -349,3 +349,25 @@ def test_a_milestone_is_paid_only_when_crossed():
         assert np.asarray(paid2).tolist() == [False, True, False]
         r3, _ = task.reward(c, xp.float32(0.49), xp.float32(0.52), paid2, xp.int32(RUNNING))
         assert abs(float(r3) - c.b_prog * 0.52) < 1e-5
+
+
+def test_keep_course_points_the_made_good_velocity_along_the_course():
+    """``keep_course``: water velocity along the returned heading plus the drift points along
+    the course (NumPy and JAX alike); no drift, or one along the course, steers the course
+    itself; a cross-current beyond the largest crab is fought at that crab."""
+    rng = np.random.default_rng(0)
+    course = rng.uniform(-np.pi, np.pi, 64).astype(np.float32)
+    drift = rng.uniform(-0.3, 0.3, (64, 2)).astype(np.float32)
+    h = task.keep_course(course, drift, 0.5)
+    np.testing.assert_allclose(
+        np.asarray(task.keep_course(jnp.asarray(course), drift, 0.5)), h, atol=1e-5
+    )
+    v = 0.5 * np.stack([np.cos(h), np.sin(h)], -1) + drift
+    u = np.stack([np.cos(course), np.sin(course)], -1)
+    np.testing.assert_allclose(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], 0.0, atol=1e-6)
+    assert np.all(np.sum(u * v, -1) > 0)
+    np.testing.assert_allclose(task.keep_course(course, np.zeros((64, 2)), 0.5), course, atol=1e-6)
+    np.testing.assert_allclose(task.keep_course(course, 0.2 * u, 0.5), course, atol=1e-6)
+    # a 1 m/s current from port at 0.5 m/s: the crab is asin(0.8), not a NaN
+    strong = task.keep_course(np.float32(0.0), np.array([0.0, 1.0], np.float32), 0.5)
+    assert float(strong) == pytest.approx(-math.asin(task.MAX_CRAB_SINE), abs=1e-6)

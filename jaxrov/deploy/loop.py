@@ -8,7 +8,10 @@ themselves) with the mission's virtual obstacles, exactly as in training; the
 policy's heading change ``delta_theta`` gives the target heading ``theta + delta_theta``; the
 setpoint is a velocity of ``speed_mps`` along it (local NED, so the vehicle tracks the same
 straight 1 m step as the training kinematics, whatever its yaw lag) with yaw = the target
-heading and a depth-hold vertical velocity. The setpoint is re-sent at ``setpoint_rate_hz``
+heading and a depth-hold vertical velocity. A policy trained with ``course_keeping``
+turns a course over ground instead, and observes in its frame: the setpoint's heading crabs
+into the filter's drift estimate (:func:`jaxrov.task.keep_course`), as the environment
+steers. The setpoint is re-sent at ``setpoint_rate_hz``
 between decisions. Every pass asks :class:`~jaxrov.deploy.safety.SafetyMonitor` what may be
 sent. The vehicle stops and holds once its estimated track crosses the gate
 (:func:`jaxrov.task.classify` says SUCCESS). Which position each rule uses: the
@@ -284,6 +287,9 @@ class MissionRunner:
             )
         self.sonar = sonar  # a jaxrov.deploy.ping360.SonarMapper, or None
         self._sonar_pos: np.ndarray | None = None  # the estimate at the last decision
+        # course keeping (a policy trained with it): the course over ground its actions
+        # turn, set from the compass at the first decision, as the environment starts it
+        self._course: float | None = None
         if config.path_field_resolution_m > 0:
             # The policy observes the mission's cost-to-go field: computed (and remembered)
             # before the flight, not inside the first decision's deadline.
@@ -818,8 +824,12 @@ class MissionRunner:
                 known = (np.concatenate([self.obstacles, mc]), np.concatenate([self.radii, mr]))
             if len(self.radii):  # the mission's virtual obstacles: known, stamped in
                 sonar_map = S.stamp_obstacles(geom, sonar_map, self.obstacles, self.radii)
+        keeping = self.config.course_keeping
+        if keeping and self._course is None:
+            self._course = float(heading)
+        frame = self._course if keeping else heading  # the frame the policy observes in
         d = decide(
-            self.policy, self.config, self.obstacles, self.radii, pos, heading, pos_std, sonar_map
+            self.policy, self.config, self.obstacles, self.radii, pos, frame, pos_std, sonar_map
         )
         if known is not None:
             d = dataclasses.replace(d, known_obstacles=known)
@@ -830,6 +840,8 @@ class MissionRunner:
             if est.passthrough and self._fix_t is not None:
                 age = max(0.0, float(t) - self._fix_t)
             drift, drift_std = est.drift() or (None, 0.0)
+            if keeping:  # the crab steers out the drift it estimates (the env's shield_view)
+                drift, drift_std = None, 0.0
             d = dataclasses.replace(
                 d,
                 estimate_age_s=age,
@@ -842,12 +854,17 @@ class MissionRunner:
                 if action == d.action
                 else ("no safe action" if action is None else "changed")
             )
+        course = None
         if action is None:
             dtheta = target = None
             self._cmd, self._cmd_kind = self._stop_cmd(), "hold"
         else:
             dtheta = float(self.config.action_angles_rad[int(action)])
-            target = float(grid.wrap_angle(float(heading) + dtheta))
+            target = float(grid.wrap_angle(float(frame) + dtheta))
+            if keeping:  # the action turns the course; the heading crabs into the drift
+                course = self._course = target
+                drift = (est.drift() or (np.zeros(2),))[0]
+                target = float(task.keep_course(course, drift, m.speed_mps))
             self._cmd = (m.speed_mps * math.cos(target), m.speed_mps * math.sin(target), target)
             self._cmd_kind = "motion"
         self.decisions += 1
@@ -874,6 +891,7 @@ class MissionRunner:
             probs=d.probs,
             delta_theta_rad=dtheta,
             target_heading_rad=target,
+            course_rad=course,
             command={"vn": vn, "ve": ve, "vd": vd, "yaw_rad": yaw},
             compute_us=d.compute_us,
             dry_run=self.opt.dry_run,

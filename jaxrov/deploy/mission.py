@@ -475,6 +475,7 @@ _SPEC_KEYS = (
     "path_field_clearance_m",
     "path_cues_check_moves",
     "observe_pos_std",
+    "course_keeping",
     "layout",
 )
 
