@@ -698,6 +698,15 @@ def sweep_estimator(estimator: str, policy=None) -> tuple[E.EstimatorParams | No
     return E.EstimatorParams(), "defaults"
 
 
+def _guidance_label(report: dict) -> str:
+    """``"; every method flies with course keeping"`` for such a report, else empty."""
+    return (
+        "; every method flies with course keeping"
+        if report.get("guidance") == "course keeping"
+        else ""
+    )
+
+
 def _seed_label(report: dict) -> str:
     """`` (a test seed)`` for a table's caption."""
     kind = report.get("seed_kind")
@@ -834,6 +843,9 @@ def evaluate_sweep(
             "sonar": "the map the sonar built (its blocked cells nearest the estimate)",
         }[track],
         "sonar": None if pad.sonar is None else _sonar_report(pad, conds, harbour),
+        # how every method's actions are flown: heading changes (the paper's), or course
+        # changes the vehicle crabs to make good against its drift estimate
+        "guidance": "course keeping" if pad.course_keeping else "heading",
         "harbour": harbour,
         "fix_latency_s": None if harbour is None else D.HARBOUR_LATENCY_S[harbour],
         "estimator": estimator,
@@ -1070,7 +1082,8 @@ def results_table(report: dict, policy: str = "ppo") -> str:
         f"Track **{track}**; seed {report['seed']}{_seed_label(report)}, {report['episodes']} "
         f"layouts per condition{_harbour_label(report)}, estimator {report['estimator']}"
         f"{_estimator_label(report)}; the planners and the shield know "
-        f"{report.get('planners_map', 'the whole map')}. Each cell: success % [95 % interval]"
+        f"{report.get('planners_map', 'the whole map')}{_guidance_label(report)}. "
+        "Each cell: success % [95 % interval]"
         " · collisions % [95 % interval].",
         "",
         "| " + " | ".join(axes + ["solvable %"] + [M.label(m) for m in methods])
