@@ -825,6 +825,7 @@ class MissionRunner:
             if len(self.radii):  # the mission's virtual obstacles: known, stamped in
                 sonar_map = S.stamp_obstacles(geom, sonar_map, self.obstacles, self.radii)
         keeping = self.config.course_keeping
+        estimated_drift = est.drift()  # (drift, its sigma), or None in passthrough
         if keeping and self._course is None:
             self._course = float(heading)
         frame = self._course if keeping else heading  # the frame the policy observes in
@@ -839,9 +840,9 @@ class MissionRunner:
             age = 0.0
             if est.passthrough and self._fix_t is not None:
                 age = max(0.0, float(t) - self._fix_t)
-            drift, drift_std = est.drift() or (None, 0.0)
-            if keeping:  # the crab steers out the drift it estimates (the env's shield_view)
-                drift, drift_std = None, 0.0
+            # with course keeping the crab steers out the drift it estimates (the env's
+            # shield_view): the shield plans none
+            drift, drift_std = (None, 0.0) if keeping else (estimated_drift or (None, 0.0))
             d = dataclasses.replace(
                 d,
                 estimate_age_s=age,
@@ -863,7 +864,7 @@ class MissionRunner:
             target = float(grid.wrap_angle(float(frame) + dtheta))
             if keeping:  # the action turns the course; the heading crabs into the drift
                 course = self._course = target
-                drift = (est.drift() or (np.zeros(2),))[0]
+                drift = np.zeros(2) if estimated_drift is None else estimated_drift[0]
                 target = float(task.keep_course(course, drift, m.speed_mps))
             self._cmd = (m.speed_mps * math.cos(target), m.speed_mps * math.sin(target), target)
             self._cmd_kind = "motion"
